@@ -1,0 +1,173 @@
+"""Export EffLoc to a self-describing ONNX file (plus safetensors for the candle reference).
+
+    python -m effloc.export --variant effloc [--checkpoint ckpt.pt] [--pose-stats FILE]
+                            [--scene NAME] --out models/effloc.onnx
+
+Everything the service needs to use the model correctly travels in the file's
+metadata_props (keys `effloc.*`, see METADATA_KEYS): input size, resize and crop,
+channel mean/std, translation mean/std, scene, output layout and provenance.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import onnx
+import timm
+import torch
+from safetensors.torch import save_file
+
+from .model import VARIANTS, EffLoc, random_model
+
+FORMAT_VERSION = "1"
+OUTPUT_LAYOUT = "t_norm_x,t_norm_y,t_norm_z,log_q_x,log_q_y,log_q_z"
+# The paper normalises inputs to [-1, 1].
+PAPER_MEAN = [0.5, 0.5, 0.5]
+PAPER_STD = [0.5, 0.5, 0.5]
+
+METADATA_KEYS = (
+    "effloc.format_version", "effloc.name", "effloc.variant", "effloc.input_size",
+    "effloc.resize", "effloc.crop", "effloc.interpolation", "effloc.mean", "effloc.std",
+    "effloc.translation_mean", "effloc.translation_std", "effloc.scene",
+    "effloc.output_layout", "effloc.trained", "effloc.seed", "effloc.exporter",
+    "effloc.torch_version", "effloc.timm_version", "effloc.onnx_version",
+)
+
+
+def build_metadata(*, name: str, variant: str, img_size: int, resize: int, mean, std,
+                   t_mean, t_std, scene: str, trained: bool, seed: int | None, exporter: str) -> dict[str, str]:
+    meta = {
+        "effloc.format_version": FORMAT_VERSION,
+        "effloc.name": name,
+        "effloc.variant": variant,
+        "effloc.input_size": str(img_size),
+        "effloc.resize": str(resize),
+        "effloc.crop": str(img_size),
+        "effloc.interpolation": "bilinear",
+        "effloc.mean": json.dumps([float(x) for x in mean]),
+        "effloc.std": json.dumps([float(x) for x in std]),
+        "effloc.translation_mean": json.dumps([float(x) for x in t_mean]),
+        "effloc.translation_std": json.dumps([float(x) for x in t_std]),
+        "effloc.scene": scene,
+        "effloc.output_layout": OUTPUT_LAYOUT,
+        "effloc.trained": "true" if trained else "false",
+        "effloc.seed": "" if seed is None else str(seed),
+        "effloc.exporter": exporter,
+        "effloc.torch_version": torch.__version__,
+        "effloc.timm_version": timm.__version__,
+        "effloc.onnx_version": onnx.__version__,
+    }
+    assert tuple(meta) == METADATA_KEYS
+    return meta
+
+
+def read_metadata(path: str | Path) -> dict[str, str]:
+    model = onnx.load(str(path), load_external_data=False)
+    return {p.key: p.value for p in model.metadata_props}
+
+
+def load_checkpoint(model: EffLoc, path: str) -> None:
+    """Accept a bare state_dict or AtLoc-style {'model_state_dict': ...} / {'state_dict': ...}."""
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    for key in ("model_state_dict", "state_dict", "model"):
+        if isinstance(ckpt, dict) and key in ckpt and isinstance(ckpt[key], dict):
+            ckpt = ckpt[key]
+            break
+    state = {k.removeprefix("module."): v for k, v in ckpt.items()}
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise SystemExit(f"{path}: checkpoint does not match EffLoc '{model.variant}': "
+                         f"missing {missing[:5]}{'...' if len(missing) > 5 else ''}, "
+                         f"unexpected {unexpected[:5]}{'...' if len(unexpected) > 5 else ''}")
+
+
+def timm_state_dict(model: EffLoc) -> dict[str, torch.Tensor]:
+    """Backbone tensors under timm's own names, the regressor under `pose.*`."""
+    tensors = {k: v for k, v in model.backbone.state_dict().items() if not k.endswith("num_batches_tracked")}
+    tensors.update({f"pose.{k}": v for k, v in model.pose.state_dict().items()})
+    return {k: v.detach().contiguous().float() for k, v in tensors.items()}
+
+
+def export_onnx(model: EffLoc, out: Path, exporter: str = "legacy") -> None:
+    model.eval()
+    # A batch of 2: the dynamo exporter silently fixes the batch axis at 1 otherwise.
+    example = torch.zeros(2, 3, model.img_size, model.img_size)
+    if exporter == "legacy":
+        torch.onnx.export(model, (example,), str(out), input_names=["image"], output_names=["pose"],
+                          dynamic_axes={"image": {0: "batch"}, "pose": {0: "batch"}},
+                          opset_version=17, dynamo=False)
+    elif exporter == "dynamo":
+        batch = torch.export.Dim("batch", min=1, max=1024)
+        program = torch.onnx.export(model, (example,), input_names=["image"], output_names=["pose"],
+                                    dynamic_shapes={"image": {0: batch}}, dynamo=True)
+        program.save(str(out))
+    else:
+        raise ValueError(f"unknown exporter {exporter!r}")
+
+
+def export(*, variant: str, out: Path, checkpoint: str | None = None, pose_stats: str | None = None,
+           scene: str | None = None, name: str | None = None, img_size: int = 256, resize: int | None = None,
+           seed: int = 0, exporter: str = "legacy",
+           translation_stats: tuple[list[float], list[float]] | None = None) -> dict[str, str]:
+    """Write `out` (ONNX) and `out` with suffix .safetensors; return the metadata written."""
+    from .pose import load_pose_stats
+
+    trained = checkpoint is not None
+    if trained:
+        model = EffLoc(variant, img_size=img_size)
+        load_checkpoint(model, checkpoint)
+        model.eval()
+    else:
+        model = random_model(variant, seed, img_size)
+    if translation_stats is None:
+        translation_stats = load_pose_stats(pose_stats) if pose_stats else ([0.0] * 3, [1.0] * 3)
+    t_mean, t_std = translation_stats
+    scene = scene or ("random" if not trained else Path(checkpoint).stem)
+    name = name or f"effloc-{variant}-{scene}"
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    export_onnx(model, out, exporter)
+    onnx_model = onnx.load(str(out))
+    meta = build_metadata(name=name, variant=variant, img_size=img_size, resize=resize or img_size,
+                          mean=PAPER_MEAN, std=PAPER_STD, t_mean=t_mean, t_std=t_std, scene=scene,
+                          trained=trained, seed=None if trained else seed, exporter=f"torch.onnx {exporter}")
+    del onnx_model.metadata_props[:]
+    for key, value in meta.items():
+        onnx_model.metadata_props.add(key=key, value=value)
+    onnx_model.doc_string = f"EffLoc ({variant}) camera pose regressor; see metadata_props effloc.*"
+    onnx.checker.check_model(onnx_model)
+    onnx.save(onnx_model, str(out))
+    save_file(timm_state_dict(model), str(out.with_suffix(".safetensors")), metadata=meta)
+    return meta
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m effloc.export", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--variant", choices=sorted(VARIANTS), default="effloc")
+    parser.add_argument("--checkpoint", help="trained weights (state_dict); without it a seeded random model")
+    parser.add_argument("--pose-stats", help="AtLoc pose_stats.txt: translation mean (row 0) and std (row 1)")
+    parser.add_argument("--scene", help="scene name recorded in the metadata")
+    parser.add_argument("--name", help="model name (default effloc-VARIANT-SCENE)")
+    parser.add_argument("--img-size", type=int, default=256, help="network input (crop) size")
+    parser.add_argument("--resize", type=int, help="shorter-side resize before the crop (default: img-size)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random model")
+    parser.add_argument("--exporter", choices=["legacy", "dynamo"], default="legacy",
+                        help="torch.onnx exporter: legacy (opset 17, ~7 s) or dynamo (opset 18, ~40 s)")
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args(argv)
+    started = time.perf_counter()
+    meta = export(variant=args.variant, out=args.out, checkpoint=args.checkpoint, pose_stats=args.pose_stats,
+                  scene=args.scene, name=args.name, img_size=args.img_size, resize=args.resize,
+                  seed=args.seed, exporter=args.exporter)
+    print(f"wrote {args.out} and {args.out.with_suffix('.safetensors')} in {time.perf_counter() - started:.1f} s "
+          f"(variant {meta['effloc.variant']}, trained {meta['effloc.trained']})", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,130 @@
+"""Regenerate the Rust tests' fixtures: tiny model, JPEG/PNG frames and golden poses.
+
+    python -m effloc.fixtures --out tests/fixtures
+
+Golden outputs come from PyTorch through the reference preprocessing (Pillow decode,
+torchvision Resize(shorter side), CenterCrop, ToTensor, Normalize with the file's
+mean/std), so the Rust side tests against PyTorch without PyTorch installed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image, ImageDraw, ImageFilter
+from torchvision import transforms
+
+from .export import export, read_metadata
+from .model import random_model
+from .pose import decode_output
+
+# name, size (w, h), format, JPEG quality, scene seed
+FRAMES = [
+    ("street_640x480_q90.jpg", (640, 480), "JPEG", 90, 1),
+    ("street_640x480_q75.jpg", (640, 480), "JPEG", 75, 2),
+    ("plaza_1280x960_q90.jpg", (1280, 960), "JPEG", 90, 3),
+    ("plaza_1280x960_q75.jpg", (1280, 960), "JPEG", 75, 4),
+    ("portrait_480x640_q90.jpg", (480, 640), "JPEG", 90, 5),
+    ("corridor_800x600.png", (800, 600), "PNG", None, 6),
+]
+
+
+def synthetic_scene(size: tuple[int, int], seed: int) -> Image.Image:
+    """A camera-frame-like picture: sky gradient, textured ground, buildings with
+    windows, a little blur and sensor noise, so JPEG coding and decoding see
+    photographic statistics (edges, smooth areas, noise) rather than flat colour."""
+    w, h = size
+    rng = np.random.default_rng(seed)
+    horizon = int(h * rng.uniform(0.35, 0.6))
+    img = np.zeros((h, w, 3), np.float32)
+    top, bottom = rng.uniform(90, 200, 3), rng.uniform(150, 250, 3)
+    t = np.linspace(0, 1, horizon)[:, None, None]
+    img[:horizon] = top * (1 - t) + bottom * t
+    ground = rng.uniform(60, 140, 3)
+    rows = np.arange(h - horizon)[:, None, None] / max(1, h - horizon)
+    img[horizon:] = ground * (0.7 + 0.5 * rows)
+    pil = Image.fromarray(img.clip(0, 255).astype(np.uint8))
+    draw = ImageDraw.Draw(pil)
+    for _ in range(rng.integers(5, 10)):
+        bw, bh = int(w * rng.uniform(0.08, 0.25)), int(h * rng.uniform(0.15, 0.5))
+        x0 = int(rng.uniform(-0.05, 0.95) * w)
+        y1 = horizon + int(rng.uniform(0, 0.1) * h)
+        colour = tuple(int(c) for c in rng.uniform(40, 220, 3))
+        draw.rectangle([x0, y1 - bh, x0 + bw, y1], fill=colour, outline=(20, 20, 20))
+        win = max(4, bw // 8)
+        for wy in range(y1 - bh + win, y1 - win, 2 * win):
+            for wx in range(x0 + win // 2, x0 + bw - win, 2 * win):
+                lit = rng.uniform() < 0.4
+                draw.rectangle([wx, wy, wx + win, wy + win], fill=(250, 230, 150) if lit else (30, 40, 60))
+    for _ in range(40):  # paving lines in perspective
+        x = rng.uniform(0, w)
+        draw.line([(w / 2, horizon), (x, h)], fill=tuple(int(c) for c in ground * 0.6), width=2)
+    pil = pil.filter(ImageFilter.GaussianBlur(0.8))
+    arr = np.asarray(pil).astype(np.float32) + rng.normal(0, 4.0, (h, w, 3))
+    return Image.fromarray(arr.clip(0, 255).astype(np.uint8))
+
+
+def reference_tensor(path: Path, meta: dict[str, str]) -> torch.Tensor:
+    """The preprocessing a PyTorch user would write, driven by the file's metadata."""
+    transform = transforms.Compose([
+        transforms.Resize(int(meta["effloc.resize"]), interpolation=transforms.InterpolationMode.BILINEAR),
+        transforms.CenterCrop(int(meta["effloc.crop"])),
+        transforms.ToTensor(),
+        transforms.Normalize(json.loads(meta["effloc.mean"]), json.loads(meta["effloc.std"])),
+    ])
+    with Image.open(path) as img:
+        return transform(img.convert("RGB"))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m effloc.fixtures", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, default=Path("tests/fixtures"))
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+
+    model_path = out / "tiny.onnx"
+    # Non-trivial translation statistics, so that the Rust side's de-normalization is
+    # tested too (with 0 / 1 a missing or swapped step would go unnoticed).
+    export(variant="tiny", out=model_path, seed=args.seed, scene="fixture", name="effloc-tiny-fixture",
+           translation_stats=([12.5, -3.25, 1.5], [8.0, 4.0, 0.5]))
+    meta = read_metadata(model_path)
+    model = random_model("tiny", args.seed)
+    t_mean = torch.tensor(json.loads(meta["effloc.translation_mean"]))
+    t_std = torch.tensor(json.loads(meta["effloc.translation_std"]))
+
+    golden = []
+    for name, size, fmt, quality, seed in FRAMES:
+        path = out / name
+        scene = synthetic_scene(size, seed)
+        scene.save(path, fmt, **({"quality": quality} if quality else {}))
+        x = reference_tensor(path, meta).unsqueeze(0)
+        with torch.no_grad():
+            raw = model(x)
+        position, orientation = decode_output(raw, t_mean, t_std)
+        golden.append({
+            "file": name,
+            "width": size[0],
+            "height": size[1],
+            "output": [float(v) for v in raw[0]],
+            "position": [float(v) for v in position[0]],
+            "orientation": dict(zip("wxyz", (float(v) for v in orientation[0]))),
+        })
+    doc = {
+        "model": model_path.name,
+        "produced_by": "python -m effloc.fixtures (PyTorch, Pillow, torchvision reference preprocessing)",
+        "frames": golden,
+    }
+    (out / "golden.json").write_text(json.dumps(doc, indent=2) + "\n")
+    print(f"wrote {len(golden)} frames, {model_path} and golden.json to {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
