@@ -1,1 +1,106 @@
-fn main(){}
+use std::sync::Arc;
+
+use anyhow::Context;
+use clap::Parser;
+use effloc::cli::{Cli, Command, InspectArgs, LogFormat, PredictArgs};
+use effloc::metrics::Metrics;
+use effloc::model::{Engine, EngineOptions};
+use effloc::service::Relocalizer;
+use effloc::{runtime, server};
+use tracing_subscriber::EnvFilter;
+
+fn init_logging(format: LogFormat) {
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    // Logs go to stderr: stdout is for `predict` and `inspect` output.
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    match format {
+        LogFormat::Text => builder.init(),
+        LogFormat::Json => builder.json().flatten_event(true).init(),
+    }
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Serve(args) => {
+            init_logging(args.log_format);
+            tokio_runtime().and_then(|rt| rt.block_on(server::serve(args)))
+        }
+        Command::Predict(args) => {
+            init_logging(LogFormat::Text);
+            tokio_runtime().and_then(|rt| rt.block_on(predict(args)))
+        }
+        Command::Inspect(args) => inspect(args),
+    };
+    if let Err(error) = result {
+        // One line, naming the file and the problem: `{:#}` joins the causes.
+        eprintln!("effloc: error: {error:#}");
+        std::process::exit(1);
+    }
+}
+
+fn tokio_runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread().enable_all().build().context("cannot start the async runtime")
+}
+
+/// All images go through the service at once, so they batch as a server's would.
+async fn predict(args: PredictArgs) -> anyhow::Result<()> {
+    let engines = server::load_engines(&args.engine)?;
+    let service = Arc::new(Relocalizer::start(engines, server::service_config(&args.engine), Arc::new(Metrics::new())));
+    let tasks: Vec<_> = args
+        .images
+        .iter()
+        .map(|path| {
+            let service = service.clone();
+            let path = path.clone();
+            tokio::spawn(async move {
+                let bytes = tokio::fs::read(&path).await.with_context(|| format!("cannot read {}", path.display()))?;
+                let result = service.relocalize(bytes.into()).await.with_context(|| path.display().to_string())?;
+                anyhow::Ok(serde_json::json!({
+                    "image": path,
+                    "position": result.pose.position,
+                    "orientation": result.pose.orientation,
+                    "log_quaternion": result.pose.log_quaternion,
+                    "batch_size": result.batch_size,
+                    "timing": result.timing,
+                }))
+            })
+        })
+        .collect();
+    let mut failed = None;
+    for task in tasks {
+        match task.await? {
+            Ok(line) => println!("{line}"),
+            Err(error) => {
+                eprintln!("effloc: error: {error:#}");
+                failed = Some(error);
+            }
+        }
+    }
+    tokio::task::spawn_blocking(move || service.shutdown()).await?;
+    match failed {
+        Some(error) => Err(error.context("some images could not be relocalized")),
+        None => Ok(()),
+    }
+}
+
+fn inspect(args: InspectArgs) -> anyhow::Result<()> {
+    let (env, _) = runtime::init(args.runtime.onnxruntime_lib.as_deref())?;
+    let engine = Engine::load(&env, &args.model, EngineOptions { intra_threads: 1, spinning: false })?;
+    let spec = engine.spec();
+    let report = serde_json::json!({
+        "path": spec.path,
+        "name": spec.name,
+        "variant": spec.variant,
+        "scene": spec.scene,
+        "trained": spec.trained,
+        "input": {"name": spec.input_name, "shape": ["batch", 3, spec.input_size, spec.input_size], "dtype": "float32"},
+        "output": {"name": spec.output_name, "shape": ["batch", 6], "dtype": "float32", "layout": spec.output_layout},
+        "preprocessing": {"resize": spec.resize, "crop": spec.crop, "interpolation": spec.interpolation,
+                          "mean": spec.mean, "std": spec.std},
+        "translation": {"mean": spec.translation.mean, "std": spec.translation.std},
+        "metadata": spec.metadata,
+    });
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}

@@ -1,0 +1,117 @@
+//! Command-line interface. Every `serve` flag also reads an `EFFLOC_*` variable.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+
+#[derive(Debug, Parser)]
+#[command(name = "effloc", version, about = "EffLoc camera relocalization: one frame in, a 6-DoF pose out.",
+          long_about = "EffLoc camera relocalization service.\n\n\
+          Serves an EffLoc ONNX model (exported by `python -m effloc.export`) over HTTP and gRPC with \
+          dynamic batching on ONNX Runtime's CPU provider. Every size and statistic the preprocessing \
+          needs is read from the model file's metadata.")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Serve poses over HTTP (and gRPC) until SIGTERM / Ctrl-C.
+    Serve(ServeArgs),
+    /// Print one JSON pose per image, through the same pipeline as the server.
+    Predict(PredictArgs),
+    /// Print a model file's metadata and input/output signature.
+    Inspect(InspectArgs),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    Text,
+    Json,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct RuntimeArgs {
+    /// ONNX Runtime shared library. Default: $ORT_DYLIB_PATH, then
+    /// ./.cache/onnxruntime/libonnxruntime.so, then beside the executable and ../lib.
+    #[arg(long, env = "EFFLOC_ONNXRUNTIME_LIB")]
+    pub onnxruntime_lib: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct EngineArgs {
+    /// EffLoc ONNX model file.
+    #[arg(long, env = "EFFLOC_MODEL", default_value = "models/effloc.onnx")]
+    pub model: PathBuf,
+    /// Inference workers, each with its own ONNX Runtime session.
+    #[arg(long, env = "EFFLOC_INFERENCE_WORKERS", default_value_t = 2)]
+    pub inference_workers: usize,
+    /// ONNX Runtime intra-op threads per session.
+    #[arg(long, env = "EFFLOC_INTRA_THREADS", default_value_t = 1)]
+    pub intra_threads: usize,
+    /// Let ONNX Runtime's idle threads spin-wait (steals cores from decoding).
+    #[arg(long, env = "EFFLOC_SPINNING", default_value_t = false)]
+    pub spinning: bool,
+    /// Most images per inference batch.
+    #[arg(long, env = "EFFLOC_MAX_BATCH", default_value_t = 8)]
+    pub max_batch: usize,
+    /// Longest wait, from the oldest request's arrival, for a short batch to fill.
+    #[arg(long, env = "EFFLOC_MAX_DELAY_MS", default_value_t = 2)]
+    pub max_delay_ms: u64,
+    /// Requests admitted at once (decoding, queued or running); more get 503.
+    #[arg(long, env = "EFFLOC_QUEUE_CAPACITY", default_value_t = 64)]
+    pub queue_capacity: usize,
+    /// Images decoded and preprocessed in parallel.
+    #[arg(long, env = "EFFLOC_PREPROCESS_WORKERS", default_value_t = 2)]
+    pub preprocess_workers: usize,
+    /// Largest image accepted, in pixels (checked from the header, before decoding).
+    #[arg(long, env = "EFFLOC_MAX_PIXELS", default_value_t = 50_000_000)]
+    pub max_pixels: u64,
+    /// Smallest accepted shorter side, in pixels.
+    #[arg(long, env = "EFFLOC_MIN_IMAGE_SIDE", default_value_t = 32)]
+    pub min_image_side: u32,
+    /// Time a request may take from arrival to answer.
+    #[arg(long, env = "EFFLOC_REQUEST_TIMEOUT_MS", default_value_t = 10_000)]
+    pub request_timeout_ms: u64,
+    #[command(flatten)]
+    pub runtime: RuntimeArgs,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct ServeArgs {
+    #[command(flatten)]
+    pub engine: EngineArgs,
+    /// HTTP listen address.
+    #[arg(long, env = "EFFLOC_ADDR", default_value = "0.0.0.0:8080")]
+    pub addr: SocketAddr,
+    /// gRPC listen address.
+    #[arg(long, env = "EFFLOC_GRPC_ADDR", default_value = "0.0.0.0:50051")]
+    pub grpc_addr: SocketAddr,
+    /// Largest request body (and gRPC message), in bytes.
+    #[arg(long, env = "EFFLOC_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
+    pub max_body_bytes: usize,
+    /// Warm-up inferences per session (at batch 1 and max-batch) before readiness.
+    #[arg(long, env = "EFFLOC_WARMUP_RUNS", default_value_t = 1)]
+    pub warmup_runs: usize,
+    #[arg(long, env = "EFFLOC_LOG_FORMAT", value_enum, default_value = "text")]
+    pub log_format: LogFormat,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct PredictArgs {
+    #[command(flatten)]
+    pub engine: EngineArgs,
+    /// JPEG or PNG files.
+    #[arg(required = true)]
+    pub images: Vec<PathBuf>,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct InspectArgs {
+    /// EffLoc ONNX model file.
+    pub model: PathBuf,
+    #[command(flatten)]
+    pub runtime: RuntimeArgs,
+}

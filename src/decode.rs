@@ -1,0 +1,110 @@
+//! Image bytes -> packed RGB8. JPEG through libjpeg-turbo (the decoder Pillow ships,
+//! with the same defaults: accurate integer IDCT, fancy chroma upsampling), so that
+//! decoded pixels match the Python reference; PNG through the `image` crate. The
+//! header's dimensions are checked before any pixel buffer is allocated.
+
+use std::cell::RefCell;
+use std::io::Cursor;
+
+use image::{ImageFormat, ImageReader, Limits};
+
+#[derive(Debug, thiserror::Error)]
+pub enum DecodeError {
+    #[error("the request body is empty; send the image bytes")]
+    Empty,
+    #[error("unsupported image format; send a JPEG or PNG")]
+    UnsupportedFormat,
+    #[error("cannot decode the image: {0}")]
+    Undecodable(String),
+    #[error("image is {width}x{height}; its shorter side must be at least {min_side} px")]
+    TooSmall { width: usize, height: usize, min_side: usize },
+    #[error("image is {width}x{height} = {pixels} pixels, over the limit of {max_pixels}")]
+    TooManyPixels { width: usize, height: usize, pixels: u64, max_pixels: u64 },
+}
+
+#[derive(Debug, Clone, Copy)]
+pub struct ImageLimits {
+    /// Width x height above which an image is refused before it is decoded.
+    pub max_pixels: u64,
+    pub min_side: u32,
+}
+
+pub struct RgbImage {
+    pub width: usize,
+    pub height: usize,
+    pub pixels: Vec<u8>,
+}
+
+thread_local! {
+    // A TurboJPEG handle per worker thread, reused across images.
+    static JPEG: RefCell<Option<turbojpeg::Decompressor>> = const { RefCell::new(None) };
+}
+
+impl ImageLimits {
+    fn check(&self, width: usize, height: usize) -> Result<(), DecodeError> {
+        let pixels = width as u64 * height as u64;
+        if pixels > self.max_pixels {
+            return Err(DecodeError::TooManyPixels { width, height, pixels, max_pixels: self.max_pixels });
+        }
+        if width.min(height) < self.min_side as usize {
+            return Err(DecodeError::TooSmall { width, height, min_side: self.min_side as usize });
+        }
+        Ok(())
+    }
+}
+
+pub fn decode_rgb(bytes: &[u8], limits: &ImageLimits) -> Result<RgbImage, DecodeError> {
+    if bytes.is_empty() {
+        return Err(DecodeError::Empty);
+    }
+    match image::guess_format(bytes) {
+        Ok(ImageFormat::Jpeg) => decode_jpeg(bytes, limits),
+        Ok(ImageFormat::Png) => decode_png(bytes, limits),
+        _ => Err(DecodeError::UnsupportedFormat),
+    }
+}
+
+fn decode_jpeg(bytes: &[u8], limits: &ImageLimits) -> Result<RgbImage, DecodeError> {
+    let undecodable = |e: turbojpeg::Error| DecodeError::Undecodable(e.to_string());
+    JPEG.with(|cell| {
+        let mut cell = cell.borrow_mut();
+        if cell.is_none() {
+            *cell = Some(turbojpeg::Decompressor::new().map_err(undecodable)?);
+        }
+        let decompressor = cell.as_mut().expect("initialised above");
+        let header = decompressor.read_header(bytes).map_err(undecodable)?;
+        limits.check(header.width, header.height)?;
+        let (width, height) = (header.width, header.height);
+        let mut pixels = vec![0u8; width * height * 3];
+        let output = turbojpeg::Image {
+            pixels: pixels.as_mut_slice(),
+            width,
+            pitch: width * 3,
+            height,
+            format: turbojpeg::PixelFormat::RGB,
+        };
+        // Truncated or corrupt data is an error here (as in Pillow), not a grey image.
+        decompressor.decompress(bytes, output).map_err(undecodable)?;
+        Ok(RgbImage { width, height, pixels })
+    })
+}
+
+fn decode_png(bytes: &[u8], limits: &ImageLimits) -> Result<RgbImage, DecodeError> {
+    let reader = || {
+        let mut r = ImageReader::new(Cursor::new(bytes));
+        r.set_format(ImageFormat::Png);
+        r
+    };
+    let undecodable = |e: image::ImageError| DecodeError::Undecodable(e.to_string());
+    let (width, height) = reader().into_dimensions().map_err(undecodable)?;
+    limits.check(width as usize, height as usize)?;
+    let mut bounded = Limits::default();
+    bounded.max_image_width = Some(width);
+    bounded.max_image_height = Some(height);
+    // 16-bit RGBA of the declared size, with room for the decoder's own buffers.
+    bounded.max_alloc = Some(u64::from(width) * u64::from(height) * 8 * 2 + (64 << 20));
+    let mut reader = reader();
+    reader.limits(bounded);
+    let rgb = reader.decode().map_err(undecodable)?.into_rgb8();
+    Ok(RgbImage { width: width as usize, height: height as usize, pixels: rgb.into_raw() })
+}

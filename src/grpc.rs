@@ -1,0 +1,223 @@
+//! The gRPC API (proto/effloc.proto): tonic over the same `AppState` and batcher as
+//! HTTP, plus grpc.health.v1 (following readiness) and server reflection.
+
+use std::pin::Pin;
+use std::sync::Arc;
+use std::time::Instant;
+
+use bytes::Bytes;
+use futures::{Stream, StreamExt};
+use tokio::net::TcpListener;
+use tokio_stream::wrappers::TcpListenerStream;
+use tokio_util::sync::CancellationToken;
+use tonic::{Code, Request, Response, Status, Streaming};
+
+use crate::metrics::{GaugeGuard, Protocol};
+use crate::model::ModelSpec;
+use crate::service::{AppState, Readiness, Relocalization, ServiceError};
+
+pub mod pb {
+    tonic::include_proto!("effloc.v1");
+    pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("effloc_descriptor");
+}
+
+use pb::relocalizer_server::{Relocalizer, RelocalizerServer};
+
+/// Frames of one stream in flight at once: enough for them to batch together.
+const STREAM_CONCURRENCY: usize = 8;
+/// Headroom over --max-body-bytes for the rest of the message, so an oversized
+/// image reaches our own check (RESOURCE_EXHAUSTED) rather than tonic's (OUT_OF_RANGE).
+const MESSAGE_OVERHEAD: usize = 64 * 1024;
+
+/// The gRPC status code of each service error.
+fn status_code(error: &ServiceError) -> Code {
+    match error {
+        ServiceError::NotReady | ServiceError::ShuttingDown | ServiceError::Overloaded { .. } => Code::Unavailable,
+        ServiceError::DeadlineExceeded { .. } => Code::DeadlineExceeded,
+        ServiceError::Inference(_) => Code::Internal,
+        ServiceError::Image(_) => Code::InvalidArgument,
+    }
+}
+
+/// A failure of one frame, before or inside the pipeline.
+struct FrameFailure {
+    code: Code,
+    reason: &'static str,
+    message: String,
+}
+
+impl From<ServiceError> for FrameFailure {
+    fn from(error: ServiceError) -> Self {
+        FrameFailure { code: status_code(&error), reason: error.reason(), message: error.to_string() }
+    }
+}
+
+impl From<FrameFailure> for Status {
+    fn from(f: FrameFailure) -> Status {
+        Status::new(f.code, format!("{}: {}", f.reason, f.message))
+    }
+}
+
+pub struct RelocalizerService {
+    state: Arc<AppState>,
+}
+
+impl RelocalizerService {
+    async fn relocalize_frame(&self, request: pb::RelocalizeRequest, endpoint: &str) -> Result<pb::RelocalizeResponse, FrameFailure> {
+        let started = Instant::now();
+        let result = self.run_frame(request.image.into()).await;
+        let code = match &result {
+            Ok(_) => Code::Ok,
+            Err(f) => f.code,
+        };
+        let elapsed = matches!(code, Code::Ok).then(|| started.elapsed());
+        self.state.metrics.observe_request(Protocol::Grpc, endpoint, code_label(code), elapsed);
+        let relocalization = result?;
+        Ok(to_response(request.frame_id, &relocalization, &self.state.spec))
+    }
+
+    async fn run_frame(&self, image: Bytes) -> Result<Relocalization, FrameFailure> {
+        let service = self.state.service()?.clone();
+        let _in_flight = GaugeGuard::new(self.state.metrics.in_flight(Protocol::Grpc));
+        if image.len() > self.state.max_body_bytes {
+            return Err(FrameFailure {
+                code: Code::ResourceExhausted,
+                reason: "body_too_large",
+                message: format!("image is {} bytes, over the limit of {}", image.len(), self.state.max_body_bytes),
+            });
+        }
+        Ok(service.relocalize(image).await?)
+    }
+}
+
+fn code_label(code: Code) -> &'static str {
+    match code {
+        Code::Ok => "OK",
+        Code::InvalidArgument => "INVALID_ARGUMENT",
+        Code::ResourceExhausted => "RESOURCE_EXHAUSTED",
+        Code::Unavailable => "UNAVAILABLE",
+        Code::DeadlineExceeded => "DEADLINE_EXCEEDED",
+        Code::Internal => "INTERNAL",
+        _ => "OTHER",
+    }
+}
+
+fn model_ref(spec: &ModelSpec) -> pb::ModelRef {
+    pb::ModelRef { name: spec.name.clone(), variant: spec.variant.clone(), scene: spec.scene.clone(), trained: spec.trained }
+}
+
+fn to_response(frame_id: String, r: &Relocalization, spec: &ModelSpec) -> pb::RelocalizeResponse {
+    let [x, y, z] = r.pose.position;
+    let [lx, ly, lz] = r.pose.log_quaternion;
+    let q = r.pose.orientation;
+    pb::RelocalizeResponse {
+        frame_id,
+        position: Some(pb::Position { x, y, z }),
+        orientation: Some(pb::Quaternion { w: q.w, x: q.x, y: q.y, z: q.z }),
+        log_quaternion: Some(pb::LogQuaternion { x: lx, y: ly, z: lz }),
+        model: Some(model_ref(spec)),
+        batch_size: r.batch_size as u32,
+        timing: Some(pb::Timing {
+            decode_ms: r.timing.decode_ms,
+            preprocess_ms: r.timing.preprocess_ms,
+            queue_ms: r.timing.queue_ms,
+            inference_ms: r.timing.inference_ms,
+            total_ms: r.timing.total_ms,
+        }),
+        error: None,
+    }
+}
+
+type ResponseStream = Pin<Box<dyn Stream<Item = Result<pb::RelocalizeResponse, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Relocalizer for RelocalizerService {
+    async fn relocalize(&self, request: Request<pb::RelocalizeRequest>) -> Result<Response<pb::RelocalizeResponse>, Status> {
+        Ok(Response::new(self.relocalize_frame(request.into_inner(), "Relocalize").await?))
+    }
+
+    type RelocalizeStreamStream = ResponseStream;
+
+    async fn relocalize_stream(
+        &self,
+        request: Request<Streaming<pb::RelocalizeRequest>>,
+    ) -> Result<Response<Self::RelocalizeStreamStream>, Status> {
+        let service = Arc::new(RelocalizerService { state: self.state.clone() });
+        // `buffered` runs up to STREAM_CONCURRENCY frames at once (so they batch)
+        // and yields their answers in the order the frames came in.
+        let responses = request
+            .into_inner()
+            .map(move |frame| {
+                let service = service.clone();
+                async move {
+                    let frame = frame?;
+                    let frame_id = frame.frame_id.clone();
+                    Ok(match service.relocalize_frame(frame, "RelocalizeStream").await {
+                        Ok(response) => response,
+                        Err(f) => pb::RelocalizeResponse {
+                            frame_id,
+                            error: Some(pb::FrameError { code: code_label(f.code).into(), reason: f.reason.into(), message: f.message }),
+                            ..Default::default()
+                        },
+                    })
+                }
+            })
+            .buffered(STREAM_CONCURRENCY);
+        Ok(Response::new(Box::pin(responses)))
+    }
+
+    async fn get_model(&self, _: Request<pb::GetModelRequest>) -> Result<Response<pb::ModelInfo>, Status> {
+        let spec = &self.state.spec;
+        self.state.metrics.observe_request(Protocol::Grpc, "GetModel", "OK", None);
+        Ok(Response::new(pb::ModelInfo {
+            model: Some(model_ref(spec)),
+            input_size: spec.input_size,
+            resize: spec.resize,
+            crop: spec.crop,
+            mean: spec.mean.to_vec(),
+            std: spec.std.to_vec(),
+            translation_mean: spec.translation.mean.to_vec(),
+            translation_std: spec.translation.std.to_vec(),
+            output_layout: spec.output_layout.clone(),
+            metadata: spec.metadata.clone().into_iter().collect(),
+        }))
+    }
+}
+
+/// Serves until `stop` is cancelled, then finishes the calls in progress.
+pub async fn serve(listener: TcpListener, state: Arc<AppState>, stop: CancellationToken) -> anyhow::Result<()> {
+    let (health, health_service) = tonic_health::server::health_reporter();
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let limit = state.max_body_bytes + MESSAGE_OVERHEAD;
+    let relocalizer = RelocalizerServer::new(RelocalizerService { state: state.clone() })
+        .max_decoding_message_size(limit)
+        .max_encoding_message_size(limit);
+
+    // Health follows readiness: NOT_SERVING while warming up and once shutting down.
+    let mut readiness = state.watch_readiness();
+    tokio::spawn(async move {
+        loop {
+            let status = if *readiness.borrow_and_update() == Readiness::Ready {
+                tonic_health::ServingStatus::Serving
+            } else {
+                tonic_health::ServingStatus::NotServing
+            };
+            health.set_service_status("", status).await;
+            health.set_service_status("effloc.v1.Relocalizer", status).await;
+            if readiness.changed().await.is_err() {
+                break;
+            }
+        }
+    });
+
+    tonic::transport::Server::builder()
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(relocalizer)
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), stop.cancelled_owned())
+        .await?;
+    Ok(())
+}

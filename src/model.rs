@@ -1,0 +1,234 @@
+//! The model file: `ModelSpec` (what the ONNX file says about itself) and `Engine`
+//! (one ONNX Runtime session that runs batches of preprocessed images).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use ort::environment::Environment;
+use ort::session::builder::GraphOptimizationLevel;
+use ort::session::Session;
+use ort::value::{TensorElementType, TensorRef, ValueType};
+use serde::Serialize;
+
+use crate::pose::TranslationStats;
+
+/// Number of values per image in the network's output: [t_norm (3), log q (3)].
+pub const OUTPUT_WIDTH: usize = 6;
+const OUTPUT_LAYOUT: &str = "t_norm_x,t_norm_y,t_norm_z,log_q_x,log_q_y,log_q_z";
+
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    #[error("{path}: cannot open model: {message}")]
+    Open { path: PathBuf, message: String },
+    #[error("{path}: not an EffLoc model: {problem}")]
+    NotEffLoc { path: PathBuf, problem: String },
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum EngineError {
+    #[error("inference failed: {0}")]
+    Run(String),
+    #[error("model returned {got} values for a batch of {batch}, expected {expected}")]
+    OutputShape { got: usize, batch: usize, expected: usize },
+}
+
+/// Everything the service needs to use the model correctly, read from the file's
+/// `effloc.*` metadata_props: nothing here is hard-coded.
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelSpec {
+    pub path: PathBuf,
+    pub name: String,
+    pub variant: String,
+    pub scene: String,
+    pub trained: bool,
+    /// Network input: [N, 3, input_size, input_size].
+    pub input_size: u32,
+    /// Shorter-side resize before the centre crop.
+    pub resize: u32,
+    pub crop: u32,
+    pub interpolation: String,
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+    pub translation: TranslationStats,
+    pub output_layout: String,
+    pub input_name: String,
+    pub output_name: String,
+    /// The file's whole metadata map, for /v1/models and `effloc inspect`.
+    pub metadata: BTreeMap<String, String>,
+}
+
+impl ModelSpec {
+    /// Floats in one image's slot of the input tensor.
+    pub fn image_len(&self) -> usize {
+        3 * self.input_size as usize * self.input_size as usize
+    }
+
+    fn from_session(path: &Path, session: &Session) -> Result<ModelSpec, ModelError> {
+        let bad = |problem: String| ModelError::NotEffLoc { path: path.to_path_buf(), problem };
+        let meta = session.metadata().map_err(|e| bad(format!("unreadable metadata: {e}")))?;
+        let keys = meta.custom_keys().map_err(|e| bad(format!("unreadable metadata: {e}")))?;
+        let metadata: BTreeMap<String, String> =
+            keys.into_iter().filter_map(|k| meta.custom(&k).map(|v| (k, v))).collect();
+        let get = |key: &str| {
+            metadata
+                .get(key)
+                .cloned()
+                .ok_or_else(|| bad(format!("metadata key `{key}` is missing (export with `python -m effloc.export`)")))
+        };
+        let number = |key: &str| -> Result<u32, ModelError> {
+            let v = get(key)?;
+            v.parse::<u32>().ok().filter(|n| *n > 0).ok_or_else(|| bad(format!("`{key}` = {v:?} is not a positive integer")))
+        };
+        let triple = |key: &str| -> Result<[f64; 3], ModelError> {
+            let v = get(key)?;
+            serde_json::from_str::<[f64; 3]>(&v).map_err(|_| bad(format!("`{key}` = {v:?} is not a list of 3 numbers")))
+        };
+        let positive = |key: &str| -> Result<[f64; 3], ModelError> {
+            let v = triple(key)?;
+            if v.iter().all(|x| *x > 0.0 && x.is_finite()) {
+                Ok(v)
+            } else {
+                Err(bad(format!("`{key}` = {v:?} must be positive")))
+            }
+        };
+
+        let input_size = number("effloc.input_size")?;
+        let crop = number("effloc.crop")?;
+        let resize = number("effloc.resize")?;
+        if crop != input_size || resize < crop {
+            return Err(bad(format!("crop {crop} must equal input size {input_size} and be <= resize {resize}")));
+        }
+        let interpolation = get("effloc.interpolation")?;
+        if interpolation != "bilinear" {
+            return Err(bad(format!("interpolation {interpolation:?} is not supported (bilinear only)")));
+        }
+        let output_layout = get("effloc.output_layout")?;
+        if output_layout != OUTPUT_LAYOUT {
+            return Err(bad(format!("output layout {output_layout:?}, expected {OUTPUT_LAYOUT:?}")));
+        }
+        let trained = match get("effloc.trained")?.as_str() {
+            "true" => true,
+            "false" => false,
+            other => return Err(bad(format!("`effloc.trained` = {other:?}, expected true or false"))),
+        };
+        let (input_name, output_name) = check_signature(session, input_size).map_err(bad)?;
+        let f32s = |v: [f64; 3]| v.map(|x| x as f32);
+        Ok(ModelSpec {
+            path: path.to_path_buf(),
+            name: get("effloc.name")?,
+            variant: get("effloc.variant")?,
+            scene: get("effloc.scene")?,
+            trained,
+            input_size,
+            resize,
+            crop,
+            interpolation,
+            mean: f32s(triple("effloc.mean")?),
+            std: f32s(positive("effloc.std")?),
+            translation: TranslationStats {
+                mean: triple("effloc.translation_mean")?,
+                std: positive("effloc.translation_std")?,
+            },
+            output_layout,
+            input_name,
+            output_name,
+            metadata,
+        })
+    }
+}
+
+/// EffLoc's signature: one float32 input [N, 3, S, S] and one float32 output [N, 6],
+/// N dynamic. Returns the two names.
+fn check_signature(session: &Session, size: u32) -> Result<(String, String), String> {
+    let (inputs, outputs) = (session.inputs(), session.outputs());
+    if inputs.len() != 1 || outputs.len() != 1 {
+        return Err(format!("expected 1 input and 1 output, found {} and {}", inputs.len(), outputs.len()));
+    }
+    let dims = |t: &ValueType| -> Option<Vec<i64>> {
+        match t {
+            ValueType::Tensor { ty: TensorElementType::Float32, shape, .. } => Some(shape.to_vec()),
+            _ => None,
+        }
+    };
+    let s = i64::from(size);
+    let input = dims(inputs[0].dtype());
+    match input.as_deref() {
+        Some([n, 3, h, w]) if *n <= 0 && *h == s && *w == s => {}
+        _ => return Err(format!("input `{}` is {:?}, expected float32 [batch, 3, {s}, {s}] with a dynamic batch", inputs[0].name(), inputs[0].dtype())),
+    }
+    match dims(outputs[0].dtype()).as_deref() {
+        Some([n, 6]) if *n <= 0 => {}
+        _ => return Err(format!("output `{}` is {:?}, expected float32 [batch, 6] with a dynamic batch", outputs[0].name(), outputs[0].dtype())),
+    }
+    Ok((inputs[0].name().to_string(), outputs[0].name().to_string()))
+}
+
+/// Session settings. On 2 cores, spinning threads steal the cores JPEG decoding needs.
+#[derive(Debug, Clone, Copy)]
+pub struct EngineOptions {
+    pub intra_threads: usize,
+    pub spinning: bool,
+}
+
+/// One ONNX Runtime session. `Session::run` takes `&mut self`: one engine per worker.
+pub struct Engine {
+    session: Session,
+    spec: ModelSpec,
+}
+
+impl Engine {
+    pub fn load(env: &Environment, path: &Path, options: EngineOptions) -> Result<Engine, ModelError> {
+        let open = |message: String| ModelError::Open { path: path.to_path_buf(), message };
+        if !path.is_file() {
+            return Err(open("no such file (the README's first command exports the default model)".into()));
+        }
+        let session = Session::builder(env)
+            .and_then(|b| Ok(b.with_optimization_level(GraphOptimizationLevel::All)?))
+            .and_then(|b| Ok(b.with_intra_threads(options.intra_threads)?))
+            .and_then(|b| Ok(b.with_inter_threads(1)?))
+            .and_then(|b| Ok(b.with_intra_op_spinning(options.spinning)?))
+            .and_then(|b| Ok(b.with_inter_op_spinning(false)?))
+            .and_then(|mut b| b.commit_from_file(path))
+            .map_err(|e| open(e.to_string()))?;
+        let spec = ModelSpec::from_session(path, &session)?;
+        Ok(Engine { session, spec })
+    }
+
+    pub fn spec(&self) -> &ModelSpec {
+        &self.spec
+    }
+
+    /// Runs `batch` images laid out contiguously in `input` (NCHW); returns one raw
+    /// output row per image.
+    pub fn run(&mut self, input: &[f32], batch: usize) -> Result<Vec<[f32; OUTPUT_WIDTH]>, EngineError> {
+        let s = self.spec.input_size as usize;
+        debug_assert_eq!(input.len(), batch * self.spec.image_len());
+        let tensor = TensorRef::from_array_view(([batch, 3, s, s], input)).map_err(|e| EngineError::Run(e.to_string()))?;
+        let outputs = self
+            .session
+            .run(ort::inputs![self.spec.input_name.as_str() => tensor])
+            .map_err(|e| EngineError::Run(e.to_string()))?;
+        let (_, values) = outputs[self.spec.output_name.as_str()]
+            .try_extract_tensor::<f32>()
+            .map_err(|e| EngineError::Run(e.to_string()))?;
+        if values.len() != batch * OUTPUT_WIDTH {
+            return Err(EngineError::OutputShape { got: values.len(), batch, expected: batch * OUTPUT_WIDTH });
+        }
+        Ok(values.chunks_exact(OUTPUT_WIDTH).map(|row| std::array::from_fn(|i| row[i])).collect())
+    }
+}
+
+impl Engine {
+    /// Runs each batch size `runs` times on a blank image, so the first real request
+    /// does not pay for ONNX Runtime's lazy initialisation.
+    pub fn warm_up(&mut self, batch_sizes: &[usize], runs: usize) -> Result<(), EngineError> {
+        let largest = batch_sizes.iter().copied().max().unwrap_or(1);
+        let input = vec![0f32; largest * self.spec.image_len()];
+        for &batch in batch_sizes {
+            for _ in 0..runs {
+                self.run(&input[..batch * self.spec.image_len()], batch)?;
+            }
+        }
+        Ok(())
+    }
+}

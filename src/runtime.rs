@@ -1,0 +1,67 @@
+//! Finds the ONNX Runtime shared library and initialises `ort` from it.
+//!
+//! `ort` is built with `load-dynamic`: the library is loaded at run time, so the
+//! build downloads nothing. ort panics when handed a path that does not exist, so
+//! every candidate is checked here first and a missing library becomes an error that
+//! says which paths were tried and what to run.
+
+use std::path::{Path, PathBuf};
+
+use ort::environment::Environment;
+
+/// Environment variable ort itself honours; we honour it too, before the defaults.
+pub const ORT_DYLIB_ENV: &str = "ORT_DYLIB_PATH";
+const LIBRARY_NAME: &str = "libonnxruntime.so";
+
+#[derive(Debug, thiserror::Error)]
+pub enum RuntimeError {
+    #[error(
+        "ONNX Runtime library not found (tried: {}); run scripts/fetch-onnxruntime.sh \
+         or pass --onnxruntime-lib / set ORT_DYLIB_PATH",
+        .searched.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
+    )]
+    NotFound { searched: Vec<PathBuf> },
+    #[error("cannot load ONNX Runtime from {path}: {message}")]
+    Load { path: PathBuf, message: String },
+}
+
+/// Candidate locations, in order: the explicit path, `$ORT_DYLIB_PATH`,
+/// `./.cache/onnxruntime/` (where scripts/fetch-onnxruntime.sh puts it), then next to
+/// the executable and in `../lib` beside it (the container layout).
+pub fn candidates(explicit: Option<&Path>) -> Vec<PathBuf> {
+    let mut paths = Vec::new();
+    if let Some(path) = explicit {
+        paths.push(path.to_path_buf());
+        return paths;
+    }
+    if let Some(path) = std::env::var_os(ORT_DYLIB_ENV).filter(|p| !p.is_empty()) {
+        paths.push(PathBuf::from(path));
+        return paths;
+    }
+    paths.push(PathBuf::from(".cache/onnxruntime").join(LIBRARY_NAME));
+    if let Some(dir) = std::env::current_exe().ok().and_then(|exe| exe.parent().map(Path::to_path_buf)) {
+        paths.push(dir.join(LIBRARY_NAME));
+        paths.push(dir.join("../lib").join(LIBRARY_NAME));
+        // target/{debug,release}/effloc in a checkout: the repository's cache folder.
+        paths.push(dir.join("../../.cache/onnxruntime").join(LIBRARY_NAME));
+    }
+    paths
+}
+
+pub fn locate(explicit: Option<&Path>) -> Result<PathBuf, RuntimeError> {
+    let searched = candidates(explicit);
+    searched
+        .iter()
+        .find(|p| p.is_file())
+        .cloned()
+        .ok_or(RuntimeError::NotFound { searched })
+}
+
+/// Loads the library (once per process) and builds the ort environment.
+pub fn init(explicit: Option<&Path>) -> Result<(Environment, PathBuf), RuntimeError> {
+    let path = locate(explicit)?;
+    let load_error = |message: String| RuntimeError::Load { path: path.clone(), message };
+    let builder = ort::init_from(&path).map_err(|e| load_error(e.to_string()))?;
+    let env = builder.with_name("effloc").build().map_err(|e| load_error(e.to_string()))?;
+    Ok((env, path))
+}
