@@ -65,28 +65,41 @@ pub fn decode_rgb(bytes: &[u8], limits: &ImageLimits) -> Result<RgbImage, Decode
 }
 
 fn decode_jpeg(bytes: &[u8], limits: &ImageLimits) -> Result<RgbImage, DecodeError> {
-    let undecodable = |e: turbojpeg::Error| DecodeError::Undecodable(e.to_string());
     JPEG.with(|cell| {
         let mut cell = cell.borrow_mut();
-        if cell.is_none() {
-            *cell = Some(turbojpeg::Decompressor::new().map_err(undecodable)?);
-        }
-        let decompressor = cell.as_mut().expect("initialised above");
-        let header = decompressor.read_header(bytes).map_err(undecodable)?;
-        limits.check(header.width, header.height)?;
-        let (width, height) = (header.width, header.height);
-        let mut pixels = vec![0u8; width * height * 3];
-        let output = turbojpeg::Image {
-            pixels: pixels.as_mut_slice(),
-            width,
-            pitch: width * 3,
-            height,
-            format: turbojpeg::PixelFormat::RGB,
+        let decompressor = match cell.as_mut() {
+            Some(d) => d,
+            None => cell.insert(turbojpeg::Decompressor::new().map_err(undecodable_jpeg)?),
         };
-        // Truncated or corrupt data is an error here (as in Pillow), not a grey image.
-        decompressor.decompress(bytes, output).map_err(undecodable)?;
-        Ok(RgbImage { width, height, pixels })
+        let result = decode_jpeg_with(decompressor, bytes, limits);
+        if result.is_err() {
+            // A TurboJPEG handle that saw corrupt data can misreport the next
+            // header (as 0x0): start the next image with a fresh one.
+            *cell = None;
+        }
+        result
     })
+}
+
+fn undecodable_jpeg(e: turbojpeg::Error) -> DecodeError {
+    DecodeError::Undecodable(e.to_string())
+}
+
+fn decode_jpeg_with(decompressor: &mut turbojpeg::Decompressor, bytes: &[u8], limits: &ImageLimits) -> Result<RgbImage, DecodeError> {
+    let header = decompressor.read_header(bytes).map_err(undecodable_jpeg)?;
+    limits.check(header.width, header.height)?;
+    let (width, height) = (header.width, header.height);
+    let mut pixels = vec![0u8; width * height * 3];
+    let output = turbojpeg::Image {
+        pixels: pixels.as_mut_slice(),
+        width,
+        pitch: width * 3,
+        height,
+        format: turbojpeg::PixelFormat::RGB,
+    };
+    // Truncated or corrupt data is an error here (as in Pillow), not a grey image.
+    decompressor.decompress(bytes, output).map_err(undecodable_jpeg)?;
+    Ok(RgbImage { width, height, pixels })
 }
 
 fn decode_png(bytes: &[u8], limits: &ImageLimits) -> Result<RgbImage, DecodeError> {

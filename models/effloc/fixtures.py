@@ -80,6 +80,49 @@ def reference_tensor(path: Path, meta: dict[str, str]) -> torch.Tensor:
         return transform(img.convert("RGB"))
 
 
+def write_broken_models(out: Path, meta: dict[str, str]) -> None:
+    """Two ONNX files the server must handle: one that is not EffLoc (a 1x1 identity
+    without metadata: start-up must refuse it), and one with EffLoc's signature and
+    metadata whose graph fails inside ONNX Runtime on bright images (a Gather whose
+    index grows with the brightest pixel runs out of bounds when any pixel is above
+    ~190): the server must answer those with 500, serve dark images, and survive."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    opset = [helper.make_opsetid("", 17)]
+    identity = helper.make_graph(
+        [helper.make_node("Identity", ["x"], ["y"])], "not_effloc",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 1])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 1])])
+    onnx.save(helper.make_model(identity, opset_imports=opset, ir_version=8), str(out / "not_effloc.onnx"))
+
+    size = int(meta["effloc.input_size"])
+    nodes = [
+        helper.make_node("ReduceMean", ["image"], ["mean"], axes=[2, 3], keepdims=0),
+        helper.make_node("Concat", ["mean", "mean"], ["pose6"], axis=1),
+        # index = int(10 * max + 10): 0..20 over the normalised range [-1, 1]
+        helper.make_node("ReduceMax", ["image"], ["peak"], keepdims=0),
+        helper.make_node("Mul", ["peak", "ten"], ["scaled"]),
+        helper.make_node("Add", ["scaled", "ten"], ["shifted"]),
+        helper.make_node("Cast", ["shifted"], ["index"], to=TensorProto.INT64),
+        helper.make_node("Gather", ["table", "index"], ["offset"]),
+        helper.make_node("Add", ["pose6", "offset"], ["pose"]),
+    ]
+    graph = helper.make_graph(
+        nodes, "fails_on_bright",
+        [helper.make_tensor_value_info("image", TensorProto.FLOAT, ["batch", 3, size, size])],
+        [helper.make_tensor_value_info("pose", TensorProto.FLOAT, ["batch", 6])],
+        initializer=[
+            helper.make_tensor("ten", TensorProto.FLOAT, [], [10.0]),
+            helper.make_tensor("table", TensorProto.FLOAT, [15], [0.0] * 15),
+        ])
+    model = helper.make_model(graph, opset_imports=opset, ir_version=8)
+    for key, value in (meta | {"effloc.name": "effloc-fails-on-bright", "effloc.scene": "broken"}).items():
+        model.metadata_props.add(key=key, value=value)
+    onnx.checker.check_model(model)
+    onnx.save(model, str(out / "fails_on_bright.onnx"))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m effloc.fixtures", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -98,6 +141,8 @@ def main(argv: list[str] | None = None) -> int:
     model = random_model("tiny", args.seed)
     t_mean = torch.tensor(json.loads(meta["effloc.translation_mean"]))
     t_std = torch.tensor(json.loads(meta["effloc.translation_std"]))
+
+    write_broken_models(out, meta)
 
     golden = []
     for name, size, fmt, quality, seed in FRAMES:
