@@ -1,0 +1,10 @@
+#!/usr/bin/env bash
+# The README's second command: set everything up, then run every test:
+# the Python suite (models/), then the Rust unit and integration tests.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+scripts/setup.sh --test
+echo "== Python: models/ (pytest)" >&2
+.venv/bin/python -m pytest -q -p no:cacheprovider models/tests
+echo "== Rust: unit and integration tests (cargo test)" >&2
+cargo test --locked --release -- --test-threads 2
