@@ -1,0 +1,220 @@
+//! The gRPC API against a real `effloc serve`, with a tonic client generated from
+//! proto/effloc.proto.
+
+mod common;
+
+use common::{fixture, grey_png, metric, Server};
+use effloc::grpc::pb::relocalizer_client::RelocalizerClient;
+use effloc::grpc::pb::{GetModelRequest, RelocalizeRequest, RelocalizeResponse};
+use futures::StreamExt;
+use serde_json::Value;
+use tonic::transport::Channel;
+use tonic::Code;
+use tonic_health::pb::health_check_response::ServingStatus;
+use tonic_health::pb::health_client::HealthClient;
+use tonic_health::pb::HealthCheckRequest;
+
+const FRAMES: [&str; 4] = ["street_640x480_q90.jpg", "street_640x480_q75.jpg", "plaza_1280x960_q75.jpg", "portrait_480x640_q90.jpg"];
+
+async fn client(server: &Server) -> RelocalizerClient<Channel> {
+    RelocalizerClient::connect(format!("http://{}", server.grpc)).await.expect("gRPC connect")
+}
+
+fn request(file: &str, frame_id: &str) -> RelocalizeRequest {
+    RelocalizeRequest { image: fixture(file), frame_id: frame_id.to_string() }
+}
+
+fn position(r: &RelocalizeResponse) -> [f64; 3] {
+    let p = r.position.as_ref().expect("position");
+    [p.x, p.y, p.z]
+}
+
+async fn http_pose(server: &Server, file: &str) -> Value {
+    reqwest::Client::new()
+        .post(server.url("/v1/relocalize"))
+        .header("content-type", "image/jpeg")
+        .body(fixture(file))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap()
+}
+
+fn assert_same_pose(grpc: &RelocalizeResponse, http: &Value) {
+    let q = grpc.orientation.as_ref().unwrap();
+    for (i, v) in position(grpc).iter().enumerate() {
+        assert!((v - http["position"][i].as_f64().unwrap()).abs() <= 1e-9, "{grpc:?} vs {http}");
+    }
+    for (v, k) in [(q.w, "w"), (q.x, "x"), (q.y, "y"), (q.z, "z")] {
+        assert!((v - http["orientation"][k].as_f64().unwrap()).abs() <= 1e-9, "{grpc:?} vs {http}");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn unary_and_streaming_poses_equal_the_http_poses() {
+    let server = Server::start(&["--max-delay-ms", "0"]);
+    server.wait_ready().await;
+    let mut grpc = client(&server).await;
+    let frames: Vec<RelocalizeRequest> = FRAMES.iter().enumerate().map(|(i, f)| request(f, &format!("frame-{i}"))).collect();
+    let mut streamed = grpc.relocalize_stream(futures::stream::iter(frames)).await.unwrap().into_inner();
+    for (i, file) in FRAMES.iter().enumerate() {
+        let http = http_pose(&server, file).await;
+        let unary = grpc.relocalize(request(file, "one")).await.unwrap().into_inner();
+        assert_eq!(unary.frame_id, "one");
+        assert_same_pose(&unary, &http);
+        let from_stream = streamed.next().await.expect("a response per frame").unwrap();
+        assert_eq!(from_stream.frame_id, format!("frame-{i}"));
+        assert_same_pose(&from_stream, &http);
+        let model = unary.model.unwrap();
+        assert_eq!((model.name.as_str(), model.trained), ("effloc-tiny-fixture", false));
+        assert!(unary.timing.unwrap().total_ms > 0.0);
+    }
+    assert!(streamed.next().await.is_none(), "stream ends after the last frame");
+
+    let info = grpc.get_model(GetModelRequest {}).await.unwrap().into_inner();
+    assert_eq!((info.input_size, info.resize, info.crop), (256, 256, 256));
+    assert_eq!(info.translation_std, vec![8.0, 4.0, 0.5]);
+    assert_eq!(info.metadata.get("effloc.variant").map(String::as_str), Some("tiny"));
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn concurrent_streams_of_50_frames_answer_in_order_and_batch() {
+    let server = Server::start(&["--max-batch", "8", "--max-delay-ms", "10", "--inference-workers", "1"]);
+    server.wait_ready().await;
+    let streams: Vec<_> = (0..4)
+        .map(|c| {
+            let addr = server.grpc;
+            tokio::spawn(async move {
+                let mut grpc = RelocalizerClient::connect(format!("http://{addr}")).await.unwrap();
+                let frames: Vec<RelocalizeRequest> =
+                    (0..50).map(|i| request(FRAMES[(i + c) % FRAMES.len()], &format!("{c}-{i}"))).collect();
+                let responses: Vec<RelocalizeResponse> =
+                    grpc.relocalize_stream(futures::stream::iter(frames)).await.unwrap().into_inner().map(|r| r.unwrap()).collect().await;
+                (c, responses)
+            })
+        })
+        .collect();
+    let mut largest_batch = 0;
+    for stream in streams {
+        let (c, responses) = stream.await.unwrap();
+        assert_eq!(responses.len(), 50);
+        for (i, r) in responses.iter().enumerate() {
+            assert_eq!(r.frame_id, format!("{c}-{i}"), "out of order");
+            assert!(r.error.is_none(), "{:?}", r.error);
+            largest_batch = largest_batch.max(r.batch_size);
+        }
+    }
+    println!("largest batch across 4 streams: {largest_batch}");
+    assert!(largest_batch > 1, "no batch larger than 1 formed");
+    let metrics = reqwest::get(server.url("/metrics")).await.unwrap().text().await.unwrap();
+    assert_eq!(metric(&metrics, r#"effloc_requests_total{endpoint="RelocalizeStream",protocol="grpc",status="OK"}"#), Some(200.0));
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_bad_frame_fails_alone_and_the_stream_goes_on() {
+    let server = Server::start(&[]);
+    server.wait_ready().await;
+    let mut grpc = client(&server).await;
+    let frames = vec![
+        request(FRAMES[0], "good-1"),
+        RelocalizeRequest { image: b"garbage".to_vec(), frame_id: "bad".into() },
+        RelocalizeRequest { image: vec![], frame_id: "empty".into() },
+        request(FRAMES[1], "good-2"),
+    ];
+    let responses: Vec<RelocalizeResponse> =
+        grpc.relocalize_stream(futures::stream::iter(frames)).await.unwrap().into_inner().map(|r| r.unwrap()).collect().await;
+    let ids: Vec<&str> = responses.iter().map(|r| r.frame_id.as_str()).collect();
+    assert_eq!(ids, ["good-1", "bad", "empty", "good-2"]);
+    assert!(responses[0].error.is_none() && responses[3].error.is_none());
+    let bad = responses[1].error.as_ref().unwrap();
+    assert_eq!((bad.code.as_str(), bad.reason.as_str()), ("INVALID_ARGUMENT", "unsupported_image_format"));
+    assert_eq!(responses[2].error.as_ref().unwrap().reason, "empty_body");
+    assert!(responses[1].position.is_none());
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn errors_map_to_grpc_codes() {
+    let server = Server::start(&["--max-body-bytes", "200000"]);
+    server.wait_ready().await;
+    let mut grpc = client(&server).await;
+    let cases: Vec<(&str, Vec<u8>, Code, &str)> = vec![
+        ("empty", vec![], Code::InvalidArgument, "empty_body"),
+        ("garbage", b"nope".to_vec(), Code::InvalidArgument, "unsupported_image_format"),
+        ("truncated", fixture(FRAMES[0])[..5000].to_vec(), Code::InvalidArgument, "undecodable_image"),
+        ("too small", grey_png(8, 8, 100), Code::InvalidArgument, "image_too_small"),
+        ("over the size limit", fixture("plaza_1280x960_q90.jpg"), Code::ResourceExhausted, "body_too_large"),
+    ];
+    for (what, image, code, reason) in cases {
+        let status = grpc.relocalize(RelocalizeRequest { image, frame_id: what.into() }).await.unwrap_err();
+        assert_eq!(status.code(), code, "{what}: {status:?}");
+        assert!(status.message().starts_with(reason), "{what}: {}", status.message());
+    }
+    // still serving
+    grpc.relocalize(request(FRAMES[0], "after")).await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn inference_failure_is_internal_and_overload_is_unavailable() {
+    let model = common::fixtures().join("fails_on_bright.onnx").display().to_string();
+    let server = Server::start_with(&["--model".into(), model, "--queue-capacity".into(), "1".into(),
+                                      "--max-delay-ms".into(), "300".into(), "--max-batch".into(), "4".into()]);
+    server.wait_ready().await;
+    let mut grpc = client(&server).await;
+    let bright = RelocalizeRequest { image: grey_png(64, 64, 250), frame_id: "bright".into() };
+    assert_eq!(grpc.relocalize(bright).await.unwrap_err().code(), Code::Internal);
+    // One request holds the only place for ~300 ms; the next is refused at once.
+    let mut other = grpc.clone();
+    let held = tokio::spawn(async move { other.relocalize(RelocalizeRequest { image: grey_png(64, 64, 30), frame_id: "held".into() }).await });
+    tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    let refused = grpc.relocalize(RelocalizeRequest { image: grey_png(64, 64, 30), frame_id: "refused".into() }).await.unwrap_err();
+    assert_eq!(refused.code(), Code::Unavailable);
+    assert!(refused.message().starts_with("overloaded"), "{}", refused.message());
+    assert!(held.await.unwrap().is_ok());
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn health_reports_not_serving_until_warm_up_is_done() {
+    let server = Server::start(&["--warmup-runs", "300"]);
+    let channel = Channel::from_shared(format!("http://{}", server.grpc)).unwrap().connect().await.unwrap();
+    let mut health = HealthClient::new(channel.clone());
+    let check = |service: &str| HealthCheckRequest { service: service.into() };
+    let before = health.check(check("effloc.v1.Relocalizer")).await.unwrap().into_inner();
+    assert_eq!(before.status(), ServingStatus::NotServing);
+    let unready = RelocalizerClient::new(channel).relocalize(request(FRAMES[0], "early")).await.unwrap_err();
+    assert_eq!(unready.code(), Code::Unavailable);
+    assert!(unready.message().starts_with("not_ready"));
+    server.wait_ready().await;
+    // The health service follows readiness through a watch channel: give it a moment.
+    let mut status = ServingStatus::NotServing;
+    for _ in 0..100 {
+        status = health.check(check("")).await.unwrap().into_inner().status();
+        if status == ServingStatus::Serving {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+    }
+    assert_eq!(status, ServingStatus::Serving);
+    assert_eq!(health.check(check("effloc.v1.Relocalizer")).await.unwrap().into_inner().status(), ServingStatus::Serving);
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn reflection_lists_the_services() {
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
+
+    let server = Server::start(&[]);
+    let channel = Channel::from_shared(format!("http://{}", server.grpc)).unwrap().connect().await.unwrap();
+    let mut reflection = ServerReflectionClient::new(channel);
+    let ask = ServerReflectionRequest { host: String::new(), message_request: Some(MessageRequest::ListServices(String::new())) };
+    let mut answers = reflection.server_reflection_info(futures::stream::iter(vec![ask])).await.unwrap().into_inner();
+    let Some(MessageResponse::ListServicesResponse(list)) = answers.next().await.unwrap().unwrap().message_response else {
+        panic!("no service list");
+    };
+    let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    assert!(names.contains(&"effloc.v1.Relocalizer".to_string()), "{names:?}");
+    assert!(names.contains(&"grpc.health.v1.Health".to_string()), "{names:?}");
+}
