@@ -6,6 +6,7 @@
 //! says which paths were tried and what to run.
 
 use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
 
 use ort::environment::Environment;
 
@@ -57,11 +58,16 @@ pub fn locate(explicit: Option<&Path>) -> Result<PathBuf, RuntimeError> {
         .ok_or(RuntimeError::NotFound { searched })
 }
 
-/// Loads the library (once per process) and builds the ort environment.
+/// Loads the library and builds the ort environment, once per process: ONNX
+/// Runtime allows one environment, so later calls share the first one.
 pub fn init(explicit: Option<&Path>) -> Result<(Environment, PathBuf), RuntimeError> {
+    static RUNTIME: OnceLock<(Environment, PathBuf)> = OnceLock::new();
+    if let Some(ready) = RUNTIME.get() {
+        return Ok(ready.clone());
+    }
     let path = locate(explicit)?;
     let load_error = |message: String| RuntimeError::Load { path: path.clone(), message };
     let builder = ort::init_from(&path).map_err(|e| load_error(e.to_string()))?;
     let env = builder.with_name("effloc").build().map_err(|e| load_error(e.to_string()))?;
-    Ok((env, path))
+    Ok(RUNTIME.get_or_init(|| (env, path)).clone())
 }
