@@ -218,3 +218,42 @@ async fn reflection_lists_the_services() {
     assert!(names.contains(&"effloc.v1.Relocalizer".to_string()), "{names:?}");
     assert!(names.contains(&"grpc.health.v1.Health".to_string()), "{names:?}");
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn metrics_have_a_protocol_dimension_and_pass_promtool() {
+    let server = Server::start(&[]);
+    server.wait_ready().await;
+    let mut grpc = client(&server).await;
+    grpc.relocalize(request(FRAMES[0], "a")).await.unwrap();
+    let _ = grpc.relocalize(RelocalizeRequest { image: vec![], frame_id: "b".into() }).await;
+    http_pose(&server, FRAMES[1]).await;
+    let _ = reqwest::Client::new().post(server.url("/v1/relocalize")).header("content-type", "image/png").body("x").send().await;
+    let text = reqwest::get(server.url("/metrics")).await.unwrap().text().await.unwrap();
+    for sample in [
+        r#"effloc_requests_total{endpoint="Relocalize",protocol="grpc",status="OK"} 1"#,
+        r#"effloc_requests_total{endpoint="Relocalize",protocol="grpc",status="INVALID_ARGUMENT"} 1"#,
+        r#"effloc_requests_total{endpoint="/v1/relocalize",protocol="http",status="200"} 1"#,
+        r#"effloc_requests_total{endpoint="/v1/relocalize",protocol="http",status="400"} 1"#,
+        r#"effloc_request_duration_seconds_count{protocol="grpc"} 1"#,
+        r#"effloc_model_info{name="effloc-tiny-fixture",scene="fixture",trained="false",variant="tiny"} 1"#,
+    ] {
+        assert!(text.lines().any(|l| l == sample), "missing `{sample}` in\n{text}");
+    }
+    for family in ["effloc_decode_duration_seconds", "effloc_preprocess_duration_seconds", "effloc_queue_duration_seconds",
+                   "effloc_inference_duration_seconds", "effloc_batch_size", "effloc_queue_depth", "effloc_requests_in_flight"] {
+        assert!(text.contains(&format!("# TYPE {family} ")), "no {family}");
+    }
+    // `promtool check metrics` (Debian's prometheus package, installed by scripts/setup.sh --test)
+    let mut promtool = std::process::Command::new("promtool")
+        .args(["check", "metrics"])
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("promtool on PATH (scripts/setup.sh --test installs it)");
+    use std::io::Write;
+    promtool.stdin.take().unwrap().write_all(text.as_bytes()).unwrap();
+    let out = promtool.wait_with_output().unwrap();
+    let report = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success() && report.trim().is_empty(), "promtool: {report}");
+}
