@@ -350,3 +350,25 @@ fn predict_and_inspect_print_json() {
     assert_eq!(report["input"]["shape"], serde_json::json!(["batch", 3, 256, 256]));
     assert_eq!(report["metadata"]["effloc.scene"], "fixture");
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn requests_whose_client_left_are_dropped_before_inference() {
+    let server = Server::start(&["--max-batch", "64", "--max-delay-ms", "1000", "--inference-workers", "1"]);
+    server.wait_ready().await;
+    let impatient = Client::builder().timeout(Duration::from_millis(300)).build().unwrap();
+    let tasks: Vec<_> = (0..5)
+        .map(|_| {
+            let (client, url) = (impatient.clone(), server.url("/v1/relocalize"));
+            tokio::spawn(async move { client.post(url).header("content-type", JPEG).body(fixture("street_640x480_q75.jpg")).send().await })
+        })
+        .collect();
+    for task in tasks {
+        assert!(task.await.unwrap().is_err(), "the client should have timed out");
+    }
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let metrics = Client::new().get(server.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    assert_eq!(metric(&metrics, r#"effloc_dropped_requests_total{reason="cancelled"}"#), Some(5.0), "{metrics}");
+    // Only the warm-up ran inference: no batch was spent on the abandoned requests.
+    assert_eq!(metric(&metrics, "effloc_batch_size_count"), Some(0.0));
+    assert_still_serving(&Client::new(), &server).await;
+}
