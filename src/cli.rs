@@ -24,6 +24,8 @@ pub enum Command {
     Predict(PredictArgs),
     /// Print a model file's metadata and input/output signature.
     Inspect(InspectArgs),
+    /// Measure the in-process ceiling: decode/preprocess and inference CPU per image.
+    Bench(BenchArgs),
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -45,7 +47,8 @@ pub struct EngineArgs {
     /// EffLoc ONNX model file.
     #[arg(long, env = "EFFLOC_MODEL", default_value = "models/effloc.onnx")]
     pub model: PathBuf,
-    /// Inference workers, each with its own ONNX Runtime session.
+    /// Inference workers, each with its own ONNX Runtime session (2 x 1 thread
+    /// measured ~18% more throughput than 1 x 2 threads on 2 cores).
     #[arg(long, env = "EFFLOC_INFERENCE_WORKERS", default_value_t = 2)]
     pub inference_workers: usize,
     /// ONNX Runtime intra-op threads per session.
@@ -54,11 +57,14 @@ pub struct EngineArgs {
     /// Let ONNX Runtime's idle threads spin-wait (steals cores from decoding).
     #[arg(long, env = "EFFLOC_SPINNING", default_value_t = false)]
     pub spinning: bool,
-    /// Most images per inference batch.
-    #[arg(long, env = "EFFLOC_MAX_BATCH", default_value_t = 8)]
+    /// Most images per inference batch (4 measured best at 16 clients on 2 cores:
+    /// same CPU per image as 8, lower tail latency; see BENCHMARKS.md).
+    #[arg(long, env = "EFFLOC_MAX_BATCH", default_value_t = 4)]
     pub max_batch: usize,
     /// Longest wait, from the oldest request's arrival, for a short batch to fill.
-    #[arg(long, env = "EFFLOC_MAX_DELAY_MS", default_value_t = 2)]
+    /// 0 (measured): under load batches fill from the backlog anyway, and a lone
+    /// request does not wait.
+    #[arg(long, env = "EFFLOC_MAX_DELAY_MS", default_value_t = 0)]
     pub max_delay_ms: u64,
     /// Requests admitted at once (decoding, queued or running); more get 503.
     #[arg(long, env = "EFFLOC_QUEUE_CAPACITY", default_value_t = 64)]
@@ -72,6 +78,11 @@ pub struct EngineArgs {
     /// Smallest accepted shorter side, in pixels.
     #[arg(long, env = "EFFLOC_MIN_IMAGE_SIDE", default_value_t = 32)]
     pub min_image_side: u32,
+    /// Decode JPEGs at a reduced DCT scale (n/8, shorter side kept >= the model's
+    /// resize size): faster, but pixels are no longer identical to the PyTorch
+    /// reference's (see BENCHMARKS.md for the speed and the pose difference).
+    #[arg(long, env = "EFFLOC_DCT_SCALING", default_value_t = false)]
+    pub dct_scaling: bool,
     /// Time a request may take from arrival to answer.
     #[arg(long, env = "EFFLOC_REQUEST_TIMEOUT_MS", default_value_t = 10_000)]
     pub request_timeout_ms: u64,
@@ -112,6 +123,21 @@ pub struct PredictArgs {
 pub struct InspectArgs {
     /// EffLoc ONNX model file.
     pub model: PathBuf,
+    #[command(flatten)]
+    pub runtime: RuntimeArgs,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct BenchArgs {
+    /// EffLoc ONNX model file.
+    #[arg(long, default_value = "models/effloc.onnx")]
+    pub model: PathBuf,
+    /// Folder with the benchmark frames (the test fixtures).
+    #[arg(long, default_value = "tests/fixtures")]
+    pub frames: PathBuf,
+    /// Print the report as JSON instead of markdown.
+    #[arg(long)]
+    pub json: bool,
     #[command(flatten)]
     pub runtime: RuntimeArgs,
 }

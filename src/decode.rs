@@ -53,25 +53,35 @@ impl ImageLimits {
     }
 }
 
-pub fn decode_rgb(bytes: &[u8], limits: &ImageLimits) -> Result<RgbImage, DecodeError> {
+/// How far a JPEG may be downscaled inside the decoder (libjpeg-turbo's scaled
+/// IDCT, factors n/8), trading exactness for speed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum JpegScaling {
+    /// Full-size decode: pixels identical to Pillow's.
+    Exact,
+    /// The smallest n/8 that keeps the shorter side at least this many pixels.
+    KeepShorterSide(usize),
+}
+
+pub fn decode_rgb(bytes: &[u8], limits: &ImageLimits, scaling: JpegScaling) -> Result<RgbImage, DecodeError> {
     if bytes.is_empty() {
         return Err(DecodeError::Empty);
     }
     match image::guess_format(bytes) {
-        Ok(ImageFormat::Jpeg) => decode_jpeg(bytes, limits),
+        Ok(ImageFormat::Jpeg) => decode_jpeg(bytes, limits, scaling),
         Ok(ImageFormat::Png) => decode_png(bytes, limits),
         _ => Err(DecodeError::UnsupportedFormat),
     }
 }
 
-fn decode_jpeg(bytes: &[u8], limits: &ImageLimits) -> Result<RgbImage, DecodeError> {
+fn decode_jpeg(bytes: &[u8], limits: &ImageLimits, scaling: JpegScaling) -> Result<RgbImage, DecodeError> {
     JPEG.with(|cell| {
         let mut cell = cell.borrow_mut();
         let decompressor = match cell.as_mut() {
             Some(d) => d,
             None => cell.insert(turbojpeg::Decompressor::new().map_err(undecodable_jpeg)?),
         };
-        let result = decode_jpeg_with(decompressor, bytes, limits);
+        let result = decode_jpeg_with(decompressor, bytes, limits, scaling);
         if result.is_err() {
             // A TurboJPEG handle that saw corrupt data can misreport the next
             // header (as 0x0): start the next image with a fresh one.
@@ -85,10 +95,28 @@ fn undecodable_jpeg(e: turbojpeg::Error) -> DecodeError {
     DecodeError::Undecodable(e.to_string())
 }
 
-fn decode_jpeg_with(decompressor: &mut turbojpeg::Decompressor, bytes: &[u8], limits: &ImageLimits) -> Result<RgbImage, DecodeError> {
+/// TurboJPEG's TJSCALED: a dimension scaled by num/8, rounded up.
+fn scaled(dimension: usize, eighths: usize) -> usize {
+    (dimension * eighths).div_ceil(8)
+}
+
+fn decode_jpeg_with(
+    decompressor: &mut turbojpeg::Decompressor,
+    bytes: &[u8],
+    limits: &ImageLimits,
+    scaling: JpegScaling,
+) -> Result<RgbImage, DecodeError> {
     let header = decompressor.read_header(bytes).map_err(undecodable_jpeg)?;
     limits.check(header.width, header.height)?;
-    let (width, height) = (header.width, header.height);
+    let eighths = match scaling {
+        JpegScaling::Exact => 8,
+        JpegScaling::KeepShorterSide(min) => {
+            let short = header.width.min(header.height);
+            (1..=8).find(|&n| scaled(short, n) >= min).unwrap_or(8)
+        }
+    };
+    // Asking for a smaller output makes tjDecompress2 use that scaled IDCT.
+    let (width, height) = (scaled(header.width, eighths), scaled(header.height, eighths));
     let mut pixels = vec![0u8; width * height * 3];
     let output = turbojpeg::Image {
         pixels: pixels.as_mut_slice(),
@@ -120,4 +148,39 @@ fn decode_png(bytes: &[u8], limits: &ImageLimits) -> Result<RgbImage, DecodeErro
     reader.limits(bounded);
     let rgb = reader.decode().map_err(undecodable)?.into_rgb8();
     Ok(RgbImage { width: width as usize, height: height as usize, pixels: rgb.into_raw() })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fixture(name: &str) -> Vec<u8> {
+        std::fs::read(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)).unwrap()
+    }
+
+    const ANY: ImageLimits = ImageLimits { max_pixels: u64::MAX, min_side: 1 };
+
+    #[test]
+    fn dct_scaling_picks_the_smallest_eighth_that_keeps_the_shorter_side() {
+        let big = fixture("plaza_1280x960_q90.jpg");
+        let exact = decode_rgb(&big, &ANY, JpegScaling::Exact).unwrap();
+        assert_eq!((exact.width, exact.height), (1280, 960));
+        // 960 * 3/8 = 360 >= 256 > 960 * 2/8
+        let scaled = decode_rgb(&big, &ANY, JpegScaling::KeepShorterSide(256)).unwrap();
+        assert_eq!((scaled.width, scaled.height, scaled.pixels.len()), (480, 360, 480 * 360 * 3));
+        // 480 * 5/8 = 300 >= 256 > 480 * 4/8
+        let small = decode_rgb(&fixture("street_640x480_q90.jpg"), &ANY, JpegScaling::KeepShorterSide(256)).unwrap();
+        assert_eq!((small.width, small.height), (400, 300));
+    }
+
+    #[test]
+    fn limits_are_checked_from_the_header() {
+        let big = fixture("plaza_1280x960_q90.jpg");
+        let tight = ImageLimits { max_pixels: 1280 * 960 - 1, min_side: 1 };
+        assert!(matches!(decode_rgb(&big, &tight, JpegScaling::Exact), Err(DecodeError::TooManyPixels { .. })));
+        let picky = ImageLimits { max_pixels: u64::MAX, min_side: 961 };
+        assert!(matches!(decode_rgb(&big, &picky, JpegScaling::Exact), Err(DecodeError::TooSmall { .. })));
+        assert!(matches!(decode_rgb(&[], &ANY, JpegScaling::Exact), Err(DecodeError::Empty)));
+        assert!(matches!(decode_rgb(b"GIF89a....", &ANY, JpegScaling::Exact), Err(DecodeError::UnsupportedFormat)));
+    }
 }

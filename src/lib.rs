@@ -6,6 +6,7 @@
 //! [`http`] and [`grpc`]; [`server`] starts and stops them.
 
 pub mod batcher;
+pub mod bench;
 pub mod cli;
 pub mod decode;
 pub mod grpc;

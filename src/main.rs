@@ -2,11 +2,11 @@ use std::sync::Arc;
 
 use anyhow::Context;
 use clap::Parser;
-use effloc::cli::{Cli, Command, InspectArgs, LogFormat, PredictArgs};
+use effloc::cli::{BenchArgs, Cli, Command, InspectArgs, LogFormat, PredictArgs};
 use effloc::metrics::Metrics;
 use effloc::model::{Engine, EngineOptions};
 use effloc::service::Relocalizer;
-use effloc::{runtime, server};
+use effloc::{bench, runtime, server};
 use tracing_subscriber::EnvFilter;
 
 fn init_logging(format: LogFormat) {
@@ -31,6 +31,7 @@ fn main() {
             tokio_runtime().and_then(|rt| rt.block_on(predict(args)))
         }
         Command::Inspect(args) => inspect(args),
+        Command::Bench(args) => bench(args),
     };
     if let Err(error) = result {
         // One line, naming the file and the problem: `{:#}` joins the causes.
@@ -102,5 +103,16 @@ fn inspect(args: InspectArgs) -> anyhow::Result<()> {
         "metadata": spec.metadata,
     });
     println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
+
+fn bench(args: BenchArgs) -> anyhow::Result<()> {
+    let (env, _) = runtime::init(args.runtime.onnxruntime_lib.as_deref())?;
+    let report = bench::run(&env, &args.model, &args.frames)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", report.markdown());
+    }
     Ok(())
 }

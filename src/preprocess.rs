@@ -8,7 +8,7 @@
 
 use std::time::{Duration, Instant};
 
-use crate::decode::{decode_rgb, DecodeError, ImageLimits};
+use crate::decode::{decode_rgb, DecodeError, ImageLimits, JpegScaling};
 use crate::model::ModelSpec;
 use crate::resample::{resize_crop, Rgb};
 
@@ -30,11 +30,20 @@ pub struct Preprocessor {
     mean: [f32; 3],
     std: [f32; 3],
     limits: ImageLimits,
+    jpeg: JpegScaling,
 }
 
 impl Preprocessor {
+    /// The exact pipeline: decoded pixels identical to Pillow's.
     pub fn new(spec: &ModelSpec, limits: ImageLimits) -> Preprocessor {
-        Preprocessor { resize: spec.resize, crop: spec.crop, mean: spec.mean, std: spec.std, limits }
+        Preprocessor { resize: spec.resize, crop: spec.crop, mean: spec.mean, std: spec.std, limits, jpeg: JpegScaling::Exact }
+    }
+
+    /// With `dct_scaling`, JPEGs are decoded at the smallest n/8 scale that keeps
+    /// the shorter side at least the resize size (faster; no longer bit-exact).
+    pub fn with_dct_scaling(mut self, dct_scaling: bool) -> Preprocessor {
+        self.jpeg = if dct_scaling { JpegScaling::KeepShorterSide(self.resize as usize) } else { JpegScaling::Exact };
+        self
     }
 
     /// Floats written by `prepare`.
@@ -47,7 +56,7 @@ impl Preprocessor {
     pub fn prepare(&self, bytes: &[u8], out: &mut [f32]) -> Result<PreprocessTiming, PreprocessError> {
         assert_eq!(out.len(), self.output_len(), "output slot has the wrong size");
         let started = Instant::now();
-        let frame = decode_rgb(bytes, &self.limits)?;
+        let frame = decode_rgb(bytes, &self.limits, self.jpeg)?;
         let decoded = Instant::now();
         let (w, h) = resized_size(frame.width, frame.height, self.resize as usize);
         let c = self.crop as usize;

@@ -38,6 +38,7 @@ pub fn service_config(args: &EngineArgs) -> ServiceConfig {
         preprocess_workers: args.preprocess_workers,
         request_timeout: Duration::from_millis(args.request_timeout_ms),
         limits: ImageLimits { max_pixels: args.max_pixels, min_side: args.min_image_side },
+        dct_scaling: args.dct_scaling,
     }
 }
 

@@ -24,6 +24,8 @@ pub struct ServiceConfig {
     pub preprocess_workers: usize,
     pub request_timeout: Duration,
     pub limits: ImageLimits,
+    /// Decode JPEGs at a reduced DCT scale (faster, not bit-exact with the reference).
+    pub dct_scaling: bool,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -98,7 +100,7 @@ impl Relocalizer {
     pub fn start(engines: Vec<Engine>, config: ServiceConfig, metrics: Arc<Metrics>) -> Relocalizer {
         let spec = Arc::new(engines[0].spec().clone());
         Relocalizer {
-            preprocessor: Preprocessor::new(&spec, config.limits),
+            preprocessor: Preprocessor::new(&spec, config.limits).with_dct_scaling(config.dct_scaling),
             batcher: Batcher::start(engines, config.batch, metrics.clone()),
             admission: Arc::new(Semaphore::new(config.queue_capacity)),
             preprocess_slots: Arc::new(Semaphore::new(config.preprocess_workers.max(1))),

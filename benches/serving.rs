@@ -1,0 +1,273 @@
+//! The served benchmark: effloc and the Python peer (bench/peer) under the same
+//! load, interleaved, against the in-process ceiling measured in the same run.
+//!
+//!     scripts/bench.sh            (sets up, then: cargo bench --bench serving)
+//!
+//! Load: wrk (closed loop) POSTing a 1280x960 q90 frame at concurrency 1, 4, 16
+//! and 64, each server in turn, for several rounds; the tables quote medians over
+//! the rounds. Prints markdown and, with `--out FILE`, writes it there too.
+
+use std::io::{Read, Write};
+use std::net::TcpStream;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+const CONCURRENCY: [usize; 4] = [1, 4, 16, 64];
+const FRAME: &str = "tests/fixtures/plaza_1280x960_q90.jpg";
+const EFFLOC_ADDR: &str = "127.0.0.1:18080";
+const PEER_ADDR: &str = "127.0.0.1:18081";
+
+struct Options {
+    rounds: usize,
+    seconds: u64,
+    out: Option<PathBuf>,
+}
+
+fn options() -> Options {
+    let mut o = Options { rounds: 3, seconds: 8, out: None };
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let mut it = args.iter();
+    while let Some(a) = it.next() {
+        match a.as_str() {
+            "--rounds" => o.rounds = it.next().expect("--rounds N").parse().expect("number"),
+            "--seconds" => o.seconds = it.next().expect("--seconds N").parse().expect("number"),
+            "--out" => o.out = Some(PathBuf::from(it.next().expect("--out FILE"))),
+            _ => {} // cargo bench passes --bench
+        }
+    }
+    o
+}
+
+fn http_status(addr: &str, path: &str) -> Option<u16> {
+    let mut s = TcpStream::connect(addr).ok()?;
+    s.set_read_timeout(Some(Duration::from_secs(2))).ok()?;
+    write!(s, "GET {path} HTTP/1.0\r\nHost: {addr}\r\n\r\n").ok()?;
+    let mut head = [0u8; 12];
+    s.read_exact(&mut head).ok()?;
+    std::str::from_utf8(&head[9..12]).ok()?.parse().ok()
+}
+
+fn wait_for(addr: &str, path: &str, what: &str) {
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while http_status(addr, path) != Some(200) {
+        assert!(Instant::now() < deadline, "{what} did not come up on {addr}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+struct Guard(Child);
+
+impl Drop for Guard {
+    fn drop(&mut self) {
+        // SAFETY: signalling our own child.
+        unsafe { libc::kill(self.0.id() as libc::pid_t, libc::SIGTERM) };
+        let _ = self.0.wait();
+    }
+}
+
+/// (VmRSS, VmHWM) in MiB.
+fn rss_mib(pid: u32) -> (f64, f64) {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    let field = |name: &str| {
+        status.lines().find(|l| l.starts_with(name)).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0) / 1024.0
+    };
+    (field("VmRSS:"), field("VmHWM:"))
+}
+
+#[derive(Clone, Copy, Default)]
+struct Run {
+    rps: f64,
+    p50_ms: f64,
+    p90_ms: f64,
+    p99_ms: f64,
+    errors: u64,
+    requests: u64,
+}
+
+fn wrk(addr: &str, concurrency: usize, seconds: u64) -> Run {
+    let out = Command::new("wrk")
+        .args(["-t", &concurrency.min(2).to_string(), "-c", &concurrency.to_string(), "-d", &format!("{seconds}s"), "--timeout", "10s"])
+        .args(["-s", "bench/post.lua", &format!("http://{addr}/v1/relocalize")])
+        .env("WRK_BODY", FRAME)
+        .output()
+        .expect("wrk (apt-get install wrk; scripts/bench.sh does)");
+    let text = String::from_utf8_lossy(&out.stdout);
+    let line = text.lines().find_map(|l| l.strip_prefix("WRKJSON ")).unwrap_or_else(|| panic!("wrk output:\n{text}"));
+    let v: Value = serde_json::from_str(line).expect("wrk JSON");
+    let requests = v["requests"].as_u64().unwrap();
+    let errors = v["non2xx"].as_u64().unwrap() + v["socket_errors"].as_u64().unwrap();
+    Run {
+        rps: (requests - errors.min(requests)) as f64 / (v["duration_us"].as_f64().unwrap() / 1e6),
+        p50_ms: v["p50_us"].as_f64().unwrap() / 1e3,
+        p90_ms: v["p90_us"].as_f64().unwrap() / 1e3,
+        p99_ms: v["p99_us"].as_f64().unwrap() / 1e3,
+        errors,
+        requests,
+    }
+}
+
+fn median(mut xs: Vec<f64>) -> f64 {
+    xs.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let n = xs.len();
+    if n % 2 == 1 { xs[n / 2] } else { (xs[n / 2 - 1] + xs[n / 2]) / 2.0 }
+}
+
+fn summarize(runs: &[Run]) -> Run {
+    Run {
+        rps: median(runs.iter().map(|r| r.rps).collect()),
+        p50_ms: median(runs.iter().map(|r| r.p50_ms).collect()),
+        p90_ms: median(runs.iter().map(|r| r.p90_ms).collect()),
+        p99_ms: median(runs.iter().map(|r| r.p99_ms).collect()),
+        errors: runs.iter().map(|r| r.errors).sum(),
+        requests: runs.iter().map(|r| r.requests).sum(),
+    }
+}
+
+fn machine() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let model = cpu.lines().find(|l| l.starts_with("model name")).and_then(|l| l.split(':').nth(1)).unwrap_or("unknown").trim().to_string();
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let mem = std::fs::read_to_string("/proc/meminfo").unwrap_or_default();
+    let mem_gib = mem.lines().next().and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0) / 1048576.0;
+    format!("{cores} cores ({model}), {mem_gib:.0} GiB, no GPU")
+}
+
+fn main() {
+    let o = options();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    std::env::set_current_dir(root).unwrap();
+    let effloc = root.join("target/release/effloc");
+    assert!(effloc.is_file(), "build first: cargo build --release (scripts/bench.sh does)");
+
+    eprintln!("[bench] in-process ceiling");
+    let ceiling_out = Command::new(&effloc).args(["bench", "--json"]).output().expect("effloc bench");
+    assert!(ceiling_out.status.success(), "{}", String::from_utf8_lossy(&ceiling_out.stderr));
+    let report: effloc::bench::CeilingReport = serde_json::from_slice(&ceiling_out.stdout).expect("ceiling JSON");
+    let ceiling_md = report.markdown();
+
+    eprintln!("[bench] starting effloc and the Python peer");
+    let server = Guard(
+        Command::new(&effloc)
+            .args(["serve", "--model", "models/effloc.onnx", "--addr", EFFLOC_ADDR, "--grpc-addr", "127.0.0.1:18051"])
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .spawn()
+            .expect("effloc serve"),
+    );
+    let peer = Guard(
+        Command::new(".venv-peer/bin/uvicorn")
+            .args(["--app-dir", "bench/peer", "app:app", "--workers", "2", "--port", "18081", "--host", "127.0.0.1", "--log-level", "warning"])
+            .env("PEER_MODEL", "models/effloc.onnx")
+            .stdout(Stdio::null())
+            .spawn()
+            .expect("peer (.venv-peer: scripts/bench.sh makes it)"),
+    );
+    wait_for(EFFLOC_ADDR, "/readyz", "effloc");
+    wait_for(PEER_ADDR, "/livez", "the Python peer");
+
+    let pid = server.0.id();
+    let mut effloc_runs: Vec<Vec<Run>> = vec![Vec::new(); CONCURRENCY.len()];
+    let mut peer_runs: Vec<Vec<Run>> = vec![Vec::new(); CONCURRENCY.len()];
+    let mut served = 0u64;
+    let mut rss_checkpoints: Vec<(u64, f64)> = Vec::new();
+    for round in 0..o.rounds {
+        for (i, &c) in CONCURRENCY.iter().enumerate() {
+            // Alternate who goes first: the machine's noise drifts.
+            let order: [bool; 2] = if (round + i) % 2 == 0 { [true, false] } else { [false, true] };
+            for is_effloc in order {
+                let run = wrk(if is_effloc { EFFLOC_ADDR } else { PEER_ADDR }, c, o.seconds);
+                eprintln!("[bench] round {round} c={c:<2} {:<6} {:6.1} req/s  p50 {:7.1} ms  p99 {:7.1} ms  errors {}",
+                          if is_effloc { "effloc" } else { "peer" }, run.rps, run.p50_ms, run.p99_ms, run.errors);
+                if is_effloc {
+                    served += run.requests;
+                    rss_checkpoints.push((served, rss_mib(pid).0));
+                    effloc_runs[i].push(run);
+                } else {
+                    peer_runs[i].push(run);
+                }
+            }
+        }
+    }
+    // Soak: 10,000 more requests at c=16; RSS after the first and the tenth thousand.
+    eprintln!("[bench] soak: 10,000 requests at c=16");
+    let (mut soaked, mut rss_first_k, mut rss_tenth_k) = (0u64, None, 0.0);
+    while soaked < 10_000 {
+        soaked += wrk(EFFLOC_ADDR, 16, 10).requests;
+        let rss = rss_mib(pid).0;
+        if rss_first_k.is_none() && soaked >= 1000 {
+            rss_first_k = Some((soaked, rss));
+        }
+        rss_tenth_k = rss;
+    }
+    let rss_first_k = rss_first_k.expect("at least 1000 requests");
+    let (_, peak_rss) = rss_mib(pid);
+    drop(server);
+
+    // The opt-in DCT-scaled decoding, served the same way at c=16.
+    let scaled_server = Guard(
+        Command::new(&effloc)
+            .args(["serve", "--model", "models/effloc.onnx", "--addr", EFFLOC_ADDR, "--grpc-addr", "127.0.0.1:18051", "--dct-scaling"])
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .spawn()
+            .expect("effloc serve --dct-scaling"),
+    );
+    wait_for(EFFLOC_ADDR, "/readyz", "effloc --dct-scaling");
+    let mut scaled_runs = Vec::new();
+    let mut peer_c16 = Vec::new();
+    for _ in 0..o.rounds {
+        scaled_runs.push(wrk(EFFLOC_ADDR, 16, o.seconds));
+        peer_c16.push(wrk(PEER_ADDR, 16, o.seconds));
+    }
+    drop(scaled_server);
+    drop(peer);
+    let scaled = summarize(&scaled_runs);
+    let peer_again = summarize(&peer_c16);
+
+    let e: Vec<Run> = effloc_runs.iter().map(|r| summarize(r)).collect();
+    let p: Vec<Run> = peer_runs.iter().map(|r| summarize(r)).collect();
+    let ceiling_rps = report.ceiling_exact;
+    let c16 = CONCURRENCY.iter().position(|&c| c == 16).unwrap();
+    let pre_ms = report.preprocess.iter().find(|r| r.frame == "plaza_1280x960_q90.jpg").expect("1280x960 frame").exact_cpu_ms;
+    let infer1_ms = report.inference.iter().find(|r| r.batch == 1 && r.intra_threads == 1).expect("batch 1").wall_ms_per_batch;
+    let (low, high) = rss_checkpoints.iter().fold((f64::MAX, 0f64), |(lo, hi), (_, r)| (lo.min(*r), hi.max(*r)));
+
+    let mut md = String::new();
+    md.push_str(&format!("Machine: {}. Model: `models/effloc.onnx` (EffLoc M5, 256x256). Frame: 1280x960 JPEG q90. \
+                          {} rounds of {} s per server and concurrency, interleaved; medians over rounds.\n\n", machine(), o.rounds, o.seconds));
+    md.push_str("### Served over HTTP (wrk, closed loop)\n\n| concurrency | effloc req/s | p50 ms | p90 ms | p99 ms | errors | Python peer req/s | p50 ms | p90 ms | p99 ms | errors |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n");
+    for (i, c) in CONCURRENCY.iter().enumerate() {
+        md.push_str(&format!("| {c} | {:.1} | {:.1} | {:.1} | {:.1} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {} |\n",
+            e[i].rps, e[i].p50_ms, e[i].p90_ms, e[i].p99_ms, e[i].errors, p[i].rps, p[i].p50_ms, p[i].p90_ms, p[i].p99_ms, p[i].errors));
+    }
+    let mark = |ok: bool| if ok { "met" } else { "not met" };
+    let r_ceiling = e[c16].rps / ceiling_rps;
+    let r_peer = e[c16].rps / p[c16].rps;
+    let r_p99 = e[c16].p99_ms / p[c16].p99_ms;
+    let r_p50 = e[0].p50_ms / (pre_ms + infer1_ms);
+    let growth = rss_tenth_k - rss_first_k.1;
+    md.push_str(&format!(
+        "\nWith `--dct-scaling` (opt-in), c=16: {:.1} req/s, p50 {:.1} ms, p99 {:.1} ms, {} errors; the Python peer in the same \
+         interleaved runs: {:.1} req/s ({:.2} x).\n",
+        scaled.rps, scaled.p50_ms, scaled.p99_ms, scaled.errors, peer_again.rps, scaled.rps / peer_again.rps));
+    md.push_str(&format!(
+        "\nMemory: peak RSS of effloc {peak_rss:.0} MiB; RSS between {low:.0} and {high:.0} MiB across the load levels above \
+         (allocator high-water after the c=64 runs); soak at c=16 after the rounds: {:.1} MiB after {} requests, {:.1} MiB after {soaked}.\n\n",
+        rss_first_k.1, rss_first_k.0, rss_tenth_k));
+    md.push_str("### Targets\n\n| target | measured | verdict |\n| --- | --- | --- |\n");
+    md.push_str(&format!("| throughput at c=16 >= 0.9 x ceiling ({ceiling_rps:.1} img/s) | {:.1} req/s = {r_ceiling:.2} x | {} |\n", e[c16].rps, mark(r_ceiling >= 0.9)));
+    md.push_str(&format!("| throughput at c=16 >= 1.5 x Python peer | {:.2} x | {} |\n", r_peer, mark(r_peer >= 1.5)));
+    md.push_str(&format!("| p99 at c=16 <= 0.5 x Python peer's | {:.1} / {:.1} ms = {r_p99:.2} x | {} |\n", e[c16].p99_ms, p[c16].p99_ms, mark(r_p99 <= 0.5)));
+    md.push_str(&format!("| p50 at c=1 <= 1.1 x (preprocess {pre_ms:.1} + batch-1 inference {infer1_ms:.1} ms) | {:.1} ms = {r_p50:.2} x | {} |\n", e[0].p50_ms, mark(r_p50 <= 1.1)));
+    md.push_str(&format!("| RSS stable (soak: first vs tenth thousand requests) | {growth:+.1} MiB | {} |\n", mark(growth.abs() <= 0.02 * rss_first_k.1)));
+    md.push_str("\n### In-process ceiling\n\n");
+    md.push_str(&ceiling_md);
+    println!("{md}");
+    if let Some(out) = o.out {
+        std::fs::write(&out, &md).expect("write --out");
+        eprintln!("[bench] wrote {}", out.display());
+    }
+}

@@ -1,0 +1,166 @@
+//! `effloc bench`: the in-process ceiling. CPU seconds per image for decoding +
+//! preprocessing and for ONNX Runtime inference, measured as process CPU time (not
+//! wall time x threads: ONNX Runtime's idle threads spin and burn CPU), and the
+//! throughput the machine could reach if nothing else were wasted.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+
+use crate::decode::ImageLimits;
+use crate::model::{Engine, EngineOptions};
+use crate::pose::{angle_between_deg, Pose};
+use crate::preprocess::Preprocessor;
+
+/// The frames measured: the test fixtures at typical camera sizes and qualities.
+pub const FRAMES: [&str; 4] = ["street_640x480_q75.jpg", "street_640x480_q90.jpg", "plaza_1280x960_q75.jpg", "plaza_1280x960_q90.jpg"];
+
+fn process_cpu() -> Duration {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes into the timespec we own.
+    unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    Duration::new(ts.tv_sec as u64, ts.tv_nsec as u32)
+}
+
+/// Runs `f` until `budget` of wall time (at least `min_runs`); returns CPU and wall
+/// seconds per run.
+fn measure(min_runs: usize, budget: Duration, mut f: impl FnMut()) -> (f64, f64) {
+    f(); // warm
+    let (cpu0, wall0) = (process_cpu(), Instant::now());
+    let mut runs = 0;
+    while runs < min_runs || wall0.elapsed() < budget {
+        f();
+        runs += 1;
+    }
+    ((process_cpu() - cpu0).as_secs_f64() / runs as f64, wall0.elapsed().as_secs_f64() / runs as f64)
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PreprocessRow {
+    pub frame: String,
+    pub exact_cpu_ms: f64,
+    pub dct_scaled_cpu_ms: f64,
+    /// Pose difference of the DCT-scaled pipeline against the exact one.
+    pub dct_position_diff_m: f64,
+    pub dct_rotation_diff_deg: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct InferenceRow {
+    pub intra_threads: usize,
+    pub spinning: bool,
+    pub batch: usize,
+    pub cpu_ms_per_image: f64,
+    pub wall_ms_per_batch: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CeilingReport {
+    pub model: PathBuf,
+    pub variant: String,
+    pub cores: usize,
+    pub preprocess: Vec<PreprocessRow>,
+    pub inference: Vec<InferenceRow>,
+    /// Best inference CPU ms per image over all settings and batch sizes.
+    pub best_inference_cpu_ms: f64,
+    /// cores / (exact preprocess of 1280x960 q90 + best inference), images/s.
+    pub ceiling_exact: f64,
+    /// The same with DCT-scaled decoding.
+    pub ceiling_dct_scaled: f64,
+}
+
+pub fn run(env: &ort::environment::Environment, model: &Path, frames_dir: &Path) -> anyhow::Result<CeilingReport> {
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let mut engine = Engine::load(env, model, EngineOptions { intra_threads: 1, spinning: false })?;
+    let spec = engine.spec().clone();
+    let limits = ImageLimits { max_pixels: u64::MAX, min_side: 1 };
+    let exact = Preprocessor::new(&spec, limits);
+    let scaled = exact.clone().with_dct_scaling(true);
+
+    let mut preprocess = Vec::new();
+    for frame in FRAMES {
+        let bytes = std::fs::read(frames_dir.join(frame))?;
+        let mut slot = vec![0f32; exact.output_len()];
+        let (exact_cpu, _) = measure(20, Duration::from_millis(800), || {
+            exact.prepare(&bytes, &mut slot).expect("fixture decodes");
+        });
+        let exact_slot = slot.clone();
+        let (scaled_cpu, _) = measure(20, Duration::from_millis(800), || {
+            scaled.prepare(&bytes, &mut slot).expect("fixture decodes");
+        });
+        let both = [exact_slot, slot].concat();
+        let rows = engine.run(&both, 2)?;
+        let (a, b) = (Pose::from_output(&rows[0], &spec.translation), Pose::from_output(&rows[1], &spec.translation));
+        let position = (0..3).map(|i| (a.position[i] - b.position[i]).powi(2)).sum::<f64>().sqrt();
+        preprocess.push(PreprocessRow {
+            frame: frame.to_string(),
+            exact_cpu_ms: exact_cpu * 1e3,
+            dct_scaled_cpu_ms: scaled_cpu * 1e3,
+            dct_position_diff_m: position,
+            dct_rotation_diff_deg: angle_between_deg(a.orientation, b.orientation),
+        });
+    }
+
+    let mut inference = Vec::new();
+    for (intra_threads, spinning) in [(1, false), (2, false), (2, true)] {
+        let mut engine = Engine::load(env, model, EngineOptions { intra_threads, spinning })?;
+        for batch in [1, 2, 4, 8] {
+            let input = vec![0.1f32; batch * spec.image_len()];
+            let (cpu, wall) = measure(5, Duration::from_millis(1500), || {
+                engine.run(&input, batch).expect("inference");
+            });
+            inference.push(InferenceRow {
+                intra_threads,
+                spinning,
+                batch,
+                cpu_ms_per_image: cpu * 1e3 / batch as f64,
+                wall_ms_per_batch: wall * 1e3,
+            });
+        }
+    }
+    let best_inference_cpu_ms = inference.iter().map(|r| r.cpu_ms_per_image).fold(f64::INFINITY, f64::min);
+    let big = preprocess.iter().find(|r| r.frame == "plaza_1280x960_q90.jpg").expect("1280x960 q90 frame");
+    let ceiling = |pre_ms: f64| cores as f64 / ((pre_ms + best_inference_cpu_ms) / 1e3);
+    Ok(CeilingReport {
+        model: model.to_path_buf(),
+        variant: spec.variant.clone(),
+        cores,
+        ceiling_exact: ceiling(big.exact_cpu_ms),
+        ceiling_dct_scaled: ceiling(big.dct_scaled_cpu_ms),
+        preprocess,
+        inference,
+        best_inference_cpu_ms,
+    })
+}
+
+impl CeilingReport {
+    pub fn markdown(&self) -> String {
+        let mut out = String::new();
+        out.push_str(&format!("In-process ceiling ({} variant, {} cores), CPU time per image (process CPU clock):\n\n", self.variant, self.cores));
+        out.push_str("| frame | decode + preprocess, exact (ms) | DCT-scaled (ms) | DCT-scaled pose difference |\n| --- | --- | --- | --- |\n");
+        for r in &self.preprocess {
+            out.push_str(&format!(
+                "| {} | {:.1} | {:.1} | {:.2e} m, {:.2e} deg |\n",
+                r.frame, r.exact_cpu_ms, r.dct_scaled_cpu_ms, r.dct_position_diff_m, r.dct_rotation_diff_deg
+            ));
+        }
+        out.push_str("\n| ONNX Runtime setting | batch | CPU ms / image | wall ms / batch |\n| --- | --- | --- | --- |\n");
+        for r in &self.inference {
+            out.push_str(&format!(
+                "| {} intra-op thread{}, spinning {} | {} | {:.1} | {:.1} |\n",
+                r.intra_threads,
+                if r.intra_threads > 1 { "s" } else { "" },
+                if r.spinning { "on" } else { "off" },
+                r.batch,
+                r.cpu_ms_per_image,
+                r.wall_ms_per_batch
+            ));
+        }
+        out.push_str(&format!(
+            "\nCeiling = cores / (preprocess + best inference CPU per image): **{:.1} images/s** exact, **{:.1} images/s** with DCT-scaled decoding (1280x960 q90; best inference {:.1} CPU ms/image).\n",
+            self.ceiling_exact, self.ceiling_dct_scaled, self.best_inference_cpu_ms
+        ));
+        out
+    }
+}
