@@ -189,24 +189,7 @@ fn body_error(status: StatusCode, text: String) -> ApiError {
 }
 
 async fn models(State(state): State<Arc<AppState>>) -> Json<serde_json::Value> {
-    let spec = &state.spec;
-    Json(json!({
-        "models": [{
-            "name": spec.name,
-            "variant": spec.variant,
-            "scene": spec.scene,
-            "trained": spec.trained,
-            "path": spec.path,
-            "input": {"name": spec.input_name, "shape": ["batch", 3, spec.input_size, spec.input_size], "dtype": "float32"},
-            "output": {"name": spec.output_name, "shape": ["batch", 6], "dtype": "float32", "layout": spec.output_layout},
-            "preprocessing": {
-                "resize": spec.resize, "crop": spec.crop, "interpolation": spec.interpolation,
-                "mean": spec.mean, "std": spec.std,
-            },
-            "translation": {"mean": spec.translation.mean, "std": spec.translation.std},
-            "metadata": spec.metadata,
-        }]
-    }))
+    Json(json!({"models": [state.spec.describe()]}))
 }
 
 async fn livez() -> Json<serde_json::Value> {

@@ -88,20 +88,7 @@ async fn predict(args: PredictArgs) -> anyhow::Result<()> {
 fn inspect(args: InspectArgs) -> anyhow::Result<()> {
     let (env, _) = runtime::init(args.runtime.onnxruntime_lib.as_deref())?;
     let engine = Engine::load(&env, &args.model, EngineOptions { intra_threads: 1, spinning: false })?;
-    let spec = engine.spec();
-    let report = serde_json::json!({
-        "path": spec.path,
-        "name": spec.name,
-        "variant": spec.variant,
-        "scene": spec.scene,
-        "trained": spec.trained,
-        "input": {"name": spec.input_name, "shape": ["batch", 3, spec.input_size, spec.input_size], "dtype": "float32"},
-        "output": {"name": spec.output_name, "shape": ["batch", 6], "dtype": "float32", "layout": spec.output_layout},
-        "preprocessing": {"resize": spec.resize, "crop": spec.crop, "interpolation": spec.interpolation,
-                          "mean": spec.mean, "std": spec.std},
-        "translation": {"mean": spec.translation.mean, "std": spec.translation.std},
-        "metadata": spec.metadata,
-    });
+    let report = engine.spec().describe();
     println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(())
 }

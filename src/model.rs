@@ -58,6 +58,25 @@ pub struct ModelSpec {
 }
 
 impl ModelSpec {
+    /// The model as `GET /v1/models` and `effloc inspect` describe it.
+    pub fn describe(&self) -> serde_json::Value {
+        serde_json::json!({
+            "name": self.name,
+            "variant": self.variant,
+            "scene": self.scene,
+            "trained": self.trained,
+            "path": self.path,
+            "input": {"name": self.input_name, "shape": ["batch", 3, self.input_size, self.input_size], "dtype": "float32"},
+            "output": {"name": self.output_name, "shape": ["batch", 6], "dtype": "float32", "layout": self.output_layout},
+            "preprocessing": {
+                "resize": self.resize, "crop": self.crop, "interpolation": self.interpolation,
+                "mean": self.mean, "std": self.std,
+            },
+            "translation": {"mean": self.translation.mean, "std": self.translation.std},
+            "metadata": self.metadata,
+        })
+    }
+
     /// Floats in one image's slot of the input tensor.
     pub fn image_len(&self) -> usize {
         3 * self.input_size as usize * self.input_size as usize

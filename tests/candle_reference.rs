@@ -103,20 +103,9 @@ async fn served_poses_are_the_reference_network_poses() {
     let stats = translation(&engine);
     let server = Server::start(&[]);
     server.wait_ready().await;
-    let client = reqwest::Client::new();
     let (mut worst_position, mut worst_angle) = (0f64, 0f64);
     for file in FRAMES {
-        let content_type = if file.ends_with(".png") { "image/png" } else { "image/jpeg" };
-        let served: serde_json::Value = client
-            .post(server.url("/v1/relocalize"))
-            .header("content-type", content_type)
-            .body(fixture(file))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
+        let served = common::post_fixture(&server, file).await;
         let raw = to_rows(&reference.forward(&batch(&inputs(&engine, &[file]), 256).unwrap()).unwrap()).unwrap()[0];
         let expected = Pose::from_output(&raw, &stats);
         for i in 0..3 {

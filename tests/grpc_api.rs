@@ -30,16 +30,7 @@ fn position(r: &RelocalizeResponse) -> [f64; 3] {
 }
 
 async fn http_pose(server: &Server, file: &str) -> Value {
-    reqwest::Client::new()
-        .post(server.url("/v1/relocalize"))
-        .header("content-type", "image/jpeg")
-        .body(fixture(file))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap()
+    common::post_fixture(server, file).await
 }
 
 fn assert_same_pose(grpc: &RelocalizeResponse, http: &Value) {

@@ -209,3 +209,18 @@ fn crc32(bytes: &[u8]) -> u32 {
 pub fn binary_openapi() -> &'static str {
     include_str!("../../openapi.yaml")
 }
+
+/// POSTs a fixture frame to the server's HTTP API; returns the JSON answer.
+pub async fn post_fixture(server: &Server, file: &str) -> serde_json::Value {
+    let content_type = if file.ends_with(".png") { "image/png" } else { "image/jpeg" };
+    reqwest::Client::new()
+        .post(server.url("/v1/relocalize"))
+        .header("content-type", content_type)
+        .body(fixture(file))
+        .send()
+        .await
+        .expect("request sent")
+        .json()
+        .await
+        .expect("JSON answer")
+}
