@@ -43,6 +43,11 @@ paths:
           content:
             application/json:
               schema: {$ref: "#/components/schemas/Error"}
+        "408":
+          description: The body did not arrive within --request-timeout-ms (body_timeout)
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Error"}
         "413":
           description: Body over --max-body-bytes (body_too_large)
           content:

@@ -60,6 +60,8 @@ impl From<FrameFailure> for Status {
 
 pub struct RelocalizerService {
     state: Arc<AppState>,
+    /// Cancelled at shutdown: open streams stop taking frames and end.
+    stop: CancellationToken,
 }
 
 impl RelocalizerService {
@@ -142,11 +144,14 @@ impl Relocalizer for RelocalizerService {
         &self,
         request: Request<Streaming<pb::RelocalizeRequest>>,
     ) -> Result<Response<Self::RelocalizeStreamStream>, Status> {
-        let service = Arc::new(RelocalizerService { state: self.state.clone() });
+        let service = Arc::new(RelocalizerService { state: self.state.clone(), stop: self.stop.clone() });
+        // At shutdown a stream stops taking frames, answers the ones it took, and
+        // ends: a camera that streams forever must not hold the server up.
         // `buffered` runs up to STREAM_CONCURRENCY frames at once (so they batch)
         // and yields their answers in the order the frames came in.
         let responses = request
             .into_inner()
+            .take_until(self.stop.clone().cancelled_owned())
             .map(move |frame| {
                 let service = service.clone();
                 async move {
@@ -192,7 +197,7 @@ pub async fn serve(listener: TcpListener, state: Arc<AppState>, stop: Cancellati
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
     let limit = state.max_body_bytes + MESSAGE_OVERHEAD;
-    let relocalizer = RelocalizerServer::new(RelocalizerService { state: state.clone() })
+    let relocalizer = RelocalizerServer::new(RelocalizerService { state: state.clone(), stop: stop.clone() })
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit);
 

@@ -123,7 +123,10 @@ async fn count_requests(State(state): State<Arc<AppState>>, request: Request, ne
 async fn relocalize(State(state): State<Arc<AppState>>, request: Request) -> Result<Response, ApiError> {
     let service = state.service()?.clone();
     let _in_flight = GaugeGuard::new(state.metrics.in_flight(Protocol::Http));
-    let image = read_image(&state, request).await?;
+    // A client trickling its upload must not hold a connection and a task forever.
+    let image = tokio::time::timeout(state.request_timeout, read_image(&state, request)).await.map_err(|_| {
+        ApiError::new(StatusCode::REQUEST_TIMEOUT, "body_timeout", format!("the image did not arrive within {:?}", state.request_timeout))
+    })??;
     let result = service.relocalize(image).await?;
     Ok(Json(to_response(&result, service.spec())).into_response())
 }

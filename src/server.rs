@@ -52,7 +52,8 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
                         export a trained checkpoint with `python -m effloc.export --checkpoint ...`");
     }
     let metrics = Arc::new(Metrics::new());
-    let state = Arc::new(AppState::new(spec, metrics.clone(), args.max_body_bytes));
+    let timeout = Duration::from_millis(args.engine.request_timeout_ms);
+    let state = Arc::new(AppState::new(spec, metrics.clone(), args.max_body_bytes, timeout));
 
     let http_listener = TcpListener::bind(args.addr).await.with_context(|| format!("cannot listen on {}", args.addr))?;
     let grpc_listener =

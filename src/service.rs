@@ -178,6 +178,8 @@ pub struct AppState {
     pub spec: Arc<ModelSpec>,
     pub metrics: Arc<Metrics>,
     pub max_body_bytes: usize,
+    /// Also bounds how long a client may take to send its image.
+    pub request_timeout: Duration,
     service: OnceLock<Arc<Relocalizer>>,
     readiness: watch::Sender<Readiness>,
 }
@@ -191,11 +193,11 @@ pub enum Readiness {
 }
 
 impl AppState {
-    pub fn new(spec: Arc<ModelSpec>, metrics: Arc<Metrics>, max_body_bytes: usize) -> AppState {
+    pub fn new(spec: Arc<ModelSpec>, metrics: Arc<Metrics>, max_body_bytes: usize, request_timeout: Duration) -> AppState {
         metrics.set_model(&spec);
         metrics.set_ready(false);
         let (readiness, _) = watch::channel(Readiness::WarmingUp);
-        AppState { spec, metrics, max_body_bytes, service: OnceLock::new(), readiness }
+        AppState { spec, metrics, max_body_bytes, request_timeout, service: OnceLock::new(), readiness }
     }
 
     pub fn set_ready(&self, service: Arc<Relocalizer>) {

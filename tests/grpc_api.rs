@@ -248,3 +248,21 @@ async fn metrics_have_a_protocol_dimension_and_pass_promtool() {
     let report = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     assert!(out.status.success() && report.trim().is_empty(), "promtool: {report}");
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn sigterm_ends_open_streams_after_answering_their_frames() {
+    let mut server = Server::start(&[]);
+    server.wait_ready().await;
+    let mut grpc = client(&server).await;
+    let (frames, incoming) = tokio::sync::mpsc::channel(4);
+    let mut responses = grpc.relocalize_stream(tokio_stream::wrappers::ReceiverStream::new(incoming)).await.unwrap().into_inner();
+    frames.send(request(FRAMES[0], "before")).await.unwrap();
+    assert_eq!(responses.next().await.unwrap().unwrap().frame_id, "before");
+    server.signal_terminate();
+    // The client keeps its side open; the server must still end the stream and exit.
+    let end = tokio::time::timeout(std::time::Duration::from_secs(10), responses.next()).await.expect("stream ended");
+    assert!(end.is_none() || end.unwrap().is_err());
+    let status = server.wait_exit(std::time::Duration::from_secs(10));
+    assert!(status.success(), "{status}");
+    drop(frames);
+}

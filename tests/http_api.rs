@@ -372,3 +372,20 @@ async fn requests_whose_client_left_are_dropped_before_inference() {
     assert_eq!(metric(&metrics, "effloc_batch_size_count"), Some(0.0));
     assert_still_serving(&Client::new(), &server).await;
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_trickling_upload_times_out_with_408() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let server = Server::start(&["--request-timeout-ms", "500"]);
+    server.wait_ready().await;
+    let mut socket = tokio::net::TcpStream::connect(server.http).await.unwrap();
+    let head = "POST /v1/relocalize HTTP/1.1\r\nHost: x\r\nContent-Type: image/jpeg\r\nContent-Length: 100000\r\n\r\n";
+    socket.write_all(head.as_bytes()).await.unwrap();
+    socket.write_all(&fixture("street_640x480_q90.jpg")[..1000]).await.unwrap();
+    let mut answer = vec![0u8; 4096];
+    let n = tokio::time::timeout(Duration::from_secs(5), socket.read(&mut answer)).await.expect("answered").unwrap();
+    let text = String::from_utf8_lossy(&answer[..n]);
+    assert!(text.starts_with("HTTP/1.1 408"), "{text}");
+    assert!(text.contains("body_timeout"), "{text}");
+    assert_still_serving(&Client::new(), &server).await;
+}
