@@ -72,7 +72,13 @@ impl Drop for Guard {
 fn rss_mib(pid: u32) -> (f64, f64) {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
     let field = |name: &str| {
-        status.lines().find(|l| l.starts_with(name)).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0) / 1024.0
+        status
+            .lines()
+            .find(|l| l.starts_with(name))
+            .and_then(|l| l.split_whitespace().nth(1))
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(0.0)
+            / 1024.0
     };
     (field("VmRSS:"), field("VmHWM:"))
 }
@@ -89,7 +95,16 @@ struct Run {
 
 fn wrk(addr: &str, concurrency: usize, seconds: u64) -> Run {
     let out = Command::new("wrk")
-        .args(["-t", &concurrency.min(2).to_string(), "-c", &concurrency.to_string(), "-d", &format!("{seconds}s"), "--timeout", "10s"])
+        .args([
+            "-t",
+            &concurrency.min(2).to_string(),
+            "-c",
+            &concurrency.to_string(),
+            "-d",
+            &format!("{seconds}s"),
+            "--timeout",
+            "10s",
+        ])
         .args(["-s", "bench/post.lua", &format!("http://{addr}/v1/relocalize")])
         .env("WRK_BODY", FRAME)
         .output()
@@ -112,7 +127,11 @@ fn wrk(addr: &str, concurrency: usize, seconds: u64) -> Run {
 fn median(mut xs: Vec<f64>) -> f64 {
     xs.sort_by(|a, b| a.partial_cmp(b).unwrap());
     let n = xs.len();
-    if n % 2 == 1 { xs[n / 2] } else { (xs[n / 2 - 1] + xs[n / 2]) / 2.0 }
+    if n % 2 == 1 {
+        xs[n / 2]
+    } else {
+        (xs[n / 2 - 1] + xs[n / 2]) / 2.0
+    }
 }
 
 fn summarize(runs: &[Run]) -> Run {
@@ -128,10 +147,18 @@ fn summarize(runs: &[Run]) -> Run {
 
 fn machine() -> String {
     let cpu = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let model = cpu.lines().find(|l| l.starts_with("model name")).and_then(|l| l.split(':').nth(1)).unwrap_or("unknown").trim().to_string();
+    let model = cpu
+        .lines()
+        .find(|l| l.starts_with("model name"))
+        .and_then(|l| l.split(':').nth(1))
+        .unwrap_or("unknown")
+        .trim()
+        .to_string();
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let mem = std::fs::read_to_string("/proc/meminfo").unwrap_or_default();
-    let mem_gib = mem.lines().next().and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0) / 1048576.0;
+    let mem_gib =
+        mem.lines().next().and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0)
+            / 1048576.0;
     format!("{cores} cores ({model}), {mem_gib:.0} GiB, no GPU")
 }
 
@@ -159,7 +186,19 @@ fn main() {
     );
     let peer = Guard(
         Command::new(".venv-peer/bin/uvicorn")
-            .args(["--app-dir", "bench/peer", "app:app", "--workers", "2", "--port", "18081", "--host", "127.0.0.1", "--log-level", "warning"])
+            .args([
+                "--app-dir",
+                "bench/peer",
+                "app:app",
+                "--workers",
+                "2",
+                "--port",
+                "18081",
+                "--host",
+                "127.0.0.1",
+                "--log-level",
+                "warning",
+            ])
             .env("PEER_MODEL", "models/effloc.onnx")
             .stdout(Stdio::null())
             .spawn()
@@ -179,8 +218,14 @@ fn main() {
             let order: [bool; 2] = if (round + i) % 2 == 0 { [true, false] } else { [false, true] };
             for is_effloc in order {
                 let run = wrk(if is_effloc { EFFLOC_ADDR } else { PEER_ADDR }, c, o.seconds);
-                eprintln!("[bench] round {round} c={c:<2} {:<6} {:6.1} req/s  p50 {:7.1} ms  p99 {:7.1} ms  errors {}",
-                          if is_effloc { "effloc" } else { "peer" }, run.rps, run.p50_ms, run.p99_ms, run.errors);
+                eprintln!(
+                    "[bench] round {round} c={c:<2} {:<6} {:6.1} req/s  p50 {:7.1} ms  p99 {:7.1} ms  errors {}",
+                    if is_effloc { "effloc" } else { "peer" },
+                    run.rps,
+                    run.p50_ms,
+                    run.p99_ms,
+                    run.errors
+                );
                 if is_effloc {
                     served += run.requests;
                     rss_checkpoints.push((served, rss_mib(pid).0));
@@ -209,7 +254,16 @@ fn main() {
     // The opt-in DCT-scaled decoding, served the same way at c=16.
     let scaled_server = Guard(
         Command::new(&effloc)
-            .args(["serve", "--model", "models/effloc.onnx", "--addr", EFFLOC_ADDR, "--grpc-addr", "127.0.0.1:18051", "--dct-scaling"])
+            .args([
+                "serve",
+                "--model",
+                "models/effloc.onnx",
+                "--addr",
+                EFFLOC_ADDR,
+                "--grpc-addr",
+                "127.0.0.1:18051",
+                "--dct-scaling",
+            ])
             .env("RUST_LOG", "warn")
             .stdout(Stdio::null())
             .spawn()
@@ -231,17 +285,35 @@ fn main() {
     let p: Vec<Run> = peer_runs.iter().map(|r| summarize(r)).collect();
     let ceiling_rps = report.ceiling_exact;
     let c16 = CONCURRENCY.iter().position(|&c| c == 16).unwrap();
-    let pre_ms = report.preprocess.iter().find(|r| r.frame == "plaza_1280x960_q90.jpg").expect("1280x960 frame").exact_cpu_ms;
-    let infer1_ms = report.inference.iter().find(|r| r.batch == 1 && r.intra_threads == 1).expect("batch 1").wall_ms_per_batch;
+    let pre_ms =
+        report.preprocess.iter().find(|r| r.frame == "plaza_1280x960_q90.jpg").expect("1280x960 frame").exact_cpu_ms;
+    let infer1_ms =
+        report.inference.iter().find(|r| r.batch == 1 && r.intra_threads == 1).expect("batch 1").wall_ms_per_batch;
     let (low, high) = rss_checkpoints.iter().fold((f64::MAX, 0f64), |(lo, hi), (_, r)| (lo.min(*r), hi.max(*r)));
 
     let mut md = String::new();
-    md.push_str(&format!("Machine: {}. Model: `models/effloc.onnx` (EffLoc M5, 256x256). Frame: 1280x960 JPEG q90. \
-                          {} rounds of {} s per server and concurrency, interleaved; medians over rounds.\n\n", machine(), o.rounds, o.seconds));
+    md.push_str(&format!(
+        "Machine: {}. Model: `models/effloc.onnx` (EffLoc M5, 256x256). Frame: 1280x960 JPEG q90. \
+                          {} rounds of {} s per server and concurrency, interleaved; medians over rounds.\n\n",
+        machine(),
+        o.rounds,
+        o.seconds
+    ));
     md.push_str("### Served over HTTP (wrk, closed loop)\n\n| concurrency | effloc req/s | p50 ms | p90 ms | p99 ms | errors | Python peer req/s | p50 ms | p90 ms | p99 ms | errors |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n");
     for (i, c) in CONCURRENCY.iter().enumerate() {
-        md.push_str(&format!("| {c} | {:.1} | {:.1} | {:.1} | {:.1} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {} |\n",
-            e[i].rps, e[i].p50_ms, e[i].p90_ms, e[i].p99_ms, e[i].errors, p[i].rps, p[i].p50_ms, p[i].p90_ms, p[i].p99_ms, p[i].errors));
+        md.push_str(&format!(
+            "| {c} | {:.1} | {:.1} | {:.1} | {:.1} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {} |\n",
+            e[i].rps,
+            e[i].p50_ms,
+            e[i].p90_ms,
+            e[i].p99_ms,
+            e[i].errors,
+            p[i].rps,
+            p[i].p50_ms,
+            p[i].p90_ms,
+            p[i].p99_ms,
+            p[i].errors
+        ));
     }
     let mark = |ok: bool| if ok { "met" } else { "not met" };
     let r_ceiling = e[c16].rps / ceiling_rps;
@@ -258,11 +330,23 @@ fn main() {
          (allocator high-water after the c=64 runs); soak at c=16 after the rounds: {:.1} MiB after {} requests, {:.1} MiB after {soaked}.\n\n",
         rss_first_k.1, rss_first_k.0, rss_tenth_k));
     md.push_str("### Targets\n\n| target | measured | verdict |\n| --- | --- | --- |\n");
-    md.push_str(&format!("| throughput at c=16 >= 0.9 x ceiling ({ceiling_rps:.1} img/s) | {:.1} req/s = {r_ceiling:.2} x | {} |\n", e[c16].rps, mark(r_ceiling >= 0.9)));
+    md.push_str(&format!(
+        "| throughput at c=16 >= 0.9 x ceiling ({ceiling_rps:.1} img/s) | {:.1} req/s = {r_ceiling:.2} x | {} |\n",
+        e[c16].rps,
+        mark(r_ceiling >= 0.9)
+    ));
     md.push_str(&format!("| throughput at c=16 >= 1.5 x Python peer | {:.2} x | {} |\n", r_peer, mark(r_peer >= 1.5)));
-    md.push_str(&format!("| p99 at c=16 <= 0.5 x Python peer's | {:.1} / {:.1} ms = {r_p99:.2} x | {} |\n", e[c16].p99_ms, p[c16].p99_ms, mark(r_p99 <= 0.5)));
+    md.push_str(&format!(
+        "| p99 at c=16 <= 0.5 x Python peer's | {:.1} / {:.1} ms = {r_p99:.2} x | {} |\n",
+        e[c16].p99_ms,
+        p[c16].p99_ms,
+        mark(r_p99 <= 0.5)
+    ));
     md.push_str(&format!("| p50 at c=1 <= 1.1 x (preprocess {pre_ms:.1} + batch-1 inference {infer1_ms:.1} ms) | {:.1} ms = {r_p50:.2} x | {} |\n", e[0].p50_ms, mark(r_p50 <= 1.1)));
-    md.push_str(&format!("| RSS stable (soak: first vs tenth thousand requests) | {growth:+.1} MiB | {} |\n", mark(growth.abs() <= 0.02 * rss_first_k.1)));
+    md.push_str(&format!(
+        "| RSS stable (soak: first vs tenth thousand requests) | {growth:+.1} MiB | {} |\n",
+        mark(growth.abs() <= 0.02 * rss_first_k.1)
+    ));
     md.push_str("\n### In-process ceiling\n\n");
     md.push_str(&ceiling_md);
     println!("{md}");

@@ -14,7 +14,8 @@ use crate::pose::{angle_between_deg, Pose};
 use crate::preprocess::Preprocessor;
 
 /// The frames measured: the test fixtures at typical camera sizes and qualities.
-pub const FRAMES: [&str; 4] = ["street_640x480_q75.jpg", "street_640x480_q90.jpg", "plaza_1280x960_q75.jpg", "plaza_1280x960_q90.jpg"];
+pub const FRAMES: [&str; 4] =
+    ["street_640x480_q75.jpg", "street_640x480_q90.jpg", "plaza_1280x960_q75.jpg", "plaza_1280x960_q90.jpg"];
 
 fn process_cpu() -> Duration {
     let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
@@ -137,7 +138,10 @@ pub fn run(env: &ort::environment::Environment, model: &Path, frames_dir: &Path)
 impl CeilingReport {
     pub fn markdown(&self) -> String {
         let mut out = String::new();
-        out.push_str(&format!("In-process ceiling ({} variant, {} cores), CPU time per image (process CPU clock):\n\n", self.variant, self.cores));
+        out.push_str(&format!(
+            "In-process ceiling ({} variant, {} cores), CPU time per image (process CPU clock):\n\n",
+            self.variant, self.cores
+        ));
         out.push_str("| frame | decode + preprocess, exact (ms) | DCT-scaled (ms) | DCT-scaled pose difference |\n| --- | --- | --- | --- |\n");
         for r in &self.preprocess {
             out.push_str(&format!(
@@ -145,7 +149,9 @@ impl CeilingReport {
                 r.frame, r.exact_cpu_ms, r.dct_scaled_cpu_ms, r.dct_position_diff_m, r.dct_rotation_diff_deg
             ));
         }
-        out.push_str("\n| ONNX Runtime setting | batch | CPU ms / image | wall ms / batch |\n| --- | --- | --- | --- |\n");
+        out.push_str(
+            "\n| ONNX Runtime setting | batch | CPU ms / image | wall ms / batch |\n| --- | --- | --- | --- |\n",
+        );
         for r in &self.inference {
             out.push_str(&format!(
                 "| {} intra-op thread{}, spinning {} | {} | {:.1} | {:.1} |\n",

@@ -6,11 +6,15 @@ use std::path::PathBuf;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
 #[derive(Debug, Parser)]
-#[command(name = "effloc", version, about = "EffLoc camera relocalization: one frame in, a 6-DoF pose out.",
-          long_about = "EffLoc camera relocalization service.\n\n\
+#[command(
+    name = "effloc",
+    version,
+    about = "EffLoc camera relocalization: one frame in, a 6-DoF pose out.",
+    long_about = "EffLoc camera relocalization service.\n\n\
           Serves an EffLoc ONNX model (exported by `python -m effloc.export`) over HTTP and gRPC with \
           dynamic batching on ONNX Runtime's CPU provider. Every size and statistic the preprocessing \
-          needs is read from the model file's metadata.")]
+          needs is read from the model file's metadata."
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,

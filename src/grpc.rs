@@ -65,7 +65,11 @@ pub struct RelocalizerService {
 }
 
 impl RelocalizerService {
-    async fn relocalize_frame(&self, request: pb::RelocalizeRequest, endpoint: &str) -> Result<pb::RelocalizeResponse, FrameFailure> {
+    async fn relocalize_frame(
+        &self,
+        request: pb::RelocalizeRequest,
+        endpoint: &str,
+    ) -> Result<pb::RelocalizeResponse, FrameFailure> {
         let started = Instant::now();
         let result = self.run_frame(request.image.into()).await;
         let code = match &result {
@@ -105,7 +109,12 @@ fn code_label(code: Code) -> &'static str {
 }
 
 fn model_ref(spec: &ModelSpec) -> pb::ModelRef {
-    pb::ModelRef { name: spec.name.clone(), variant: spec.variant.clone(), scene: spec.scene.clone(), trained: spec.trained }
+    pb::ModelRef {
+        name: spec.name.clone(),
+        variant: spec.variant.clone(),
+        scene: spec.scene.clone(),
+        trained: spec.trained,
+    }
 }
 
 fn to_response(frame_id: String, r: &Relocalization, spec: &ModelSpec) -> pb::RelocalizeResponse {
@@ -134,7 +143,10 @@ type ResponseStream = Pin<Box<dyn Stream<Item = Result<pb::RelocalizeResponse, S
 
 #[tonic::async_trait]
 impl Relocalizer for RelocalizerService {
-    async fn relocalize(&self, request: Request<pb::RelocalizeRequest>) -> Result<Response<pb::RelocalizeResponse>, Status> {
+    async fn relocalize(
+        &self,
+        request: Request<pb::RelocalizeRequest>,
+    ) -> Result<Response<pb::RelocalizeResponse>, Status> {
         Ok(Response::new(self.relocalize_frame(request.into_inner(), "Relocalize").await?))
     }
 
@@ -161,7 +173,11 @@ impl Relocalizer for RelocalizerService {
                         Ok(response) => response,
                         Err(f) => pb::RelocalizeResponse {
                             frame_id,
-                            error: Some(pb::FrameError { code: code_label(f.code).into(), reason: f.reason.into(), message: f.message }),
+                            error: Some(pb::FrameError {
+                                code: code_label(f.code).into(),
+                                reason: f.reason.into(),
+                                message: f.message,
+                            }),
                             ..Default::default()
                         },
                     })

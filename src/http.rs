@@ -125,7 +125,11 @@ async fn relocalize(State(state): State<Arc<AppState>>, request: Request) -> Res
     let _in_flight = GaugeGuard::new(state.metrics.in_flight(Protocol::Http));
     // A client trickling its upload must not hold a connection and a task forever.
     let image = tokio::time::timeout(state.request_timeout, read_image(&state, request)).await.map_err(|_| {
-        ApiError::new(StatusCode::REQUEST_TIMEOUT, "body_timeout", format!("the image did not arrive within {:?}", state.request_timeout))
+        ApiError::new(
+            StatusCode::REQUEST_TIMEOUT,
+            "body_timeout",
+            format!("the image did not arrive within {:?}", state.request_timeout),
+        )
     })??;
     let result = service.relocalize(image).await?;
     Ok(Json(to_response(&result, service.spec())).into_response())
@@ -149,7 +153,9 @@ async fn read_image(state: &Arc<AppState>, request: Request) -> Result<Bytes, Ap
     let media_type = media_type(request.headers());
     match media_type.as_deref() {
         Some("image/jpeg" | "image/jpg" | "image/png" | "application/octet-stream") => {
-            Bytes::from_request(request, state).await.map_err(|rejection| body_error(rejection.status(), rejection.body_text()))
+            Bytes::from_request(request, state)
+                .await
+                .map_err(|rejection| body_error(rejection.status(), rejection.body_text()))
         }
         Some("multipart/form-data") => {
             let mut form = Multipart::from_request(request, state)
@@ -158,7 +164,11 @@ async fn read_image(state: &Arc<AppState>, request: Request) -> Result<Bytes, Ap
             loop {
                 let field = form.next_field().await.map_err(|e| body_error(e.status(), e.body_text()))?;
                 let Some(field) = field else {
-                    return Err(ApiError::new(StatusCode::BAD_REQUEST, "missing_image_field", "multipart body has no field named `image`"));
+                    return Err(ApiError::new(
+                        StatusCode::BAD_REQUEST,
+                        "missing_image_field",
+                        "multipart body has no field named `image`",
+                    ));
                 };
                 if field.name() == Some("image") {
                     return field.bytes().await.map_err(|e| body_error(e.status(), e.body_text()));
@@ -222,5 +232,9 @@ async fn not_found() -> ApiError {
 }
 
 async fn method_not_allowed() -> ApiError {
-    ApiError::new(StatusCode::METHOD_NOT_ALLOWED, "method_not_allowed", "method not allowed on this endpoint; see /openapi.yaml")
+    ApiError::new(
+        StatusCode::METHOD_NOT_ALLOWED,
+        "method_not_allowed",
+        "method not allowed on this endpoint; see /openapi.yaml",
+    )
 }

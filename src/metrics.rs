@@ -4,8 +4,8 @@
 use std::time::Duration;
 
 use prometheus::{
-    Encoder, GaugeVec, Histogram, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, IntGaugeVec, Opts,
-    Registry, TextEncoder,
+    Encoder, GaugeVec, Histogram, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, IntGaugeVec, Opts, Registry,
+    TextEncoder,
 };
 
 use crate::model::ModelSpec;
@@ -60,7 +60,8 @@ impl Metrics {
     pub fn new() -> Metrics {
         let registry = Registry::new();
         let histogram = |name: &str, help: &str| {
-            let h = Histogram::with_opts(HistogramOpts::new(name, help).buckets(latency_buckets())).expect("valid histogram");
+            let h = Histogram::with_opts(HistogramOpts::new(name, help).buckets(latency_buckets()))
+                .expect("valid histogram");
             registry.register(Box::new(h.clone())).expect("unique metric");
             h
         };
@@ -90,8 +91,10 @@ impl Metrics {
             &["name", "variant", "scene", "trained"],
         )
         .expect("valid gauge");
-        let queue_depth = IntGauge::new("effloc_queue_depth", "Accepted requests not yet in a running batch").expect("valid gauge");
-        let ready = IntGauge::new("effloc_ready", "1 once the model is loaded and warmed up, 0 otherwise").expect("valid gauge");
+        let queue_depth =
+            IntGauge::new("effloc_queue_depth", "Accepted requests not yet in a running batch").expect("valid gauge");
+        let ready = IntGauge::new("effloc_ready", "1 once the model is loaded and warmed up, 0 otherwise")
+            .expect("valid gauge");
         let batch_size = Histogram::with_opts(
             HistogramOpts::new("effloc_batch_size", "Images per inference batch")
                 .buckets(vec![1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0]),
@@ -128,7 +131,9 @@ impl Metrics {
 
     pub fn set_model(&self, spec: &ModelSpec) {
         let trained = if spec.trained { "true" } else { "false" };
-        self.model_info.with_label_values(&[spec.name.as_str(), spec.variant.as_str(), spec.scene.as_str(), trained]).set(1.0);
+        self.model_info
+            .with_label_values(&[spec.name.as_str(), spec.variant.as_str(), spec.scene.as_str(), trained])
+            .set(1.0);
     }
 
     pub fn set_ready(&self, ready: bool) {
@@ -201,4 +206,3 @@ impl Drop for GaugeGuard {
         self.0.dec();
     }
 }
-

@@ -96,7 +96,10 @@ impl ModelSpec {
         };
         let number = |key: &str| -> Result<u32, ModelError> {
             let v = get(key)?;
-            v.parse::<u32>().ok().filter(|n| *n > 0).ok_or_else(|| bad(format!("`{key}` = {v:?} is not a positive integer")))
+            v.parse::<u32>()
+                .ok()
+                .filter(|n| *n > 0)
+                .ok_or_else(|| bad(format!("`{key}` = {v:?} is not a positive integer")))
         };
         let triple = |key: &str| -> Result<[f64; 3], ModelError> {
             let v = get(key)?;
@@ -173,11 +176,23 @@ fn check_signature(session: &Session, size: u32) -> Result<(String, String), Str
     let input = dims(inputs[0].dtype());
     match input.as_deref() {
         Some([n, 3, h, w]) if *n <= 0 && *h == s && *w == s => {}
-        _ => return Err(format!("input `{}` is {:?}, expected float32 [batch, 3, {s}, {s}] with a dynamic batch", inputs[0].name(), inputs[0].dtype())),
+        _ => {
+            return Err(format!(
+                "input `{}` is {:?}, expected float32 [batch, 3, {s}, {s}] with a dynamic batch",
+                inputs[0].name(),
+                inputs[0].dtype()
+            ))
+        }
     }
     match dims(outputs[0].dtype()).as_deref() {
         Some([n, 6]) if *n <= 0 => {}
-        _ => return Err(format!("output `{}` is {:?}, expected float32 [batch, 6] with a dynamic batch", outputs[0].name(), outputs[0].dtype())),
+        _ => {
+            return Err(format!(
+                "output `{}` is {:?}, expected float32 [batch, 6] with a dynamic batch",
+                outputs[0].name(),
+                outputs[0].dtype()
+            ))
+        }
     }
     Ok((inputs[0].name().to_string(), outputs[0].name().to_string()))
 }
@@ -222,7 +237,8 @@ impl Engine {
     pub fn run(&mut self, input: &[f32], batch: usize) -> Result<Vec<[f32; OUTPUT_WIDTH]>, EngineError> {
         let s = self.spec.input_size as usize;
         debug_assert_eq!(input.len(), batch * self.spec.image_len());
-        let tensor = TensorRef::from_array_view(([batch, 3, s, s], input)).map_err(|e| EngineError::Run(e.to_string()))?;
+        let tensor =
+            TensorRef::from_array_view(([batch, 3, s, s], input)).map_err(|e| EngineError::Run(e.to_string()))?;
         let outputs = self
             .session
             .run(ort::inputs![self.spec.input_name.as_str() => tensor])

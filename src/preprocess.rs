@@ -36,7 +36,14 @@ pub struct Preprocessor {
 impl Preprocessor {
     /// The exact pipeline: decoded pixels identical to Pillow's.
     pub fn new(spec: &ModelSpec, limits: ImageLimits) -> Preprocessor {
-        Preprocessor { resize: spec.resize, crop: spec.crop, mean: spec.mean, std: spec.std, limits, jpeg: JpegScaling::Exact }
+        Preprocessor {
+            resize: spec.resize,
+            crop: spec.crop,
+            mean: spec.mean,
+            std: spec.std,
+            limits,
+            jpeg: JpegScaling::Exact,
+        }
     }
 
     /// With `dct_scaling`, JPEGs are decoded at the smallest n/8 scale that keeps

@@ -36,7 +36,8 @@ fn coefficients(in_size: usize, out_size: usize) -> Coefficients {
     let filterscale = scale.max(1.0);
     let support = filterscale; // the bilinear filter's support is 1
     let taps = support.ceil() as usize * 2 + 1;
-    let mut c = Coefficients { starts: vec![0; out_size], lengths: vec![0; out_size], weights: vec![0; out_size * taps], taps };
+    let mut c =
+        Coefficients { starts: vec![0; out_size], lengths: vec![0; out_size], weights: vec![0; out_size * taps], taps };
     let mut k = vec![0f64; taps];
     for xx in 0..out_size {
         let center = (xx as f64 + 0.5) * scale;
@@ -50,10 +51,10 @@ fn coefficients(in_size: usize, out_size: usize) -> Coefficients {
             *w = bilinear((x as f64 + xmin as f64 - center + 0.5) * ss);
             total += *w;
         }
-        for x in 0..len {
-            let w = if total != 0.0 { k[x] / total } else { k[x] };
+        for (out, &raw) in c.weights[xx * taps..][..len].iter_mut().zip(&k) {
+            let w = if total != 0.0 { raw / total } else { raw };
             let fixed = w * f64::from(1u32 << PRECISION_BITS);
-            c.weights[xx * taps + x] = if w < 0.0 { (-0.5 + fixed) as i32 } else { (0.5 + fixed) as i32 };
+            *out = if w < 0.0 { (-0.5 + fixed) as i32 } else { (0.5 + fixed) as i32 };
         }
         c.starts[xx] = xmin;
         c.lengths[xx] = len;
@@ -75,7 +76,15 @@ pub struct Rgb<'a> {
 
 /// The window [left, left + crop_w) x [top, top + crop_h) of `src` resized to
 /// `out_w` x `out_h`, as packed RGB8, exactly as Pillow computes the full resize.
-pub fn resize_crop(src: &Rgb<'_>, out_w: usize, out_h: usize, left: usize, top: usize, crop_w: usize, crop_h: usize) -> Vec<u8> {
+pub fn resize_crop(
+    src: &Rgb<'_>,
+    out_w: usize,
+    out_h: usize,
+    left: usize,
+    top: usize,
+    crop_w: usize,
+    crop_h: usize,
+) -> Vec<u8> {
     assert!(left + crop_w <= out_w && top + crop_h <= out_h);
     assert_eq!(src.pixels.len(), src.width * src.height * 3);
     let need_horizontal = out_w != src.width;

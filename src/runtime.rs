@@ -51,11 +51,7 @@ pub fn candidates(explicit: Option<&Path>) -> Vec<PathBuf> {
 
 pub fn locate(explicit: Option<&Path>) -> Result<PathBuf, RuntimeError> {
     let searched = candidates(explicit);
-    searched
-        .iter()
-        .find(|p| p.is_file())
-        .cloned()
-        .ok_or(RuntimeError::NotFound { searched })
+    searched.iter().find(|p| p.is_file()).cloned().ok_or(RuntimeError::NotFound { searched })
 }
 
 /// Loads the library and builds the ort environment, once per process: ONNX

@@ -11,9 +11,9 @@ use tokio_util::sync::CancellationToken;
 
 use crate::batcher::BatchConfig;
 use crate::cli::{EngineArgs, ServeArgs};
+use crate::decode::ImageLimits;
 use crate::metrics::Metrics;
 use crate::model::{Engine, EngineOptions};
-use crate::decode::ImageLimits;
 use crate::service::{AppState, Relocalizer, ServiceConfig};
 use crate::{grpc, http, runtime};
 
@@ -26,9 +26,7 @@ pub fn load_engines(args: &EngineArgs) -> anyhow::Result<Vec<Engine>> {
     let (env, library) = runtime::init(args.runtime.onnxruntime_lib.as_deref())?;
     tracing::debug!(library = %library.display(), "ONNX Runtime loaded");
     let options = EngineOptions { intra_threads: args.intra_threads, spinning: args.spinning };
-    (0..args.inference_workers)
-        .map(|_| Engine::load(&env, &args.model, options).map_err(anyhow::Error::from))
-        .collect()
+    (0..args.inference_workers).map(|_| Engine::load(&env, &args.model, options).map_err(anyhow::Error::from)).collect()
 }
 
 pub fn service_config(args: &EngineArgs) -> ServiceConfig {
@@ -48,14 +46,17 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     tracing::info!(model = %spec.path.display(), name = %spec.name, variant = %spec.variant, scene = %spec.scene,
                    trained = spec.trained, input_size = spec.input_size, workers = engines.len(), "model loaded");
     if !spec.trained {
-        tracing::warn!("the model is NOT trained (seeded random weights): its poses are meaningless; \
-                        export a trained checkpoint with `python -m effloc.export --checkpoint ...`");
+        tracing::warn!(
+            "the model is NOT trained (seeded random weights): its poses are meaningless; \
+                        export a trained checkpoint with `python -m effloc.export --checkpoint ...`"
+        );
     }
     let metrics = Arc::new(Metrics::new());
     let timeout = Duration::from_millis(args.engine.request_timeout_ms);
     let state = Arc::new(AppState::new(spec, metrics.clone(), args.max_body_bytes, timeout));
 
-    let http_listener = TcpListener::bind(args.addr).await.with_context(|| format!("cannot listen on {}", args.addr))?;
+    let http_listener =
+        TcpListener::bind(args.addr).await.with_context(|| format!("cannot listen on {}", args.addr))?;
     let grpc_listener =
         TcpListener::bind(args.grpc_addr).await.with_context(|| format!("cannot listen on {}", args.grpc_addr))?;
     tracing::info!(http_addr = %http_listener.local_addr()?, grpc_addr = %grpc_listener.local_addr()?, "listening");
@@ -64,7 +65,8 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     tokio::spawn(watch_signals(stop.clone(), state.clone()));
     tokio::spawn(warm_up(engines, args.clone(), metrics, state.clone()));
 
-    let http_server = axum::serve(http_listener, http::router(state.clone())).with_graceful_shutdown(stop.clone().cancelled_owned());
+    let http_server =
+        axum::serve(http_listener, http::router(state.clone())).with_graceful_shutdown(stop.clone().cancelled_owned());
     let grpc_server = grpc::serve(grpc_listener, state.clone(), stop.clone());
     let (http_result, grpc_result) = tokio::join!(async { http_server.await }, grpc_server);
     http_result.context("HTTP server failed")?;

@@ -9,10 +9,10 @@ use serde::Serialize;
 use tokio::sync::{oneshot, watch, Semaphore};
 
 use crate::batcher::{BatchConfig, Batcher, InferenceError, Job};
+use crate::decode::ImageLimits;
 use crate::metrics::Metrics;
 use crate::model::{Engine, ModelSpec};
 use crate::pose::Pose;
-use crate::decode::ImageLimits;
 use crate::preprocess::{PreprocessError, Preprocessor};
 
 #[derive(Debug, Clone, Copy)]
@@ -146,12 +146,14 @@ impl Relocalizer {
         self.batcher
             .submit(Job { input, enqueued: Instant::now(), deadline, reply })
             .map_err(|_| ServiceError::ShuttingDown)?;
-        let out = answer
-            .await
-            .map_err(|_| ServiceError::Inference("the inference worker stopped".into()))?
-            .map_err(|e| match e {
-                InferenceError::DeadlineExceeded => ServiceError::DeadlineExceeded { timeout: self.config.request_timeout },
-                InferenceError::Failed(message) => ServiceError::Inference(message),
+        let out =
+            answer.await.map_err(|_| ServiceError::Inference("the inference worker stopped".into()))?.map_err(|e| {
+                match e {
+                    InferenceError::DeadlineExceeded => {
+                        ServiceError::DeadlineExceeded { timeout: self.config.request_timeout }
+                    }
+                    InferenceError::Failed(message) => ServiceError::Inference(message),
+                }
             })?;
         Ok(Relocalization {
             pose: Pose::from_output(&out.raw, &self.spec.translation),
@@ -193,7 +195,12 @@ pub enum Readiness {
 }
 
 impl AppState {
-    pub fn new(spec: Arc<ModelSpec>, metrics: Arc<Metrics>, max_body_bytes: usize, request_timeout: Duration) -> AppState {
+    pub fn new(
+        spec: Arc<ModelSpec>,
+        metrics: Arc<Metrics>,
+        max_body_bytes: usize,
+        request_timeout: Duration,
+    ) -> AppState {
         metrics.set_model(&spec);
         metrics.set_ready(false);
         let (readiness, _) = watch::channel(Readiness::WarmingUp);

@@ -15,7 +15,8 @@ use effloc::preprocess::Preprocessor;
 use reference::{batch, to_rows, BiasIndexing, EffLocReference};
 
 const TOLERANCE: f32 = 1e-4;
-const FRAMES: [&str; 4] = ["street_640x480_q90.jpg", "plaza_1280x960_q90.jpg", "portrait_480x640_q90.jpg", "corridor_800x600.png"];
+const FRAMES: [&str; 4] =
+    ["street_640x480_q90.jpg", "plaza_1280x960_q90.jpg", "portrait_480x640_q90.jpg", "corridor_800x600.png"];
 
 fn engine(model: &Path) -> Engine {
     let (env, _) = effloc::runtime::init(None).expect("ONNX Runtime (scripts/fetch-onnxruntime.sh)");
@@ -115,7 +116,9 @@ async fn served_poses_are_the_reference_network_poses() {
         let e = expected.orientation;
         worst_angle = worst_angle.max(angle_deg(q, Quat { w: e.w, x: e.x, y: e.y, z: e.z }));
     }
-    println!("served vs candle reference: max |dposition| = {worst_position:.2e} m, max rotation = {worst_angle:.2e} deg");
+    println!(
+        "served vs candle reference: max |dposition| = {worst_position:.2e} m, max rotation = {worst_angle:.2e} deg"
+    );
     assert!(worst_position <= 1e-4, "{worst_position}");
     assert!(worst_angle <= 1e-3, "{worst_angle}");
 }
@@ -131,10 +134,8 @@ fn the_cross_check_catches_deliberate_breakage() {
     let served = engine.run(&flat, slots.len()).unwrap();
     let plane = 256 * 256;
 
-    let bgr: Vec<Vec<f32>> = slots
-        .iter()
-        .map(|s| [&s[2 * plane..], &s[plane..2 * plane], &s[..plane]].concat())
-        .collect();
+    let bgr: Vec<Vec<f32>> =
+        slots.iter().map(|s| [&s[2 * plane..], &s[plane..2 * plane], &s[..plane]].concat()).collect();
     // mean/std swapped is (v/255 - 0.5)/0.5 vs (v/255 - 0.5)/0.5 here (both 0.5), so
     // break the statistics the way a wrong metadata read would: ImageNet's.
     let imagenet: Vec<Vec<f32>> = slots
@@ -157,4 +158,3 @@ fn the_cross_check_catches_deliberate_breakage() {
     println!("transposed attention-bias index: max difference {diff:.2e}");
     assert!(diff > 100.0 * TOLERANCE, "mis-indexed attention bias went unnoticed ({diff})");
 }
-

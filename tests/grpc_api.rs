@@ -14,7 +14,8 @@ use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 use tonic_health::pb::HealthCheckRequest;
 
-const FRAMES: [&str; 4] = ["street_640x480_q90.jpg", "street_640x480_q75.jpg", "plaza_1280x960_q75.jpg", "portrait_480x640_q90.jpg"];
+const FRAMES: [&str; 4] =
+    ["street_640x480_q90.jpg", "street_640x480_q75.jpg", "plaza_1280x960_q75.jpg", "portrait_480x640_q90.jpg"];
 
 async fn client(server: &Server) -> RelocalizerClient<Channel> {
     RelocalizerClient::connect(format!("http://{}", server.grpc)).await.expect("gRPC connect")
@@ -48,7 +49,8 @@ async fn unary_and_streaming_poses_equal_the_http_poses() {
     let server = Server::start(&["--max-delay-ms", "0"]);
     server.wait_ready().await;
     let mut grpc = client(&server).await;
-    let frames: Vec<RelocalizeRequest> = FRAMES.iter().enumerate().map(|(i, f)| request(f, &format!("frame-{i}"))).collect();
+    let frames: Vec<RelocalizeRequest> =
+        FRAMES.iter().enumerate().map(|(i, f)| request(f, &format!("frame-{i}"))).collect();
     let mut streamed = grpc.relocalize_stream(futures::stream::iter(frames)).await.unwrap().into_inner();
     for (i, file) in FRAMES.iter().enumerate() {
         let http = http_pose(&server, file).await;
@@ -81,8 +83,14 @@ async fn concurrent_streams_of_50_frames_answer_in_order_and_batch() {
                 let mut grpc = RelocalizerClient::connect(format!("http://{addr}")).await.unwrap();
                 let frames: Vec<RelocalizeRequest> =
                     (0..50).map(|i| request(FRAMES[(i + c) % FRAMES.len()], &format!("{c}-{i}"))).collect();
-                let responses: Vec<RelocalizeResponse> =
-                    grpc.relocalize_stream(futures::stream::iter(frames)).await.unwrap().into_inner().map(|r| r.unwrap()).collect().await;
+                let responses: Vec<RelocalizeResponse> = grpc
+                    .relocalize_stream(futures::stream::iter(frames))
+                    .await
+                    .unwrap()
+                    .into_inner()
+                    .map(|r| r.unwrap())
+                    .collect()
+                    .await;
                 (c, responses)
             })
         })
@@ -100,7 +108,10 @@ async fn concurrent_streams_of_50_frames_answer_in_order_and_batch() {
     println!("largest batch across 4 streams: {largest_batch}");
     assert!(largest_batch > 1, "no batch larger than 1 formed");
     let metrics = reqwest::get(server.url("/metrics")).await.unwrap().text().await.unwrap();
-    assert_eq!(metric(&metrics, r#"effloc_requests_total{endpoint="RelocalizeStream",protocol="grpc",status="OK"}"#), Some(200.0));
+    assert_eq!(
+        metric(&metrics, r#"effloc_requests_total{endpoint="RelocalizeStream",protocol="grpc",status="OK"}"#),
+        Some(200.0)
+    );
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -114,8 +125,14 @@ async fn a_bad_frame_fails_alone_and_the_stream_goes_on() {
         RelocalizeRequest { image: vec![], frame_id: "empty".into() },
         request(FRAMES[1], "good-2"),
     ];
-    let responses: Vec<RelocalizeResponse> =
-        grpc.relocalize_stream(futures::stream::iter(frames)).await.unwrap().into_inner().map(|r| r.unwrap()).collect().await;
+    let responses: Vec<RelocalizeResponse> = grpc
+        .relocalize_stream(futures::stream::iter(frames))
+        .await
+        .unwrap()
+        .into_inner()
+        .map(|r| r.unwrap())
+        .collect()
+        .await;
     let ids: Vec<&str> = responses.iter().map(|r| r.frame_id.as_str()).collect();
     assert_eq!(ids, ["good-1", "bad", "empty", "good-2"]);
     assert!(responses[0].error.is_none() && responses[3].error.is_none());
@@ -149,17 +166,30 @@ async fn errors_map_to_grpc_codes() {
 #[tokio::test(flavor = "multi_thread")]
 async fn inference_failure_is_internal_and_overload_is_unavailable() {
     let model = common::fixtures().join("fails_on_bright.onnx").display().to_string();
-    let server = Server::start_with(&["--model".into(), model, "--queue-capacity".into(), "1".into(),
-                                      "--max-delay-ms".into(), "300".into(), "--max-batch".into(), "4".into()]);
+    let server = Server::start_with(&[
+        "--model".into(),
+        model,
+        "--queue-capacity".into(),
+        "1".into(),
+        "--max-delay-ms".into(),
+        "300".into(),
+        "--max-batch".into(),
+        "4".into(),
+    ]);
     server.wait_ready().await;
     let mut grpc = client(&server).await;
     let bright = RelocalizeRequest { image: grey_png(64, 64, 250), frame_id: "bright".into() };
     assert_eq!(grpc.relocalize(bright).await.unwrap_err().code(), Code::Internal);
     // One request holds the only place for ~300 ms; the next is refused at once.
     let mut other = grpc.clone();
-    let held = tokio::spawn(async move { other.relocalize(RelocalizeRequest { image: grey_png(64, 64, 30), frame_id: "held".into() }).await });
+    let held = tokio::spawn(async move {
+        other.relocalize(RelocalizeRequest { image: grey_png(64, 64, 30), frame_id: "held".into() }).await
+    });
     tokio::time::sleep(std::time::Duration::from_millis(100)).await;
-    let refused = grpc.relocalize(RelocalizeRequest { image: grey_png(64, 64, 30), frame_id: "refused".into() }).await.unwrap_err();
+    let refused = grpc
+        .relocalize(RelocalizeRequest { image: grey_png(64, 64, 30), frame_id: "refused".into() })
+        .await
+        .unwrap_err();
     assert_eq!(refused.code(), Code::Unavailable);
     assert!(refused.message().starts_with("overloaded"), "{}", refused.message());
     assert!(held.await.unwrap().is_ok());
@@ -187,7 +217,10 @@ async fn health_reports_not_serving_until_warm_up_is_done() {
         tokio::time::sleep(std::time::Duration::from_millis(10)).await;
     }
     assert_eq!(status, ServingStatus::Serving);
-    assert_eq!(health.check(check("effloc.v1.Relocalizer")).await.unwrap().into_inner().status(), ServingStatus::Serving);
+    assert_eq!(
+        health.check(check("effloc.v1.Relocalizer")).await.unwrap().into_inner().status(),
+        ServingStatus::Serving
+    );
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -200,9 +233,13 @@ async fn reflection_lists_the_services() {
     let server = Server::start(&[]);
     let channel = Channel::from_shared(format!("http://{}", server.grpc)).unwrap().connect().await.unwrap();
     let mut reflection = ServerReflectionClient::new(channel);
-    let ask = ServerReflectionRequest { host: String::new(), message_request: Some(MessageRequest::ListServices(String::new())) };
+    let ask = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
     let mut answers = reflection.server_reflection_info(futures::stream::iter(vec![ask])).await.unwrap().into_inner();
-    let Some(MessageResponse::ListServicesResponse(list)) = answers.next().await.unwrap().unwrap().message_response else {
+    let Some(MessageResponse::ListServicesResponse(list)) = answers.next().await.unwrap().unwrap().message_response
+    else {
         panic!("no service list");
     };
     let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
@@ -218,7 +255,12 @@ async fn metrics_have_a_protocol_dimension_and_pass_promtool() {
     grpc.relocalize(request(FRAMES[0], "a")).await.unwrap();
     let _ = grpc.relocalize(RelocalizeRequest { image: vec![], frame_id: "b".into() }).await;
     http_pose(&server, FRAMES[1]).await;
-    let _ = reqwest::Client::new().post(server.url("/v1/relocalize")).header("content-type", "image/png").body("x").send().await;
+    let _ = reqwest::Client::new()
+        .post(server.url("/v1/relocalize"))
+        .header("content-type", "image/png")
+        .body("x")
+        .send()
+        .await;
     let text = reqwest::get(server.url("/metrics")).await.unwrap().text().await.unwrap();
     for sample in [
         r#"effloc_requests_total{endpoint="Relocalize",protocol="grpc",status="OK"} 1"#,
@@ -230,8 +272,15 @@ async fn metrics_have_a_protocol_dimension_and_pass_promtool() {
     ] {
         assert!(text.lines().any(|l| l == sample), "missing `{sample}` in\n{text}");
     }
-    for family in ["effloc_decode_duration_seconds", "effloc_preprocess_duration_seconds", "effloc_queue_duration_seconds",
-                   "effloc_inference_duration_seconds", "effloc_batch_size", "effloc_queue_depth", "effloc_requests_in_flight"] {
+    for family in [
+        "effloc_decode_duration_seconds",
+        "effloc_preprocess_duration_seconds",
+        "effloc_queue_duration_seconds",
+        "effloc_inference_duration_seconds",
+        "effloc_batch_size",
+        "effloc_queue_depth",
+        "effloc_requests_in_flight",
+    ] {
         assert!(text.contains(&format!("# TYPE {family} ")), "no {family}");
     }
     // `promtool check metrics` (Debian's prometheus package, installed by scripts/setup.sh --test)
@@ -255,7 +304,8 @@ async fn sigterm_ends_open_streams_after_answering_their_frames() {
     server.wait_ready().await;
     let mut grpc = client(&server).await;
     let (frames, incoming) = tokio::sync::mpsc::channel(4);
-    let mut responses = grpc.relocalize_stream(tokio_stream::wrappers::ReceiverStream::new(incoming)).await.unwrap().into_inner();
+    let mut responses =
+        grpc.relocalize_stream(tokio_stream::wrappers::ReceiverStream::new(incoming)).await.unwrap().into_inner();
     frames.send(request(FRAMES[0], "before")).await.unwrap();
     assert_eq!(responses.next().await.unwrap().unwrap().frame_id, "before");
     server.signal_terminate();

@@ -10,7 +10,12 @@ use serde_json::Value;
 
 const JPEG: &str = "image/jpeg";
 
-async fn post(client: &Client, server: &Server, content_type: &str, body: Vec<u8>) -> (StatusCode, reqwest::header::HeaderMap, Value) {
+async fn post(
+    client: &Client,
+    server: &Server,
+    content_type: &str,
+    body: Vec<u8>,
+) -> (StatusCode, reqwest::header::HeaderMap, Value) {
     let r = client
         .post(server.url("/v1/relocalize"))
         .header("content-type", content_type)
@@ -78,7 +83,8 @@ async fn multipart_and_octet_stream_uploads_give_the_same_pose() {
     let form = reqwest::multipart::Form::new()
         .text("note", "ignored")
         .part("image", reqwest::multipart::Part::bytes(bytes.clone()).file_name("frame.jpg"));
-    let multipart: Value = client.post(server.url("/v1/relocalize")).multipart(form).send().await.unwrap().json().await.unwrap();
+    let multipart: Value =
+        client.post(server.url("/v1/relocalize")).multipart(form).send().await.unwrap().json().await.unwrap();
     let (_, _, octets) = post(&client, &server, "application/octet-stream", bytes).await;
     assert_eq!(raw["position"], multipart["position"]);
     assert_eq!(raw["position"], octets["position"]);
@@ -93,7 +99,11 @@ async fn responses_validate_against_openapi() {
     let (status, _, body) = post(&client, &server, JPEG, fixture("street_640x480_q75.jpg")).await;
     assert_eq!(status, 200);
     let relocalization = openapi_validator("Relocalization");
-    assert!(relocalization.is_valid(&body), "{:?}", relocalization.iter_errors(&body).map(|e| e.to_string()).collect::<Vec<_>>());
+    assert!(
+        relocalization.is_valid(&body),
+        "{:?}",
+        relocalization.iter_errors(&body).map(|e| e.to_string()).collect::<Vec<_>>()
+    );
     let q = quat(&body["orientation"]);
     assert!(((q.w * q.w + q.x * q.x + q.y * q.y + q.z * q.z).sqrt() - 1.0).abs() < 1e-9 && q.w >= 0.0);
 
@@ -170,7 +180,8 @@ async fn concurrent_clients_form_batches_and_batching_changes_no_result() {
     let server = Server::start(&["--max-batch", "8", "--max-delay-ms", "20", "--inference-workers", "1"]);
     server.wait_ready().await;
     let client = Client::new();
-    let files = ["street_640x480_q90.jpg", "street_640x480_q75.jpg", "plaza_1280x960_q90.jpg", "portrait_480x640_q90.jpg"];
+    let files =
+        ["street_640x480_q90.jpg", "street_640x480_q75.jpg", "plaza_1280x960_q90.jpg", "portrait_480x640_q90.jpg"];
     let mut alone = Vec::new();
     for file in files {
         let (status, _, body) = post(&client, &server, JPEG, fixture(file)).await;
@@ -200,21 +211,40 @@ async fn concurrent_clients_form_batches_and_batching_changes_no_result() {
     assert!(largest_batch > 1, "no batch larger than 1 formed");
     assert!(worst <= 1e-5, "batching changed a result by {worst}");
     let metrics = client.get(server.url("/metrics")).send().await.unwrap().text().await.unwrap();
-    let (batches, images) = (metric(&metrics, "effloc_batch_size_count").unwrap(), metric(&metrics, "effloc_batch_size_sum").unwrap());
+    let (batches, images) =
+        (metric(&metrics, "effloc_batch_size_count").unwrap(), metric(&metrics, "effloc_batch_size_sum").unwrap());
     assert!(images > batches, "metrics show no batching: {images} images in {batches} batches");
-    assert_eq!(metric(&metrics, r#"effloc_requests_total{endpoint="/v1/relocalize",protocol="http",status="200"}"#), Some(36.0));
+    assert_eq!(
+        metric(&metrics, r#"effloc_requests_total{endpoint="/v1/relocalize",protocol="http",status="200"}"#),
+        Some(36.0)
+    );
 }
 
 #[tokio::test(flavor = "multi_thread")]
 async fn a_full_queue_answers_503_with_retry_after() {
-    let server = Server::start(&["--queue-capacity", "2", "--max-batch", "2", "--max-delay-ms", "200", "--inference-workers", "1"]);
+    let server = Server::start(&[
+        "--queue-capacity",
+        "2",
+        "--max-batch",
+        "2",
+        "--max-delay-ms",
+        "200",
+        "--inference-workers",
+        "1",
+    ]);
     server.wait_ready().await;
     let client = Client::new();
     let tasks: Vec<_> = (0..12)
         .map(|_| {
             let (client, url) = (client.clone(), server.url("/v1/relocalize"));
             tokio::spawn(async move {
-                let r = client.post(url).header("content-type", JPEG).body(fixture("street_640x480_q75.jpg")).send().await.unwrap();
+                let r = client
+                    .post(url)
+                    .header("content-type", JPEG)
+                    .body(fixture("street_640x480_q75.jpg"))
+                    .send()
+                    .await
+                    .unwrap();
                 let retry_after = r.headers().get("retry-after").map(|v| v.to_str().unwrap().to_string());
                 (r.status(), retry_after, r.json::<Value>().await.unwrap())
             })
@@ -270,7 +300,8 @@ async fn sigterm_under_load_finishes_every_accepted_request() {
         .map(|_| {
             let (client, url) = (client.clone(), server.url("/v1/relocalize"));
             tokio::spawn(async move {
-                let r = client.post(url).header("content-type", JPEG).body(fixture("street_640x480_q75.jpg")).send().await;
+                let r =
+                    client.post(url).header("content-type", JPEG).body(fixture("street_640x480_q75.jpg")).send().await;
                 r.map(|r| r.status())
             })
         })
@@ -330,12 +361,19 @@ fn missing_onnx_runtime_says_what_to_run() {
 #[test]
 fn predict_and_inspect_print_json() {
     let out = std::process::Command::new(common::binary())
-        .args(["predict", "--model", "tests/fixtures/tiny.onnx", "tests/fixtures/street_640x480_q90.jpg", "tests/fixtures/corridor_800x600.png"])
+        .args([
+            "predict",
+            "--model",
+            "tests/fixtures/tiny.onnx",
+            "tests/fixtures/street_640x480_q90.jpg",
+            "tests/fixtures/corridor_800x600.png",
+        ])
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let lines: Vec<Value> = String::from_utf8(out.stdout).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let lines: Vec<Value> =
+        String::from_utf8(out.stdout).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     assert_eq!(lines.len(), 2);
     let golden = golden();
     let expected = golden.iter().find(|g| g.file == "corridor_800x600.png").unwrap();
@@ -359,7 +397,9 @@ async fn requests_whose_client_left_are_dropped_before_inference() {
     let tasks: Vec<_> = (0..5)
         .map(|_| {
             let (client, url) = (impatient.clone(), server.url("/v1/relocalize"));
-            tokio::spawn(async move { client.post(url).header("content-type", JPEG).body(fixture("street_640x480_q75.jpg")).send().await })
+            tokio::spawn(async move {
+                client.post(url).header("content-type", JPEG).body(fixture("street_640x480_q75.jpg")).send().await
+            })
         })
         .collect();
     for task in tasks {

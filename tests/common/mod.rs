@@ -38,7 +38,9 @@ pub struct Quat {
 /// Angle between two orientations in degrees, accurate for tiny angles (the chord
 /// between the quaternions, not acos of a dot product near 1).
 pub fn angle_deg(a: Quat, b: Quat) -> f64 {
-    let d = |s: f64| ((a.w - s * b.w).powi(2) + (a.x - s * b.x).powi(2) + (a.y - s * b.y).powi(2) + (a.z - s * b.z).powi(2)).sqrt();
+    let d = |s: f64| {
+        ((a.w - s * b.w).powi(2) + (a.x - s * b.x).powi(2) + (a.y - s * b.y).powi(2) + (a.z - s * b.z).powi(2)).sqrt()
+    };
     let chord = d(1.0).min(d(-1.0));
     (4.0 * (chord / 2.0).asin()).to_degrees()
 }
@@ -162,9 +164,9 @@ impl Drop for Server {
 
 /// One metric sample's value from Prometheus text, e.g. `effloc_batch_size_count`.
 pub fn metric(text: &str, name_and_labels: &str) -> Option<f64> {
-    text.lines()
-        .filter(|l| !l.starts_with('#'))
-        .find_map(|l| l.strip_prefix(name_and_labels).and_then(|rest| rest.strip_prefix(' ')).map(|v| v.trim().parse().unwrap()))
+    text.lines().filter(|l| !l.starts_with('#')).find_map(|l| {
+        l.strip_prefix(name_and_labels).and_then(|rest| rest.strip_prefix(' ')).map(|v| v.trim().parse().unwrap())
+    })
 }
 
 /// A PNG of `width` x `height` filled with one grey level.
