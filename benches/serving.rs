@@ -60,6 +60,19 @@ fn wait_for(addr: &str, path: &str, what: &str) {
 
 struct Guard(Child);
 
+/// `effloc serve` with its defaults (plus `extra`) on the benchmark's port.
+fn start_effloc(binary: &Path, extra: &[&str]) -> Guard {
+    Guard(
+        Command::new(binary)
+            .args(["serve", "--model", "models/effloc.onnx", "--addr", EFFLOC_ADDR, "--grpc-addr", "127.0.0.1:18051"])
+            .args(extra)
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .spawn()
+            .expect("effloc serve"),
+    )
+}
+
 impl Drop for Guard {
     fn drop(&mut self) {
         // SAFETY: signalling our own child.
@@ -176,14 +189,7 @@ fn main() {
     let ceiling_md = report.markdown();
 
     eprintln!("[bench] starting effloc and the Python peer");
-    let server = Guard(
-        Command::new(&effloc)
-            .args(["serve", "--model", "models/effloc.onnx", "--addr", EFFLOC_ADDR, "--grpc-addr", "127.0.0.1:18051"])
-            .env("RUST_LOG", "warn")
-            .stdout(Stdio::null())
-            .spawn()
-            .expect("effloc serve"),
-    );
+    let server = start_effloc(&effloc, &[]);
     let peer = Guard(
         Command::new(".venv-peer/bin/uvicorn")
             .args([
@@ -252,23 +258,7 @@ fn main() {
     drop(server);
 
     // The opt-in DCT-scaled decoding, served the same way at c=16.
-    let scaled_server = Guard(
-        Command::new(&effloc)
-            .args([
-                "serve",
-                "--model",
-                "models/effloc.onnx",
-                "--addr",
-                EFFLOC_ADDR,
-                "--grpc-addr",
-                "127.0.0.1:18051",
-                "--dct-scaling",
-            ])
-            .env("RUST_LOG", "warn")
-            .stdout(Stdio::null())
-            .spawn()
-            .expect("effloc serve --dct-scaling"),
-    );
+    let scaled_server = start_effloc(&effloc, &["--dct-scaling"]);
     wait_for(EFFLOC_ADDR, "/readyz", "effloc --dct-scaling");
     let mut scaled_runs = Vec::new();
     let mut peer_c16 = Vec::new();

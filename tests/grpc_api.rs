@@ -25,6 +25,17 @@ fn request(file: &str, frame_id: &str) -> RelocalizeRequest {
     RelocalizeRequest { image: fixture(file), frame_id: frame_id.to_string() }
 }
 
+/// Sends `frames` on one stream and collects every answer.
+async fn stream_all(grpc: &mut RelocalizerClient<Channel>, frames: Vec<RelocalizeRequest>) -> Vec<RelocalizeResponse> {
+    grpc.relocalize_stream(futures::stream::iter(frames))
+        .await
+        .unwrap()
+        .into_inner()
+        .map(|r| r.unwrap())
+        .collect()
+        .await
+}
+
 fn position(r: &RelocalizeResponse) -> [f64; 3] {
     let p = r.position.as_ref().expect("position");
     [p.x, p.y, p.z]
@@ -83,15 +94,7 @@ async fn concurrent_streams_of_50_frames_answer_in_order_and_batch() {
                 let mut grpc = RelocalizerClient::connect(format!("http://{addr}")).await.unwrap();
                 let frames: Vec<RelocalizeRequest> =
                     (0..50).map(|i| request(FRAMES[(i + c) % FRAMES.len()], &format!("{c}-{i}"))).collect();
-                let responses: Vec<RelocalizeResponse> = grpc
-                    .relocalize_stream(futures::stream::iter(frames))
-                    .await
-                    .unwrap()
-                    .into_inner()
-                    .map(|r| r.unwrap())
-                    .collect()
-                    .await;
-                (c, responses)
+                (c, stream_all(&mut grpc, frames).await)
             })
         })
         .collect();
@@ -125,14 +128,7 @@ async fn a_bad_frame_fails_alone_and_the_stream_goes_on() {
         RelocalizeRequest { image: vec![], frame_id: "empty".into() },
         request(FRAMES[1], "good-2"),
     ];
-    let responses: Vec<RelocalizeResponse> = grpc
-        .relocalize_stream(futures::stream::iter(frames))
-        .await
-        .unwrap()
-        .into_inner()
-        .map(|r| r.unwrap())
-        .collect()
-        .await;
+    let responses = stream_all(&mut grpc, frames).await;
     let ids: Vec<&str> = responses.iter().map(|r| r.frame_id.as_str()).collect();
     assert_eq!(ids, ["good-1", "bad", "empty", "good-2"]);
     assert!(responses[0].error.is_none() && responses[3].error.is_none());
