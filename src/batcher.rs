@@ -68,8 +68,9 @@ impl Queue {
         self.state.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 
-    /// Blocks until a batch is due; `None` once closed and drained.
-    fn next_batch(&self, config: BatchConfig) -> Option<Vec<Job>> {
+    /// Blocks until a batch is due; `None` once closed and drained. Also returns
+    /// how many jobs are left waiting, read under the same lock.
+    fn next_batch(&self, config: BatchConfig) -> Option<(Vec<Job>, usize)> {
         let mut state = self.lock();
         loop {
             if let Some(oldest) = state.jobs.front() {
@@ -77,7 +78,8 @@ impl Queue {
                 let now = Instant::now();
                 if state.jobs.len() >= config.max_batch || now >= due || state.closed {
                     let n = state.jobs.len().min(config.max_batch);
-                    return Some(state.jobs.drain(..n).collect());
+                    let batch = state.jobs.drain(..n).collect();
+                    return Some((batch, state.jobs.len()));
                 }
                 state = self.changed.wait_timeout(state, due - now).unwrap_or_else(|p| p.into_inner()).0;
             } else if state.closed {
@@ -143,8 +145,8 @@ impl Batcher {
 
 fn run_worker(mut engine: Engine, queue: &Queue, config: BatchConfig, metrics: &Metrics) {
     let mut input = Vec::with_capacity(config.max_batch * engine.spec().image_len());
-    while let Some(jobs) = queue.next_batch(config) {
-        metrics.queue_depth().set(queue.lock().jobs.len() as i64);
+    while let Some((jobs, waiting)) = queue.next_batch(config) {
+        metrics.queue_depth().set(waiting as i64);
         let now = Instant::now();
         let jobs: Vec<Job> = jobs
             .into_iter()

@@ -92,7 +92,7 @@ async fn warm_up(mut engines: Vec<Engine>, args: ServeArgs, metrics: Arc<Metrics
     .await;
     match result {
         Ok(Ok(engines)) => {
-            let service = Relocalizer::start(engines, service_config(&args.engine), metrics);
+            let service = Relocalizer::start(engines, state.spec.clone(), service_config(&args.engine), metrics);
             state.set_ready(Arc::new(service));
             tracing::info!(elapsed_ms = started.elapsed().as_millis() as u64, "warm-up done: ready");
         }

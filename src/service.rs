@@ -97,8 +97,13 @@ fn ms(d: Duration) -> f64 {
 }
 
 impl Relocalizer {
-    pub fn start(engines: Vec<Engine>, config: ServiceConfig, metrics: Arc<Metrics>) -> Relocalizer {
-        let spec = Arc::new(engines[0].spec().clone());
+    /// `spec` is the engines' model (the front ends share the same `Arc`).
+    pub fn start(
+        engines: Vec<Engine>,
+        spec: Arc<ModelSpec>,
+        config: ServiceConfig,
+        metrics: Arc<Metrics>,
+    ) -> Relocalizer {
         Relocalizer {
             preprocessor: Preprocessor::new(&spec, config.limits).with_dct_scaling(config.dct_scaling),
             batcher: Batcher::start(engines, config.batch, metrics.clone()),
