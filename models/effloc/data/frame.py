@@ -1,0 +1,63 @@
+"""The one internal pose convention every reader produces."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import geometry
+
+
+class DatasetError(Exception):
+    """A dataset that cannot be used; the message names the file and what is wrong."""
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One image and where its camera was.
+
+    rotation: camera-to-world, 3x3 (columns are the camera's x right, y down, z forward
+    axes in world coordinates, the 7-Scenes / OpenCV camera). position: the camera
+    centre in world coordinates, metres. name: the image's path relative to the
+    dataset root (what the predictions CSV and the layouts' pose files refer to).
+    """
+
+    image: Path
+    name: str
+    sequence: str
+    rotation: np.ndarray = field(repr=False)
+    position: np.ndarray
+
+    @property
+    def quaternion(self) -> np.ndarray:
+        """w-first unit quaternion of the camera-to-world rotation, w >= 0."""
+        return geometry.quaternion_from_matrix(self.rotation)
+
+
+@dataclass
+class Scene:
+    """A dataset's train and test splits, read from `root` in layout `format`."""
+
+    root: Path
+    format: str
+    train: list[Frame]
+    test: list[Frame]
+
+    def split(self, name: str) -> list[Frame]:
+        if name not in ("train", "test"):
+            raise ValueError(f"unknown split {name!r} (train or test)")
+        return self.train if name == "train" else self.test
+
+    def sequences(self, split: str) -> list[str]:
+        """Sequence names in order of first appearance."""
+        return list(dict.fromkeys(f.sequence for f in self.split(split)))
+
+
+def positions(frames: list[Frame]) -> np.ndarray:
+    return np.stack([f.position for f in frames]) if frames else np.zeros((0, 3))
+
+
+def quaternions(frames: list[Frame]) -> np.ndarray:
+    return np.stack([f.quaternion for f in frames]) if frames else np.zeros((0, 4))
