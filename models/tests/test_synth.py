@@ -1,0 +1,64 @@
+"""The synthetic scene: deterministic, readable in every layout, distinct walks over one space."""
+
+import json
+
+import numpy as np
+import pytest
+
+from effloc.data import read_dataset
+from effloc.data.layouts import FORMATS
+from effloc.synth import WALK_HIGH, WALK_LOW, Camera, Room, _split_frames, render_dataset
+
+SMALL = dict(train_frames=6, test_frames=3, train_walks=2, test_walks=1, camera=Camera(160, 120, 131.25, 131.25),
+             workers=2, progress=False)
+
+
+@pytest.mark.parametrize("fmt", sorted(FORMATS))
+def test_every_layout_is_written_and_read_back_with_the_walks_poses(tmp_path, fmt):
+    info = render_dataset(tmp_path, fmt, seed=3, **SMALL)
+    assert info["train_frames"] == 6 and info["test_frames"] == 3
+    scene = read_dataset(fmt, tmp_path)
+    expected = _split_frames(fmt, 6, 2, 1, 3) + _split_frames(fmt, 3, 1, 3, 3)
+    got = scene.train + scene.test
+    assert [f.name for f in got] == [f.name for f in expected]
+    for g, e in zip(got, expected):
+        assert np.abs(g.position - e.position).max() <= 1e-6
+        assert np.abs(g.rotation - e.rotation).max() <= 1e-6
+    assert len(scene.sequences("train")) == 2 and len(scene.sequences("test")) == 1
+    assert json.loads((tmp_path / "synth.json").read_text())["format"] == fmt
+
+
+def test_rendering_is_deterministic_for_a_seed(tmp_path):
+    render_dataset(tmp_path / "a", "cambridge", seed=5, **SMALL)
+    render_dataset(tmp_path / "b", "cambridge", seed=5, **SMALL)
+    render_dataset(tmp_path / "c", "cambridge", seed=6, **SMALL)
+    name = "seq1/frame00001.png"
+    assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
+    assert (tmp_path / "a" / name).read_bytes() != (tmp_path / "c" / name).read_bytes()
+
+
+def test_every_view_is_textured_and_different_poses_look_different():
+    room = Room(0)
+    camera = Camera(160, 120, 131.25, 131.25)
+    frames = _split_frames("7scenes", 40, 1, 1, 0)
+    images = [room.render(f.rotation, f.position, camera) for f in frames[::8]]
+    for img in images:
+        assert img.shape == (120, 160, 3) and img.dtype == np.uint8
+        assert img.std() > 20  # not a flat wall: texture everywhere
+    diffs = [np.abs(a.astype(int) - b.astype(int)).mean() for a, b in zip(images, images[1:])]
+    assert min(diffs) > 10
+
+
+def test_train_and_test_walks_are_distinct_but_cover_the_same_space():
+    train = _split_frames("7scenes", 600, 4, 1, 0)
+    test = _split_frames("7scenes", 200, 2, 5, 0)
+    p_train = np.stack([f.position for f in train])
+    p_test = np.stack([f.position for f in test])
+    for p in (p_train, p_test):
+        assert (p >= WALK_LOW - 1e-9).all() and (p <= WALK_HIGH + 1e-9).all()
+    distance = np.linalg.norm(p_test[:, None] - p_train[None], axis=2)
+    assert distance.min() > 1e-3                       # not the same frames
+    assert np.median(distance.min(axis=1)) < 0.5       # but the same space
+    # every heading is seen in training: 8 bins of 45 degrees about the vertical
+    yaw = np.degrees(np.arctan2([f.rotation[1, 2] for f in train], [f.rotation[0, 2] for f in train]))
+    assert len(np.unique(((yaw + 180) // 45).astype(int))) == 8
