@@ -70,9 +70,25 @@ def read_metadata(path: str | Path) -> dict[str, str]:
     return {p.key: p.value for p in model.metadata_props}
 
 
+def _read_checkpoint(path: str):
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise SystemExit(f"{path}: no such checkpoint") from None
+    except Exception as e:  # pickle, zip and weights-only errors all mean: not a checkpoint we can read
+        raise SystemExit(f"{path}: not a readable PyTorch checkpoint ({type(e).__name__}: {e})") from None
+
+
+def checkpoint_info(path: str | Path) -> dict:
+    """What a checkpoint of effloc.train says about itself: variant, img_size, resize,
+    scene, pose_stats {mean, std}, epoch. Empty for a bare state_dict."""
+    ckpt = _read_checkpoint(str(path))
+    return dict(ckpt.get("effloc", {})) if isinstance(ckpt, dict) else {}
+
+
 def load_checkpoint(model: EffLoc, path: str) -> None:
     """Accept a bare state_dict or AtLoc-style {'model_state_dict': ...} / {'state_dict': ...}."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    ckpt = _read_checkpoint(path)
     for key in ("model_state_dict", "state_dict", "model"):
         if isinstance(ckpt, dict) and key in ckpt and isinstance(ckpt[key], dict):
             ckpt = ckpt[key]
@@ -109,7 +125,7 @@ def export_onnx(model: EffLoc, out: Path, exporter: str = "legacy") -> None:
         raise ValueError(f"unknown exporter {exporter!r}")
 
 
-def export(*, variant: str, out: Path, checkpoint: str | None = None, pose_stats: str | None = None,
+def export(*, variant: str | None, out: Path, checkpoint: str | None = None, pose_stats: str | None = None,
            scene: str | None = None, name: str | None = None, img_size: int = 256, resize: int | None = None,
            seed: int = 0, exporter: str = "legacy",
            translation_stats: tuple[list[float], list[float]] | None = None) -> dict[str, str]:
@@ -117,6 +133,16 @@ def export(*, variant: str, out: Path, checkpoint: str | None = None, pose_stats
     from .pose import load_pose_stats
 
     trained = checkpoint is not None
+    info = checkpoint_info(checkpoint) if trained else {}
+    # A checkpoint of effloc.train knows its variant, input size, statistics and scene.
+    if info.get("variant") and variant and variant != info["variant"]:
+        raise SystemExit(f"{checkpoint}: the checkpoint is EffLoc '{info['variant']}', not '{variant}'")
+    variant = variant or info.get("variant") or "effloc"
+    img_size = int(info.get("img_size", img_size))
+    resize = resize or info.get("resize")
+    if translation_stats is None and pose_stats is None and "pose_stats" in info:
+        translation_stats = (info["pose_stats"]["mean"], info["pose_stats"]["std"])
+    scene = scene or info.get("scene")
     if trained:
         model = EffLoc(variant, img_size=img_size)
         load_checkpoint(model, checkpoint)
@@ -148,12 +174,16 @@ def export(*, variant: str, out: Path, checkpoint: str | None = None, pose_stats
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m effloc.export", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--variant", choices=sorted(VARIANTS), default="effloc")
-    parser.add_argument("--checkpoint", help="trained weights (state_dict); without it a seeded random model")
-    parser.add_argument("--pose-stats", help="AtLoc pose_stats.txt: translation mean (row 0) and std (row 1)")
-    parser.add_argument("--scene", help="scene name recorded in the metadata")
+    parser.add_argument("--variant", choices=sorted(VARIANTS),
+                        help="default: the checkpoint's (effloc.train records it), else effloc")
+    parser.add_argument("--checkpoint", help="trained weights: a checkpoint of effloc.train or a state_dict; "
+                        "without it a seeded random model")
+    parser.add_argument("--pose-stats", help="AtLoc pose_stats.txt: translation mean (row 0) and std (row 1) "
+                        "(default: the checkpoint's, else 0 / 1)")
+    parser.add_argument("--scene", help="scene name recorded in the metadata (default: the checkpoint's)")
     parser.add_argument("--name", help="model name (default effloc-VARIANT-SCENE)")
-    parser.add_argument("--img-size", type=int, default=256, help="network input (crop) size")
+    parser.add_argument("--img-size", type=int, default=256,
+                        help="network input (crop) size (a checkpoint of effloc.train records its own)")
     parser.add_argument("--resize", type=int, help="shorter-side resize before the crop (default: img-size)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random model")
     parser.add_argument("--exporter", choices=["legacy", "dynamo"], default="legacy",

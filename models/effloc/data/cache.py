@@ -1,0 +1,147 @@
+"""Images decoded and resized once, and the torch Dataset that crops them.
+
+Decoding a PNG or JPEG and resizing it costs more than a `tiny` training step, so
+each split is decoded once into a cache of uint8 pixels at the network's resize
+(the shorter side to `resize`, Pillow's antialiased bilinear, exactly torchvision's
+`Resize` on a PIL image, which is what the service reproduces). Training then crops
+at random, evaluation at the centre (AtLoc's protocol; no flips or rotations, which
+would change the pose the image shows).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+from torch.utils.data import Dataset
+from torchvision import transforms
+from torchvision.transforms import functional as TF
+
+from .frame import DatasetError, Frame
+
+CACHE_VERSION = 1
+
+
+def resize_shorter_side(path: Path, resize: int) -> np.ndarray:
+    """What torchvision's Resize(resize) makes of the image: uint8 [H, W, 3]."""
+    try:
+        with Image.open(path) as img:
+            rgb = img.convert("RGB")
+    except (OSError, ValueError) as e:
+        raise DatasetError(f"{path}: cannot decode image ({e})") from None
+    return np.asarray(TF.resize(rgb, resize, interpolation=transforms.InterpolationMode.BILINEAR))
+
+
+def centre_offsets(height: int, width: int, crop: int) -> tuple[int, int]:
+    """torchvision CenterCrop's offsets: int(round((size - crop) / 2))."""
+    return int(round((height - crop) / 2.0)), int(round((width - crop) / 2.0))
+
+
+class ImageCache:
+    """uint8 pixels of `frames` after Resize(resize), in one flat file plus an index,
+    keyed by the files' names, sizes and modification times (a changed dataset is
+    decoded again)."""
+
+    def __init__(self, frames: list[Frame], resize: int, cache_dir: str | Path, progress: bool = True):
+        self.frames = frames
+        self.resize = resize
+        cache_dir = Path(cache_dir)
+        cache_dir.mkdir(parents=True, exist_ok=True)
+        key = self._key(frames, resize)
+        self.pixels_path = cache_dir / f"{key}.u8"
+        self.index_path = cache_dir / f"{key}.json"
+        if not self.index_path.is_file():
+            self._build(progress)
+        index = json.loads(self.index_path.read_text())
+        self.shapes = [tuple(s) for s in index["shapes"]]
+        self.offsets = index["offsets"]
+        self.pixels = np.memmap(self.pixels_path, dtype=np.uint8, mode="r")
+
+    @staticmethod
+    def _key(frames: list[Frame], resize: int) -> str:
+        h = hashlib.sha256(f"v{CACHE_VERSION} resize {resize}\n".encode())
+        for f in frames:
+            try:
+                st = f.image.stat()
+            except OSError:
+                raise DatasetError(f"{f.image}: image missing") from None
+            h.update(f"{f.image.resolve()} {st.st_size} {st.st_mtime_ns}\n".encode())
+        return h.hexdigest()[:20]
+
+    def _build(self, progress: bool) -> None:
+        from tqdm import tqdm
+
+        shapes, offsets, offset = [], [], 0
+        partial = self.pixels_path.with_suffix(f".u8.{os.getpid()}.partial")
+        with open(partial, "wb") as out:
+            for f in tqdm(self.frames, desc=f"caching {len(self.frames)} images at {self.resize} px", unit="img",
+                          disable=not progress, file=sys.stderr):
+                pixels = resize_shorter_side(f.image, self.resize)
+                out.write(pixels.tobytes())
+                shapes.append(list(pixels.shape))
+                offsets.append(offset)
+                offset += pixels.size
+        # Rename last: a cache interrupted half-way is never mistaken for a whole one.
+        os.replace(partial, self.pixels_path)
+        tmp = self.index_path.with_suffix(f".json.{os.getpid()}.partial")
+        tmp.write_text(json.dumps({"shapes": shapes, "offsets": offsets,
+                                   "images": [f.name for f in self.frames]}))
+        os.replace(tmp, self.index_path)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        h, w, c = self.shapes[i]
+        start = self.offsets[i]
+        return np.asarray(self.pixels[start:start + h * w * c]).reshape(h, w, c)
+
+    def centre_crop(self, i: int, crop: int) -> np.ndarray:
+        img = self[i]
+        top, left = centre_offsets(img.shape[0], img.shape[1], crop)
+        return img[top:top + crop, left:left + crop]
+
+
+class PoseDataset(Dataset):
+    """(image tensor [3, crop, crop] normalised, target [6]) pairs from a cache.
+
+    train=True: a random crop position, and ColorJitter when `color_jitter` is given;
+    train=False: the centre crop, exactly the service's preprocessing.
+    """
+
+    def __init__(self, cache: ImageCache, targets: torch.Tensor, crop: int = 256, train: bool = False,
+                 color_jitter: tuple[float, float, float, float] | None = None,
+                 mean=(0.5, 0.5, 0.5), std=(0.5, 0.5, 0.5)):
+        if len(cache) != len(targets):
+            raise ValueError(f"{len(cache)} images but {len(targets)} targets")
+        for i, (h, w, _) in enumerate(cache.shapes):
+            if min(h, w) < crop:
+                raise DatasetError(f"{cache.frames[i].image}: {w}x{h} after resizing is smaller than the "
+                                   f"{crop}x{crop} crop")
+        self.cache, self.targets, self.crop, self.train = cache, targets, crop, train
+        self.jitter = transforms.ColorJitter(*color_jitter) if (train and color_jitter) else None
+        self.mean = torch.tensor(mean, dtype=torch.float32).view(3, 1, 1)
+        self.std = torch.tensor(std, dtype=torch.float32).view(3, 1, 1)
+
+    def __len__(self) -> int:
+        return len(self.cache)
+
+    def __getitem__(self, i: int):
+        img = self.cache[i]
+        if self.train:
+            top = int(torch.randint(0, img.shape[0] - self.crop + 1, ()))
+            left = int(torch.randint(0, img.shape[1] - self.crop + 1, ()))
+            img = img[top:top + self.crop, left:left + self.crop]
+        else:
+            img = self.cache.centre_crop(i, self.crop)
+        x = torch.from_numpy(np.array(img)).permute(2, 0, 1)  # a copy: the cache is read-only
+        if self.jitter is not None:
+            x = self.jitter(x)  # on uint8, like torchvision's PIL path, before /255
+        x = (x.float() / 255.0 - self.mean) / self.std
+        return x, self.targets[i]

@@ -1,0 +1,283 @@
+"""Evaluate a trained EffLoc, from a checkpoint or an exported ONNX file, as the paper's Table I.
+
+    python -m effloc.evaluate MODEL --format 7scenes --data DIR [--out DIR] [--log train_log.csv]
+
+MODEL is a checkpoint of `effloc.train` (its variant and pose statistics travel in
+it) or an ONNX export (its preprocessing and statistics are in the metadata, and it
+runs on ONNX Runtime, as the service does). Both are evaluated on the same centre
+crops, which are bit-exact with what the service computes from the image files.
+
+Writes to --out (default: beside MODEL, `eval-<split>/`):
+  table.md          Table I: median and mean position (m) and rotation (deg) error per
+                    test sequence and overall, beside two baselines on the same split:
+                    the mean training pose, and nearest-neighbour image retrieval over
+                    the training images (Sattler et al., CVPR 2019)
+  results.json      the same numbers
+  predictions.csv   one row per image: truth, prediction, raw network output, errors,
+                    and the retrieved training image
+  trajectory.png    Figure 3: top view, ground truth black, prediction red, start star
+  convergence.png   Figure 5, when a training log is given or lies beside MODEL
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .data.cache import ImageCache, PoseDataset
+from .data.frame import DatasetError, Frame, positions, quaternions
+from .data.geometry import mean_quaternion
+from .data.layouts import FORMATS, read_dataset
+from .data.targets import PoseStats, poses_from_output, targets
+from .pose import rotation_error_deg
+
+# Retrieval descriptor: a centre-crop thumbnail, normalised (zero mean, unit norm per
+# image) and compared by correlation. No learned descriptor can be downloaded here;
+# on a textured scene this is a strong baseline, on real scenes a weak one.
+THUMBNAIL = 32
+
+
+@dataclass
+class Preprocessing:
+    resize: int
+    crop: int
+    mean: tuple[float, float, float]
+    std: tuple[float, float, float]
+
+
+class CheckpointModel:
+    """A checkpoint of effloc.train (or a bare state_dict with --variant / --pose-stats)."""
+
+    kind = "checkpoint"
+
+    def __init__(self, path: Path, variant: str | None = None, pose_stats: str | None = None, device=None):
+        from .export import PAPER_MEAN, PAPER_STD, checkpoint_info, load_checkpoint
+        from .model import EffLoc
+
+        info = checkpoint_info(path)
+        variant = variant or info.get("variant")
+        if not variant:
+            raise SystemExit(f"{path}: the checkpoint does not say its variant: pass --variant")
+        img_size = int(info.get("img_size", 256))
+        self.model = EffLoc(variant, img_size=img_size)
+        load_checkpoint(self.model, str(path))
+        self.device = device or torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        self.model.to(self.device).eval()
+        if pose_stats:
+            self.stats = PoseStats.load(pose_stats)
+        elif "pose_stats" in info:
+            self.stats = PoseStats(np.array(info["pose_stats"]["mean"]), np.array(info["pose_stats"]["std"]))
+        else:
+            raise SystemExit(f"{path}: the checkpoint carries no pose statistics: pass --pose-stats")
+        self.preprocessing = Preprocessing(int(info.get("resize", img_size)), img_size, tuple(PAPER_MEAN),
+                                           tuple(PAPER_STD))
+        self.description = f"{path.name} (EffLoc {variant}, PyTorch on {self.device.type})"
+
+    @torch.no_grad()
+    def __call__(self, batch: torch.Tensor) -> np.ndarray:
+        return self.model(batch.to(self.device)).float().cpu().numpy()
+
+
+class OnnxModel:
+    """An export of effloc.export, run by ONNX Runtime on the CPU (as the service)."""
+
+    kind = "onnx"
+
+    def __init__(self, path: Path):
+        import onnxruntime as ort
+
+        from .export import read_metadata
+
+        meta = read_metadata(path)
+        if "effloc.translation_mean" not in meta:
+            raise SystemExit(f"{path}: not an EffLoc export (no effloc.* metadata)")
+        self.meta = meta
+        self.session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        self.stats = PoseStats(np.array(json.loads(meta["effloc.translation_mean"])),
+                               np.array(json.loads(meta["effloc.translation_std"])))
+        self.preprocessing = Preprocessing(int(meta["effloc.resize"]), int(meta["effloc.crop"]),
+                                           tuple(json.loads(meta["effloc.mean"])),
+                                           tuple(json.loads(meta["effloc.std"])))
+        self.description = (f"{path.name} (EffLoc {meta.get('effloc.variant')}, scene {meta.get('effloc.scene')}, "
+                            f"ONNX Runtime {ort.__version__})")
+
+    def __call__(self, batch: torch.Tensor) -> np.ndarray:
+        return self.session.run(["pose"], {"image": batch.numpy()})[0]
+
+
+def load_model(path: str | Path, variant: str | None = None, pose_stats: str | None = None):
+    path = Path(path)
+    if not path.is_file():
+        raise SystemExit(f"{path}: no such model file")
+    return OnnxModel(path) if path.suffix == ".onnx" else CheckpointModel(path, variant, pose_stats)
+
+
+def predict(model, dataset: PoseDataset, batch_size: int = 32) -> np.ndarray:
+    """Raw network outputs [N, 6] for a dataset, in order."""
+    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False)
+    with torch.no_grad():
+        return np.concatenate([model(x) for x, _ in loader]) if len(dataset) else np.zeros((0, 6), np.float32)
+
+
+def pose_errors(pred_positions: np.ndarray, pred_quaternions: np.ndarray, frames: list[Frame]):
+    """(position error m [N], rotation error deg [N])."""
+    err_m = np.linalg.norm(pred_positions - positions(frames), axis=1)
+    err_deg = rotation_error_deg(torch.from_numpy(np.asarray(pred_quaternions, np.float64)),
+                                 torch.from_numpy(quaternions(frames))).numpy()
+    return err_m, err_deg
+
+
+def summarize(err_m: np.ndarray, err_deg: np.ndarray) -> dict[str, float]:
+    return {"median_m": float(np.median(err_m)), "mean_m": float(np.mean(err_m)),
+            "median_deg": float(np.median(err_deg)), "mean_deg": float(np.mean(err_deg)), "frames": int(len(err_m))}
+
+
+def mean_pose_baseline(train: list[Frame], n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every test frame answered with the mean training position and orientation."""
+    return (np.repeat(positions(train).mean(axis=0)[None], n, axis=0),
+            np.repeat(mean_quaternion(quaternions(train))[None], n, axis=0))
+
+
+def thumbnails(cache: ImageCache, crop: int) -> np.ndarray:
+    """[N, D] unit-norm, zero-mean descriptors of the centre crops."""
+    block = crop // THUMBNAIL
+    out = []
+    for i in range(len(cache)):
+        img = cache.centre_crop(i, crop)[:block * THUMBNAIL, :block * THUMBNAIL].astype(np.float32)
+        small = img.reshape(THUMBNAIL, block, THUMBNAIL, block, 3).mean(axis=(1, 3)).ravel()
+        small -= small.mean()
+        out.append(small / max(np.linalg.norm(small), 1e-6))
+    return np.stack(out)
+
+
+def retrieval_baseline(train_cache: ImageCache, test_cache: ImageCache, crop: int):
+    """Each test frame answered with the pose of its most similar training image:
+    (positions, quaternions, index of the retrieved training frame)."""
+    similarity = thumbnails(test_cache, crop) @ thumbnails(train_cache, crop).T
+    nearest = similarity.argmax(axis=1)
+    train = train_cache.frames
+    return positions(train)[nearest], quaternions(train)[nearest], nearest
+
+
+METHODS = (("mean_pose", "Mean training pose"), ("retrieval", "NN retrieval"), ("effloc", "EffLoc"))
+
+
+def _cell(s: dict, which: str) -> str:
+    return f"{s[which + '_m']:.2f} m, {s[which + '_deg']:.2f}°"
+
+
+def table_markdown(results: dict) -> str:
+    """Table I's layout: a row per test sequence, then the average of the sequences'
+    numbers (the paper's 'Average') and the numbers over all frames."""
+    header = "| Sequence | " + " | ".join(f"{label} median | {label} mean" for _, label in METHODS) + " |"
+    lines = [header, "|" + " --- |" * (1 + 2 * len(METHODS))]
+    rows = list(results["per_sequence"].items()) + [("Average", results["average"]),
+                                                    (f"All {results['frames']} frames", results["overall"])]
+    for name, r in rows:
+        cells = [f"{_cell(r[key], 'median')} | {_cell(r[key], 'mean')}" for key, _ in METHODS]
+        bold = "**" if name.startswith("All") else ""
+        lines.append(f"| {bold}{name}{bold} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def evaluate(model_path: str | Path, fmt: str, data: str | Path, *, out: str | Path | None = None,
+             split: str = "test", log: str | Path | None = None, cache_dir: str | Path | None = None,
+             variant: str | None = None, pose_stats: str | None = None, batch_size: int = 32,
+             progress: bool = True) -> dict:
+    model_path = Path(model_path)
+    model = load_model(model_path, variant, pose_stats)
+    scene = read_dataset(fmt, data)
+    frames = scene.split(split)
+    pre = model.preprocessing
+    cache_dir = Path(cache_dir) if cache_dir else Path(data) / ".effloc-cache"
+    test_cache = ImageCache(frames, pre.resize, cache_dir, progress)
+    train_cache = ImageCache(scene.train, pre.resize, cache_dir, progress)
+    dataset = PoseDataset(test_cache, targets(frames, model.stats), crop=pre.crop, mean=pre.mean, std=pre.std)
+    raw = predict(model, dataset, batch_size)
+    pred_pos, pred_q = poses_from_output(torch.from_numpy(raw), model.stats)
+    mp_pos, mp_q = mean_pose_baseline(scene.train, len(frames))
+    nn_pos, nn_q, nearest = retrieval_baseline(train_cache, test_cache, pre.crop)
+    errors = {"effloc": pose_errors(pred_pos, pred_q, frames), "mean_pose": pose_errors(mp_pos, mp_q, frames),
+              "retrieval": pose_errors(nn_pos, nn_q, frames)}
+
+    sequences = np.array([f.sequence for f in frames])
+    per_sequence = {}
+    for name in scene.sequences(split):
+        rows = sequences == name
+        per_sequence[name] = {key: summarize(e_m[rows], e_deg[rows]) for key, (e_m, e_deg) in errors.items()}
+    average = {key: {k: float(np.mean([per_sequence[s][key][k] for s in per_sequence]))
+                     for k in ("median_m", "mean_m", "median_deg", "mean_deg")} for key in errors}
+    results = {"model": str(model_path), "model_kind": model.kind, "description": model.description,
+               "dataset": str(data), "format": fmt, "split": split, "frames": len(frames),
+               "per_sequence": per_sequence, "average": average,
+               "overall": {key: summarize(*e) for key, e in errors.items()}}
+
+    out = Path(out) if out else model_path.parent / f"eval-{split}"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    (out / "table.md").write_text(f"{model.description}, {split} split of {data} ({len(frames)} frames)\n\n"
+                                  + table_markdown(results))
+    with open(out / "predictions.csv", "w", newline="") as f:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(["sequence", "image", "x", "y", "z", "qw", "qx", "qy", "qz",
+                    "pred_x", "pred_y", "pred_z", "pred_qw", "pred_qx", "pred_qy", "pred_qz",
+                    *(f"output_{i}" for i in range(6)), "error_m", "error_deg",
+                    "retrieved_image", "retrieval_error_m", "retrieval_error_deg"])
+        for i, fr in enumerate(frames):
+            w.writerow([fr.sequence, fr.name, *(f"{v:.6f}" for v in fr.position), *(f"{v:.8f}" for v in fr.quaternion),
+                        *(f"{v:.6f}" for v in pred_pos[i]), *(f"{v:.8f}" for v in pred_q[i]),
+                        *(f"{v:.8f}" for v in raw[i]), f"{errors['effloc'][0][i]:.6f}",
+                        f"{errors['effloc'][1][i]:.6f}", scene.train[nearest[i]].name,
+                        f"{errors['retrieval'][0][i]:.6f}", f"{errors['retrieval'][1][i]:.6f}"])
+
+    from .plots import convergence_figure, trajectory_figure
+
+    trajectory_figure(positions(frames), pred_pos, list(sequences), out / "trajectory.png",
+                      title=f"{model.description}: {split} split")
+    log = Path(log) if log else model_path.parent / "train_log.csv"
+    if log.is_file():
+        overall = results["overall"]
+        convergence_figure(log, out / "convergence.png",
+                           {"mean pose": (overall["mean_pose"]["median_m"], overall["mean_pose"]["median_deg"]),
+                            "retrieval": (overall["retrieval"]["median_m"], overall["retrieval"]["median_deg"])},
+                           title=f"Convergence: {model_path.parent.name} (held-out {split} split)")
+    results["out"] = str(out)
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m effloc.evaluate", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("model", help="checkpoint (.pth) of effloc.train or exported .onnx")
+    parser.add_argument("--format", choices=sorted(FORMATS), required=True, help="dataset layout")
+    parser.add_argument("--data", required=True, help="dataset folder")
+    parser.add_argument("--split", choices=["train", "test"], default="test")
+    parser.add_argument("--out", help="output folder (default: beside MODEL, eval-SPLIT/)")
+    parser.add_argument("--log", help="training log CSV for the convergence figure (default: beside MODEL)")
+    parser.add_argument("--cache", help="image cache folder (default: DATA/.effloc-cache)")
+    parser.add_argument("--variant", help="for a bare state_dict: its variant")
+    parser.add_argument("--pose-stats", help="for a bare state_dict: AtLoc's pose_stats.txt")
+    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    try:
+        results = evaluate(args.model, args.format, args.data, out=args.out, split=args.split, log=args.log,
+                           cache_dir=args.cache, variant=args.variant, pose_stats=args.pose_stats,
+                           batch_size=args.batch_size, progress=not args.no_progress)
+    except DatasetError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print((Path(results["out"]) / "table.md").read_text())
+    print(f"wrote table.md, results.json, predictions.csv and figures to {results['out']}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,148 @@
+"""Show that a running `effloc serve` answers what the evaluation computed.
+
+    python -m effloc.servecheck --model run/effloc.onnx --predictions run/eval-onnx/predictions.csv \
+                                --data DIR --binary target/release/effloc [--frames 8]
+
+Starts the service on the exported model (loopback, free ports), POSTs the first
+--frames test images of the predictions CSV as the files they are, and compares the
+served position and orientation with the evaluation's prediction for that image.
+Prints the largest differences; exits 1 if one exceeds --tolerance or the service
+does not say it serves a trained model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+CONTENT_TYPES = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg"}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Service:
+    """`effloc serve` on loopback for the duration of a `with` block."""
+
+    def __init__(self, binary: str | Path, model: str | Path, ready_timeout: float = 120.0):
+        binary = Path(binary).resolve()
+        if not binary.is_file():
+            raise SystemExit(f"{binary}: no effloc binary (build it with `cargo build --release`)")
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        command = [str(binary), "serve", "--model", str(Path(model).resolve()), "--addr", f"127.0.0.1:{self.port}",
+                   "--grpc-addr", f"127.0.0.1:{free_port()}", "--log-format", "json"]
+        # The library the repository's setup puts in .cache/, when the binary is its build.
+        ort = binary.parents[2] / ".cache/onnxruntime/libonnxruntime.so"
+        if ort.is_file():
+            command += ["--onnxruntime-lib", str(ort)]
+        self.command, self.ready_timeout = command, ready_timeout
+        self.process: subprocess.Popen | None = None
+
+    def __enter__(self) -> "Service":
+        self.process = subprocess.Popen(self.command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + self.ready_timeout
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                raise RuntimeError(f"effloc serve exited with {self.process.returncode}: {self.process.stderr.read()}")
+            try:
+                with urllib.request.urlopen(f"{self.url}/readyz", timeout=2) as r:
+                    if r.status == 200:
+                        return self
+            except (urllib.error.URLError, ConnectionError, TimeoutError):
+                pass
+            time.sleep(0.2)
+        self.__exit__()
+        raise RuntimeError(f"effloc serve was not ready within {self.ready_timeout} s")
+
+    def __exit__(self, *exc) -> None:
+        if self.process and self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+
+    def relocalize(self, image: Path) -> dict:
+        request = urllib.request.Request(f"{self.url}/v1/relocalize", data=image.read_bytes(), method="POST",
+                                         headers={"Content-Type": CONTENT_TYPES.get(image.suffix.lower(),
+                                                                                    "application/octet-stream")})
+        with urllib.request.urlopen(request, timeout=30) as r:
+            return json.loads(r.read())
+
+    def model_info(self) -> dict:
+        with urllib.request.urlopen(f"{self.url}/v1/models", timeout=10) as r:
+            return json.loads(r.read())
+
+
+@dataclass
+class Comparison:
+    frames: int
+    max_position_diff_m: float
+    max_quaternion_diff: float
+    model: dict
+
+    def __str__(self) -> str:
+        m = self.model
+        return (f"served {self.frames} test frames: max |position - evaluation| = {self.max_position_diff_m:.2e} m, "
+                f"max |quaternion - evaluation| = {self.max_quaternion_diff:.2e}; model {m.get('name')} "
+                f"(scene {m.get('scene')}, trained {str(m.get('trained')).lower()})")
+
+
+def compare(binary: str | Path, model: str | Path, predictions: str | Path, data: str | Path,
+            frames: int = 8) -> Comparison:
+    with open(predictions, newline="") as f:
+        rows = list(csv.DictReader(f))[:frames]
+    if not rows:
+        raise SystemExit(f"{predictions}: no predictions")
+    worst_p, worst_q, served_model = 0.0, 0.0, {}
+    with Service(binary, model) as service:
+        for row in rows:
+            answer = service.relocalize(Path(data) / row["image"])
+            served_model = answer["model"]
+            p = np.array(answer["position"])
+            o = answer["orientation"]
+            q = np.array([o["w"], o["x"], o["y"], o["z"]])
+            expected_p = np.array([float(row[k]) for k in ("pred_x", "pred_y", "pred_z")])
+            expected_q = np.array([float(row[k]) for k in ("pred_qw", "pred_qx", "pred_qy", "pred_qz")])
+            worst_p = max(worst_p, float(np.abs(p - expected_p).max()))
+            # q and -q are one rotation; both sides keep w >= 0, but be safe at w = 0.
+            worst_q = max(worst_q, float(min(np.abs(q - expected_q).max(), np.abs(q + expected_q).max())))
+    return Comparison(len(rows), worst_p, worst_q, served_model)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m effloc.servecheck", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--model", required=True, help="the exported .onnx")
+    parser.add_argument("--predictions", required=True, help="predictions.csv of effloc.evaluate on that model")
+    parser.add_argument("--data", required=True, help="the dataset folder the CSV's image paths are relative to")
+    parser.add_argument("--binary", default="../target/release/effloc")
+    parser.add_argument("--frames", type=int, default=8)
+    parser.add_argument("--tolerance", type=float, default=1e-4)
+    args = parser.parse_args(argv)
+    result = compare(args.binary, args.model, args.predictions, args.data, args.frames)
+    print(result)
+    ok = (result.max_position_diff_m <= args.tolerance and result.max_quaternion_diff <= args.tolerance
+          and result.model.get("trained") is True)
+    if not ok:
+        print(f"FAILED: differences above {args.tolerance} or the model is not reported as trained", file=sys.stderr)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
