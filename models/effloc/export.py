@@ -94,7 +94,11 @@ def load_checkpoint(model: EffLoc, path: str) -> None:
             ckpt = ckpt[key]
             break
     state = {k.removeprefix("module."): v for k, v in ckpt.items()}
-    missing, unexpected = model.load_state_dict(state, strict=False)
+    try:
+        missing, unexpected = model.load_state_dict(state, strict=False)
+    except RuntimeError as e:  # same names, other shapes: another variant's weights
+        first = next((line.strip() for line in str(e).splitlines()[1:] if line.strip()), str(e))
+        raise SystemExit(f"{path}: checkpoint does not match EffLoc '{model.variant}': {first}") from None
     if missing or unexpected:
         raise SystemExit(f"{path}: checkpoint does not match EffLoc '{model.variant}': "
                          f"missing {missing[:5]}{'...' if len(missing) > 5 else ''}, "

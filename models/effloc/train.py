@@ -164,7 +164,11 @@ def load_backbone(model: EffLoc, path: str) -> str:
             state = state[key]
     state = {k.removeprefix("module.").removeprefix("backbone."): v for k, v in state.items()
              if not k.removeprefix("module.").startswith("head.")}
-    missing, unexpected = model.backbone.load_state_dict(state, strict=False)
+    try:
+        missing, unexpected = model.backbone.load_state_dict(state, strict=False)
+    except RuntimeError as e:  # shapes of another configuration
+        first = next((line.strip() for line in str(e).splitlines()[1:] if line.strip()), str(e))
+        raise SystemExit(f"{path}: does not match EffLoc '{model.variant}''s backbone: {first}") from None
     # The attention bias index tables are buffers built from the configuration.
     missing = [k for k in missing if "attention_bias_idxs" not in k]
     if missing or len(unexpected) > 0:
