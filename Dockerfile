@@ -1,13 +1,14 @@
 # syntax=docker/dockerfile:1
-# Build stage: the same setup script CI runs (venv, ONNX Runtime library from the
-# PyPI wheel, default model export, release binary).
+# Build stage: the same setup script CI runs (ONNX Runtime library from the PyPI
+# wheel, default model, release binary). Serving needs no PyTorch: the default model
+# is the trained models/zoo/synthetic-room.onnx.
 FROM rust:1.95-bookworm AS build
 RUN apt-get update \
  && apt-get install -y --no-install-recommends python3 python3-venv python3-pip libturbojpeg0-dev pkg-config \
  && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
 COPY . .
-# To ship a trained model, put it at models/effloc.onnx before building.
+# To ship your own trained model, put its export at models/effloc.onnx before building.
 RUN scripts/setup.sh
 
 # Runtime stage: the binary, ONNX Runtime's library and the model; no toolchains.

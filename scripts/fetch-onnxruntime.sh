@@ -14,6 +14,11 @@ mkdir -p "$DEST"
 WORK=$(mktemp -d)
 trap 'rm -rf "$WORK"' EXIT
 PY=${PYTHON:-python3}
+if ! "$PY" -m pip --version >/dev/null 2>&1; then
+  # A Python without pip (Debian's python3 alone): a throwaway venv brings one.
+  "$PY" -m venv "$WORK/venv"
+  PY="$WORK/venv/bin/python"
+fi
 "$PY" -m pip download --quiet --no-deps --only-binary=:all: --dest "$WORK" "onnxruntime==$VERSION"
 "$PY" - "$WORK" "$DEST" "$VERSION" <<'PYEOF'
 import glob, sys, zipfile, os

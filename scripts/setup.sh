@@ -1,14 +1,24 @@
 #!/usr/bin/env bash
 # Sets up everything effloc needs on a fresh Debian machine, idempotently:
 #   system packages (libjpeg-turbo's TurboJPEG library, pkg-config; with --test also
-#   promtool), the Python venv for models/ (.venv), ONNX Runtime's shared library
-#   (.cache/onnxruntime), the default model (models/effloc.onnx) and the release binary.
-# Usage: scripts/setup.sh [--test]
+#   promtool), ONNX Runtime's shared library (.cache/onnxruntime), the default model
+#   (models/effloc.onnx: a copy of the trained synthetic-room model in models/zoo/
+#   unless you put your own there) and the release binary.
+#   --python: also the Python venv for models/ (.venv: PyTorch, ~3 GB the first time),
+#             needed to train, evaluate and export, not to serve.
+#   --test:   --python, promtool, and the random full-size export the tests check.
+# Usage: scripts/setup.sh [--python | --test]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$(pwd)
 WITH_TEST=0
-[ "${1:-}" = "--test" ] && WITH_TEST=1
+WITH_PYTHON=0
+case "${1:-}" in
+  --test) WITH_TEST=1; WITH_PYTHON=1 ;;
+  --python) WITH_PYTHON=1 ;;
+  "") ;;
+  *) echo "usage: scripts/setup.sh [--python | --test]" >&2; exit 2 ;;
+esac
 
 log() { echo "[setup] $*" >&2; }
 
@@ -27,11 +37,11 @@ if [ ${#packages[@]} -gt 0 ]; then
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${packages[@]}" >/dev/null
 fi
 
-# --- Python venv (models/: PyTorch, timm, ONNX export) ----------------------
+# --- Python venv (models/: PyTorch, timm, training, ONNX export) -------------
 VENV="$ROOT/.venv"
 STAMP="$VENV/.requirements.sha256"
 WANT=$(sha256sum models/requirements.txt | cut -d' ' -f1)
-if [ ! -x "$VENV/bin/python" ] || [ "$(cat "$STAMP" 2>/dev/null)" != "$WANT" ]; then
+if [ "$WITH_PYTHON" = 1 ] && { [ ! -x "$VENV/bin/python" ] || [ "$(cat "$STAMP" 2>/dev/null)" != "$WANT" ]; }; then
   log "creating the Python venv (PyTorch is a ~3 GB download the first time)"
   python3 -m venv "$VENV"
   "$VENV/bin/pip" install --quiet --upgrade pip
@@ -39,13 +49,22 @@ if [ ! -x "$VENV/bin/python" ] || [ "$(cat "$STAMP" 2>/dev/null)" != "$WANT" ]; 
   echo "$WANT" > "$STAMP"
 fi
 
-# --- ONNX Runtime shared library ---------------------------------------------
-PYTHON="$VENV/bin/python" scripts/fetch-onnxruntime.sh
+# --- ONNX Runtime shared library (pip download: no venv needed) ---------------
+if [ -x "$VENV/bin/python" ]; then PYTHON="$VENV/bin/python"; else PYTHON=python3; fi
+PYTHON="$PYTHON" scripts/fetch-onnxruntime.sh
 
-# --- default model -------------------------------------------------------------
+# --- default model: no PyTorch needed to serve ----------------------------------
+DEFAULT_MODEL=models/zoo/synthetic-room.onnx
 if [ ! -f models/effloc.onnx ]; then
-  log "exporting the default model (seeded random EffLoc; replace it with a trained export)"
-  (cd models && "$VENV/bin/python" -m effloc.export --variant effloc --out effloc.onnx)
+  log "default model: $DEFAULT_MODEL (EffLoc trained on the synthetic room, models/RESULTS.md); put your own export at models/effloc.onnx"
+  cp "$DEFAULT_MODEL" models/effloc.onnx
+fi
+
+# --- for the tests: a seeded random full-size export whose every layer matters ----
+if [ "$WITH_TEST" = 1 ] && [ ! -f .cache/test-models/effloc-random.safetensors ]; then
+  log "exporting the random full-size EffLoc the candle cross-check reads (.cache/test-models)"
+  mkdir -p .cache/test-models
+  (cd models && "$VENV/bin/python" -m effloc.export --variant effloc --out ../.cache/test-models/effloc-random.onnx)
 fi
 
 # --- the binary ------------------------------------------------------------------

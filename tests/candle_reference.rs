@@ -68,10 +68,11 @@ fn candle_matches_onnxruntime_on_the_tiny_fixture() {
 
 #[test]
 fn candle_matches_onnxruntime_on_the_full_size_effloc_export() {
-    // Written by scripts/setup.sh (`python -m effloc.export --variant effloc`).
-    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
-    let (onnx, weights) = (models.join("effloc.onnx"), models.join("effloc.safetensors"));
-    assert!(onnx.is_file() && weights.is_file(), "run scripts/setup.sh to export {}", onnx.display());
+    // Written by `scripts/setup.sh --test` (`python -m effloc.export --variant effloc`):
+    // a seeded random M5 whose every layer matters (see models/README.md).
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join(".cache/test-models");
+    let (onnx, weights) = (models.join("effloc-random.onnx"), models.join("effloc-random.safetensors"));
+    assert!(onnx.is_file() && weights.is_file(), "run scripts/setup.sh --test to export {}", onnx.display());
     let reference = EffLocReference::load(&weights).unwrap();
     assert_eq!(reference.metadata.get("effloc.variant").map(String::as_str), Some("effloc"));
     let diff = candle_vs_onnxruntime(&onnx, &weights, "effloc (M5)");
