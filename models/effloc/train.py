@@ -261,6 +261,10 @@ def train(args: argparse.Namespace, d: Distributed) -> int:
         if not last.is_file():
             raise SystemExit(f"{last}: nothing to resume from")
         ckpt = torch.load(last, map_location="cpu", weights_only=True)
+        planned = ckpt["config"]["epochs"]
+        if planned != args.epochs:
+            # The cosine schedule is fixed by the epoch count the run started with.
+            raise SystemExit(f"{last}: this run's schedule spans {planned} epochs; resume with --epochs {planned}")
         model.load_state_dict(ckpt["model_state_dict"])
         criterion.load_state_dict(ckpt["criterion"])
         optimizer.load_state_dict(ckpt["optimizer"])
@@ -276,7 +280,7 @@ def train(args: argparse.Namespace, d: Distributed) -> int:
             "pose_stats": {"mean": stats.as_lists()[0], "std": stats.as_lists()[1]}, "format": args.format,
             "data": str(args.data)}
     config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
-    if d.main:
+    if d.main and not args.resume:
         (out / "config.json").write_text(json.dumps({**config, "world_size": d.world, "device": str(device),
                                                      "amp": str(amp_dtype) if use_amp else "off",
                                                      "init": init}, indent=2) + "\n")

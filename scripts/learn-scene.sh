@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# The whole learning path on the synthetic room, the run models/RESULTS.md reports:
+# render -> train -> evaluate (checkpoint) -> export -> evaluate (ONNX) -> serve check.
+#
+#   scripts/learn-scene.sh                  # the paper's 340 epochs (hours on a CPU, minutes on a GPU)
+#   EPOCHS=150 scripts/learn-scene.sh       # what RESULTS.md ran on the 2-core CPU box
+#
+# Environment: EPOCHS (340), VARIANT (effloc), RUN (runs/synthetic-room), DATA
+# (data/synthetic-room), TRAIN_FRAMES (600), TEST_FRAMES (200), VAL_EVERY (1),
+# TRAIN_ARGS (extra effloc.train flags). Everything is written under models/.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+ROOT=$(pwd)
+scripts/setup.sh --python
+PY="$ROOT/.venv/bin/python"
+EPOCHS=${EPOCHS:-340}
+VARIANT=${VARIANT:-effloc}
+RUN=${RUN:-runs/synthetic-room}
+DATA=${DATA:-data/synthetic-room}
+cd models
+log() { echo "[learn-scene] $*" >&2; }
+
+if [ ! -f "$DATA/synth.json" ]; then
+  log "rendering the synthetic room into models/$DATA"
+  "$PY" -m effloc.synth --out "$DATA" --format 7scenes \
+      --train-frames "${TRAIN_FRAMES:-600}" --test-frames "${TEST_FRAMES:-200}"
+fi
+"$PY" -m effloc.data poses --format 7scenes "$DATA" --out "$DATA/poses.csv"
+
+RESUME=()
+[ -f "$RUN/last.pth" ] && RESUME=(--resume)
+log "training EffLoc $VARIANT for $EPOCHS epochs into models/$RUN"
+# The paper applies ColorJitter to RobotCar (weather, time of day); the room's light
+# never changes, so it is off here.
+# shellcheck disable=SC2086
+"$PY" -m effloc.train --format 7scenes --data "$DATA" --out "$RUN" --variant "$VARIANT" \
+    --epochs "$EPOCHS" --val-every "${VAL_EVERY:-1}" --no-color-jitter --scene synthetic-room \
+    "${RESUME[@]}" ${TRAIN_ARGS:-}
+
+log "evaluating the final checkpoint"
+"$PY" -m effloc.evaluate "$RUN/last.pth" --format 7scenes --data "$DATA" --out "$RUN/eval-checkpoint" --no-progress
+log "exporting"
+"$PY" -m effloc.export --checkpoint "$RUN/last.pth" --out "$RUN/effloc.onnx"
+log "evaluating the export on ONNX Runtime"
+"$PY" -m effloc.evaluate "$RUN/effloc.onnx" --format 7scenes --data "$DATA" --out "$RUN/eval-onnx" \
+    --log "$RUN/train_log.csv" --no-progress
+log "checking a running effloc serve against the ONNX evaluation"
+"$PY" -m effloc.servecheck --model "$RUN/effloc.onnx" --predictions "$RUN/eval-onnx/predictions.csv" \
+    --data "$DATA" --binary "$ROOT/target/release/effloc" --frames 8 | tee "$RUN/servecheck.txt"
+log "done: models/$RUN (table: models/$RUN/eval-onnx/table.md)"
