@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from . import geometry
-from .frame import DatasetError, Frame, Scene
+from .frame import DatasetError, Frame, Scene, split_file_lines
 
 NAME = "cambridge"
 SPLIT_FILES = {"train": "dataset_train.txt", "test": "dataset_test.txt"}
@@ -26,11 +26,9 @@ def image_name(sequence: str, index: int) -> str:
 
 def read_split(root: Path, split: str) -> list[Frame]:
     path = root / SPLIT_FILES[split]
-    if not path.is_file():
-        raise DatasetError(f"{path}: split file missing (Cambridge Landmarks lists each split's images "
-                           f"and poses in {SPLIT_FILES['train']} and {SPLIT_FILES['test']})")
     frames = []
-    for number, line in enumerate(path.read_text().splitlines(), 1):
+    for number, line in split_file_lines(path, f"Cambridge Landmarks lists each split's images and poses in "
+                                               f"{SPLIT_FILES['train']} and {SPLIT_FILES['test']}"):
         if number <= len(HEADER) or not line.strip():
             continue
         fields = line.split()

@@ -17,7 +17,7 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 
 from . import geometry
-from .frame import DatasetError, Frame, Scene
+from .frame import DatasetError, Frame, Scene, split_file_lines
 
 NAME = "colmap"
 SPLIT_FILES = {"train": "train.txt", "test": "test.txt"}
@@ -75,13 +75,12 @@ def read_images_txt(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
 
 def _read_split(root: Path, split: str, poses: dict, model: Path) -> list[Frame]:
     path = root / SPLIT_FILES[split]
-    if not path.is_file():
-        raise DatasetError(f"{path}: split file missing (one image NAME or sequence folder per line)")
+    lines = split_file_lines(path, "one image NAME or sequence folder per line")
     by_sequence: dict[str, list[str]] = {}
     for name in sorted(poses):
         by_sequence.setdefault(sequence_of(name), []).append(name)
     names = []
-    for number, line in enumerate(path.read_text().splitlines(), 1):
+    for number, line in lines:
         entry = line.strip()
         if not entry or entry.startswith("#"):
             continue

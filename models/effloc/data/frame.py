@@ -55,6 +55,14 @@ class Scene:
         return list(dict.fromkeys(f.sequence for f in self.split(split)))
 
 
+def split_file_lines(path: Path, what: str) -> list[tuple[int, str]]:
+    """(line number, line) of a split file, or one clear line saying it is missing and
+    what it should hold."""
+    if not path.is_file():
+        raise DatasetError(f"{path}: split file missing ({what})")
+    return list(enumerate(path.read_text().splitlines(), 1))
+
+
 def positions(frames: list[Frame]) -> np.ndarray:
     return np.stack([f.position for f in frames]) if frames else np.zeros((0, 3))
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from . import geometry
-from .frame import DatasetError, Frame, Scene
+from .frame import DatasetError, Frame, Scene, split_file_lines
 
 NAME = "7scenes"
 SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
@@ -48,11 +48,9 @@ def read_pose_file(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 def _split_sequences(root: Path, split: str) -> list[str]:
     path = root / SPLIT_FILES[split]
-    if not path.is_file():
-        raise DatasetError(f"{path}: split file missing (7-Scenes lists its sequences in "
-                           f"{SPLIT_FILES['train']} and {SPLIT_FILES['test']})")
     sequences = []
-    for number, line in enumerate(path.read_text().splitlines(), 1):
+    for number, line in split_file_lines(path, f"7-Scenes lists its sequences in {SPLIT_FILES['train']} and "
+                                               f"{SPLIT_FILES['test']}"):
         line = line.strip()
         if not line:
             continue
