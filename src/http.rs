@@ -121,18 +121,34 @@ async fn count_requests(State(state): State<Arc<AppState>>, request: Request, ne
 }
 
 async fn relocalize(State(state): State<Arc<AppState>>, request: Request) -> Result<Response, ApiError> {
-    let service = state.service()?.clone();
+    // Refused before (or while) reading the body: hyper will not reuse this connection,
+    // so the answer says so, or a keep-alive client sends its next request into a socket
+    // that is closing (seen as IncompleteMessage in the tests).
+    let service = match state.service() {
+        Ok(service) => service.clone(),
+        Err(error) => return Ok(closing_connection(ApiError::from(error).into_response())),
+    };
     let _in_flight = GaugeGuard::new(state.metrics.in_flight(Protocol::Http));
     // A client trickling its upload must not hold a connection and a task forever.
-    let image = tokio::time::timeout(state.request_timeout, read_image(&state, request)).await.map_err(|_| {
-        ApiError::new(
-            StatusCode::REQUEST_TIMEOUT,
-            "body_timeout",
-            format!("the image did not arrive within {:?}", state.request_timeout),
-        )
-    })??;
+    let image = match tokio::time::timeout(state.request_timeout, read_image(&state, request)).await {
+        Ok(Ok(image)) => image,
+        Ok(Err(error)) => return Ok(closing_connection(error.into_response())),
+        Err(_) => {
+            let error = ApiError::new(
+                StatusCode::REQUEST_TIMEOUT,
+                "body_timeout",
+                format!("the image did not arrive within {:?}", state.request_timeout),
+            );
+            return Ok(closing_connection(error.into_response()));
+        }
+    };
     let result = service.relocalize(image).await?;
     Ok(Json(to_response(&result, service.spec())).into_response())
+}
+
+fn closing_connection(mut response: Response) -> Response {
+    response.headers_mut().insert(header::CONNECTION, HeaderValue::from_static("close"));
+    response
 }
 
 fn to_response<'a>(result: &Relocalization, spec: &'a ModelSpec) -> RelocalizeResponse<'a> {

@@ -278,8 +278,10 @@ async fn readiness_flips_only_after_warm_up() {
     assert_eq!(r.status(), 503);
     assert!(r.headers().contains_key("retry-after"));
     assert_eq!(r.json::<Value>().await.unwrap()["status"], "warming_up");
-    let (status, _, body) = post(&client, &server, JPEG, fixture("street_640x480_q90.jpg")).await;
+    let (status, headers, body) = post(&client, &server, JPEG, fixture("street_640x480_q90.jpg")).await;
     assert_eq!((status.as_u16(), body["error"]["code"].as_str()), (503, Some("not_ready")));
+    // Refused before its body was read: the connection closes, and the answer says so.
+    assert_eq!(headers.get("connection").and_then(|v| v.to_str().ok()), Some("close"));
     let metrics = client.get(server.url("/metrics")).send().await.unwrap().text().await.unwrap();
     assert_eq!(metric(&metrics, "effloc_ready"), Some(0.0));
     server.wait_ready().await;
