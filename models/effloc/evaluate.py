@@ -15,8 +15,11 @@ Writes to --out (default: beside MODEL, `eval-<split>/`):
   results.json      the same numbers
   predictions.csv   one row per image: truth, prediction, raw network output, errors,
                     and the retrieved training image
-  trajectory.png    Figure 3: top view, ground truth black, prediction red, start star
+  trajectory.png    Figure 3: top view, ground truth black, prediction red, start star,
+                    a panel per test sequence; and trajectory-<sequence>.png, one each
   convergence.png   Figure 5, when a training log is given or lies beside MODEL
+  paper_table.md    RobotCar named splits only: Table I with the paper's PoseNet+,
+                    MapNet, AtLoc and EffLoc numbers beside ours (see effloc.paper)
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ import torch
 from .data.cache import ImageCache, PoseDataset
 from .data.frame import DatasetError, Frame, positions, quaternions
 from .data.geometry import mean_quaternion
-from .data.layouts import FORMATS, read_dataset
+from .data.layouts import FORMATS, add_dataset_options, dataset_options, read_dataset
 from .data.targets import PoseStats, poses_from_output, targets
 from .pose import rotation_error_deg
 
@@ -178,7 +181,9 @@ def table_markdown(results: dict) -> str:
     numbers (the paper's 'Average') and the numbers over all frames."""
     header = "| Sequence | " + " | ".join(f"{label} median | {label} mean" for _, label in METHODS) + " |"
     lines = [header, "|" + " --- |" * (1 + 2 * len(METHODS))]
-    rows = list(results["per_sequence"].items()) + [("Average", results["average"]),
+    labels = results.get("labels", {})
+    named = [(f"{labels[s]} ({s})" if s in labels else s, r) for s, r in results["per_sequence"].items()]
+    rows = named + [("Average", results["average"]),
                                                     (f"All {results['frames']} frames", results["overall"])]
     for name, r in rows:
         cells = [f"{_cell(r[key], 'median')} | {_cell(r[key], 'mean')}" for key, _ in METHODS]
@@ -190,10 +195,12 @@ def table_markdown(results: dict) -> str:
 def evaluate(model_path: str | Path, fmt: str, data: str | Path, *, out: str | Path | None = None,
              split: str = "test", log: str | Path | None = None, cache_dir: str | Path | None = None,
              variant: str | None = None, pose_stats: str | None = None, batch_size: int = 32,
-             progress: bool = True) -> dict:
+             progress: bool = True, options: dict | None = None) -> dict:
     model_path = Path(model_path)
     model = load_model(model_path, variant, pose_stats)
-    scene = read_dataset(fmt, data)
+    scene = read_dataset(fmt, data, **(options or {}))
+    for note in scene.notes:
+        print(f"note: {note}", file=sys.stderr)
     frames = scene.split(split)
     pre = model.preprocessing
     cache_dir = Path(cache_dir) if cache_dir else Path(data) / ".effloc-cache"
@@ -216,6 +223,8 @@ def evaluate(model_path: str | Path, fmt: str, data: str | Path, *, out: str | P
                      for k in ("median_m", "mean_m", "median_deg", "mean_deg")} for key in errors}
     results = {"model": str(model_path), "model_kind": model.kind, "description": model.description,
                "dataset": str(data), "format": fmt, "split": split, "frames": len(frames),
+               "labels": {s: scene.label(s) for s in scene.sequences(split) if scene.label(s) != s},
+               "benchmark": scene.benchmark,
                "per_sequence": per_sequence, "average": average,
                "overall": {key: summarize(*e) for key, e in errors.items()}}
 
@@ -237,10 +246,19 @@ def evaluate(model_path: str | Path, fmt: str, data: str | Path, *, out: str | P
                         f"{errors['effloc'][1][i]:.6f}", scene.train[nearest[i]].name,
                         f"{errors['retrieval'][0][i]:.6f}", f"{errors['retrieval'][1][i]:.6f}"])
 
+    from .paper import comparison_markdown, our_rows
     from .plots import convergence_figure, trajectory_figure
 
-    trajectory_figure(positions(frames), pred_pos, list(sequences), out / "trajectory.png",
+    if scene.benchmark and split == "test":
+        (out / "paper_table.md").write_text(f"Table I, RobotCar {scene.benchmark.upper()}: the paper's numbers "
+                                            f"beside {model.description}\n\n" + comparison_markdown(our_rows(results)))
+    truth = positions(frames)
+    trajectory_figure(truth, pred_pos, [scene.label(s) for s in sequences], out / "trajectory.png",
                       title=f"{model.description}: {split} split")
+    for name in scene.sequences(split):
+        rows = sequences == name
+        trajectory_figure(truth[rows], pred_pos[rows], [scene.label(name)] * int(rows.sum()),
+                          out / f"trajectory-{scene.label(name)}.png", title=model.description)
     log = Path(log) if log else model_path.parent / "train_log.csv"
     if log.is_file():
         overall = results["overall"]
@@ -266,15 +284,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pose-stats", help="for a bare state_dict: AtLoc's pose_stats.txt")
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--no-progress", action="store_true")
+    add_dataset_options(parser)
     args = parser.parse_args(argv)
     try:
         results = evaluate(args.model, args.format, args.data, out=args.out, split=args.split, log=args.log,
                            cache_dir=args.cache, variant=args.variant, pose_stats=args.pose_stats,
-                           batch_size=args.batch_size, progress=not args.no_progress)
+                           batch_size=args.batch_size, progress=not args.no_progress,
+                           options=dataset_options(args))
     except DatasetError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print((Path(results["out"]) / "table.md").read_text())
+    paper = Path(results["out"]) / "paper_table.md"
+    if paper.is_file():
+        print(paper.read_text())
     print(f"wrote table.md, results.json, predictions.csv and figures to {results['out']}", file=sys.stderr)
     return 0
 

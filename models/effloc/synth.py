@@ -30,7 +30,7 @@ import torch.nn.functional as F
 from PIL import Image
 
 from .data.frame import Frame
-from .data.layouts import FORMATS, layout, write_dataset
+from .data.layouts import WRITABLE, layout, write_dataset
 
 ROOM = np.array([8.0, 6.0, 3.0])  # metres: x, y, z (z up, floor at z = 0)
 # Where the camera may be: away from the walls and the furniture standing along them.
@@ -411,7 +411,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m effloc.synth", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, required=True, help="dataset folder to write")
-    parser.add_argument("--format", choices=sorted(FORMATS), default="7scenes", help="layout (default 7scenes)")
+    parser.add_argument("--format", choices=sorted(WRITABLE), default="7scenes", help="layout (default 7scenes)")
     parser.add_argument("--train-frames", type=int, default=600)
     parser.add_argument("--test-frames", type=int, default=200)
     parser.add_argument("--train-walks", type=int, default=4)

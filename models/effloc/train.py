@@ -46,7 +46,7 @@ from torch import nn
 
 from .data.cache import ImageCache, PoseDataset
 from .data.frame import DatasetError
-from .data.layouts import FORMATS, read_dataset
+from .data.layouts import FORMATS, add_dataset_options, dataset_options, read_dataset
 from .data.targets import PoseStats, poses_from_output, targets
 from .evaluate import pose_errors, predict, summarize
 from .loss import EffLocLoss
@@ -153,6 +153,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="mixed precision: auto = on CUDA, and on CPUs with bf16 matrix units (AMX / AVX512-BF16)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
+    add_dataset_options(p)
     return p.parse_args(argv)
 
 
@@ -211,7 +212,9 @@ def train(args: argparse.Namespace, d: Distributed) -> int:
     resize = args.resize or args.img_size
     progress = not args.no_progress and d.main
 
-    scene = read_dataset(args.format, args.data)
+    scene = read_dataset(args.format, args.data, **dataset_options(args))
+    for note in scene.notes:
+        log(d, f"note: {note}")
     stats = PoseStats.of(scene.train)
     out: Path = args.out
     cache_dir = args.cache or Path(args.data) / ".effloc-cache"
@@ -275,7 +278,7 @@ def train(args: argparse.Namespace, d: Distributed) -> int:
     wrapped = nn.parallel.DistributedDataParallel(objective, device_ids=[device.index] if device.type == "cuda"
                                                   else None) if d.enabled else objective
 
-    scene_name = args.scene or Path(args.data).resolve().name
+    scene_name = args.scene or "-".join(filter(None, [Path(args.data).resolve().name, args.robotcar_split]))
     info = {"variant": args.variant, "img_size": args.img_size, "resize": resize, "scene": scene_name,
             "pose_stats": {"mean": stats.as_lists()[0], "std": stats.as_lists()[1]}, "format": args.format,
             "data": str(args.data)}

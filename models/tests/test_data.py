@@ -13,7 +13,7 @@ from PIL import Image
 
 from effloc.data import DatasetError, Frame, read_dataset, write_dataset
 from effloc.data import geometry
-from effloc.data.layouts import FORMATS, layout
+from effloc.data.layouts import WRITABLE, layout
 from effloc.data.targets import PoseStats, poses_from_output, targets
 from effloc.pose import qlog
 
@@ -56,7 +56,7 @@ def assert_same_poses(read: list[Frame], written: list[Frame]):
         assert np.abs(r.quaternion - w.quaternion).max() <= 1e-6
 
 
-@pytest.mark.parametrize("fmt", sorted(FORMATS))
+@pytest.mark.parametrize("fmt", sorted(WRITABLE))
 def test_every_layout_reads_back_the_poses_it_wrote(tmp_path, fmt):
     train, test = write(fmt, tmp_path)
     scene = read_dataset(fmt, tmp_path)
@@ -72,7 +72,7 @@ def test_the_same_poses_come_back_identical_from_every_layout(tmp_path):
     rng = np.random.default_rng(7)
     poses = [(random_rotation(rng), rng.uniform(-50, 50, 3)) for _ in range(12)]
     read = {}
-    for fmt in FORMATS:
+    for fmt in WRITABLE:
         mod = layout(fmt)
         sequences = [mod.sequence_name(1 + i // 6) for i in range(len(poses))]
         frames = [Frame(image=Path(), name=mod.image_name(seq, i), sequence=seq, rotation=r, position=c)

@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 
 from effloc.data import read_dataset
-from effloc.data.layouts import FORMATS
+from effloc.data.layouts import WRITABLE
 from effloc.synth import WALK_HIGH, WALK_LOW, Camera, Room, _split_frames, render_dataset
 
 SMALL = dict(train_frames=6, test_frames=3, train_walks=2, test_walks=1, camera=Camera(160, 120, 131.25, 131.25),
              workers=2, progress=False)
 
 
-@pytest.mark.parametrize("fmt", sorted(FORMATS))
+@pytest.mark.parametrize("fmt", sorted(WRITABLE))
 def test_every_layout_is_written_and_read_back_with_the_walks_poses(tmp_path, fmt):
     info = render_dataset(tmp_path, fmt, seed=3, **SMALL)
     assert info["train_frames"] == 6 and info["test_frames"] == 3

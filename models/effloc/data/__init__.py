@@ -9,6 +9,8 @@ the w >= 0 hemisphere. Readers for each layout live in their own module; `target
 turns frames into the network's [t_norm, log q] targets.
 
     python -m effloc.data poses --format 7scenes DIR --out poses.csv
+    python -m effloc.data poses --format robotcar DIR --robotcar-split loop
+    python -m effloc.data preprocess DIR --robotcar-split loop     # RobotCar's raw images, once
 """
 
 from .frame import DatasetError, Frame, Scene

@@ -28,13 +28,21 @@ from .frame import DatasetError, Frame
 CACHE_VERSION = 1
 
 
-def resize_shorter_side(path: Path, resize: int) -> np.ndarray:
-    """What torchvision's Resize(resize) makes of the image: uint8 [H, W, 3]."""
+def decode_rgb(path: Path, bayer: str | None = None) -> Image.Image:
+    """An image file as RGB; a raw Bayer mosaic (bayer = its pattern) demosaiced."""
+    if bayer:
+        from .bayer import load_raw
+
+        return Image.fromarray(load_raw(path, bayer))
     try:
         with Image.open(path) as img:
-            rgb = img.convert("RGB")
+            return img.convert("RGB")
     except (OSError, ValueError) as e:
         raise DatasetError(f"{path}: cannot decode image ({e})") from None
+
+
+def resize_shorter_side(rgb: Image.Image, resize: int) -> np.ndarray:
+    """What torchvision's Resize(resize) makes of the image: uint8 [H, W, 3]."""
     return np.asarray(TF.resize(rgb, resize, interpolation=transforms.InterpolationMode.BILINEAR))
 
 
@@ -71,7 +79,7 @@ class ImageCache:
                 st = f.image.stat()
             except OSError:
                 raise DatasetError(f"{f.image}: image missing") from None
-            h.update(f"{f.image.resolve()} {st.st_size} {st.st_mtime_ns}\n".encode())
+            h.update(f"{f.image.resolve()} {st.st_size} {st.st_mtime_ns} {f.bayer or ''}\n".encode())
         return h.hexdigest()[:20]
 
     def _build(self, progress: bool) -> None:
@@ -82,7 +90,7 @@ class ImageCache:
         with open(partial, "wb") as out:
             for f in tqdm(self.frames, desc=f"caching {len(self.frames)} images at {self.resize} px", unit="img",
                           disable=not progress, file=sys.stderr):
-                pixels = resize_shorter_side(f.image, self.resize)
+                pixels = resize_shorter_side(decode_rgb(f.image, f.bayer), self.resize)
                 out.write(pixels.tobytes())
                 shapes.append(list(pixels.shape))
                 offsets.append(offset)

@@ -22,6 +22,9 @@ class Frame:
     axes in world coordinates, the 7-Scenes / OpenCV camera). position: the camera
     centre in world coordinates, metres. name: the image's path relative to the
     dataset root (what the predictions CSV and the layouts' pose files refer to).
+    timestamp: the image's capture time in microseconds, where the layout has one
+    (RobotCar). bayer: the mosaic pattern when `image` is a raw one-channel Bayer image
+    that decoding must demosaic (RobotCar's unprocessed stereo images: "gbrg").
     """
 
     image: Path
@@ -29,6 +32,8 @@ class Frame:
     sequence: str
     rotation: np.ndarray = field(repr=False)
     position: np.ndarray
+    timestamp: int | None = None
+    bayer: str | None = None
 
     @property
     def quaternion(self) -> np.ndarray:
@@ -44,6 +49,13 @@ class Scene:
     format: str
     train: list[Frame]
     test: list[Frame]
+    # What tables and figures call a sequence (RobotCar: "LOOP1" for 2014-06-23-15-41-25).
+    labels: dict[str, str] = field(default_factory=dict)
+    # The named split of a published benchmark this scene is (RobotCar: "loop", "full"),
+    # so that evaluation can print the paper's numbers beside ours.
+    benchmark: str | None = None
+    # Anything the reader wants the user to know (frames it had to leave out, and why).
+    notes: list[str] = field(default_factory=list)
 
     def split(self, name: str) -> list[Frame]:
         if name not in ("train", "test"):
@@ -53,6 +65,9 @@ class Scene:
     def sequences(self, split: str) -> list[str]:
         """Sequence names in order of first appearance."""
         return list(dict.fromkeys(f.sequence for f in self.split(split)))
+
+    def label(self, sequence: str) -> str:
+        return self.labels.get(sequence, sequence)
 
 
 def split_file_lines(path: Path, what: str) -> list[tuple[int, str]]:

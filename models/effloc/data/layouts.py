@@ -1,13 +1,21 @@
-"""The registry of dataset layouts: one module each, the same four functions."""
+"""The registry of dataset layouts: one module each.
+
+Every layout has `NAME` and `read(root, **options)`. The layouts a scene can be
+written in (the synthetic room's) also have `sequence_name`, `image_name` and
+`write_poses`. Only RobotCar takes options (its split and pose mode); they come from
+the command line through `add_dataset_options` / `dataset_options`.
+"""
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
-from . import cambridge, colmap, sevenscenes
+from . import cambridge, colmap, robotcar, sevenscenes
 from .frame import DatasetError, Frame, Scene
 
-FORMATS = {m.NAME: m for m in (sevenscenes, cambridge, colmap)}
+FORMATS = {m.NAME: m for m in (sevenscenes, cambridge, colmap, robotcar)}
+WRITABLE = {name: m for name, m in FORMATS.items() if hasattr(m, "write_poses")}
 
 
 def layout(fmt: str):
@@ -16,14 +24,41 @@ def layout(fmt: str):
     return FORMATS[fmt]
 
 
-def read_dataset(fmt: str, root: str | Path) -> Scene:
+def read_dataset(fmt: str, root: str | Path, **options) -> Scene:
     root = Path(root)
     if not root.is_dir():
         raise DatasetError(f"{root}: dataset folder does not exist")
-    return layout(fmt).read(root)
+    options = {k: v for k, v in options.items() if v is not None}
+    if options and fmt != robotcar.NAME:
+        raise DatasetError(f"{', '.join(options)}: only the robotcar format takes these options")
+    return layout(fmt).read(root, **options)
 
 
 def write_dataset(fmt: str, root: str | Path, train: list[Frame], test: list[Frame], camera=None) -> None:
     """Write the pose and split files of `fmt` for frames whose images are already at
     root/frame.name (names made with the layout's `image_name`)."""
-    layout(fmt).write_poses(Path(root), train, test, camera=camera)
+    if fmt not in WRITABLE:
+        raise DatasetError(f"{fmt}: scenes cannot be written in this layout; choose one of {', '.join(WRITABLE)}")
+    WRITABLE[fmt].write_poses(Path(root), train, test, camera=camera)
+
+
+def _drives(text: str) -> list[str]:
+    return [s for s in text.split(",") if s]
+
+
+def add_dataset_options(parser: argparse.ArgumentParser) -> None:
+    """The RobotCar reader's options, for every command that reads a dataset."""
+    group = parser.add_argument_group("RobotCar (--format robotcar)")
+    group.add_argument("--robotcar-split", choices=sorted(robotcar.SPLITS),
+                       help="a named split: loop, full (the paper's Table II), mapnet-loop, mapnet-full "
+                            "(MapNet's split files); default: DIR/train_split.txt and test_split.txt")
+    group.add_argument("--train-drives", type=_drives, metavar="DATE,DATE", help="training drives (folders of DIR)")
+    group.add_argument("--test-drives", type=_drives, metavar="DATE,DATE", help="test drives")
+    group.add_argument("--robotcar-poses", choices=robotcar.POSE_MODES,
+                       help="interpolated (default): the INS pose at each image's timestamp; mapnet: what "
+                            "MapNet's pipeline computed (the last INS row, paired with the next image's time)")
+
+
+def dataset_options(args: argparse.Namespace) -> dict:
+    return {"split": args.robotcar_split, "train_sequences": args.train_drives,
+            "test_sequences": args.test_drives, "poses": args.robotcar_poses}
