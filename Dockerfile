@@ -1,25 +1,33 @@
 # syntax=docker/dockerfile:1
-# Build stage: the same setup script CI runs (ONNX Runtime library from the PyPI
-# wheel, default model, release binary). Serving needs no PyTorch: the default model
-# is the trained models/zoo/synthetic-room.onnx.
+# effloc's container image. The model is an input of the build, never made in it:
+# serving needs no PyTorch, and no stage installs it.
+#   docker build -t effloc:0.1.0 .                                   # the trained default
+#   docker build --build-arg MODEL=path/to/scene.onnx -t effloc:scene .
+# or mount a volume of models at /models (deploy/kubernetes/deployment.yaml does).
+
+# Build stage: the ONNX Runtime library (from its PyPI wheel) and the release binary,
+# by the same setup script CI runs (without --python or --test: no venv, no PyTorch).
 FROM rust:1.95-bookworm AS build
 RUN apt-get update \
  && apt-get install -y --no-install-recommends python3 python3-venv python3-pip libturbojpeg0-dev pkg-config \
  && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
 COPY . .
-# To ship your own trained model, put its export at models/effloc.onnx before building.
 RUN scripts/setup.sh
 
-# Runtime stage: the binary, ONNX Runtime's library and the model; no toolchains.
+# Runtime stage: the binary, ONNX Runtime's library and one model; no toolchains.
+# deploy/runtime-check.sh assembles exactly this stage in a debootstrapped bookworm
+# root and serves from it as the `effloc` user (no container engine needed).
 FROM debian:bookworm-slim
+ARG MODEL=models/zoo/synthetic-room.onnx
 RUN apt-get update \
  && apt-get install -y --no-install-recommends libturbojpeg0 curl \
  && rm -rf /var/lib/apt/lists/* \
- && useradd --system --uid 10001 --no-create-home effloc
+ && groupadd --system --gid 10001 effloc \
+ && useradd --system --uid 10001 --gid 10001 --no-create-home effloc
 COPY --from=build /src/target/release/effloc /usr/local/bin/effloc
 COPY --from=build /src/.cache/onnxruntime/libonnxruntime.so.1.31.1 /usr/local/lib/libonnxruntime.so
-COPY --from=build /src/models/effloc.onnx /models/effloc.onnx
+COPY ${MODEL} /models/effloc.onnx
 ENV ORT_DYLIB_PATH=/usr/local/lib/libonnxruntime.so \
     EFFLOC_MODEL=/models/effloc.onnx \
     EFFLOC_ADDR=0.0.0.0:8080 \

@@ -6,7 +6,10 @@
 #   unless you put your own there) and the release binary.
 #   --python: also the Python venv for models/ (.venv: PyTorch, ~3 GB the first time),
 #             needed to train, evaluate and export, not to serve.
-#   --test:   --python, promtool, and the random full-size export the tests check.
+#   --test:   --python, and what the tests check with: promtool and Prometheus,
+#             debootstrap, the deployment validators (deploy/requirements-test.txt
+#             into .venv, the Prometheus Operator's CRD schemas from npm), and the
+#             random full-size export.
 # Usage: scripts/setup.sh [--python | --test]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -28,6 +31,8 @@ pkg-config --exists libturbojpeg 2>/dev/null || packages+=(libturbojpeg0-dev)
 command -v pkg-config >/dev/null || packages+=(pkg-config)
 if [ "$WITH_TEST" = 1 ]; then
   command -v promtool >/dev/null || packages+=(prometheus)
+  command -v debootstrap >/dev/null || packages+=(debootstrap)
+  command -v npm >/dev/null || packages+=(nodejs npm)
 fi
 if [ ${#packages[@]} -gt 0 ]; then
   log "installing ${packages[*]}"
@@ -40,12 +45,12 @@ fi
 # --- Python venv (models/: PyTorch, timm, training, ONNX export) -------------
 VENV="$ROOT/.venv"
 STAMP="$VENV/.requirements.sha256"
-WANT=$(sha256sum models/requirements.txt | cut -d' ' -f1)
+WANT=$(cat models/requirements.txt deploy/requirements-test.txt | sha256sum | cut -d' ' -f1)
 if [ "$WITH_PYTHON" = 1 ] && { [ ! -x "$VENV/bin/python" ] || [ "$(cat "$STAMP" 2>/dev/null)" != "$WANT" ]; }; then
   log "creating the Python venv (PyTorch is a ~3 GB download the first time)"
   python3 -m venv "$VENV"
   "$VENV/bin/pip" install --quiet --upgrade pip
-  "$VENV/bin/pip" install --quiet -r models/requirements.txt
+  "$VENV/bin/pip" install --quiet -r models/requirements.txt -r deploy/requirements-test.txt
   echo "$WANT" > "$STAMP"
 fi
 
@@ -65,6 +70,12 @@ if [ "$WITH_TEST" = 1 ] && [ ! -f .cache/test-models/effloc-random.safetensors ]
   log "exporting the random full-size EffLoc the candle cross-check reads (.cache/test-models)"
   mkdir -p .cache/test-models
   (cd models && "$VENV/bin/python" -m effloc.export --variant effloc --out ../.cache/test-models/effloc-random.onnx)
+fi
+
+# --- for the tests: the Prometheus Operator's CRD schemas (deploy/tests/node) ------
+if [ "$WITH_TEST" = 1 ] && [ ! -d deploy/tests/node/node_modules/@kubernetes-models/prometheus-operator ]; then
+  log "installing the ServiceMonitor / PrometheusRule validator (npm ci, deploy/tests/node)"
+  (cd deploy/tests/node && npm ci --silent --no-audit --no-fund --loglevel=error)
 fi
 
 # --- the binary ------------------------------------------------------------------

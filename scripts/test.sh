@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The README's second command: set everything up, then run every test:
-# the Python suite (models/), then the Rust unit and integration tests.
+# the Python suite (models/), the Rust unit and integration tests, then the
+# deployment kit (deploy/: manifests, Prometheus, Grafana, the runtime image).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh --test
@@ -8,3 +9,5 @@ echo "== Python: models/ (pytest)" >&2
 .venv/bin/python -m pytest -q -p no:cacheprovider models/tests
 echo "== Rust: unit and integration tests (cargo test)" >&2
 cargo test --locked --release -- --test-threads 2
+echo "== Deploy: Kubernetes, Prometheus, Grafana, compose, runtime image (pytest)" >&2
+.venv/bin/python -m pytest -q -p no:cacheprovider deploy/tests

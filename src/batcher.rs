@@ -187,12 +187,14 @@ fn run_worker(mut engine: Engine, queue: &Queue, config: BatchConfig, metrics: &
             }
             Ok(Err(error)) => {
                 tracing::error!(%error, batch_size, "inference failed");
+                metrics.inference_failed(false);
                 for job in jobs {
                     let _ = job.reply.send(Err(InferenceError::Failed(error.to_string())));
                 }
             }
             Err(_) => {
                 tracing::error!(batch_size, "inference panicked");
+                metrics.inference_failed(true);
                 for job in jobs {
                     let _ = job.reply.send(Err(InferenceError::Failed("inference panicked".into())));
                 }

@@ -47,6 +47,9 @@ pub struct Metrics {
     queue_depth: IntGauge,
     in_flight: IntGaugeVec,
     dropped: IntCounterVec,
+    inference_failures: IntCounterVec,
+    admitted: IntGauge,
+    admission_capacity: IntGauge,
     ready: IntGauge,
     model_info: GaugeVec,
 }
@@ -86,6 +89,19 @@ impl Metrics {
             &["reason"],
         )
         .expect("valid counter");
+        let inference_failures = IntCounterVec::new(
+            Opts::new("effloc_inference_failures_total", "Inference batches that failed, by kind (error, panic)"),
+            &["kind"],
+        )
+        .expect("valid counter");
+        let admitted = IntGauge::new(
+            "effloc_admitted_requests",
+            "Relocalization requests admitted and not yet answered (at effloc_admission_capacity, 503)",
+        )
+        .expect("valid gauge");
+        let admission_capacity =
+            IntGauge::new("effloc_admission_capacity", "Requests admitted at once (--queue-capacity)")
+                .expect("valid gauge");
         let model_info = GaugeVec::new(
             Opts::new("effloc_model_info", "The loaded model (value 1)"),
             &["name", "variant", "scene", "trained"],
@@ -105,12 +121,27 @@ impl Metrics {
             Box::new(request_seconds.clone()),
             Box::new(in_flight.clone()),
             Box::new(dropped.clone()),
+            Box::new(inference_failures.clone()),
+            Box::new(admitted.clone()),
+            Box::new(admission_capacity.clone()),
             Box::new(model_info.clone()),
             Box::new(queue_depth.clone()),
             Box::new(ready.clone()),
             Box::new(batch_size.clone()),
         ] {
             registry.register(collector).expect("unique metric");
+        }
+        // Every label value a counter can take exists from the start at 0, so that
+        // `increase()` sees its first event and dashboards show a flat line, not nothing.
+        for reason in ["cancelled", "expired"] {
+            dropped.with_label_values(&[reason]);
+        }
+        for kind in ["error", "panic"] {
+            inference_failures.with_label_values(&[kind]);
+        }
+        for protocol in [Protocol::Http, Protocol::Grpc] {
+            request_seconds.with_label_values(&[protocol.as_str()]);
+            in_flight.with_label_values(&[protocol.as_str()]);
         }
         Metrics {
             decode_seconds: histogram("effloc_decode_duration_seconds", "Image decoding time"),
@@ -124,6 +155,9 @@ impl Metrics {
             queue_depth,
             in_flight,
             dropped,
+            inference_failures,
+            admitted,
+            admission_capacity,
             ready,
             model_info,
         }
@@ -167,6 +201,18 @@ impl Metrics {
 
     pub fn queue_depth(&self) -> &IntGauge {
         &self.queue_depth
+    }
+
+    pub fn inference_failed(&self, panicked: bool) {
+        self.inference_failures.with_label_values(&[if panicked { "panic" } else { "error" }]).inc();
+    }
+
+    pub fn admitted(&self) -> &IntGauge {
+        &self.admitted
+    }
+
+    pub fn set_admission_capacity(&self, capacity: usize) {
+        self.admission_capacity.set(capacity as i64);
     }
 
     pub fn dropped(&self, reason: DropReason) {

@@ -10,7 +10,7 @@ use tokio::sync::{oneshot, watch, Semaphore};
 
 use crate::batcher::{BatchConfig, Batcher, InferenceError, Job};
 use crate::decode::ImageLimits;
-use crate::metrics::Metrics;
+use crate::metrics::{GaugeGuard, Metrics};
 use crate::model::{Engine, ModelSpec};
 use crate::pose::Pose;
 use crate::preprocess::{PreprocessError, Preprocessor};
@@ -104,6 +104,7 @@ impl Relocalizer {
         config: ServiceConfig,
         metrics: Arc<Metrics>,
     ) -> Relocalizer {
+        metrics.set_admission_capacity(config.queue_capacity);
         Relocalizer {
             preprocessor: Preprocessor::new(&spec, config.limits).with_dct_scaling(config.dct_scaling),
             batcher: Batcher::start(engines, config.batch, metrics.clone()),
@@ -128,6 +129,7 @@ impl Relocalizer {
             .clone()
             .try_acquire_owned()
             .map_err(|_| ServiceError::Overloaded { capacity: self.config.queue_capacity })?;
+        let _counted = GaugeGuard::new(self.metrics.admitted().clone());
         let timeout = self.config.request_timeout;
         let deadline = arrived + timeout;
         tokio::time::timeout_at(deadline.into(), self.run(image, arrived, deadline))

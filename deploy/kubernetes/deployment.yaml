@@ -1,0 +1,89 @@
+# effloc on Kubernetes: one pod serves one model on 2 cores. Sizes come from
+# measurements on a 2-core box (BENCHMARKS.md, deploy/README.md): ready 1.6-1.9 s after
+# start, RSS 275 MiB idle and 360-425 MiB under load with 1280x960 JPEGs.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: effloc
+  labels: {app.kubernetes.io/name: effloc, app.kubernetes.io/component: relocalizer}
+spec:
+  replicas: 2
+  revisionHistoryLimit: 5
+  selector:
+    matchLabels: {app.kubernetes.io/name: effloc}
+  strategy:
+    type: RollingUpdate
+    rollingUpdate: {maxSurge: 1, maxUnavailable: 0}
+  template:
+    metadata:
+      labels: {app.kubernetes.io/name: effloc, app.kubernetes.io/component: relocalizer}
+    spec:
+      # Above the preStop delay (5 s) plus --request-timeout-ms (10 s): every admitted
+      # request is answered before the kubelet kills the container.
+      terminationGracePeriodSeconds: 30
+      automountServiceAccountToken: false
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001  # the image's `effloc` user
+        runAsGroup: 10001
+        fsGroup: 10001
+        seccompProfile: {type: RuntimeDefault}
+      containers:
+        - name: effloc
+          image: effloc:0.1.0  # build with the Dockerfile, push, and rename here or with kustomize `images:`
+          imagePullPolicy: IfNotPresent
+          args: ["serve"]
+          env:
+            - {name: EFFLOC_MODEL, value: /models/effloc.onnx}
+            - {name: EFFLOC_ADDR, value: "0.0.0.0:8080"}
+            - {name: EFFLOC_GRPC_ADDR, value: "0.0.0.0:50051"}
+            - {name: EFFLOC_LOG_FORMAT, value: json}
+            - {name: EFFLOC_REQUEST_TIMEOUT_MS, value: "10000"}
+            # 64 admitted requests x 4 MiB bodies stay far below the memory limit; a
+            # 1280x960 JPEG is ~0.4 MiB.
+            - {name: EFFLOC_MAX_BODY_BYTES, value: "4194304"}
+            - {name: EFFLOC_QUEUE_CAPACITY, value: "64"}
+          ports:
+            - {name: http, containerPort: 8080, protocol: TCP}
+            - {name: grpc, containerPort: 50051, protocol: TCP}
+          # Start-up: model load + warm-up took 1.6-1.9 s to /readyz on 2 cores; allow
+          # 30 s (slow volumes, busy nodes) before liveness takes over.
+          startupProbe:
+            httpGet: {path: /readyz, port: http}
+            periodSeconds: 1
+            failureThreshold: 30
+          livenessProbe:
+            httpGet: {path: /livez, port: http}
+            periodSeconds: 10
+            timeoutSeconds: 2
+            failureThreshold: 3
+          readinessProbe:
+            httpGet: {path: /readyz, port: http}
+            periodSeconds: 2
+            timeoutSeconds: 2
+            failureThreshold: 2
+          lifecycle:
+            # Endpoints are removed asynchronously: keep serving for 5 s after the pod
+            # is marked terminating, then SIGTERM stops new work and drains the rest.
+            preStop:
+              sleep: {seconds: 5}
+          resources:
+            requests: {cpu: "2", memory: 512Mi}
+            # No CPU limit: 2 inference threads + preprocessing are sized for the 2
+            # requested cores, and CFS throttling would show up as tail latency.
+            limits: {memory: 1Gi}
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities: {drop: [ALL]}
+          volumeMounts:
+            - {name: models, mountPath: /models, readOnly: true}
+            - {name: tmp, mountPath: /tmp}
+      volumes:
+        # The scene models, e.g. a ReadOnlyMany volume the training pipeline writes
+        # effloc.onnx to. Drop this volume (and its mount) to serve the model baked
+        # into the image instead.
+        - name: models
+          persistentVolumeClaim: {claimName: effloc-models, readOnly: true}
+        - name: tmp
+          emptyDir: {sizeLimit: 64Mi}

@@ -1,0 +1,79 @@
+# Recording rules and alerts for effloc. Checked by `promtool check rules` and
+# exercised by `promtool test rules rules_test.yml` in the tests; the dashboard's
+# panels read the recorded series.
+groups:
+  - name: effloc.recording
+    rules:
+      # Answers per second by status code (HTTP codes; gRPC codes by name).
+      - record: effloc:requests:rate5m
+        expr: sum by (job, protocol, status) (rate(effloc_requests_total{endpoint=~"/v1/relocalize|Relocalize|RelocalizeStream"}[5m]))
+      # The fraction of relocalizations refused because the service was full (0, not
+      # nothing, while no 503 has ever been answered).
+      - record: effloc:requests_overloaded:ratio_rate5m
+        expr: |
+          (
+            sum by (job) (rate(effloc_requests_total{endpoint=~"/v1/relocalize|Relocalize|RelocalizeStream", status=~"503|UNAVAILABLE"}[5m]))
+            or
+            0 * sum by (job) (rate(effloc_requests_total{endpoint=~"/v1/relocalize|Relocalize|RelocalizeStream"}[5m]))
+          )
+            /
+          sum by (job) (rate(effloc_requests_total{endpoint=~"/v1/relocalize|Relocalize|RelocalizeStream"}[5m]))
+      - record: effloc:request_duration_seconds:p50_5m
+        expr: histogram_quantile(0.50, sum by (job, le) (rate(effloc_request_duration_seconds_bucket[5m])))
+      - record: effloc:request_duration_seconds:p99_5m
+        expr: histogram_quantile(0.99, sum by (job, le) (rate(effloc_request_duration_seconds_bucket[5m])))
+      # Where the time goes, per stage of the data path.
+      - record: effloc:stage_duration_seconds:p99_5m
+        expr: |
+          label_replace(histogram_quantile(0.99, sum by (job, le) (rate(effloc_decode_duration_seconds_bucket[5m]))), "stage", "decode", "", "")
+          or label_replace(histogram_quantile(0.99, sum by (job, le) (rate(effloc_preprocess_duration_seconds_bucket[5m]))), "stage", "preprocess", "", "")
+          or label_replace(histogram_quantile(0.99, sum by (job, le) (rate(effloc_queue_duration_seconds_bucket[5m]))), "stage", "queue", "", "")
+          or label_replace(histogram_quantile(0.99, sum by (job, le) (rate(effloc_inference_duration_seconds_bucket[5m]))), "stage", "inference", "", "")
+      - record: effloc:batch_size:mean5m
+        expr: sum by (job) (rate(effloc_batch_size_sum[5m])) / sum by (job) (rate(effloc_batch_size_count[5m]))
+      - record: effloc:admission:ratio
+        expr: sum by (job) (effloc_admitted_requests) / sum by (job) (effloc_admission_capacity)
+
+  - name: effloc.alerts
+    rules:
+      - alert: EfflocTargetDown
+        expr: up{job="effloc"} == 0
+        for: 1m
+        labels: {severity: critical}
+        annotations:
+          summary: "effloc {{ $labels.instance }} cannot be scraped"
+          description: "Prometheus has not reached {{ $labels.instance }} for a minute: the pod is gone or hung."
+      - alert: EfflocNotReady
+        expr: effloc_ready == 0
+        for: 2m
+        labels: {severity: warning}
+        annotations:
+          summary: "effloc {{ $labels.instance }} is not ready"
+          description: "The model has not loaded and warmed up for 2 minutes (start-up takes ~2 s); /readyz answers 503."
+      - alert: EfflocOverloaded
+        expr: effloc:requests_overloaded:ratio_rate5m > 0.05
+        for: 5m
+        labels: {severity: warning}
+        annotations:
+          summary: "effloc {{ $labels.job }} refuses {{ $value | humanizePercentage }} of relocalizations with 503"
+          description: "More than 5% of requests found the service full for 5 minutes: add replicas (the HPA's maximum may be reached)."
+      - alert: EfflocLatencyHigh
+        expr: effloc:request_duration_seconds:p99_5m > 0.5
+        for: 10m
+        labels: {severity: warning}
+        annotations:
+          summary: "effloc {{ $labels.job }} p99 latency is {{ $value | humanizeDuration }}"
+          description: "The 99th percentile of relocalization time has been above 500 ms for 10 minutes (measured on 2 cores: ~25 ms for a lone request, ~220 ms with 16 concurrent clients per pod, BENCHMARKS.md)."
+      - alert: EfflocQueueNearCapacity
+        expr: effloc:admission:ratio > 0.8
+        for: 1m
+        labels: {severity: warning}
+        annotations:
+          summary: "effloc {{ $labels.job }} holds {{ $value | humanizePercentage }} of the requests it admits"
+          description: "Admitted requests have been above 80% of --queue-capacity for a minute: the next burst is answered 503."
+      - alert: EfflocInferenceFailures
+        expr: sum by (job, instance) (increase(effloc_inference_failures_total[5m])) > 0
+        labels: {severity: critical}
+        annotations:
+          summary: "effloc {{ $labels.instance }}: {{ $value }} inference batches failed in 5 minutes"
+          description: "ONNX Runtime failed or panicked on a batch; its requests were answered 500. See the pod's log (\"inference failed\")."

@@ -1,0 +1,118 @@
+"""The Kubernetes manifests: valid against the Kubernetes 1.37 schemas (strict: no
+unknown fields) and the Prometheus Operator's CRDs, and consistent with the image and
+the service they run."""
+
+import copy
+import json
+import re
+import subprocess
+
+import kubernetes_validate
+import pytest
+from conftest import BINARY, DEPLOY, ROOT, get, load_yaml
+
+KUBERNETES = DEPLOY / "kubernetes"
+VERSION = "1.37.0"
+NODE_VALIDATOR = DEPLOY / "tests/node/validate.mjs"
+OPERATOR_KINDS = {"ServiceMonitor", "PrometheusRule"}
+
+
+def manifests() -> dict[str, dict]:
+    listed = load_yaml(KUBERNETES / "kustomization.yaml")[0]["resources"]
+    out = {}
+    for name in listed:
+        for document in load_yaml(KUBERNETES / name):
+            out[document["kind"]] = document
+    return out
+
+
+def validate_operator_kind(document: dict) -> subprocess.CompletedProcess:
+    return subprocess.run(["node", str(NODE_VALIDATOR)], input=json.dumps(document), capture_output=True, text=True,
+                          cwd=NODE_VALIDATOR.parent)
+
+
+def test_the_kustomization_lists_every_manifest():
+    listed = load_yaml(KUBERNETES / "kustomization.yaml")[0]["resources"]
+    present = sorted(p.name for p in KUBERNETES.glob("*.yaml") if p.name != "kustomization.yaml")
+    assert sorted(listed) == present
+
+
+@pytest.mark.parametrize("kind", ["Deployment", "Service", "HorizontalPodAutoscaler", "PodDisruptionBudget",
+                                  "PersistentVolumeClaim"])
+def test_manifest_is_valid_against_the_kubernetes_schema(kind):
+    kubernetes_validate.validate(manifests()[kind], VERSION, strict=True)
+
+
+@pytest.mark.parametrize("kind", sorted(OPERATOR_KINDS))
+def test_operator_resource_is_valid_against_its_crd(kind):
+    run = validate_operator_kind(manifests()[kind])
+    assert run.returncode == 0, run.stderr
+
+
+def test_the_validators_reject_broken_manifests():
+    broken = copy.deepcopy(manifests()["Deployment"])
+    broken["spec"]["template"]["spec"]["containers"][0]["readinessProbes"] = {}
+    with pytest.raises(kubernetes_validate.ValidationError):
+        kubernetes_validate.validate(broken, VERSION, strict=True)
+    broken = copy.deepcopy(manifests()["Service"])
+    broken["spec"]["ports"][0]["port"] = "eighty"
+    with pytest.raises(kubernetes_validate.ValidationError):
+        kubernetes_validate.validate(broken, VERSION, strict=True)
+    monitor = copy.deepcopy(manifests()["ServiceMonitor"])
+    monitor["spec"]["endpoints"][0]["interval"] = "fifteen seconds"
+    assert validate_operator_kind(monitor).returncode == 1
+
+
+def test_the_prometheusrule_is_rules_yml():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("to_prometheusrule", DEPLOY / "prometheus/to-prometheusrule.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert (KUBERNETES / "prometheusrule.yaml").read_text() == module.render(), \
+        "rerun python3 deploy/prometheus/to-prometheusrule.py"
+    assert manifests()["PrometheusRule"]["spec"]["groups"] == \
+        load_yaml(DEPLOY / "prometheus/rules.yml")[0]["groups"]
+
+
+def container():
+    return manifests()["Deployment"]["spec"]["template"]["spec"]["containers"][0]
+
+
+def test_the_deployment_matches_the_image_and_the_service(effloc):
+    m = manifests()
+    pod = m["Deployment"]["spec"]["template"]["spec"]
+    c = container()
+    env = {e["name"]: e["value"] for e in c["env"]}
+    # Every setting is one `effloc serve` reads.
+    help_text = subprocess.run([str(BINARY), "serve", "--help"], capture_output=True, text=True).stdout
+    for name in env:
+        assert f"[env: {name}=" in help_text, f"{name} is not an effloc serve setting"
+    # The image's user.
+    dockerfile = (ROOT / "Dockerfile").read_text()
+    uid = int(re.search(r"useradd [^\n]*--uid (\d+)", dockerfile).group(1))
+    gid = int(re.search(r"groupadd [^\n]*--gid (\d+)", dockerfile).group(1))
+    assert (pod["securityContext"]["runAsUser"], pod["securityContext"]["runAsGroup"]) == (uid, gid)
+    # Ports: the addresses effloc listens on, named as the Service and ServiceMonitor use them.
+    ports = {p["name"]: p["containerPort"] for p in c["ports"]}
+    assert ports == {"http": int(env["EFFLOC_ADDR"].rsplit(":", 1)[1]), "grpc": int(env["EFFLOC_GRPC_ADDR"].rsplit(":", 1)[1])}
+    assert {p["targetPort"] for p in m["Service"]["spec"]["ports"]} == set(ports)
+    assert {e["port"] for e in m["ServiceMonitor"]["spec"]["endpoints"]} <= {p["name"] for p in m["Service"]["spec"]["ports"]}
+    # Probes hit routes that exist and answer as they should on a ready server.
+    for probe in ("startupProbe", "livenessProbe", "readinessProbe"):
+        path = c[probe]["httpGet"]["path"]
+        assert get(f"{effloc}{path}")[0] == 200, path
+    assert [e["path"] for e in m["ServiceMonitor"]["spec"]["endpoints"]] == ["/metrics"]
+    # Shutdown: preStop, then every admitted request answered, within the grace period.
+    grace = pod["terminationGracePeriodSeconds"]
+    assert grace > c["lifecycle"]["preStop"]["sleep"]["seconds"] + int(env["EFFLOC_REQUEST_TIMEOUT_MS"]) / 1000
+    # The model comes from the mounted volume.
+    mounts = {v["mountPath"]: v for v in c["volumeMounts"]}
+    assert env["EFFLOC_MODEL"].startswith("/models/") and mounts["/models"]["readOnly"]
+    assert c["securityContext"]["readOnlyRootFilesystem"] and "/tmp" in mounts
+    # Selectors select the pods.
+    labels = m["Deployment"]["spec"]["template"]["metadata"]["labels"]
+    for selector in (m["Service"]["spec"]["selector"], m["PodDisruptionBudget"]["spec"]["selector"]["matchLabels"],
+                     m["Deployment"]["spec"]["selector"]["matchLabels"]):
+        assert selector.items() <= labels.items()
+    assert m["HorizontalPodAutoscaler"]["spec"]["scaleTargetRef"]["name"] == m["Deployment"]["metadata"]["name"]

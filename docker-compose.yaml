@@ -1,0 +1,46 @@
+# effloc with a Prometheus scraping it and a Grafana showing the dashboard, for a
+# local look:   docker compose up --build   then
+#   http://localhost:8080/v1/relocalize (POST a JPEG or PNG), :50051 gRPC,
+#   http://localhost:9090 (Prometheus: targets, rules, alerts),
+#   http://localhost:3000 (Grafana, dashboard "effloc"; anonymous viewer).
+# Serve your own scene: put its export at models/effloc.onnx (mounted below).
+name: effloc
+services:
+  effloc:
+    build: {context: ., dockerfile: Dockerfile}
+    image: effloc:0.1.0
+    ports: ["8080:8080", "50051:50051"]
+    environment:
+      EFFLOC_MODEL: /models/effloc.onnx
+    volumes:
+      - ./models/zoo/synthetic-room.onnx:/models/effloc.onnx:ro
+    read_only: true
+    tmpfs: [/tmp]
+    stop_grace_period: 30s
+    healthcheck:
+      test: ["CMD", "curl", "-fsS", "http://127.0.0.1:8080/readyz"]
+      interval: 5s
+      timeout: 2s
+      retries: 3
+      start_period: 30s
+
+  prometheus:
+    image: prom/prometheus:v2.53.0
+    command: ["--config.file=/etc/prometheus/prometheus.yml", "--storage.tsdb.retention.time=2d"]
+    ports: ["9090:9090"]
+    volumes:
+      - ./deploy/prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - ./deploy/prometheus/rules.yml:/etc/prometheus/rules.yml:ro
+    depends_on: [effloc]
+
+  grafana:
+    image: grafana/grafana:11.1.0
+    ports: ["3000:3000"]
+    environment:
+      GF_AUTH_ANONYMOUS_ENABLED: "true"
+      GF_AUTH_ANONYMOUS_ORG_ROLE: Viewer
+      GF_DASHBOARDS_DEFAULT_HOME_DASHBOARD_PATH: /var/lib/grafana/dashboards/effloc-dashboard.json
+    volumes:
+      - ./deploy/grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./deploy/grafana/effloc-dashboard.json:/var/lib/grafana/dashboards/effloc-dashboard.json:ro
+    depends_on: [prometheus]
