@@ -198,12 +198,13 @@ components:
         timing: {$ref: "#/components/schemas/Timing"}
     ModelInfo:
       type: object
-      required: [name, variant, scene, trained, input, output, preprocessing, translation, metadata]
+      required: [name, variant, scene, trained, precision, input, output, preprocessing, translation, metadata]
       properties:
         name: {type: string}
         variant: {type: string}
         scene: {type: string}
         trained: {type: boolean}
+        precision: {type: string, enum: [fp32, int8], description: "int8: statically quantized (python -m effloc.export --precision int8)"}
         path: {type: string}
         input:
           type: object

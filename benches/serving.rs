@@ -24,10 +24,12 @@ struct Options {
     rounds: usize,
     seconds: u64,
     out: Option<PathBuf>,
+    /// Only the cheaper-poses comparison (`--cheaper-only`).
+    cheaper_only: bool,
 }
 
 fn options() -> Options {
-    let mut o = Options { rounds: 3, seconds: 8, out: None };
+    let mut o = Options { rounds: 3, seconds: 8, out: None, cheaper_only: false };
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut it = args.iter();
     while let Some(a) = it.next() {
@@ -35,6 +37,7 @@ fn options() -> Options {
             "--rounds" => o.rounds = it.next().expect("--rounds N").parse().expect("number"),
             "--seconds" => o.seconds = it.next().expect("--seconds N").parse().expect("number"),
             "--out" => o.out = Some(PathBuf::from(it.next().expect("--out FILE"))),
+            "--cheaper-only" => o.cheaper_only = true,
             _ => {} // cargo bench passes --bench
         }
     }
@@ -62,9 +65,13 @@ struct Guard(Child);
 
 /// `effloc serve` with its defaults (plus `extra`) on the benchmark's port.
 fn start_effloc(binary: &Path, extra: &[&str]) -> Guard {
+    start_effloc_on(binary, "models/effloc.onnx", extra)
+}
+
+fn start_effloc_on(binary: &Path, model: &str, extra: &[&str]) -> Guard {
     Guard(
         Command::new(binary)
-            .args(["serve", "--model", "models/effloc.onnx", "--addr", EFFLOC_ADDR, "--grpc-addr", "127.0.0.1:18051"])
+            .args(["serve", "--model", model, "--addr", EFFLOC_ADDR, "--grpc-addr", "127.0.0.1:18051"])
             .args(extra)
             .env("RUST_LOG", "warn")
             .stdout(Stdio::null())
@@ -175,21 +182,8 @@ fn machine() -> String {
     format!("{cores} cores ({model}), {mem_gib:.0} GiB, no GPU")
 }
 
-fn main() {
-    let o = options();
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    std::env::set_current_dir(root).unwrap();
-    let effloc = root.join("target/release/effloc");
-    assert!(effloc.is_file(), "build first: cargo build --release (scripts/bench.sh does)");
-
-    eprintln!("[bench] in-process ceiling");
-    let ceiling_out = Command::new(&effloc).args(["bench", "--json"]).output().expect("effloc bench");
-    assert!(ceiling_out.status.success(), "{}", String::from_utf8_lossy(&ceiling_out.stderr));
-    let report: effloc::bench::CeilingReport = serde_json::from_slice(&ceiling_out.stdout).expect("ceiling JSON");
-    let ceiling_md = report.markdown();
-
-    eprintln!("[bench] starting effloc and the Python peer");
-    let server = start_effloc(&effloc, &[]);
+/// The Python peer (bench/peer: FastAPI + ONNX Runtime) serving `model`.
+fn start_peer(model: &str) -> Guard {
     let peer = Guard(
         Command::new(".venv-peer/bin/uvicorn")
             .args([
@@ -205,13 +199,164 @@ fn main() {
                 "--log-level",
                 "warning",
             ])
-            .env("PEER_MODEL", "models/effloc.onnx")
+            .env("PEER_MODEL", model)
             .stdout(Stdio::null())
             .spawn()
             .expect("peer (.venv-peer: scripts/bench.sh makes it)"),
     );
-    wait_for(EFFLOC_ADDR, "/readyz", "effloc");
     wait_for(PEER_ADDR, "/livez", "the Python peer");
+    peer
+}
+
+fn ceiling(effloc: &Path, model: &str) -> effloc::bench::CeilingReport {
+    let out = Command::new(effloc).args(["bench", "--json", "--model", model]).output().expect("effloc bench");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).expect("ceiling JSON")
+}
+
+/// One served configuration of the cheaper-poses comparison.
+struct Config {
+    name: &'static str,
+    model: &'static str,
+    flags: &'static [&'static str],
+}
+
+/// The trained scene model in fp32 and int8, exact and DCT-scaled decoding; each
+/// against its in-process ceiling and the Python peer serving the same file; and the
+/// lone-request session against its absence at c=1. Returns markdown.
+fn cheaper_poses(effloc: &Path, o: &Options) -> String {
+    const FP32: &str = "models/zoo/synthetic-room.onnx";
+    const INT8: &str = "models/zoo/synthetic-room-int8.onnx";
+    let configs = [
+        Config { name: "fp32, exact decoding", model: FP32, flags: &["--jpeg-decoding", "exact"] },
+        Config { name: "fp32, DCT-scaled decoding", model: FP32, flags: &["--jpeg-decoding", "dct-scaled"] },
+        Config { name: "int8, exact decoding", model: INT8, flags: &["--jpeg-decoding", "exact"] },
+        Config { name: "int8, DCT-scaled decoding", model: INT8, flags: &["--jpeg-decoding", "dct-scaled"] },
+        Config {
+            name: "fp32, exact, no lone-request session",
+            model: FP32,
+            flags: &["--jpeg-decoding", "exact", "--lone-request-threads", "0"],
+        },
+    ];
+    let ceilings = [(FP32, ceiling(effloc, FP32)), (INT8, ceiling(effloc, INT8))];
+    let ceiling_of = |c: &Config| {
+        let r = &ceilings.iter().find(|(m, _)| *m == c.model).unwrap().1;
+        if c.flags.contains(&"dct-scaled") {
+            r.ceiling_dct_scaled
+        } else {
+            r.ceiling_exact
+        }
+    };
+    let mut c1: Vec<Vec<Run>> = vec![Vec::new(); configs.len()];
+    let mut c16: Vec<Vec<Run>> = vec![Vec::new(); configs.len()];
+    let mut peer16: Vec<Vec<Run>> = vec![Vec::new(); 2];
+    for round in 0..o.rounds {
+        for (i, c) in configs.iter().enumerate() {
+            let _server = start_effloc_on(effloc, c.model, c.flags);
+            wait_for(EFFLOC_ADDR, "/readyz", c.name);
+            wrk(EFFLOC_ADDR, 4, 2); // warm the allocator and caches
+            c1[i].push(wrk(EFFLOC_ADDR, 1, o.seconds));
+            c16[i].push(wrk(EFFLOC_ADDR, 16, o.seconds));
+            eprintln!(
+                "[bench] round {round} {:<38} c=1 p50 {:6.1} ms   c=16 {:6.1} req/s p99 {:6.1} ms",
+                c.name,
+                c1[i].last().unwrap().p50_ms,
+                c16[i].last().unwrap().rps,
+                c16[i].last().unwrap().p99_ms
+            );
+        }
+        for (j, model) in [FP32, INT8].iter().enumerate() {
+            let peer = start_peer(model);
+            wrk(PEER_ADDR, 4, 2);
+            peer16[j].push(wrk(PEER_ADDR, 16, o.seconds));
+            drop(peer);
+            eprintln!("[bench] round {round} peer on {model}: c=16 {:6.1} req/s", peer16[j].last().unwrap().rps);
+        }
+    }
+    let c1: Vec<Run> = c1.iter().map(|r| summarize(r)).collect();
+    let c16: Vec<Run> = c16.iter().map(|r| summarize(r)).collect();
+    let peer16: Vec<Run> = peer16.iter().map(|r| summarize(r)).collect();
+    let mut md = String::from(
+        "### Cheaper poses: precision and decoding, on the trained synthetic-room model\n\n\
+         | configuration | in-process ceiling img/s | c=16 req/s | vs ceiling | c=16 p99 ms \
+         | Python peer, same file, c=16 req/s | p99 ms | vs peer | c=1 p50 ms |\n\
+         | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
+    );
+    for (i, c) in configs.iter().enumerate() {
+        let peer = &peer16[usize::from(c.model == INT8)];
+        md.push_str(&format!(
+            "| {} | {:.1} | {:.1} | {:.2} x | {:.1} | {:.1} | {:.1} | {:.2} x, p99 {:.2} x | {:.1} |
+",
+            c.name,
+            ceiling_of(c),
+            c16[i].rps,
+            c16[i].rps / ceiling_of(c),
+            c16[i].p99_ms,
+            peer.rps,
+            peer.p99_ms,
+            c16[i].rps / peer.rps,
+            c16[i].p99_ms / peer.p99_ms,
+            c1[i].p50_ms
+        ));
+    }
+    let fp32 = &ceilings[0].1;
+    let pre_ms = fp32.preprocess.iter().find(|r| r.frame == "plaza_1280x960_q90.jpg").unwrap().exact_cpu_ms;
+    let two_threads =
+        fp32.inference.iter().find(|r| r.batch == 1 && r.intra_threads == 2 && !r.spinning).unwrap().wall_ms_per_batch;
+    let best = (0..4).max_by(|&a, &b| c16[a].rps.partial_cmp(&c16[b].rps).unwrap()).unwrap();
+    md.push_str(&format!(
+        "\nc=1: p50 {:.1} ms with the lone-request session vs {:.1} ms without; preprocessing ({pre_ms:.1} ms) + \
+         two-thread batch-1 inference ({two_threads:.1} ms) = {:.1} ms: {:.2} x.\n\
+         Fastest at c=16: {} at {:.1} req/s = {:.2} x the fp32 peer (accuracy of each configuration: \
+         `python -m effloc.served_accuracy`, BENCHMARKS.md).\n",
+        c1[0].p50_ms,
+        c1[4].p50_ms,
+        pre_ms + two_threads,
+        c1[0].p50_ms / (pre_ms + two_threads),
+        configs[best].name,
+        c16[best].rps,
+        c16[best].rps / peer16[0].rps
+    ));
+    for (model, report) in &ceilings {
+        md.push_str(&format!(
+            "
+#### In-process ceiling of `{model}`
+
+{}",
+            report.markdown()
+        ));
+    }
+    md
+}
+
+fn main() {
+    let o = options();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    std::env::set_current_dir(root).unwrap();
+    let effloc = root.join("target/release/effloc");
+    assert!(effloc.is_file(), "build first: cargo build --release (scripts/bench.sh does)");
+    if o.cheaper_only {
+        let md = cheaper_poses(&effloc, &o);
+        println!("{md}");
+        if let Some(out) = o.out {
+            if let Some(dir) = out.parent() {
+                std::fs::create_dir_all(dir).expect("create --out's folder");
+            }
+            std::fs::write(&out, &md).expect("write --out");
+        }
+        return;
+    }
+
+    eprintln!("[bench] in-process ceiling");
+    let ceiling_out = Command::new(&effloc).args(["bench", "--json"]).output().expect("effloc bench");
+    assert!(ceiling_out.status.success(), "{}", String::from_utf8_lossy(&ceiling_out.stderr));
+    let report: effloc::bench::CeilingReport = serde_json::from_slice(&ceiling_out.stdout).expect("ceiling JSON");
+    let ceiling_md = report.markdown();
+
+    eprintln!("[bench] starting effloc and the Python peer");
+    let server = start_effloc(&effloc, &["--jpeg-decoding", "exact"]);
+    let peer = start_peer("models/effloc.onnx");
+    wait_for(EFFLOC_ADDR, "/readyz", "effloc");
 
     let pid = server.0.id();
     let mut effloc_runs: Vec<Vec<Run>> = vec![Vec::new(); CONCURRENCY.len()];
@@ -258,8 +403,8 @@ fn main() {
     drop(server);
 
     // The opt-in DCT-scaled decoding, served the same way at c=16.
-    let scaled_server = start_effloc(&effloc, &["--dct-scaling"]);
-    wait_for(EFFLOC_ADDR, "/readyz", "effloc --dct-scaling");
+    let scaled_server = start_effloc(&effloc, &["--jpeg-decoding", "dct-scaled"]);
+    wait_for(EFFLOC_ADDR, "/readyz", "effloc --jpeg-decoding dct-scaled");
     let mut scaled_runs = Vec::new();
     let mut peer_c16 = Vec::new();
     for _ in 0..o.rounds {
@@ -312,7 +457,7 @@ fn main() {
     let r_p50 = e[0].p50_ms / (pre_ms + infer1_ms);
     let growth = rss_tenth_k - rss_first_k.1;
     md.push_str(&format!(
-        "\nWith `--dct-scaling` (opt-in), c=16: {:.1} req/s, p50 {:.1} ms, p99 {:.1} ms, {} errors; the Python peer in the same \
+        "\nWith DCT-scaled decoding (`--jpeg-decoding dct-scaled`, the default since the cheaper-poses measurements), c=16: {:.1} req/s, p50 {:.1} ms, p99 {:.1} ms, {} errors; the Python peer in the same \
          interleaved runs: {:.1} req/s ({:.2} x).\n",
         scaled.rps, scaled.p50_ms, scaled.p99_ms, scaled.errors, peer_again.rps, scaled.rps / peer_again.rps));
     md.push_str(&format!(
@@ -339,6 +484,8 @@ fn main() {
     ));
     md.push_str("\n### In-process ceiling\n\n");
     md.push_str(&ceiling_md);
+    md.push('\n');
+    md.push_str(&cheaper_poses(&effloc, &o));
     println!("{md}");
     if let Some(out) = o.out {
         std::fs::write(&out, &md).expect("write --out");

@@ -5,9 +5,15 @@
 //! most `max_delay` (counted from the oldest job's arrival) for more. Jobs whose
 //! client went away or whose deadline passed are dropped before they cost inference.
 //! Closing the queue lets the workers finish every job already in it, then exit.
+//!
+//! A lone request (a batch of one, nothing else waiting, no other worker running)
+//! goes to the lone-request session when there is one: it has more intra-op threads,
+//! so an idle service answers one client on every core. Under load the workers' own
+//! one-thread sessions run everything, which is what throughput wants.
 
 use std::collections::VecDeque;
 use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -15,7 +21,7 @@ use std::time::{Duration, Instant};
 use tokio::sync::oneshot;
 
 use crate::metrics::{DropReason, Metrics};
-use crate::model::{Engine, OUTPUT_WIDTH};
+use crate::model::{Engine, Engines, OUTPUT_WIDTH};
 
 #[derive(Debug, Clone, Copy)]
 pub struct BatchConfig {
@@ -98,20 +104,22 @@ pub struct Batcher {
 }
 
 impl Batcher {
-    pub fn start(engines: Vec<Engine>, config: BatchConfig, metrics: Arc<Metrics>) -> Batcher {
+    pub fn start(engines: Engines, config: BatchConfig, metrics: Arc<Metrics>) -> Batcher {
         assert!(config.max_batch >= 1, "max_batch must be at least 1");
         let queue = Arc::new(Queue {
             state: Mutex::new(QueueState { jobs: VecDeque::new(), closed: false }),
             changed: Condvar::new(),
         });
+        let shared = Arc::new(Shared { lone: engines.lone.map(Mutex::new), running: AtomicUsize::new(0) });
         let workers = engines
+            .workers
             .into_iter()
             .enumerate()
             .map(|(i, engine)| {
-                let (queue, metrics) = (queue.clone(), metrics.clone());
+                let (queue, metrics, shared) = (queue.clone(), metrics.clone(), shared.clone());
                 std::thread::Builder::new()
                     .name(format!("effloc-infer-{i}"))
-                    .spawn(move || run_worker(engine, &queue, config, &metrics))
+                    .spawn(move || run_worker(engine, &queue, config, &metrics, &shared))
                     .expect("spawn inference thread")
             })
             .collect();
@@ -143,7 +151,14 @@ impl Batcher {
     }
 }
 
-fn run_worker(mut engine: Engine, queue: &Queue, config: BatchConfig, metrics: &Metrics) {
+/// What the workers share besides the queue.
+struct Shared {
+    lone: Option<Mutex<Engine>>,
+    /// Workers running a batch now.
+    running: AtomicUsize,
+}
+
+fn run_worker(mut engine: Engine, queue: &Queue, config: BatchConfig, metrics: &Metrics, shared: &Shared) {
     let mut input = Vec::with_capacity(config.max_batch * engine.spec().image_len());
     while let Some((jobs, waiting)) = queue.next_batch(config) {
         metrics.queue_depth().set(waiting as i64);
@@ -173,7 +188,19 @@ fn run_worker(mut engine: Engine, queue: &Queue, config: BatchConfig, metrics: &
         let started = Instant::now();
         // A failing (or panicking) run answers its own batch with an error; the
         // worker, and the server, keep serving.
-        let result = catch_unwind(AssertUnwindSafe(|| engine.run(&input, jobs.len())));
+        let others_running = shared.running.fetch_add(1, Ordering::SeqCst) > 0;
+        // Alone in every sense: one job, none waiting, no other batch running.
+        let lone = (jobs.len() == 1 && waiting == 0 && !others_running)
+            .then(|| shared.lone.as_ref().and_then(|m| m.try_lock().ok()))
+            .flatten();
+        if lone.is_some() {
+            metrics.lone_batch();
+        }
+        let result = catch_unwind(AssertUnwindSafe(|| match lone {
+            Some(mut lone_engine) => lone_engine.run(&input, jobs.len()),
+            None => engine.run(&input, jobs.len()),
+        }));
+        shared.running.fetch_sub(1, Ordering::SeqCst);
         let inference = started.elapsed();
         metrics.observe_batch(jobs.len(), inference);
         let batch_size = jobs.len();

@@ -33,6 +33,12 @@ pub enum Command {
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum JpegDecoding {
+    DctScaled,
+    Exact,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum LogFormat {
     Text,
     Json,
@@ -58,6 +64,12 @@ pub struct EngineArgs {
     /// ONNX Runtime intra-op threads per session.
     #[arg(long, env = "EFFLOC_INTRA_THREADS", default_value_t = 1)]
     pub intra_threads: usize,
+    /// Intra-op threads of an extra session that runs a lone request (a batch of one,
+    /// nothing else queued or running) on every core the workers use. Default: workers
+    /// x intra-op threads; 0 (or <= --intra-threads): no such session. Under load the
+    /// workers' own sessions run everything.
+    #[arg(long, env = "EFFLOC_LONE_REQUEST_THREADS")]
+    pub lone_request_threads: Option<usize>,
     /// Let ONNX Runtime's idle threads spin-wait (steals cores from decoding).
     #[arg(long, env = "EFFLOC_SPINNING", default_value_t = false)]
     pub spinning: bool,
@@ -82,10 +94,15 @@ pub struct EngineArgs {
     /// Smallest accepted shorter side, in pixels.
     #[arg(long, env = "EFFLOC_MIN_IMAGE_SIDE", default_value_t = 32)]
     pub min_image_side: u32,
-    /// Decode JPEGs at a reduced DCT scale (n/8, shorter side kept >= the model's
-    /// resize size): faster, but pixels are no longer identical to the PyTorch
-    /// reference's (see BENCHMARKS.md for the speed and the pose difference).
-    #[arg(long, env = "EFFLOC_DCT_SCALING", default_value_t = false)]
+    /// How JPEGs are decoded. dct-scaled: at a reduced DCT scale (n/8, shorter side
+    /// kept >= the model's resize), ~1.8x cheaper at 1280x960; on the trained
+    /// synthetic room it moved served poses by 0.001-0.003 m / 0.12-0.18 deg (median),
+    /// far inside training's run-to-run noise (BENCHMARKS.md). exact: pixels
+    /// identical to the PyTorch reference's.
+    #[arg(long, env = "EFFLOC_JPEG_DECODING", value_enum, default_value = "dct-scaled")]
+    pub jpeg_decoding: JpegDecoding,
+    /// Older spelling of `--jpeg-decoding dct-scaled` (now the default).
+    #[arg(long, hide = true)]
     pub dct_scaling: bool,
     /// Time a request may take from arrival to answer.
     #[arg(long, env = "EFFLOC_REQUEST_TIMEOUT_MS", default_value_t = 10_000)]

@@ -52,7 +52,7 @@ fn tokio_runtime() -> anyhow::Result<tokio::runtime::Runtime> {
 /// All images go through the service at once, so they batch as a server's would.
 async fn predict(args: PredictArgs) -> anyhow::Result<()> {
     let engines = server::load_engines(&args.engine)?;
-    let spec = Arc::new(engines[0].spec().clone());
+    let spec = Arc::new(engines.spec().clone());
     let service =
         Arc::new(Relocalizer::start(engines, spec, server::service_config(&args.engine), Arc::new(Metrics::new())));
     let tasks: Vec<_> = args

@@ -4,8 +4,8 @@
 use std::time::Duration;
 
 use prometheus::{
-    Encoder, GaugeVec, Histogram, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, IntGaugeVec, Opts, Registry,
-    TextEncoder,
+    Encoder, GaugeVec, Histogram, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge, IntGaugeVec, Opts,
+    Registry, TextEncoder,
 };
 
 use crate::model::ModelSpec;
@@ -50,6 +50,7 @@ pub struct Metrics {
     inference_failures: IntCounterVec,
     admitted: IntGauge,
     admission_capacity: IntGauge,
+    lone_batches: IntCounter,
     ready: IntGauge,
     model_info: GaugeVec,
 }
@@ -102,9 +103,14 @@ impl Metrics {
         let admission_capacity =
             IntGauge::new("effloc_admission_capacity", "Requests admitted at once (--queue-capacity)")
                 .expect("valid gauge");
+        let lone_batches = IntCounter::new(
+            "effloc_lone_request_batches_total",
+            "Batches of one run on the lone-request session (more threads: nothing else was running)",
+        )
+        .expect("valid counter");
         let model_info = GaugeVec::new(
             Opts::new("effloc_model_info", "The loaded model (value 1)"),
-            &["name", "variant", "scene", "trained"],
+            &["name", "variant", "scene", "trained", "precision"],
         )
         .expect("valid gauge");
         let queue_depth =
@@ -124,6 +130,7 @@ impl Metrics {
             Box::new(inference_failures.clone()),
             Box::new(admitted.clone()),
             Box::new(admission_capacity.clone()),
+            Box::new(lone_batches.clone()),
             Box::new(model_info.clone()),
             Box::new(queue_depth.clone()),
             Box::new(ready.clone()),
@@ -158,6 +165,7 @@ impl Metrics {
             inference_failures,
             admitted,
             admission_capacity,
+            lone_batches,
             ready,
             model_info,
         }
@@ -166,7 +174,13 @@ impl Metrics {
     pub fn set_model(&self, spec: &ModelSpec) {
         let trained = if spec.trained { "true" } else { "false" };
         self.model_info
-            .with_label_values(&[spec.name.as_str(), spec.variant.as_str(), spec.scene.as_str(), trained])
+            .with_label_values(&[
+                spec.name.as_str(),
+                spec.variant.as_str(),
+                spec.scene.as_str(),
+                trained,
+                spec.precision.as_str(),
+            ])
             .set(1.0);
     }
 
@@ -205,6 +219,10 @@ impl Metrics {
 
     pub fn inference_failed(&self, panicked: bool) {
         self.inference_failures.with_label_values(&[if panicked { "panic" } else { "error" }]).inc();
+    }
+
+    pub fn lone_batch(&self) {
+        self.lone_batches.inc();
     }
 
     pub fn admitted(&self) -> &IntGauge {

@@ -41,6 +41,8 @@ pub struct ModelSpec {
     pub variant: String,
     pub scene: String,
     pub trained: bool,
+    /// `fp32` or `int8` (quantized); files exported before the key existed are fp32.
+    pub precision: String,
     /// Network input: [N, 3, input_size, input_size].
     pub input_size: u32,
     /// Shorter-side resize before the centre crop.
@@ -65,6 +67,7 @@ impl ModelSpec {
             "variant": self.variant,
             "scene": self.scene,
             "trained": self.trained,
+            "precision": self.precision,
             "path": self.path,
             "input": {"name": self.input_name, "shape": ["batch", 3, self.input_size, self.input_size], "dtype": "float32"},
             "output": {"name": self.output_name, "shape": ["batch", 6], "dtype": "float32", "layout": self.output_layout},
@@ -133,6 +136,10 @@ impl ModelSpec {
             "false" => false,
             other => return Err(bad(format!("`effloc.trained` = {other:?}, expected true or false"))),
         };
+        let precision = metadata.get("effloc.precision").cloned().unwrap_or_else(|| "fp32".to_string());
+        if precision != "fp32" && precision != "int8" {
+            return Err(bad(format!("`effloc.precision` = {precision:?}, expected fp32 or int8")));
+        }
         let (input_name, output_name) = check_signature(session, input_size).map_err(bad)?;
         let f32s = |v: [f64; 3]| v.map(|x| x as f32);
         Ok(ModelSpec {
@@ -141,6 +148,7 @@ impl ModelSpec {
             variant: get("effloc.variant")?,
             scene: get("effloc.scene")?,
             trained,
+            precision,
             input_size,
             resize,
             crop,
@@ -202,6 +210,19 @@ fn check_signature(session: &Session, size: u32) -> Result<(String, String), Str
 pub struct EngineOptions {
     pub intra_threads: usize,
     pub spinning: bool,
+}
+
+/// The sessions the batcher runs: one per inference worker, and optionally one with
+/// more intra-op threads for a batch of one that arrives when nothing else runs.
+pub struct Engines {
+    pub workers: Vec<Engine>,
+    pub lone: Option<Engine>,
+}
+
+impl Engines {
+    pub fn spec(&self) -> &ModelSpec {
+        self.workers[0].spec()
+    }
 }
 
 /// One ONNX Runtime session. `Session::run` takes `&mut self`: one engine per worker.

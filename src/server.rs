@@ -10,15 +10,15 @@ use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 
 use crate::batcher::BatchConfig;
-use crate::cli::{EngineArgs, ServeArgs};
+use crate::cli::{EngineArgs, JpegDecoding, ServeArgs};
 use crate::decode::ImageLimits;
 use crate::metrics::Metrics;
-use crate::model::{Engine, EngineOptions};
+use crate::model::{Engine, EngineOptions, Engines};
 use crate::service::{AppState, Relocalizer, ServiceConfig};
 use crate::{grpc, http, runtime};
 
-/// Loads one engine per inference worker.
-pub fn load_engines(args: &EngineArgs) -> anyhow::Result<Vec<Engine>> {
+/// Loads one engine per inference worker, and the lone-request engine.
+pub fn load_engines(args: &EngineArgs) -> anyhow::Result<Engines> {
     anyhow::ensure!(args.inference_workers >= 1, "--inference-workers must be at least 1");
     anyhow::ensure!(args.intra_threads >= 1, "--intra-threads must be at least 1");
     anyhow::ensure!(args.max_batch >= 1, "--max-batch must be at least 1");
@@ -26,7 +26,16 @@ pub fn load_engines(args: &EngineArgs) -> anyhow::Result<Vec<Engine>> {
     let (env, library) = runtime::init(args.runtime.onnxruntime_lib.as_deref())?;
     tracing::debug!(library = %library.display(), "ONNX Runtime loaded");
     let options = EngineOptions { intra_threads: args.intra_threads, spinning: args.spinning };
-    (0..args.inference_workers).map(|_| Engine::load(&env, &args.model, options).map_err(anyhow::Error::from)).collect()
+    let workers =
+        (0..args.inference_workers).map(|_| Engine::load(&env, &args.model, options)).collect::<Result<Vec<_>, _>>()?;
+    let lone_threads = args.lone_request_threads.unwrap_or(args.inference_workers * args.intra_threads);
+    let lone = (lone_threads > args.intra_threads)
+        .then(|| {
+            let options = EngineOptions { intra_threads: lone_threads, ..options };
+            Engine::load(&env, &args.model, options)
+        })
+        .transpose()?;
+    Ok(Engines { workers, lone })
 }
 
 pub fn service_config(args: &EngineArgs) -> ServiceConfig {
@@ -36,15 +45,16 @@ pub fn service_config(args: &EngineArgs) -> ServiceConfig {
         preprocess_workers: args.preprocess_workers,
         request_timeout: Duration::from_millis(args.request_timeout_ms),
         limits: ImageLimits { max_pixels: args.max_pixels, min_side: args.min_image_side },
-        dct_scaling: args.dct_scaling,
+        dct_scaling: args.jpeg_decoding == JpegDecoding::DctScaled || args.dct_scaling,
     }
 }
 
 pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let engines = load_engines(&args.engine)?;
-    let spec = Arc::new(engines[0].spec().clone());
+    let spec = Arc::new(engines.spec().clone());
     tracing::info!(model = %spec.path.display(), name = %spec.name, variant = %spec.variant, scene = %spec.scene,
-                   trained = spec.trained, input_size = spec.input_size, workers = engines.len(), "model loaded");
+                   trained = spec.trained, precision = %spec.precision, input_size = spec.input_size,
+                   workers = engines.workers.len(), lone_request_session = engines.lone.is_some(), "model loaded");
     if !spec.trained {
         tracing::warn!(
             "the model is NOT trained (seeded random weights): its poses are meaningless; \
@@ -80,12 +90,15 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-async fn warm_up(mut engines: Vec<Engine>, args: ServeArgs, metrics: Arc<Metrics>, state: Arc<AppState>) {
+async fn warm_up(mut engines: Engines, args: ServeArgs, metrics: Arc<Metrics>, state: Arc<AppState>) {
     let started = Instant::now();
     let (runs, max_batch) = (args.warmup_runs, args.engine.max_batch);
     let result = tokio::task::spawn_blocking(move || {
-        for engine in &mut engines {
+        for engine in &mut engines.workers {
             engine.warm_up(&[1, max_batch], runs)?;
+        }
+        if let Some(lone) = &mut engines.lone {
+            lone.warm_up(&[1], runs)?;
         }
         Ok::<_, anyhow::Error>(engines)
     })

@@ -11,7 +11,7 @@ use tokio::sync::{oneshot, watch, Semaphore};
 use crate::batcher::{BatchConfig, Batcher, InferenceError, Job};
 use crate::decode::ImageLimits;
 use crate::metrics::{GaugeGuard, Metrics};
-use crate::model::{Engine, ModelSpec};
+use crate::model::{Engines, ModelSpec};
 use crate::pose::Pose;
 use crate::preprocess::{PreprocessError, Preprocessor};
 
@@ -98,12 +98,7 @@ fn ms(d: Duration) -> f64 {
 
 impl Relocalizer {
     /// `spec` is the engines' model (the front ends share the same `Arc`).
-    pub fn start(
-        engines: Vec<Engine>,
-        spec: Arc<ModelSpec>,
-        config: ServiceConfig,
-        metrics: Arc<Metrics>,
-    ) -> Relocalizer {
+    pub fn start(engines: Engines, spec: Arc<ModelSpec>, config: ServiceConfig, metrics: Arc<Metrics>) -> Relocalizer {
         metrics.set_admission_capacity(config.queue_capacity);
         Relocalizer {
             preprocessor: Preprocessor::new(&spec, config.limits).with_dct_scaling(config.dct_scaling),

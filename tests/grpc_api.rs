@@ -264,7 +264,11 @@ async fn metrics_have_a_protocol_dimension_and_pass_promtool() {
         r#"effloc_requests_total{endpoint="/v1/relocalize",protocol="http",status="200"} 1"#,
         r#"effloc_requests_total{endpoint="/v1/relocalize",protocol="http",status="400"} 1"#,
         r#"effloc_request_duration_seconds_count{protocol="grpc"} 1"#,
-        r#"effloc_model_info{name="effloc-tiny-fixture",scene="fixture",trained="false",variant="tiny"} 1"#,
+        r#"effloc_model_info{name="effloc-tiny-fixture",precision="fp32",scene="fixture",trained="false",variant="tiny"} 1"#,
+        // One request at a time: each ran alone, on the lone-request session.
+        "effloc_lone_request_batches_total 2",
+        r#"effloc_inference_failures_total{kind="error"} 0"#,
+        "effloc_admission_capacity 64",
     ] {
         assert!(text.lines().any(|l| l == sample), "missing `{sample}` in\n{text}");
     }

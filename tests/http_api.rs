@@ -74,6 +74,32 @@ async fn poses_match_the_golden_pytorch_outputs() {
 }
 
 #[tokio::test(flavor = "multi_thread")]
+async fn by_default_jpegs_are_decoded_at_a_reduced_dct_scale_and_pngs_exactly() {
+    let model = common::fixtures().join("tiny.onnx").display().to_string();
+    let server = Server::start_with(&["--model".into(), model]);
+    server.wait_ready().await;
+    let client = Client::new();
+    let (mut jpeg_moved, mut png_moved) = (0f64, 0f64);
+    for frame in golden() {
+        let png = frame.file.ends_with(".png");
+        let (status, _, body) =
+            post(&client, &server, if png { "image/png" } else { JPEG }, fixture(&frame.file)).await;
+        assert_eq!(status, 200, "{}: {body}", frame.file);
+        let moved =
+            (0..3).map(|i| (body["position"][i].as_f64().unwrap() - frame.position[i]).abs()).fold(0f64, f64::max);
+        if png {
+            png_moved = png_moved.max(moved);
+        } else {
+            jpeg_moved = jpeg_moved.max(moved);
+        }
+    }
+    // The random tiny model amplifies pixel changes; a trained one moved by ~1 mm
+    // (BENCHMARKS.md). Here it only has to show which path ran.
+    assert!(png_moved <= 1e-4, "PNGs are decoded exactly: moved {png_moved}");
+    assert!(jpeg_moved > 1e-4, "JPEGs decoded at a reduced scale should differ from the exact reference");
+}
+
+#[tokio::test(flavor = "multi_thread")]
 async fn multipart_and_octet_stream_uploads_give_the_same_pose() {
     let server = Server::start(&[]);
     server.wait_ready().await;
@@ -115,6 +141,8 @@ async fn responses_validate_against_openapi() {
     let info = openapi_validator("ModelInfo");
     assert!(info.is_valid(&models["models"][0]), "{models}");
     assert_eq!(models["models"][0]["metadata"]["effloc.variant"], "tiny");
+    // A file exported before `effloc.precision` existed is fp32.
+    assert_eq!(models["models"][0]["precision"], "fp32");
     assert_eq!(models["models"][0]["translation"]["std"], serde_json::json!([8.0, 4.0, 0.5]));
 
     let ready: Value = client.get(server.url("/readyz")).send().await.unwrap().json().await.unwrap();
@@ -177,7 +205,18 @@ async fn inference_failure_is_a_500_and_the_server_keeps_serving() {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn concurrent_clients_form_batches_and_batching_changes_no_result() {
-    let server = Server::start(&["--max-batch", "8", "--max-delay-ms", "20", "--inference-workers", "1"]);
+    // One worker (so batches form), and a lone-request session all the same (the
+    // default would give one worker none: 1 x 1 thread is no more than its own).
+    let server = Server::start(&[
+        "--max-batch",
+        "8",
+        "--max-delay-ms",
+        "20",
+        "--inference-workers",
+        "1",
+        "--lone-request-threads",
+        "2",
+    ]);
     server.wait_ready().await;
     let client = Client::new();
     let files =
@@ -214,6 +253,10 @@ async fn concurrent_clients_form_batches_and_batching_changes_no_result() {
     let (batches, images) =
         (metric(&metrics, "effloc_batch_size_count").unwrap(), metric(&metrics, "effloc_batch_size_sum").unwrap());
     assert!(images > batches, "metrics show no batching: {images} images in {batches} batches");
+    // The four lone requests ran on the two-thread lone-request session, the batches on
+    // the worker's own: the results above agree to 1e-5 across both.
+    let lone = metric(&metrics, "effloc_lone_request_batches_total").unwrap();
+    assert!((4.0..batches).contains(&lone), "{lone} lone batches of {batches}");
     assert_eq!(
         metric(&metrics, r#"effloc_requests_total{endpoint="/v1/relocalize",protocol="http",status="200"}"#),
         Some(36.0)
@@ -430,4 +473,16 @@ async fn a_trickling_upload_times_out_with_408() {
     assert!(text.starts_with("HTTP/1.1 408"), "{text}");
     assert!(text.contains("body_timeout"), "{text}");
     assert_still_serving(&Client::new(), &server).await;
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn without_a_lone_request_session_every_batch_runs_on_the_workers() {
+    let server = Server::start(&["--lone-request-threads", "0"]);
+    server.wait_ready().await;
+    let client = Client::new();
+    let (status, _, _) = post(&client, &server, JPEG, fixture("street_640x480_q90.jpg")).await;
+    assert_eq!(status, StatusCode::OK);
+    let metrics = client.get(server.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    assert_eq!(metric(&metrics, "effloc_lone_request_batches_total"), Some(0.0));
+    assert_eq!(metric(&metrics, "effloc_batch_size_count"), Some(1.0));
 }

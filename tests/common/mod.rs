@@ -67,9 +67,11 @@ pub struct Server {
 
 impl Server {
     /// Starts the tiny fixture model with `extra` flags and waits for "listening".
+    /// Exact JPEG decoding: these tests compare with the PyTorch reference bit for bit.
     pub fn start(extra: &[&str]) -> Server {
         let model = fixtures().join("tiny.onnx");
-        let mut args: Vec<String> = vec!["--model".into(), model.display().to_string()];
+        let mut args: Vec<String> =
+            vec!["--model".into(), model.display().to_string(), "--jpeg-decoding".into(), "exact".into()];
         args.extend(extra.iter().map(|s| s.to_string()));
         Server::start_with(&args)
     }
