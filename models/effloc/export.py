@@ -2,6 +2,8 @@
 
     python -m effloc.export --variant effloc [--checkpoint ckpt.pt] [--pose-stats FILE]
                             [--scene NAME] --out models/effloc.onnx
+    python -m effloc.export --checkpoint runs/room/last.pth --precision int8 \
+                            --calibration data/room --format 7scenes --out effloc-int8.onnx
 
 Everything the service needs to use the model correctly travels in the file's
 metadata_props (keys `effloc.*`, see METADATA_KEYS): input size, resize and crop,
@@ -21,7 +23,9 @@ import timm
 import torch
 from safetensors.torch import save_file
 
+from .data.layouts import FORMATS, add_dataset_options, dataset_options
 from .model import VARIANTS, EffLoc, random_model
+from .quantize import DEFAULT_KEEP_FP32
 
 FORMAT_VERSION = "1"
 OUTPUT_LAYOUT = "t_norm_x,t_norm_y,t_norm_z,log_q_x,log_q_y,log_q_z"
@@ -34,7 +38,7 @@ METADATA_KEYS = (
     "effloc.resize", "effloc.crop", "effloc.interpolation", "effloc.mean", "effloc.std",
     "effloc.translation_mean", "effloc.translation_std", "effloc.scene",
     "effloc.output_layout", "effloc.trained", "effloc.seed", "effloc.exporter",
-    "effloc.torch_version", "effloc.timm_version", "effloc.onnx_version",
+    "effloc.torch_version", "effloc.timm_version", "effloc.onnx_version", "effloc.precision",
 )
 
 
@@ -60,6 +64,7 @@ def build_metadata(*, name: str, variant: str, img_size: int, resize: int, mean,
         "effloc.torch_version": torch.__version__,
         "effloc.timm_version": timm.__version__,
         "effloc.onnx_version": onnx.__version__,
+        "effloc.precision": "fp32",
     }
     assert tuple(meta) == METADATA_KEYS
     return meta
@@ -193,13 +198,50 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--exporter", choices=["legacy", "dynamo"], default="legacy",
                         help="torch.onnx exporter: legacy (opset 17, ~7 s) or dynamo (opset 18, ~40 s)")
     parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--precision", choices=["fp32", "int8"], default="fp32",
+                        help="int8: ONNX Runtime static quantization, calibrated on --calibration's training images")
+    parser.add_argument("--calibration", help="int8: the dataset whose training images calibrate the ranges")
+    parser.add_argument("--format", choices=sorted(FORMATS), help="int8: the calibration dataset's layout")
+    parser.add_argument("--calibration-images", type=int, default=64, help="int8: how many (spread over the split)")
+    parser.add_argument("--keep-fp32", default=",".join(DEFAULT_KEEP_FP32),
+                        help="int8: what stays float, comma-separated: depthwise (the depthwise convolutions) and "
+                             "parts of node names (stages.2: the last stage; /pose: the regressor); '' for nothing "
+                             "(default: %(default)s, from Table-I errors, BENCHMARKS.md)")
+    add_dataset_options(parser)
     args = parser.parse_args(argv)
+    if args.precision == "int8" and not (args.calibration and args.format):
+        parser.error("--precision int8 needs --calibration DIR and --format")
     started = time.perf_counter()
-    meta = export(variant=args.variant, out=args.out, checkpoint=args.checkpoint, pose_stats=args.pose_stats,
-                  scene=args.scene, name=args.name, img_size=args.img_size, resize=args.resize,
-                  seed=args.seed, exporter=args.exporter)
-    print(f"wrote {args.out} and {args.out.with_suffix('.safetensors')} in {time.perf_counter() - started:.1f} s "
-          f"(variant {meta['effloc.variant']}, trained {meta['effloc.trained']})", file=sys.stderr)
+    if args.precision == "fp32":
+        meta = export(variant=args.variant, out=args.out, checkpoint=args.checkpoint, pose_stats=args.pose_stats,
+                      scene=args.scene, name=args.name, img_size=args.img_size, resize=args.resize,
+                      seed=args.seed, exporter=args.exporter)
+        print(f"wrote {args.out} and {args.out.with_suffix('.safetensors')} in {time.perf_counter() - started:.1f} s "
+              f"(variant {meta['effloc.variant']}, trained {meta['effloc.trained']})", file=sys.stderr)
+        return 0
+    import tempfile
+
+    from .data.frame import DatasetError
+    from .data.layouts import read_dataset
+    from .quantize import calibration_batches, quantize_int8
+
+    with tempfile.TemporaryDirectory() as tmp:
+        fp32 = Path(tmp) / "fp32.onnx"
+        meta = export(variant=args.variant, out=fp32, checkpoint=args.checkpoint, pose_stats=args.pose_stats,
+                      scene=args.scene, name=args.name, img_size=args.img_size, resize=args.resize,
+                      seed=args.seed, exporter=args.exporter)
+        try:
+            scene = read_dataset(args.format, args.calibration, **dataset_options(args))
+        except DatasetError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        batches = calibration_batches(scene.train, int(meta["effloc.resize"]), int(meta["effloc.crop"]),
+                                      Path(args.calibration) / ".effloc-cache", args.calibration_images,
+                                      json.loads(meta["effloc.mean"]), json.loads(meta["effloc.std"]))
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        meta = quantize_int8(fp32, args.out, batches, keep_fp32=tuple(k for k in args.keep_fp32.split(",") if k))
+    print(f"wrote {args.out} in {time.perf_counter() - started:.1f} s (int8, {meta['effloc.quantization']})",
+          file=sys.stderr)
     return 0
 
 

@@ -38,14 +38,15 @@ def free_port() -> int:
 class Service:
     """`effloc serve` on loopback for the duration of a `with` block."""
 
-    def __init__(self, binary: str | Path, model: str | Path, ready_timeout: float = 120.0):
+    def __init__(self, binary: str | Path, model: str | Path, ready_timeout: float = 120.0,
+                 extra_args: list[str] | tuple[str, ...] = ()):
         binary = Path(binary).resolve()
         if not binary.is_file():
             raise SystemExit(f"{binary}: no effloc binary (build it with `cargo build --release`)")
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         command = [str(binary), "serve", "--model", str(Path(model).resolve()), "--addr", f"127.0.0.1:{self.port}",
-                   "--grpc-addr", f"127.0.0.1:{free_port()}", "--log-format", "json"]
+                   "--grpc-addr", f"127.0.0.1:{free_port()}", "--log-format", "json", *extra_args]
         # The library the repository's setup puts in .cache/, when the binary is its build.
         ort = binary.parents[2] / ".cache/onnxruntime/libonnxruntime.so"
         if ort.is_file():
@@ -78,9 +79,12 @@ class Service:
                 self.process.kill()
 
     def relocalize(self, image: Path) -> dict:
-        request = urllib.request.Request(f"{self.url}/v1/relocalize", data=image.read_bytes(), method="POST",
-                                         headers={"Content-Type": CONTENT_TYPES.get(image.suffix.lower(),
-                                                                                    "application/octet-stream")})
+        return self.relocalize_bytes(image.read_bytes(),
+                                     CONTENT_TYPES.get(image.suffix.lower(), "application/octet-stream"))
+
+    def relocalize_bytes(self, body: bytes, content_type: str) -> dict:
+        request = urllib.request.Request(f"{self.url}/v1/relocalize", data=body, method="POST",
+                                         headers={"Content-Type": content_type})
         with urllib.request.urlopen(request, timeout=30) as r:
             return json.loads(r.read())
 
@@ -110,7 +114,8 @@ def compare(binary: str | Path, model: str | Path, predictions: str | Path, data
     if not rows:
         raise SystemExit(f"{predictions}: no predictions")
     worst_p, worst_q, served_model = 0.0, 0.0, {}
-    with Service(binary, model) as service:
+    # Exact decoding: the evaluation's preprocessing is the reference's, bit for bit.
+    with Service(binary, model, extra_args=["--jpeg-decoding", "exact"]) as service:
         for row in rows:
             answer = service.relocalize(Path(data) / row["image"])
             served_model = answer["model"]

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 from effloc.data import DatasetError, read_dataset
@@ -25,6 +26,7 @@ from effloc.data import bayer, robotcar
 from effloc.data.cache import ImageCache, decode_rgb, resize_shorter_side
 from effloc.data.robotcar_sample import DRIVES, write_sample
 from effloc.paper import TABLE_I, comparison_markdown
+from effloc.pose import rotation_error_deg
 
 GOLDEN = json.loads((Path(__file__).parent / "data" / "robotcar_sdk_golden.json").read_text())
 MODELS = Path(__file__).resolve().parents[1]
@@ -53,8 +55,8 @@ def by_drive(scene):
 
 
 def rotation_angle_deg(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
-    dot = np.abs(np.sum(q1 * q2, axis=1)) / (np.linalg.norm(q1, axis=1) * np.linalg.norm(q2, axis=1))
-    return np.degrees(2 * np.arccos(np.clip(dot, 0, 1)))
+    return rotation_error_deg(torch.from_numpy(np.asarray(q1, np.float64)),
+                              torch.from_numpy(np.asarray(q2, np.float64))).numpy()
 
 
 def test_the_sample_is_the_one_the_golden_values_were_computed_on(sample):
