@@ -1,6 +1,7 @@
 # effloc on Kubernetes: one pod serves one model on 2 cores. Sizes come from
 # measurements on a 2-core box (BENCHMARKS.md, deploy/README.md): ready 1.6-1.9 s after
-# start, RSS 275 MiB idle and 360-425 MiB under load with 1280x960 JPEGs.
+# start, RSS 275 MiB idle and 360-425 MiB under load with 1280x960 JPEGs, plus ~70 MiB for
+# the lone-request session.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
