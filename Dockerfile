@@ -16,6 +16,8 @@ COPY . .
 RUN scripts/setup.sh
 
 # Runtime stage: the binary, ONNX Runtime's library and one model; no toolchains.
+# /models is the model repository: every *.onnx in it is a scene, reloaded when
+# its file changes (mount a volume there to serve many scenes).
 # deploy/runtime-check.sh assembles exactly this stage in a debootstrapped bookworm
 # root and serves from it as the `effloc` user (no container engine needed).
 FROM debian:bookworm-slim
@@ -29,7 +31,7 @@ COPY --from=build /src/target/release/effloc /usr/local/bin/effloc
 COPY --from=build /src/.cache/onnxruntime/libonnxruntime.so.1.31.1 /usr/local/lib/libonnxruntime.so
 COPY ${MODEL} /models/effloc.onnx
 ENV ORT_DYLIB_PATH=/usr/local/lib/libonnxruntime.so \
-    EFFLOC_MODEL=/models/effloc.onnx \
+    EFFLOC_MODELS=/models \
     EFFLOC_ADDR=0.0.0.0:8080 \
     EFFLOC_GRPC_ADDR=0.0.0.0:50051 \
     EFFLOC_LOG_FORMAT=json

@@ -3,7 +3,8 @@
 #   http://localhost:8080/v1/relocalize (POST a JPEG or PNG), :50051 gRPC,
 #   http://localhost:9090 (Prometheus: targets, rules, alerts),
 #   http://localhost:3000 (Grafana, dashboard "effloc"; anonymous viewer).
-# Serve your own scene: put its export at models/effloc.onnx (mounted below).
+# Serve your own scenes: mount a folder of exports at /models instead (one
+# *.onnx per scene; added or replaced files are loaded while serving).
 name: effloc
 services:
   effloc:
@@ -11,7 +12,7 @@ services:
     image: effloc:0.1.0
     ports: ["8080:8080", "50051:50051"]
     environment:
-      EFFLOC_MODEL: /models/effloc.onnx
+      EFFLOC_MODELS: /models
     volumes:
       - ./models/zoo/synthetic-room.onnx:/models/effloc.onnx:ro
     read_only: true

@@ -8,90 +8,124 @@ info:
     Positions are metres in the scene's frame; orientations are unit quaternions,
     w first, on the w >= 0 hemisphere. Every error is JSON:
     `{"error": {"code": "...", "message": "..."}}`.
+
+    One server holds a repository of scene models (`--models DIR`, one ONNX file
+    per scene, named by its `effloc.scene` metadata), reloaded while serving when a
+    file is added, changed or removed. Each frame goes to its scene's model.
 paths:
-  /v1/relocalize:
+  /v1/scenes/{scene}/relocalize:
     post:
-      summary: Relocalize one camera frame
+      summary: Relocalize one camera frame in a scene
       description: |
         The body is the encoded image (JPEG or PNG), or a multipart/form-data body
         whose field `image` holds it. The image is resized (shorter side), centre
-        cropped and normalised exactly as the model's metadata says.
-      operationId: relocalize
-      requestBody:
-        required: true
-        content:
-          image/jpeg:
-            schema: {type: string, format: binary}
-          image/png:
-            schema: {type: string, format: binary}
-          application/octet-stream:
-            schema: {type: string, format: binary}
-          multipart/form-data:
-            schema:
-              type: object
-              required: [image]
-              properties:
-                image: {type: string, format: binary}
+        cropped and normalised exactly as the scene's model metadata says. The
+        response names the model version that answered: while a new version of the
+        scene's file is swapped in, each request runs wholly on the old or the new one.
+      operationId: relocalizeInScene
+      parameters:
+        - {$ref: "#/components/parameters/Scene"}
+      requestBody: {$ref: "#/components/requestBodies/Image"}
       responses:
-        "200":
-          description: The camera pose
-          content:
-            application/json:
-              schema: {$ref: "#/components/schemas/Relocalization"}
-        "400":
-          description: "Empty body (empty_body), not a JPEG/PNG (unsupported_image_format), undecodable or truncated image (undecodable_image), malformed multipart (bad_multipart, missing_image_field)"
-          content:
-            application/json:
-              schema: {$ref: "#/components/schemas/Error"}
-        "408":
-          description: The body did not arrive within --request-timeout-ms (body_timeout)
-          content:
-            application/json:
-              schema: {$ref: "#/components/schemas/Error"}
-        "413":
-          description: Body over --max-body-bytes (body_too_large)
-          content:
-            application/json:
-              schema: {$ref: "#/components/schemas/Error"}
-        "415":
-          description: Content-Type is not an image type or multipart/form-data (unsupported_media_type)
-          content:
-            application/json:
-              schema: {$ref: "#/components/schemas/Error"}
-        "422":
-          description: "Shorter side under --min-image-side (image_too_small) or more than --max-pixels pixels, checked from the header before decoding (image_too_large)"
-          content:
-            application/json:
-              schema: {$ref: "#/components/schemas/Error"}
-        "500":
-          description: Inference failed (inference_failed); the server keeps serving
-          content:
-            application/json:
-              schema: {$ref: "#/components/schemas/Error"}
-        "503":
-          description: "Not ready yet (not_ready), queue full (overloaded), not answered within --request-timeout-ms (deadline_exceeded) or shutting down (shutting_down); retry after Retry-After seconds"
-          headers:
-            Retry-After:
-              schema: {type: integer}
-          content:
-            application/json:
-              schema: {$ref: "#/components/schemas/Error"}
+        "200": {$ref: "#/components/responses/Relocalized"}
+        "400": {$ref: "#/components/responses/BadImage"}
+        "404": {$ref: "#/components/responses/NoSuchScene"}
+        "408": {$ref: "#/components/responses/BodyTimeout"}
+        "413": {$ref: "#/components/responses/BodyTooLarge"}
+        "415": {$ref: "#/components/responses/UnsupportedMediaType"}
+        "422": {$ref: "#/components/responses/ImageUnprocessable"}
+        "500": {$ref: "#/components/responses/InferenceFailed"}
+        "503": {$ref: "#/components/responses/Unavailable"}
+  /v1/relocalize:
+    post:
+      summary: Relocalize one camera frame in the default scene
+      description: |
+        As /v1/scenes/{scene}/relocalize, in the default scene (--default-scene, or
+        the only scene loaded). With several scenes and no default: 404
+        no_default_scene.
+      operationId: relocalize
+      requestBody: {$ref: "#/components/requestBodies/Image"}
+      responses:
+        "200": {$ref: "#/components/responses/Relocalized"}
+        "400": {$ref: "#/components/responses/BadImage"}
+        "404": {$ref: "#/components/responses/NoSuchScene"}
+        "408": {$ref: "#/components/responses/BodyTimeout"}
+        "413": {$ref: "#/components/responses/BodyTooLarge"}
+        "415": {$ref: "#/components/responses/UnsupportedMediaType"}
+        "422": {$ref: "#/components/responses/ImageUnprocessable"}
+        "500": {$ref: "#/components/responses/InferenceFailed"}
+        "503": {$ref: "#/components/responses/Unavailable"}
+  /relocalize:
+    post:
+      summary: Relocalize one camera frame in the default scene (the path fleet backends are told to call)
+      operationId: relocalizePlain
+      requestBody: {$ref: "#/components/requestBodies/Image"}
+      responses:
+        "200": {$ref: "#/components/responses/Relocalized"}
+        "400": {$ref: "#/components/responses/BadImage"}
+        "404": {$ref: "#/components/responses/NoSuchScene"}
+        "408": {$ref: "#/components/responses/BodyTimeout"}
+        "413": {$ref: "#/components/responses/BodyTooLarge"}
+        "415": {$ref: "#/components/responses/UnsupportedMediaType"}
+        "422": {$ref: "#/components/responses/ImageUnprocessable"}
+        "500": {$ref: "#/components/responses/InferenceFailed"}
+        "503": {$ref: "#/components/responses/Unavailable"}
   /v1/models:
     get:
-      summary: The loaded model and its metadata
+      summary: Every scene of the model repository, with its state, version and model
       operationId: listModels
       responses:
         "200":
-          description: The model
+          description: The scenes
           content:
             application/json:
               schema:
                 type: object
-                required: [models]
+                required: [default_scene, models]
                 properties:
+                  default_scene: {type: string, nullable: true, description: "the scene of /v1/relocalize; null: none"}
                   models:
                     type: array
-                    items: {$ref: "#/components/schemas/ModelInfo"}
+                    items: {$ref: "#/components/schemas/SceneStatus"}
+  /v1/models/{scene}/reload:
+    post:
+      summary: Load the scene's model file again now (admin)
+      description: |
+        Reads the scene's file; if its bytes changed, the new version is loaded,
+        checked and warmed up off the serving path, then swapped in (requests already
+        admitted finish on the version they started with). A file that fails to load
+        leaves the previous version serving (422). Needs the bearer token of
+        --admin-token-file; without that flag the route answers 403.
+      operationId: reloadModel
+      security:
+        - adminToken: []
+      parameters:
+        - {$ref: "#/components/parameters/Scene"}
+      responses:
+        "200":
+          description: Reloaded (or unchanged)
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/ReloadOutcome"}
+        "401":
+          description: "Missing or wrong bearer token (unauthorized)"
+          headers:
+            WWW-Authenticate:
+              schema: {type: string}
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Error"}
+        "403":
+          description: "Admin routes disabled: no --admin-token-file (admin_disabled)"
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Error"}
+        "404": {$ref: "#/components/responses/NoSuchScene"}
+        "422":
+          description: "The file failed to load; the previous version keeps serving (reload_failed)"
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Error"}
   /livez:
     get:
       summary: Liveness (the process answers)
@@ -108,7 +142,7 @@ paths:
                   status: {type: string, enum: [alive]}
   /readyz:
     get:
-      summary: Readiness (model loaded and warmed up)
+      summary: Readiness (the default scene, or with no default every scene, loaded and warmed up)
       operationId: readyz
       responses:
         "200":
@@ -145,6 +179,83 @@ paths:
             application/yaml:
               schema: {type: string}
 components:
+  securitySchemes:
+    adminToken:
+      type: http
+      scheme: bearer
+      description: The token in the file given to --admin-token-file
+  parameters:
+    Scene:
+      name: scene
+      in: path
+      required: true
+      description: "A scene: the `effloc.scene` metadata of one model file"
+      schema: {type: string}
+  requestBodies:
+    Image:
+      required: true
+      content:
+        image/jpeg:
+          schema: {type: string, format: binary}
+        image/png:
+          schema: {type: string, format: binary}
+        application/octet-stream:
+          schema: {type: string, format: binary}
+        multipart/form-data:
+          schema:
+            type: object
+            required: [image]
+            properties:
+              image: {type: string, format: binary}
+  responses:
+    Relocalized:
+      description: The camera pose
+      content:
+        application/json:
+          schema: {$ref: "#/components/schemas/Relocalization"}
+    BadImage:
+      description: "Empty body (empty_body), not a JPEG/PNG (unsupported_image_format), undecodable or truncated image (undecodable_image), malformed multipart (bad_multipart, missing_image_field)"
+      content:
+        application/json:
+          schema: {$ref: "#/components/schemas/Error"}
+    NoSuchScene:
+      description: "No such scene (unknown_scene), or no scene named and no default scene (no_default_scene); `error.scenes` lists the scenes loaded"
+      content:
+        application/json:
+          schema: {$ref: "#/components/schemas/Error"}
+    BodyTimeout:
+      description: The body did not arrive within --request-timeout-ms (body_timeout)
+      content:
+        application/json:
+          schema: {$ref: "#/components/schemas/Error"}
+    BodyTooLarge:
+      description: Body over --max-body-bytes (body_too_large)
+      content:
+        application/json:
+          schema: {$ref: "#/components/schemas/Error"}
+    UnsupportedMediaType:
+      description: Content-Type is not an image type or multipart/form-data (unsupported_media_type)
+      content:
+        application/json:
+          schema: {$ref: "#/components/schemas/Error"}
+    ImageUnprocessable:
+      description: "Shorter side under --min-image-side (image_too_small) or more than --max-pixels pixels, checked from the header before decoding (image_too_large)"
+      content:
+        application/json:
+          schema: {$ref: "#/components/schemas/Error"}
+    InferenceFailed:
+      description: Inference failed (inference_failed); the server keeps serving
+      content:
+        application/json:
+          schema: {$ref: "#/components/schemas/Error"}
+    Unavailable:
+      description: "Not ready yet or the scene still loading (not_ready), the scene's queue full (overloaded), the scene has no working model (scene_unavailable), not answered within --request-timeout-ms (deadline_exceeded) or shutting down (shutting_down); retry after Retry-After seconds"
+      headers:
+        Retry-After:
+          schema: {type: integer}
+      content:
+        application/json:
+          schema: {$ref: "#/components/schemas/Error"}
   schemas:
     Quaternion:
       type: object
@@ -164,12 +275,14 @@ components:
     ModelRef:
       type: object
       additionalProperties: false
-      required: [name, variant, scene, trained]
+      required: [name, variant, scene, trained, precision, version]
       properties:
         name: {type: string}
         variant: {type: string, description: "effloc | small | xs | tiny"}
         scene: {type: string}
         trained: {type: boolean, description: "false: seeded random weights, the poses are meaningless"}
+        precision: {type: string, enum: [fp32, int8]}
+        version: {type: string, description: "the model version that answered: the first 12 hex digits of its file's SHA-256"}
     Timing:
       type: object
       description: Milliseconds spent in each stage
@@ -177,7 +290,7 @@ components:
       required: [decode_ms, preprocess_ms, queue_ms, inference_ms, total_ms]
       properties:
         decode_ms: {type: number, minimum: 0}
-        preprocess_ms: {type: number, minimum: 0, description: resize, crop and normalisation}
+        preprocess_ms: {type: number, minimum: 0, description: "resize, crop and normalisation"}
         queue_ms: {type: number, minimum: 0, description: waiting for its batch to start}
         inference_ms: {type: number, minimum: 0, description: the batch's ONNX Runtime run}
         total_ms: {type: number, minimum: 0, description: arrival to answer}
@@ -239,6 +352,28 @@ components:
         metadata:
           type: object
           additionalProperties: {type: string}
+    SceneStatus:
+      description: "One scene: its state and serving version, and (while a version serves) the model as ModelInfo describes it. A file that never loaded is listed by its file name's stem, failed, with the reason."
+      allOf:
+        - type: object
+          required: [scene, state, default, path, version, memory_bytes, error]
+          properties:
+            scene: {type: string}
+            state: {type: string, enum: [loading, ready, failed]}
+            default: {type: boolean, description: "the scene of /v1/relocalize"}
+            path: {type: string, description: the model file}
+            version: {type: string, nullable: true, description: "the version serving now (first 12 hex digits of the file's SHA-256)"}
+            memory_bytes: {type: integer, nullable: true, description: "resident memory the process grew by while this version loaded (approximate)"}
+            error: {type: string, nullable: true, description: "why the newest file failed to load; the previous version, if any, keeps serving"}
+    ReloadOutcome:
+      type: object
+      additionalProperties: false
+      required: [scene, version, previous_version, changed]
+      properties:
+        scene: {type: string}
+        version: {type: string}
+        previous_version: {type: string, nullable: true}
+        changed: {type: boolean, description: "false: the file's bytes were the version already serving"}
     Readiness:
       type: object
       required: [status]
@@ -256,3 +391,7 @@ components:
           properties:
             code: {type: string}
             message: {type: string}
+            scenes:
+              type: array
+              items: {type: string}
+              description: "with unknown_scene and no_default_scene: the scenes loaded"

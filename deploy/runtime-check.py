@@ -260,7 +260,8 @@ def serve_and_check(stage: Stage, rootfs: Path) -> dict:
             raise CheckFailed(f"relocalize answered {status}: {body[:300]!r}")
         result["position"], result["model"] = answer["position"], answer["model"]
         status, metrics = http(f"{base}/metrics")
-        counted = re.search(r'^effloc_requests_total\{endpoint="/v1/relocalize",protocol="http",status="200"\} 1$',
+        scene = re.escape(answer["model"]["scene"])
+        counted = re.search(rf'^effloc_requests_total\{{endpoint="/v1/relocalize",protocol="http",scene="{scene}",status="200"\}} 1$',
                             metrics.decode(), re.M)
         if status != 200 or not counted:
             raise CheckFailed("/metrics does not count the relocalization")

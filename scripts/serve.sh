@@ -4,4 +4,5 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
-exec target/release/effloc serve --model models/effloc.onnx "$@"
+# The default model is models/effloc.onnx (or pass --models DIR for a repository).
+exec target/release/effloc serve "$@"

@@ -8,10 +8,10 @@ use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
-use crate::decode::ImageLimits;
-use crate::model::{Engine, EngineOptions};
+use crate::engine::model::{Engine, EngineOptions};
+use crate::image::decode::ImageLimits;
+use crate::image::preprocess::Preprocessor;
 use crate::pose::{angle_between_deg, Pose};
-use crate::preprocess::Preprocessor;
 
 /// The frames measured: the test fixtures at typical camera sizes and qualities.
 pub const FRAMES: [&str; 4] =

@@ -54,9 +54,19 @@ pub struct RuntimeArgs {
 
 #[derive(Debug, Clone, Args)]
 pub struct EngineArgs {
-    /// EffLoc ONNX model file.
-    #[arg(long, env = "EFFLOC_MODEL", default_value = "models/effloc.onnx")]
+    /// EffLoc ONNX model file: one scene.
+    #[arg(long, env = "EFFLOC_MODEL", default_value = "models/effloc.onnx", conflicts_with = "models")]
     pub model: PathBuf,
+    /// Folder of EffLoc ONNX files, one scene each (named by the file's
+    /// `effloc.scene` metadata): the model repository. Files added, changed or
+    /// removed while serving are loaded, swapped in or removed (see
+    /// --poll-interval-ms, SIGHUP, POST /v1/models/{scene}/reload).
+    #[arg(long, env = "EFFLOC_MODELS")]
+    pub models: Option<PathBuf>,
+    /// The scene of `POST /v1/relocalize` and `/relocalize`. Default: the only scene,
+    /// when there is one.
+    #[arg(long, env = "EFFLOC_DEFAULT_SCENE")]
+    pub default_scene: Option<String>,
     /// Inference workers, each with its own ONNX Runtime session (2 x 1 thread
     /// measured ~18% more throughput than 1 x 2 threads on 2 cores).
     #[arg(long, env = "EFFLOC_INFERENCE_WORKERS", default_value_t = 2)]
@@ -82,10 +92,12 @@ pub struct EngineArgs {
     /// request does not wait.
     #[arg(long, env = "EFFLOC_MAX_DELAY_MS", default_value_t = 0)]
     pub max_delay_ms: u64,
-    /// Requests admitted at once (decoding, queued or running); more get 503.
+    /// Requests each scene admits at once (decoding, queued or running); more get
+    /// 503. Per scene, so a saturated scene cannot refuse a quiet one's requests.
     #[arg(long, env = "EFFLOC_QUEUE_CAPACITY", default_value_t = 64)]
     pub queue_capacity: usize,
-    /// Images decoded and preprocessed in parallel.
+    /// Images decoded and preprocessed in parallel (all scenes together; waiting
+    /// scenes take turns).
     #[arg(long, env = "EFFLOC_PREPROCESS_WORKERS", default_value_t = 2)]
     pub preprocess_workers: usize,
     /// Largest image accepted, in pixels (checked from the header, before decoding).
@@ -111,6 +123,13 @@ pub struct EngineArgs {
     pub runtime: RuntimeArgs,
 }
 
+impl EngineArgs {
+    /// Intra-op threads of the lone-request session (default: every worker's).
+    pub fn lone_threads(&self) -> usize {
+        self.lone_request_threads.unwrap_or(self.inference_workers * self.intra_threads)
+    }
+}
+
 #[derive(Debug, Clone, Args)]
 pub struct ServeArgs {
     #[command(flatten)]
@@ -127,6 +146,15 @@ pub struct ServeArgs {
     /// Warm-up inferences per session (at batch 1 and max-batch) before readiness.
     #[arg(long, env = "EFFLOC_WARMUP_RUNS", default_value_t = 1)]
     pub warmup_runs: usize,
+    /// How often the model files are checked for changes, in milliseconds (a
+    /// changed file is loaded, warmed up and swapped in; 0: only on SIGHUP and
+    /// POST /v1/models/{scene}/reload).
+    #[arg(long, env = "EFFLOC_POLL_INTERVAL_MS", default_value_t = 5_000)]
+    pub poll_interval_ms: u64,
+    /// File holding the bearer token of the admin routes (POST
+    /// /v1/models/{scene}/reload). Without it those routes answer 403.
+    #[arg(long, env = "EFFLOC_ADMIN_TOKEN_FILE")]
+    pub admin_token_file: Option<PathBuf>,
     #[arg(long, env = "EFFLOC_LOG_FORMAT", value_enum, default_value = "text")]
     pub log_format: LogFormat,
 }
@@ -135,6 +163,9 @@ pub struct ServeArgs {
 pub struct PredictArgs {
     #[command(flatten)]
     pub engine: EngineArgs,
+    /// The scene to relocalize in (with --models). Default: the default scene.
+    #[arg(long)]
+    pub scene: Option<String>,
     /// JPEG or PNG files.
     #[arg(required = true)]
     pub images: Vec<PathBuf>,

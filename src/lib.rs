@@ -1,21 +1,18 @@
 //! EffLoc camera relocalization service.
 //!
-//! Data flows one way, one module per arrow: bytes -> [`preprocess`] -> batch tensor
-//! slot -> [`batcher`] -> [`model::Engine`] (ONNX Runtime) -> raw `[t_norm, log q]`
-//! -> [`pose`]. [`service`] ties the pipeline together for the two front ends,
-//! [`http`] and [`grpc`]; [`server`] starts and stops them.
+//! The data path, one folder per stage: a request reaches [`api`] (HTTP or gRPC);
+//! [`service`] routes it to its scene's model version in [`engine::repository`],
+//! decodes and preprocesses it with [`image`], and queues the tensor on
+//! [`engine::batcher`], whose workers run [`engine::model`] sessions (ONNX Runtime);
+//! the raw `[t_norm, log q]` becomes a [`pose`]. [`server`] starts and stops it all.
 
-pub mod batcher;
+pub mod api;
 pub mod bench;
 pub mod cli;
-pub mod decode;
-pub mod grpc;
-pub mod http;
+pub mod engine;
+pub mod fair_gate;
+pub mod image;
 pub mod metrics;
-pub mod model;
 pub mod pose;
-pub mod preprocess;
-pub mod resample;
-pub mod runtime;
 pub mod server;
 pub mod service;

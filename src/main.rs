@@ -4,10 +4,11 @@ use std::sync::Arc;
 use anyhow::Context;
 use clap::Parser;
 use effloc::cli::{BenchArgs, Cli, Command, InspectArgs, LogFormat, PredictArgs};
+use effloc::engine::model::{Engine, EngineOptions};
+use effloc::engine::runtime;
 use effloc::metrics::Metrics;
-use effloc::model::{Engine, EngineOptions};
 use effloc::service::Relocalizer;
-use effloc::{bench, runtime, server};
+use effloc::{bench, server};
 use tracing_subscriber::EnvFilter;
 
 fn init_logging(format: LogFormat) {
@@ -51,24 +52,35 @@ fn tokio_runtime() -> anyhow::Result<tokio::runtime::Runtime> {
 
 /// All images go through the service at once, so they batch as a server's would.
 async fn predict(args: PredictArgs) -> anyhow::Result<()> {
-    let engines = server::load_engines(&args.engine)?;
-    let spec = Arc::new(engines.spec().clone());
-    let service =
-        Arc::new(Relocalizer::start(engines, spec, server::service_config(&args.engine), Arc::new(Metrics::new())));
+    let metrics = Arc::new(Metrics::new());
+    let engine = args.engine.clone();
+    let repo_metrics = metrics.clone();
+    let repository = tokio::task::spawn_blocking(move || {
+        let repository = server::open_repository(&engine, 1, repo_metrics)?;
+        repository.warm_up();
+        anyhow::Ok(repository)
+    })
+    .await??;
+    let service = Arc::new(Relocalizer::start(repository, server::service_config(&args.engine), metrics));
+    let scene: Option<Arc<str>> = args.scene.as_deref().map(Arc::from);
     let tasks: Vec<_> = args
         .images
         .iter()
         .map(|path| {
-            let service = service.clone();
-            let path = path.clone();
+            let (service, path, scene) = (service.clone(), path.clone(), scene.clone());
             tokio::spawn(async move {
                 let bytes = tokio::fs::read(&path).await.with_context(|| format!("cannot read {}", path.display()))?;
-                let result = service.relocalize(bytes.into()).await.with_context(|| path.display().to_string())?;
+                let result = service
+                    .relocalize(scene.as_deref(), bytes.into())
+                    .await
+                    .with_context(|| path.display().to_string())?;
                 anyhow::Ok(serde_json::json!({
                     "image": path,
                     "position": result.pose.position,
                     "orientation": result.pose.orientation,
                     "log_quaternion": result.pose.log_quaternion,
+                    "scene": result.model.spec.scene,
+                    "version": result.model.version,
                     "batch_size": result.batch_size,
                     "timing": result.timing,
                 }))

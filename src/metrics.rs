@@ -1,14 +1,19 @@
 //! The Prometheus registry: base units (seconds), `_total` counters, and only
-//! bounded labels (protocol, endpoint, status code, drop reason).
+//! bounded labels (protocol, endpoint, status code, drop reason, and the scenes
+//! loaded now: a removed scene's series are removed with it).
 
 use std::time::Duration;
 
+use std::collections::{HashMap, HashSet};
+use std::sync::RwLock;
+
+use prometheus::core::{Collector, MetricVec, MetricVecBuilder};
 use prometheus::{
-    Encoder, GaugeVec, Histogram, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge, IntGaugeVec, Opts,
-    Registry, TextEncoder,
+    Encoder, GaugeVec, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge, IntGaugeVec, Opts, Registry,
+    TextEncoder,
 };
 
-use crate::model::ModelSpec;
+use crate::engine::model::ModelSpec;
 
 /// Which front end a request came through: the only values of the `protocol` label.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -39,20 +44,27 @@ pub struct Metrics {
     registry: Registry,
     requests: IntCounterVec,
     request_seconds: HistogramVec,
-    decode_seconds: Histogram,
-    preprocess_seconds: Histogram,
-    queue_seconds: Histogram,
-    inference_seconds: Histogram,
-    batch_size: Histogram,
-    queue_depth: IntGauge,
+    decode_seconds: HistogramVec,
+    preprocess_seconds: HistogramVec,
+    queue_seconds: HistogramVec,
+    inference_seconds: HistogramVec,
+    batch_size: HistogramVec,
+    queue_depth: IntGaugeVec,
     in_flight: IntGaugeVec,
     dropped: IntCounterVec,
     inference_failures: IntCounterVec,
-    admitted: IntGauge,
-    admission_capacity: IntGauge,
+    admitted: IntGaugeVec,
+    admission_capacity: IntGaugeVec,
     lone_batches: IntCounter,
     ready: IntGauge,
+    scene_ready: IntGaugeVec,
+    reloads: IntCounterVec,
+    reload_failed: IntGaugeVec,
     model_info: GaugeVec,
+    /// The scenes whose series exist. Checked under this lock by every per-scene
+    /// write, and changed under it with the series, so a request of a removed scene
+    /// that is answered late cannot bring the scene's series back.
+    live_scenes: RwLock<HashSet<String>>,
 }
 
 /// Latency buckets from 1 ms to 10 s: a batch-1 inference is ~20 ms here.
@@ -60,101 +72,112 @@ fn latency_buckets() -> Vec<f64> {
     vec![0.001, 0.0025, 0.005, 0.01, 0.015, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0]
 }
 
+/// The `scene` label of requests that reached no scene (other endpoints, unknown scenes).
+pub const NO_SCENE: &str = "";
+
+const MODEL_INFO_LABELS: [&str; 6] = ["scene", "name", "variant", "trained", "precision", "version"];
+
 impl Metrics {
     pub fn new() -> Metrics {
         let registry = Registry::new();
-        let histogram = |name: &str, help: &str| {
-            let h = Histogram::with_opts(HistogramOpts::new(name, help).buckets(latency_buckets()))
-                .expect("valid histogram");
-            registry.register(Box::new(h.clone())).expect("unique metric");
+        let register = |collector: Box<dyn prometheus::core::Collector>| {
+            registry.register(collector).expect("unique metric");
+        };
+        let histograms = |name: &str, help: &str, labels: &[&str], buckets: Vec<f64>| {
+            let h =
+                HistogramVec::new(HistogramOpts::new(name, help).buckets(buckets), labels).expect("valid histogram");
+            register(Box::new(h.clone()));
             h
         };
-        let requests = IntCounterVec::new(
-            Opts::new("effloc_requests_total", "Requests answered, by protocol, endpoint and status code"),
-            &["protocol", "endpoint", "status"],
-        )
-        .expect("valid counter");
-        let request_seconds = HistogramVec::new(
-            HistogramOpts::new("effloc_request_duration_seconds", "Relocalization time from arrival to answer")
-                .buckets(latency_buckets()),
-            &["protocol"],
-        )
-        .expect("valid histogram");
-        let in_flight = IntGaugeVec::new(
-            Opts::new("effloc_requests_in_flight", "Relocalization requests being served now"),
-            &["protocol"],
-        )
-        .expect("valid gauge");
-        let dropped = IntCounterVec::new(
-            Opts::new("effloc_dropped_requests_total", "Accepted requests dropped before inference, by reason"),
-            &["reason"],
-        )
-        .expect("valid counter");
-        let inference_failures = IntCounterVec::new(
-            Opts::new("effloc_inference_failures_total", "Inference batches that failed, by kind (error, panic)"),
+        let counters = |name: &str, help: &str, labels: &[&str]| {
+            let c = IntCounterVec::new(Opts::new(name, help), labels).expect("valid counter");
+            register(Box::new(c.clone()));
+            c
+        };
+        let gauges = |name: &str, help: &str, labels: &[&str]| {
+            let g = IntGaugeVec::new(Opts::new(name, help), labels).expect("valid gauge");
+            register(Box::new(g.clone()));
+            g
+        };
+        let stage = |name: &str, help: &str| histograms(name, help, &["scene"], latency_buckets());
+
+        let requests = counters(
+            "effloc_requests_total",
+            "Requests answered, by protocol, endpoint, status code and scene (\"\" when none was reached)",
+            &["protocol", "endpoint", "status", "scene"],
+        );
+        let request_seconds = histograms(
+            "effloc_request_duration_seconds",
+            "Relocalization time from arrival to answer",
+            &["protocol", "scene"],
+            latency_buckets(),
+        );
+        let in_flight = gauges("effloc_requests_in_flight", "Relocalization requests being served now", &["protocol"]);
+        let dropped = counters(
+            "effloc_dropped_requests_total",
+            "Accepted requests dropped before inference, by scene and reason",
+            &["scene", "reason"],
+        );
+        let inference_failures = counters(
+            "effloc_inference_failures_total",
+            "Inference batches that failed, by kind (error, panic)",
             &["kind"],
-        )
-        .expect("valid counter");
-        let admitted = IntGauge::new(
+        );
+        let admitted = gauges(
             "effloc_admitted_requests",
-            "Relocalization requests admitted and not yet answered (at effloc_admission_capacity, 503)",
+            "Relocalization requests admitted and not yet answered, per scene (at its effloc_admission_capacity, 503)",
+            &["scene"],
+        );
+        let admission_capacity =
+            gauges("effloc_admission_capacity", "Requests each scene admits at once (--queue-capacity)", &["scene"]);
+        let queue_depth = gauges("effloc_queue_depth", "Accepted requests not yet in a running batch", &["scene"]);
+        let scene_ready =
+            gauges("effloc_scene_ready", "1 while a version of the scene is warmed up and serving", &["scene"]);
+        let reloads = counters(
+            "effloc_model_reloads_total",
+            "Model files loaded after start-up, by scene and result (success, failure)",
+            &["scene", "result"],
+        );
+        let reload_failed = gauges(
+            "effloc_model_reload_failed",
+            "1 while the scene's newest file failed to load (its previous version, if any, still serves)",
+            &["scene"],
+        );
+        let batch_size = histograms(
+            "effloc_batch_size",
+            "Images per inference batch",
+            &["scene"],
+            vec![1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0],
+        );
+        let model_info = GaugeVec::new(
+            Opts::new("effloc_model_info", "The model version serving each scene (value 1)"),
+            &MODEL_INFO_LABELS,
         )
         .expect("valid gauge");
-        let admission_capacity =
-            IntGauge::new("effloc_admission_capacity", "Requests admitted at once (--queue-capacity)")
-                .expect("valid gauge");
+        register(Box::new(model_info.clone()));
         let lone_batches = IntCounter::new(
             "effloc_lone_request_batches_total",
             "Batches of one run on the lone-request session (more threads: nothing else was running)",
         )
         .expect("valid counter");
-        let model_info = GaugeVec::new(
-            Opts::new("effloc_model_info", "The loaded model (value 1)"),
-            &["name", "variant", "scene", "trained", "precision"],
-        )
-        .expect("valid gauge");
-        let queue_depth =
-            IntGauge::new("effloc_queue_depth", "Accepted requests not yet in a running batch").expect("valid gauge");
-        let ready = IntGauge::new("effloc_ready", "1 once the model is loaded and warmed up, 0 otherwise")
-            .expect("valid gauge");
-        let batch_size = Histogram::with_opts(
-            HistogramOpts::new("effloc_batch_size", "Images per inference batch")
-                .buckets(vec![1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0]),
-        )
-        .expect("valid histogram");
-        for collector in [
-            Box::new(requests.clone()) as Box<dyn prometheus::core::Collector>,
-            Box::new(request_seconds.clone()),
-            Box::new(in_flight.clone()),
-            Box::new(dropped.clone()),
-            Box::new(inference_failures.clone()),
-            Box::new(admitted.clone()),
-            Box::new(admission_capacity.clone()),
-            Box::new(lone_batches.clone()),
-            Box::new(model_info.clone()),
-            Box::new(queue_depth.clone()),
-            Box::new(ready.clone()),
-            Box::new(batch_size.clone()),
-        ] {
-            registry.register(collector).expect("unique metric");
-        }
+        register(Box::new(lone_batches.clone()));
+        let ready =
+            IntGauge::new("effloc_ready", "1 once the default scene (or every scene) is warmed up, 0 otherwise")
+                .expect("valid gauge");
+        register(Box::new(ready.clone()));
         // Every label value a counter can take exists from the start at 0, so that
         // `increase()` sees its first event and dashboards show a flat line, not nothing.
-        for reason in ["cancelled", "expired"] {
-            dropped.with_label_values(&[reason]);
-        }
         for kind in ["error", "panic"] {
             inference_failures.with_label_values(&[kind]);
         }
         for protocol in [Protocol::Http, Protocol::Grpc] {
-            request_seconds.with_label_values(&[protocol.as_str()]);
             in_flight.with_label_values(&[protocol.as_str()]);
         }
         Metrics {
-            decode_seconds: histogram("effloc_decode_duration_seconds", "Image decoding time"),
-            preprocess_seconds: histogram("effloc_preprocess_duration_seconds", "Resize, crop and normalisation time"),
-            queue_seconds: histogram("effloc_queue_duration_seconds", "Time from enqueue to the start of its batch"),
-            inference_seconds: histogram("effloc_inference_duration_seconds", "ONNX Runtime time per batch"),
+            decode_seconds: stage("effloc_decode_duration_seconds", "Image decoding time"),
+            preprocess_seconds: stage("effloc_preprocess_duration_seconds", "Resize, crop and normalisation time"),
+            queue_seconds: stage("effloc_queue_duration_seconds", "Time from enqueue to the start of its batch"),
+            inference_seconds: stage("effloc_inference_duration_seconds", "ONNX Runtime time per batch"),
             registry,
             requests,
             request_seconds,
@@ -167,19 +190,78 @@ impl Metrics {
             admission_capacity,
             lone_batches,
             ready,
+            scene_ready,
+            reloads,
+            reload_failed,
             model_info,
+            live_scenes: RwLock::new(HashSet::new()),
         }
     }
 
-    pub fn set_model(&self, spec: &ModelSpec) {
+    /// Runs `write` if `scene` is loaded, with its series kept from being removed meanwhile.
+    fn if_live(&self, scene: &str, write: impl FnOnce()) {
+        let live = self.live_scenes.read().unwrap_or_else(|p| p.into_inner());
+        if live.contains(scene) {
+            write();
+        }
+    }
+
+    /// A scene joins the series: its per-scene series exist from now on at 0.
+    pub fn add_scene(&self, scene: &str, admission_capacity: usize) {
+        let mut live = self.live_scenes.write().unwrap_or_else(|p| p.into_inner());
+        live.insert(scene.to_string());
+        for reason in ["cancelled", "expired"] {
+            self.dropped.with_label_values(&[scene, reason]);
+        }
+        for result in ["success", "failure"] {
+            self.reloads.with_label_values(&[scene, result]);
+        }
+        for protocol in [Protocol::Http, Protocol::Grpc] {
+            self.request_seconds.with_label_values(&[protocol.as_str(), scene]);
+        }
+        for vec in [&self.decode_seconds, &self.preprocess_seconds, &self.queue_seconds, &self.inference_seconds] {
+            vec.with_label_values(&[scene]);
+        }
+        self.batch_size.with_label_values(&[scene]);
+        self.admitted.with_label_values(&[scene]);
+        self.admission_capacity.with_label_values(&[scene]).set(admission_capacity as i64);
+        self.queue_depth.with_label_values(&[scene]);
+        self.scene_ready.with_label_values(&[scene]);
+        self.reload_failed.with_label_values(&[scene]);
+    }
+
+    /// A scene left the repository: its series go too (the `scene` label stays
+    /// bounded by the scenes loaded now).
+    pub fn remove_scene(&self, scene: &str) {
+        let mut live = self.live_scenes.write().unwrap_or_else(|p| p.into_inner());
+        live.remove(scene);
+        remove_scene_series(&self.requests, scene);
+        remove_scene_series(&self.request_seconds, scene);
+        for vec in [&self.decode_seconds, &self.preprocess_seconds, &self.queue_seconds, &self.inference_seconds] {
+            remove_scene_series(vec, scene);
+        }
+        remove_scene_series(&self.batch_size, scene);
+        remove_scene_series(&self.dropped, scene);
+        remove_scene_series(&self.reloads, scene);
+        for vec in [&self.admitted, &self.admission_capacity, &self.queue_depth, &self.scene_ready, &self.reload_failed]
+        {
+            remove_scene_series(vec, scene);
+        }
+        remove_scene_series(&self.model_info, scene);
+    }
+
+    /// `spec` now serves its scene, as `version`; the previous version's series goes.
+    pub fn set_model(&self, spec: &ModelSpec, version: &str) {
+        remove_scene_series(&self.model_info, &spec.scene);
         let trained = if spec.trained { "true" } else { "false" };
         self.model_info
             .with_label_values(&[
+                spec.scene.as_str(),
                 spec.name.as_str(),
                 spec.variant.as_str(),
-                spec.scene.as_str(),
                 trained,
                 spec.precision.as_str(),
+                version,
             ])
             .set(1.0);
     }
@@ -188,10 +270,35 @@ impl Metrics {
         self.ready.set(i64::from(ready));
     }
 
-    pub fn observe_request(&self, protocol: Protocol, endpoint: &str, status: &str, elapsed: Option<Duration>) {
-        self.requests.with_label_values(&[protocol.as_str(), endpoint, status]).inc();
+    pub fn set_scene_ready(&self, scene: &str, ready: bool) {
+        self.if_live(scene, || self.scene_ready.with_label_values(&[scene]).set(i64::from(ready)));
+    }
+
+    pub fn reloaded(&self, scene: &str, ok: bool) {
+        self.if_live(scene, || {
+            self.reloads.with_label_values(&[scene, if ok { "success" } else { "failure" }]).inc();
+            self.reload_failed.with_label_values(&[scene]).set(i64::from(!ok));
+        });
+    }
+
+    pub fn set_reload_failed(&self, scene: &str, failed: bool) {
+        self.if_live(scene, || self.reload_failed.with_label_values(&[scene]).set(i64::from(failed)));
+    }
+
+    pub fn observe_request(
+        &self,
+        protocol: Protocol,
+        endpoint: &str,
+        status: &str,
+        scene: &str,
+        elapsed: Option<Duration>,
+    ) {
+        // A scene removed while this request ran is counted without its scene.
+        let live = self.live_scenes.read().unwrap_or_else(|p| p.into_inner());
+        let scene = if live.contains(scene) { scene } else { NO_SCENE };
+        self.requests.with_label_values(&[protocol.as_str(), endpoint, status, scene]).inc();
         if let Some(elapsed) = elapsed {
-            self.request_seconds.with_label_values(&[protocol.as_str()]).observe(elapsed.as_secs_f64());
+            self.request_seconds.with_label_values(&[protocol.as_str(), scene]).observe(elapsed.as_secs_f64());
         }
     }
 
@@ -199,22 +306,26 @@ impl Metrics {
         self.in_flight.with_label_values(&[protocol.as_str()])
     }
 
-    pub fn observe_preprocess(&self, decode: Duration, transform: Duration) {
-        self.decode_seconds.observe(decode.as_secs_f64());
-        self.preprocess_seconds.observe(transform.as_secs_f64());
+    pub fn observe_preprocess(&self, scene: &str, decode: Duration, transform: Duration) {
+        self.if_live(scene, || {
+            self.decode_seconds.with_label_values(&[scene]).observe(decode.as_secs_f64());
+            self.preprocess_seconds.with_label_values(&[scene]).observe(transform.as_secs_f64());
+        });
     }
 
-    pub fn observe_batch(&self, size: usize, inference: Duration) {
-        self.batch_size.observe(size as f64);
-        self.inference_seconds.observe(inference.as_secs_f64());
+    pub fn observe_batch(&self, scene: &str, size: usize, inference: Duration) {
+        self.if_live(scene, || {
+            self.batch_size.with_label_values(&[scene]).observe(size as f64);
+            self.inference_seconds.with_label_values(&[scene]).observe(inference.as_secs_f64());
+        });
     }
 
-    pub fn observe_queue(&self, waited: Duration) {
-        self.queue_seconds.observe(waited.as_secs_f64());
+    pub fn observe_queue(&self, scene: &str, waited: Duration) {
+        self.if_live(scene, || self.queue_seconds.with_label_values(&[scene]).observe(waited.as_secs_f64()));
     }
 
-    pub fn queue_depth(&self) -> &IntGauge {
-        &self.queue_depth
+    pub fn set_queue_depth(&self, scene: &str, depth: usize) {
+        self.if_live(scene, || self.queue_depth.with_label_values(&[scene]).set(depth as i64));
     }
 
     pub fn inference_failed(&self, panicked: bool) {
@@ -225,20 +336,22 @@ impl Metrics {
         self.lone_batches.inc();
     }
 
-    pub fn admitted(&self) -> &IntGauge {
-        &self.admitted
+    /// The scene's admitted-requests gauge; a removed scene's is detached (its
+    /// changes go nowhere).
+    pub fn admitted(&self, scene: &str) -> IntGauge {
+        let live = self.live_scenes.read().unwrap_or_else(|p| p.into_inner());
+        match self.admitted.get_metric_with_label_values(&[scene]) {
+            Ok(gauge) if live.contains(scene) => gauge,
+            _ => IntGauge::new("effloc_admitted_requests_detached", "detached").expect("valid gauge"),
+        }
     }
 
-    pub fn set_admission_capacity(&self, capacity: usize) {
-        self.admission_capacity.set(capacity as i64);
-    }
-
-    pub fn dropped(&self, reason: DropReason) {
+    pub fn dropped(&self, scene: &str, reason: DropReason) {
         let label = match reason {
             DropReason::Cancelled => "cancelled",
             DropReason::Expired => "expired",
         };
-        self.dropped.with_label_values(&[label]).inc();
+        self.if_live(scene, || self.dropped.with_label_values(&[scene, label]).inc());
     }
 
     /// The text exposition format.
@@ -246,6 +359,19 @@ impl Metrics {
         let mut out = Vec::new();
         TextEncoder::new().encode(&self.registry.gather(), &mut out).expect("text encoding cannot fail");
         String::from_utf8(out).expect("prometheus text is UTF-8")
+    }
+}
+
+/// Removes every series of `vec` whose `scene` label is `scene`.
+fn remove_scene_series<T: MetricVecBuilder>(vec: &MetricVec<T>, scene: &str) {
+    for family in vec.collect() {
+        for metric in family.get_metric() {
+            let labels: HashMap<&str, &str> =
+                metric.get_label().iter().map(|pair| (pair.name(), pair.value())).collect();
+            if labels.get("scene") == Some(&scene) {
+                let _ = vec.remove(&labels);
+            }
+        }
     }
 }
 

@@ -1,6 +1,7 @@
-//! Start-up and shutdown: load and check the model before binding (a bad model
-//! fails fast), serve at once (live), warm up in the background (then ready), and on
-//! SIGTERM / Ctrl-C stop accepting, finish what was accepted, and return.
+//! Start-up and shutdown: load and check every model before binding (a bad model
+//! fails fast), serve at once (live), warm up in the background (then ready), watch
+//! the model files (poll and SIGHUP), and on SIGTERM / Ctrl-C stop accepting, finish
+//! what was accepted, and return.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -9,61 +10,74 @@ use anyhow::Context;
 use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 
-use crate::batcher::BatchConfig;
+use crate::api::{grpc, http};
 use crate::cli::{EngineArgs, JpegDecoding, ServeArgs};
-use crate::decode::ImageLimits;
+use crate::engine::batcher::BatchConfig;
+use crate::engine::repository::{LoadSettings, Repository, Source};
+use crate::engine::runtime;
+use crate::image::decode::ImageLimits;
 use crate::metrics::Metrics;
-use crate::model::{Engine, EngineOptions, Engines};
 use crate::service::{AppState, Relocalizer, ServiceConfig};
-use crate::{grpc, http, runtime};
 
-/// Loads one engine per inference worker, and the lone-request engine.
-pub fn load_engines(args: &EngineArgs) -> anyhow::Result<Engines> {
+/// Checks the flags and loads every scene (sessions built, not warmed). Blocking.
+pub fn open_repository(
+    args: &EngineArgs,
+    warmup_runs: usize,
+    metrics: Arc<Metrics>,
+) -> anyhow::Result<Arc<Repository>> {
     anyhow::ensure!(args.inference_workers >= 1, "--inference-workers must be at least 1");
     anyhow::ensure!(args.intra_threads >= 1, "--intra-threads must be at least 1");
     anyhow::ensure!(args.max_batch >= 1, "--max-batch must be at least 1");
     anyhow::ensure!(args.queue_capacity >= 1, "--queue-capacity must be at least 1");
     let (env, library) = runtime::init(args.runtime.onnxruntime_lib.as_deref())?;
     tracing::debug!(library = %library.display(), "ONNX Runtime loaded");
-    let options = EngineOptions { intra_threads: args.intra_threads, spinning: args.spinning };
-    let workers =
-        (0..args.inference_workers).map(|_| Engine::load(&env, &args.model, options)).collect::<Result<Vec<_>, _>>()?;
-    let lone_threads = args.lone_request_threads.unwrap_or(args.inference_workers * args.intra_threads);
-    let lone = (lone_threads > args.intra_threads)
-        .then(|| {
-            let options = EngineOptions { intra_threads: lone_threads, ..options };
-            Engine::load(&env, &args.model, options)
-        })
-        .transpose()?;
-    Ok(Engines { workers, lone })
+    let source = match &args.models {
+        Some(folder) => Source::Directory(folder.clone()),
+        None => Source::File(args.model.clone()),
+    };
+    let settings = LoadSettings {
+        inference_workers: args.inference_workers,
+        intra_threads: args.intra_threads,
+        lone_request_threads: args.lone_threads(),
+        spinning: args.spinning,
+        max_batch: args.max_batch,
+        warmup_runs,
+        queue_capacity: args.queue_capacity,
+        limits: ImageLimits { max_pixels: args.max_pixels, min_side: args.min_image_side },
+        dct_scaling: args.jpeg_decoding == JpegDecoding::DctScaled || args.dct_scaling,
+    };
+    Ok(Arc::new(Repository::open(env, source, settings, args.default_scene.clone(), metrics)?))
 }
 
 pub fn service_config(args: &EngineArgs) -> ServiceConfig {
     ServiceConfig {
         batch: BatchConfig { max_batch: args.max_batch, max_delay: Duration::from_millis(args.max_delay_ms) },
-        queue_capacity: args.queue_capacity,
+        inference_workers: args.inference_workers,
         preprocess_workers: args.preprocess_workers,
         request_timeout: Duration::from_millis(args.request_timeout_ms),
-        limits: ImageLimits { max_pixels: args.max_pixels, min_side: args.min_image_side },
-        dct_scaling: args.jpeg_decoding == JpegDecoding::DctScaled || args.dct_scaling,
     }
 }
 
+/// The admin token, trimmed; an empty or unreadable file is an error, not "no token".
+fn read_admin_token(args: &ServeArgs) -> anyhow::Result<Option<String>> {
+    let Some(path) = &args.admin_token_file else { return Ok(None) };
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("{}: cannot read the admin token", path.display()))?;
+    let token = text.trim().to_string();
+    anyhow::ensure!(!token.is_empty(), "{}: the admin token file is empty", path.display());
+    Ok(Some(token))
+}
+
 pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
-    let engines = load_engines(&args.engine)?;
-    let spec = Arc::new(engines.spec().clone());
-    tracing::info!(model = %spec.path.display(), name = %spec.name, variant = %spec.variant, scene = %spec.scene,
-                   trained = spec.trained, precision = %spec.precision, input_size = spec.input_size,
-                   workers = engines.workers.len(), lone_request_session = engines.lone.is_some(), "model loaded");
-    if !spec.trained {
-        tracing::warn!(
-            "the model is NOT trained (seeded random weights): its poses are meaningless; \
-                        export a trained checkpoint with `python -m effloc.export --checkpoint ...`"
-        );
-    }
     let metrics = Arc::new(Metrics::new());
+    let admin_token = read_admin_token(&args)?;
+    let (engine, runs, repo_metrics) = (args.engine.clone(), args.warmup_runs, metrics.clone());
+    let repository = tokio::task::spawn_blocking(move || open_repository(&engine, runs, repo_metrics)).await??;
+    tracing::info!(scenes = ?repository.scene_names(), default_scene = repository.default_scene().as_deref().unwrap_or("none"),
+                   workers = args.engine.inference_workers, "models loaded");
+    let service = Arc::new(Relocalizer::start(repository.clone(), service_config(&args.engine), metrics.clone()));
     let timeout = Duration::from_millis(args.engine.request_timeout_ms);
-    let state = Arc::new(AppState::new(spec, metrics.clone(), args.max_body_bytes, timeout));
+    let state = Arc::new(AppState::new(service, metrics, args.max_body_bytes, timeout, admin_token));
 
     let http_listener =
         TcpListener::bind(args.addr).await.with_context(|| format!("cannot listen on {}", args.addr))?;
@@ -73,7 +87,10 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
 
     let stop = CancellationToken::new();
     tokio::spawn(watch_signals(stop.clone(), state.clone()));
-    tokio::spawn(warm_up(engines, args.clone(), metrics, state.clone()));
+    tokio::spawn(warm_up(state.clone()));
+    if args.poll_interval_ms > 0 {
+        tokio::spawn(poll_models(state.clone(), Duration::from_millis(args.poll_interval_ms), stop.clone()));
+    }
 
     let http_server =
         axum::serve(http_listener, http::router(state.clone())).with_graceful_shutdown(stop.clone().cancelled_owned());
@@ -83,36 +100,38 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     grpc_result.context("gRPC server failed")?;
 
     // Both front ends have answered everything they accepted; drain the batcher.
-    if let Some(service) = state.running_service().cloned() {
-        tokio::task::spawn_blocking(move || service.shutdown()).await?;
-    }
+    let service = state.running_service().clone();
+    tokio::task::spawn_blocking(move || service.shutdown()).await?;
     tracing::info!("shut down cleanly");
     Ok(())
 }
 
-async fn warm_up(mut engines: Engines, args: ServeArgs, metrics: Arc<Metrics>, state: Arc<AppState>) {
+async fn warm_up(state: Arc<AppState>) {
     let started = Instant::now();
-    let (runs, max_batch) = (args.warmup_runs, args.engine.max_batch);
-    let result = tokio::task::spawn_blocking(move || {
-        for engine in &mut engines.workers {
-            engine.warm_up(&[1, max_batch], runs)?;
+    let repository = state.repository().clone();
+    if let Err(error) = tokio::task::spawn_blocking(move || repository.warm_up()).await {
+        tracing::error!(%error, "warm-up task failed");
+    }
+    state.refresh_readiness();
+    tracing::info!(
+        elapsed_ms = started.elapsed().as_millis() as u64,
+        ready = state.readiness() == crate::service::Readiness::Ready,
+        "warm-up done"
+    );
+}
+
+/// Re-reads the model files, then readiness (a scene may have come or gone).
+pub async fn sync_models(state: &AppState) {
+    state.repository().sync().await;
+    state.refresh_readiness();
+}
+
+async fn poll_models(state: Arc<AppState>, interval: Duration, stop: CancellationToken) {
+    loop {
+        tokio::select! {
+            _ = tokio::time::sleep(interval) => sync_models(&state).await,
+            _ = stop.cancelled() => return,
         }
-        if let Some(lone) = &mut engines.lone {
-            lone.warm_up(&[1], runs)?;
-        }
-        Ok::<_, anyhow::Error>(engines)
-    })
-    .await;
-    match result {
-        Ok(Ok(engines)) => {
-            let service = Relocalizer::start(engines, state.spec.clone(), service_config(&args.engine), metrics);
-            state.set_ready(Arc::new(service));
-            tracing::info!(elapsed_ms = started.elapsed().as_millis() as u64, "warm-up done: ready");
-        }
-        Ok(Err(error)) => {
-            tracing::error!(error = %format!("{error:#}"), "warm-up inference failed: the server stays not ready")
-        }
-        Err(error) => tracing::error!(%error, "warm-up task failed: the server stays not ready"),
     }
 }
 
@@ -120,13 +139,22 @@ async fn watch_signals(stop: CancellationToken, state: Arc<AppState>) {
     let ctrl_c = tokio::signal::ctrl_c();
     #[cfg(unix)]
     let terminate = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut signal) => {
-                signal.recv().await;
+        use tokio::signal::unix::{signal, SignalKind};
+        let (mut terminate, mut hangup) = match (signal(SignalKind::terminate()), signal(SignalKind::hangup())) {
+            (Ok(terminate), Ok(hangup)) => (terminate, hangup),
+            (Err(error), _) | (_, Err(error)) => {
+                tracing::error!(%error, "cannot watch SIGTERM and SIGHUP");
+                return std::future::pending::<()>().await;
             }
-            Err(error) => {
-                tracing::error!(%error, "cannot watch SIGTERM");
-                std::future::pending::<()>().await
+        };
+        loop {
+            tokio::select! {
+                _ = terminate.recv() => return,
+                _ = hangup.recv() => {
+                    tracing::info!("SIGHUP: re-reading the model files");
+                    let state = state.clone();
+                    tokio::spawn(async move { sync_models(&state).await });
+                }
             }
         }
     };

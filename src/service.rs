@@ -1,31 +1,28 @@
-//! The relocalization pipeline shared by HTTP and gRPC: admission -> decode and
-//! preprocess on the blocking pool -> batcher -> pose. Also the server's readiness.
+//! The relocalization pipeline shared by HTTP and gRPC: route to the scene's model
+//! version -> its admission -> decode and preprocess on the blocking pool (scenes
+//! taking turns) -> batcher -> pose. Also the server's readiness.
 
-use std::sync::{Arc, OnceLock};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use bytes::Bytes;
 use serde::Serialize;
-use tokio::sync::{oneshot, watch, Semaphore};
+use tokio::sync::{oneshot, watch};
 
-use crate::batcher::{BatchConfig, Batcher, InferenceError, Job};
-use crate::decode::ImageLimits;
+use crate::engine::batcher::{BatchConfig, Batcher, InferenceError, Job};
+use crate::engine::repository::{Repository, RouteError, SceneModel};
+use crate::fair_gate::FairGate;
+use crate::image::preprocess::PreprocessError;
 use crate::metrics::{GaugeGuard, Metrics};
-use crate::model::{Engines, ModelSpec};
 use crate::pose::Pose;
-use crate::preprocess::{PreprocessError, Preprocessor};
 
 #[derive(Debug, Clone, Copy)]
 pub struct ServiceConfig {
     pub batch: BatchConfig,
-    /// Requests admitted at once (decoding, queued or running); the next is refused.
-    pub queue_capacity: usize,
-    /// Images decoded and preprocessed in parallel.
+    pub inference_workers: usize,
+    /// Images decoded and preprocessed in parallel, shared by every scene.
     pub preprocess_workers: usize,
     pub request_timeout: Duration,
-    pub limits: ImageLimits,
-    /// Decode JPEGs at a reduced DCT scale (faster, not bit-exact with the reference).
-    pub dct_scaling: bool,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -34,8 +31,10 @@ pub enum ServiceError {
     NotReady,
     #[error("the server is shutting down")]
     ShuttingDown,
-    #[error("the request queue is full ({capacity} requests); retry shortly")]
-    Overloaded { capacity: usize },
+    #[error("scene `{scene}`'s request queue is full ({capacity} requests); retry shortly")]
+    Overloaded { scene: String, capacity: usize },
+    #[error(transparent)]
+    Route(#[from] RouteError),
     #[error(transparent)]
     Image(#[from] PreprocessError),
     #[error("the request did not finish within {timeout:?}")]
@@ -48,11 +47,14 @@ impl ServiceError {
     /// Machine-readable cause, the same in the HTTP and gRPC APIs.
     pub fn reason(&self) -> &'static str {
         match self {
-            ServiceError::NotReady => "not_ready",
+            ServiceError::NotReady | ServiceError::Route(RouteError::Loading { .. }) => "not_ready",
             ServiceError::ShuttingDown => "shutting_down",
             ServiceError::Overloaded { .. } => "overloaded",
             ServiceError::DeadlineExceeded { .. } => "deadline_exceeded",
             ServiceError::Inference(_) => "inference_failed",
+            ServiceError::Route(RouteError::UnknownScene { .. }) => "unknown_scene",
+            ServiceError::Route(RouteError::NoDefaultScene { .. }) => "no_default_scene",
+            ServiceError::Route(RouteError::Failed { .. }) => "scene_unavailable",
             ServiceError::Image(e) => match e {
                 PreprocessError::Empty => "empty_body",
                 PreprocessError::UnsupportedFormat => "unsupported_image_format",
@@ -74,21 +76,23 @@ pub struct Timing {
     pub total_ms: f64,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Clone)]
 pub struct Relocalization {
     pub pose: Pose,
     /// Images in the batch this one ran in.
     pub batch_size: usize,
     pub timing: Timing,
+    /// The model version that answered.
+    pub model: Arc<SceneModel>,
 }
 
+/// The pipeline over every scene: the repository routes, the batcher's workers and
+/// the decoding places are shared.
 pub struct Relocalizer {
-    preprocessor: Preprocessor,
+    repository: Arc<Repository>,
     batcher: Batcher,
-    admission: Arc<Semaphore>,
-    preprocess_slots: Arc<Semaphore>,
+    preprocess_gate: FairGate,
     config: ServiceConfig,
-    spec: Arc<ModelSpec>,
     metrics: Arc<Metrics>,
 }
 
@@ -97,56 +101,60 @@ fn ms(d: Duration) -> f64 {
 }
 
 impl Relocalizer {
-    /// `spec` is the engines' model (the front ends share the same `Arc`).
-    pub fn start(engines: Engines, spec: Arc<ModelSpec>, config: ServiceConfig, metrics: Arc<Metrics>) -> Relocalizer {
-        metrics.set_admission_capacity(config.queue_capacity);
+    pub fn start(repository: Arc<Repository>, config: ServiceConfig, metrics: Arc<Metrics>) -> Relocalizer {
         Relocalizer {
-            preprocessor: Preprocessor::new(&spec, config.limits).with_dct_scaling(config.dct_scaling),
-            batcher: Batcher::start(engines, config.batch, metrics.clone()),
-            admission: Arc::new(Semaphore::new(config.queue_capacity)),
-            preprocess_slots: Arc::new(Semaphore::new(config.preprocess_workers.max(1))),
+            repository,
+            batcher: Batcher::start(config.inference_workers, config.batch, metrics.clone()),
+            preprocess_gate: FairGate::new(config.preprocess_workers),
             config,
-            spec,
             metrics,
         }
     }
 
-    pub fn spec(&self) -> &ModelSpec {
-        &self.spec
+    pub fn repository(&self) -> &Arc<Repository> {
+        &self.repository
     }
 
-    /// One image in, one pose out. Dropping the future (client gone) releases its
-    /// place at once, and the batcher skips the job if it is still queued.
-    pub async fn relocalize(&self, image: Bytes) -> Result<Relocalization, ServiceError> {
+    /// One image in, one pose out, from `scene`'s model (`None`: the default scene).
+    /// Dropping the future (client gone) releases its place at once, and the batcher
+    /// skips the job if it is still queued.
+    pub async fn relocalize(&self, scene: Option<&str>, image: Bytes) -> Result<Relocalization, ServiceError> {
         let arrived = Instant::now();
-        let _admitted = self
-            .admission
-            .clone()
-            .try_acquire_owned()
-            .map_err(|_| ServiceError::Overloaded { capacity: self.config.queue_capacity })?;
-        let _counted = GaugeGuard::new(self.metrics.admitted().clone());
+        let model = self.repository.resolve(scene)?;
+        let _admitted = model.admission.clone().try_acquire_owned().map_err(|_| ServiceError::Overloaded {
+            scene: model.spec.scene.clone(),
+            capacity: model.queue_capacity,
+        })?;
+        let _counted = GaugeGuard::new(self.metrics.admitted(&model.spec.scene));
         let timeout = self.config.request_timeout;
         let deadline = arrived + timeout;
-        tokio::time::timeout_at(deadline.into(), self.run(image, arrived, deadline))
+        tokio::time::timeout_at(deadline.into(), self.run(model, image, arrived, deadline))
             .await
             .map_err(|_| ServiceError::DeadlineExceeded { timeout })?
     }
 
-    async fn run(&self, image: Bytes, arrived: Instant, deadline: Instant) -> Result<Relocalization, ServiceError> {
-        let slot = self.preprocess_slots.acquire().await.map_err(|_| ServiceError::ShuttingDown)?;
-        let preprocessor = self.preprocessor.clone();
+    async fn run(
+        &self,
+        model: Arc<SceneModel>,
+        image: Bytes,
+        arrived: Instant,
+        deadline: Instant,
+    ) -> Result<Relocalization, ServiceError> {
+        let scene = model.spec.scene.as_str();
+        let place = self.preprocess_gate.enter(scene).await;
+        let preprocessor = model.preprocessor.clone();
         let (input, prep) = tokio::task::spawn_blocking(move || {
             let mut input = vec![0f32; preprocessor.output_len()];
             preprocessor.prepare(&image, &mut input).map(|timing| (input, timing))
         })
         .await
         .map_err(|e| ServiceError::Inference(format!("preprocessing task failed: {e}")))??;
-        drop(slot);
-        self.metrics.observe_preprocess(prep.decode, prep.transform);
+        drop(place);
+        self.metrics.observe_preprocess(scene, prep.decode, prep.transform);
 
         let (reply, answer) = oneshot::channel();
         self.batcher
-            .submit(Job { input, enqueued: Instant::now(), deadline, reply })
+            .submit(&model.sessions, Job { input, enqueued: Instant::now(), deadline, reply })
             .map_err(|_| ServiceError::ShuttingDown)?;
         let out =
             answer.await.map_err(|_| ServiceError::Inference("the inference worker stopped".into()))?.map_err(|e| {
@@ -158,7 +166,7 @@ impl Relocalizer {
                 }
             })?;
         Ok(Relocalization {
-            pose: Pose::from_output(&out.raw, &self.spec.translation),
+            pose: Pose::from_output(&out.raw, &model.spec.translation),
             batch_size: out.batch_size,
             timing: Timing {
                 decode_ms: ms(prep.decode),
@@ -167,6 +175,7 @@ impl Relocalizer {
                 inference_ms: ms(out.inference),
                 total_ms: ms(arrived.elapsed()),
             },
+            model,
         })
     }
 
@@ -176,15 +185,17 @@ impl Relocalizer {
     }
 }
 
-/// What both front ends share: the model's description, the metrics, and the
-/// service once it is warm. Live from the start; ready once the service is set.
+/// What both front ends share: the service, the metrics, the limits, readiness.
+/// Live from the start; ready once the repository's default scene (or every scene)
+/// is warm.
 pub struct AppState {
-    pub spec: Arc<ModelSpec>,
     pub metrics: Arc<Metrics>,
     pub max_body_bytes: usize,
     /// Also bounds how long a client may take to send its image.
     pub request_timeout: Duration,
-    service: OnceLock<Arc<Relocalizer>>,
+    /// Bearer token of the admin routes; `None`: they are disabled.
+    pub admin_token: Option<String>,
+    service: Arc<Relocalizer>,
     readiness: watch::Sender<Readiness>,
 }
 
@@ -198,27 +209,33 @@ pub enum Readiness {
 
 impl AppState {
     pub fn new(
-        spec: Arc<ModelSpec>,
+        service: Arc<Relocalizer>,
         metrics: Arc<Metrics>,
         max_body_bytes: usize,
         request_timeout: Duration,
+        admin_token: Option<String>,
     ) -> AppState {
-        metrics.set_model(&spec);
         metrics.set_ready(false);
         let (readiness, _) = watch::channel(Readiness::WarmingUp);
-        AppState { spec, metrics, max_body_bytes, request_timeout, service: OnceLock::new(), readiness }
+        AppState { metrics, max_body_bytes, request_timeout, admin_token, service, readiness }
     }
 
-    pub fn set_ready(&self, service: Arc<Relocalizer>) {
-        let _ = self.service.set(service);
-        let became_ready = self.readiness.send_if_modified(|r| {
-            let was_warming = *r == Readiness::WarmingUp;
-            if was_warming {
-                *r = Readiness::Ready;
-            }
-            was_warming
+    /// Re-reads the repository's readiness (after warm-up, and after every reload).
+    pub fn refresh_readiness(&self) {
+        let ready = self.service.repository().is_ready();
+        let changed = self.readiness.send_if_modified(|r| {
+            let next = match *r {
+                Readiness::ShuttingDown => Readiness::ShuttingDown,
+                _ if ready => Readiness::Ready,
+                _ => Readiness::WarmingUp,
+            };
+            let changed = next != *r;
+            *r = next;
+            changed
         });
-        self.metrics.set_ready(became_ready);
+        if changed {
+            self.metrics.set_ready(self.readiness() == Readiness::Ready);
+        }
     }
 
     /// From now on new requests are refused and probes say so; accepted ones finish.
@@ -236,16 +253,20 @@ impl AppState {
         self.readiness.subscribe()
     }
 
+    /// The service, unless shutting down. Each scene says itself whether it is ready.
     pub fn service(&self) -> Result<&Arc<Relocalizer>, ServiceError> {
         match self.readiness() {
-            Readiness::Ready => Ok(self.service.get().expect("ready implies a service")),
-            Readiness::WarmingUp => Err(ServiceError::NotReady),
             Readiness::ShuttingDown => Err(ServiceError::ShuttingDown),
+            _ => Ok(&self.service),
         }
     }
 
-    /// The running service, whatever the readiness (for draining at shutdown).
-    pub fn running_service(&self) -> Option<&Arc<Relocalizer>> {
-        self.service.get()
+    /// The service whatever the readiness (listing models, draining at shutdown).
+    pub fn running_service(&self) -> &Arc<Relocalizer> {
+        &self.service
+    }
+
+    pub fn repository(&self) -> &Arc<Repository> {
+        self.service.repository()
     }
 }

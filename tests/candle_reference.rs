@@ -8,10 +8,10 @@ mod reference;
 use std::path::Path;
 
 use common::{angle_deg, fixture, golden, Quat, Server};
-use effloc::decode::ImageLimits;
-use effloc::model::{Engine, EngineOptions};
+use effloc::engine::model::{Engine, EngineOptions};
+use effloc::image::decode::ImageLimits;
+use effloc::image::preprocess::Preprocessor;
 use effloc::pose::{Pose, TranslationStats};
-use effloc::preprocess::Preprocessor;
 use reference::{batch, to_rows, BiasIndexing, EffLocReference};
 
 const TOLERANCE: f32 = 1e-4;
@@ -19,7 +19,7 @@ const FRAMES: [&str; 4] =
     ["street_640x480_q90.jpg", "plaza_1280x960_q90.jpg", "portrait_480x640_q90.jpg", "corridor_800x600.png"];
 
 fn engine(model: &Path) -> Engine {
-    let (env, _) = effloc::runtime::init(None).expect("ONNX Runtime (scripts/fetch-onnxruntime.sh)");
+    let (env, _) = effloc::engine::runtime::init(None).expect("ONNX Runtime (scripts/fetch-onnxruntime.sh)");
     Engine::load(&env, model, EngineOptions { intra_threads: 1, spinning: false }).expect("model loads")
 }
 

@@ -4,8 +4,8 @@
 mod common;
 
 use common::{fixture, grey_png, metric, Server};
-use effloc::grpc::pb::relocalizer_client::RelocalizerClient;
-use effloc::grpc::pb::{GetModelRequest, RelocalizeRequest, RelocalizeResponse};
+use effloc::api::grpc::pb::relocalizer_client::RelocalizerClient;
+use effloc::api::grpc::pb::{GetModelRequest, RelocalizeRequest, RelocalizeResponse};
 use futures::StreamExt;
 use serde_json::Value;
 use tonic::transport::Channel;
@@ -22,7 +22,7 @@ async fn client(server: &Server) -> RelocalizerClient<Channel> {
 }
 
 fn request(file: &str, frame_id: &str) -> RelocalizeRequest {
-    RelocalizeRequest { image: fixture(file), frame_id: frame_id.to_string() }
+    RelocalizeRequest { image: fixture(file), frame_id: frame_id.to_string(), ..Default::default() }
 }
 
 /// Sends `frames` on one stream and collects every answer.
@@ -77,7 +77,7 @@ async fn unary_and_streaming_poses_equal_the_http_poses() {
     }
     assert!(streamed.next().await.is_none(), "stream ends after the last frame");
 
-    let info = grpc.get_model(GetModelRequest {}).await.unwrap().into_inner();
+    let info = grpc.get_model(GetModelRequest::default()).await.unwrap().into_inner();
     assert_eq!((info.input_size, info.resize, info.crop), (256, 256, 256));
     assert_eq!(info.translation_std, vec![8.0, 4.0, 0.5]);
     assert_eq!(info.metadata.get("effloc.variant").map(String::as_str), Some("tiny"));
@@ -112,7 +112,10 @@ async fn concurrent_streams_of_50_frames_answer_in_order_and_batch() {
     assert!(largest_batch > 1, "no batch larger than 1 formed");
     let metrics = reqwest::get(server.url("/metrics")).await.unwrap().text().await.unwrap();
     assert_eq!(
-        metric(&metrics, r#"effloc_requests_total{endpoint="RelocalizeStream",protocol="grpc",status="OK"}"#),
+        metric(
+            &metrics,
+            r#"effloc_requests_total{endpoint="RelocalizeStream",protocol="grpc",scene="fixture",status="OK"}"#
+        ),
         Some(200.0)
     );
 }
@@ -124,8 +127,8 @@ async fn a_bad_frame_fails_alone_and_the_stream_goes_on() {
     let mut grpc = client(&server).await;
     let frames = vec![
         request(FRAMES[0], "good-1"),
-        RelocalizeRequest { image: b"garbage".to_vec(), frame_id: "bad".into() },
-        RelocalizeRequest { image: vec![], frame_id: "empty".into() },
+        RelocalizeRequest { image: b"garbage".to_vec(), frame_id: "bad".into(), ..Default::default() },
+        RelocalizeRequest { image: vec![], frame_id: "empty".into(), ..Default::default() },
         request(FRAMES[1], "good-2"),
     ];
     let responses = stream_all(&mut grpc, frames).await;
@@ -151,7 +154,10 @@ async fn errors_map_to_grpc_codes() {
         ("over the size limit", fixture("plaza_1280x960_q90.jpg"), Code::ResourceExhausted, "body_too_large"),
     ];
     for (what, image, code, reason) in cases {
-        let status = grpc.relocalize(RelocalizeRequest { image, frame_id: what.into() }).await.unwrap_err();
+        let status = grpc
+            .relocalize(RelocalizeRequest { image, frame_id: what.into(), ..Default::default() })
+            .await
+            .unwrap_err();
         assert_eq!(status.code(), code, "{what}: {status:?}");
         assert!(status.message().starts_with(reason), "{what}: {}", status.message());
     }
@@ -174,16 +180,22 @@ async fn inference_failure_is_internal_and_overload_is_unavailable() {
     ]);
     server.wait_ready().await;
     let mut grpc = client(&server).await;
-    let bright = RelocalizeRequest { image: grey_png(64, 64, 250), frame_id: "bright".into() };
+    let bright = RelocalizeRequest { image: grey_png(64, 64, 250), frame_id: "bright".into(), ..Default::default() };
     assert_eq!(grpc.relocalize(bright).await.unwrap_err().code(), Code::Internal);
     // One request holds the only place for ~300 ms; the next is refused at once.
     let mut other = grpc.clone();
     let held = tokio::spawn(async move {
-        other.relocalize(RelocalizeRequest { image: grey_png(64, 64, 30), frame_id: "held".into() }).await
+        other
+            .relocalize(RelocalizeRequest {
+                image: grey_png(64, 64, 30),
+                frame_id: "held".into(),
+                ..Default::default()
+            })
+            .await
     });
     tokio::time::sleep(std::time::Duration::from_millis(100)).await;
     let refused = grpc
-        .relocalize(RelocalizeRequest { image: grey_png(64, 64, 30), frame_id: "refused".into() })
+        .relocalize(RelocalizeRequest { image: grey_png(64, 64, 30), frame_id: "refused".into(), ..Default::default() })
         .await
         .unwrap_err();
     assert_eq!(refused.code(), Code::Unavailable);
@@ -249,7 +261,7 @@ async fn metrics_have_a_protocol_dimension_and_pass_promtool() {
     server.wait_ready().await;
     let mut grpc = client(&server).await;
     grpc.relocalize(request(FRAMES[0], "a")).await.unwrap();
-    let _ = grpc.relocalize(RelocalizeRequest { image: vec![], frame_id: "b".into() }).await;
+    let _ = grpc.relocalize(RelocalizeRequest { image: vec![], frame_id: "b".into(), ..Default::default() }).await;
     http_pose(&server, FRAMES[1]).await;
     let _ = reqwest::Client::new()
         .post(server.url("/v1/relocalize"))
@@ -258,17 +270,23 @@ async fn metrics_have_a_protocol_dimension_and_pass_promtool() {
         .send()
         .await;
     let text = reqwest::get(server.url("/metrics")).await.unwrap().text().await.unwrap();
+    let version = effloc::engine::repository::version_of(&std::fs::read(common::fixtures().join("tiny.onnx")).unwrap());
+    let model_info = format!(
+        r#"effloc_model_info{{name="effloc-tiny-fixture",precision="fp32",scene="fixture",trained="false",variant="tiny",version="{version}"}} 1"#
+    );
     for sample in [
-        r#"effloc_requests_total{endpoint="Relocalize",protocol="grpc",status="OK"} 1"#,
-        r#"effloc_requests_total{endpoint="Relocalize",protocol="grpc",status="INVALID_ARGUMENT"} 1"#,
-        r#"effloc_requests_total{endpoint="/v1/relocalize",protocol="http",status="200"} 1"#,
-        r#"effloc_requests_total{endpoint="/v1/relocalize",protocol="http",status="400"} 1"#,
-        r#"effloc_request_duration_seconds_count{protocol="grpc"} 1"#,
-        r#"effloc_model_info{name="effloc-tiny-fixture",precision="fp32",scene="fixture",trained="false",variant="tiny"} 1"#,
+        r#"effloc_requests_total{endpoint="Relocalize",protocol="grpc",scene="fixture",status="OK"} 1"#,
+        r#"effloc_requests_total{endpoint="Relocalize",protocol="grpc",scene="fixture",status="INVALID_ARGUMENT"} 1"#,
+        r#"effloc_requests_total{endpoint="/v1/relocalize",protocol="http",scene="fixture",status="200"} 1"#,
+        r#"effloc_requests_total{endpoint="/v1/relocalize",protocol="http",scene="fixture",status="400"} 1"#,
+        r#"effloc_request_duration_seconds_count{protocol="grpc",scene="fixture"} 1"#,
+        model_info.as_str(),
         // One request at a time: each ran alone, on the lone-request session.
         "effloc_lone_request_batches_total 2",
         r#"effloc_inference_failures_total{kind="error"} 0"#,
-        "effloc_admission_capacity 64",
+        r#"effloc_admission_capacity{scene="fixture"} 64"#,
+        r#"effloc_scene_ready{scene="fixture"} 1"#,
+        r#"effloc_model_reload_failed{scene="fixture"} 0"#,
     ] {
         assert!(text.lines().any(|l| l == sample), "missing `{sample}` in\n{text}");
     }

@@ -4,7 +4,7 @@ mod common;
 
 use std::time::Duration;
 
-use common::{angle_deg, fixture, golden, grey_png, metric, png_header_claiming, Quat, Server};
+use common::{angle_deg, fixture, golden, grey_png, metric, openapi_validator, png_header_claiming, Quat, Server};
 use reqwest::{Client, StatusCode};
 use serde_json::Value;
 
@@ -30,15 +30,6 @@ async fn post(
 
 fn quat(v: &Value) -> Quat {
     serde_json::from_value(v.clone()).expect("quaternion")
-}
-
-fn openapi_validator(schema: &str) -> jsonschema::Validator {
-    let doc: Value = serde_yaml::from_str(common::binary_openapi()).expect("openapi.yaml parses");
-    let root = serde_json::json!({
-        "$ref": format!("#/components/schemas/{schema}"),
-        "components": doc["components"],
-    });
-    jsonschema::validator_for(&root).expect("schema compiles")
 }
 
 async fn assert_still_serving(client: &Client, server: &Server) {
@@ -140,6 +131,9 @@ async fn responses_validate_against_openapi() {
     let models: Value = client.get(server.url("/v1/models")).send().await.unwrap().json().await.unwrap();
     let info = openapi_validator("ModelInfo");
     assert!(info.is_valid(&models["models"][0]), "{models}");
+    assert!(openapi_validator("SceneStatus").is_valid(&models["models"][0]), "{models}");
+    assert_eq!(models["models"][0]["state"], "ready");
+    assert_eq!(models["default_scene"], "fixture");
     assert_eq!(models["models"][0]["metadata"]["effloc.variant"], "tiny");
     // A file exported before `effloc.precision` existed is fp32.
     assert_eq!(models["models"][0]["precision"], "fp32");
@@ -250,15 +244,20 @@ async fn concurrent_clients_form_batches_and_batching_changes_no_result() {
     assert!(largest_batch > 1, "no batch larger than 1 formed");
     assert!(worst <= 1e-5, "batching changed a result by {worst}");
     let metrics = client.get(server.url("/metrics")).send().await.unwrap().text().await.unwrap();
-    let (batches, images) =
-        (metric(&metrics, "effloc_batch_size_count").unwrap(), metric(&metrics, "effloc_batch_size_sum").unwrap());
+    let (batches, images) = (
+        metric(&metrics, r#"effloc_batch_size_count{scene="fixture"}"#).unwrap(),
+        metric(&metrics, r#"effloc_batch_size_sum{scene="fixture"}"#).unwrap(),
+    );
     assert!(images > batches, "metrics show no batching: {images} images in {batches} batches");
     // The four lone requests ran on the two-thread lone-request session, the batches on
     // the worker's own: the results above agree to 1e-5 across both.
     let lone = metric(&metrics, "effloc_lone_request_batches_total").unwrap();
     assert!((4.0..batches).contains(&lone), "{lone} lone batches of {batches}");
     assert_eq!(
-        metric(&metrics, r#"effloc_requests_total{endpoint="/v1/relocalize",protocol="http",status="200"}"#),
+        metric(
+            &metrics,
+            r#"effloc_requests_total{endpoint="/v1/relocalize",protocol="http",scene="fixture",status="200"}"#
+        ),
         Some(36.0)
     );
 }
@@ -354,7 +353,7 @@ async fn sigterm_under_load_finishes_every_accepted_request() {
     let deadline = std::time::Instant::now() + Duration::from_secs(10);
     loop {
         let metrics = client.get(server.url("/metrics")).send().await.unwrap().text().await.unwrap();
-        if metric(&metrics, "effloc_queue_depth") == Some(accepted as f64) {
+        if metric(&metrics, r#"effloc_queue_depth{scene="fixture"}"#) == Some(accepted as f64) {
             break;
         }
         assert!(std::time::Instant::now() < deadline, "requests never queued");
@@ -452,9 +451,13 @@ async fn requests_whose_client_left_are_dropped_before_inference() {
     }
     tokio::time::sleep(Duration::from_millis(1500)).await;
     let metrics = Client::new().get(server.url("/metrics")).send().await.unwrap().text().await.unwrap();
-    assert_eq!(metric(&metrics, r#"effloc_dropped_requests_total{reason="cancelled"}"#), Some(5.0), "{metrics}");
+    assert_eq!(
+        metric(&metrics, r#"effloc_dropped_requests_total{reason="cancelled",scene="fixture"}"#),
+        Some(5.0),
+        "{metrics}"
+    );
     // Only the warm-up ran inference: no batch was spent on the abandoned requests.
-    assert_eq!(metric(&metrics, "effloc_batch_size_count"), Some(0.0));
+    assert_eq!(metric(&metrics, r#"effloc_batch_size_count{scene="fixture"}"#), Some(0.0));
     assert_still_serving(&Client::new(), &server).await;
 }
 
@@ -484,5 +487,5 @@ async fn without_a_lone_request_session_every_batch_runs_on_the_workers() {
     assert_eq!(status, StatusCode::OK);
     let metrics = client.get(server.url("/metrics")).send().await.unwrap().text().await.unwrap();
     assert_eq!(metric(&metrics, "effloc_lone_request_batches_total"), Some(0.0));
-    assert_eq!(metric(&metrics, "effloc_batch_size_count"), Some(1.0));
+    assert_eq!(metric(&metrics, r#"effloc_batch_size_count{scene="fixture"}"#), Some(1.0));
 }

@@ -35,7 +35,9 @@ spec:
           imagePullPolicy: IfNotPresent
           args: ["serve"]
           env:
-            - {name: EFFLOC_MODEL, value: /models/effloc.onnx}
+            # The model repository: every *.onnx on the volume is a scene; a file the
+            # training pipeline adds or replaces is loaded and swapped in while serving.
+            - {name: EFFLOC_MODELS, value: /models}
             - {name: EFFLOC_ADDR, value: "0.0.0.0:8080"}
             - {name: EFFLOC_GRPC_ADDR, value: "0.0.0.0:50051"}
             - {name: EFFLOC_LOG_FORMAT, value: json}
@@ -82,8 +84,9 @@ spec:
             - {name: tmp, mountPath: /tmp}
       volumes:
         # The scene models, e.g. a ReadOnlyMany volume the training pipeline writes
-        # effloc.onnx to. Drop this volume (and its mount) to serve the model baked
-        # into the image instead.
+        # one <scene>.onnx per scene to (write aside, then rename: hidden files are
+        # skipped). Drop this volume (and its mount) to serve the model baked into
+        # the image instead.
         - name: models
           persistentVolumeClaim: {claimName: effloc-models, readOnly: true}
         - name: tmp

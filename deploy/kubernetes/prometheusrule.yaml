@@ -9,20 +9,21 @@ spec:
   groups:
     - name: effloc.recording
       rules:
-        # Answers per second by status code (HTTP codes; gRPC codes by name).
+        # Answers per second by status code (HTTP codes; gRPC codes by name), over
+        # every relocalization route (/v1/relocalize, /relocalize, /v1/scenes/{scene}/relocalize).
         - record: effloc:requests:rate5m
-          expr: sum by (job, protocol, status) (rate(effloc_requests_total{endpoint=~"/v1/relocalize|Relocalize|RelocalizeStream"}[5m]))
+          expr: sum by (job, protocol, status) (rate(effloc_requests_total{endpoint=~".*/relocalize|Relocalize|RelocalizeStream"}[5m]))
         # The fraction of relocalizations refused because the service was full (0, not
         # nothing, while no 503 has ever been answered).
         - record: effloc:requests_overloaded:ratio_rate5m
           expr: |
             (
-              sum by (job) (rate(effloc_requests_total{endpoint=~"/v1/relocalize|Relocalize|RelocalizeStream", status=~"503|UNAVAILABLE"}[5m]))
+              sum by (job) (rate(effloc_requests_total{endpoint=~".*/relocalize|Relocalize|RelocalizeStream", status=~"503|UNAVAILABLE"}[5m]))
               or
-              0 * sum by (job) (rate(effloc_requests_total{endpoint=~"/v1/relocalize|Relocalize|RelocalizeStream"}[5m]))
+              0 * sum by (job) (rate(effloc_requests_total{endpoint=~".*/relocalize|Relocalize|RelocalizeStream"}[5m]))
             )
               /
-            sum by (job) (rate(effloc_requests_total{endpoint=~"/v1/relocalize|Relocalize|RelocalizeStream"}[5m]))
+            sum by (job) (rate(effloc_requests_total{endpoint=~".*/relocalize|Relocalize|RelocalizeStream"}[5m]))
         - record: effloc:request_duration_seconds:p50_5m
           expr: histogram_quantile(0.50, sum by (job, le) (rate(effloc_request_duration_seconds_bucket[5m])))
         - record: effloc:request_duration_seconds:p99_5m
@@ -36,8 +37,9 @@ spec:
             or label_replace(histogram_quantile(0.99, sum by (job, le) (rate(effloc_inference_duration_seconds_bucket[5m]))), "stage", "inference", "", "")
         - record: effloc:batch_size:mean5m
           expr: sum by (job) (rate(effloc_batch_size_sum[5m])) / sum by (job) (rate(effloc_batch_size_count[5m]))
+        # Each scene admits up to its own capacity: the fullest scene's share.
         - record: effloc:admission:ratio
-          expr: sum by (job) (effloc_admitted_requests) / sum by (job) (effloc_admission_capacity)
+          expr: max by (job) (effloc_admitted_requests / effloc_admission_capacity)
 
     - name: effloc.alerts
       rules:
@@ -75,10 +77,17 @@ spec:
           labels: {severity: warning}
           annotations:
             summary: "effloc {{ $labels.job }} holds {{ $value | humanizePercentage }} of the requests it admits"
-            description: "Admitted requests have been above 80% of --queue-capacity for a minute: the next burst is answered 503."
+            description: "A scene's admitted requests have been above 80% of --queue-capacity for a minute: its next burst is answered 503."
         - alert: EfflocInferenceFailures
           expr: sum by (job, instance) (increase(effloc_inference_failures_total[5m])) > 0
           labels: {severity: critical}
           annotations:
             summary: "effloc {{ $labels.instance }}: {{ $value }} inference batches failed in 5 minutes"
             description: "ONNX Runtime failed or panicked on a batch; its requests were answered 500. See the pod's log (\"inference failed\")."
+        - alert: EfflocModelReloadFailed
+          expr: max by (job, instance, scene) (effloc_model_reload_failed) > 0
+          for: 1m
+          labels: {severity: warning}
+          annotations:
+            summary: "effloc {{ $labels.instance }}: the newest model file of scene {{ $labels.scene }} failed to load"
+            description: "The previous version (if any) keeps serving. GET /v1/models shows the reason in the scene's `error`; the log says \"model reload failed\"."

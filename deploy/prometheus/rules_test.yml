@@ -19,10 +19,16 @@ tests:
         values: '0+600x30'
       - series: 'effloc_request_duration_seconds_bucket{job="effloc", instance="a", protocol="http", le="+Inf"}'
         values: '0+600x30'
-      - series: 'effloc_admitted_requests{job="effloc", instance="a"}'
+      - series: 'effloc_admitted_requests{job="effloc", instance="a", scene="lobby"}'
         values: '8x30'
-      - series: 'effloc_admission_capacity{job="effloc", instance="a"}'
+      - series: 'effloc_admission_capacity{job="effloc", instance="a", scene="lobby"}'
         values: '64x30'
+      - series: 'effloc_admitted_requests{job="effloc", instance="a", scene="garage"}'
+        values: '2x30'
+      - series: 'effloc_admission_capacity{job="effloc", instance="a", scene="garage"}'
+        values: '64x30'
+      - series: 'effloc_model_reload_failed{job="effloc", instance="a", scene="lobby"}'
+        values: '0x30'
       - series: 'effloc_inference_failures_total{job="effloc", instance="a", kind="error"}'
         values: '0x30'
       - series: 'effloc_batch_size_sum{job="effloc", instance="a"}'
@@ -36,6 +42,7 @@ tests:
       - {eval_time: 20m, alertname: EfflocLatencyHigh, exp_alerts: []}
       - {eval_time: 20m, alertname: EfflocQueueNearCapacity, exp_alerts: []}
       - {eval_time: 20m, alertname: EfflocInferenceFailures, exp_alerts: []}
+      - {eval_time: 20m, alertname: EfflocModelReloadFailed, exp_alerts: []}
     promql_expr_test:
       - expr: effloc:batch_size:mean5m
         eval_time: 20m
@@ -82,13 +89,18 @@ tests:
   - name: a full service refusing a tenth of its requests
     interval: 1m
     input_series:
-      - series: 'effloc_requests_total{job="effloc", instance="a", protocol="http", endpoint="/v1/relocalize", status="200"}'
+      - series: 'effloc_requests_total{job="effloc", instance="a", protocol="http", endpoint="/v1/scenes/{scene}/relocalize", scene="lobby", status="200"}'
         values: '0+540x20'
-      - series: 'effloc_requests_total{job="effloc", instance="a", protocol="grpc", endpoint="Relocalize", status="UNAVAILABLE"}'
+      - series: 'effloc_requests_total{job="effloc", instance="a", protocol="grpc", endpoint="Relocalize", scene="lobby", status="UNAVAILABLE"}'
         values: '0+60x20'
-      - series: 'effloc_admitted_requests{job="effloc", instance="a"}'
+      # One scene full, one idle: the alert is about the fullest.
+      - series: 'effloc_admitted_requests{job="effloc", instance="a", scene="lobby"}'
         values: '60x20'
-      - series: 'effloc_admission_capacity{job="effloc", instance="a"}'
+      - series: 'effloc_admission_capacity{job="effloc", instance="a", scene="lobby"}'
+        values: '64x20'
+      - series: 'effloc_admitted_requests{job="effloc", instance="a", scene="garage"}'
+        values: '0x20'
+      - series: 'effloc_admission_capacity{job="effloc", instance="a", scene="garage"}'
         values: '64x20'
     alert_rule_test:
       - eval_time: 12m
@@ -104,7 +116,7 @@ tests:
           - exp_labels: {severity: warning, job: effloc}
             exp_annotations:
               summary: "effloc effloc holds 93.75% of the requests it admits"
-              description: "Admitted requests have been above 80% of --queue-capacity for a minute: the next burst is answered 503."
+              description: "A scene's admitted requests have been above 80% of --queue-capacity for a minute: its next burst is answered 503."
 
   - name: a slow service
     interval: 1m
@@ -139,6 +151,23 @@ tests:
             exp_annotations:
               summary: "effloc a: 5 inference batches failed in 5 minutes"
               description: "ONNX Runtime failed or panicked on a batch; its requests were answered 500. See the pod's log (\"inference failed\")."
+
+  - name: a model file that fails to load
+    interval: 1m
+    input_series:
+      - series: 'effloc_model_reload_failed{job="effloc", instance="a", scene="lobby"}'
+        values: '0 0 1 1 1 1'
+      - series: 'effloc_model_reload_failed{job="effloc", instance="a", scene="garage"}'
+        values: '0x5'
+    alert_rule_test:
+      - {eval_time: 2m, alertname: EfflocModelReloadFailed, exp_alerts: []}
+      - eval_time: 4m
+        alertname: EfflocModelReloadFailed
+        exp_alerts:
+          - exp_labels: {severity: warning, job: effloc, instance: a, scene: lobby}
+            exp_annotations:
+              summary: "effloc a: the newest model file of scene lobby failed to load"
+              description: "The previous version (if any) keeps serving. GET /v1/models shows the reason in the scene's `error`; the log says \"model reload failed\"."
 
   - name: no request ever refused
     interval: 1m

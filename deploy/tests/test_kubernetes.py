@@ -108,7 +108,7 @@ def test_the_deployment_matches_the_image_and_the_service(effloc):
     assert grace > c["lifecycle"]["preStop"]["sleep"]["seconds"] + int(env["EFFLOC_REQUEST_TIMEOUT_MS"]) / 1000
     # The model comes from the mounted volume.
     mounts = {v["mountPath"]: v for v in c["volumeMounts"]}
-    assert env["EFFLOC_MODEL"].startswith("/models/") and mounts["/models"]["readOnly"]
+    assert env["EFFLOC_MODELS"] == "/models" and mounts["/models"]["readOnly"]
     assert c["securityContext"]["readOnlyRootFilesystem"] and "/tmp" in mounts
     # Selectors select the pods.
     labels = m["Deployment"]["spec"]["template"]["metadata"]["labels"]

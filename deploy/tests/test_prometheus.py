@@ -54,6 +54,6 @@ def test_a_real_prometheus_scrapes_effloc_and_records(effloc, prometheus):
     status, body = get(f"{prometheus}/api/v1/rules")
     groups = json.loads(body)["data"]["groups"]
     rules = [rule for group in groups for rule in group["rules"]]
-    assert status == 200 and len(rules) == 13 and all(r["health"] == "ok" for r in rules), rules
+    assert status == 200 and len(rules) == 14 and all(r["health"] == "ok" for r in rules), rules
     firing = [r["name"] for r in rules if r["type"] == "alerting" and r["state"] != "inactive"]
     assert firing == [], f"a healthy effloc raised {firing}"

@@ -12,8 +12,9 @@ use tokio_stream::wrappers::TcpListenerStream;
 use tokio_util::sync::CancellationToken;
 use tonic::{Code, Request, Response, Status, Streaming};
 
-use crate::metrics::{GaugeGuard, Protocol};
-use crate::model::ModelSpec;
+use crate::engine::model::ModelSpec;
+use crate::engine::repository::{RouteError, SceneModel, SceneStatus};
+use crate::metrics::{GaugeGuard, Protocol, NO_SCENE};
 use crate::service::{AppState, Readiness, Relocalization, ServiceError};
 
 pub mod pb {
@@ -32,7 +33,11 @@ const MESSAGE_OVERHEAD: usize = 64 * 1024;
 /// The gRPC status code of each service error.
 fn status_code(error: &ServiceError) -> Code {
     match error {
-        ServiceError::NotReady | ServiceError::ShuttingDown | ServiceError::Overloaded { .. } => Code::Unavailable,
+        ServiceError::NotReady
+        | ServiceError::ShuttingDown
+        | ServiceError::Overloaded { .. }
+        | ServiceError::Route(RouteError::Loading { .. } | RouteError::Failed { .. }) => Code::Unavailable,
+        ServiceError::Route(RouteError::UnknownScene { .. } | RouteError::NoDefaultScene { .. }) => Code::NotFound,
         ServiceError::DeadlineExceeded { .. } => Code::DeadlineExceeded,
         ServiceError::Inference(_) => Code::Internal,
         ServiceError::Image(_) => Code::InvalidArgument,
@@ -71,18 +76,22 @@ impl RelocalizerService {
         endpoint: &str,
     ) -> Result<pb::RelocalizeResponse, FrameFailure> {
         let started = Instant::now();
-        let result = self.run_frame(request.image.into()).await;
+        let scene = (!request.scene.is_empty()).then_some(request.scene.as_str());
+        // The scene label only names a loaded scene.
+        let served = self.state.repository().resolve(scene).map(|m| m.spec.scene.clone()).ok();
+        let result = self.run_frame(scene, request.image.into()).await;
         let code = match &result {
             Ok(_) => Code::Ok,
             Err(f) => f.code,
         };
         let elapsed = matches!(code, Code::Ok).then(|| started.elapsed());
-        self.state.metrics.observe_request(Protocol::Grpc, endpoint, code_label(code), elapsed);
+        let label = served.as_deref().unwrap_or(NO_SCENE);
+        self.state.metrics.observe_request(Protocol::Grpc, endpoint, code_label(code), label, elapsed);
         let relocalization = result?;
-        Ok(to_response(request.frame_id, &relocalization, &self.state.spec))
+        Ok(to_response(request.frame_id, &relocalization))
     }
 
-    async fn run_frame(&self, image: Bytes) -> Result<Relocalization, FrameFailure> {
+    async fn run_frame(&self, scene: Option<&str>, image: Bytes) -> Result<Relocalization, FrameFailure> {
         let service = self.state.service()?.clone();
         let _in_flight = GaugeGuard::new(self.state.metrics.in_flight(Protocol::Grpc));
         if image.len() > self.state.max_body_bytes {
@@ -92,7 +101,7 @@ impl RelocalizerService {
                 message: format!("image is {} bytes, over the limit of {}", image.len(), self.state.max_body_bytes),
             });
         }
-        Ok(service.relocalize(image).await?)
+        Ok(service.relocalize(scene, image).await?)
     }
 }
 
@@ -100,6 +109,7 @@ fn code_label(code: Code) -> &'static str {
     match code {
         Code::Ok => "OK",
         Code::InvalidArgument => "INVALID_ARGUMENT",
+        Code::NotFound => "NOT_FOUND",
         Code::ResourceExhausted => "RESOURCE_EXHAUSTED",
         Code::Unavailable => "UNAVAILABLE",
         Code::DeadlineExceeded => "DEADLINE_EXCEEDED",
@@ -108,25 +118,57 @@ fn code_label(code: Code) -> &'static str {
     }
 }
 
-fn model_ref(spec: &ModelSpec) -> pb::ModelRef {
+fn model_ref(spec: &ModelSpec, version: &str) -> pb::ModelRef {
     pb::ModelRef {
         name: spec.name.clone(),
         variant: spec.variant.clone(),
         scene: spec.scene.clone(),
         trained: spec.trained,
+        version: version.to_string(),
+        precision: spec.precision.clone(),
     }
 }
 
-fn to_response(frame_id: String, r: &Relocalization, spec: &ModelSpec) -> pb::RelocalizeResponse {
+fn model_info(spec: &ModelSpec, version: &str) -> pb::ModelInfo {
+    pb::ModelInfo {
+        model: Some(model_ref(spec, version)),
+        input_size: spec.input_size,
+        resize: spec.resize,
+        crop: spec.crop,
+        mean: spec.mean.to_vec(),
+        std: spec.std.to_vec(),
+        translation_mean: spec.translation.mean.to_vec(),
+        translation_std: spec.translation.std.to_vec(),
+        output_layout: spec.output_layout.clone(),
+        metadata: spec.metadata.clone().into_iter().collect(),
+    }
+}
+
+fn scene_status(status: &SceneStatus) -> pb::SceneStatus {
+    let version = status.version.clone().unwrap_or_default();
+    pb::SceneStatus {
+        scene: status.scene.clone(),
+        state: serde_json::to_value(status.state).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default(),
+        default: status.default,
+        path: status.path.display().to_string(),
+        memory_bytes: status.memory_bytes.unwrap_or(0),
+        error: status.error.clone().unwrap_or_default(),
+        model: status.serving.as_ref().map(|spec| model_info(spec, &version)),
+        version,
+    }
+}
+
+fn to_response(frame_id: String, r: &Relocalization) -> pb::RelocalizeResponse {
     let [x, y, z] = r.pose.position;
     let [lx, ly, lz] = r.pose.log_quaternion;
     let q = r.pose.orientation;
+    let model: &SceneModel = &r.model;
     pb::RelocalizeResponse {
         frame_id,
         position: Some(pb::Position { x, y, z }),
         orientation: Some(pb::Quaternion { w: q.w, x: q.x, y: q.y, z: q.z }),
         log_quaternion: Some(pb::LogQuaternion { x: lx, y: ly, z: lz }),
-        model: Some(model_ref(spec)),
+        model: Some(model_ref(&model.spec, &model.version)),
         batch_size: r.batch_size as u32,
         timing: Some(pb::Timing {
             decode_ms: r.timing.decode_ms,
@@ -187,20 +229,34 @@ impl Relocalizer for RelocalizerService {
         Ok(Response::new(Box::pin(responses)))
     }
 
-    async fn get_model(&self, _: Request<pb::GetModelRequest>) -> Result<Response<pb::ModelInfo>, Status> {
-        let spec = &self.state.spec;
-        self.state.metrics.observe_request(Protocol::Grpc, "GetModel", "OK", None);
-        Ok(Response::new(pb::ModelInfo {
-            model: Some(model_ref(spec)),
-            input_size: spec.input_size,
-            resize: spec.resize,
-            crop: spec.crop,
-            mean: spec.mean.to_vec(),
-            std: spec.std.to_vec(),
-            translation_mean: spec.translation.mean.to_vec(),
-            translation_std: spec.translation.std.to_vec(),
-            output_layout: spec.output_layout.clone(),
-            metadata: spec.metadata.clone().into_iter().collect(),
+    async fn get_model(&self, request: Request<pb::GetModelRequest>) -> Result<Response<pb::ModelInfo>, Status> {
+        let scene = request.into_inner().scene;
+        let scene = (!scene.is_empty()).then_some(scene.as_str());
+        let statuses = self.state.repository().list();
+        let found = match scene {
+            Some(name) => statuses.iter().find(|s| s.scene == name && s.serving.is_some()),
+            None => statuses.iter().find(|s| s.default && s.serving.is_some()),
+        };
+        let Some(status) = found else {
+            let error = match self.state.repository().resolve(scene) {
+                Err(route) => ServiceError::Route(route),
+                Ok(_) => ServiceError::NotReady,
+            };
+            let failure = FrameFailure::from(error);
+            self.state.metrics.observe_request(Protocol::Grpc, "GetModel", code_label(failure.code), NO_SCENE, None);
+            return Err(failure.into());
+        };
+        self.state.metrics.observe_request(Protocol::Grpc, "GetModel", "OK", &status.scene, None);
+        let spec = status.serving.as_ref().expect("found with a serving version");
+        Ok(Response::new(model_info(spec, status.version.as_deref().unwrap_or_default())))
+    }
+
+    async fn list_models(&self, _: Request<pb::ListModelsRequest>) -> Result<Response<pb::ListModelsResponse>, Status> {
+        self.state.metrics.observe_request(Protocol::Grpc, "ListModels", "OK", NO_SCENE, None);
+        let repository = self.state.repository();
+        Ok(Response::new(pb::ListModelsResponse {
+            scenes: repository.list().iter().map(scene_status).collect(),
+            default_scene: repository.default_scene().unwrap_or_default(),
         }))
     }
 }

@@ -212,19 +212,6 @@ pub struct EngineOptions {
     pub spinning: bool,
 }
 
-/// The sessions the batcher runs: one per inference worker, and optionally one with
-/// more intra-op threads for a batch of one that arrives when nothing else runs.
-pub struct Engines {
-    pub workers: Vec<Engine>,
-    pub lone: Option<Engine>,
-}
-
-impl Engines {
-    pub fn spec(&self) -> &ModelSpec {
-        self.workers[0].spec()
-    }
-}
-
 /// One ONNX Runtime session. `Session::run` takes `&mut self`: one engine per worker.
 pub struct Engine {
     session: Session,
@@ -237,13 +224,26 @@ impl Engine {
         if !path.is_file() {
             return Err(open("no such file (the README's first command exports the default model)".into()));
         }
+        let bytes = std::fs::read(path).map_err(|e| open(e.to_string()))?;
+        Engine::from_bytes(env, path, &bytes, options)
+    }
+
+    /// A session over a model already read into memory: every session of one scene
+    /// version comes from the same bytes, even if the file changes while they load.
+    pub fn from_bytes(
+        env: &Environment,
+        path: &Path,
+        bytes: &[u8],
+        options: EngineOptions,
+    ) -> Result<Engine, ModelError> {
+        let open = |message: String| ModelError::Open { path: path.to_path_buf(), message };
         let session = Session::builder(env)
             .and_then(|b| Ok(b.with_optimization_level(GraphOptimizationLevel::All)?))
             .and_then(|b| Ok(b.with_intra_threads(options.intra_threads)?))
             .and_then(|b| Ok(b.with_inter_threads(1)?))
             .and_then(|b| Ok(b.with_intra_op_spinning(options.spinning)?))
             .and_then(|b| Ok(b.with_inter_op_spinning(false)?))
-            .and_then(|mut b| b.commit_from_file(path))
+            .and_then(|mut b| b.commit_from_memory(bytes))
             .map_err(|e| open(e.to_string()))?;
         let spec = ModelSpec::from_session(path, &session)?;
         Ok(Engine { session, spec })

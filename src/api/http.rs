@@ -5,7 +5,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use axum::body::Bytes;
-use axum::extract::{DefaultBodyLimit, FromRequest, MatchedPath, Multipart, Request, State};
+use axum::extract::{DefaultBodyLimit, FromRequest, MatchedPath, Multipart, Path, Request, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
@@ -14,27 +14,29 @@ use axum::{Json, Router};
 use serde::Serialize;
 use serde_json::json;
 
-use crate::metrics::{GaugeGuard, Protocol};
-use crate::model::ModelSpec;
+use crate::engine::repository::{ReloadError, RouteError, SceneModel, SceneStatus};
+use crate::image::preprocess::PreprocessError;
+use crate::metrics::{GaugeGuard, Protocol, NO_SCENE};
 use crate::pose::{Pose, Quaternion};
-use crate::preprocess::PreprocessError;
-use crate::service::{AppState, Readiness, Relocalization, ServiceError, Timing};
+use crate::service::{AppState, Readiness, Relocalization, Relocalizer, ServiceError, Timing};
 
-pub const OPENAPI_YAML: &str = include_str!("../openapi.yaml");
+pub const OPENAPI_YAML: &str = include_str!("../../openapi.yaml");
 /// Seconds a client should wait before retrying an overloaded or warming server.
 const RETRY_AFTER_SECONDS: &str = "1";
 
-/// An error answer: `{"error": {"code": ..., "message": ...}}`.
+/// An error answer: `{"error": {"code": ..., "message": ...}}`, plus `scenes` when
+/// the request named no scene there is.
 #[derive(Debug)]
 pub struct ApiError {
     status: StatusCode,
     code: &'static str,
     message: String,
+    scenes: Option<Vec<String>>,
 }
 
 impl ApiError {
     fn new(status: StatusCode, code: &'static str, message: impl Into<String>) -> ApiError {
-        ApiError { status, code, message: message.into() }
+        ApiError { status, code, message: message.into(), scenes: None }
     }
 }
 
@@ -44,23 +46,52 @@ impl From<ServiceError> for ApiError {
             ServiceError::NotReady
             | ServiceError::ShuttingDown
             | ServiceError::Overloaded { .. }
+            | ServiceError::Route(RouteError::Loading { .. } | RouteError::Failed { .. })
             | ServiceError::DeadlineExceeded { .. } => StatusCode::SERVICE_UNAVAILABLE,
+            ServiceError::Route(RouteError::UnknownScene { .. } | RouteError::NoDefaultScene { .. }) => {
+                StatusCode::NOT_FOUND
+            }
             ServiceError::Inference(_) => StatusCode::INTERNAL_SERVER_ERROR,
             ServiceError::Image(PreprocessError::TooSmall { .. } | PreprocessError::TooManyPixels { .. }) => {
                 StatusCode::UNPROCESSABLE_ENTITY
             }
             ServiceError::Image(_) => StatusCode::BAD_REQUEST,
         };
-        ApiError::new(status, error.reason(), error.to_string())
+        let scenes = match &error {
+            ServiceError::Route(RouteError::UnknownScene { known, .. } | RouteError::NoDefaultScene { known }) => {
+                Some(known.clone())
+            }
+            _ => None,
+        };
+        ApiError { scenes, ..ApiError::new(status, error.reason(), error.to_string()) }
+    }
+}
+
+impl From<ReloadError> for ApiError {
+    fn from(error: ReloadError) -> ApiError {
+        match error {
+            ReloadError::Route(route) => ServiceError::Route(route).into(),
+            ReloadError::Removed { .. } => ApiError::new(StatusCode::NOT_FOUND, "unknown_scene", error.to_string()),
+            ReloadError::Failed { .. } => {
+                ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "reload_failed", error.to_string())
+            }
+        }
     }
 }
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        let body = Json(json!({"error": {"code": self.code, "message": self.message}}));
+        let mut error = json!({"code": self.code, "message": self.message});
+        if let Some(scenes) = self.scenes {
+            error["scenes"] = json!(scenes);
+        }
+        let body = Json(json!({ "error": error }));
         let mut response = (self.status, body).into_response();
         if self.status == StatusCode::SERVICE_UNAVAILABLE {
             response.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static(RETRY_AFTER_SECONDS));
+        }
+        if self.status == StatusCode::UNAUTHORIZED {
+            response.headers_mut().insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
         }
         response
     }
@@ -72,13 +103,28 @@ struct ModelRef<'a> {
     variant: &'a str,
     scene: &'a str,
     trained: bool,
+    precision: &'a str,
+    /// The first hex digits of the model file's SHA-256.
+    version: &'a str,
 }
 
-impl<'a> From<&'a ModelSpec> for ModelRef<'a> {
-    fn from(spec: &'a ModelSpec) -> Self {
-        ModelRef { name: &spec.name, variant: &spec.variant, scene: &spec.scene, trained: spec.trained }
+impl<'a> From<&'a SceneModel> for ModelRef<'a> {
+    fn from(model: &'a SceneModel) -> Self {
+        let spec = &model.spec;
+        ModelRef {
+            name: &spec.name,
+            variant: &spec.variant,
+            scene: &spec.scene,
+            trained: spec.trained,
+            precision: &spec.precision,
+            version: &model.version,
+        }
     }
 }
+
+/// The scene a response came from, for the request counter's `scene` label.
+#[derive(Clone)]
+struct ServedScene(String);
 
 #[derive(Serialize)]
 struct RelocalizeResponse<'a> {
@@ -93,8 +139,12 @@ struct RelocalizeResponse<'a> {
 pub fn router(state: Arc<AppState>) -> Router {
     let body_limit = state.max_body_bytes;
     Router::new()
-        .route("/v1/relocalize", post(relocalize))
+        .route("/v1/scenes/{scene}/relocalize", post(relocalize_in_scene))
+        .route("/v1/relocalize", post(relocalize_in_default))
+        // The path fleet backends are told to call: the default scene.
+        .route("/relocalize", post(relocalize_in_default))
         .route("/v1/models", get(models))
+        .route("/v1/models/{scene}/reload", post(reload))
         .route("/livez", get(livez))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
@@ -106,7 +156,8 @@ pub fn router(state: Arc<AppState>) -> Router {
         .with_state(state)
 }
 
-/// Counts every answer by endpoint (the route pattern, so the label stays bounded).
+/// Counts every answer by endpoint (the route pattern, so the label stays bounded)
+/// and scene (only one that answered, so it is a loaded one).
 async fn count_requests(State(state): State<Arc<AppState>>, request: Request, next: Next) -> Response {
     let endpoint = request
         .extensions()
@@ -115,12 +166,26 @@ async fn count_requests(State(state): State<Arc<AppState>>, request: Request, ne
         .unwrap_or_else(|| "unmatched".to_string());
     let started = Instant::now();
     let response = next.run(request).await;
-    let elapsed = (endpoint == "/v1/relocalize").then(|| started.elapsed());
-    state.metrics.observe_request(Protocol::Http, &endpoint, response.status().as_str(), elapsed);
+    let scene = response.extensions().get::<ServedScene>().map(|s| s.0.as_str()).unwrap_or(NO_SCENE);
+    let relocalization = endpoint.ends_with("relocalize") && response.status() == StatusCode::OK;
+    let elapsed = relocalization.then(|| started.elapsed());
+    state.metrics.observe_request(Protocol::Http, &endpoint, response.status().as_str(), scene, elapsed);
     response
 }
 
-async fn relocalize(State(state): State<Arc<AppState>>, request: Request) -> Result<Response, ApiError> {
+async fn relocalize_in_scene(
+    State(state): State<Arc<AppState>>,
+    Path(scene): Path<String>,
+    request: Request,
+) -> Result<Response, ApiError> {
+    relocalize(state, Some(scene), request).await
+}
+
+async fn relocalize_in_default(State(state): State<Arc<AppState>>, request: Request) -> Result<Response, ApiError> {
+    relocalize(state, None, request).await
+}
+
+async fn relocalize(state: Arc<AppState>, scene: Option<String>, request: Request) -> Result<Response, ApiError> {
     // Refused before (or while) reading the body: hyper will not reuse this connection,
     // so the answer says so, or a keep-alive client sends its next request into a socket
     // that is closing (seen as IncompleteMessage in the tests).
@@ -128,9 +193,28 @@ async fn relocalize(State(state): State<Arc<AppState>>, request: Request) -> Res
         Ok(service) => service.clone(),
         Err(error) => return Ok(closing_connection(ApiError::from(error).into_response())),
     };
+    // An unknown, loading or failed scene is refused before the upload is read.
+    let served = match service.repository().resolve(scene.as_deref()) {
+        Ok(model) => ServedScene(model.spec.scene.clone()),
+        Err(error) => return Ok(closing_connection(ApiError::from(ServiceError::from(error)).into_response())),
+    };
+    let mut response = match relocalize_upload(&state, &service, scene.as_deref(), request).await {
+        Ok(response) => response,
+        Err(error) => error.into_response(),
+    };
+    response.extensions_mut().insert(served);
+    Ok(response)
+}
+
+async fn relocalize_upload(
+    state: &Arc<AppState>,
+    service: &Relocalizer,
+    scene: Option<&str>,
+    request: Request,
+) -> Result<Response, ApiError> {
     let _in_flight = GaugeGuard::new(state.metrics.in_flight(Protocol::Http));
     // A client trickling its upload must not hold a connection and a task forever.
-    let image = match tokio::time::timeout(state.request_timeout, read_image(&state, request)).await {
+    let image = match tokio::time::timeout(state.request_timeout, read_image(state, request)).await {
         Ok(Ok(image)) => image,
         Ok(Err(error)) => return Ok(closing_connection(error.into_response())),
         Err(_) => {
@@ -142,8 +226,8 @@ async fn relocalize(State(state): State<Arc<AppState>>, request: Request) -> Res
             return Ok(closing_connection(error.into_response()));
         }
     };
-    let result = service.relocalize(image).await?;
-    Ok(Json(to_response(&result, service.spec())).into_response())
+    let result = service.relocalize(scene, image).await?;
+    Ok(Json(to_response(&result)).into_response())
 }
 
 fn closing_connection(mut response: Response) -> Response {
@@ -151,13 +235,13 @@ fn closing_connection(mut response: Response) -> Response {
     response
 }
 
-fn to_response<'a>(result: &Relocalization, spec: &'a ModelSpec) -> RelocalizeResponse<'a> {
+fn to_response(result: &Relocalization) -> RelocalizeResponse<'_> {
     let Pose { position, orientation, log_quaternion } = result.pose;
     RelocalizeResponse {
         position,
         orientation,
         log_quaternion,
-        model: spec.into(),
+        model: result.model.as_ref().into(),
         batch_size: result.batch_size,
         timing: result.timing,
     }
@@ -217,8 +301,71 @@ fn body_error(status: StatusCode, text: String) -> ApiError {
     }
 }
 
+/// Every scene: its state, version and memory, and the model's own description.
 async fn models(State(state): State<Arc<AppState>>) -> Json<serde_json::Value> {
-    Json(json!({"models": [state.spec.describe()]}))
+    let repository = state.repository();
+    let models: Vec<serde_json::Value> = repository.list().iter().map(describe_scene).collect();
+    Json(json!({"default_scene": repository.default_scene(), "models": models}))
+}
+
+fn describe_scene(status: &SceneStatus) -> serde_json::Value {
+    let mut entry = match &status.serving {
+        Some(spec) => spec.describe(),
+        None => json!({}),
+    };
+    entry["scene"] = json!(status.scene);
+    entry["state"] = json!(status.state);
+    entry["default"] = json!(status.default);
+    entry["path"] = json!(status.path);
+    entry["version"] = json!(status.version);
+    entry["memory_bytes"] = json!(status.memory_bytes);
+    entry["error"] = json!(status.error);
+    entry
+}
+
+/// `POST /v1/models/{scene}/reload`: loads the scene's file now, with the admin token.
+async fn reload(
+    State(state): State<Arc<AppState>>,
+    Path(scene): Path<String>,
+    headers: HeaderMap,
+) -> Result<Response, ApiError> {
+    authorize_admin(&state, &headers)?;
+    let outcome = state.repository().reload(&scene).await;
+    state.refresh_readiness();
+    let mut response = Json(outcome?).into_response();
+    response.extensions_mut().insert(ServedScene(scene));
+    Ok(response)
+}
+
+fn authorize_admin(state: &AppState, headers: &HeaderMap) -> Result<(), ApiError> {
+    let Some(expected) = &state.admin_token else {
+        return Err(ApiError::new(
+            StatusCode::FORBIDDEN,
+            "admin_disabled",
+            "admin routes are disabled; start the server with --admin-token-file",
+        ));
+    };
+    let given = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "))
+        .map(str::trim);
+    match given {
+        Some(token) if constant_time_eq(token.as_bytes(), expected.as_bytes()) => Ok(()),
+        Some(_) => {
+            Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "the bearer token is not the admin token"))
+        }
+        None => Err(ApiError::new(
+            StatusCode::UNAUTHORIZED,
+            "unauthorized",
+            "admin routes need `Authorization: Bearer <token>` (the --admin-token-file's)",
+        )),
+    }
+}
+
+/// Compares without an early exit, so the time taken says nothing of the token.
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
 async fn livez() -> Json<serde_json::Value> {

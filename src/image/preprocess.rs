@@ -8,9 +8,9 @@
 
 use std::time::{Duration, Instant};
 
-use crate::decode::{decode_rgb, DecodeError, ImageLimits, JpegScaling};
-use crate::model::ModelSpec;
-use crate::resample::{resize_crop, Rgb};
+use crate::engine::model::ModelSpec;
+use crate::image::decode::{decode_rgb, DecodeError, ImageLimits, JpegScaling};
+use crate::image::resample::{resize_crop, Rgb};
 
 pub type PreprocessError = DecodeError;
 

@@ -1,0 +1,5 @@
+//! The front ends: HTTP (axum, openapi.yaml) and gRPC (tonic, proto/effloc.proto),
+//! both over the same [`crate::service::AppState`].
+
+pub mod grpc;
+pub mod http;

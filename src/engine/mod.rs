@@ -1,0 +1,7 @@
+//! Inference: the ONNX Runtime library, model files and their sessions, the scene
+//! repository that loads and swaps them, and the batcher whose workers run them.
+
+pub mod batcher;
+pub mod model;
+pub mod repository;
+pub mod runtime;

@@ -1,0 +1,5 @@
+//! Bytes to the network's input: decode JPEG/PNG, resample as Pillow does, normalise.
+
+pub mod decode;
+pub mod preprocess;
+pub mod resample;

@@ -1,0 +1,474 @@
+//! Many scenes in one server: the model repository (`--models DIR`), routing by
+//! scene over HTTP and gRPC, hot reload (poll, SIGHUP, admin route) under load,
+//! removal, and fairness between a saturated scene and a quiet one. Real processes,
+//! real sockets, real ONNX files (the tiny fixture with its scene metadata rewritten).
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use common::{fixture, fixtures, metric, model_with_metadata, openapi_validator, scratch_dir, Server};
+use effloc::api::grpc::pb::relocalizer_client::RelocalizerClient;
+use effloc::api::grpc::pb::{GetModelRequest, ListModelsRequest, RelocalizeRequest};
+use effloc::engine::repository::version_of;
+use reqwest::Client;
+use serde_json::Value;
+use tonic::Code;
+
+const FRAMES: [&str; 3] = ["street_640x480_q90.jpg", "plaza_1280x960_q75.jpg", "portrait_480x640_q90.jpg"];
+/// garage's translation statistics differ from the fixture's, so the same network
+/// gives it other positions: a frame sent to the wrong scene would show.
+const GARAGE_TRANSLATION_MEAN: &str = "[100.0, -50.0, 3.0]";
+
+/// The fixture model as `scene`, optionally with other translation statistics.
+fn scene_file(dir: &Path, file: &str, scene: &str, translation_mean: Option<&str>) -> PathBuf {
+    let target = dir.join(file);
+    let mut replace = vec![("effloc.scene", scene)];
+    if let Some(mean) = translation_mean {
+        replace.push(("effloc.translation_mean", mean));
+    }
+    model_with_metadata(&fixtures().join("tiny.onnx"), &target, &replace);
+    target
+}
+
+/// Replaces `path` the way a deployment should: write aside, then rename over it.
+fn replace_atomically(path: &Path, bytes: &[u8]) {
+    let aside = path.with_file_name(format!(".{}.tmp", path.file_name().unwrap().to_string_lossy()));
+    std::fs::write(&aside, bytes).unwrap();
+    std::fs::rename(&aside, path).unwrap();
+}
+
+fn serve(args: &[&str]) -> Server {
+    let mut all: Vec<String> = vec!["--jpeg-decoding".into(), "exact".into()];
+    all.extend(args.iter().map(|s| s.to_string()));
+    Server::start_with(&all)
+}
+
+async fn relocalize(client: &Client, server: &Server, path: &str, frame: &str) -> (u16, Value) {
+    let r = client
+        .post(server.url(path))
+        .header("content-type", "image/jpeg")
+        .body(fixture(frame))
+        .send()
+        .await
+        .expect("request sent");
+    let status = r.status().as_u16();
+    (status, r.json().await.expect("JSON body"))
+}
+
+fn position(body: &Value) -> [f64; 3] {
+    serde_json::from_value(body["position"].clone()).expect("position")
+}
+
+fn max_difference(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
+}
+
+async fn models(client: &Client, server: &Server) -> Value {
+    client.get(server.url("/v1/models")).send().await.unwrap().json().await.unwrap()
+}
+
+fn scene_entry<'a>(models: &'a Value, scene: &str) -> &'a Value {
+    models["models"].as_array().unwrap().iter().find(|m| m["scene"] == scene).unwrap_or_else(|| panic!("{models}"))
+}
+
+async fn metrics_text(client: &Client, server: &Server) -> String {
+    client.get(server.url("/metrics")).send().await.unwrap().text().await.unwrap()
+}
+
+/// Polls /v1/models until `check` holds (a reload is asynchronous).
+async fn wait_for_models(client: &Client, server: &Server, what: &str, check: impl Fn(&Value) -> bool) -> Value {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let models = models(client, server).await;
+        if check(&models) {
+            return models;
+        }
+        assert!(Instant::now() < deadline, "{what} never happened: {models}\nlogs:\n{}", server.logs().join("\n"));
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn two_scenes_answer_with_their_own_poses() {
+    let dir = scratch_dir("two-scenes");
+    let lobby = scene_file(&dir, "lobby.onnx", "lobby", None);
+    let garage = scene_file(&dir, "garage.onnx", "garage", Some(GARAGE_TRANSLATION_MEAN));
+    let both = serve(&["--models", dir.to_str().unwrap(), "--default-scene", "lobby"]);
+    let lobby_alone = serve(&["--model", lobby.to_str().unwrap()]);
+    let garage_alone = serve(&["--model", garage.to_str().unwrap()]);
+    for server in [&both, &lobby_alone, &garage_alone] {
+        server.wait_ready().await;
+    }
+    let client = Client::new();
+    for frame in FRAMES {
+        for (path, alone, scene) in [
+            ("/v1/scenes/lobby/relocalize", &lobby_alone, "lobby"),
+            ("/v1/scenes/garage/relocalize", &garage_alone, "garage"),
+            ("/v1/relocalize", &lobby_alone, "lobby"),
+            ("/relocalize", &lobby_alone, "lobby"),
+        ] {
+            let (status, body) = relocalize(&client, &both, path, frame).await;
+            assert_eq!(status, 200, "{path}: {body}");
+            let (_, expected) = relocalize(&client, alone, "/v1/relocalize", frame).await;
+            let difference = max_difference(position(&body), position(&expected));
+            assert!(difference < 1e-6, "{path} {frame}: {difference} m from the single-model server");
+            assert_eq!(body["model"]["scene"], scene);
+            assert_eq!(body["model"]["version"], expected["model"]["version"]);
+        }
+    }
+    let (_, in_lobby) = relocalize(&client, &both, "/v1/scenes/lobby/relocalize", FRAMES[0]).await;
+    let (_, in_garage) = relocalize(&client, &both, "/v1/scenes/garage/relocalize", FRAMES[0]).await;
+    assert!(max_difference(position(&in_lobby), position(&in_garage)) > 10.0, "the two scenes gave one pose");
+
+    // An unknown scene is a 404 that lists the scenes there are, before the upload is read.
+    let (status, body) = relocalize(&client, &both, "/v1/scenes/attic/relocalize", FRAMES[0]).await;
+    assert_eq!(status, 404, "{body}");
+    assert_eq!(body["error"]["code"], "unknown_scene");
+    assert_eq!(body["error"]["scenes"], serde_json::json!(["garage", "lobby"]));
+    assert!(openapi_validator("Error").is_valid(&body), "{body}");
+
+    let listed = models(&client, &both).await;
+    assert_eq!(listed["default_scene"], "lobby");
+    for (scene, file) in [("lobby", &lobby), ("garage", &garage)] {
+        let entry = scene_entry(&listed, scene);
+        assert_eq!(entry["state"], "ready", "{entry}");
+        assert_eq!(entry["version"], version_of(&std::fs::read(file).unwrap()), "{entry}");
+        assert!(entry["memory_bytes"].as_u64().unwrap() > 0, "{entry}");
+        assert_eq!(entry["default"], scene == "lobby");
+        assert!(openapi_validator("SceneStatus").is_valid(entry), "{entry}");
+    }
+
+    // gRPC: the scene field routes, an empty one is the default, ListModels lists both.
+    let mut grpc = RelocalizerClient::connect(format!("http://{}", both.grpc)).await.unwrap();
+    let frame =
+        |scene: &str| RelocalizeRequest { image: fixture(FRAMES[0]), frame_id: "f".into(), scene: scene.into() };
+    let answer = grpc.relocalize(frame("garage")).await.unwrap().into_inner();
+    let p = answer.position.unwrap();
+    assert!(max_difference([p.x, p.y, p.z], position(&in_garage)) < 1e-6);
+    assert_eq!(answer.model.unwrap().scene, "garage");
+    assert_eq!(grpc.relocalize(frame("")).await.unwrap().into_inner().model.unwrap().scene, "lobby");
+    let status = grpc.relocalize(frame("attic")).await.unwrap_err();
+    assert_eq!(status.code(), Code::NotFound, "{status:?}");
+    assert!(status.message().contains("unknown_scene") && status.message().contains("garage, lobby"), "{status:?}");
+    let list = grpc.list_models(ListModelsRequest {}).await.unwrap().into_inner();
+    let mut scenes: Vec<(String, String)> = list.scenes.iter().map(|s| (s.scene.clone(), s.state.clone())).collect();
+    scenes.sort();
+    assert_eq!(scenes, [("garage".into(), "ready".into()), ("lobby".into(), "ready".into())]);
+    assert_eq!(list.default_scene, "lobby");
+    let info = grpc.get_model(GetModelRequest { scene: "garage".into() }).await.unwrap().into_inner();
+    assert_eq!(info.translation_mean, [100.0, -50.0, 3.0]);
+
+    // Every per-scene series carries its scene.
+    let text = metrics_text(&client, &both).await;
+    for scene in ["lobby", "garage"] {
+        let requests = format!(
+            r#"effloc_requests_total{{endpoint="/v1/scenes/{{scene}}/relocalize",protocol="http",scene="{scene}",status="200"}}"#
+        );
+        assert_eq!(metric(&text, &requests), Some(FRAMES.len() as f64 + 1.0), "{requests}\n{text}");
+        assert!(metric(&text, &format!(r#"effloc_batch_size_count{{scene="{scene}"}}"#)).unwrap() >= 3.0);
+        assert_eq!(metric(&text, &format!(r#"effloc_queue_depth{{scene="{scene}"}}"#)), Some(0.0));
+    }
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn start_up_refuses_duplicate_scenes_and_a_missing_default() {
+    let dir = scratch_dir("duplicate-scenes");
+    scene_file(&dir, "a.onnx", "lobby", None);
+    scene_file(&dir, "b.onnx", "lobby", None);
+    let out = std::process::Command::new(common::binary())
+        .args(["serve", "--models", dir.to_str().unwrap(), "--addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    let line = stderr.lines().find(|l| l.starts_with("effloc: error:")).unwrap_or_else(|| panic!("{stderr}"));
+    assert!(
+        line.contains("scene `lobby` is in two files") && line.contains("a.onnx") && line.contains("b.onnx"),
+        "{line}"
+    );
+
+    std::fs::remove_file(dir.join("b.onnx")).unwrap();
+    let out = std::process::Command::new(common::binary())
+        .args(["serve", "--models", dir.to_str().unwrap(), "--default-scene", "attic"])
+        .args(["--addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(stderr.contains("--default-scene `attic` is not among the scenes loaded (lobby)"), "{stderr}");
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn several_scenes_without_a_default_refuse_the_default_route() {
+    let dir = scratch_dir("no-default");
+    scene_file(&dir, "lobby.onnx", "lobby", None);
+    scene_file(&dir, "garage.onnx", "garage", Some(GARAGE_TRANSLATION_MEAN));
+    let server = serve(&["--models", dir.to_str().unwrap()]);
+    server.wait_ready().await;
+    let client = Client::new();
+    let (status, body) = relocalize(&client, &server, "/v1/relocalize", FRAMES[0]).await;
+    assert_eq!(status, 404, "{body}");
+    assert_eq!(body["error"]["code"], "no_default_scene");
+    assert_eq!(models(&client, &server).await["default_scene"], Value::Null);
+}
+
+/// Clients send without pause while the file is replaced: every answer is a 200,
+/// each client sees the old version, then the new one, and never the old again.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_file_replaced_under_load_swaps_versions_without_an_error() {
+    let dir = scratch_dir("reload-under-load");
+    let lobby = scene_file(&dir, "lobby.onnx", "lobby", None);
+    let old_version = version_of(&std::fs::read(&lobby).unwrap());
+    let staged = scratch_dir("reload-under-load-staged");
+    let replacement = scene_file(&staged, "lobby.onnx", "lobby", Some(GARAGE_TRANSLATION_MEAN));
+    let new_bytes = std::fs::read(&replacement).unwrap();
+    let new_version = version_of(&new_bytes);
+    let server = serve(&["--models", dir.to_str().unwrap(), "--poll-interval-ms", "100"]);
+    server.wait_ready().await;
+    let client = Client::new();
+    let stop = Arc::new(AtomicBool::new(false));
+    let senders: Vec<_> = (0..3)
+        .map(|_| {
+            let (client, url, stop) = (client.clone(), server.url("/v1/scenes/lobby/relocalize"), stop.clone());
+            tokio::spawn(async move {
+                let mut seen = Vec::new();
+                while !stop.load(Ordering::Relaxed) {
+                    let r = client.post(&url).header("content-type", "image/jpeg").body(fixture(FRAMES[0])).send();
+                    let r = r.await.expect("request sent");
+                    let status = r.status().as_u16();
+                    let body: Value = r.json().await.unwrap();
+                    seen.push((status, body["model"]["version"].as_str().unwrap_or("").to_string(), body));
+                }
+                seen
+            })
+        })
+        .collect();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    replace_atomically(&lobby, &new_bytes);
+    wait_for_models(&client, &server, "the swap", |m| scene_entry(m, "lobby")["version"] == new_version.as_str()).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    stop.store(true, Ordering::Relaxed);
+    let mut new_seen = 0;
+    for sender in senders {
+        let seen = sender.await.unwrap();
+        for (status, version, body) in &seen {
+            assert_eq!(*status, 200, "{body}");
+            assert!(version == &old_version || version == &new_version, "{body}");
+        }
+        let versions: Vec<&str> = seen.iter().map(|(_, v, _)| v.as_str()).collect();
+        let first_new = versions.iter().position(|v| *v == new_version).expect("this client never saw the new version");
+        assert!(first_new > 0, "this client never saw the old version");
+        assert!(versions[first_new..].iter().all(|v| *v == new_version), "went back to the old version: {versions:?}");
+        // The new version's own statistics: positions moved with the translation mean.
+        let (old_body, new_body) = (&seen[first_new - 1].2, &seen[first_new].2);
+        assert!(max_difference(position(old_body), position(new_body)) > 10.0);
+        new_seen += versions.len() - first_new;
+    }
+    assert!(new_seen > 0);
+    let text = metrics_text(&client, &server).await;
+    assert_eq!(metric(&text, r#"effloc_model_reloads_total{result="success",scene="lobby"}"#), Some(1.0), "{text}");
+    assert!(text.contains(&format!(r#"version="{new_version}""#)) && !text.contains(&old_version), "{text}");
+}
+
+/// A broken replacement (here: truncated) is refused; the old version keeps serving
+/// and says so. The admin route needs its token, and loads a good file at once.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_corrupt_replacement_keeps_the_old_version_serving() {
+    let dir = scratch_dir("corrupt-replacement");
+    let lobby = scene_file(&dir, "lobby.onnx", "lobby", None);
+    let good = std::fs::read(&lobby).unwrap();
+    let old_version = version_of(&good);
+    let token_file = dir.join("admin-token");
+    std::fs::write(&token_file, "s3cret-token\n").unwrap();
+    let server = serve(&[
+        "--models",
+        dir.to_str().unwrap(),
+        "--poll-interval-ms",
+        "100",
+        "--admin-token-file",
+        token_file.to_str().unwrap(),
+    ]);
+    server.wait_ready().await;
+    let client = Client::new();
+
+    replace_atomically(&lobby, &good[..good.len() / 2]);
+    let listed =
+        wait_for_models(&client, &server, "the failure report", |m| !scene_entry(m, "lobby")["error"].is_null()).await;
+    let entry = scene_entry(&listed, "lobby");
+    assert_eq!(entry["state"], "ready", "{entry}");
+    assert!(openapi_validator("SceneStatus").is_valid(entry), "{entry}");
+    assert_eq!(entry["version"], old_version.as_str(), "{entry}");
+    assert!(entry["error"].as_str().unwrap().contains("lobby.onnx"), "{entry}");
+    let (status, body) = relocalize(&client, &server, "/v1/relocalize", FRAMES[0]).await;
+    assert_eq!((status, body["model"]["version"].as_str()), (200, Some(old_version.as_str())), "{body}");
+    let text = metrics_text(&client, &server).await;
+    assert_eq!(metric(&text, r#"effloc_model_reload_failed{scene="lobby"}"#), Some(1.0), "{text}");
+    assert_eq!(metric(&text, r#"effloc_model_reloads_total{result="failure",scene="lobby"}"#), Some(1.0), "{text}");
+    assert!(server.logs().iter().any(|l| l.contains("model reload failed")), "not in the log");
+
+    let reload = server.url("/v1/models/lobby/reload");
+    let r = client.post(&reload).send().await.unwrap();
+    assert_eq!(r.status(), 401);
+    assert_eq!(r.headers()["www-authenticate"], "Bearer");
+    assert_eq!(client.post(&reload).bearer_auth("wrong").send().await.unwrap().status(), 401);
+    let r = client.post(&reload).bearer_auth("s3cret-token").send().await.unwrap();
+    assert_eq!(r.status(), 422);
+    let body: Value = r.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "reload_failed", "{body}");
+    assert!(body["error"]["message"].as_str().unwrap().contains(&old_version), "{body}");
+
+    // A good new file, through the admin route: loaded and swapped before it answers.
+    let staged = scratch_dir("corrupt-replacement-staged");
+    let fixed = std::fs::read(scene_file(&staged, "lobby.onnx", "lobby", Some(GARAGE_TRANSLATION_MEAN))).unwrap();
+    std::fs::write(&lobby, &fixed).unwrap();
+    let r = client.post(&reload).bearer_auth("s3cret-token").send().await.unwrap();
+    assert_eq!(r.status(), 200);
+    let outcome: Value = r.json().await.unwrap();
+    assert!(openapi_validator("ReloadOutcome").is_valid(&outcome), "{outcome}");
+    assert_eq!(outcome["version"], version_of(&fixed), "{outcome}");
+    assert_eq!(outcome["previous_version"], old_version.as_str());
+    assert_eq!(outcome["changed"], true);
+    let (_, body) = relocalize(&client, &server, "/v1/relocalize", FRAMES[0]).await;
+    assert_eq!(body["model"]["version"], version_of(&fixed));
+    assert_eq!(scene_entry(&models(&client, &server).await, "lobby")["error"], Value::Null);
+    let text = metrics_text(&client, &server).await;
+    assert_eq!(metric(&text, r#"effloc_model_reload_failed{scene="lobby"}"#), Some(0.0), "{text}");
+    // Again: the bytes are those serving, nothing changes.
+    let outcome: Value = client.post(&reload).bearer_auth("s3cret-token").send().await.unwrap().json().await.unwrap();
+    assert_eq!(outcome["changed"], false, "{outcome}");
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn without_an_admin_token_the_reload_route_is_disabled() {
+    let server = Server::start(&[]);
+    server.wait_ready().await;
+    let r = Client::new().post(server.url("/v1/models/fixture/reload")).bearer_auth("x").send().await.unwrap();
+    assert_eq!(r.status(), 403);
+    assert_eq!(r.json::<Value>().await.unwrap()["error"]["code"], "admin_disabled");
+}
+
+/// Removing a file removes its scene (new requests: 404) after the requests it had
+/// admitted are answered; adding one adds a scene; SIGHUP triggers both.
+#[tokio::test(flavor = "multi_thread")]
+async fn sighup_removes_and_adds_scenes_and_removal_drains() {
+    let dir = scratch_dir("remove-and-add");
+    scene_file(&dir, "lobby.onnx", "lobby", None);
+    let garage = scene_file(&dir, "garage.onnx", "garage", Some(GARAGE_TRANSLATION_MEAN));
+    // One worker, batches that wait 1.5 s to fill: garage's requests stay queued.
+    let server = serve(&[
+        "--models",
+        dir.to_str().unwrap(),
+        "--default-scene",
+        "lobby",
+        "--poll-interval-ms",
+        "0",
+        "--inference-workers",
+        "1",
+        "--max-batch",
+        "64",
+        "--max-delay-ms",
+        "1500",
+    ]);
+    server.wait_ready().await;
+    let client = Client::new();
+    let queued: Vec<_> = (0..4)
+        .map(|_| {
+            let (client, url) = (client.clone(), server.url("/v1/scenes/garage/relocalize"));
+            tokio::spawn(async move {
+                let r = client.post(url).header("content-type", "image/jpeg").body(fixture(FRAMES[0])).send().await;
+                let r = r.expect("accepted request answered");
+                (r.status().as_u16(), r.json::<Value>().await.unwrap())
+            })
+        })
+        .collect();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while metric(&metrics_text(&client, &server).await, r#"effloc_queue_depth{scene="garage"}"#) != Some(4.0) {
+        assert!(Instant::now() < deadline, "garage's requests never queued");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    std::fs::remove_file(&garage).unwrap();
+    scene_file(&dir, "attic.onnx", "attic", None);
+    std::fs::write(dir.join("broken.onnx"), b"not a model").unwrap();
+    server.signal(libc::SIGHUP);
+    let listed = wait_for_models(&client, &server, "the removal and the additions", |m| {
+        let scenes: Vec<&str> = m["models"].as_array().unwrap().iter().filter_map(|e| e["scene"].as_str()).collect();
+        scenes == ["attic", "lobby", "broken"] && scene_entry(m, "broken")["state"] == "failed"
+    })
+    .await;
+    // A new file that does not load is listed with its reason, and harms no other scene.
+    let broken = scene_entry(&listed, "broken");
+    assert!(broken["error"].as_str().unwrap().contains("broken.onnx"), "{broken}");
+    assert!(openapi_validator("SceneStatus").is_valid(broken), "{broken}");
+    assert_eq!(scene_entry(&listed, "attic")["state"], "ready");
+    let (status, body) = relocalize(&client, &server, "/v1/scenes/garage/relocalize", FRAMES[0]).await;
+    assert_eq!(status, 404, "{body}");
+    for request in queued {
+        let (status, body) = request.await.unwrap();
+        assert_eq!(status, 200, "an admitted request was dropped with its scene: {body}");
+        assert_eq!(body["model"]["scene"], "garage");
+    }
+    let (status, body) = relocalize(&client, &server, "/v1/scenes/attic/relocalize", FRAMES[0]).await;
+    assert_eq!((status, body["model"]["scene"].as_str()), (200, Some("attic")), "{body}");
+    // The removed scene's series are gone: the label is bounded by the scenes loaded.
+    let text = metrics_text(&client, &server).await;
+    assert!(!text.contains(r#"scene="garage""#), "{text}");
+    assert!(text.contains(r#"effloc_scene_ready{scene="attic"} 1"#), "{text}");
+}
+
+/// One worker, batches of two: a deep backlog in one scene, then one frame for
+/// another. Taking turns, the quiet scene's frame runs in the next batch; first come
+/// first served, it would wait for the whole backlog.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_busy_scene_cannot_starve_a_quiet_one() {
+    let dir = scratch_dir("fairness");
+    scene_file(&dir, "busy.onnx", "busy", None);
+    scene_file(&dir, "quiet.onnx", "quiet", None);
+    let server = serve(&[
+        "--models",
+        dir.to_str().unwrap(),
+        "--inference-workers",
+        "1",
+        "--lone-request-threads",
+        "0",
+        "--max-batch",
+        "2",
+    ]);
+    server.wait_ready().await;
+    let client = Client::new();
+    let backlog = 40;
+    let busy_done = Arc::new(AtomicUsize::new(0));
+    let busy: Vec<_> = (0..backlog)
+        .map(|_| {
+            let (client, url, done) = (client.clone(), server.url("/v1/scenes/busy/relocalize"), busy_done.clone());
+            tokio::spawn(async move {
+                let r = client.post(url).header("content-type", "image/jpeg").body(fixture(FRAMES[1])).send().await;
+                let status = r.expect("answered").status().as_u16();
+                done.fetch_add(1, Ordering::SeqCst);
+                status
+            })
+        })
+        .collect();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let text = metrics_text(&client, &server).await;
+        if metric(&text, r#"effloc_admitted_requests{scene="busy"}"#).unwrap_or(0.0) >= (backlog - 4) as f64 {
+            break;
+        }
+        assert!(Instant::now() < deadline, "the backlog never formed");
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    let done_before = busy_done.load(Ordering::SeqCst);
+    let (status, body) = relocalize(&client, &server, "/v1/scenes/quiet/relocalize", FRAMES[0]).await;
+    let done_during = busy_done.load(Ordering::SeqCst) - done_before;
+    assert_eq!(status, 200, "{body}");
+    for request in busy {
+        assert_eq!(request.await.unwrap(), 200);
+    }
+    let waiting = backlog - done_before;
+    println!("quiet frame answered while {done_during} of {waiting} waiting busy frames were answered");
+    assert!(done_during * 2 < waiting, "the quiet frame waited for {done_during} of {waiting} busy frames");
+}
