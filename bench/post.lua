@@ -1,9 +1,22 @@
 -- wrk script: POST the JPEG named by $WRK_BODY, then print one JSON line of results.
+-- With $WRK_PATHS (comma-separated), each connection takes those paths in turn.
 local f = assert(io.open(os.getenv("WRK_BODY"), "rb"))
 wrk.method = "POST"
 wrk.body = f:read("*a")
 f:close()
 wrk.headers["Content-Type"] = "image/jpeg"
+
+local paths = {}
+for path in string.gmatch(os.getenv("WRK_PATHS") or "", "[^,]+") do
+  table.insert(paths, path)
+end
+local turn = 0
+if #paths > 1 then
+  function request()
+    turn = turn % #paths + 1
+    return wrk.format(nil, paths[turn])
+  end
+end
 
 function done(summary, latency, requests)
   local e = summary.errors

@@ -26,10 +26,12 @@ struct Options {
     out: Option<PathBuf>,
     /// Only the cheaper-poses comparison (`--cheaper-only`).
     cheaper_only: bool,
+    /// Only the model-repository measurements (`--scenes-only`).
+    scenes_only: bool,
 }
 
 fn options() -> Options {
-    let mut o = Options { rounds: 3, seconds: 8, out: None, cheaper_only: false };
+    let mut o = Options { rounds: 3, seconds: 8, out: None, cheaper_only: false, scenes_only: false };
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut it = args.iter();
     while let Some(a) = it.next() {
@@ -38,6 +40,7 @@ fn options() -> Options {
             "--seconds" => o.seconds = it.next().expect("--seconds N").parse().expect("number"),
             "--out" => o.out = Some(PathBuf::from(it.next().expect("--out FILE"))),
             "--cheaper-only" => o.cheaper_only = true,
+            "--scenes-only" => o.scenes_only = true,
             _ => {} // cargo bench passes --bench
         }
     }
@@ -51,6 +54,28 @@ fn http_status(addr: &str, path: &str) -> Option<u16> {
     let mut head = [0u8; 12];
     s.read_exact(&mut head).ok()?;
     std::str::from_utf8(&head[9..12]).ok()?.parse().ok()
+}
+
+/// The body of a GET (HTTP/1.0: the server closes when done).
+fn http_get(addr: &str, path: &str) -> String {
+    let mut s = TcpStream::connect(addr).expect("connect");
+    write!(s, "GET {path} HTTP/1.0\r\nHost: {addr}\r\n\r\n").expect("send");
+    let mut text = String::new();
+    s.read_to_string(&mut text).expect("read");
+    text.split_once("\r\n\r\n").map(|(_, body)| body.to_string()).unwrap_or_default()
+}
+
+/// Images and batches run so far, over every scene: (sum, count) of effloc_batch_size.
+fn batch_totals(addr: &str) -> (f64, f64) {
+    let metrics = http_get(addr, "/metrics");
+    let total = |prefix: &str| -> f64 {
+        metrics
+            .lines()
+            .filter(|l| l.starts_with(prefix))
+            .filter_map(|l| l.rsplit(' ').next().and_then(|v| v.parse::<f64>().ok()))
+            .sum()
+    };
+    (total("effloc_batch_size_sum{"), total("effloc_batch_size_count{"))
 }
 
 fn wait_for(addr: &str, path: &str, what: &str) {
@@ -114,6 +139,11 @@ struct Run {
 }
 
 fn wrk(addr: &str, concurrency: usize, seconds: u64) -> Run {
+    wrk_paths(addr, concurrency, seconds, &["/v1/relocalize"])
+}
+
+/// wrk over `paths`, each connection taking them in turn (bench/post.lua).
+fn wrk_paths(addr: &str, concurrency: usize, seconds: u64, paths: &[&str]) -> Run {
     let out = Command::new("wrk")
         .args([
             "-t",
@@ -125,8 +155,9 @@ fn wrk(addr: &str, concurrency: usize, seconds: u64) -> Run {
             "--timeout",
             "10s",
         ])
-        .args(["-s", "bench/post.lua", &format!("http://{addr}/v1/relocalize")])
+        .args(["-s", "bench/post.lua", &format!("http://{addr}{}", paths[0])])
         .env("WRK_BODY", FRAME)
+        .env("WRK_PATHS", paths.join(","))
         .output()
         .expect("wrk (apt-get install wrk; scripts/bench.sh does)");
     let text = String::from_utf8_lossy(&out.stdout);
@@ -329,14 +360,176 @@ fn cheaper_poses(effloc: &Path, o: &Options) -> String {
     md
 }
 
+/// A model repository of `n` scenes (`s0`..), each the trained model under another
+/// scene name: `target/bench/scenes/<n>/s<i>.onnx`.
+fn scene_repository(n: usize) -> PathBuf {
+    let model = std::fs::read("models/zoo/synthetic-room.onnx").expect("the trained zoo model");
+    let dir = Path::new("target/bench/scenes").join(n.to_string());
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("create the repository folder");
+    for i in 0..n {
+        let scene = format!("s{i}");
+        let bytes = effloc::engine::onnx_metadata::with_metadata(&model, &[("effloc.scene", &scene)]).unwrap();
+        std::fs::write(dir.join(format!("{scene}.onnx")), bytes).expect("write a scene");
+    }
+    dir
+}
+
+fn start_repository(binary: &Path, repository: &Path, extra: &[&str]) -> Guard {
+    let repository = repository.to_str().expect("UTF-8 path");
+    Guard(
+        Command::new(binary)
+            .args(["serve", "--models", repository, "--addr", EFFLOC_ADDR, "--grpc-addr", "127.0.0.1:18051"])
+            .args(["--poll-interval-ms", "0"])
+            .args(extra)
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .spawn()
+            .expect("effloc serve --models"),
+    )
+}
+
+/// The model repository: start-up and RSS per added scene, throughput with 1 and 8
+/// scenes loaded under the same total load, and a quiet scene's latency while
+/// another is saturated. Returns markdown.
+fn scenes(effloc: &Path, o: &Options) -> String {
+    let mut md = format!("## Many scenes in one service\n\nMachine: {}.\n\n", machine());
+    md += "The trained synthetic-room model (full EffLoc fp32) copied under other scene names, served with \
+           `--models DIR` and the defaults (2 workers, DCT-scaled decoding); wrk POSTs the 1280x960 q90 frame.\n\n";
+
+    eprintln!("[bench] scenes: start-up and memory per scene");
+    md += "| scenes loaded | start to /readyz | RSS when ready | RSS after 1 s of requests to every scene |\n|---:|---:|---:|---:|\n";
+    let mut points = Vec::new();
+    for n in [1usize, 2, 4, 8] {
+        let repository = scene_repository(n);
+        let started = Instant::now();
+        let server = start_repository(effloc, &repository, &[]);
+        wait_for(EFFLOC_ADDR, "/readyz", "effloc --models");
+        let ready_s = started.elapsed().as_secs_f64();
+        let (rss_ready, _) = rss_mib(server.0.id());
+        let paths: Vec<String> = (0..n).map(|i| format!("/v1/scenes/s{i}/relocalize")).collect();
+        let paths: Vec<&str> = paths.iter().map(String::as_str).collect();
+        let touched = wrk_paths(EFFLOC_ADDR, 1, 1, &paths);
+        assert_eq!(touched.errors, 0, "errors while touching every scene");
+        let (rss_used, _) = rss_mib(server.0.id());
+        eprintln!(
+            "[bench] {n} scenes: ready in {ready_s:.1} s, RSS {rss_ready:.0} MiB, {rss_used:.0} MiB after requests"
+        );
+        md += &format!("| {n} | {ready_s:.1} s | {rss_ready:.0} MiB | {rss_used:.0} MiB |\n");
+        points.push((n as f64, ready_s, rss_ready, rss_used));
+        drop(server);
+    }
+    let (first, last) = (points[0], points[points.len() - 1]);
+    let per = |a: f64, b: f64| (b - a) / (last.0 - first.0);
+    md += &format!(
+        "\nPer added scene (1 -> 8): **{:.2} s** of start-up, **{:.0} MiB** RSS when ready, {:.0} MiB after requests \
+         (each scene has one session per worker plus the lone-request session: `--lone-request-threads 0` saves one).\n\n",
+        per(first.1, last.1),
+        per(first.2, last.2),
+        per(first.3, last.3)
+    );
+
+    eprintln!("[bench] scenes: throughput, 1 vs 8 scenes loaded, c=16");
+    let one = scene_repository(1);
+    let eight = scene_repository(8);
+    let all_eight: Vec<String> = (0..8).map(|i| format!("/v1/scenes/s{i}/relocalize")).collect();
+    let all_eight: Vec<&str> = all_eight.iter().map(String::as_str).collect();
+    let configs: [(&str, &Path, Vec<&str>); 3] = [
+        ("1 scene loaded", &one, vec!["/v1/scenes/s0/relocalize"]),
+        ("8 scenes loaded, load on one", &eight, vec!["/v1/scenes/s0/relocalize"]),
+        ("8 scenes loaded, load spread over all 8", &eight, all_eight.clone()),
+    ];
+    let mut runs: Vec<Vec<Run>> = vec![Vec::new(); configs.len()];
+    let mut mean_batches: Vec<Vec<f64>> = vec![Vec::new(); configs.len()];
+    for round in 0..o.rounds {
+        for (i, (name, repository, paths)) in configs.iter().enumerate() {
+            let server = start_repository(effloc, repository, &[]);
+            wait_for(EFFLOC_ADDR, "/readyz", "effloc --models");
+            wrk_paths(EFFLOC_ADDR, 16, 2, paths); // warm every scene's sessions
+            let before = batch_totals(EFFLOC_ADDR);
+            let run = wrk_paths(EFFLOC_ADDR, 16, o.seconds, paths);
+            let after = batch_totals(EFFLOC_ADDR);
+            let mean_batch = (after.0 - before.0) / (after.1 - before.1).max(1.0);
+            eprintln!(
+                "[bench] round {round} {name:<40} {:6.1} req/s  p99 {:6.1} ms  mean batch {mean_batch:.2}  errors {}",
+                run.rps, run.p99_ms, run.errors
+            );
+            runs[i].push(run);
+            mean_batches[i].push(mean_batch);
+            drop(server);
+        }
+    }
+    let base = summarize(&runs[0]);
+    md += &format!(
+        "Throughput at c=16, medians of {} rounds of {} s (each round restarts the server per configuration):\n\n\
+         | configuration | req/s | vs 1 scene | p50 | p99 | mean batch | errors |\n|---|---:|---:|---:|---:|---:|---:|\n",
+        o.rounds, o.seconds
+    );
+    for (((name, _, _), r), batches) in configs.iter().zip(&runs).zip(&mean_batches) {
+        let r = summarize(r);
+        md += &format!(
+            "| {name} | {:.1} | {:.2}x | {:.1} ms | {:.1} ms | {:.2} | {} |\n",
+            r.rps,
+            r.rps / base.rps,
+            r.p50_ms,
+            r.p99_ms,
+            median(batches.clone()),
+            r.errors
+        );
+    }
+    md += "\nA batch holds frames of one scene: spread over 8 scenes, 16 clients fill smaller batches.\n";
+
+    eprintln!("[bench] scenes: a quiet scene while another is saturated");
+    let two = scene_repository(2);
+    let server = start_repository(effloc, &two, &[]);
+    wait_for(EFFLOC_ADDR, "/readyz", "effloc --models");
+    wrk_paths(EFFLOC_ADDR, 16, 2, &["/v1/scenes/s0/relocalize", "/v1/scenes/s1/relocalize"]);
+    let mut alone = Vec::new();
+    // (busy clients, the quiet scene's runs, the busy scene's runs)
+    let mut beside: Vec<(usize, Vec<Run>, Vec<Run>)> = [16, 48].iter().map(|&c| (c, Vec::new(), Vec::new())).collect();
+    for round in 0..o.rounds {
+        alone.push(wrk_paths(EFFLOC_ADDR, 1, o.seconds, &["/v1/scenes/s1/relocalize"]));
+        for (clients, quiet, busy) in beside.iter_mut() {
+            let (seconds, clients) = (o.seconds, *clients);
+            let saturating =
+                std::thread::spawn(move || wrk_paths(EFFLOC_ADDR, clients, seconds + 2, &["/v1/scenes/s0/relocalize"]));
+            std::thread::sleep(Duration::from_secs(1));
+            quiet.push(wrk_paths(EFFLOC_ADDR, 1, o.seconds, &["/v1/scenes/s1/relocalize"]));
+            busy.push(saturating.join().expect("the saturating load"));
+            eprintln!(
+                "[bench] round {round} s0 at c={clients}: quiet s1 p99 {:.1} ms (alone {:.1} ms), busy s0 p99 {:.1} ms",
+                quiet[round].p99_ms, alone[round].p99_ms, busy[round].p99_ms
+            );
+        }
+    }
+    drop(server);
+    md += &format!(
+        "\nFairness: scene s0 saturated by closed-loop clients while one client sends to s1 (2 scenes loaded), \
+         medians of {} rounds:\n\n| traffic | req/s | p50 | p90 | p99 | errors |\n|---|---:|---:|---:|---:|---:|\n",
+        o.rounds
+    );
+    let mut rows = vec![("s1 alone (1 client)".to_string(), summarize(&alone))];
+    for (clients, quiet, busy) in &beside {
+        rows.push((format!("s1 (1 client) beside s0 at {clients} clients"), summarize(quiet)));
+        rows.push((format!("s0 ({clients} clients)"), summarize(busy)));
+    }
+    for (name, r) in rows {
+        md += &format!(
+            "| {name} | {:.1} | {:.1} ms | {:.1} ms | {:.1} ms | {} |\n",
+            r.rps, r.p50_ms, r.p90_ms, r.p99_ms, r.errors
+        );
+    }
+    md
+}
+
 fn main() {
     let o = options();
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     std::env::set_current_dir(root).unwrap();
     let effloc = root.join("target/release/effloc");
     assert!(effloc.is_file(), "build first: cargo build --release (scripts/bench.sh does)");
-    if o.cheaper_only {
-        let md = cheaper_poses(&effloc, &o);
+    if o.cheaper_only || o.scenes_only {
+        let md = if o.cheaper_only { cheaper_poses(&effloc, &o) } else { scenes(&effloc, &o) };
         println!("{md}");
         if let Some(out) = o.out {
             if let Some(dir) = out.parent() {
@@ -486,6 +679,8 @@ fn main() {
     md.push_str(&ceiling_md);
     md.push('\n');
     md.push_str(&cheaper_poses(&effloc, &o));
+    md.push('\n');
+    md.push_str(&scenes(&effloc, &o));
     println!("{md}");
     if let Some(out) = o.out {
         std::fs::write(&out, &md).expect("write --out");

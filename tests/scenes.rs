@@ -97,10 +97,14 @@ async fn two_scenes_answer_with_their_own_poses() {
     let dir = scratch_dir("two-scenes");
     let lobby = scene_file(&dir, "lobby.onnx", "lobby", None);
     let garage = scene_file(&dir, "garage.onnx", "garage", Some(GARAGE_TRANSLATION_MEAN));
+    // A scene of another variant and precision: the trained room's INT8 export.
+    let zoo = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/zoo/synthetic-room-int8.onnx");
+    std::fs::copy(&zoo, dir.join("room.onnx")).unwrap();
     let both = serve(&["--models", dir.to_str().unwrap(), "--default-scene", "lobby"]);
     let lobby_alone = serve(&["--model", lobby.to_str().unwrap()]);
     let garage_alone = serve(&["--model", garage.to_str().unwrap()]);
-    for server in [&both, &lobby_alone, &garage_alone] {
+    let room_alone = serve(&["--model", zoo.to_str().unwrap()]);
+    for server in [&both, &lobby_alone, &garage_alone, &room_alone] {
         server.wait_ready().await;
     }
     let client = Client::new();
@@ -108,6 +112,7 @@ async fn two_scenes_answer_with_their_own_poses() {
         for (path, alone, scene) in [
             ("/v1/scenes/lobby/relocalize", &lobby_alone, "lobby"),
             ("/v1/scenes/garage/relocalize", &garage_alone, "garage"),
+            ("/v1/scenes/synthetic-room/relocalize", &room_alone, "synthetic-room"),
             ("/v1/relocalize", &lobby_alone, "lobby"),
             ("/relocalize", &lobby_alone, "lobby"),
         ] {
@@ -120,6 +125,11 @@ async fn two_scenes_answer_with_their_own_poses() {
             assert_eq!(body["model"]["version"], expected["model"]["version"]);
         }
     }
+    let (_, in_room) = relocalize(&client, &both, "/v1/scenes/synthetic-room/relocalize", FRAMES[0]).await;
+    assert_eq!(
+        (in_room["model"]["variant"].as_str(), in_room["model"]["precision"].as_str()),
+        (Some("effloc"), Some("int8"))
+    );
     let (_, in_lobby) = relocalize(&client, &both, "/v1/scenes/lobby/relocalize", FRAMES[0]).await;
     let (_, in_garage) = relocalize(&client, &both, "/v1/scenes/garage/relocalize", FRAMES[0]).await;
     assert!(max_difference(position(&in_lobby), position(&in_garage)) > 10.0, "the two scenes gave one pose");
@@ -128,7 +138,7 @@ async fn two_scenes_answer_with_their_own_poses() {
     let (status, body) = relocalize(&client, &both, "/v1/scenes/attic/relocalize", FRAMES[0]).await;
     assert_eq!(status, 404, "{body}");
     assert_eq!(body["error"]["code"], "unknown_scene");
-    assert_eq!(body["error"]["scenes"], serde_json::json!(["garage", "lobby"]));
+    assert_eq!(body["error"]["scenes"], serde_json::json!(["garage", "lobby", "synthetic-room"]));
     assert!(openapi_validator("Error").is_valid(&body), "{body}");
 
     let listed = models(&client, &both).await;
@@ -157,7 +167,8 @@ async fn two_scenes_answer_with_their_own_poses() {
     let list = grpc.list_models(ListModelsRequest {}).await.unwrap().into_inner();
     let mut scenes: Vec<(String, String)> = list.scenes.iter().map(|s| (s.scene.clone(), s.state.clone())).collect();
     scenes.sort();
-    assert_eq!(scenes, [("garage".into(), "ready".into()), ("lobby".into(), "ready".into())]);
+    let ready = |scene: &str| (scene.to_string(), "ready".to_string());
+    assert_eq!(scenes, [ready("garage"), ready("lobby"), ready("synthetic-room")]);
     assert_eq!(list.default_scene, "lobby");
     let info = grpc.get_model(GetModelRequest { scene: "garage".into() }).await.unwrap().into_inner();
     assert_eq!(info.translation_mean, [100.0, -50.0, 3.0]);

@@ -74,6 +74,8 @@ spec:
             requests: {cpu: "2", memory: 512Mi}
             # No CPU limit: 2 inference threads + preprocessing are sized for the 2
             # requested cores, and CFS throttling would show up as tail latency.
+            # Memory is per scene on the volume: ~210 MiB each for full EffLoc fp32
+            # (measured, BENCHMARKS.md "Many scenes"); raise both for more than 2-3.
             limits: {memory: 1Gi}
           securityContext:
             allowPrivilegeEscalation: false

@@ -3,5 +3,6 @@
 
 pub mod batcher;
 pub mod model;
+pub mod onnx_metadata;
 pub mod repository;
 pub mod runtime;

@@ -235,80 +235,11 @@ pub async fn post_fixture(server: &Server, file: &str) -> serde_json::Value {
 
 /// Writes a copy of the ONNX model `source` to `target` with some `effloc.*`
 /// metadata values replaced (e.g. another scene name): a second real model file for
-/// the repository tests, without PyTorch. Walks ModelProto's top-level protobuf
-/// fields and rewrites only metadata_props (field 14) entries whose key is given.
+/// the repository tests, without PyTorch.
 pub fn model_with_metadata(source: &Path, target: &Path, replace: &[(&str, &str)]) {
-    fn varint(bytes: &[u8], at: &mut usize) -> u64 {
-        let mut value = 0u64;
-        for shift in (0..64).step_by(7) {
-            let byte = bytes[*at];
-            *at += 1;
-            value |= u64::from(byte & 0x7f) << shift;
-            if byte & 0x80 == 0 {
-                break;
-            }
-        }
-        value
-    }
-    fn put_varint(out: &mut Vec<u8>, mut value: u64) {
-        while value >= 0x80 {
-            out.push((value as u8) | 0x80);
-            value >>= 7;
-        }
-        out.push(value as u8);
-    }
-    fn put_bytes(out: &mut Vec<u8>, field: u64, bytes: &[u8]) {
-        put_varint(out, field << 3 | 2);
-        put_varint(out, bytes.len() as u64);
-        out.extend_from_slice(bytes);
-    }
     let bytes = std::fs::read(source).expect("read model");
-    let (mut at, mut out, mut replaced) = (0usize, Vec::with_capacity(bytes.len()), 0);
-    while at < bytes.len() {
-        let start = at;
-        let tag = varint(&bytes, &mut at);
-        let (field, wire) = (tag >> 3, tag & 7);
-        match wire {
-            0 => {
-                varint(&bytes, &mut at);
-            }
-            1 => at += 8,
-            5 => at += 4,
-            2 => {
-                let len = varint(&bytes, &mut at) as usize;
-                let body = &bytes[at..at + len];
-                at += len;
-                if field == 14 {
-                    // StringStringEntryProto { key = 1; value = 2; }
-                    let (mut i, mut key, mut value) = (0usize, String::new(), String::new());
-                    while i < body.len() {
-                        let t = varint(body, &mut i);
-                        let n = varint(body, &mut i) as usize;
-                        let s = String::from_utf8(body[i..i + n].to_vec()).expect("utf-8 metadata");
-                        i += n;
-                        if t >> 3 == 1 {
-                            key = s
-                        } else {
-                            value = s
-                        }
-                    }
-                    if let Some((_, new)) = replace.iter().find(|(k, _)| *k == key) {
-                        value = new.to_string();
-                        replaced += 1;
-                    }
-                    let mut entry = Vec::new();
-                    put_bytes(&mut entry, 1, key.as_bytes());
-                    put_bytes(&mut entry, 2, value.as_bytes());
-                    put_bytes(&mut out, 14, &entry);
-                    continue;
-                }
-            }
-            other => panic!("unexpected protobuf wire type {other} in {}", source.display()),
-        }
-        out.extend_from_slice(&bytes[start..at]);
-    }
-    assert_eq!(replaced, replace.len(), "not every key was in {}", source.display());
-    std::fs::write(target, out).expect("write model");
+    let rewritten = effloc::engine::onnx_metadata::with_metadata(&bytes, replace).expect("rewrite metadata");
+    std::fs::write(target, rewritten).expect("write model");
 }
 
 /// A fresh empty folder under the target directory, for one test's files.

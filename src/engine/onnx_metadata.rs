@@ -1,0 +1,146 @@
+//! Rewrites `metadata_props` values of an ONNX model file without an ONNX library:
+//! the model repository's tests and benchmark make many scenes out of one trained
+//! export this way (the same network under other scene names or statistics).
+//!
+//! ModelProto is a protobuf message; its field 14 holds `StringStringEntryProto
+//! { key = 1; value = 2; }` entries. Every other field is copied byte for byte.
+
+#[derive(Debug, thiserror::Error)]
+pub enum MetadataError {
+    #[error("not an ONNX model: the protobuf ends inside a field")]
+    Truncated,
+    #[error("not an ONNX model: protobuf wire type {0}")]
+    WireType(u64),
+    #[error("metadata key `{0}` is not in the model")]
+    MissingKey(String),
+    #[error("metadata is not UTF-8")]
+    NotUtf8,
+}
+
+fn varint(bytes: &[u8], at: &mut usize) -> Result<u64, MetadataError> {
+    let mut value = 0u64;
+    for shift in (0..64).step_by(7) {
+        let byte = *bytes.get(*at).ok_or(MetadataError::Truncated)?;
+        *at += 1;
+        value |= u64::from(byte & 0x7f) << shift;
+        if byte & 0x80 == 0 {
+            return Ok(value);
+        }
+    }
+    Err(MetadataError::Truncated)
+}
+
+fn put_varint(out: &mut Vec<u8>, mut value: u64) {
+    while value >= 0x80 {
+        out.push((value as u8) | 0x80);
+        value >>= 7;
+    }
+    out.push(value as u8);
+}
+
+fn put_field(out: &mut Vec<u8>, field: u64, bytes: &[u8]) {
+    put_varint(out, field << 3 | 2);
+    put_varint(out, bytes.len() as u64);
+    out.extend_from_slice(bytes);
+}
+
+/// Slices `len` bytes at `at`, or says the message is truncated.
+fn take<'a>(bytes: &'a [u8], at: &mut usize, len: usize) -> Result<&'a [u8], MetadataError> {
+    let end = at.checked_add(len).filter(|end| *end <= bytes.len()).ok_or(MetadataError::Truncated)?;
+    let slice = &bytes[*at..end];
+    *at = end;
+    Ok(slice)
+}
+
+/// The model with each `(key, value)` of `replace` set; every key must exist.
+pub fn with_metadata(model: &[u8], replace: &[(&str, &str)]) -> Result<Vec<u8>, MetadataError> {
+    let (mut at, mut out) = (0usize, Vec::with_capacity(model.len()));
+    let mut found = vec![false; replace.len()];
+    while at < model.len() {
+        let start = at;
+        let tag = varint(model, &mut at)?;
+        let (field, wire) = (tag >> 3, tag & 7);
+        match wire {
+            0 => {
+                varint(model, &mut at)?;
+            }
+            1 => {
+                take(model, &mut at, 8)?;
+            }
+            5 => {
+                take(model, &mut at, 4)?;
+            }
+            2 => {
+                let len = varint(model, &mut at)? as usize;
+                let body = take(model, &mut at, len)?;
+                if field == 14 {
+                    let (key, mut value) = entry(body)?;
+                    if let Some(i) = replace.iter().position(|(k, _)| *k == key) {
+                        value = replace[i].1.to_string();
+                        found[i] = true;
+                    }
+                    let mut encoded = Vec::new();
+                    put_field(&mut encoded, 1, key.as_bytes());
+                    put_field(&mut encoded, 2, value.as_bytes());
+                    put_field(&mut out, 14, &encoded);
+                    continue;
+                }
+            }
+            other => return Err(MetadataError::WireType(other)),
+        }
+        out.extend_from_slice(&model[start..at]);
+    }
+    if let Some(i) = found.iter().position(|f| !f) {
+        return Err(MetadataError::MissingKey(replace[i].0.to_string()));
+    }
+    Ok(out)
+}
+
+/// One StringStringEntryProto: (key, value).
+fn entry(body: &[u8]) -> Result<(String, String), MetadataError> {
+    let (mut at, mut key, mut value) = (0usize, String::new(), String::new());
+    while at < body.len() {
+        let tag = varint(body, &mut at)?;
+        if tag & 7 != 2 {
+            return Err(MetadataError::WireType(tag & 7));
+        }
+        let len = varint(body, &mut at)? as usize;
+        let text = String::from_utf8(take(body, &mut at, len)?.to_vec()).map_err(|_| MetadataError::NotUtf8)?;
+        match tag >> 3 {
+            1 => key = text,
+            _ => value = text,
+        }
+    }
+    Ok((key, value))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn model(entries: &[(&str, &str)]) -> Vec<u8> {
+        let mut out = vec![0x08, 0x07]; // ir_version = 7
+        for (k, v) in entries {
+            let mut e = Vec::new();
+            put_field(&mut e, 1, k.as_bytes());
+            put_field(&mut e, 2, v.as_bytes());
+            put_field(&mut out, 14, &e);
+        }
+        put_field(&mut out, 2, b"producer");
+        out
+    }
+
+    #[test]
+    fn replaces_only_the_named_values() {
+        let before = model(&[("effloc.scene", "room"), ("effloc.name", "n")]);
+        let after = with_metadata(&before, &[("effloc.scene", "garage")]).unwrap();
+        assert_eq!(after, model(&[("effloc.scene", "garage"), ("effloc.name", "n")]));
+    }
+
+    #[test]
+    fn a_missing_key_or_a_truncated_file_is_an_error() {
+        let m = model(&[("effloc.scene", "room")]);
+        assert!(matches!(with_metadata(&m, &[("effloc.other", "x")]), Err(MetadataError::MissingKey(_))));
+        assert!(matches!(with_metadata(&m[..m.len() - 3], &[]), Err(MetadataError::Truncated)));
+    }
+}
