@@ -25,10 +25,12 @@ paths:
       operationId: relocalizeInScene
       parameters:
         - {$ref: "#/components/parameters/Scene"}
+      security: [{}, {apiToken: []}]
       requestBody: {$ref: "#/components/requestBodies/Image"}
       responses:
         "200": {$ref: "#/components/responses/Relocalized"}
         "400": {$ref: "#/components/responses/BadImage"}
+        "401": {$ref: "#/components/responses/Unauthorized"}
         "404": {$ref: "#/components/responses/NoSuchScene"}
         "408": {$ref: "#/components/responses/BodyTimeout"}
         "413": {$ref: "#/components/responses/BodyTooLarge"}
@@ -44,10 +46,12 @@ paths:
         the only scene loaded). With several scenes and no default: 404
         no_default_scene.
       operationId: relocalize
+      security: [{}, {apiToken: []}]
       requestBody: {$ref: "#/components/requestBodies/Image"}
       responses:
         "200": {$ref: "#/components/responses/Relocalized"}
         "400": {$ref: "#/components/responses/BadImage"}
+        "401": {$ref: "#/components/responses/Unauthorized"}
         "404": {$ref: "#/components/responses/NoSuchScene"}
         "408": {$ref: "#/components/responses/BodyTimeout"}
         "413": {$ref: "#/components/responses/BodyTooLarge"}
@@ -59,10 +63,12 @@ paths:
     post:
       summary: Relocalize one camera frame in the default scene (the path fleet backends are told to call)
       operationId: relocalizePlain
+      security: [{}, {apiToken: []}]
       requestBody: {$ref: "#/components/requestBodies/Image"}
       responses:
         "200": {$ref: "#/components/responses/Relocalized"}
         "400": {$ref: "#/components/responses/BadImage"}
+        "401": {$ref: "#/components/responses/Unauthorized"}
         "404": {$ref: "#/components/responses/NoSuchScene"}
         "408": {$ref: "#/components/responses/BodyTimeout"}
         "413": {$ref: "#/components/responses/BodyTooLarge"}
@@ -74,7 +80,9 @@ paths:
     get:
       summary: Every scene of the model repository, with its state, version and model
       operationId: listModels
+      security: [{}, {apiToken: []}]
       responses:
+        "401": {$ref: "#/components/responses/Unauthorized"}
         "200":
           description: The scenes
           content:
@@ -89,7 +97,7 @@ paths:
                     items: {$ref: "#/components/schemas/SceneStatus"}
   /v1/models/{scene}/reload:
     post:
-      summary: Load the scene's model file again now (admin)
+      summary: Load the scene's model file again now (admin; on --admin-addr instead when it is given)
       description: |
         Reads the scene's file; if its bytes changed, the new version is loaded,
         checked and warmed up off the serving path, then swapped in (requests already
@@ -160,7 +168,7 @@ paths:
               schema: {$ref: "#/components/schemas/Readiness"}
   /metrics:
     get:
-      summary: Prometheus metrics (text exposition format)
+      summary: Prometheus metrics (text exposition format; on --admin-addr instead when it is given)
       operationId: metrics
       responses:
         "200":
@@ -180,6 +188,10 @@ paths:
               schema: {type: string}
 components:
   securitySchemes:
+    apiToken:
+      type: http
+      scheme: bearer
+      description: "The token in the file given to --api-token-file; without that flag the API is open"
     adminToken:
       type: http
       scheme: bearer
@@ -208,6 +220,14 @@ components:
             properties:
               image: {type: string, format: binary}
   responses:
+    Unauthorized:
+      description: "With --api-token-file: missing or wrong bearer token (unauthorized)"
+      headers:
+        WWW-Authenticate:
+          schema: {type: string}
+      content:
+        application/json:
+          schema: {$ref: "#/components/schemas/Error"}
     Relocalized:
       description: The camera pose
       content:

@@ -140,6 +140,16 @@ pub struct ServeArgs {
     /// gRPC listen address.
     #[arg(long, env = "EFFLOC_GRPC_ADDR", default_value = "0.0.0.0:50051")]
     pub grpc_addr: SocketAddr,
+    /// A second HTTP listen address for /metrics and the admin routes (then no longer
+    /// on --addr), e.g. 127.0.0.1:9090 or a port only the cluster reaches. The probes
+    /// and GET /v1/models answer on both.
+    #[arg(long, env = "EFFLOC_ADMIN_ADDR")]
+    pub admin_addr: Option<SocketAddr>,
+    /// File holding the bearer token the relocalization API (HTTP and gRPC) then
+    /// requires; the probes, /openapi.yaml and gRPC health stay open. TLS belongs to the
+    /// ingress.
+    #[arg(long, env = "EFFLOC_API_TOKEN_FILE")]
+    pub api_token_file: Option<PathBuf>,
     /// Largest request body (and gRPC message), in bytes.
     #[arg(long, env = "EFFLOC_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
     pub max_body_bytes: usize,

@@ -10,6 +10,7 @@ use anyhow::Context;
 use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 
+use crate::api::auth::BearerToken;
 use crate::api::{grpc, http};
 use crate::cli::{EngineArgs, JpegDecoding, ServeArgs};
 use crate::engine::batcher::BatchConfig;
@@ -17,7 +18,7 @@ use crate::engine::repository::{LoadSettings, Repository, Source};
 use crate::engine::runtime;
 use crate::image::decode::ImageLimits;
 use crate::metrics::Metrics;
-use crate::service::{AppState, Relocalizer, ServiceConfig};
+use crate::service::{AccessTokens, AppState, Relocalizer, ServiceConfig};
 
 /// Checks the flags and loads every scene (sessions built, not warmed). Blocking.
 pub fn open_repository(
@@ -58,32 +59,34 @@ pub fn service_config(args: &EngineArgs) -> ServiceConfig {
     }
 }
 
-/// The admin token, trimmed; an empty or unreadable file is an error, not "no token".
-fn read_admin_token(args: &ServeArgs) -> anyhow::Result<Option<String>> {
-    let Some(path) = &args.admin_token_file else { return Ok(None) };
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("{}: cannot read the admin token", path.display()))?;
-    let token = text.trim().to_string();
-    anyhow::ensure!(!token.is_empty(), "{}: the admin token file is empty", path.display());
-    Ok(Some(token))
+fn read_tokens(args: &ServeArgs) -> anyhow::Result<AccessTokens> {
+    let read = |path: &Option<std::path::PathBuf>| path.as_deref().map(BearerToken::read).transpose();
+    Ok(AccessTokens { admin: read(&args.admin_token_file)?, api: read(&args.api_token_file)? })
 }
 
 pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let metrics = Arc::new(Metrics::new());
-    let admin_token = read_admin_token(&args)?;
+    let tokens = read_tokens(&args)?;
     let (engine, runs, repo_metrics) = (args.engine.clone(), args.warmup_runs, metrics.clone());
     let repository = tokio::task::spawn_blocking(move || open_repository(&engine, runs, repo_metrics)).await??;
     tracing::info!(scenes = ?repository.scene_names(), default_scene = repository.default_scene().as_deref().unwrap_or("none"),
                    workers = args.engine.inference_workers, "models loaded");
     let service = Arc::new(Relocalizer::start(repository.clone(), service_config(&args.engine), metrics.clone()));
     let timeout = Duration::from_millis(args.engine.request_timeout_ms);
-    let state = Arc::new(AppState::new(service, metrics, args.max_body_bytes, timeout, admin_token));
+    let state = Arc::new(AppState::new(service, metrics, args.max_body_bytes, timeout, tokens));
 
     let http_listener =
         TcpListener::bind(args.addr).await.with_context(|| format!("cannot listen on {}", args.addr))?;
     let grpc_listener =
         TcpListener::bind(args.grpc_addr).await.with_context(|| format!("cannot listen on {}", args.grpc_addr))?;
-    tracing::info!(http_addr = %http_listener.local_addr()?, grpc_addr = %grpc_listener.local_addr()?, "listening");
+    let admin_listener = match args.admin_addr {
+        Some(addr) => Some(TcpListener::bind(addr).await.with_context(|| format!("cannot listen on {addr}"))?),
+        None => None,
+    };
+    let admin_addr = admin_listener.as_ref().map(|l| l.local_addr()).transpose()?;
+    tracing::info!(http_addr = %http_listener.local_addr()?, grpc_addr = %grpc_listener.local_addr()?,
+                   admin_addr = admin_addr.map(|a| a.to_string()), api_token = state.api_token.is_some(),
+                   admin_token = state.admin_token.is_some(), "listening");
 
     let stop = CancellationToken::new();
     tokio::spawn(watch_signals(stop.clone(), state.clone()));
@@ -92,11 +95,21 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         tokio::spawn(poll_models(state.clone(), Duration::from_millis(args.poll_interval_ms), stop.clone()));
     }
 
-    let http_server =
-        axum::serve(http_listener, http::router(state.clone())).with_graceful_shutdown(stop.clone().cancelled_owned());
+    let public = http::router(state.clone(), admin_listener.is_some());
+    let http_server = axum::serve(http_listener, public).with_graceful_shutdown(stop.clone().cancelled_owned());
+    let admin_server = async {
+        match admin_listener {
+            Some(listener) => {
+                let admin = http::admin_router(state.clone());
+                axum::serve(listener, admin).with_graceful_shutdown(stop.clone().cancelled_owned()).await
+            }
+            None => Ok(()),
+        }
+    };
     let grpc_server = grpc::serve(grpc_listener, state.clone(), stop.clone());
-    let (http_result, grpc_result) = tokio::join!(async { http_server.await }, grpc_server);
+    let (http_result, admin_result, grpc_result) = tokio::join!(async { http_server.await }, admin_server, grpc_server);
     http_result.context("HTTP server failed")?;
+    admin_result.context("admin HTTP server failed")?;
     grpc_result.context("gRPC server failed")?;
 
     // Both front ends have answered everything they accepted; drain the batcher.

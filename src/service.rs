@@ -9,6 +9,7 @@ use bytes::Bytes;
 use serde::Serialize;
 use tokio::sync::{oneshot, watch};
 
+use crate::api::auth::BearerToken;
 use crate::engine::batcher::{BatchConfig, Batcher, InferenceError, Job};
 use crate::engine::repository::{Repository, RouteError, SceneModel};
 use crate::fair_gate::FairGate;
@@ -185,6 +186,13 @@ impl Relocalizer {
     }
 }
 
+/// Who may call what: the admin routes' token and the relocalization API's.
+#[derive(Debug, Clone, Default)]
+pub struct AccessTokens {
+    pub admin: Option<BearerToken>,
+    pub api: Option<BearerToken>,
+}
+
 /// What both front ends share: the service, the metrics, the limits, readiness.
 /// Live from the start; ready once the repository's default scene (or every scene)
 /// is warm.
@@ -194,7 +202,9 @@ pub struct AppState {
     /// Also bounds how long a client may take to send its image.
     pub request_timeout: Duration,
     /// Bearer token of the admin routes; `None`: they are disabled.
-    pub admin_token: Option<String>,
+    pub admin_token: Option<BearerToken>,
+    /// Bearer token of the relocalization API; `None`: open.
+    pub api_token: Option<BearerToken>,
     service: Arc<Relocalizer>,
     readiness: watch::Sender<Readiness>,
 }
@@ -213,11 +223,12 @@ impl AppState {
         metrics: Arc<Metrics>,
         max_body_bytes: usize,
         request_timeout: Duration,
-        admin_token: Option<String>,
+        tokens: AccessTokens,
     ) -> AppState {
         metrics.set_ready(false);
         let (readiness, _) = watch::channel(Readiness::WarmingUp);
-        AppState { metrics, max_body_bytes, request_timeout, admin_token, service, readiness }
+        let AccessTokens { admin: admin_token, api: api_token } = tokens;
+        AppState { metrics, max_body_bytes, request_timeout, admin_token, api_token, service, readiness }
     }
 
     /// Re-reads the repository's readiness (after warm-up, and after every reload).

@@ -10,6 +10,7 @@ use futures::{Stream, StreamExt};
 use tokio::net::TcpListener;
 use tokio_stream::wrappers::TcpListenerStream;
 use tokio_util::sync::CancellationToken;
+use tonic::service::interceptor::InterceptedService;
 use tonic::{Code, Request, Response, Status, Streaming};
 
 use crate::engine::model::ModelSpec;
@@ -272,6 +273,19 @@ pub async fn serve(listener: TcpListener, state: Arc<AppState>, stop: Cancellati
     let relocalizer = RelocalizerServer::new(RelocalizerService { state: state.clone(), stop: stop.clone() })
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit);
+    // With --api-token-file every Relocalizer call needs `authorization: Bearer <token>`
+    // metadata; health and reflection stay open.
+    let token = state.api_token.clone();
+    let relocalizer = InterceptedService::new(relocalizer, move |request: Request<()>| match &token {
+        None => Ok(request),
+        Some(token) => {
+            let given = request.metadata().get("authorization").and_then(|v| v.to_str().ok());
+            match token.check(given) {
+                Ok(()) => Ok(request),
+                Err(error) => Err(Status::unauthenticated(format!("unauthorized: {error} (the --api-token-file's)"))),
+            }
+        }
+    });
 
     // Health follows readiness: NOT_SERVING while warming up and once shutting down.
     let mut readiness = state.watch_readiness();

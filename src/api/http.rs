@@ -136,24 +136,64 @@ struct RelocalizeResponse<'a> {
     timing: Timing,
 }
 
-pub fn router(state: Arc<AppState>) -> Router {
+/// The routes a client calls: relocalization and the model list (behind
+/// `--api-token-file`'s token when there is one), probes and the API description;
+/// with `separate_admin`, /metrics and the admin routes are left to [`admin_router`].
+pub fn router(state: Arc<AppState>, separate_admin: bool) -> Router {
     let body_limit = state.max_body_bytes;
-    Router::new()
+    let api = Router::new()
         .route("/v1/scenes/{scene}/relocalize", post(relocalize_in_scene))
         .route("/v1/relocalize", post(relocalize_in_default))
         // The path fleet backends are told to call: the default scene.
         .route("/relocalize", post(relocalize_in_default))
         .route("/v1/models", get(models))
-        .route("/v1/models/{scene}/reload", post(reload))
-        .route("/livez", get(livez))
-        .route("/readyz", get(readyz))
-        .route("/metrics", get(metrics))
-        .route("/openapi.yaml", get(openapi))
+        .route_layer(middleware::from_fn_with_state(state.clone(), require_api_token));
+    let mut router = api.merge(probes());
+    if !separate_admin {
+        router = router.merge(admin_routes());
+    }
+    router
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(middleware::from_fn_with_state(state.clone(), count_requests))
         .layer(DefaultBodyLimit::max(body_limit))
         .with_state(state)
+}
+
+/// What `--admin-addr` serves: /metrics, the admin routes, the model list and the probes.
+pub fn admin_router(state: Arc<AppState>) -> Router {
+    admin_routes()
+        .merge(probes())
+        .route("/v1/models", get(models))
+        .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
+        .layer(middleware::from_fn_with_state(state.clone(), count_requests))
+        .with_state(state)
+}
+
+fn probes() -> Router<Arc<AppState>> {
+    Router::new().route("/livez", get(livez)).route("/readyz", get(readyz)).route("/openapi.yaml", get(openapi))
+}
+
+fn admin_routes() -> Router<Arc<AppState>> {
+    Router::new().route("/metrics", get(metrics)).route("/v1/models/{scene}/reload", post(reload))
+}
+
+/// With `--api-token-file`, the API answers 401 (before reading the body) without it.
+async fn require_api_token(State(state): State<Arc<AppState>>, request: Request, next: Next) -> Response {
+    if let Some(token) = &state.api_token {
+        if let Err(error) = token.check(authorization(request.headers())) {
+            let message = format!("{error} (the --api-token-file's)");
+            return closing_connection(
+                ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", message).into_response(),
+            );
+        }
+    }
+    next.run(request).await
+}
+
+fn authorization(headers: &HeaderMap) -> Option<&str> {
+    headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok())
 }
 
 /// Counts every answer by endpoint (the route pattern, so the label stays bounded)
@@ -338,34 +378,16 @@ async fn reload(
 }
 
 fn authorize_admin(state: &AppState, headers: &HeaderMap) -> Result<(), ApiError> {
-    let Some(expected) = &state.admin_token else {
+    let Some(token) = &state.admin_token else {
         return Err(ApiError::new(
             StatusCode::FORBIDDEN,
             "admin_disabled",
             "admin routes are disabled; start the server with --admin-token-file",
         ));
     };
-    let given = headers
-        .get(header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "))
-        .map(str::trim);
-    match given {
-        Some(token) if constant_time_eq(token.as_bytes(), expected.as_bytes()) => Ok(()),
-        Some(_) => {
-            Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "the bearer token is not the admin token"))
-        }
-        None => Err(ApiError::new(
-            StatusCode::UNAUTHORIZED,
-            "unauthorized",
-            "admin routes need `Authorization: Bearer <token>` (the --admin-token-file's)",
-        )),
-    }
-}
-
-/// Compares without an early exit, so the time taken says nothing of the token.
-fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
-    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+    token.check(authorization(headers)).map_err(|error| {
+        ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", format!("{error} (the --admin-token-file's)"))
+    })
 }
 
 async fn livez() -> Json<serde_json::Value> {

@@ -1,5 +1,6 @@
 //! The front ends: HTTP (axum, openapi.yaml) and gRPC (tonic, proto/effloc.proto),
 //! both over the same [`crate::service::AppState`].
 
+pub mod auth;
 pub mod grpc;
 pub mod http;

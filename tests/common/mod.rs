@@ -62,6 +62,8 @@ pub struct Server {
     child: Child,
     pub http: SocketAddr,
     pub grpc: SocketAddr,
+    /// `--admin-addr`'s, when given.
+    pub admin: Option<SocketAddr>,
     logs: Arc<Mutex<Vec<String>>>,
 }
 
@@ -95,20 +97,21 @@ impl Server {
             for line in BufReader::new(stderr).lines().map_while(Result::ok) {
                 if let Ok(v) = serde_json::from_str::<serde_json::Value>(&line) {
                     if let (Some(h), Some(g)) = (v["http_addr"].as_str(), v["grpc_addr"].as_str()) {
-                        let _ = tx.send((h.parse::<SocketAddr>().unwrap(), g.parse::<SocketAddr>().unwrap()));
+                        let admin = v["admin_addr"].as_str().map(|a| a.parse::<SocketAddr>().unwrap());
+                        let _ = tx.send((h.parse::<SocketAddr>().unwrap(), g.parse::<SocketAddr>().unwrap(), admin));
                     }
                 }
                 sink.lock().unwrap().push(line);
             }
         });
-        let (http, grpc) = match rx.recv_timeout(Duration::from_secs(60)) {
+        let (http, grpc, admin) = match rx.recv_timeout(Duration::from_secs(60)) {
             Ok(addrs) => addrs,
             Err(_) => {
                 let _ = child.kill();
                 panic!("server did not start; logs:\n{}", logs.lock().unwrap().join("\n"));
             }
         };
-        Server { child, http, grpc, logs }
+        Server { child, http, grpc, admin, logs }
     }
 
     pub fn url(&self, path: &str) -> String {
