@@ -150,6 +150,15 @@ pub struct ServeArgs {
     /// ingress.
     #[arg(long, env = "EFFLOC_API_TOKEN_FILE")]
     pub api_token_file: Option<PathBuf>,
+    /// HTTP connections open at once (each listener); at the cap new ones wait in the
+    /// kernel's backlog until one closes.
+    #[arg(long, env = "EFFLOC_MAX_CONNECTIONS", default_value_t = 1024)]
+    pub max_connections: usize,
+    /// Time a client may take to send a request's headers, counted from when its
+    /// connection is ready for one: a slow (or trickling) client is disconnected after
+    /// it, and so is a keep-alive connection left idle that long.
+    #[arg(long, env = "EFFLOC_HEADER_TIMEOUT_MS", default_value_t = 10_000)]
+    pub header_timeout_ms: u64,
     /// Largest request body (and gRPC message), in bytes.
     #[arg(long, env = "EFFLOC_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
     pub max_body_bytes: usize,

@@ -11,6 +11,7 @@ use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 
 use crate::api::auth::BearerToken;
+use crate::api::connections::{self, ConnectionLimits};
 use crate::api::{grpc, http};
 use crate::cli::{EngineArgs, JpegDecoding, ServeArgs};
 use crate::engine::batcher::BatchConfig;
@@ -95,19 +96,22 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         tokio::spawn(poll_models(state.clone(), Duration::from_millis(args.poll_interval_ms), stop.clone()));
     }
 
+    let limits = ConnectionLimits {
+        max_connections: args.max_connections,
+        header_timeout: Duration::from_millis(args.header_timeout_ms),
+    };
     let public = http::router(state.clone(), admin_listener.is_some());
-    let http_server = axum::serve(http_listener, public).with_graceful_shutdown(stop.clone().cancelled_owned());
+    let http_server = connections::serve(http_listener, public, limits, stop.clone());
     let admin_server = async {
         match admin_listener {
             Some(listener) => {
-                let admin = http::admin_router(state.clone());
-                axum::serve(listener, admin).with_graceful_shutdown(stop.clone().cancelled_owned()).await
+                connections::serve(listener, http::admin_router(state.clone()), limits, stop.clone()).await
             }
             None => Ok(()),
         }
     };
     let grpc_server = grpc::serve(grpc_listener, state.clone(), stop.clone());
-    let (http_result, admin_result, grpc_result) = tokio::join!(async { http_server.await }, admin_server, grpc_server);
+    let (http_result, admin_result, grpc_result) = tokio::join!(http_server, admin_server, grpc_server);
     http_result.context("HTTP server failed")?;
     admin_result.context("admin HTTP server failed")?;
     grpc_result.context("gRPC server failed")?;

@@ -2,5 +2,6 @@
 //! both over the same [`crate::service::AppState`].
 
 pub mod auth;
+pub mod connections;
 pub mod grpc;
 pub mod http;
