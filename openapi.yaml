@@ -185,7 +185,7 @@ paths:
           description: The OpenAPI document
           content:
             application/yaml:
-              schema: {type: string}
+              schema: {type: object, description: "this document"}
 components:
   securitySchemes:
     apiToken:

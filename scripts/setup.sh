@@ -7,7 +7,7 @@
 #   --python: also the Python venv for models/ (.venv: PyTorch, ~3 GB the first time),
 #             needed to train, evaluate and export, not to serve.
 #   --test:   --python, and what the tests check with: promtool and Prometheus,
-#             debootstrap, the deployment validators (deploy/requirements-test.txt
+#             debootstrap, the deployment and API validators (deploy/requirements-test.txt
 #             into .venv, the Prometheus Operator's CRD schemas from npm), and the
 #             random full-size export.
 # Usage: scripts/setup.sh [--python | --test]

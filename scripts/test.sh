@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The README's second command: set everything up, then run every test:
 # the Python suite (models/), the Rust unit and integration tests, then the
-# deployment kit (deploy/: manifests, Prometheus, Grafana, the runtime image).
+# deployment kit (deploy/: manifests, Prometheus, Grafana, the runtime image) and the
+# API description (tests/api: a standard OpenAPI validator, schemathesis).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh --test
@@ -9,5 +10,5 @@ echo "== Python: models/ (pytest)" >&2
 .venv/bin/python -m pytest -q -p no:cacheprovider models/tests
 echo "== Rust: unit and integration tests (cargo test)" >&2
 cargo test --locked --release -- --test-threads 2
-echo "== Deploy: Kubernetes, Prometheus, Grafana, compose, runtime image (pytest)" >&2
-.venv/bin/python -m pytest -q -p no:cacheprovider deploy/tests
+echo "== Deploy and API: Kubernetes, Prometheus, Grafana, compose, runtime image; openapi.yaml and schemathesis (pytest)" >&2
+.venv/bin/python -m pytest -q -p no:cacheprovider deploy/tests tests/api
