@@ -9,6 +9,12 @@ info:
     w first, on the w >= 0 hemisphere. Every error is JSON:
     `{"error": {"code": "...", "message": "..."}}`.
 
+    Images: baseline, progressive and arithmetic-coded JPEGs (YCbCr, grey, CMYK,
+    YCCK) and PNGs (RGB, RGBA, grey, grey+alpha, palette; 8 or 16 bits), converted to
+    RGB as Pillow does, except that 16-bit PNGs are scaled to 8 bits (Pillow clips
+    them). EXIF orientation is ignored, as the PyTorch reference does, unless the
+    server runs with --exif-orientation apply.
+
     One server holds a repository of scene models (`--models DIR`, one ONNX file
     per scene, named by its `effloc.scene` metadata), reloaded while serving when a
     file is added, changed or removed. Each frame goes to its scene's model.

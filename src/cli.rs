@@ -39,6 +39,12 @@ pub enum JpegDecoding {
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ExifOrientation {
+    Ignore,
+    Apply,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum LogFormat {
     Text,
     Json,
@@ -113,6 +119,12 @@ pub struct EngineArgs {
     /// identical to the PyTorch reference's.
     #[arg(long, env = "EFFLOC_JPEG_DECODING", value_enum, default_value = "dct-scaled")]
     pub jpeg_decoding: JpegDecoding,
+    /// EXIF orientation (phones store frames sideways and say so). ignore: as the
+    /// PyTorch reference (torchvision never reads it), so served poses match a model
+    /// trained the usual way; apply: turn each frame upright first, as Pillow's
+    /// ImageOps.exif_transpose, for models trained on upright frames.
+    #[arg(long, env = "EFFLOC_EXIF_ORIENTATION", value_enum, default_value = "ignore")]
+    pub exif_orientation: ExifOrientation,
     /// Older spelling of `--jpeg-decoding dct-scaled` (now the default).
     #[arg(long, hide = true)]
     pub dct_scaling: bool,

@@ -13,7 +13,7 @@ use tokio_util::sync::CancellationToken;
 use crate::api::auth::BearerToken;
 use crate::api::connections::{self, ConnectionLimits};
 use crate::api::{grpc, http};
-use crate::cli::{EngineArgs, JpegDecoding, ServeArgs};
+use crate::cli::{EngineArgs, ExifOrientation, JpegDecoding, ServeArgs};
 use crate::engine::batcher::BatchConfig;
 use crate::engine::repository::{LoadSettings, Repository, Source};
 use crate::engine::runtime;
@@ -47,6 +47,7 @@ pub fn open_repository(
         queue_capacity: args.queue_capacity,
         limits: ImageLimits { max_pixels: args.max_pixels, min_side: args.min_image_side },
         dct_scaling: args.jpeg_decoding == JpegDecoding::DctScaled || args.dct_scaling,
+        apply_exif_orientation: args.exif_orientation == ExifOrientation::Apply,
     };
     Ok(Arc::new(Repository::open(env, source, settings, args.default_scene.clone(), metrics)?))
 }

@@ -68,16 +68,19 @@ def synthetic_scene(size: tuple[int, int], seed: int) -> Image.Image:
     return Image.fromarray(arr.clip(0, 255).astype(np.uint8))
 
 
-def reference_tensor(path: Path, meta: dict[str, str]) -> torch.Tensor:
+def reference_transform(meta: dict[str, str]) -> transforms.Compose:
     """The preprocessing a PyTorch user would write, driven by the file's metadata."""
-    transform = transforms.Compose([
+    return transforms.Compose([
         transforms.Resize(int(meta["effloc.resize"]), interpolation=transforms.InterpolationMode.BILINEAR),
         transforms.CenterCrop(int(meta["effloc.crop"])),
         transforms.ToTensor(),
         transforms.Normalize(json.loads(meta["effloc.mean"]), json.loads(meta["effloc.std"])),
     ])
+
+
+def reference_tensor(path: Path, meta: dict[str, str]) -> torch.Tensor:
     with Image.open(path) as img:
-        return transform(img.convert("RGB"))
+        return reference_transform(meta)(img.convert("RGB"))
 
 
 def write_broken_models(out: Path, meta: dict[str, str]) -> None:

@@ -56,6 +56,8 @@ pub struct LoadSettings {
     pub queue_capacity: usize,
     pub limits: ImageLimits,
     pub dct_scaling: bool,
+    /// Turn frames upright by their EXIF orientation before preprocessing.
+    pub apply_exif_orientation: bool,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -616,7 +618,9 @@ impl Repository {
         }
         let spec = Arc::new(sessions.spec().clone());
         Ok(Some(SceneModel {
-            preprocessor: Preprocessor::new(&spec, s.limits).with_dct_scaling(s.dct_scaling),
+            preprocessor: Preprocessor::new(&spec, s.limits)
+                .with_dct_scaling(s.dct_scaling)
+                .with_exif_orientation(s.apply_exif_orientation),
             spec,
             version,
             memory_bytes: resident_bytes().saturating_sub(rss_before),

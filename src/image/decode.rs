@@ -117,17 +117,38 @@ fn decode_jpeg_with(
     };
     // Asking for a smaller output makes tjDecompress2 use that scaled IDCT.
     let (width, height) = (scaled(header.width, eighths), scaled(header.height, eighths));
-    let mut pixels = vec![0u8; width * height * 3];
-    let output = turbojpeg::Image {
-        pixels: pixels.as_mut_slice(),
-        width,
-        pitch: width * 3,
-        height,
-        format: turbojpeg::PixelFormat::RGB,
-    };
+    // CMYK and YCCK JPEGs (print workflows, some scanners) decode to CMYK (libjpeg
+    // turns YCCK into CMYK itself); libjpeg-turbo cannot convert them to RGB.
+    let cmyk = matches!(header.colorspace, turbojpeg::Colorspace::CMYK | turbojpeg::Colorspace::YCCK);
+    let (format, channels) = if cmyk { (turbojpeg::PixelFormat::CMYK, 4) } else { (turbojpeg::PixelFormat::RGB, 3) };
+    let mut pixels = vec![0u8; width * height * channels];
+    let output = turbojpeg::Image { pixels: pixels.as_mut_slice(), width, pitch: width * channels, height, format };
     // Truncated or corrupt data is an error here (as in Pillow), not a grey image.
     decompressor.decompress(bytes, output).map_err(undecodable_jpeg)?;
+    if cmyk {
+        pixels = cmyk_to_rgb_as_pillow(&pixels);
+    }
     Ok(RgbImage { width, height, pixels })
+}
+
+/// Pillow's conversion of a JPEG's CMYK to RGB, integer for integer: it reads the
+/// values inverted (rawmode "CMYK;I", Adobe's convention, which Photoshop and Pillow
+/// itself write), then r = (255 - k) - c (255 - k) / 255, rounded as its MULDIV255.
+fn cmyk_to_rgb_as_pillow(cmyk: &[u8]) -> Vec<u8> {
+    fn muldiv255(a: u32, b: u32) -> u32 {
+        let t = a * b + 128;
+        ((t >> 8) + t) >> 8
+    }
+    let mut rgb = Vec::with_capacity(cmyk.len() / 4 * 3);
+    for pixel in cmyk.chunks_exact(4) {
+        // Inverted: raw = 255 - ink, so 255 - k_ink is the raw k.
+        let not_k = u32::from(pixel[3]);
+        for &raw in &pixel[..3] {
+            let ink = 255 - u32::from(raw);
+            rgb.push(not_k.saturating_sub(muldiv255(ink, not_k)) as u8);
+        }
+    }
+    rgb
 }
 
 fn decode_png(bytes: &[u8], limits: &ImageLimits) -> Result<RgbImage, DecodeError> {
@@ -171,6 +192,44 @@ mod tests {
         // 480 * 5/8 = 300 >= 256 > 480 * 4/8
         let small = decode_rgb(&fixture("street_640x480_q90.jpg"), &ANY, JpegScaling::KeepShorterSide(256)).unwrap();
         assert_eq!((small.width, small.height), (400, 300));
+    }
+
+    #[test]
+    fn cmyk_converts_as_pillow() {
+        // Raw (inverted) values: 255 is no ink. White, black ink, full CMY, half K.
+        let raw = [255, 255, 255, 255, 255, 255, 255, 0, 0, 0, 0, 255, 255, 0, 255, 128];
+        assert_eq!(cmyk_to_rgb_as_pillow(&raw), [255, 255, 255, 0, 0, 0, 0, 0, 0, 128, 0, 128]);
+    }
+
+    /// YCCK (what libjpeg writes for CMYK input by default): libjpeg turns it back
+    /// into CMYK, then the same conversion as for CMYK JPEGs.
+    #[test]
+    fn ycck_jpegs_decode_like_their_cmyk_pixels() {
+        let (width, height) = (64, 48);
+        let cmyk: Vec<u8> = (0..width * height)
+            .flat_map(|i| {
+                let (x, y) = ((i % width) as u32, (i / width) as u32);
+                [(x * 4) as u8, (y * 5) as u8, ((x + y) * 2) as u8, 200 + (x % 50) as u8]
+            })
+            .collect();
+        let image = turbojpeg::Image {
+            pixels: cmyk.as_slice(),
+            width,
+            pitch: width * 4,
+            height,
+            format: turbojpeg::PixelFormat::CMYK,
+        };
+        let mut compressor = turbojpeg::Compressor::new().unwrap();
+        compressor.set_quality(100);
+        compressor.set_subsamp(turbojpeg::Subsamp::None);
+        let jpeg = compressor.compress_to_vec(image).unwrap();
+        let header = turbojpeg::Decompressor::new().unwrap().read_header(&jpeg).unwrap();
+        assert_eq!(header.colorspace, turbojpeg::Colorspace::YCCK);
+        let decoded = decode_rgb(&jpeg, &ANY, JpegScaling::Exact).unwrap();
+        let expected = cmyk_to_rgb_as_pillow(&cmyk);
+        let worst = decoded.pixels.iter().zip(&expected).map(|(a, b)| a.abs_diff(*b)).max().unwrap();
+        // Lossy coding of the four channels (quality 100), nothing more.
+        assert!(worst <= 3, "YCCK decoded {worst} levels away from its CMYK pixels");
     }
 
     #[test]

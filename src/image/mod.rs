@@ -1,5 +1,6 @@
 //! Bytes to the network's input: decode JPEG/PNG, resample as Pillow does, normalise.
 
 pub mod decode;
+pub mod exif;
 pub mod preprocess;
 pub mod resample;

@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 
 use crate::engine::model::ModelSpec;
 use crate::image::decode::{decode_rgb, DecodeError, ImageLimits, JpegScaling};
+use crate::image::exif;
 use crate::image::resample::{resize_crop, Rgb};
 
 pub type PreprocessError = DecodeError;
@@ -31,6 +32,7 @@ pub struct Preprocessor {
     std: [f32; 3],
     limits: ImageLimits,
     jpeg: JpegScaling,
+    apply_exif_orientation: bool,
 }
 
 impl Preprocessor {
@@ -43,7 +45,14 @@ impl Preprocessor {
             std: spec.std,
             limits,
             jpeg: JpegScaling::Exact,
+            apply_exif_orientation: false,
         }
+    }
+
+    /// Turns frames upright by their EXIF orientation first (the reference does not).
+    pub fn with_exif_orientation(mut self, apply: bool) -> Preprocessor {
+        self.apply_exif_orientation = apply;
+        self
     }
 
     /// With `dct_scaling`, JPEGs are decoded at the smallest n/8 scale that keeps
@@ -63,7 +72,12 @@ impl Preprocessor {
     pub fn prepare(&self, bytes: &[u8], out: &mut [f32]) -> Result<PreprocessTiming, PreprocessError> {
         assert_eq!(out.len(), self.output_len(), "output slot has the wrong size");
         let started = Instant::now();
-        let frame = decode_rgb(bytes, &self.limits, self.jpeg)?;
+        let mut frame = decode_rgb(bytes, &self.limits, self.jpeg)?;
+        if self.apply_exif_orientation {
+            if let Some(orientation) = exif::orientation(bytes) {
+                frame = exif::apply(frame, orientation);
+            }
+        }
         let decoded = Instant::now();
         let (w, h) = resized_size(frame.width, frame.height, self.resize as usize);
         let c = self.crop as usize;
