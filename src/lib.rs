@@ -11,6 +11,7 @@ pub mod bench;
 pub mod cli;
 pub mod engine;
 pub mod fair_gate;
+pub mod harness;
 pub mod image;
 pub mod metrics;
 pub mod pose;

@@ -91,3 +91,17 @@ async fn exif_orientation_is_ignored_unless_asked_for() {
     let ignored = difference(&body, &rotated.golden);
     assert!(ignored.0 > 1e-3, "applying the orientation changed nothing: the test proves nothing");
 }
+
+/// Found by fuzzing (fuzz/corpus/decode): a PNG whose palette is shorter than one
+/// entry made the png crate panic, which the service answered 500. It is a bad image.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_malformed_palette_is_a_400_not_a_500() {
+    let server = Server::start(&[]);
+    server.wait_ready().await;
+    let bytes = std::fs::read(common::fixtures().join("variants/malformed_palette.png")).unwrap();
+    let r = Client::new().post(server.url("/v1/relocalize")).header("content-type", "image/png").body(bytes).send();
+    let r = r.await.expect("answered");
+    let status = r.status();
+    let body: Value = r.json().await.unwrap();
+    assert_eq!((status.as_u16(), body["error"]["code"].as_str()), (400, Some("undecodable_image")), "{body}");
+}

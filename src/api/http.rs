@@ -38,6 +38,10 @@ impl ApiError {
     fn new(status: StatusCode, code: &'static str, message: impl Into<String>) -> ApiError {
         ApiError { status, code, message: message.into(), scenes: None }
     }
+
+    pub fn status(&self) -> StatusCode {
+        self.status
+    }
 }
 
 impl From<ServiceError> for ApiError {
@@ -288,8 +292,8 @@ fn to_response(result: &Relocalization) -> RelocalizeResponse<'_> {
 }
 
 /// The image is the body (`image/jpeg`, `image/png`, `application/octet-stream`) or
-/// the `image` field of a `multipart/form-data` body.
-async fn read_image(state: &Arc<AppState>, request: Request) -> Result<Bytes, ApiError> {
+/// the `image` field of a `multipart/form-data` body. Public for the fuzzers.
+pub async fn read_image<S: Send + Sync>(state: &S, request: Request) -> Result<Bytes, ApiError> {
     let media_type = media_type(request.headers());
     match media_type.as_deref() {
         Some("image/jpeg" | "image/jpg" | "image/png" | "application/octet-stream") => {

@@ -167,7 +167,11 @@ fn decode_png(bytes: &[u8], limits: &ImageLimits) -> Result<RgbImage, DecodeErro
     bounded.max_alloc = Some(u64::from(width) * u64::from(height) * 8 * 2 + (64 << 20));
     let mut reader = reader();
     reader.limits(bounded);
-    let rgb = reader.decode().map_err(undecodable)?.into_rgb8();
+    // The png crate (0.18) panics on some malformed files (a palette shorter than one
+    // entry, found by fuzzing): that is an undecodable image, not a failed request.
+    let decoded = std::panic::catch_unwind(move || reader.decode())
+        .map_err(|_| DecodeError::Undecodable("malformed PNG (the decoder gave up)".into()))?;
+    let rgb = decoded.map_err(undecodable)?.into_rgb8();
     Ok(RgbImage { width: width as usize, height: height as usize, pixels: rgb.into_raw() })
 }
 
