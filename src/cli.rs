@@ -128,6 +128,11 @@ pub struct EngineArgs {
     /// Older spelling of `--jpeg-decoding dct-scaled` (now the default).
     #[arg(long, hide = true)]
     pub dct_scaling: bool,
+    /// Bytes admitted requests may hold at once: bodies (from their declared size, before
+    /// they are read), decoded frames, tensors. Beyond it, 503 + Retry-After. Default: a
+    /// quarter of the memory limit (the container's cgroup limit, else the machine's).
+    #[arg(long, env = "EFFLOC_MAX_INFLIGHT_BYTES")]
+    pub max_inflight_bytes: Option<usize>,
     /// Time a request may take from arrival to answer.
     #[arg(long, env = "EFFLOC_REQUEST_TIMEOUT_MS", default_value_t = 10_000)]
     pub request_timeout_ms: u64,

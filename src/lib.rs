@@ -13,6 +13,7 @@ pub mod engine;
 pub mod fair_gate;
 pub mod harness;
 pub mod image;
+pub mod memory;
 pub mod metrics;
 pub mod pose;
 pub mod server;

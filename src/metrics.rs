@@ -56,6 +56,8 @@ pub struct Metrics {
     admitted: IntGaugeVec,
     admission_capacity: IntGaugeVec,
     lone_batches: IntCounter,
+    inflight_bytes: IntGauge,
+    inflight_bytes_budget: IntGauge,
     ready: IntGauge,
     scene_ready: IntGaugeVec,
     reloads: IntCounterVec,
@@ -161,6 +163,16 @@ impl Metrics {
         )
         .expect("valid counter");
         register(Box::new(lone_batches.clone()));
+        let inflight_bytes = IntGauge::new(
+            "effloc_inflight_bytes",
+            "Bytes held by admitted requests (bodies, decoded frames, tensors): at the budget, 503",
+        )
+        .expect("valid gauge");
+        register(Box::new(inflight_bytes.clone()));
+        let inflight_bytes_budget =
+            IntGauge::new("effloc_inflight_bytes_budget", "The byte budget (--max-inflight-bytes)")
+                .expect("valid gauge");
+        register(Box::new(inflight_bytes_budget.clone()));
         let ready =
             IntGauge::new("effloc_ready", "1 once the default scene (or every scene) is warmed up, 0 otherwise")
                 .expect("valid gauge");
@@ -189,6 +201,8 @@ impl Metrics {
             admitted,
             admission_capacity,
             lone_batches,
+            inflight_bytes,
+            inflight_bytes_budget,
             ready,
             scene_ready,
             reloads,
@@ -330,6 +344,12 @@ impl Metrics {
 
     pub fn inference_failed(&self, panicked: bool) {
         self.inference_failures.with_label_values(&[if panicked { "panic" } else { "error" }]).inc();
+    }
+
+    /// The gauge a byte budget keeps up to date, its size set.
+    pub fn inflight_bytes(&self, budget: usize) -> IntGauge {
+        self.inflight_bytes_budget.set(budget as i64);
+        self.inflight_bytes.clone()
     }
 
     pub fn lone_batch(&self) {

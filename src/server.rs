@@ -18,6 +18,7 @@ use crate::engine::batcher::BatchConfig;
 use crate::engine::repository::{LoadSettings, Repository, Source};
 use crate::engine::runtime;
 use crate::image::decode::ImageLimits;
+use crate::memory;
 use crate::metrics::Metrics;
 use crate::service::{AccessTokens, AppState, Relocalizer, ServiceConfig};
 
@@ -58,6 +59,7 @@ pub fn service_config(args: &EngineArgs) -> ServiceConfig {
         inference_workers: args.inference_workers,
         preprocess_workers: args.preprocess_workers,
         request_timeout: Duration::from_millis(args.request_timeout_ms),
+        memory_budget: args.max_inflight_bytes.unwrap_or_else(memory::default_budget),
     }
 }
 
@@ -88,7 +90,8 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let admin_addr = admin_listener.as_ref().map(|l| l.local_addr()).transpose()?;
     tracing::info!(http_addr = %http_listener.local_addr()?, grpc_addr = %grpc_listener.local_addr()?,
                    admin_addr = admin_addr.map(|a| a.to_string()), api_token = state.api_token.is_some(),
-                   admin_token = state.admin_token.is_some(), "listening");
+                   admin_token = state.admin_token.is_some(),
+                   memory_budget_mib = state.running_service().budget().total() >> 20, "listening");
 
     let stop = CancellationToken::new();
     tokio::spawn(watch_signals(stop.clone(), state.clone()));

@@ -13,7 +13,9 @@ use crate::api::auth::BearerToken;
 use crate::engine::batcher::{BatchConfig, Batcher, InferenceError, Job};
 use crate::engine::repository::{Repository, RouteError, SceneModel};
 use crate::fair_gate::FairGate;
+use crate::image::decode::decoded_bytes;
 use crate::image::preprocess::PreprocessError;
+use crate::memory::{ByteBudget, OverBudget};
 use crate::metrics::{GaugeGuard, Metrics};
 use crate::pose::Pose;
 
@@ -24,6 +26,8 @@ pub struct ServiceConfig {
     /// Images decoded and preprocessed in parallel, shared by every scene.
     pub preprocess_workers: usize,
     pub request_timeout: Duration,
+    /// Bytes admitted requests may hold at once (bodies, decoded frames, tensors).
+    pub memory_budget: usize,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -38,6 +42,8 @@ pub enum ServiceError {
     Route(#[from] RouteError),
     #[error(transparent)]
     Image(#[from] PreprocessError),
+    #[error(transparent)]
+    OverBudget(#[from] OverBudget),
     #[error("the request did not finish within {timeout:?}")]
     DeadlineExceeded { timeout: Duration },
     #[error("inference failed: {0}")]
@@ -50,7 +56,7 @@ impl ServiceError {
         match self {
             ServiceError::NotReady | ServiceError::Route(RouteError::Loading { .. }) => "not_ready",
             ServiceError::ShuttingDown => "shutting_down",
-            ServiceError::Overloaded { .. } => "overloaded",
+            ServiceError::Overloaded { .. } | ServiceError::OverBudget(_) => "overloaded",
             ServiceError::DeadlineExceeded { .. } => "deadline_exceeded",
             ServiceError::Inference(_) => "inference_failed",
             ServiceError::Route(RouteError::UnknownScene { .. }) => "unknown_scene",
@@ -93,6 +99,7 @@ pub struct Relocalizer {
     repository: Arc<Repository>,
     batcher: Batcher,
     preprocess_gate: FairGate,
+    budget: ByteBudget,
     config: ServiceConfig,
     metrics: Arc<Metrics>,
 }
@@ -107,6 +114,7 @@ impl Relocalizer {
             repository,
             batcher: Batcher::start(config.inference_workers, config.batch, metrics.clone()),
             preprocess_gate: FairGate::new(config.preprocess_workers),
+            budget: ByteBudget::new(config.memory_budget, metrics.inflight_bytes(config.memory_budget)),
             config,
             metrics,
         }
@@ -114,6 +122,11 @@ impl Relocalizer {
 
     pub fn repository(&self) -> &Arc<Repository> {
         &self.repository
+    }
+
+    /// The byte budget, for the front ends to reserve a body before reading it.
+    pub fn budget(&self) -> &ByteBudget {
+        &self.budget
     }
 
     /// One image in, one pose out, from `scene`'s model (`None`: the default scene).
@@ -142,6 +155,10 @@ impl Relocalizer {
         deadline: Instant,
     ) -> Result<Relocalization, ServiceError> {
         let scene = model.spec.scene.as_str();
+        // The decoded frame and the tensor, until the answer: from the header, before
+        // any pixel is allocated.
+        let frame_bytes = decoded_bytes(&image).unwrap_or(0) + model.preprocessor.output_len() * 4;
+        let _frame = self.budget.try_reserve(frame_bytes)?;
         let place = self.preprocess_gate.enter(scene).await;
         let preprocessor = model.preprocessor.clone();
         let (input, prep) = tokio::task::spawn_blocking(move || {

@@ -37,6 +37,7 @@ fn status_code(error: &ServiceError) -> Code {
         ServiceError::NotReady
         | ServiceError::ShuttingDown
         | ServiceError::Overloaded { .. }
+        | ServiceError::OverBudget(_)
         | ServiceError::Route(RouteError::Loading { .. } | RouteError::Failed { .. }) => Code::Unavailable,
         ServiceError::Route(RouteError::UnknownScene { .. } | RouteError::NoDefaultScene { .. }) => Code::NotFound,
         ServiceError::DeadlineExceeded { .. } => Code::DeadlineExceeded,
@@ -102,6 +103,8 @@ impl RelocalizerService {
                 message: format!("image is {} bytes, over the limit of {}", image.len(), self.state.max_body_bytes),
             });
         }
+        // tonic has read the message already: count it from here on.
+        let _message = service.budget().try_reserve(image.len()).map_err(ServiceError::from)?;
         Ok(service.relocalize(scene, image).await?)
     }
 }

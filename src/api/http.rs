@@ -50,6 +50,7 @@ impl From<ServiceError> for ApiError {
             ServiceError::NotReady
             | ServiceError::ShuttingDown
             | ServiceError::Overloaded { .. }
+            | ServiceError::OverBudget(_)
             | ServiceError::Route(RouteError::Loading { .. } | RouteError::Failed { .. })
             | ServiceError::DeadlineExceeded { .. } => StatusCode::SERVICE_UNAVAILABLE,
             ServiceError::Route(RouteError::UnknownScene { .. } | RouteError::NoDefaultScene { .. }) => {
@@ -257,6 +258,18 @@ async fn relocalize_upload(
     request: Request,
 ) -> Result<Response, ApiError> {
     let _in_flight = GaugeGuard::new(state.metrics.in_flight(Protocol::Http));
+    // The body's bytes, reserved before it is read (its declared size, or the largest
+    // allowed when it declares none): over the budget, 503 without reading it.
+    let declared = request
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok()?.parse::<usize>().ok())
+        .unwrap_or(state.max_body_bytes)
+        .min(state.max_body_bytes);
+    let _body = match service.budget().try_reserve(declared) {
+        Ok(reservation) => reservation,
+        Err(error) => return Ok(closing_connection(ApiError::from(ServiceError::from(error)).into_response())),
+    };
     // A client trickling its upload must not hold a connection and a task forever.
     let image = match tokio::time::timeout(state.request_timeout, read_image(state, request)).await {
         Ok(Ok(image)) => image,

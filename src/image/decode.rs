@@ -63,6 +63,25 @@ pub enum JpegScaling {
     KeepShorterSide(usize),
 }
 
+/// Bytes the decoded frame of `bytes` will take at most (4 per pixel: CMYK), from its
+/// header alone; `None` when the header does not say (the decoder will refuse it).
+pub fn decoded_bytes(bytes: &[u8]) -> Option<usize> {
+    let (width, height) = match image::guess_format(bytes).ok()? {
+        ImageFormat::Jpeg => {
+            let header = turbojpeg::read_header(bytes).ok()?;
+            (header.width, header.height)
+        }
+        ImageFormat::Png => {
+            let mut reader = ImageReader::new(Cursor::new(bytes));
+            reader.set_format(ImageFormat::Png);
+            let (w, h) = reader.into_dimensions().ok()?;
+            (w as usize, h as usize)
+        }
+        _ => return None,
+    };
+    width.checked_mul(height)?.checked_mul(4)
+}
+
 pub fn decode_rgb(bytes: &[u8], limits: &ImageLimits, scaling: JpegScaling) -> Result<RgbImage, DecodeError> {
     if bytes.is_empty() {
         return Err(DecodeError::Empty);

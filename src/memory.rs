@@ -1,0 +1,110 @@
+//! The byte budget: memory held by admitted requests — their bodies from the moment
+//! their size is known, their decoded frames and tensors — bounded as a whole, so 64
+//! admitted uploads of 16 MiB cannot add up to a gigabyte. A request that does not fit
+//! is refused at once (503, retry), before its body is read.
+
+use std::sync::Arc;
+
+use prometheus::IntGauge;
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
+
+/// Permits are KiB: a u32 of them covers 4 TiB.
+const UNIT: usize = 1024;
+
+#[derive(Debug, Clone, Copy, thiserror::Error)]
+#[error("the service holds its memory budget ({} MiB) in admitted requests; this one needs {} KiB more; retry shortly", .budget >> 20, .requested.div_ceil(1024))]
+pub struct OverBudget {
+    pub requested: usize,
+    pub budget: usize,
+}
+
+pub struct ByteBudget {
+    permits: Arc<Semaphore>,
+    total: usize,
+    held: IntGauge,
+}
+
+/// Bytes held for one request, given back when dropped.
+pub struct Reservation {
+    _permit: Option<OwnedSemaphorePermit>,
+    bytes: usize,
+    held: IntGauge,
+}
+
+impl Drop for Reservation {
+    fn drop(&mut self) {
+        self.held.sub(self.bytes as i64);
+    }
+}
+
+impl ByteBudget {
+    pub fn new(total_bytes: usize, held: IntGauge) -> ByteBudget {
+        let units = (total_bytes / UNIT).clamp(1, Semaphore::MAX_PERMITS.min(u32::MAX as usize));
+        ByteBudget { permits: Arc::new(Semaphore::new(units)), total: units * UNIT, held }
+    }
+
+    pub fn total(&self) -> usize {
+        self.total
+    }
+
+    /// Reserves `bytes` now, or says the budget is spent.
+    pub fn try_reserve(&self, bytes: usize) -> Result<Reservation, OverBudget> {
+        let units = bytes.div_ceil(UNIT);
+        let permit = match units {
+            0 => None,
+            n => Some(
+                u32::try_from(n)
+                    .ok()
+                    .and_then(|n| self.permits.clone().try_acquire_many_owned(n).ok())
+                    .ok_or(OverBudget { requested: bytes, budget: self.total })?,
+            ),
+        };
+        self.held.add(bytes as i64);
+        Ok(Reservation { _permit: permit, bytes, held: self.held.clone() })
+    }
+}
+
+/// A quarter of the memory this process may use: the cgroup's limit (a container's)
+/// where there is one, else the machine's; at least 64 MiB.
+pub fn default_budget() -> usize {
+    let cgroup = std::fs::read_to_string("/sys/fs/cgroup/memory.max")
+        .ok()
+        .and_then(|s| s.trim().parse::<u64>().ok())
+        .or_else(|| {
+            std::fs::read_to_string("/sys/fs/cgroup/memory/memory.limit_in_bytes")
+                .ok()
+                .and_then(|s| s.trim().parse::<u64>().ok())
+                .filter(|limit| *limit < (1 << 60))
+        });
+    let machine = std::fs::read_to_string("/proc/meminfo").ok().and_then(|s| {
+        s.lines().find(|l| l.starts_with("MemTotal:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<u64>().ok())
+    });
+    let available = match (cgroup, machine.map(|kib| kib * 1024)) {
+        (Some(limit), Some(total)) => limit.min(total),
+        (Some(limit), None) => limit,
+        (None, Some(total)) => total,
+        (None, None) => 1 << 30,
+    };
+    usize::try_from(available / 4).unwrap_or(usize::MAX).max(64 << 20)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reservations_are_refused_past_the_budget_and_given_back() {
+        let held = IntGauge::new("held", "held").unwrap();
+        let budget = ByteBudget::new(10 * 1024, held.clone());
+        let a = budget.try_reserve(6 * 1024).unwrap();
+        assert!(budget.try_reserve(5 * 1024).is_err());
+        let b = budget.try_reserve(4 * 1024).unwrap();
+        assert_eq!(held.get(), 10 * 1024);
+        drop(a);
+        assert!(budget.try_reserve(6 * 1024).is_ok());
+        drop(b);
+        assert_eq!(held.get(), 0);
+        assert!(budget.try_reserve(11 * 1024).is_err(), "more than the whole budget");
+        assert!(default_budget() >= 64 << 20);
+    }
+}
