@@ -68,6 +68,16 @@ def synthetic_scene(size: tuple[int, int], seed: int) -> Image.Image:
     return Image.fromarray(arr.clip(0, 255).astype(np.uint8))
 
 
+def write_golden(path: Path, model: str, command: str, frames: list[dict]) -> None:
+    """The golden outputs the Rust tests read, saying what made them."""
+    doc = {
+        "model": model,
+        "produced_by": f"{command} (PyTorch, Pillow, torchvision reference preprocessing)",
+        "frames": frames,
+    }
+    path.write_text(json.dumps(doc, indent=2) + "\n")
+
+
 def reference_transform(meta: dict[str, str]) -> transforms.Compose:
     """The preprocessing a PyTorch user would write, driven by the file's metadata."""
     return transforms.Compose([
@@ -164,12 +174,7 @@ def main(argv: list[str] | None = None) -> int:
             "position": [float(v) for v in position[0]],
             "orientation": dict(zip("wxyz", (float(v) for v in orientation[0]))),
         })
-    doc = {
-        "model": model_path.name,
-        "produced_by": "python -m effloc.fixtures (PyTorch, Pillow, torchvision reference preprocessing)",
-        "frames": golden,
-    }
-    (out / "golden.json").write_text(json.dumps(doc, indent=2) + "\n")
+    write_golden(out / "golden.json", model_path.name, "python -m effloc.fixtures", golden)
     print(f"wrote {len(golden)} frames, {model_path} and golden.json to {out}")
     return 0
 

@@ -29,7 +29,7 @@ import torch
 from PIL import Image, ImageOps
 
 from .export import read_metadata
-from .fixtures import reference_transform, synthetic_scene
+from .fixtures import reference_transform, synthetic_scene, write_golden
 from .model import random_model
 from .pose import decode_output
 
@@ -141,12 +141,7 @@ def main(argv: list[str] | None = None) -> int:
             if name == "exif_rotated.jpg":
                 entry["exif_applied"] = golden(ImageOps.exif_transpose(opened))
         frames.append(entry)
-    doc = {
-        "model": args.model.name,
-        "produced_by": "python -m effloc.image_fixtures (PyTorch, Pillow, torchvision reference preprocessing)",
-        "frames": frames,
-    }
-    (out / "golden.json").write_text(json.dumps(doc, indent=2) + "\n")
+    write_golden(out / "golden.json", args.model.name, "python -m effloc.image_fixtures", frames)
     print(f"wrote {len(frames)} images and golden.json to {out}")
     return 0
 
