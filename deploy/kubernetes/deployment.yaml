@@ -43,7 +43,9 @@ spec:
             - {name: EFFLOC_LOG_FORMAT, value: json}
             - {name: EFFLOC_REQUEST_TIMEOUT_MS, value: "10000"}
             # 64 admitted requests x 4 MiB bodies stay far below the memory limit; a
-            # 1280x960 JPEG is ~0.4 MiB.
+            # 1280x960 JPEG is ~0.4 MiB. Whatever they are, the bytes admitted requests
+            # hold are bounded by EFFLOC_MAX_INFLIGHT_BYTES, by default a quarter of the
+            # container's limit (256 MiB of 1 Gi): beyond it, 503 + Retry-After.
             - {name: EFFLOC_MAX_BODY_BYTES, value: "4194304"}
             - {name: EFFLOC_QUEUE_CAPACITY, value: "64"}
           ports:
