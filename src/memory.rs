@@ -11,12 +11,33 @@ use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 /// Permits are KiB: a u32 of them covers 4 TiB.
 const UNIT: usize = 1024;
 
-#[derive(Debug, Clone, Copy, thiserror::Error)]
-#[error("the service holds its memory budget ({} MiB) in admitted requests; this one needs {} KiB more; retry shortly", .budget >> 20, .requested.div_ceil(1024))]
+#[derive(Debug, Clone, Copy)]
 pub struct OverBudget {
     pub requested: usize,
     pub budget: usize,
 }
+
+impl std::fmt::Display for OverBudget {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let (needs, budget) = (self.requested.div_ceil(1024), self.budget >> 20);
+        if self.requested > self.budget {
+            // Retrying cannot help: say which flag to change.
+            write!(
+                f,
+                "this request needs {needs} KiB, more than the whole memory budget ({budget} MiB); \
+                       raise --max-inflight-bytes or lower --max-body-bytes / --max-pixels"
+            )
+        } else {
+            write!(
+                f,
+                "the service holds its memory budget ({budget} MiB) in admitted requests; \
+                       this one needs {needs} KiB more; retry shortly"
+            )
+        }
+    }
+}
+
+impl std::error::Error for OverBudget {}
 
 pub struct ByteBudget {
     permits: Arc<Semaphore>,

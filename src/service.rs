@@ -13,7 +13,6 @@ use crate::api::auth::BearerToken;
 use crate::engine::batcher::{BatchConfig, Batcher, InferenceError, Job};
 use crate::engine::repository::{Repository, RouteError, SceneModel};
 use crate::fair_gate::FairGate;
-use crate::image::decode::decoded_bytes;
 use crate::image::preprocess::PreprocessError;
 use crate::memory::{ByteBudget, OverBudget};
 use crate::metrics::{GaugeGuard, Metrics};
@@ -155,9 +154,10 @@ impl Relocalizer {
         deadline: Instant,
     ) -> Result<Relocalization, ServiceError> {
         let scene = model.spec.scene.as_str();
-        // The decoded frame and the tensor, until the answer: from the header, before
-        // any pixel is allocated.
-        let frame_bytes = decoded_bytes(&image).unwrap_or(0) + model.preprocessor.output_len() * 4;
+        // The decoded frame (4 bytes a pixel: CMYK) and the tensor, until the answer:
+        // from the header, before any pixel is allocated. An image over --max-pixels
+        // reserves nothing: the decoder refuses it (422) from the same header.
+        let frame_bytes = model.preprocessor.decoded_bytes(&image) + model.preprocessor.output_len() * 4;
         let _frame = self.budget.try_reserve(frame_bytes)?;
         let place = self.preprocess_gate.enter(scene).await;
         let preprocessor = model.preprocessor.clone();

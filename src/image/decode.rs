@@ -63,9 +63,9 @@ pub enum JpegScaling {
     KeepShorterSide(usize),
 }
 
-/// Bytes the decoded frame of `bytes` will take at most (4 per pixel: CMYK), from its
-/// header alone; `None` when the header does not say (the decoder will refuse it).
-pub fn decoded_bytes(bytes: &[u8]) -> Option<usize> {
+/// The frame's (width, height), from its header alone; `None` when the header does not
+/// say (the decoder will refuse it).
+pub fn decoded_size(bytes: &[u8]) -> Option<(usize, usize)> {
     let (width, height) = match image::guess_format(bytes).ok()? {
         ImageFormat::Jpeg => {
             let header = turbojpeg::read_header(bytes).ok()?;
@@ -79,7 +79,7 @@ pub fn decoded_bytes(bytes: &[u8]) -> Option<usize> {
         }
         _ => return None,
     };
-    width.checked_mul(height)?.checked_mul(4)
+    Some((width, height))
 }
 
 pub fn decode_rgb(bytes: &[u8], limits: &ImageLimits, scaling: JpegScaling) -> Result<RgbImage, DecodeError> {

@@ -9,7 +9,7 @@
 use std::time::{Duration, Instant};
 
 use crate::engine::model::ModelSpec;
-use crate::image::decode::{decode_rgb, DecodeError, ImageLimits, JpegScaling};
+use crate::image::decode::{decode_rgb, decoded_size, DecodeError, ImageLimits, JpegScaling};
 use crate::image::exif;
 use crate::image::resample::{resize_crop, Rgb};
 
@@ -60,6 +60,14 @@ impl Preprocessor {
     pub fn with_dct_scaling(mut self, dct_scaling: bool) -> Preprocessor {
         self.jpeg = if dct_scaling { JpegScaling::KeepShorterSide(self.resize as usize) } else { JpegScaling::Exact };
         self
+    }
+
+    /// Bytes the decoded frame of `bytes` will take, from its header (0 when the header
+    /// is unreadable or over the limits: the decoder refuses those before allocating).
+    pub fn decoded_bytes(&self, bytes: &[u8]) -> usize {
+        decoded_size(bytes)
+            .filter(|&(width, height)| (width as u64) * (height as u64) <= self.limits.max_pixels)
+            .map_or(0, |(width, height)| width * height * 4)
     }
 
     /// Floats written by `prepare`.
