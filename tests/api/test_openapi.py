@@ -74,7 +74,8 @@ def test_schemathesis_finds_nothing(server, tmp_path):
         [str(schemathesis), "--config-file", str(ROOT / "tests/api/schemathesis.toml"), "run", str(SPEC),
          "--url", server, "--checks", "all", "--mode", "all", "--max-examples", "60", "--workers", "1",
          "--seed", "1", "--report-dir", str(tmp_path)],
-        capture_output=True, text=True, timeout=600, env={**os.environ, "EFFLOC_ADMIN_TOKEN": ADMIN_TOKEN})
+        capture_output=True, text=True, timeout=600, env={**os.environ, "EFFLOC_ADMIN_TOKEN": ADMIN_TOKEN},
+        cwd=tmp_path)  # its example cache (.schemathesis/) goes there, not into the checkout
     summary = run.stdout[-6000:]
     print(summary)
     assert run.returncode == 0, summary
