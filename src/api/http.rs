@@ -14,6 +14,7 @@ use axum::{Json, Router};
 use serde::Serialize;
 use serde_json::json;
 
+use crate::api::auth::AuthError;
 use crate::engine::repository::{ReloadError, RouteError, SceneModel, SceneStatus};
 use crate::image::preprocess::PreprocessError;
 use crate::metrics::{GaugeGuard, Protocol, NO_SCENE};
@@ -41,6 +42,11 @@ impl ApiError {
 
     pub fn status(&self) -> StatusCode {
         self.status
+    }
+
+    /// A 401 for a missing or wrong token of the route's `flag` (its token file).
+    fn unauthorized(error: AuthError, flag: &str) -> ApiError {
+        ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", format!("{error} (the {flag}'s)"))
     }
 }
 
@@ -188,10 +194,7 @@ fn admin_routes() -> Router<Arc<AppState>> {
 async fn require_api_token(State(state): State<Arc<AppState>>, request: Request, next: Next) -> Response {
     if let Some(token) = &state.api_token {
         if let Err(error) = token.check(authorization(request.headers())) {
-            let message = format!("{error} (the --api-token-file's)");
-            return closing_connection(
-                ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", message).into_response(),
-            );
+            return closing_connection(ApiError::unauthorized(error, "--api-token-file").into_response());
         }
     }
     next.run(request).await
@@ -402,9 +405,7 @@ fn authorize_admin(state: &AppState, headers: &HeaderMap) -> Result<(), ApiError
             "admin routes are disabled; start the server with --admin-token-file",
         ));
     };
-    token.check(authorization(headers)).map_err(|error| {
-        ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", format!("{error} (the --admin-token-file's)"))
-    })
+    token.check(authorization(headers)).map_err(|error| ApiError::unauthorized(error, "--admin-token-file"))
 }
 
 async fn livez() -> Json<serde_json::Value> {

@@ -62,7 +62,7 @@ pub struct Job {
 /// never contended; `lone` is tried, and skipped when another worker holds it.
 pub struct Sessions {
     id: u64,
-    spec: ModelSpec,
+    spec: Arc<ModelSpec>,
     workers: Vec<Mutex<Engine>>,
     lone: Option<Mutex<Engine>>,
 }
@@ -74,13 +74,13 @@ impl Sessions {
         assert!(!workers.is_empty(), "a model version needs a session per worker");
         Sessions {
             id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
-            spec: workers[0].spec().clone(),
+            spec: Arc::new(workers[0].spec().clone()),
             workers: workers.into_iter().map(Mutex::new).collect(),
             lone: lone.map(Mutex::new),
         }
     }
 
-    pub fn spec(&self) -> &ModelSpec {
+    pub fn spec(&self) -> &Arc<ModelSpec> {
         &self.spec
     }
 

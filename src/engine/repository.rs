@@ -438,6 +438,19 @@ impl Repository {
         ReloadError::Failed { reason, serving: serving.unwrap_or_else(|| "none".into()) }
     }
 
+    /// A file that cannot serve: the scene it served (if any) keeps its version and
+    /// records why; a new file is listed as broken.
+    fn refuse(&self, path: PathBuf, serving_scene: Option<String>, reason: String) -> ReloadError {
+        match serving_scene {
+            Some(scene) => self.failed_reload(&scene, reason),
+            None => {
+                tracing::error!(path = %path.display(), %reason, "new model file refused");
+                self.write().broken.insert(path, reason.clone());
+                ReloadError::Failed { reason, serving: "none".into() }
+            }
+        }
+    }
+
     /// Loads `path` off the async threads and, if it is good, swaps it in for its scene.
     async fn load_and_swap(self: &Arc<Self>, path: PathBuf, stamp: Stamp) -> Result<ReloadOutcome, ReloadError> {
         let serving_here = {
@@ -483,14 +496,7 @@ impl Repository {
             Ok(model) => model,
             Err(reason) => {
                 drop(inner);
-                return match serving_here {
-                    Some((scene, _)) => Err(self.failed_reload(&scene, reason)),
-                    None => {
-                        tracing::error!(path = %path.display(), %reason, "new model file failed to load");
-                        self.write().broken.insert(path, reason.clone());
-                        Err(ReloadError::Failed { reason, serving: "none".into() })
-                    }
-                };
+                return Err(self.refuse(path, serving_here.map(|(scene, _)| scene), reason));
             }
         };
         let scene = model.spec.scene.clone();
@@ -501,14 +507,7 @@ impl Repository {
                 other.path.display()
             );
             drop(inner);
-            return match serving_here {
-                Some((old_scene, _)) => Err(self.failed_reload(&old_scene, reason)),
-                None => {
-                    tracing::error!(path = %path.display(), %reason, "new model file refused");
-                    self.write().broken.insert(path, reason.clone());
-                    Err(ReloadError::Failed { reason, serving: "none".into() })
-                }
-            };
+            return Err(self.refuse(path, serving_here.map(|(scene, _)| scene), reason));
         }
         inner.broken.remove(&path);
         // The file now names another scene: the old name goes.
@@ -616,7 +615,7 @@ impl Repository {
                 .warm_up(s.max_batch, s.warmup_runs)
                 .map_err(|e| format!("{}: warm-up inference failed: {e}", path.display()))?;
         }
-        let spec = Arc::new(sessions.spec().clone());
+        let spec = sessions.spec().clone();
         Ok(Some(SceneModel {
             preprocessor: Preprocessor::new(&spec, s.limits)
                 .with_dct_scaling(s.dct_scaling)
