@@ -2,12 +2,16 @@
 
     python -m effloc.synth --out data/room [--format 7scenes|cambridge|colmap]
                            [--train-frames 600 --test-frames 200 --train-walks 4 --test-walks 2]
+                           [--val-frames 100 --val-walks 1] [--seed 0]
 
 An 8 x 6 x 3 m room (floor, ceiling, four walls, furniture along the walls), every
 surface textured with pictures that scikit-image ships, seen by a 640x480 pinhole
 camera along smooth hand-held-like walks. Train and test walks are distinct (their
 own seeds) but wander over the same floor space and look in every direction, as
-7-Scenes' sequences do. Rendering is ray casting in numpy (no GPU, no OpenGL),
+7-Scenes' sequences do. Validation walks (7scenes layout, ValSplit.txt) come after
+the test walks, so adding them leaves every train and test frame as it was; another
+--seed is another room (other pictures, colours, furniture textures) and other walks.
+Rendering is ray casting in numpy (no GPU, no OpenGL),
 deterministic for a seed, one process per core.
 """
 
@@ -374,17 +378,22 @@ def _split_frames(fmt: str, total: int, walks: int, first_walk: int, seed: int) 
 
 
 def render_dataset(out: Path, fmt: str = "7scenes", *, train_frames: int = 600, test_frames: int = 200,
-                   train_walks: int = 4, test_walks: int = 2, seed: int = 0, camera: Camera = Camera(),
-                   workers: int | None = None, progress: bool = True) -> dict:
+                   train_walks: int = 4, test_walks: int = 2, val_frames: int = 0, val_walks: int = 1,
+                   seed: int = 0, camera: Camera = Camera(), workers: int | None = None,
+                   progress: bool = True) -> dict:
     """Render the room's walks into `out` in layout `fmt`; return a summary."""
     if min(train_frames, test_frames, train_walks, test_walks) < 1:
         raise ValueError("every split needs at least one walk and one frame")
-    if train_walks > train_frames or test_walks > test_frames:
+    if train_walks > train_frames or test_walks > test_frames or (val_frames and val_walks > val_frames):
         raise ValueError("more walks than frames")
+    if val_frames and fmt != "7scenes":
+        raise ValueError("validation walks are written in the 7scenes layout only (its ValSplit.txt)")
     out = Path(out)
     train = _split_frames(fmt, train_frames, train_walks, 1, seed)
     test = _split_frames(fmt, test_frames, test_walks, train_walks + 1, seed)
-    frames = train + test
+    # Last: the frames before keep their noise seeds, so train and test are unchanged.
+    val = _split_frames(fmt, val_frames, val_walks, train_walks + test_walks + 1, seed) if val_frames else []
+    frames = train + test + val
     for f in frames:
         (out / f.name).parent.mkdir(parents=True, exist_ok=True)
     jobs = [(out / f.name, f.rotation, f.position, camera, seed * 100003 + i) for i, f in enumerate(frames)]
@@ -398,9 +407,10 @@ def render_dataset(out: Path, fmt: str = "7scenes", *, train_frames: int = 600, 
             bar.update()
         bar.close()
     seconds = time.perf_counter() - started
-    write_dataset(fmt, out, train, test, camera=camera.as_colmap())
+    write_dataset(fmt, out, train, test, camera=camera.as_colmap(), val=val)
     info = {"format": fmt, "seed": seed, "train_frames": len(train), "test_frames": len(test),
-            "train_walks": train_walks, "test_walks": test_walks, "width": camera.width, "height": camera.height,
+            "train_walks": train_walks, "test_walks": test_walks, "val_frames": len(val),
+            "val_walks": val_walks if val else 0, "width": camera.width, "height": camera.height,
             "fx": camera.fx, "fy": camera.fy, "room_m": ROOM.tolist(), "render_seconds": round(seconds, 2),
             "frames_per_second": round(len(frames) / seconds, 1)}
     (out / "synth.json").write_text(json.dumps(info, indent=2) + "\n")
@@ -416,6 +426,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--test-frames", type=int, default=200)
     parser.add_argument("--train-walks", type=int, default=4)
     parser.add_argument("--test-walks", type=int, default=2)
+    parser.add_argument("--val-frames", type=int, default=0,
+                        help="held-out validation frames (ValSplit.txt), e.g. to calibrate the confidence")
+    parser.add_argument("--val-walks", type=int, default=1)
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--focal", type=float, default=525.0, help="focal length in pixels at 640x480 "
@@ -427,13 +440,15 @@ def main(argv: list[str] | None = None) -> int:
     focal = args.focal * args.width / 640
     try:
         info = render_dataset(args.out, args.format, train_frames=args.train_frames, test_frames=args.test_frames,
-                              train_walks=args.train_walks, test_walks=args.test_walks, seed=args.seed,
+                              train_walks=args.train_walks, test_walks=args.test_walks,
+                              val_frames=args.val_frames, val_walks=args.val_walks, seed=args.seed,
                               camera=Camera(args.width, args.height, focal, focal), workers=args.workers,
                               progress=not args.no_progress)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(f"wrote {info['train_frames']} train + {info['test_frames']} test frames ({args.format}) to {args.out} "
+    val = f" + {info['val_frames']} val" if info["val_frames"] else ""
+    print(f"wrote {info['train_frames']} train + {info['test_frames']} test{val} frames ({args.format}) to {args.out} "
           f"in {info['render_seconds']} s ({info['frames_per_second']} frames/s)", file=sys.stderr)
     return 0
 

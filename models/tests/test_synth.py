@@ -37,6 +37,23 @@ def test_rendering_is_deterministic_for_a_seed(tmp_path):
     assert (tmp_path / "a" / name).read_bytes() != (tmp_path / "c" / name).read_bytes()
 
 
+def test_validation_walks_leave_train_and_test_as_they_were(tmp_path):
+    render_dataset(tmp_path / "plain", "7scenes", seed=5, **SMALL)
+    info = render_dataset(tmp_path / "val", "7scenes", seed=5, val_frames=4, val_walks=1, **SMALL)
+    assert info["val_frames"] == 4
+    plain, with_val = read_dataset("7scenes", tmp_path / "plain"), read_dataset("7scenes", tmp_path / "val")
+    assert plain.val == [] and [f.sequence for f in with_val.val] == ["seq-04"] * 4
+    for a, b in zip(plain.train + plain.test, with_val.train + with_val.test):
+        assert a.name == b.name and a.image.read_bytes() == b.image.read_bytes()
+    # Any layout can hold training sequences out instead.
+    held = read_dataset("7scenes", tmp_path / "plain", val_sequences=["seq-02"])
+    assert {f.sequence for f in held.val} == {"seq-02"} and {f.sequence for f in held.train} == {"seq-01"}
+    with pytest.raises(Exception, match="seq-09 not in the training split"):
+        read_dataset("7scenes", tmp_path / "plain", val_sequences=["seq-09"])
+    with pytest.raises(ValueError, match="7scenes layout only"):
+        render_dataset(tmp_path / "c", "cambridge", seed=5, val_frames=2, **SMALL)
+
+
 def test_every_view_is_textured_and_different_poses_look_different():
     room = Room(0)
     camera = Camera(160, 120, 131.25, 131.25)

@@ -41,14 +41,20 @@ class Frame:
         return geometry.quaternion_from_matrix(self.rotation)
 
 
+SPLITS = ("train", "test", "val")
+
+
 @dataclass
 class Scene:
-    """A dataset's train and test splits, read from `root` in layout `format`."""
+    """A dataset's train and test splits, read from `root` in layout `format`, and its
+    validation split: held-out frames with ground truth that are neither trained on nor
+    reported in Table I (the confidence is calibrated on them)."""
 
     root: Path
     format: str
     train: list[Frame]
     test: list[Frame]
+    val: list[Frame] = field(default_factory=list)
     # What tables and figures call a sequence (RobotCar: "LOOP1" for 2014-06-23-15-41-25).
     labels: dict[str, str] = field(default_factory=dict)
     # The named split of a published benchmark this scene is (RobotCar: "loop", "full"),
@@ -58,9 +64,21 @@ class Scene:
     notes: list[str] = field(default_factory=list)
 
     def split(self, name: str) -> list[Frame]:
-        if name not in ("train", "test"):
-            raise ValueError(f"unknown split {name!r} (train or test)")
-        return self.train if name == "train" else self.test
+        if name not in SPLITS:
+            raise ValueError(f"unknown split {name!r} ({', '.join(SPLITS)})")
+        return {"train": self.train, "test": self.test, "val": self.val}[name]
+
+    def hold_out(self, sequences: list[str]) -> "Scene":
+        """These training sequences become the validation split."""
+        known = set(self.sequences("train"))
+        missing = [s for s in sequences if s not in known]
+        if missing:
+            raise DatasetError(f"--val-sequences: {', '.join(missing)} not in the training split "
+                               f"(it has {', '.join(sorted(known)) or 'none'})")
+        chosen = set(sequences)
+        self.val = self.val + [f for f in self.train if f.sequence in chosen]
+        self.train = [f for f in self.train if f.sequence not in chosen]
+        return self
 
     def sequences(self, split: str) -> list[str]:
         """Sequence names in order of first appearance."""

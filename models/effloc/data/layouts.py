@@ -25,21 +25,30 @@ def layout(fmt: str):
 
 
 def read_dataset(fmt: str, root: str | Path, **options) -> Scene:
+    """The scene in `root`; `val_sequences` (any layout) moves those training sequences
+    to the validation split."""
     root = Path(root)
     if not root.is_dir():
         raise DatasetError(f"{root}: dataset folder does not exist")
     options = {k: v for k, v in options.items() if v is not None}
+    val_sequences = options.pop("val_sequences", None)
     if options and fmt != robotcar.NAME:
         raise DatasetError(f"{', '.join(options)}: only the robotcar format takes these options")
-    return layout(fmt).read(root, **options)
+    scene = layout(fmt).read(root, **options)
+    return scene.hold_out(val_sequences) if val_sequences else scene
 
 
-def write_dataset(fmt: str, root: str | Path, train: list[Frame], test: list[Frame], camera=None) -> None:
+def write_dataset(fmt: str, root: str | Path, train: list[Frame], test: list[Frame], camera=None,
+                  val: list[Frame] = ()) -> None:
     """Write the pose and split files of `fmt` for frames whose images are already at
     root/frame.name (names made with the layout's `image_name`)."""
     if fmt not in WRITABLE:
         raise DatasetError(f"{fmt}: scenes cannot be written in this layout; choose one of {', '.join(WRITABLE)}")
-    WRITABLE[fmt].write_poses(Path(root), train, test, camera=camera)
+    if val and fmt != "7scenes":
+        raise DatasetError(f"{fmt}: validation walks are written in the 7scenes layout only (ValSplit.txt); "
+                           f"elsewhere hold out training sequences with --val-sequences")
+    extra = {"val": list(val)} if val else {}
+    WRITABLE[fmt].write_poses(Path(root), train, test, camera=camera, **extra)
 
 
 def _drives(text: str) -> list[str]:
@@ -47,7 +56,10 @@ def _drives(text: str) -> list[str]:
 
 
 def add_dataset_options(parser: argparse.ArgumentParser) -> None:
-    """The RobotCar reader's options, for every command that reads a dataset."""
+    """The readers' options (validation split; RobotCar's), for every command that reads a dataset."""
+    parser.add_argument("--val-sequences", type=_drives, metavar="SEQ,SEQ",
+                        help="hold these training sequences out as the validation split (default: the "
+                             "layout's own, e.g. 7-Scenes' ValSplit.txt, which the synthetic room writes)")
     group = parser.add_argument_group("RobotCar (--format robotcar)")
     group.add_argument("--robotcar-split", choices=sorted(robotcar.SPLITS),
                        help="a named split: loop, full (the paper's Table II), mapnet-loop, mapnet-full "
@@ -60,5 +72,5 @@ def add_dataset_options(parser: argparse.ArgumentParser) -> None:
 
 
 def dataset_options(args: argparse.Namespace) -> dict:
-    return {"split": args.robotcar_split, "train_sequences": args.train_drives,
+    return {"val_sequences": args.val_sequences, "split": args.robotcar_split, "train_sequences": args.train_drives,
             "test_sequences": args.test_drives, "poses": args.robotcar_poses}

@@ -13,7 +13,8 @@ from . import geometry
 from .frame import DatasetError, Frame, Scene, split_file_lines
 
 NAME = "7scenes"
-SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
+# ValSplit.txt is ours (7-Scenes has none): held-out walks for calibration, optional.
+SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt", "val": "ValSplit.txt"}
 
 
 def sequence_name(index: int) -> str:
@@ -84,16 +85,19 @@ def read_split(root: Path, split: str) -> list[Frame]:
 
 def read(root: Path) -> Scene:
     root = Path(root)
-    return Scene(root=root, format=NAME, train=read_split(root, "train"), test=read_split(root, "test"))
+    val = read_split(root, "val") if (root / SPLIT_FILES["val"]).is_file() else []
+    return Scene(root=root, format=NAME, train=read_split(root, "train"), test=read_split(root, "test"), val=val)
 
 
-def write_poses(root: Path, train: list[Frame], test: list[Frame], camera=None) -> None:
-    """Pose files beside the images (already at root/name) and the two split files."""
+def write_poses(root: Path, train: list[Frame], test: list[Frame], camera=None, val: list[Frame] = ()) -> None:
+    """Pose files beside the images (already at root/name) and the split files."""
     root = Path(root)
-    for frame in [*train, *test]:
+    for frame in [*train, *test, *val]:
         m = np.eye(4)
         m[:3, :3], m[:3, 3] = frame.rotation, frame.position
         np.savetxt(_pose_path(root / frame.name), m, fmt="%.9e", delimiter="\t")
-    for split, frames in (("train", train), ("test", test)):
+    for split, frames in (("train", train), ("test", test), ("val", val)):
+        if not frames:
+            continue
         numbers = dict.fromkeys(int(f.sequence.removeprefix("seq-")) for f in frames)
         (root / SPLIT_FILES[split]).write_text("".join(f"sequence{n}\n" for n in numbers))
