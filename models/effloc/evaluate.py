@@ -20,6 +20,15 @@ Writes to --out (default: beside MODEL, `eval-<split>/`):
   convergence.png   Figure 5, when a training log is given or lies beside MODEL
   paper_table.md    RobotCar named splits only: Table I with the paper's PoseNet+,
                     MapNet, AtLoc and EffLoc numbers beside ours (see effloc.paper)
+
+An export with a scene index (`python -m effloc.index`, or export with --data) adds
+retrieval in the network's own descriptor and the fused poses to Table I, the
+confidence columns to predictions.csv, and (effloc.trust):
+  confidence.md     out-of-scene AUROC of the score against --ood's frames and real
+                    photos, in_scene rates, Spearman of score and error, the gap to the
+                    oracle closed by keeping the most confident half, expected vs real error
+  confidence.json   the same numbers and the sparsification curves
+  sparsification.png  error of the most confident x % of frames against x, beside the oracle
 """
 
 from __future__ import annotations
@@ -98,11 +107,16 @@ class OnnxModel:
 
         from .export import read_metadata
 
+        from .confidence import SceneIndex
+
         meta = read_metadata(path)
         if "effloc.translation_mean" not in meta:
             raise SystemExit(f"{path}: not an EffLoc export (no effloc.* metadata)")
         self.meta = meta
         self.session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        outputs = [o.name for o in self.session.get_outputs()]
+        # A scene index (effloc.index) and the descriptor output travel together.
+        self.index = SceneIndex.from_metadata(meta) if "descriptor" in outputs else None
         self.stats = PoseStats(np.array(json.loads(meta["effloc.translation_mean"])),
                                np.array(json.loads(meta["effloc.translation_std"])))
         self.preprocessing = Preprocessing(int(meta["effloc.resize"]), int(meta["effloc.crop"]),
@@ -113,6 +127,10 @@ class OnnxModel:
 
     def __call__(self, batch: torch.Tensor) -> np.ndarray:
         return self.session.run(["pose"], {"image": batch.numpy()})[0]
+
+    def with_descriptor(self, batch: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        pose, descriptor = self.session.run(["pose", "descriptor"], {"image": batch.numpy()})
+        return pose, descriptor
 
 
 def load_model(path: str | Path, variant: str | None = None, pose_stats: str | None = None):
@@ -127,6 +145,25 @@ def predict(model, dataset: PoseDataset, batch_size: int = 32) -> np.ndarray:
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False)
     with torch.no_grad():
         return np.concatenate([model(x) for x, _ in loader]) if len(dataset) else np.zeros((0, 6), np.float32)
+
+
+def predict_with_descriptors(model: OnnxModel, dataset: PoseDataset, batch_size: int = 32):
+    """(raw outputs [N, 6], descriptors [N, D]) of an export with a descriptor output."""
+    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False)
+    pairs = [model.with_descriptor(x) for x, _ in loader]
+    return np.concatenate([p for p, _ in pairs]), np.concatenate([d for _, d in pairs])
+
+
+def frames_confidence(model: OnnxModel, frames: list[Frame], cache_dir: Path, progress: bool, batch_size: int = 32):
+    """The poses and confidences the service would answer for these frames' images."""
+    from .confidence import assess
+
+    pre = model.preprocessing
+    cache = ImageCache(frames, pre.resize, cache_dir, progress)
+    dataset = PoseDataset(cache, torch.zeros(len(frames), 6), crop=pre.crop, mean=pre.mean, std=pre.std)
+    raw, desc = predict_with_descriptors(model, dataset, batch_size)
+    pos, q = poses_from_output(torch.from_numpy(raw), model.stats)
+    return raw, desc, pos, q, assess(model.index, desc, pos, q)
 
 
 def pose_errors(pred_positions: np.ndarray, pred_quaternions: np.ndarray, frames: list[Frame]):
@@ -170,23 +207,37 @@ def retrieval_baseline(train_cache: ImageCache, test_cache: ImageCache, crop: in
 
 
 METHODS = (("mean_pose", "Mean training pose"), ("retrieval", "NN retrieval"), ("effloc", "EffLoc"))
+# With a scene index: retrieval in the network's own descriptor, and fused poses.
+INDEX_METHODS = (("own_retrieval", "NN retrieval, own descriptor"),
+                 ("fused_rotation", "EffLoc position + NN rotation"),
+                 ("fused_blend", "Midpoint position + NN rotation"))
 
 
 def _cell(s: dict, which: str) -> str:
     return f"{s[which + '_m']:.2f} m, {s[which + '_deg']:.2f}°"
 
 
+def fused_poses(pred_pos, pred_q, index, neighbours):
+    """Combinations of the regressed pose and its nearest training frame's pose:
+    {method: (positions, quaternions)}."""
+    nn_pos = index.positions[neighbours[:, 0]].astype(np.float64)
+    nn_q = index.quaternions[neighbours[:, 0]].astype(np.float64)
+    return {"own_retrieval": (nn_pos, nn_q), "fused_rotation": (pred_pos, nn_q),
+            "fused_blend": ((pred_pos + nn_pos) / 2, nn_q)}
+
+
 def table_markdown(results: dict) -> str:
     """Table I's layout: a row per test sequence, then the average of the sequences'
     numbers (the paper's 'Average') and the numbers over all frames."""
-    header = "| Sequence | " + " | ".join(f"{label} median | {label} mean" for _, label in METHODS) + " |"
-    lines = [header, "|" + " --- |" * (1 + 2 * len(METHODS))]
+    methods = [(k, label) for k, label in METHODS + INDEX_METHODS if k in results["overall"]]
+    header = "| Sequence | " + " | ".join(f"{label} median | {label} mean" for _, label in methods) + " |"
+    lines = [header, "|" + " --- |" * (1 + 2 * len(methods))]
     labels = results.get("labels", {})
     named = [(f"{labels[s]} ({s})" if s in labels else s, r) for s, r in results["per_sequence"].items()]
     rows = named + [("Average", results["average"]),
                                                     (f"All {results['frames']} frames", results["overall"])]
     for name, r in rows:
-        cells = [f"{_cell(r[key], 'median')} | {_cell(r[key], 'mean')}" for key, _ in METHODS]
+        cells = [f"{_cell(r[key], 'median')} | {_cell(r[key], 'mean')}" for key, _ in methods]
         bold = "**" if name.startswith("All") else ""
         lines.append(f"| {bold}{name}{bold} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
@@ -195,7 +246,8 @@ def table_markdown(results: dict) -> str:
 def evaluate(model_path: str | Path, fmt: str, data: str | Path, *, out: str | Path | None = None,
              split: str = "test", log: str | Path | None = None, cache_dir: str | Path | None = None,
              variant: str | None = None, pose_stats: str | None = None, batch_size: int = 32,
-             progress: bool = True, options: dict | None = None) -> dict:
+             progress: bool = True, options: dict | None = None, ood: tuple[str, str] | None = None,
+             ood_photos: str | Path | None = None, photos: bool = True) -> dict:
     model_path = Path(model_path)
     model = load_model(model_path, variant, pose_stats)
     scene = read_dataset(fmt, data, **(options or {}))
@@ -207,12 +259,19 @@ def evaluate(model_path: str | Path, fmt: str, data: str | Path, *, out: str | P
     test_cache = ImageCache(frames, pre.resize, cache_dir, progress)
     train_cache = ImageCache(scene.train, pre.resize, cache_dir, progress)
     dataset = PoseDataset(test_cache, targets(frames, model.stats), crop=pre.crop, mean=pre.mean, std=pre.std)
-    raw = predict(model, dataset, batch_size)
-    pred_pos, pred_q = poses_from_output(torch.from_numpy(raw), model.stats)
+    indexed = getattr(model, "index", None) is not None
+    if indexed:
+        raw, desc, pred_pos, pred_q, conf = frames_confidence(model, frames, cache_dir, progress, batch_size)
+    else:
+        raw = predict(model, dataset, batch_size)
+        pred_pos, pred_q = poses_from_output(torch.from_numpy(raw), model.stats)
     mp_pos, mp_q = mean_pose_baseline(scene.train, len(frames))
     nn_pos, nn_q, nearest = retrieval_baseline(train_cache, test_cache, pre.crop)
     errors = {"effloc": pose_errors(pred_pos, pred_q, frames), "mean_pose": pose_errors(mp_pos, mp_q, frames),
               "retrieval": pose_errors(nn_pos, nn_q, frames)}
+    if indexed:
+        for key, (p, q) in fused_poses(pred_pos, pred_q, model.index, conf.evidence.neighbours).items():
+            errors[key] = pose_errors(p, q, frames)
 
     sequences = np.array([f.sequence for f in frames])
     per_sequence = {}
@@ -238,13 +297,19 @@ def evaluate(model_path: str | Path, fmt: str, data: str | Path, *, out: str | P
         w.writerow(["sequence", "image", "x", "y", "z", "qw", "qx", "qy", "qz",
                     "pred_x", "pred_y", "pred_z", "pred_qw", "pred_qx", "pred_qy", "pred_qz",
                     *(f"output_{i}" for i in range(6)), "error_m", "error_deg",
-                    "retrieved_image", "retrieval_error_m", "retrieval_error_deg"])
+                    "retrieved_image", "retrieval_error_m", "retrieval_error_deg",
+                    *(["score", "in_scene", "expected_error_m", "expected_error_deg", "nearest_image",
+                       "similarity", "agreement_m", "agreement_deg"] if indexed else [])])
         for i, fr in enumerate(frames):
+            extra = [f"{conf.score[i]:.6f}", str(bool(conf.in_scene[i])).lower(), f"{conf.expected_m[i]:.6f}",
+                     f"{conf.expected_deg[i]:.6f}", model.index.names[conf.evidence.neighbours[i, 0]],
+                     f"{conf.evidence.similarity[i]:.6f}", f"{conf.evidence.agreement_m[i]:.6f}",
+                     f"{conf.evidence.agreement_deg[i]:.6f}"] if indexed else []
             w.writerow([fr.sequence, fr.name, *(f"{v:.6f}" for v in fr.position), *(f"{v:.8f}" for v in fr.quaternion),
                         *(f"{v:.6f}" for v in pred_pos[i]), *(f"{v:.8f}" for v in pred_q[i]),
                         *(f"{v:.8f}" for v in raw[i]), f"{errors['effloc'][0][i]:.6f}",
                         f"{errors['effloc'][1][i]:.6f}", scene.train[nearest[i]].name,
-                        f"{errors['retrieval'][0][i]:.6f}", f"{errors['retrieval'][1][i]:.6f}"])
+                        f"{errors['retrieval'][0][i]:.6f}", f"{errors['retrieval'][1][i]:.6f}", *extra])
 
     from .paper import comparison_markdown, our_rows
     from .plots import convergence_figure, trajectory_figure
@@ -266,6 +331,23 @@ def evaluate(model_path: str | Path, fmt: str, data: str | Path, *, out: str | P
                            {"mean pose": (overall["mean_pose"]["median_m"], overall["mean_pose"]["median_deg"]),
                             "retrieval": (overall["retrieval"]["median_m"], overall["retrieval"]["median_deg"])},
                            title=f"Convergence: {model_path.parent.name} (held-out {split} split)")
+    if indexed:
+        from . import trust
+
+        negatives = {}
+        if ood:
+            ood_data, ood_format = ood
+            other = read_dataset(ood_format, ood_data).test
+            negatives[f"other scene ({Path(ood_data).name})"] = frames_confidence(
+                model, other, Path(ood_data) / ".effloc-cache", progress, batch_size)[4]
+        if photos:
+            shots = trust.photo_frames(cache_dir / "photos", ood_photos)
+            if shots:
+                negatives["photos"] = frames_confidence(model, shots, cache_dir, progress, batch_size)[4]
+        confidence = trust.evaluate_confidence(conf, *errors["effloc"], negatives, model.index.calibration.source,
+                                               split)
+        trust.write(confidence, out, model.description)
+        results["confidence"] = confidence
     results["out"] = str(out)
     return results
 
@@ -276,7 +358,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("model", help="checkpoint (.pth) of effloc.train or exported .onnx")
     parser.add_argument("--format", choices=sorted(FORMATS), required=True, help="dataset layout")
     parser.add_argument("--data", required=True, help="dataset folder")
-    parser.add_argument("--split", choices=["train", "test"], default="test")
+    parser.add_argument("--split", choices=["train", "test", "val"], default="test")
     parser.add_argument("--out", help="output folder (default: beside MODEL, eval-SPLIT/)")
     parser.add_argument("--log", help="training log CSV for the convergence figure (default: beside MODEL)")
     parser.add_argument("--cache", help="image cache folder (default: DATA/.effloc-cache)")
@@ -284,17 +366,27 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pose-stats", help="for a bare state_dict: AtLoc's pose_stats.txt")
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--no-progress", action="store_true")
+    trust = parser.add_argument_group("confidence (an export with a scene index)")
+    trust.add_argument("--ood", metavar="DIR", help="another scene's dataset: its test frames are out-of-scene "
+                       "negatives (e.g. python -m effloc.synth --seed 7 --out DIR)")
+    trust.add_argument("--ood-format", choices=sorted(FORMATS), default="7scenes", help="--ood's layout")
+    trust.add_argument("--ood-photos", metavar="DIR", help="photos not of the scene (JPEG/PNG; default: those that "
+                       "installed packages ship)")
+    trust.add_argument("--no-photos", action="store_true", help="no photos among the negatives")
     add_dataset_options(parser)
     args = parser.parse_args(argv)
     try:
         results = evaluate(args.model, args.format, args.data, out=args.out, split=args.split, log=args.log,
                            cache_dir=args.cache, variant=args.variant, pose_stats=args.pose_stats,
                            batch_size=args.batch_size, progress=not args.no_progress,
-                           options=dataset_options(args))
+                           options=dataset_options(args), ood=(args.ood, args.ood_format) if args.ood else None,
+                           ood_photos=args.ood_photos, photos=not args.no_photos)
     except DatasetError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print((Path(results["out"]) / "table.md").read_text())
+    if "confidence" in results:
+        print((Path(results["out"]) / "confidence.md").read_text())
     paper = Path(results["out"]) / "paper_table.md"
     if paper.is_file():
         print(paper.read_text())

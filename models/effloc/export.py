@@ -4,6 +4,8 @@
                             [--scene NAME] --out models/effloc.onnx
     python -m effloc.export --checkpoint runs/room/last.pth --precision int8 \
                             --calibration data/room --format 7scenes --out effloc-int8.onnx
+    python -m effloc.export --checkpoint runs/room/last.pth --data data/room --format 7scenes \
+                            --out effloc.onnx          # with the scene index: a confidence per pose
 
 Everything the service needs to use the model correctly travels in the file's
 metadata_props (keys `effloc.*`, see METADATA_KEYS): input size, resize and crop,
@@ -203,6 +205,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--calibration", help="int8: the dataset whose training images calibrate the ranges")
     parser.add_argument("--format", choices=sorted(FORMATS), help="int8: the calibration dataset's layout")
     parser.add_argument("--calibration-images", type=int, default=64, help="int8: how many (spread over the split)")
+    parser.add_argument("--data", help="the training dataset (--format its layout): build the scene index from its "
+                        "training split and calibrate the confidence on its validation split (effloc.index)")
     parser.add_argument("--keep-fp32", default=",".join(DEFAULT_KEEP_FP32),
                         help="int8: what stays float, comma-separated: depthwise (the depthwise convolutions) and "
                              "parts of node names (stages.2: the last stage; /pose: the regressor); '' for nothing "
@@ -211,6 +215,22 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.precision == "int8" and not (args.calibration and args.format):
         parser.error("--precision int8 needs --calibration DIR and --format")
+    if args.data and not args.format:
+        parser.error("--data needs --format")
+
+    def add_index() -> int:
+        if not args.data:
+            return 0
+        from .data.frame import DatasetError
+        from .index import build_index, print_report
+
+        try:
+            print_report(build_index(args.out, args.format, args.data, options=dataset_options(args)))
+        except (DatasetError, ValueError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        return 0
+
     started = time.perf_counter()
     if args.precision == "fp32":
         meta = export(variant=args.variant, out=args.out, checkpoint=args.checkpoint, pose_stats=args.pose_stats,
@@ -218,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
                       seed=args.seed, exporter=args.exporter)
         print(f"wrote {args.out} and {args.out.with_suffix('.safetensors')} in {time.perf_counter() - started:.1f} s "
               f"(variant {meta['effloc.variant']}, trained {meta['effloc.trained']})", file=sys.stderr)
-        return 0
+        return add_index()
     import tempfile
 
     from .data.frame import DatasetError
@@ -242,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
         meta = quantize_int8(fp32, args.out, batches, keep_fp32=tuple(k for k in args.keep_fp32.split(",") if k))
     print(f"wrote {args.out} in {time.perf_counter() - started:.1f} s (int8, {meta['effloc.quantization']})",
           file=sys.stderr)
-    return 0
+    return add_index()
 
 
 if __name__ == "__main__":

@@ -5,8 +5,9 @@
 
 Starts the service on the exported model (loopback, free ports), POSTs the first
 --frames test images of the predictions CSV as the files they are, and compares the
-served position and orientation with the evaluation's prediction for that image.
-Prints the largest differences; exits 1 if one exceeds --tolerance or the service
+served position and orientation with the evaluation's prediction for that image,
+and, for a model with a scene index, the served confidence (score, expected errors,
+nearest training frame) with the evaluation's. Prints the largest differences; exits 1 if one exceeds --tolerance or the service
 does not say it serves a trained model.
 """
 
@@ -99,11 +100,18 @@ class Comparison:
     max_position_diff_m: float
     max_quaternion_diff: float
     model: dict
+    # With a scene index: the largest relative difference of score and expected
+    # errors, and the frames whose nearest training frame differs; None without one.
+    max_confidence_diff: float | None = None
+    nearest_mismatches: int | None = None
 
     def __str__(self) -> str:
         m = self.model
+        confidence = "" if self.max_confidence_diff is None else (
+            f"; confidence: max relative |served - evaluation| = {self.max_confidence_diff:.2e}, nearest frame "
+            f"differs for {self.nearest_mismatches}")
         return (f"served {self.frames} test frames: max |position - evaluation| = {self.max_position_diff_m:.2e} m, "
-                f"max |quaternion - evaluation| = {self.max_quaternion_diff:.2e}; model {m.get('name')} "
+                f"max |quaternion - evaluation| = {self.max_quaternion_diff:.2e}{confidence}; model {m.get('name')} "
                 f"(scene {m.get('scene')}, trained {str(m.get('trained')).lower()})")
 
 
@@ -114,6 +122,8 @@ def compare(binary: str | Path, model: str | Path, predictions: str | Path, data
     if not rows:
         raise SystemExit(f"{predictions}: no predictions")
     worst_p, worst_q, served_model = 0.0, 0.0, {}
+    indexed = "score" in rows[0]
+    worst_c, mismatches = (0.0, 0) if indexed else (None, None)
     # Exact decoding: the evaluation's preprocessing is the reference's, bit for bit.
     with Service(binary, model, extra_args=["--jpeg-decoding", "exact"]) as service:
         for row in rows:
@@ -127,7 +137,15 @@ def compare(binary: str | Path, model: str | Path, predictions: str | Path, data
             worst_p = max(worst_p, float(np.abs(p - expected_p).max()))
             # q and -q are one rotation; both sides keep w >= 0, but be safe at w = 0.
             worst_q = max(worst_q, float(min(np.abs(q - expected_q).max(), np.abs(q + expected_q).max())))
-    return Comparison(len(rows), worst_p, worst_q, served_model)
+            if indexed:
+                if "confidence" not in answer:
+                    raise SystemExit("the evaluation computed a confidence but the service answered none")
+                c = answer["confidence"]
+                served = [c["score"], c["expected_error"]["position_m"], c["expected_error"]["rotation_deg"]]
+                expected = [float(row[k]) for k in ("score", "expected_error_m", "expected_error_deg")]
+                worst_c = max(worst_c, max(abs(a - b) / max(abs(b), 1e-3) for a, b in zip(served, expected)))
+                mismatches += c["nearest"]["name"] != row["nearest_image"]
+    return Comparison(len(rows), worst_p, worst_q, served_model, worst_c, mismatches)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -143,7 +161,9 @@ def main(argv: list[str] | None = None) -> int:
     result = compare(args.binary, args.model, args.predictions, args.data, args.frames)
     print(result)
     ok = (result.max_position_diff_m <= args.tolerance and result.max_quaternion_diff <= args.tolerance
-          and result.model.get("trained") is True)
+          and result.model.get("trained") is True
+          and (result.max_confidence_diff is None or (result.max_confidence_diff <= args.tolerance
+                                                      and result.nearest_mismatches == 0)))
     if not ok:
         print(f"FAILED: differences above {args.tolerance} or the model is not reported as trained", file=sys.stderr)
     return 0 if ok else 1

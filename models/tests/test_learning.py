@@ -1,11 +1,13 @@
 """End to end: render a small room, train `tiny` on it, evaluate the checkpoint and its
-ONNX export, and serve the export. Not timed: it asserts what was learned and that
-every stage agrees with the next. ~2 minutes on 2 cores."""
+ONNX export, give the export its scene index, and serve it. Not timed: it asserts what
+was learned, that the confidence tells the room from another room and from photos, and
+that every stage agrees with the next. ~3 minutes on 2 cores."""
 
 import csv
 import json
 import subprocess
 import sys
+import urllib.error
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +15,8 @@ import pytest
 
 from effloc.evaluate import evaluate
 from effloc.export import export, read_metadata
-from effloc.servecheck import compare
+from effloc.index import build_index
+from effloc.servecheck import Service, compare
 from effloc.synth import Camera, render_dataset
 from effloc.train import main as train_main
 
@@ -31,17 +34,24 @@ TINY_RECIPE = ["--variant", "tiny", "--batch-size", "16", "--alpha", "-3", "--be
 def learned(tmp_path_factory):
     base = tmp_path_factory.mktemp("learning")
     data, run = base / "room", base / "run"
+    camera = Camera(320, 240, 262.5, 262.5)
+    # The validation walk calibrates the confidence; another room's walks are frames
+    # that are not of the scene.
     render_dataset(data, "7scenes", train_frames=240, test_frames=60, train_walks=8, test_walks=2,
-                   camera=Camera(320, 240, 262.5, 262.5), seed=0, progress=False)
+                   val_frames=40, val_walks=1, camera=camera, seed=0, progress=False)
+    other = base / "other-room"
+    render_dataset(other, "7scenes", train_frames=2, test_frames=40, train_walks=1, test_walks=2, camera=camera,
+                   seed=7, progress=False)
     code = train_main(["--format", "7scenes", "--data", str(data), "--out", str(run), *TINY_RECIPE,
                        "--epochs", str(EPOCHS), "--val-every", "10", "--scene", "ci-room", "--workers", "0",
                        "--no-progress"])
     assert code == 0
     checkpoint = evaluate(run / "last.pth", "7scenes", data, out=run / "eval-checkpoint", progress=False)
     export(variant=None, out=run / "effloc.onnx", checkpoint=str(run / "last.pth"))
+    index = build_index(run / "effloc.onnx", "7scenes", data, progress=False)
     onnx = evaluate(run / "effloc.onnx", "7scenes", data, out=run / "eval-onnx", log=run / "train_log.csv",
-                    progress=False)
-    return {"data": data, "run": run, "checkpoint": checkpoint, "onnx": onnx}
+                    progress=False, ood=(str(other), "7scenes"))
+    return {"data": data, "run": run, "checkpoint": checkpoint, "onnx": onnx, "index": index, "other": other}
 
 
 def test_training_relocalizes_well_below_the_mean_pose(learned):
@@ -101,6 +111,52 @@ def test_the_running_service_answers_what_the_evaluation_computed(learned):
     print(f"\n{result}")
     assert result.model["trained"] is True and result.model["scene"] == "ci-room"
     assert result.max_position_diff_m <= 1e-4 and result.max_quaternion_diff <= 1e-4
+    # The served confidence is the one evaluation computed.
+    assert result.max_confidence_diff is not None and result.max_confidence_diff <= 1e-4
+    assert result.nearest_mismatches == 0
+
+
+def test_the_confidence_tells_the_scene_from_another_room_and_from_photos(learned):
+    c = learned["onnx"]["confidence"]
+    index = learned["index"]
+    others = c["out_of_scene"]
+    print(f"\nindex of {index['frames']} frames x {index['dim']} built in {index['seconds']} s; held-out median score "
+          f"{c['median_score']:.3f}, in_scene {c['in_scene_true']:.2f}; " + "; ".join(
+              f"{name}: AUROC {r['auroc_score']:.3f}, median score {r['median_score']:.3f}, in_scene false "
+              f"{r['in_scene_false']:.2f}" for name, r in others.items()))
+    assert not c["calibrated_on_reported_frames"] and c["calibrated_on"].startswith("val split")
+    assert index["frames"] == 240
+    photos = others["photos"]
+    room = next(r for name, r in others.items() if name.startswith("other scene"))
+    # Held-out frames of the room score higher than another room's frames and photos
+    # (measured when writing this: AUROC 0.84 against the room, 0.99 against photos;
+    # in_scene true for 88 % of the held-out frames).
+    for r in (room, photos):
+        assert r["median_score"] < c["median_score"]
+    assert room["auroc_score"] >= 0.75 and photos["auroc_score"] >= 0.9
+    assert c["in_scene_true"] >= 0.75
+    # Rotation errors rank with the score (negative correlation) on this net.
+    assert c["spearman_score_error_deg"] < 0
+    for name in ("confidence.md", "confidence.json", "sparsification.png"):
+        assert (learned["run"] / "eval-onnx" / name).is_file(), name
+
+
+def test_a_fleet_that_prefers_no_answer_gets_422_out_of_scene_for_a_photo(learned):
+    from effloc.trust import photo_frames
+
+    photo = photo_frames(learned["data"] / ".effloc-cache" / "photos")[0].image
+    with Service(BINARY, learned["run"] / "effloc.onnx", extra_args=["--refuse-out-of-scene"]) as service:
+        with pytest.raises(urllib.error.HTTPError) as refused:
+            service.relocalize(photo)
+        body = json.loads(refused.value.read())
+        assert refused.value.code == 422 and body["error"]["code"] == "out_of_scene"
+        assert body["error"]["confidence"]["in_scene"] is False
+        assert body["error"]["confidence"]["score"] < 0.5
+        # A frame of the room whose similarity passes the threshold is answered.
+        rows = list(csv.DictReader((learned["run"] / "eval-onnx/predictions.csv").open()))
+        inside = next(r for r in rows if r["in_scene"] == "true")
+        answer = service.relocalize(learned["data"] / inside["image"])
+        assert answer["confidence"]["in_scene"] is True
 
 
 def test_resuming_repeats_an_uninterrupted_run_exactly(learned, tmp_path):
