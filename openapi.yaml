@@ -265,7 +265,7 @@ components:
         application/json:
           schema: {$ref: "#/components/schemas/Error"}
     ImageUnprocessable:
-      description: "Shorter side under --min-image-side (image_too_small) or more than --max-pixels pixels, checked from the header before decoding (image_too_large)"
+      description: "Shorter side under --min-image-side (image_too_small) or more than --max-pixels pixels, checked from the header before decoding (image_too_large); or, on a server run with --refuse-out-of-scene, a frame that does not look like the scene (out_of_scene, with `error.confidence`)"
       content:
         application/json:
           schema: {$ref: "#/components/schemas/Error"}
@@ -335,6 +335,38 @@ components:
         model: {$ref: "#/components/schemas/ModelRef"}
         batch_size: {type: integer, minimum: 1, description: images in the inference batch this one ran in}
         timing: {$ref: "#/components/schemas/Timing"}
+        confidence: {$ref: "#/components/schemas/Confidence"}
+    Confidence:
+      type: object
+      description: |
+        How far the pose can be trusted, from the model's scene index (the network's
+        own descriptor of every training frame, with the frame's pose; added by
+        `python -m effloc.index` or `python -m effloc.export --data`). Absent when the
+        model has no index. Built from the similarity to the nearest training frames
+        and the agreement of the pose with theirs, calibrated on held-out frames.
+      additionalProperties: false
+      required: [score, in_scene, expected_error, nearest]
+      properties:
+        score: {type: number, minimum: 0, maximum: 1, description: "higher = more trustworthy; about 0.5 for a frame whose expected error is the scene's typical one"}
+        in_scene: {type: boolean, description: "the frame looks like the scene: its similarity reaches the model's threshold, which keeps 95 % of the calibration frames"}
+        expected_error:
+          type: object
+          description: The error frames with this evidence typically had on the calibration frames
+          additionalProperties: false
+          required: [position_m, rotation_deg]
+          properties:
+            position_m: {type: number, minimum: 0}
+            rotation_deg: {type: number, minimum: 0, maximum: 180}
+        nearest:
+          type: object
+          description: The most similar training frame
+          additionalProperties: false
+          required: [name, similarity, position, orientation]
+          properties:
+            name: {type: string, description: "its image, relative to the dataset root"}
+            similarity: {type: number, minimum: -1, maximum: 1, description: cosine of the two descriptors}
+            position: {$ref: "#/components/schemas/Vector3"}
+            orientation: {$ref: "#/components/schemas/Quaternion"}
     ModelInfo:
       type: object
       required: [name, variant, scene, trained, precision, input, output, preprocessing, translation, metadata]
@@ -360,6 +392,14 @@ components:
             shape: {type: array, items: {}}
             dtype: {type: string}
             layout: {type: string}
+        descriptor:
+          type: object
+          nullable: true
+          description: "the image descriptor output of a model with a scene index; null without one"
+          properties:
+            name: {type: string}
+            shape: {type: array, items: {}}
+            dtype: {type: string}
         preprocessing:
           type: object
           required: [resize, crop, interpolation, mean, std]
@@ -421,3 +461,13 @@ components:
               type: array
               items: {type: string}
               description: "with unknown_scene and no_default_scene: the scenes loaded"
+            confidence:
+              type: object
+              description: "with out_of_scene: the frame's score and similarity, and the scene's threshold"
+              additionalProperties: false
+              required: [score, in_scene, similarity, threshold]
+              properties:
+                score: {type: number, minimum: 0, maximum: 1}
+                in_scene: {type: boolean}
+                similarity: {type: number}
+                threshold: {type: number}

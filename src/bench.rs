@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
+use crate::confidence::{score, SceneIndex};
 use crate::engine::model::{Engine, EngineOptions};
 use crate::image::decode::ImageLimits;
 use crate::image::preprocess::Preprocessor;
@@ -56,6 +57,17 @@ pub struct InferenceRow {
     pub wall_ms_per_batch: f64,
 }
 
+/// The confidence's cost per frame: the nearest-neighbour search over an index of
+/// `frames` training frames and the score.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ConfidenceRow {
+    pub index: String,
+    pub frames: usize,
+    pub dim: usize,
+    pub cpu_us_per_frame: f64,
+    pub index_mib: f64,
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct CeilingReport {
     pub model: PathBuf,
@@ -69,6 +81,38 @@ pub struct CeilingReport {
     pub ceiling_exact: f64,
     /// The same with DCT-scaled decoding.
     pub ceiling_dct_scaled: f64,
+    pub confidence: Vec<ConfidenceRow>,
+}
+
+/// Times the confidence on the model's own index (if it has one) and on random
+/// indexes of 10 k and 100 k frames of the same width.
+fn confidence_rows(model: &Path) -> anyhow::Result<Vec<ConfidenceRow>> {
+    let (_, own) = SceneIndex::split_from_model(&std::fs::read(model)?)?;
+    let dim = own.as_ref().map_or(288, SceneIndex::dim);
+    let mut indexes: Vec<(String, SceneIndex)> = own.into_iter().map(|i| ("the model's own".to_string(), i)).collect();
+    for frames in [10_000, 100_000] {
+        indexes.push(("random".to_string(), SceneIndex::random(frames, dim, frames as u64)));
+    }
+    let query: Vec<f32> = (0..dim).map(|i| ((i * 7919) % 97) as f32 / 97.0 - 0.5).collect();
+    let pose = Pose::from_output(
+        &[0.1, 0.2, 0.3, 0.1, 0.2, 0.3],
+        &crate::pose::TranslationStats { mean: [0.0; 3], std: [1.0; 3] },
+    );
+    Ok(indexes
+        .into_iter()
+        .map(|(label, index)| {
+            let (cpu, _) = measure(20, Duration::from_millis(1000), || {
+                std::hint::black_box(score::assess(&index, &query, &pose));
+            });
+            ConfidenceRow {
+                index: label,
+                frames: index.len(),
+                dim,
+                cpu_us_per_frame: cpu * 1e6,
+                index_mib: index.memory_bytes() as f64 / (1 << 20) as f64,
+            }
+        })
+        .collect())
 }
 
 pub fn run(env: &ort::environment::Environment, model: &Path, frames_dir: &Path) -> anyhow::Result<CeilingReport> {
@@ -92,7 +136,8 @@ pub fn run(env: &ort::environment::Environment, model: &Path, frames_dir: &Path)
         });
         let both = [exact_slot, slot].concat();
         let rows = engine.run(&both, 2)?;
-        let (a, b) = (Pose::from_output(&rows[0], &spec.translation), Pose::from_output(&rows[1], &spec.translation));
+        let (a, b) =
+            (Pose::from_output(&rows[0].pose, &spec.translation), Pose::from_output(&rows[1].pose, &spec.translation));
         let position = (0..3).map(|i| (a.position[i] - b.position[i]).powi(2)).sum::<f64>().sqrt();
         preprocess.push(PreprocessRow {
             frame: frame.to_string(),
@@ -132,6 +177,7 @@ pub fn run(env: &ort::environment::Environment, model: &Path, frames_dir: &Path)
         preprocess,
         inference,
         best_inference_cpu_ms,
+        confidence: confidence_rows(model)?,
     })
 }
 
@@ -167,6 +213,13 @@ impl CeilingReport {
             "\nCeiling = cores / (preprocess + best inference CPU per image): **{:.1} images/s** exact, **{:.1} images/s** with DCT-scaled decoding (1280x960 q90; best inference {:.1} CPU ms/image).\n",
             self.ceiling_exact, self.ceiling_dct_scaled, self.best_inference_cpu_ms
         ));
+        out.push_str("\nThe confidence per frame (nearest-neighbour search over the scene index + score, one core):\n\n| index | frames | descriptor width | CPU us / frame | index MiB |\n| --- | --- | --- | --- | --- |\n");
+        for r in &self.confidence {
+            out.push_str(&format!(
+                "| {} | {} | {} | {:.1} | {:.1} |\n",
+                r.index, r.frames, r.dim, r.cpu_us_per_frame, r.index_mib
+            ));
+        }
         out
     }
 }

@@ -32,6 +32,13 @@ pub enum Command {
     Bench(BenchArgs),
 }
 
+/// Which pose the service answers (scenes with a scene index).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PoseSource {
+    Regressed,
+    Fused,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum JpegDecoding {
     DctScaled,
@@ -128,6 +135,18 @@ pub struct EngineArgs {
     /// Older spelling of `--jpeg-decoding dct-scaled` (now the default).
     #[arg(long, hide = true)]
     pub dct_scaling: bool,
+    /// Refuse frames that do not look like the scene (confidence `in_scene` false)
+    /// with 422 `out_of_scene` (gRPC INVALID_ARGUMENT) and their score, instead of a
+    /// pose: for fleets that prefer no answer to a wrong one. Only scenes whose model
+    /// has a scene index (python -m effloc.index) judge this; others always answer.
+    #[arg(long, env = "EFFLOC_REFUSE_OUT_OF_SCENE")]
+    pub refuse_out_of_scene: bool,
+    /// Which pose to answer for scenes with a scene index. regressed: the network's.
+    /// fused: the network's position with the nearest training frame's orientation,
+    /// which on the shipped room cut the median rotation error from 23.7 to 15.0 deg
+    /// at the same position error (models/RESULTS.md, "The fused pose").
+    #[arg(long, env = "EFFLOC_POSE", value_enum, default_value = "regressed")]
+    pub pose: PoseSource,
     /// Bytes admitted requests may hold at once: bodies (from their declared size, before
     /// they are read), decoded frames, tensors. Beyond it, 503 + Retry-After. Default: a
     /// quarter of the memory limit (the container's cgroup limit, else the machine's).

@@ -36,6 +36,7 @@ fn spec() -> ModelSpec {
         output_layout: String::new(),
         input_name: "image".into(),
         output_name: "pose".into(),
+        descriptor: None,
         metadata: BTreeMap::new(),
     }
 }

@@ -9,6 +9,7 @@
 pub mod api;
 pub mod bench;
 pub mod cli;
+pub mod confidence;
 pub mod engine;
 pub mod fair_gate;
 pub mod harness;

@@ -63,6 +63,8 @@ pub struct Metrics {
     reloads: IntCounterVec,
     reload_failed: IntGaugeVec,
     model_info: GaugeVec,
+    confidence_score: HistogramVec,
+    out_of_scene: IntCounterVec,
     /// The scenes whose series exist. Checked under this lock by every per-scene
     /// write, and changed under it with the series, so a request of a removed scene
     /// that is answered late cannot bring the scene's series back.
@@ -151,6 +153,17 @@ impl Metrics {
             &["scene"],
             vec![1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0],
         );
+        let confidence_score = histograms(
+            "effloc_confidence_score",
+            "Confidence score of each answered pose (scenes with a scene index); a falling median is scene drift",
+            &["scene"],
+            vec![0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.65, 0.7, 0.8, 0.9, 1.0],
+        );
+        let out_of_scene = counters(
+            "effloc_out_of_scene_total",
+            "Frames judged not of the scene (in_scene false), by scene and action (answered, refused)",
+            &["scene", "action"],
+        );
         let model_info = GaugeVec::new(
             Opts::new("effloc_model_info", "The model version serving each scene (value 1)"),
             &MODEL_INFO_LABELS,
@@ -208,6 +221,8 @@ impl Metrics {
             reloads,
             reload_failed,
             model_info,
+            confidence_score,
+            out_of_scene,
             live_scenes: RwLock::new(HashSet::new()),
         }
     }
@@ -237,6 +252,10 @@ impl Metrics {
             vec.with_label_values(&[scene]);
         }
         self.batch_size.with_label_values(&[scene]);
+        self.confidence_score.with_label_values(&[scene]);
+        for action in ["answered", "refused"] {
+            self.out_of_scene.with_label_values(&[scene, action]);
+        }
         self.admitted.with_label_values(&[scene]);
         self.admission_capacity.with_label_values(&[scene]).set(admission_capacity as i64);
         self.queue_depth.with_label_values(&[scene]);
@@ -255,6 +274,8 @@ impl Metrics {
             remove_scene_series(vec, scene);
         }
         remove_scene_series(&self.batch_size, scene);
+        remove_scene_series(&self.confidence_score, scene);
+        remove_scene_series(&self.out_of_scene, scene);
         remove_scene_series(&self.dropped, scene);
         remove_scene_series(&self.reloads, scene);
         for vec in [&self.admitted, &self.admission_capacity, &self.queue_depth, &self.scene_ready, &self.reload_failed]
@@ -336,6 +357,16 @@ impl Metrics {
 
     pub fn observe_queue(&self, scene: &str, waited: Duration) {
         self.if_live(scene, || self.queue_seconds.with_label_values(&[scene]).observe(waited.as_secs_f64()));
+    }
+
+    /// One pose's confidence; `refused`: it was out of scene and not answered.
+    pub fn observe_confidence(&self, scene: &str, score: f64, in_scene: bool, refused: bool) {
+        self.if_live(scene, || {
+            self.confidence_score.with_label_values(&[scene]).observe(score);
+            if !in_scene {
+                self.out_of_scene.with_label_values(&[scene, if refused { "refused" } else { "answered" }]).inc();
+            }
+        });
     }
 
     pub fn set_queue_depth(&self, scene: &str, depth: usize) {

@@ -37,6 +37,14 @@ impl Pose {
     }
 }
 
+impl Pose {
+    /// The same position with another orientation (its log-quaternion to match).
+    pub fn with_orientation(self, orientation: Quaternion) -> Pose {
+        let orientation = hemisphere(orientation);
+        Pose { orientation, log_quaternion: qlog(orientation), ..self }
+    }
+}
+
 /// numpy's normalised sinc: sin(pi x) / (pi x), 1 at 0.
 fn sinc(x: f64) -> f64 {
     if x == 0.0 {

@@ -13,7 +13,7 @@ use tokio_util::sync::CancellationToken;
 use crate::api::auth::BearerToken;
 use crate::api::connections::{self, ConnectionLimits};
 use crate::api::{grpc, http};
-use crate::cli::{EngineArgs, ExifOrientation, JpegDecoding, ServeArgs};
+use crate::cli::{EngineArgs, ExifOrientation, JpegDecoding, PoseSource, ServeArgs};
 use crate::engine::batcher::BatchConfig;
 use crate::engine::repository::{LoadSettings, Repository, Source};
 use crate::engine::runtime;
@@ -60,6 +60,8 @@ pub fn service_config(args: &EngineArgs) -> ServiceConfig {
         preprocess_workers: args.preprocess_workers,
         request_timeout: Duration::from_millis(args.request_timeout_ms),
         memory_budget: args.max_inflight_bytes.unwrap_or_else(memory::default_budget),
+        refuse_out_of_scene: args.refuse_out_of_scene,
+        fused_pose: args.pose == PoseSource::Fused,
     }
 }
 

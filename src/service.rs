@@ -10,6 +10,7 @@ use serde::Serialize;
 use tokio::sync::{oneshot, watch};
 
 use crate::api::auth::BearerToken;
+use crate::confidence::{score, Confidence, SceneIndex};
 use crate::engine::batcher::{BatchConfig, Batcher, InferenceError, Job};
 use crate::engine::repository::{Repository, RouteError, SceneModel};
 use crate::fair_gate::FairGate;
@@ -27,6 +28,12 @@ pub struct ServiceConfig {
     pub request_timeout: Duration,
     /// Bytes admitted requests may hold at once (bodies, decoded frames, tensors).
     pub memory_budget: usize,
+    /// Answer frames that are not of the scene (in_scene false) with an error
+    /// instead of a pose (scenes with a scene index only).
+    pub refuse_out_of_scene: bool,
+    /// Answer the nearest training frame's orientation with the regressed position
+    /// (scenes with a scene index only).
+    pub fused_pose: bool,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -47,6 +54,11 @@ pub enum ServiceError {
     DeadlineExceeded { timeout: Duration },
     #[error("inference failed: {0}")]
     Inference(String),
+    #[error(
+        "the frame does not look like scene `{scene}` (confidence score {score:.3}, similarity {similarity:.3} \
+         below the scene's threshold {threshold:.3}); this server refuses out-of-scene frames"
+    )]
+    OutOfScene { scene: String, score: f64, similarity: f64, threshold: f64 },
 }
 
 impl ServiceError {
@@ -58,6 +70,7 @@ impl ServiceError {
             ServiceError::Overloaded { .. } | ServiceError::OverBudget(_) => "overloaded",
             ServiceError::DeadlineExceeded { .. } => "deadline_exceeded",
             ServiceError::Inference(_) => "inference_failed",
+            ServiceError::OutOfScene { .. } => "out_of_scene",
             ServiceError::Route(RouteError::UnknownScene { .. }) => "unknown_scene",
             ServiceError::Route(RouteError::NoDefaultScene { .. }) => "no_default_scene",
             ServiceError::Route(RouteError::Failed { .. }) => "scene_unavailable",
@@ -88,6 +101,8 @@ pub struct Relocalization {
     /// Images in the batch this one ran in.
     pub batch_size: usize,
     pub timing: Timing,
+    /// How far the pose can be trusted; `None` when the model has no scene index.
+    pub confidence: Option<Confidence>,
     /// The model version that answered.
     pub model: Arc<SceneModel>,
 }
@@ -102,6 +117,10 @@ pub struct Relocalizer {
     config: ServiceConfig,
     metrics: Arc<Metrics>,
 }
+
+/// Indexes smaller than this are searched on the request's own task (tens of
+/// microseconds); larger ones on the blocking pool.
+const INLINE_INDEX_FRAMES: usize = 5_000;
 
 fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
@@ -183,8 +202,30 @@ impl Relocalizer {
                     InferenceError::Failed(message) => ServiceError::Inference(message),
                 }
             })?;
+        let mut pose = Pose::from_output(&out.raw.pose, &model.spec.translation);
+        let confidence = match &model.index {
+            Some(index) => {
+                let confidence = self.assess(index.clone(), out.raw.descriptor, pose).await?;
+                let refused = self.config.refuse_out_of_scene && !confidence.in_scene;
+                self.metrics.observe_confidence(scene, confidence.score, confidence.in_scene, refused);
+                if refused {
+                    return Err(ServiceError::OutOfScene {
+                        scene: scene.to_string(),
+                        score: confidence.score,
+                        similarity: confidence.nearest.similarity,
+                        threshold: index.calibration.threshold,
+                    });
+                }
+                if self.config.fused_pose {
+                    pose = pose.with_orientation(confidence.nearest.orientation);
+                }
+                Some(confidence)
+            }
+            None => None,
+        };
         Ok(Relocalization {
-            pose: Pose::from_output(&out.raw, &model.spec.translation),
+            pose,
+            confidence,
             batch_size: out.batch_size,
             timing: Timing {
                 decode_ms: ms(prep.decode),
@@ -195,6 +236,28 @@ impl Relocalizer {
             },
             model,
         })
+    }
+
+    /// The pose's confidence. A search over a large index (~1 ms per 10 k frames
+    /// here) runs on the blocking pool rather than on an async worker.
+    async fn assess(
+        &self,
+        index: Arc<SceneIndex>,
+        descriptor: Vec<f32>,
+        pose: Pose,
+    ) -> Result<Confidence, ServiceError> {
+        let missing = || ServiceError::Inference("the model returned no descriptor for the scene index".into());
+        if descriptor.len() != index.dim() {
+            return Err(missing());
+        }
+        let confidence = if index.len() < INLINE_INDEX_FRAMES {
+            score::assess(&index, &descriptor, &pose)
+        } else {
+            tokio::task::spawn_blocking(move || score::assess(&index, &descriptor, &pose))
+                .await
+                .map_err(|e| ServiceError::Inference(format!("confidence task failed: {e}")))?
+        };
+        confidence.ok_or_else(missing)
     }
 
     /// Finishes every queued job, then stops the workers. Blocking.

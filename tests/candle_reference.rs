@@ -50,7 +50,7 @@ fn candle_vs_onnxruntime(model: &Path, weights: &Path, label: &str) -> f32 {
     let mut worst = 0f32;
     for n in [1, 4] {
         let flat: Vec<f32> = slots[..n].iter().flatten().copied().collect();
-        let served = engine.run(&flat, n).unwrap();
+        let served: Vec<[f32; 6]> = engine.run(&flat, n).unwrap().into_iter().map(|o| o.pose).collect();
         let candle = to_rows(&reference.forward(&batch(&slots[..n], size).unwrap()).unwrap()).unwrap();
         let diff = max_diff(&served, &candle);
         println!("{label} batch {n}: max |candle - onnxruntime| = {diff:.2e}");
@@ -132,7 +132,7 @@ fn the_cross_check_catches_deliberate_breakage() {
     let mut engine = engine(&f.join("tiny.onnx"));
     let slots = inputs(&engine, &FRAMES);
     let flat: Vec<f32> = slots.iter().flatten().copied().collect();
-    let served = engine.run(&flat, slots.len()).unwrap();
+    let served: Vec<[f32; 6]> = engine.run(&flat, slots.len()).unwrap().into_iter().map(|o| o.pose).collect();
     let plane = 256 * 256;
 
     let bgr: Vec<Vec<f32>> =

@@ -175,8 +175,61 @@ def main(argv: list[str] | None = None) -> int:
             "orientation": dict(zip("wxyz", (float(v) for v in orientation[0]))),
         })
     write_golden(out / "golden.json", model_path.name, "python -m effloc.fixtures", golden)
-    print(f"wrote {len(golden)} frames, {model_path} and golden.json to {out}")
+    write_indexed_model(out)
+    print(f"wrote {len(golden)} frames, {model_path}, golden.json and the indexed model to {out}")
     return 0
+
+
+INDEXED = "tiny-indexed.onnx"
+ELSEWHERE = ("elsewhere_640x480.png", (640, 480), 99)
+
+
+def write_indexed_model(out: Path) -> None:
+    """tiny.onnx with a scene index whose training frames are the fixture frames (at
+    made-up poses), and `confidence-golden.json`: the confidence evaluation computes
+    for each frame and for a picture of somewhere else. The in_scene threshold sits
+    between the two, so the service's out-of-scene refusal can be tested too. A
+    fixture, not a measurement: the calibration is set by hand."""
+    import onnx
+    import onnxruntime as ort
+
+    from .confidence import Calibration, SceneIndex, assess
+    from .index import DESCRIPTOR, DESCRIPTOR_OUTPUT, with_descriptor_output
+
+    model, _ = with_descriptor_output(onnx.load(str(out / "tiny.onnx")))
+    meta = {p.key: p.value for p in model.metadata_props}
+    session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    name, size, seed = ELSEWHERE
+    synthetic_scene(size, seed).save(out / name, "PNG")
+    files = [f for f, *_ in FRAMES] + [name]
+    batch = torch.stack([reference_tensor(out / f, meta) for f in files]).numpy()
+    raw, descriptors = session.run(["pose", DESCRIPTOR_OUTPUT], {"image": batch})
+    t_mean = torch.tensor(json.loads(meta["effloc.translation_mean"]), dtype=torch.float64)
+    t_std = torch.tensor(json.loads(meta["effloc.translation_std"]), dtype=torch.float64)
+    position, orientation = (v.numpy() for v in decode_output(torch.from_numpy(raw).double(), t_mean, t_std))
+    n = len(FRAMES)
+    # Training poses near (not at) the frames' own regressed poses: agreement is small but not zero.
+    train_pos = position[:n] + np.linspace(0.1, 0.6, n)[:, None]
+    train_q = orientation[:n] + np.array([0.0, 0.05, -0.03, 0.02])
+    train_q /= np.linalg.norm(train_q, axis=1, keepdims=True)
+    index = SceneIndex.build(descriptors[:n], train_pos, train_q, [f for f, *_ in FRAMES], DESCRIPTOR)
+    elsewhere = float(index.nearest(descriptors[n:])[1][0, 0])
+    if elsewhere > 0.9999:
+        raise SystemExit(f"{name} is as similar as a training frame ({elsewhere}): pick another seed")
+    index.calibration = Calibration(threshold=(1.0 + elsewhere) / 2, median_similarity=1.0,
+                                    position_coef=[0.0, 1.0, 0.0], rotation_coef=[0.0, 1.0, 0.0],
+                                    typical_error_m=0.5, typical_error_deg=10.0, frames=0,
+                                    source="none (a test fixture; set by hand)")
+    for key, value in index.to_metadata().items():
+        model.metadata_props.add(key=key, value=value)
+    onnx.checker.check_model(model)
+    onnx.save(model, str(out / INDEXED))
+    c = assess(index, descriptors, position, orientation)
+    frames = [{"file": f, "in_scene": bool(c.in_scene[i]), "score": float(c.score[i]),
+               "expected_error": {"position_m": float(c.expected_m[i]), "rotation_deg": float(c.expected_deg[i])},
+               "nearest": {"name": index.names[c.evidence.neighbours[i, 0]],
+                           "similarity": float(c.evidence.similarity[i])}} for i, f in enumerate(files)]
+    write_golden(out / "confidence-golden.json", INDEXED, "python -m effloc.fixtures (write_indexed_model)", frames)
 
 
 if __name__ == "__main__":

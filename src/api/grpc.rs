@@ -13,6 +13,7 @@ use tokio_util::sync::CancellationToken;
 use tonic::service::interceptor::InterceptedService;
 use tonic::{Code, Request, Response, Status, Streaming};
 
+use crate::confidence::Confidence;
 use crate::engine::model::ModelSpec;
 use crate::engine::repository::{RouteError, SceneModel, SceneStatus};
 use crate::metrics::{GaugeGuard, Protocol, NO_SCENE};
@@ -42,7 +43,7 @@ fn status_code(error: &ServiceError) -> Code {
         ServiceError::Route(RouteError::UnknownScene { .. } | RouteError::NoDefaultScene { .. }) => Code::NotFound,
         ServiceError::DeadlineExceeded { .. } => Code::DeadlineExceeded,
         ServiceError::Inference(_) => Code::Internal,
-        ServiceError::Image(_) => Code::InvalidArgument,
+        ServiceError::Image(_) | ServiceError::OutOfScene { .. } => Code::InvalidArgument,
     }
 }
 
@@ -182,6 +183,26 @@ fn to_response(frame_id: String, r: &Relocalization) -> pb::RelocalizeResponse {
             total_ms: r.timing.total_ms,
         }),
         error: None,
+        confidence: r.confidence.as_ref().map(confidence),
+    }
+}
+
+fn confidence(c: &Confidence) -> pb::Confidence {
+    let [x, y, z] = c.nearest.position;
+    let q = c.nearest.orientation;
+    pb::Confidence {
+        score: c.score,
+        in_scene: c.in_scene,
+        expected_error: Some(pb::ExpectedError {
+            position_m: c.expected_error.position_m,
+            rotation_deg: c.expected_error.rotation_deg,
+        }),
+        nearest: Some(pb::NearestFrame {
+            name: c.nearest.name.clone(),
+            similarity: c.nearest.similarity,
+            position: Some(pb::Position { x, y, z }),
+            orientation: Some(pb::Quaternion { w: q.w, x: q.x, y: q.y, z: q.z }),
+        }),
     }
 }
 

@@ -15,6 +15,7 @@ use serde::Serialize;
 use serde_json::json;
 
 use crate::api::auth::AuthError;
+use crate::confidence::Confidence;
 use crate::engine::repository::{ReloadError, RouteError, SceneModel, SceneStatus};
 use crate::image::preprocess::PreprocessError;
 use crate::metrics::{GaugeGuard, Protocol, NO_SCENE};
@@ -33,11 +34,13 @@ pub struct ApiError {
     code: &'static str,
     message: String,
     scenes: Option<Vec<String>>,
+    /// An out-of-scene refusal's score, similarity and threshold.
+    confidence: Option<serde_json::Value>,
 }
 
 impl ApiError {
     fn new(status: StatusCode, code: &'static str, message: impl Into<String>) -> ApiError {
-        ApiError { status, code, message: message.into(), scenes: None }
+        ApiError { status, code, message: message.into(), scenes: None, confidence: None }
     }
 
     pub fn status(&self) -> StatusCode {
@@ -63,9 +66,8 @@ impl From<ServiceError> for ApiError {
                 StatusCode::NOT_FOUND
             }
             ServiceError::Inference(_) => StatusCode::INTERNAL_SERVER_ERROR,
-            ServiceError::Image(PreprocessError::TooSmall { .. } | PreprocessError::TooManyPixels { .. }) => {
-                StatusCode::UNPROCESSABLE_ENTITY
-            }
+            ServiceError::Image(PreprocessError::TooSmall { .. } | PreprocessError::TooManyPixels { .. })
+            | ServiceError::OutOfScene { .. } => StatusCode::UNPROCESSABLE_ENTITY,
             ServiceError::Image(_) => StatusCode::BAD_REQUEST,
         };
         let scenes = match &error {
@@ -74,7 +76,13 @@ impl From<ServiceError> for ApiError {
             }
             _ => None,
         };
-        ApiError { scenes, ..ApiError::new(status, error.reason(), error.to_string()) }
+        let confidence = match &error {
+            ServiceError::OutOfScene { score, similarity, threshold, .. } => {
+                Some(json!({"score": score, "in_scene": false, "similarity": similarity, "threshold": threshold}))
+            }
+            _ => None,
+        };
+        ApiError { scenes, confidence, ..ApiError::new(status, error.reason(), error.to_string()) }
     }
 }
 
@@ -95,6 +103,9 @@ impl IntoResponse for ApiError {
         let mut error = json!({"code": self.code, "message": self.message});
         if let Some(scenes) = self.scenes {
             error["scenes"] = json!(scenes);
+        }
+        if let Some(confidence) = self.confidence {
+            error["confidence"] = confidence;
         }
         let body = Json(json!({ "error": error }));
         let mut response = (self.status, body).into_response();
@@ -142,6 +153,9 @@ struct RelocalizeResponse<'a> {
     position: [f64; 3],
     orientation: Quaternion,
     log_quaternion: [f64; 3],
+    /// Absent when the model has no scene index.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    confidence: Option<&'a Confidence>,
     model: ModelRef<'a>,
     batch_size: usize,
     timing: Timing,
@@ -301,6 +315,7 @@ fn to_response(result: &Relocalization) -> RelocalizeResponse<'_> {
         position,
         orientation,
         log_quaternion,
+        confidence: result.confidence.as_ref(),
         model: result.model.as_ref().into(),
         batch_size: result.batch_size,
         timing: result.timing,

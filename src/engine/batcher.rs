@@ -24,7 +24,7 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::oneshot;
 
-use crate::engine::model::{Engine, EngineError, ModelSpec, OUTPUT_WIDTH};
+use crate::engine::model::{Engine, EngineError, ModelSpec, RawOutput};
 use crate::metrics::{DropReason, Metrics};
 
 #[derive(Debug, Clone, Copy)]
@@ -44,7 +44,7 @@ pub enum InferenceError {
 /// One image's result, with how long it waited and how long its batch ran.
 #[derive(Debug, Clone)]
 pub struct BatchOutput {
-    pub raw: [f32; OUTPUT_WIDTH],
+    pub raw: RawOutput,
     pub batch_size: usize,
     pub queued: Duration,
     pub inference: Duration,

@@ -10,6 +10,7 @@ use ort::session::Session;
 use ort::value::{TensorElementType, TensorRef, ValueType};
 use serde::Serialize;
 
+use crate::engine::onnx_metadata::split_off;
 use crate::pose::TranslationStats;
 
 /// Number of values per image in the network's output: [t_norm (3), log q (3)].
@@ -55,6 +56,9 @@ pub struct ModelSpec {
     pub output_layout: String,
     pub input_name: String,
     pub output_name: String,
+    /// The image descriptor output (`descriptor` [N, D]) and its width D, when the
+    /// export has one (`python -m effloc.index` adds it with the scene index).
+    pub descriptor: Option<(String, usize)>,
     /// The file's whole metadata map, for /v1/models and `effloc inspect`.
     pub metadata: BTreeMap<String, String>,
 }
@@ -71,6 +75,7 @@ impl ModelSpec {
             "path": self.path,
             "input": {"name": self.input_name, "shape": ["batch", 3, self.input_size, self.input_size], "dtype": "float32"},
             "output": {"name": self.output_name, "shape": ["batch", 6], "dtype": "float32", "layout": self.output_layout},
+            "descriptor": self.descriptor.as_ref().map(|(name, width)| serde_json::json!({"name": name, "shape": ["batch", width], "dtype": "float32"})),
             "preprocessing": {
                 "resize": self.resize, "crop": self.crop, "interpolation": self.interpolation,
                 "mean": self.mean, "std": self.std,
@@ -140,7 +145,7 @@ impl ModelSpec {
         if precision != "fp32" && precision != "int8" {
             return Err(bad(format!("`effloc.precision` = {precision:?}, expected fp32 or int8")));
         }
-        let (input_name, output_name) = check_signature(session, input_size).map_err(bad)?;
+        let (input_name, output_name, descriptor) = check_signature(session, input_size).map_err(bad)?;
         let f32s = |v: [f64; 3]| v.map(|x| x as f32);
         Ok(ModelSpec {
             path: path.to_path_buf(),
@@ -162,17 +167,30 @@ impl ModelSpec {
             output_layout,
             input_name,
             output_name,
+            descriptor,
             metadata,
         })
     }
 }
 
-/// EffLoc's signature: one float32 input [N, 3, S, S] and one float32 output [N, 6],
-/// N dynamic. Returns the two names.
-fn check_signature(session: &Session, size: u32) -> Result<(String, String), String> {
-    let (inputs, outputs) = (session.inputs(), session.outputs());
+/// Name of the optional second output, the image descriptor.
+pub const DESCRIPTOR_OUTPUT: &str = "descriptor";
+
+/// A named output of the model: (name, width).
+type NamedOutput = (String, usize);
+
+/// EffLoc's signature: one float32 input [N, 3, S, S], one float32 output [N, 6] and
+/// optionally the float32 `descriptor` [N, D], N dynamic. Returns the input's and the
+/// pose output's names, and the descriptor's name and width.
+fn check_signature(session: &Session, size: u32) -> Result<(String, String, Option<NamedOutput>), String> {
+    let (inputs, all_outputs) = (session.inputs(), session.outputs());
+    let (descriptors, outputs): (Vec<_>, Vec<_>) = all_outputs.iter().partition(|o| o.name() == DESCRIPTOR_OUTPUT);
     if inputs.len() != 1 || outputs.len() != 1 {
-        return Err(format!("expected 1 input and 1 output, found {} and {}", inputs.len(), outputs.len()));
+        return Err(format!(
+            "expected 1 input and 1 pose output (plus an optional `{DESCRIPTOR_OUTPUT}`), found {} and {}",
+            inputs.len(),
+            all_outputs.len()
+        ));
     }
     let dims = |t: &ValueType| -> Option<Vec<i64>> {
         match t {
@@ -202,7 +220,22 @@ fn check_signature(session: &Session, size: u32) -> Result<(String, String), Str
             ))
         }
     }
-    Ok((inputs[0].name().to_string(), outputs[0].name().to_string()))
+    let descriptor = match descriptors.first() {
+        None => None,
+        Some(d) => match dims(d.dtype()).as_deref() {
+            Some([n, width]) if *n <= 0 && *width > 0 => Some((d.name().to_string(), *width as usize)),
+            _ => return Err(format!("output `{}` is {:?}, expected float32 [batch, D]", d.name(), d.dtype())),
+        },
+    };
+    Ok((inputs[0].name().to_string(), outputs[0].name().to_string(), descriptor))
+}
+
+/// One image's outputs: the raw pose and, when the model has one, its descriptor.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RawOutput {
+    pub pose: [f32; OUTPUT_WIDTH],
+    /// Empty for a model without a descriptor output.
+    pub descriptor: Vec<f32>,
 }
 
 /// Session settings. On 2 cores, spinning threads steal the cores JPEG decoding needs.
@@ -225,6 +258,8 @@ impl Engine {
             return Err(open("no such file (the README's first command exports the default model)".into()));
         }
         let bytes = std::fs::read(path).map_err(|e| open(e.to_string()))?;
+        // Without its scene index (kept apart by the repository; not part of a session).
+        let (bytes, _) = split_off(&bytes, crate::confidence::index::KEY_PREFIX).map_err(|e| open(e.to_string()))?;
         Engine::from_bytes(env, path, &bytes, options)
     }
 
@@ -254,8 +289,8 @@ impl Engine {
     }
 
     /// Runs `batch` images laid out contiguously in `input` (NCHW); returns one raw
-    /// output row per image.
-    pub fn run(&mut self, input: &[f32], batch: usize) -> Result<Vec<[f32; OUTPUT_WIDTH]>, EngineError> {
+    /// output per image.
+    pub fn run(&mut self, input: &[f32], batch: usize) -> Result<Vec<RawOutput>, EngineError> {
         let s = self.spec.input_size as usize;
         debug_assert_eq!(input.len(), batch * self.spec.image_len());
         let tensor =
@@ -270,7 +305,22 @@ impl Engine {
         if values.len() != batch * OUTPUT_WIDTH {
             return Err(EngineError::OutputShape { got: values.len(), batch, expected: batch * OUTPUT_WIDTH });
         }
-        Ok(values.chunks_exact(OUTPUT_WIDTH).map(|row| std::array::from_fn(|i| row[i])).collect())
+        let descriptors = match &self.spec.descriptor {
+            None => None,
+            Some((name, width)) => {
+                let (_, d) =
+                    outputs[name.as_str()].try_extract_tensor::<f32>().map_err(|e| EngineError::Run(e.to_string()))?;
+                if d.len() != batch * width {
+                    return Err(EngineError::OutputShape { got: d.len(), batch, expected: batch * width });
+                }
+                Some(d.chunks_exact(*width))
+            }
+        };
+        let poses = values.chunks_exact(OUTPUT_WIDTH).map(|row| std::array::from_fn(|i| row[i]));
+        Ok(match descriptors {
+            Some(d) => poses.zip(d).map(|(pose, d)| RawOutput { pose, descriptor: d.to_vec() }).collect(),
+            None => poses.map(|pose| RawOutput { pose, descriptor: Vec::new() }).collect(),
+        })
     }
 }
 

@@ -96,6 +96,42 @@ pub fn with_metadata(model: &[u8], replace: &[(&str, &str)]) -> Result<Vec<u8>, 
     Ok(out)
 }
 
+/// The model without the metadata entries whose key starts with `prefix`, and those
+/// entries: the scene index is read once this way, and ONNX Runtime, which would copy
+/// the metadata into every session, never sees it.
+pub fn split_off(model: &[u8], prefix: &str) -> Result<(Vec<u8>, Vec<(String, String)>), MetadataError> {
+    let (mut at, mut out, mut taken) = (0usize, Vec::with_capacity(model.len()), Vec::new());
+    while at < model.len() {
+        let start = at;
+        let tag = varint(model, &mut at)?;
+        match tag & 7 {
+            0 => {
+                varint(model, &mut at)?;
+            }
+            1 => {
+                take(model, &mut at, 8)?;
+            }
+            5 => {
+                take(model, &mut at, 4)?;
+            }
+            2 => {
+                let len = varint(model, &mut at)? as usize;
+                let body = take(model, &mut at, len)?;
+                if tag >> 3 == 14 {
+                    let (key, value) = entry(body)?;
+                    if key.starts_with(prefix) {
+                        taken.push((key, value));
+                        continue;
+                    }
+                }
+            }
+            other => return Err(MetadataError::WireType(other)),
+        }
+        out.extend_from_slice(&model[start..at]);
+    }
+    Ok((out, taken))
+}
+
 /// One StringStringEntryProto: (key, value).
 fn entry(body: &[u8]) -> Result<(String, String), MetadataError> {
     let (mut at, mut key, mut value) = (0usize, String::new(), String::new());
@@ -135,6 +171,14 @@ mod tests {
         let before = model(&[("effloc.scene", "room"), ("effloc.name", "n")]);
         let after = with_metadata(&before, &[("effloc.scene", "garage")]).unwrap();
         assert_eq!(after, model(&[("effloc.scene", "garage"), ("effloc.name", "n")]));
+    }
+
+    #[test]
+    fn splits_off_the_entries_of_a_prefix_and_keeps_the_rest() {
+        let before = model(&[("effloc.scene", "room"), ("effloc.index", "{}"), ("effloc.index.names", "a\nb")]);
+        let (rest, taken) = split_off(&before, "effloc.index").unwrap();
+        assert_eq!(rest, model(&[("effloc.scene", "room")]));
+        assert_eq!(taken, vec![("effloc.index".into(), "{}".into()), ("effloc.index.names".into(), "a\nb".into())]);
     }
 
     #[test]

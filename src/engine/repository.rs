@@ -23,6 +23,7 @@ use serde::Serialize;
 use sha2::{Digest, Sha256};
 use tokio::sync::Semaphore;
 
+use crate::confidence::SceneIndex;
 use crate::engine::batcher::Sessions;
 use crate::engine::model::{Engine, EngineOptions, ModelSpec};
 use crate::image::decode::ImageLimits;
@@ -105,6 +106,9 @@ pub struct SceneModel {
     pub memory_bytes: u64,
     pub sessions: Arc<Sessions>,
     pub preprocessor: Preprocessor,
+    /// The training frames' descriptors and poses, when the export has them: then
+    /// every answer carries a confidence.
+    pub index: Option<Arc<SceneIndex>>,
     pub admission: Arc<Semaphore>,
     pub queue_capacity: usize,
 }
@@ -590,11 +594,14 @@ impl Repository {
         if !path.is_file() {
             return Err(open("no such file (the README's first command puts the default model in place)".into()));
         }
-        let bytes = std::fs::read(path).map_err(|e| open(e.to_string()))?;
-        let version = version_of(&bytes);
+        let file = std::fs::read(path).map_err(|e| open(e.to_string()))?;
+        let version = version_of(&file);
         if unchanged_from == Some(version.as_str()) {
             return Ok(None);
         }
+        // The index is read here once; the sessions get the model without it.
+        let (bytes, index) = SceneIndex::split_from_model(&file).map_err(|e| format!("{}: {e}", path.display()))?;
+        drop(file);
         let s = &self.settings;
         let options = EngineOptions { intra_threads: s.intra_threads, spinning: s.spinning };
         let workers = (0..s.inference_workers)
@@ -616,7 +623,26 @@ impl Repository {
                 .map_err(|e| format!("{}: warm-up inference failed: {e}", path.display()))?;
         }
         let spec = sessions.spec().clone();
+        if let Some(index) = &index {
+            match &spec.descriptor {
+                Some((_, width)) if *width == index.dim() => {}
+                Some((name, width)) => {
+                    return Err(format!(
+                        "{}: the scene index holds {}-wide descriptors but output `{name}` is {width} wide",
+                        path.display(),
+                        index.dim()
+                    ))
+                }
+                None => {
+                    return Err(format!(
+                        "{}: the model has a scene index but no `descriptor` output (re-run python -m effloc.index)",
+                        path.display()
+                    ))
+                }
+            }
+        }
         Ok(Some(SceneModel {
+            index: index.map(Arc::new),
             preprocessor: Preprocessor::new(&spec, s.limits)
                 .with_dct_scaling(s.dct_scaling)
                 .with_exif_orientation(s.apply_exif_orientation),
