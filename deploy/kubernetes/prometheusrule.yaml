@@ -40,6 +40,16 @@ spec:
         # Each scene admits up to its own capacity: the fullest scene's share.
         - record: effloc:admission:ratio
           expr: max by (job) (effloc_admitted_requests / effloc_admission_capacity)
+        # How far each scene's poses can be trusted (scenes whose model has a scene
+        # index): the median confidence score, and the share of frames judged not of
+        # the scene. The score is calibrated per scene: ~0.45-0.5 on held-out frames.
+        - record: effloc:confidence_score:p50_30m
+          expr: histogram_quantile(0.50, sum by (job, scene, le) (rate(effloc_confidence_score_bucket[30m])))
+        - record: effloc:out_of_scene:ratio_rate30m
+          expr: |
+            sum by (job, scene) (rate(effloc_out_of_scene_total[30m]))
+              /
+            sum by (job, scene) (rate(effloc_confidence_score_count[30m]))
 
     - name: effloc.alerts
       rules:
@@ -91,3 +101,13 @@ spec:
           annotations:
             summary: "effloc {{ $labels.instance }}: the newest model file of scene {{ $labels.scene }} failed to load"
             description: "The previous version (if any) keeps serving. GET /v1/models shows the reason in the scene's `error`; the log says \"model reload failed\"."
+        - alert: EfflocSceneDrift
+          expr: |
+            effloc:confidence_score:p50_30m < 0.25
+              and on (job, scene)
+            sum by (job, scene) (rate(effloc_confidence_score_count[30m])) > 0.05
+          for: 30m
+          labels: {severity: warning}
+          annotations:
+            summary: "effloc {{ $labels.job }}: scene {{ $labels.scene }}'s median confidence is {{ $value | printf \"%.2f\" }}"
+            description: "For 30 minutes the median confidence of scene {{ $labels.scene }} has been under 0.25, half what its held-out frames scored at export (~0.45-0.5): its light changed, furniture moved, a camera broke or points elsewhere. Look at effloc:out_of_scene:ratio_rate30m, and re-record and retrain the scene if it has changed."

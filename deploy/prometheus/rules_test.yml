@@ -35,6 +35,19 @@ tests:
         values: '0+1200x30'
       - series: 'effloc_batch_size_count{job="effloc", instance="a"}'
         values: '0+400x30'
+      # A scene whose poses score as at calibration: 60 frames a minute, median ~0.47.
+      - series: 'effloc_confidence_score_bucket{job="effloc", instance="a", scene="lobby", le="0.25"}'
+        values: '0+3x30'
+      - series: 'effloc_confidence_score_bucket{job="effloc", instance="a", scene="lobby", le="0.45"}'
+        values: '0+24x30'
+      - series: 'effloc_confidence_score_bucket{job="effloc", instance="a", scene="lobby", le="0.5"}'
+        values: '0+42x30'
+      - series: 'effloc_confidence_score_bucket{job="effloc", instance="a", scene="lobby", le="+Inf"}'
+        values: '0+60x30'
+      - series: 'effloc_confidence_score_count{job="effloc", instance="a", scene="lobby"}'
+        values: '0+60x30'
+      - series: 'effloc_out_of_scene_total{job="effloc", instance="a", scene="lobby", action="answered"}'
+        values: '0+3x30'
     alert_rule_test:
       - {eval_time: 20m, alertname: EfflocTargetDown, exp_alerts: []}
       - {eval_time: 20m, alertname: EfflocNotReady, exp_alerts: []}
@@ -43,7 +56,11 @@ tests:
       - {eval_time: 20m, alertname: EfflocQueueNearCapacity, exp_alerts: []}
       - {eval_time: 20m, alertname: EfflocInferenceFailures, exp_alerts: []}
       - {eval_time: 20m, alertname: EfflocModelReloadFailed, exp_alerts: []}
+      - {eval_time: 20m, alertname: EfflocSceneDrift, exp_alerts: []}
     promql_expr_test:
+      - expr: effloc:out_of_scene:ratio_rate30m
+        eval_time: 20m
+        exp_samples: [{labels: 'effloc:out_of_scene:ratio_rate30m{job="effloc", scene="lobby"}', value: 0.05}]
       - expr: effloc:batch_size:mean5m
         eval_time: 20m
         exp_samples: [{labels: 'effloc:batch_size:mean5m{job="effloc"}', value: 3}]
@@ -178,3 +195,29 @@ tests:
       - expr: effloc:requests_overloaded:ratio_rate5m
         eval_time: 8m
         exp_samples: [{labels: 'effloc:requests_overloaded:ratio_rate5m{job="effloc"}', value: 0}]
+
+  - name: a scene whose frames stopped looking like it (drift)
+    interval: 1m
+    input_series:
+      # 40 frames a minute that scored as at calibration for an hour, then the
+      # lights changed: from minute 60 nearly every frame scores under 0.25.
+      - series: 'effloc_confidence_score_bucket{job="effloc", instance="a", scene="garage", le="0.25"}'
+        values: '0+1x59 60+38x120'
+      - series: 'effloc_confidence_score_bucket{job="effloc", instance="a", scene="garage", le="0.5"}'
+        values: '0+30x59 1770+39x120'
+      - series: 'effloc_confidence_score_bucket{job="effloc", instance="a", scene="garage", le="+Inf"}'
+        values: '0+40x59 2360+40x120'
+      - series: 'effloc_confidence_score_count{job="effloc", instance="a", scene="garage"}'
+        values: '0+40x59 2360+40x120'
+    alert_rule_test:
+      - {eval_time: 59m, alertname: EfflocSceneDrift, exp_alerts: []}
+      # The 30-minute median falls below 0.25 about 20 minutes after the change,
+      # and the alert waits 30 more.
+      - {eval_time: 85m, alertname: EfflocSceneDrift, exp_alerts: []}
+      - eval_time: 130m
+        alertname: EfflocSceneDrift
+        exp_alerts:
+          - exp_labels: {severity: warning, job: effloc, scene: garage}
+            exp_annotations:
+              summary: "effloc effloc: scene garage's median confidence is 0.13"
+              description: "For 30 minutes the median confidence of scene garage has been under 0.25, half what its held-out frames scored at export (~0.45-0.5): its light changed, furniture moved, a camera broke or points elsewhere. Look at effloc:out_of_scene:ratio_rate30m, and re-record and retrain the scene if it has changed."
