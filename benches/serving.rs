@@ -30,11 +30,21 @@ struct Options {
     scenes_only: bool,
     /// Only the open-loop overload run (`--overload-only`).
     overload_only: bool,
+    /// Only the cost of the confidence: the default model with and without its
+    /// scene index (`--confidence-only`).
+    confidence_only: bool,
 }
 
 fn options() -> Options {
-    let mut o =
-        Options { rounds: 3, seconds: 8, out: None, cheaper_only: false, scenes_only: false, overload_only: false };
+    let mut o = Options {
+        rounds: 3,
+        seconds: 8,
+        out: None,
+        cheaper_only: false,
+        scenes_only: false,
+        overload_only: false,
+        confidence_only: false,
+    };
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut it = args.iter();
     while let Some(a) = it.next() {
@@ -45,6 +55,7 @@ fn options() -> Options {
             "--cheaper-only" => o.cheaper_only = true,
             "--scenes-only" => o.scenes_only = true,
             "--overload-only" => o.overload_only = true,
+            "--confidence-only" => o.confidence_only = true,
             _ => {} // cargo bench passes --bench
         }
     }
@@ -247,6 +258,67 @@ fn ceiling(effloc: &Path, model: &str) -> effloc::bench::CeilingReport {
     let out = Command::new(effloc).args(["bench", "--json", "--model", model]).output().expect("effloc bench");
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     serde_json::from_slice(&out.stdout).expect("ceiling JSON")
+}
+
+/// What the confidence costs a served pose: the default model with its scene index
+/// against the same file with the index stripped (the service then answers no
+/// confidence), interleaved, c=1 and c=16; and the search per frame from `effloc
+/// bench`. Returns markdown.
+fn confidence(effloc: &Path, o: &Options) -> String {
+    const INDEXED: &str = "models/zoo/synthetic-room.onnx";
+    const STRIPPED: &str = "target/bench/synthetic-room-no-index.onnx";
+    let bytes = std::fs::read(INDEXED).expect("the default model");
+    let (stripped, index) = effloc::engine::onnx_metadata::split_off(&bytes, "effloc.index").expect("ONNX");
+    assert!(!index.is_empty(), "{INDEXED} has no scene index");
+    std::fs::create_dir_all("target/bench").expect("target/bench");
+    std::fs::write(STRIPPED, stripped).expect("write the stripped model");
+    let configs = [("with its scene index (confidence)", INDEXED), ("index stripped (no confidence)", STRIPPED)];
+    let (mut c1, mut c16) = (vec![Vec::new(); 2], vec![Vec::new(); 2]);
+    for round in 0..o.rounds {
+        // Alternate who goes first: the machine's noise drifts.
+        let order = if round % 2 == 0 { [0, 1] } else { [1, 0] };
+        for i in order {
+            let (name, model) = configs[i];
+            let _server = start_effloc_on(effloc, model, &[]);
+            wait_for(EFFLOC_ADDR, "/readyz", name);
+            wrk(EFFLOC_ADDR, 4, 2);
+            c1[i].push(wrk(EFFLOC_ADDR, 1, o.seconds));
+            c16[i].push(wrk(EFFLOC_ADDR, 16, o.seconds));
+            eprintln!("[bench] round {round} {name:<36} c=16 {:6.1} req/s", c16[i].last().unwrap().rps);
+        }
+    }
+    let c1: Vec<Run> = c1.iter().map(|r| summarize(r)).collect();
+    let c16: Vec<Run> = c16.iter().map(|r| summarize(r)).collect();
+    let mut md = format!(
+        "### The confidence's cost\n\nMachine: {}. `scripts/bench.sh --confidence-only`: the default model served \
+         with its defaults (DCT-scaled decoding), wrk POSTing the 1280x960 q90 frame, medians of {} rounds of {} s:\n\n\
+         | model | c=16 req/s | vs no index | c=16 p50 / p99 ms | c=1 p50 ms |\n|---|---:|---:|---:|---:|\n",
+        machine(),
+        o.rounds,
+        o.seconds
+    );
+    for (i, (name, _)) in configs.iter().enumerate() {
+        md.push_str(&format!(
+            "| {name} | {:.1} | {:.3} x | {:.1} / {:.1} | {:.1} |\n",
+            c16[i].rps,
+            c16[i].rps / c16[1].rps,
+            c16[i].p50_ms,
+            c16[i].p99_ms,
+            c1[i].p50_ms
+        ));
+    }
+    let report = ceiling(effloc, INDEXED);
+    md.push_str("\nThe search per frame (`effloc bench`, one core, process CPU time):\n\n");
+    md.push_str(
+        "| index | frames | descriptor width | CPU us / frame | index MiB |\n| --- | --- | --- | --- | --- |\n",
+    );
+    for r in &report.confidence {
+        md.push_str(&format!(
+            "| {} | {} | {} | {:.1} | {:.1} |\n",
+            r.index, r.frames, r.dim, r.cpu_us_per_frame, r.index_mib
+        ));
+    }
+    md
 }
 
 /// One served configuration of the cheaper-poses comparison.
@@ -659,9 +731,11 @@ fn main() {
     std::env::set_current_dir(root).unwrap();
     let effloc = root.join("target/release/effloc");
     assert!(effloc.is_file(), "build first: cargo build --release (scripts/bench.sh does)");
-    if o.cheaper_only || o.scenes_only || o.overload_only {
+    if o.cheaper_only || o.scenes_only || o.overload_only || o.confidence_only {
         let md = if o.cheaper_only {
             cheaper_poses(&effloc, &o)
+        } else if o.confidence_only {
+            confidence(&effloc, &o)
         } else if o.scenes_only {
             scenes(&effloc, &o)
         } else {

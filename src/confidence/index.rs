@@ -274,12 +274,27 @@ fn dot_portable(a: &[i8], b: &[i8]) -> i32 {
     a.iter().zip(b).map(|(&x, &y)| i32::from(x) * i32::from(y)).sum()
 }
 
-/// The same loop compiled for AVX2 (16 multiply-adds an instruction where SSE2 has
-/// 8): picked at run time, so one binary runs everywhere.
+/// AVX2: 16 codes at a time, sign-extended to i16, multiplied and summed in pairs
+/// into eight i32 lanes (vpmaddwd: |code| <= 127, so no pair overflows). Picked at
+/// run time, so one binary runs everywhere; exact integers, so it equals the
+/// portable loop.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn dot_avx2(a: &[i8], b: &[i8]) -> i32 {
-    a.iter().zip(b).map(|(&x, &y)| i32::from(x) * i32::from(y)).sum()
+    use std::arch::x86_64::*;
+    let n = a.len().min(b.len());
+    let mut acc = _mm256_setzero_si256();
+    let mut i = 0;
+    while i + 16 <= n {
+        // SAFETY: i + 16 <= n, so both 16-byte loads are inside the slices.
+        let x = _mm256_cvtepi8_epi16(_mm_loadu_si128(a.as_ptr().add(i) as *const __m128i));
+        let y = _mm256_cvtepi8_epi16(_mm_loadu_si128(b.as_ptr().add(i) as *const __m128i));
+        acc = _mm256_add_epi32(acc, _mm256_madd_epi16(x, y));
+        i += 16;
+    }
+    let mut lanes = [0i32; 8];
+    _mm256_storeu_si256(lanes.as_mut_ptr() as *mut __m256i, acc);
+    lanes.iter().sum::<i32>() + dot_portable(&a[i..n], &b[i..n])
 }
 
 fn dot_kernel() -> DotFn {
@@ -357,8 +372,10 @@ pub(crate) mod tests {
 
     #[test]
     fn the_avx2_kernel_equals_the_portable_one() {
-        let a: Vec<i8> = (0..384).map(|i| ((i * 37) % 255 - 127) as i8).collect();
-        let b: Vec<i8> = (0..384).map(|i| ((i * 91) % 251 - 125) as i8).collect();
-        assert_eq!(dot_kernel()(&a, &b), dot_portable(&a, &b));
+        let a: Vec<i8> = (0..385).map(|i| ((i * 37) % 255 - 127) as i8).collect();
+        let b: Vec<i8> = (0..385).map(|i| ((i * 91) % 251 - 125) as i8).collect();
+        let plain: i32 = a.iter().zip(&b).map(|(&x, &y)| i32::from(x) * i32::from(y)).sum();
+        assert_eq!(dot_kernel()(&a, &b), plain);
+        assert_eq!(dot_portable(&a, &b), plain);
     }
 }
