@@ -331,7 +331,7 @@ components:
         orientation: {$ref: "#/components/schemas/Quaternion"}
         log_quaternion:
           allOf: [{$ref: "#/components/schemas/Vector3"}]
-          description: The network's log-quaternion; orientation = qexp(log_quaternion)
+          description: "The network's log-quaternion; orientation = qexp(log_quaternion) (with --pose fused: the answered orientation's)"
         model: {$ref: "#/components/schemas/ModelRef"}
         batch_size: {type: integer, minimum: 1, description: images in the inference batch this one ran in}
         timing: {$ref: "#/components/schemas/Timing"}
@@ -431,6 +431,24 @@ components:
             version: {type: string, nullable: true, description: "the version serving now (first 12 hex digits of the file's SHA-256)"}
             memory_bytes: {type: integer, nullable: true, description: "resident memory the process grew by while this version loaded (approximate)"}
             error: {type: string, nullable: true, description: "why the newest file failed to load; the previous version, if any, keeps serving"}
+            scene_index:
+              type: object
+              nullable: true
+              description: "the serving version's scene index (its answers carry a confidence); null without one"
+              properties:
+                frames: {type: integer}
+                dim: {type: integer}
+                descriptor: {type: string}
+                k: {type: integer}
+                in_scene_threshold: {type: number}
+                memory_bytes: {type: integer}
+                calibration:
+                  type: object
+                  properties:
+                    source: {type: string, description: "the held-out frames the confidence was calibrated on"}
+                    frames: {type: integer}
+                    typical_error_m: {type: number}
+                    typical_error_deg: {type: number}
     ReloadOutcome:
       type: object
       additionalProperties: false

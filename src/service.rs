@@ -238,7 +238,7 @@ impl Relocalizer {
         })
     }
 
-    /// The pose's confidence. A search over a large index (~1 ms per 10 k frames
+    /// The pose's confidence. A search over a large index (~0.5 ms per 10 k frames
     /// here) runs on the blocking pool rather than on an async worker.
     async fn assess(
         &self,

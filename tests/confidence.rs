@@ -78,6 +78,8 @@ async fn http_answers_the_confidence_evaluation_computed() {
     }
     let models: Value = reqwest::get(server.url("/v1/models")).await.unwrap().json().await.unwrap();
     assert_eq!(models["models"][0]["descriptor"]["name"], "descriptor");
+    assert_eq!(models["models"][0]["scene_index"]["frames"], 6);
+    assert_eq!(models["models"][0]["scene_index"]["calibration"]["source"], "none (a test fixture; set by hand)");
     // The index is not part of the metadata the model list repeats.
     assert!(models["models"][0]["metadata"].get("effloc.index.descriptors").is_none());
     let text = reqwest::get(server.url("/metrics")).await.unwrap().text().await.unwrap();

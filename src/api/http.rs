@@ -395,6 +395,7 @@ fn describe_scene(status: &SceneStatus) -> serde_json::Value {
     entry["version"] = json!(status.version);
     entry["memory_bytes"] = json!(status.memory_bytes);
     entry["error"] = json!(status.error);
+    entry["scene_index"] = status.index.as_ref().map_or(json!(null), |index| index.describe());
     entry
 }
 

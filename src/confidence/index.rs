@@ -213,6 +213,23 @@ impl SceneIndex {
         self.dim
     }
 
+    /// The index as `GET /v1/models` describes it.
+    pub fn describe(&self) -> serde_json::Value {
+        let c = &self.calibration;
+        serde_json::json!({
+            "frames": self.len(),
+            "dim": self.dim,
+            "descriptor": self.descriptor,
+            "k": self.k,
+            "in_scene_threshold": c.threshold,
+            "memory_bytes": self.memory_bytes(),
+            "calibration": {
+                "source": c.source, "frames": c.frames,
+                "typical_error_m": c.typical_error_m, "typical_error_deg": c.typical_error_deg,
+            },
+        })
+    }
+
     /// Bytes the index holds in memory.
     pub fn memory_bytes(&self) -> usize {
         self.codes.len()

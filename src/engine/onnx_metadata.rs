@@ -52,43 +52,81 @@ fn take<'a>(bytes: &'a [u8], at: &mut usize, len: usize) -> Result<&'a [u8], Met
     Ok(slice)
 }
 
+/// ModelProto's field number of `metadata_props`.
+const METADATA_PROPS: u64 = 14;
+
+/// One top-level field of a protobuf message: the bytes it occupies and, for a
+/// metadata entry, its (key, value).
+struct Field<'a> {
+    bytes: &'a [u8],
+    entry: Option<(String, String)>,
+}
+
+/// The message's top-level fields in order.
+fn fields(model: &[u8]) -> impl Iterator<Item = Result<Field<'_>, MetadataError>> {
+    let mut at = 0usize;
+    std::iter::from_fn(move || {
+        if at >= model.len() {
+            return None;
+        }
+        let start = at;
+        let mut field = || -> Result<Field<'_>, MetadataError> {
+            let tag = varint(model, &mut at)?;
+            let mut entry_body = None;
+            match tag & 7 {
+                0 => {
+                    varint(model, &mut at)?;
+                }
+                1 => {
+                    take(model, &mut at, 8)?;
+                }
+                5 => {
+                    take(model, &mut at, 4)?;
+                }
+                2 => {
+                    let len = varint(model, &mut at)? as usize;
+                    let body = take(model, &mut at, len)?;
+                    if tag >> 3 == METADATA_PROPS {
+                        entry_body = Some(body);
+                    }
+                }
+                other => return Err(MetadataError::WireType(other)),
+            }
+            Ok(Field { bytes: &model[start..at], entry: entry_body.map(entry).transpose()? })
+        };
+        let result = field();
+        if result.is_err() {
+            at = model.len(); // stop after the first error
+        }
+        Some(result)
+    })
+}
+
+fn put_entry(out: &mut Vec<u8>, key: &str, value: &str) {
+    let mut encoded = Vec::new();
+    put_field(&mut encoded, 1, key.as_bytes());
+    put_field(&mut encoded, 2, value.as_bytes());
+    put_field(out, METADATA_PROPS, &encoded);
+}
+
 /// The model with each `(key, value)` of `replace` set; every key must exist.
 pub fn with_metadata(model: &[u8], replace: &[(&str, &str)]) -> Result<Vec<u8>, MetadataError> {
-    let (mut at, mut out) = (0usize, Vec::with_capacity(model.len()));
+    let mut out = Vec::with_capacity(model.len());
     let mut found = vec![false; replace.len()];
-    while at < model.len() {
-        let start = at;
-        let tag = varint(model, &mut at)?;
-        let (field, wire) = (tag >> 3, tag & 7);
-        match wire {
-            0 => {
-                varint(model, &mut at)?;
-            }
-            1 => {
-                take(model, &mut at, 8)?;
-            }
-            5 => {
-                take(model, &mut at, 4)?;
-            }
-            2 => {
-                let len = varint(model, &mut at)? as usize;
-                let body = take(model, &mut at, len)?;
-                if field == 14 {
-                    let (key, mut value) = entry(body)?;
-                    if let Some(i) = replace.iter().position(|(k, _)| *k == key) {
-                        value = replace[i].1.to_string();
+    for field in fields(model) {
+        match field? {
+            Field { entry: Some((key, value)), .. } => {
+                let value = match replace.iter().position(|(k, _)| *k == key) {
+                    Some(i) => {
                         found[i] = true;
+                        replace[i].1.to_string()
                     }
-                    let mut encoded = Vec::new();
-                    put_field(&mut encoded, 1, key.as_bytes());
-                    put_field(&mut encoded, 2, value.as_bytes());
-                    put_field(&mut out, 14, &encoded);
-                    continue;
-                }
+                    None => value,
+                };
+                put_entry(&mut out, &key, &value);
             }
-            other => return Err(MetadataError::WireType(other)),
+            Field { bytes, .. } => out.extend_from_slice(bytes),
         }
-        out.extend_from_slice(&model[start..at]);
     }
     if let Some(i) = found.iter().position(|f| !f) {
         return Err(MetadataError::MissingKey(replace[i].0.to_string()));
@@ -100,34 +138,12 @@ pub fn with_metadata(model: &[u8], replace: &[(&str, &str)]) -> Result<Vec<u8>, 
 /// entries: the scene index is read once this way, and ONNX Runtime, which would copy
 /// the metadata into every session, never sees it.
 pub fn split_off(model: &[u8], prefix: &str) -> Result<(Vec<u8>, Vec<(String, String)>), MetadataError> {
-    let (mut at, mut out, mut taken) = (0usize, Vec::with_capacity(model.len()), Vec::new());
-    while at < model.len() {
-        let start = at;
-        let tag = varint(model, &mut at)?;
-        match tag & 7 {
-            0 => {
-                varint(model, &mut at)?;
-            }
-            1 => {
-                take(model, &mut at, 8)?;
-            }
-            5 => {
-                take(model, &mut at, 4)?;
-            }
-            2 => {
-                let len = varint(model, &mut at)? as usize;
-                let body = take(model, &mut at, len)?;
-                if tag >> 3 == 14 {
-                    let (key, value) = entry(body)?;
-                    if key.starts_with(prefix) {
-                        taken.push((key, value));
-                        continue;
-                    }
-                }
-            }
-            other => return Err(MetadataError::WireType(other)),
+    let (mut out, mut taken) = (Vec::with_capacity(model.len()), Vec::new());
+    for field in fields(model) {
+        match field? {
+            Field { entry: Some((key, value)), .. } if key.starts_with(prefix) => taken.push((key, value)),
+            Field { bytes, .. } => out.extend_from_slice(bytes),
         }
-        out.extend_from_slice(&model[start..at]);
     }
     Ok((out, taken))
 }

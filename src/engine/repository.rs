@@ -134,6 +134,8 @@ pub struct SceneStatus {
     pub memory_bytes: Option<u64>,
     /// Why the newest file could not be loaded (the previous version, if any, serves).
     pub error: Option<String>,
+    /// The serving version's scene index, if it has one.
+    pub index: Option<Arc<SceneIndex>>,
 }
 
 /// What a reload of one scene did.
@@ -355,6 +357,7 @@ impl Repository {
                 version: slot.serving.as_ref().map(|m| m.version.clone()),
                 memory_bytes: slot.serving.as_ref().map(|m| m.memory_bytes),
                 error: slot.error.clone(),
+                index: slot.serving.as_ref().and_then(|m| m.index.clone()),
             })
             .collect();
         statuses.extend(inner.broken.iter().map(|(path, reason)| SceneStatus {
@@ -366,6 +369,7 @@ impl Repository {
             version: None,
             memory_bytes: None,
             error: Some(reason.clone()),
+            index: None,
         }));
         statuses.extend(inner.pending.iter().map(|path| SceneStatus {
             scene: path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(),
@@ -376,6 +380,7 @@ impl Repository {
             version: None,
             memory_bytes: None,
             error: None,
+            index: None,
         }));
         statuses
     }
