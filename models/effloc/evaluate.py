@@ -105,9 +105,8 @@ class OnnxModel:
     def __init__(self, path: Path):
         import onnxruntime as ort
 
-        from .export import read_metadata
-
         from .confidence import SceneIndex
+        from .export import read_metadata
 
         meta = read_metadata(path)
         if "effloc.translation_mean" not in meta:
