@@ -51,9 +51,14 @@ def test_a_real_prometheus_scrapes_effloc_and_records(effloc, prometheus):
     admission = query(prometheus, "effloc:admission:ratio")
     assert admission and 0 <= float(admission[0]["value"][1]) < 0.5
     assert float(query(prometheus, "effloc:requests_overloaded:ratio_rate5m")[0]["value"][1]) == 0
+    # The default model has a scene index: its poses' confidence is recorded per scene.
+    score = query(prometheus, "effloc:confidence_score:p50_30m")
+    assert score and score[0]["metric"]["scene"] == "synthetic-room" and 0 <= float(score[0]["value"][1]) <= 1
+    out_of_scene = query(prometheus, "effloc:out_of_scene:ratio_rate30m")
+    assert out_of_scene and 0 <= float(out_of_scene[0]["value"][1]) <= 1
     status, body = get(f"{prometheus}/api/v1/rules")
     groups = json.loads(body)["data"]["groups"]
     rules = [rule for group in groups for rule in group["rules"]]
-    assert status == 200 and len(rules) == 14 and all(r["health"] == "ok" for r in rules), rules
+    assert status == 200 and len(rules) == 17 and all(r["health"] == "ok" for r in rules), rules
     firing = [r["name"] for r in rules if r["type"] == "alerting" and r["state"] != "inactive"]
     assert firing == [], f"a healthy effloc raised {firing}"
