@@ -23,7 +23,7 @@ use serde::Serialize;
 use sha2::{Digest, Sha256};
 use tokio::sync::Semaphore;
 
-use crate::confidence::SceneIndex;
+use crate::confidence::{IndexError, SceneIndex};
 use crate::engine::batcher::Sessions;
 use crate::engine::model::{Engine, EngineOptions, ModelSpec};
 use crate::image::decode::ImageLimits;
@@ -605,7 +605,11 @@ impl Repository {
             return Ok(None);
         }
         // The index is read here once; the sessions get the model without it.
-        let (bytes, index) = SceneIndex::split_from_model(&file).map_err(|e| format!("{}: {e}", path.display()))?;
+        let (bytes, index) = SceneIndex::split_from_model(&file).map_err(|e| match e {
+            // Not a protobuf at all: the file is no model, whatever its index.
+            IndexError::Model(e) => open(e.to_string()),
+            e => format!("{}: {e}", path.display()),
+        })?;
         drop(file);
         let s = &self.settings;
         let options = EngineOptions { intra_threads: s.intra_threads, spinning: s.spinning };
