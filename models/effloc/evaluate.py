@@ -127,10 +127,6 @@ class OnnxModel:
     def __call__(self, batch: torch.Tensor) -> np.ndarray:
         return self.session.run(["pose"], {"image": batch.numpy()})[0]
 
-    def with_descriptor(self, batch: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-        pose, descriptor = self.session.run(["pose", "descriptor"], {"image": batch.numpy()})
-        return pose, descriptor
-
 
 def load_model(path: str | Path, variant: str | None = None, pose_stats: str | None = None):
     path = Path(path)
@@ -146,21 +142,12 @@ def predict(model, dataset: PoseDataset, batch_size: int = 32) -> np.ndarray:
         return np.concatenate([model(x) for x, _ in loader]) if len(dataset) else np.zeros((0, 6), np.float32)
 
 
-def predict_with_descriptors(model: OnnxModel, dataset: PoseDataset, batch_size: int = 32):
-    """(raw outputs [N, 6], descriptors [N, D]) of an export with a descriptor output."""
-    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False)
-    pairs = [model.with_descriptor(x) for x, _ in loader]
-    return np.concatenate([p for p, _ in pairs]), np.concatenate([d for _, d in pairs])
-
-
 def frames_confidence(model: OnnxModel, frames: list[Frame], cache_dir: Path, progress: bool, batch_size: int = 32):
     """The poses and confidences the service would answer for these frames' images."""
     from .confidence import assess
+    from .index import run_descriptors
 
-    pre = model.preprocessing
-    cache = ImageCache(frames, pre.resize, cache_dir, progress)
-    dataset = PoseDataset(cache, torch.zeros(len(frames), 6), crop=pre.crop, mean=pre.mean, std=pre.std)
-    raw, desc = predict_with_descriptors(model, dataset, batch_size)
+    raw, desc = run_descriptors(model.session, frames, model.preprocessing, cache_dir, progress, batch_size)
     pos, q = poses_from_output(torch.from_numpy(raw), model.stats)
     return raw, desc, pos, q, assess(model.index, desc, pos, q)
 
