@@ -3,10 +3,12 @@
 # render -> train -> evaluate (checkpoint) -> export with the scene index -> evaluate
 # (ONNX: Table I and the confidence, against another room and photos) -> serve check.
 #
-#   scripts/learn-scene.sh                  # the paper's 340 epochs (hours on a CPU, minutes on a GPU)
-#   EPOCHS=150 scripts/learn-scene.sh       # what RESULTS.md ran on the 2-core CPU box
+#   scripts/learn-scene.sh                  # 340 epochs (hours on a CPU, minutes on a GPU)
+#   EPOCHS=50 INIT=--from-scratch scripts/learn-scene.sh   # a 2-core CPU box without a network
 #
-# Environment: EPOCHS (340), VARIANT (effloc), RUN (runs/synthetic-room), DATA
+# Environment: EPOCHS (340), VARIANT (effloc), RECIPE (effloc; paper: the paper's exactly),
+# INIT (effloc.train's default: timm's ImageNet weights; --from-scratch, --init-backbone
+# FILE), RUN (runs/synthetic-room), DATA
 # (data/synthetic-room), TRAIN_FRAMES (600), TEST_FRAMES (200), VAL_FRAMES (100: the
 # validation walk the confidence is calibrated on), OOD (data/room-seed7: another room,
 # out-of-scene frames for the confidence's AUROC), VAL_EVERY (1), TRAIN_ARGS (extra
@@ -44,8 +46,8 @@ log "training EffLoc $VARIANT for $EPOCHS epochs into models/$RUN"
 # never changes, so it is off here.
 # shellcheck disable=SC2086
 "$PY" -m effloc.train --format 7scenes --data "$DATA" --out "$RUN" --variant "$VARIANT" \
-    --epochs "$EPOCHS" --val-every "${VAL_EVERY:-1}" --no-color-jitter --scene synthetic-room \
-    "${RESUME[@]}" ${TRAIN_ARGS:-}
+    --recipe "${RECIPE:-effloc}" --epochs "$EPOCHS" --val-every "${VAL_EVERY:-1}" --no-color-jitter \
+    --scene synthetic-room ${INIT:-} "${RESUME[@]}" ${TRAIN_ARGS:-}
 
 log "evaluating the final checkpoint"
 "$PY" -m effloc.evaluate "$RUN/last.pth" --format 7scenes --data "$DATA" --out "$RUN/eval-checkpoint" --no-progress

@@ -81,8 +81,9 @@ def convergence_figure(log_path: str | Path, out: str | Path, baselines: dict | 
     epoch = log["epoch"]
     fig, (pos, rot, loss) = plt.subplots(1, 3, figsize=(15, 4.2))
     has_val = ~np.isnan(log["val_median_m"])
-    pos.plot(epoch[has_val], log["val_median_m"][has_val], color="red", marker=".", label="EffLoc (median)")
-    rot.plot(epoch[has_val], log["val_median_deg"][has_val], color="red", marker=".", label="EffLoc (median)")
+    pos.plot(epoch[has_val], log["val_median_m"][has_val], color="red", marker=".", label="EffLoc (validation median)")
+    rot.plot(epoch[has_val], log["val_median_deg"][has_val], color="red", marker=".",
+             label="EffLoc (validation median)")
     styles = {"mean pose": "tab:gray", "retrieval": "tab:blue"}
     for name, (m, deg) in (baselines or {}).items():
         colour = styles.get(name, "tab:green")

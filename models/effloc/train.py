@@ -1,14 +1,28 @@
-"""Train EffLoc on one scene with the paper's recipe.
+"""Train EffLoc on one scene.
 
     python -m effloc.train --format 7scenes --data DIR --out runs/room [--variant effloc]
-                           [--epochs 340] [--batch-size 64] [--resume]
+                           [--recipe effloc|paper] [--epochs N] [--from-scratch] [--resume]
 
-Defaults are the paper's (Implementation details): from scratch, 340 epochs, AdamW,
-cosine schedule from lr 1e-3, weight decay 3.5e-2, batch 64, dropout 0.5, the eq. 7
-loss with learnable alpha = -5, beta = -1 (optimised with the network, without weight
-decay, which would pull them towards 0), ColorJitter(0.7, 0.7, 0.7, 0.5) (the paper
-uses it for RobotCar; --no-color-jitter turns it off), random 256 crops of the
-Resize(256) image for training, centre crops for validation.
+Recipes (effloc/recipes.py; any flag given wins over the recipe):
+- `effloc` (default), chosen by measurement (`python -m effloc.ablation`, models/RESULTS.md):
+  AdamW, lr 1e-3 cosine per epoch, weight decay 3.5e-2, dropout 0.5, 340 epochs, batch
+  32, the eq. 7 loss with learnable weights starting at AtLoc's alpha = 0, beta = -3,
+  no ColorJitter.
+- `paper`: shared/paper/effloc.tex's Implementation details exactly: batch 64, alpha =
+  -5, beta = -1, ColorJitter(0.7, 0.7, 0.7, 0.5), the rest as above.
+Both: random 256 crops of the Resize(256) image for training, centre crops for
+validation; alpha and beta are optimised with the network, without weight decay (it
+would pull them towards 0).
+
+Initialisation, as in the paper: the backbone starts from timm's ImageNet-1K weights of
+the variant (`--pretrained`, the default where timm has weights for the variant and they
+can be had: downloaded once into the Hugging Face cache). Without a network, say where
+they are (`--init-backbone FILE`, a timm checkpoint, loaded through the same timm call)
+or train `--from-scratch`. `tiny` has no ImageNet weights and always starts from scratch.
+
+Validation, and the choice of best.pth, use the validation split (7-Scenes'
+ValSplit.txt, --val-sequences, or else the last --val-fraction of every training
+sequence, held out from training), never the test split unless `--validate-on test`.
 
 Writes to --out: pose_stats.txt (AtLoc's, from the training split), config.json,
 train_log.csv (one row per epoch: loss, alpha, beta, learning rate, validation median
@@ -51,6 +65,7 @@ from .data.targets import PoseStats, poses_from_output, targets
 from .evaluate import pose_errors, predict, summarize
 from .loss import EffLocLoss
 from .model import VARIANTS, EffLoc
+from .recipes import RECIPES, describe
 
 LOG_COLUMNS = ["epoch", "lr", "loss", "alpha", "beta", "val_median_m", "val_median_deg", "val_mean_m",
                "val_mean_deg", "images_per_s", "epoch_seconds"]
@@ -126,17 +141,28 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--out", required=True, type=Path, help="run folder: log, checkpoints, pose_stats.txt")
     p.add_argument("--scene", help="scene name for the export (default: the dataset folder's name)")
     p.add_argument("--variant", choices=sorted(VARIANTS), default="effloc")
-    p.add_argument("--epochs", type=int, default=340)
-    p.add_argument("--batch-size", type=int, default=64, help="per step, over all ranks")
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--weight-decay", type=float, default=3.5e-2)
-    p.add_argument("--dropout", type=float, default=0.5)
-    p.add_argument("--alpha", type=float, default=-5.0, help="initial position weight of eq. 7")
-    p.add_argument("--beta", type=float, default=-1.0, help="initial rotation weight of eq. 7")
+    p.add_argument("--recipe", choices=sorted(RECIPES), default="effloc",
+                   help="the hyper-parameters to start from (default: effloc, measured; paper: the paper's exactly)")
+    p.add_argument("--epochs", type=int, help="default: the recipe's (340)")
+    p.add_argument("--batch-size", type=int, help="per step, over all ranks (recipe: effloc 32, paper 64)")
+    p.add_argument("--lr", type=float, help="peak learning rate (recipe: 1e-3)")
+    p.add_argument("--schedule", choices=["epoch", "step"],
+                   help="cosine decay once per epoch (the paper's) or at every step (recipe: epoch)")
+    p.add_argument("--warmup-epochs", type=float, help="linear warm-up from 0, per step (recipe: 0)")
+    p.add_argument("--weight-decay", type=float, help="(recipe: 3.5e-2)")
+    p.add_argument("--dropout", type=float, help="of the regressor (recipe: 0.5)")
+    p.add_argument("--alpha", type=float, help="initial position weight of eq. 7 (recipe: effloc 0, paper -5)")
+    p.add_argument("--beta", type=float, help="initial rotation weight of eq. 7 (recipe: effloc -3, paper -1)")
     p.add_argument("--no-learn-weights", action="store_true", help="keep alpha and beta fixed")
-    p.add_argument("--color-jitter", type=float, nargs=4, default=[0.7, 0.7, 0.7, 0.5],
-                   metavar=("BRIGHTNESS", "CONTRAST", "SATURATION", "HUE"))
+    p.add_argument("--color-jitter", type=float, nargs=4, metavar=("BRIGHTNESS", "CONTRAST", "SATURATION", "HUE"),
+                   help="(recipe: effloc off, paper 0.7 0.7 0.7 0.5)")
     p.add_argument("--no-color-jitter", action="store_true")
+    init = p.add_mutually_exclusive_group()
+    init.add_argument("--pretrained", action="store_true",
+                      help="backbone from timm's ImageNet-1K weights (the default where the variant has them)")
+    init.add_argument("--from-scratch", action="store_true", help="a randomly initialised backbone")
+    init.add_argument("--init-backbone", metavar="FILE",
+                      help="a local timm checkpoint for the backbone (e.g. the ImageNet weights, fetched elsewhere)")
     p.add_argument("--img-size", type=int, default=256, help="crop size (the network's input)")
     p.add_argument("--resize", type=int, help="shorter side before cropping (default: img-size)")
     p.add_argument("--val-every", type=int, default=1, help="validate every N epochs (0: never)")
@@ -145,7 +171,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    "as an uninterrupted run)")
     p.add_argument("--stop-after", type=int, metavar="EPOCH",
                    help="end this run after EPOCH (the schedule still spans --epochs; --resume continues)")
-    p.add_argument("--init-backbone", help="local timm checkpoint for the backbone (e.g. ImageNet weights)")
+    p.add_argument("--validate-on", choices=["val", "test"], default="val",
+                   help="the split that validates and picks best.pth (default: val; test reports on test data)")
     p.add_argument("--workers", type=int, default=None, help="data-loader workers (default: min(4, cores - 1))")
     p.add_argument("--cache", type=Path, help="image cache folder (default: DATA/.effloc-cache)")
     p.add_argument("--device", help="cpu, cuda, cuda:1 (default: cuda when available)")
@@ -154,11 +181,84 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
     add_dataset_options(p)
-    return p.parse_args(argv)
+    return apply_recipe(p.parse_args(argv))
+
+
+def apply_recipe(args: argparse.Namespace) -> argparse.Namespace:
+    """Every hyper-parameter the command line left out, from the recipe."""
+    recipe = RECIPES[args.recipe]
+    for key, value in recipe.items():
+        if key != "color_jitter" and getattr(args, key) is None:
+            setattr(args, key, value)
+    if args.no_color_jitter:
+        args.color_jitter = None
+    elif args.color_jitter is None:
+        args.color_jitter = recipe["color_jitter"]
+    return args
+
+
+class InitError(Exception):
+    """The backbone's initial weights cannot be had; the message says what to do."""
+
+
+def hub_reachable(host: str = "huggingface.co", timeout: float = 3.0) -> bool:
+    """Whether the Hugging Face hub's name resolves: without it, timm would retry for a
+    minute before failing."""
+    import concurrent.futures
+    import socket
+
+    pool = concurrent.futures.ThreadPoolExecutor(1)
+    try:
+        pool.submit(socket.getaddrinfo, host, 443).result(timeout)
+        return True
+    except Exception:
+        return False
+    finally:
+        pool.shutdown(wait=False)
+
+
+def initialise_backbone(model: EffLoc, args: argparse.Namespace) -> str:
+    """The backbone's start: ImageNet-1K through timm (from the hub, or from a local
+    file through the same call), a plain local checkpoint, or random."""
+    timm_name = VARIANTS[model.variant].timm_name
+    has_weights = timm_name != "custom"
+    if args.from_scratch or (not has_weights and not args.init_backbone):
+        if args.pretrained:
+            raise InitError(f"--pretrained: timm has no ImageNet weights for the '{model.variant}' variant; "
+                            f"train it --from-scratch")
+        return "from scratch"
+    if not has_weights:
+        return load_backbone(model, args.init_backbone)
+    import timm
+
+    overlay = {"file": str(args.init_backbone)} if args.init_backbone else None
+    if overlay is None:
+        import huggingface_hub.constants
+
+        # Offline, timm still finds weights an earlier run left in the Hugging Face cache.
+        huggingface_hub.constants.HF_HUB_OFFLINE = huggingface_hub.constants.HF_HUB_OFFLINE or not hub_reachable()
+    elif not Path(args.init_backbone).is_file():
+        raise InitError(f"--init-backbone {args.init_backbone}: no such file")
+    try:
+        imagenet = timm.create_model(timm_name, pretrained=True, num_classes=0, img_size=model.img_size,
+                                     pretrained_cfg_overlay=overlay)
+    except Exception as e:  # the hub's, torch.load's and timm's errors: all mean "not here"
+        if overlay:
+            raise InitError(f"--init-backbone {args.init_backbone}: not a timm checkpoint of {timm_name} "
+                            f"({type(e).__name__}{': ' + str(e).strip().splitlines()[0][:160] if str(e).strip() else ''})") from None
+        raise InitError(f"ImageNet weights for {timm_name} cannot be downloaded here ({type(e).__name__}); "
+                        f"fetch them where there is a network (timm.create_model('{timm_name}', pretrained=True) "
+                        f"caches them) and pass --init-backbone FILE, or train --from-scratch") from None
+    model.backbone.load_state_dict(imagenet.state_dict())
+    source = args.init_backbone or f"timm's {imagenet.pretrained_cfg.get('hf_hub_id') or timm_name}"
+    return f"ImageNet-1K backbone ({source})"
 
 
 def load_backbone(model: EffLoc, path: str) -> str:
-    """timm weights into the backbone; the classifier head is ignored."""
+    """Weights of a variant timm does not know (`tiny`) into the backbone; the classifier
+    head is ignored."""
+    if not Path(path).is_file():
+        raise InitError(f"--init-backbone {path}: no such file")
     state = torch.load(path, map_location="cpu", weights_only=True)
     for key in ("state_dict", "model", "model_state_dict"):
         if isinstance(state, dict) and isinstance(state.get(key), dict):
@@ -169,13 +269,24 @@ def load_backbone(model: EffLoc, path: str) -> str:
         missing, unexpected = model.backbone.load_state_dict(state, strict=False)
     except RuntimeError as e:  # shapes of another configuration
         first = next((line.strip() for line in str(e).splitlines()[1:] if line.strip()), str(e))
-        raise SystemExit(f"{path}: does not match EffLoc '{model.variant}''s backbone: {first}") from None
+        raise InitError(f"{path}: does not match EffLoc '{model.variant}''s backbone: {first}") from None
     # The attention bias index tables are buffers built from the configuration.
     missing = [k for k in missing if "attention_bias_idxs" not in k]
     if missing or len(unexpected) > 0:
-        raise SystemExit(f"{path}: does not match EffLoc '{model.variant}''s backbone: missing {missing[:4]}, "
-                         f"unexpected {unexpected[:4]}")
+        raise InitError(f"{path}: does not match EffLoc '{model.variant}''s backbone: missing {missing[:4]}, "
+                        f"unexpected {unexpected[:4]}")
     return f"backbone from {path} ({len(state)} tensors)"
+
+
+def lr_factor(step: int, epochs: int, steps_per_epoch: int, schedule: str, warmup_epochs: float) -> float:
+    """The learning rate at optimiser step `step` over the peak: a linear warm-up over
+    `warmup_epochs`, then cosine decay to 0 at the end, evaluated once per epoch (the
+    paper's CosineAnnealingLR(T_max=epochs), stepped after each epoch) or per step."""
+    warmup = warmup_epochs * steps_per_epoch
+    if step < warmup:
+        return (step + 1) / warmup
+    position = step // steps_per_epoch if schedule == "epoch" else step / steps_per_epoch
+    return 0.5 * (1.0 + math.cos(math.pi * min(position, epochs) / epochs))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -183,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
     d = setup_distributed()
     try:
         return train(args, d)
-    except DatasetError as e:
+    except (DatasetError, InitError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     finally:
@@ -196,9 +307,50 @@ def log(d: Distributed, message: str) -> None:
         print(f"[train] {message}", file=sys.stderr, flush=True)
 
 
-def train(args: argparse.Namespace, d: Distributed) -> int:
-    torch.manual_seed(args.seed)
-    np.random.seed(args.seed)
+@dataclass
+class Run:
+    """Everything one training run holds: made once by `setup`, then advanced by
+    `train_one_epoch`, judged by `validate` and kept by `save_checkpoints`."""
+
+    args: argparse.Namespace
+    d: Distributed
+    device: torch.device
+    amp_dtype: torch.dtype | None  # None: float32
+    out: Path
+    stats: PoseStats
+    held_out: list
+    train_set: PoseDataset
+    val_set: PoseDataset
+    loader: torch.utils.data.DataLoader
+    sampler: torch.utils.data.DistributedSampler | None
+    generator: torch.Generator
+    model: EffLoc
+    criterion: EffLocLoss
+    wrapped: nn.Module
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LRScheduler
+    scaler: torch.amp.GradScaler
+    info: dict
+    config: dict
+    start_epoch: int = 1
+    best: float = math.inf
+
+    @property
+    def progress(self) -> bool:
+        return not self.args.no_progress and self.d.main
+
+    @property
+    def last(self) -> Path:
+        return self.out / "last.pth"
+
+    def checkpoint(self, epoch: int) -> dict:
+        return {"model_state_dict": self.model.state_dict(), "criterion": self.criterion.state_dict(),
+                "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                "scaler": self.scaler.state_dict(), "best_val_median_m": self.best, "config": self.config,
+                "effloc": {**self.info, "epoch": epoch}}
+
+
+def choose_device(args: argparse.Namespace, d: Distributed) -> tuple[torch.device, torch.dtype | None]:
     if args.device:
         device = torch.device(args.device)
     elif torch.cuda.is_available():
@@ -207,14 +359,29 @@ def train(args: argparse.Namespace, d: Distributed) -> int:
         device = torch.device("cpu")
     use_amp = args.amp == "on" or (args.amp == "auto" and (device.type == "cuda" or cpu_has_bf16_matmul()))
     amp_dtype = torch.bfloat16 if (device.type != "cuda" or torch.cuda.is_bf16_supported()) else torch.float16
+    return device, amp_dtype if use_amp else None
+
+
+def setup(args: argparse.Namespace, d: Distributed) -> Run:
+    """The data, the network and its optimiser, resumed from last.pth with --resume;
+    config.json and the log's header for a new run."""
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+    device, amp_dtype = choose_device(args, d)
     if args.batch_size % d.world:
         raise SystemExit(f"--batch-size {args.batch_size} is not divisible by the {d.world} ranks")
     resize = args.resize or args.img_size
     progress = not args.no_progress and d.main
 
+    model = EffLoc(args.variant, img_size=args.img_size, dropout=args.dropout)
+    init = initialise_backbone(model, args) if not args.resume else "resumed"  # before any slow work
     scene = read_dataset(args.format, args.data, **dataset_options(args))
     for note in scene.notes:
         log(d, f"note: {note}")
+    held_out = scene.split(args.validate_on)
+    if args.val_every > 0 and not held_out:
+        raise DatasetError(f"{args.data}: the {args.validate_on} split is empty: nothing to validate on "
+                           f"(--val-sequences SEQ, --val-fraction F, or --val-every 0)")
     stats = PoseStats.of(scene.train)
     out: Path = args.out
     cache_dir = args.cache or Path(args.data) / ".effloc-cache"
@@ -223,14 +390,12 @@ def train(args: argparse.Namespace, d: Distributed) -> int:
         stats.save(out / "pose_stats.txt")
         # Rank 0 decodes; the others wait and then read the finished cache.
         ImageCache(scene.train, resize, cache_dir, progress)
-        ImageCache(scene.test, resize, cache_dir, progress)
+        ImageCache(held_out, resize, cache_dir, progress)
     d.barrier()
-    train_cache = ImageCache(scene.train, resize, cache_dir, False)
-    val_cache = ImageCache(scene.test, resize, cache_dir, False)
-    jitter = None if args.no_color_jitter else tuple(args.color_jitter)
-    train_set = PoseDataset(train_cache, targets(scene.train, stats), crop=args.img_size, train=True,
-                            color_jitter=jitter)
-    val_set = PoseDataset(val_cache, targets(scene.test, stats), crop=args.img_size)
+    jitter = tuple(args.color_jitter) if args.color_jitter else None
+    train_set = PoseDataset(ImageCache(scene.train, resize, cache_dir, False), targets(scene.train, stats),
+                            crop=args.img_size, train=True, color_jitter=jitter)
+    val_set = PoseDataset(ImageCache(held_out, resize, cache_dir, False), targets(held_out, stats), crop=args.img_size)
 
     workers = args.workers if args.workers is not None else max(0, min(4, (os.cpu_count() or 1) - 1))
     per_rank_batch = args.batch_size // d.world
@@ -245,36 +410,16 @@ def train(args: argparse.Namespace, d: Distributed) -> int:
         # A last batch of one image would break BatchNorm's batch statistics.
         drop_last=len(train_set) // d.world % per_rank_batch == 1)
 
-    model = EffLoc(args.variant, img_size=args.img_size, dropout=args.dropout)
-    init = "from scratch"
-    if args.init_backbone:
-        init = load_backbone(model, args.init_backbone)
     criterion = EffLocLoss(args.alpha, args.beta, learn_weights=not args.no_learn_weights)
     objective = Objective(model, criterion).to(device)
     optimizer = torch.optim.AdamW([
         {"params": model.parameters()},
         {"params": criterion.parameters(), "weight_decay": 0.0},
     ], lr=args.lr, weight_decay=args.weight_decay)
-    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=args.epochs)
-    scaler = torch.amp.GradScaler("cuda", enabled=use_amp and amp_dtype == torch.float16)
-
-    start_epoch, best = 1, math.inf
-    last = out / "last.pth"
-    if args.resume:
-        if not last.is_file():
-            raise SystemExit(f"{last}: nothing to resume from")
-        ckpt = torch.load(last, map_location="cpu", weights_only=True)
-        planned = ckpt["config"]["epochs"]
-        if planned != args.epochs:
-            # The cosine schedule is fixed by the epoch count the run started with.
-            raise SystemExit(f"{last}: this run's schedule spans {planned} epochs; resume with --epochs {planned}")
-        model.load_state_dict(ckpt["model_state_dict"])
-        criterion.load_state_dict(ckpt["criterion"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-        scaler.load_state_dict(ckpt["scaler"])
-        start_epoch, best = ckpt["effloc"]["epoch"] + 1, ckpt["best_val_median_m"]
-        init = f"resumed from {last} (epoch {start_epoch - 1})"
+    steps_per_epoch = len(loader)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda step: lr_factor(step, args.epochs, steps_per_epoch, args.schedule, args.warmup_epochs))
+    scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
     wrapped = nn.parallel.DistributedDataParallel(objective, device_ids=[device.index] if device.type == "cuda"
                                                   else None) if d.enabled else objective
 
@@ -283,101 +428,148 @@ def train(args: argparse.Namespace, d: Distributed) -> int:
             "pose_stats": {"mean": stats.as_lists()[0], "std": stats.as_lists()[1]}, "format": args.format,
             "data": str(args.data)}
     config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
-    if d.main and not args.resume:
+    run = Run(args, d, device, amp_dtype, out, stats, held_out, train_set, val_set, loader, sampler, generator,
+              model, criterion, wrapped, optimizer, scheduler, scaler, info, config)
+    if args.resume:
+        init = resume(run)
+    elif d.main:
         (out / "config.json").write_text(json.dumps({**config, "world_size": d.world, "device": str(device),
-                                                     "amp": str(amp_dtype) if use_amp else "off",
+                                                     "amp": str(amp_dtype) if amp_dtype else "off",
                                                      "init": init}, indent=2) + "\n")
     log_path = out / "train_log.csv"
     if d.main and (not args.resume or not log_path.is_file()):
         with open(log_path, "w", newline="") as f:
             csv.writer(f, lineterminator="\n").writerow(LOG_COLUMNS)
+    log(d, f"recipe {describe(args.recipe)}; as run: alpha {args.alpha:g} / beta {args.beta:g}, lr {args.lr:g} "
+           f"({args.schedule} cosine), dropout {args.dropout:g}")
     log(d, f"EffLoc {args.variant} {init} on {device}{' x' + str(d.world) if d.enabled else ''}"
-           f"{', ' + str(amp_dtype).removeprefix('torch.') + ' autocast' if use_amp else ''}: "
-           f"{len(train_set)} training / {len(val_set)} validation images, batch {args.batch_size}, "
-           f"epochs {start_epoch}..{args.epochs}, color jitter {jitter or 'off'}")
+           f"{', ' + str(amp_dtype).removeprefix('torch.') + ' autocast' if amp_dtype else ''}: "
+           f"{len(train_set)} training / {len(val_set)} validation images ({args.validate_on} split), "
+           f"batch {args.batch_size}, epochs {run.start_epoch}..{args.epochs}, color jitter {jitter or 'off'}")
+    return run
 
-    def checkpoint(epoch: int) -> dict:
-        return {"model_state_dict": model.state_dict(), "criterion": criterion.state_dict(),
-                "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                "scaler": scaler.state_dict(), "best_val_median_m": best, "config": config,
-                "effloc": {**info, "epoch": epoch}}
 
+def resume(run: Run) -> str:
+    """Continues from last.pth: weights, loss weights, optimiser, schedule and the best so far."""
+    if not run.last.is_file():
+        raise SystemExit(f"{run.last}: nothing to resume from")
+    ckpt = torch.load(run.last, map_location="cpu", weights_only=True)
+    planned = ckpt["config"]["epochs"]
+    if planned != run.args.epochs:
+        # The cosine schedule is fixed by the epoch count the run started with.
+        raise SystemExit(f"{run.last}: this run's schedule spans {planned} epochs; resume with --epochs {planned}")
+    run.model.load_state_dict(ckpt["model_state_dict"])
+    run.criterion.load_state_dict(ckpt["criterion"])
+    run.optimizer.load_state_dict(ckpt["optimizer"])
+    run.scheduler.load_state_dict(ckpt["scheduler"])
+    run.scaler.load_state_dict(ckpt["scaler"])
+    run.start_epoch, run.best = ckpt["effloc"]["epoch"] + 1, ckpt["best_val_median_m"]
+    return f"resumed from {run.last} (epoch {run.start_epoch - 1})"
+
+
+def train_one_epoch(run: Run, epoch: int) -> dict:
+    """One pass over the training set; the log row's training columns."""
     from tqdm import tqdm
 
-    final_epoch = min(args.epochs, args.stop_after or args.epochs)
-    for epoch in range(start_epoch, final_epoch + 1):
-        # Every random choice of an epoch (order, crops, jitter, dropout) follows from
-        # (seed, epoch) alone, so --resume continues exactly where the run stopped.
-        torch.manual_seed(args.seed * 100_003 + epoch)
-        generator.manual_seed(args.seed * 100_003 + epoch)
-        if sampler is not None:
-            sampler.set_epoch(epoch)
-        wrapped.train()
-        started = time.perf_counter()
-        total, seen = 0.0, 0
-        bar = tqdm(loader, desc=f"epoch {epoch}/{args.epochs}", unit="batch", leave=False, disable=not progress,
-                   file=sys.stderr)
-        for x, target in bar:
-            x, target = x.to(device, non_blocking=True), target.to(device, non_blocking=True)
-            autocast = torch.autocast(device.type, dtype=amp_dtype) if use_amp else nullcontext()
-            with autocast:
-                loss = wrapped(x, target)
-            optimizer.zero_grad(set_to_none=True)
-            scaler.scale(loss).backward()
-            scaler.step(optimizer)
-            scaler.update()
-            total += loss.item() * len(x)
-            seen += len(x)
-            bar.set_postfix(loss=f"{total / seen:.3f}")
-        bar.close()
-        seconds = time.perf_counter() - started
-        lr = optimizer.param_groups[0]["lr"]
-        scheduler.step()
-        loss_mean = torch.tensor([total, seen], dtype=torch.float64)
-        if d.enabled:
-            dist.all_reduce(loss_mean)
-        row = {"epoch": epoch, "lr": f"{lr:.6g}", "loss": f"{loss_mean[0] / loss_mean[1]:.5f}",
-               "alpha": f"{criterion.alpha.item():.4f}", "beta": f"{criterion.beta.item():.4f}",
-               "images_per_s": f"{float(loss_mean[1]) / seconds:.1f}", "epoch_seconds": f"{seconds:.1f}"}
-        validate = args.val_every > 0 and (epoch % args.val_every == 0 or epoch == args.epochs)
-        if d.main:
-            message = f"epoch {epoch}: loss {row['loss']}, {row['images_per_s']} img/s"
-            if validate:
-                model.eval()
-                raw = predict(lambda b: model(b.to(device)).float().detach().cpu().numpy(), val_set, per_rank_batch)
-                s = summarize(*pose_errors(*poses_from_output(torch.from_numpy(raw), stats), scene.test))
-                row.update({k: f"{s[k.removeprefix('val_')]:.4f}" for k in LOG_COLUMNS if k.startswith("val_")})
-                message += f", validation median {s['median_m']:.3f} m / {s['median_deg']:.2f} deg"
-                if s["median_m"] < best:
-                    best = s["median_m"]
-                    torch.save(checkpoint(epoch), out / "best.pth")
-            with open(log_path, "a", newline="") as f:
-                csv.writer(f, lineterminator="\n").writerow([row.get(k, "") for k in LOG_COLUMNS])
-            torch.save(checkpoint(epoch), out / "last.pth.partial")
-            os.replace(out / "last.pth.partial", last)  # never a half-written last.pth
-            if args.save_every and epoch % args.save_every == 0:
-                torch.save(checkpoint(epoch), out / f"epoch_{epoch:03d}.pth")
-            log(d, message)
-        d.barrier()
+    args = run.args
+    # Every random choice of an epoch (order, crops, jitter, dropout) follows from
+    # (seed, epoch) alone, so --resume continues exactly where the run stopped.
+    torch.manual_seed(args.seed * 100_003 + epoch)
+    run.generator.manual_seed(args.seed * 100_003 + epoch)
+    if run.sampler is not None:
+        run.sampler.set_epoch(epoch)
+    run.wrapped.train()
+    lr = run.optimizer.param_groups[0]["lr"]  # this epoch's first step's (the whole epoch's, per epoch)
+    started = time.perf_counter()
+    total, seen = 0.0, 0
+    bar = tqdm(run.loader, desc=f"epoch {epoch}/{args.epochs}", unit="batch", leave=False, disable=not run.progress,
+               file=sys.stderr)
+    for x, target in bar:
+        x, target = x.to(run.device, non_blocking=True), target.to(run.device, non_blocking=True)
+        autocast = torch.autocast(run.device.type, dtype=run.amp_dtype) if run.amp_dtype else nullcontext()
+        with autocast:
+            loss = run.wrapped(x, target)
+        run.optimizer.zero_grad(set_to_none=True)
+        run.scaler.scale(loss).backward()
+        run.scaler.step(run.optimizer)
+        run.scaler.update()
+        run.scheduler.step()
+        total += loss.item() * len(x)
+        seen += len(x)
+        bar.set_postfix(loss=f"{total / seen:.3f}")
+    bar.close()
+    seconds = time.perf_counter() - started
+    loss_sum = torch.tensor([total, seen], dtype=torch.float64)
+    if run.d.enabled:
+        dist.all_reduce(loss_sum)
+    return {"epoch": epoch, "lr": f"{lr:.6g}", "loss": f"{loss_sum[0] / loss_sum[1]:.5f}",
+            "alpha": f"{run.criterion.alpha.item():.4f}", "beta": f"{run.criterion.beta.item():.4f}",
+            "images_per_s": f"{float(loss_sum[1]) / seconds:.1f}", "epoch_seconds": f"{seconds:.1f}"}
 
+
+def validate(run: Run) -> dict:
+    """Median and mean errors on the held-out split, in float32."""
+    run.model.eval()
+    raw = predict(lambda b: run.model(b.to(run.device)).float().detach().cpu().numpy(), run.val_set,
+                  run.args.batch_size // run.d.world)
+    return summarize(*pose_errors(*poses_from_output(torch.from_numpy(raw), run.stats), run.held_out))
+
+
+def save_checkpoints(run: Run, epoch: int, improved: bool) -> None:
+    """last.pth every epoch (atomically), best.pth when validation improved, epoch_NNN.pth
+    every --save-every."""
+    state = run.checkpoint(epoch)
+    if improved:
+        torch.save(state, run.out / "best.pth")
+    torch.save(state, run.out / "last.pth.partial")
+    os.replace(run.out / "last.pth.partial", run.last)  # never a half-written last.pth
+    if run.args.save_every and epoch % run.args.save_every == 0:
+        torch.save(state, run.out / f"epoch_{epoch:03d}.pth")
+
+
+def finish(run: Run, final_epoch: int) -> None:
+    """summary.json, with every rank's digest of the final weights."""
+    d = run.d
     digests = [None] * d.world
     if d.enabled:
         # Parameters agree by construction (averaged gradients); BatchNorm statistics
         # are rank 0's broadcast at each forward, then updated locally by it, so take
         # rank 0's, as DDP would at the next step, and as every checkpoint holds.
-        for buffer in model.buffers():
+        for buffer in run.model.buffers():
             dist.broadcast(buffer.data, 0)
-        digest = weights_digest(model)
+        digest = weights_digest(run.model)
         dist.all_gather_object(digests, digest)
     else:
-        digest = weights_digest(model)
+        digest = weights_digest(run.model)
         digests = [digest]
     if d.main:
-        summary = {"epochs": args.epochs, "last_epoch": final_epoch, "best_val_median_m": best,
+        summary = {"epochs": run.args.epochs, "last_epoch": final_epoch, "best_val_median_m": run.best,
                    "final_weights_digest": digest, "rank_weight_digests": digests, "world_size": d.world,
-                   "last": str(last)}
-        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        log(d, f"done: {out} (best validation median {best:.3f} m)")
+                   "last": str(run.last)}
+        (run.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        log(d, f"done: {run.out} (best validation median {run.best:.3f} m)")
+
+
+def train(args: argparse.Namespace, d: Distributed) -> int:
+    run = setup(args, d)
+    final_epoch = min(args.epochs, args.stop_after or args.epochs)
+    for epoch in range(run.start_epoch, final_epoch + 1):
+        row = train_one_epoch(run, epoch)
+        if d.main:
+            message = f"epoch {epoch}: loss {row['loss']}, {row['images_per_s']} img/s"
+            improved = False
+            if args.val_every > 0 and (epoch % args.val_every == 0 or epoch == args.epochs):
+                s = validate(run)
+                row.update({k: f"{s[k.removeprefix('val_')]:.4f}" for k in LOG_COLUMNS if k.startswith("val_")})
+                message += f", validation median {s['median_m']:.3f} m / {s['median_deg']:.2f} deg"
+                improved = s["median_m"] < run.best
+                run.best = min(run.best, s["median_m"])
+            with open(run.out / "train_log.csv", "a", newline="") as f:
+                csv.writer(f, lineterminator="\n").writerow([row.get(k, "") for k in LOG_COLUMNS])
+            save_checkpoints(run, epoch, improved)
+            log(d, message)
+        d.barrier()
+    finish(run, final_epoch)
     return 0
 
 

@@ -22,12 +22,11 @@ from effloc.train import main as train_main
 
 ROOT = Path(__file__).resolve().parents[2]
 BINARY = ROOT / "target/release/effloc"
-# `tiny` (0.34 M parameters) with AtLoc-like equal loss weights, light dropout and a
-# higher rate: it learns orientation well in a minute; its position plateaus near
-# 0.7x the mean pose (capacity: a 64-d pooled feature), which is what it is asked.
+# `tiny` (0.34 M parameters) with the recipe every user gets (`--recipe effloc`, the
+# default): no flag but the variant. Its position plateaus well above the full net's
+# (capacity: a 64-d pooled feature); what it is asked is what the defaults promise.
 EPOCHS = 60
-TINY_RECIPE = ["--variant", "tiny", "--batch-size", "16", "--alpha", "-3", "--beta", "-3", "--dropout", "0.1",
-               "--lr", "3e-3", "--no-color-jitter"]
+TINY_RECIPE = ["--variant", "tiny"]
 
 
 @pytest.fixture(scope="module")
@@ -76,6 +75,9 @@ def test_the_log_and_checkpoints_are_written(learned):
     for name in ("last.pth", "best.pth", "epoch_020.pth", "epoch_060.pth", "pose_stats.txt", "config.json",
                  "summary.json"):
         assert (run / name).is_file(), name
+    # The defaults users get; validation (and best.pth) on the validation walk, not on test.
+    config = json.loads((run / "config.json").read_text())
+    assert (config["recipe"], config["alpha"], config["beta"], config["validate_on"]) == ("effloc", 0.0, -3.0, "val")
 
 
 def test_the_onnx_export_evaluates_like_the_checkpoint(learned):

@@ -54,6 +54,24 @@ def test_validation_walks_leave_train_and_test_as_they_were(tmp_path):
         render_dataset(tmp_path / "c", "cambridge", seed=5, val_frames=2, **SMALL)
 
 
+def test_a_scene_without_a_validation_split_holds_out_the_tail_of_every_training_walk(tmp_path):
+    render_dataset(tmp_path / "plain", "7scenes", seed=5, **SMALL)
+    whole = read_dataset("7scenes", tmp_path / "plain")
+    held = read_dataset("7scenes", tmp_path / "plain", val_fraction=0.25)
+    for sequence in whole.sequences("train"):
+        frames = [f.name for f in whole.train if f.sequence == sequence]
+        n = round(len(frames) * 0.25)
+        assert [f.name for f in held.val if f.sequence == sequence] == frames[-n:]
+        assert [f.name for f in held.train if f.sequence == sequence] == frames[:-n]
+    assert [f.name for f in held.test] == [f.name for f in whole.test]  # the test split untouched
+    assert any("last 25%" in note for note in held.notes)
+    # A layout's own validation split (or --val-sequences) is kept as it is.
+    info = render_dataset(tmp_path / "val", "7scenes", seed=5, val_frames=4, val_walks=1, **SMALL)
+    assert len(read_dataset("7scenes", tmp_path / "val", val_fraction=0.25).val) == info["val_frames"]
+    with pytest.raises(Exception, match="between 0 and 1"):
+        read_dataset("7scenes", tmp_path / "plain", val_fraction=1.5)
+
+
 def test_every_view_is_textured_and_different_poses_look_different():
     room = Room(0)
     camera = Camera(160, 120, 131.25, 131.25)

@@ -80,6 +80,24 @@ class Scene:
         self.train = [f for f in self.train if f.sequence not in chosen]
         return self
 
+    def hold_out_tails(self, fraction: float) -> "Scene":
+        """The last `fraction` of every training sequence becomes the validation split:
+        contiguous tails, so held-out frames are not the neighbours of training frames
+        on both sides, as every k-th frame would be."""
+        if not 0.0 < fraction < 1.0:
+            raise DatasetError(f"--val-fraction {fraction:g}: must lie between 0 and 1")
+        keep, held = [], []
+        for sequence in self.sequences("train"):
+            frames = [f for f in self.train if f.sequence == sequence]
+            n = int(round(len(frames) * fraction))
+            n = min(n, len(frames) - 1)  # every sequence keeps training frames
+            keep += frames[:len(frames) - n]
+            held += frames[len(frames) - n:]
+        self.train, self.val = keep, self.val + held
+        self.notes.append(f"validation: the last {fraction:.0%} of every training sequence ({len(held)} frames), "
+                          f"held out from training (no validation split in the layout; --val-sequences picks one)")
+        return self
+
     def sequences(self, split: str) -> list[str]:
         """Sequence names in order of first appearance."""
         return list(dict.fromkeys(f.sequence for f in self.split(split)))

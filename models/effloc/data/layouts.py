@@ -26,16 +26,22 @@ def layout(fmt: str):
 
 def read_dataset(fmt: str, root: str | Path, **options) -> Scene:
     """The scene in `root`; `val_sequences` (any layout) moves those training sequences
-    to the validation split."""
+    to the validation split; where there is still none, `val_fraction` holds out the
+    tail of every training sequence."""
     root = Path(root)
     if not root.is_dir():
         raise DatasetError(f"{root}: dataset folder does not exist")
     options = {k: v for k, v in options.items() if v is not None}
     val_sequences = options.pop("val_sequences", None)
+    val_fraction = options.pop("val_fraction", None)
     if options and fmt != robotcar.NAME:
         raise DatasetError(f"{', '.join(options)}: only the robotcar format takes these options")
     scene = layout(fmt).read(root, **options)
-    return scene.hold_out(val_sequences) if val_sequences else scene
+    if val_sequences:
+        scene.hold_out(val_sequences)
+    if val_fraction and not scene.val:
+        scene.hold_out_tails(val_fraction)
+    return scene
 
 
 def write_dataset(fmt: str, root: str | Path, train: list[Frame], test: list[Frame], camera=None,
@@ -60,6 +66,9 @@ def add_dataset_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--val-sequences", type=_drives, metavar="SEQ,SEQ",
                         help="hold these training sequences out as the validation split (default: the "
                              "layout's own, e.g. 7-Scenes' ValSplit.txt, which the synthetic room writes)")
+    parser.add_argument("--val-fraction", type=float, default=0.1, metavar="F",
+                        help="where the scene has no validation split (and no --val-sequences), hold out the last "
+                             "F of every training sequence for it (default: 0.1; 0: none)")
     group = parser.add_argument_group("RobotCar (--format robotcar)")
     group.add_argument("--robotcar-split", choices=sorted(robotcar.SPLITS),
                        help="a named split: loop, full (the paper's Table II), mapnet-loop, mapnet-full "
@@ -72,5 +81,5 @@ def add_dataset_options(parser: argparse.ArgumentParser) -> None:
 
 
 def dataset_options(args: argparse.Namespace) -> dict:
-    return {"val_sequences": args.val_sequences, "split": args.robotcar_split, "train_sequences": args.train_drives,
+    return {"val_sequences": args.val_sequences, "val_fraction": args.val_fraction, "split": args.robotcar_split, "train_sequences": args.train_drives,
             "test_sequences": args.test_drives, "poses": args.robotcar_poses}

@@ -1,0 +1,51 @@
+"""Training recipes: the hyper-parameters `effloc.train` starts from.
+
+`effloc` is the default, chosen by measurement (`python -m effloc.ablation`, its table in
+models/RESULTS.md): the paper's recipe with AtLoc's initial loss weights (alpha = 0,
+beta = -3), batch 32 and no ColorJitter. The paper's initial weights (alpha = -5,
+beta = -1) weigh position 55:1 over rotation (e^5 / e^1), and the learnable weights
+move too slowly to correct that in any budget short of the paper's 340 epochs: a short
+run learns position and barely learns rotation.
+
+`paper` is shared/paper/effloc.tex's Implementation details, exactly: 340 epochs, AdamW,
+lr 1e-3 with a per-epoch cosine schedule, weight decay 3.5e-2, batch 64, dropout 0.5,
+alpha = -5, beta = -1, ColorJitter(0.7, 0.7, 0.7, 0.5).
+
+A flag given on the command line always wins over the recipe.
+"""
+
+from __future__ import annotations
+
+PAPER = {
+    "epochs": 340,
+    "batch_size": 64,
+    "lr": 1e-3,
+    "weight_decay": 3.5e-2,
+    "dropout": 0.5,
+    "alpha": -5.0,
+    "beta": -1.0,
+    "color_jitter": [0.7, 0.7, 0.7, 0.5],
+    "schedule": "epoch",
+    "warmup_epochs": 0,
+}
+
+EFFLOC = {
+    **PAPER,
+    "alpha": 0.0,
+    "beta": -3.0,
+    "batch_size": 32,
+    # The paper jitters colour for RobotCar's weather and daylight; a scene whose light
+    # does not change gains nothing from it (ablation) and learns slower. --color-jitter
+    # turns it back on.
+    "color_jitter": None,
+}
+
+RECIPES = {"effloc": EFFLOC, "paper": PAPER}
+
+
+def describe(name: str) -> str:
+    r = RECIPES[name]
+    jitter = "ColorJitter" + str(tuple(r["color_jitter"])) if r["color_jitter"] else "no ColorJitter"
+    return (f"{name}: alpha {r['alpha']:g} / beta {r['beta']:g}, batch {r['batch_size']}, lr {r['lr']:g} "
+            f"({r['schedule']} cosine{', warm-up ' + str(r['warmup_epochs']) + ' epochs' if r['warmup_epochs'] else ''}), "
+            f"dropout {r['dropout']:g}, {jitter}, {r['epochs']} epochs")
