@@ -57,9 +57,11 @@ ROWS = {r.name: r for r in ABLATION}
 DEFAULT_ROWS = ["paper", "no-jitter", "atloc-start", "effloc"]
 
 
-def run_one(row: Row, data: Path, fmt: str, seed: int, args: argparse.Namespace, threads: int) -> dict:
+def run_one(row: Row, data: Path, fmt: str, seed: int, args: argparse.Namespace, threads: int) -> dict | None:
     run = args.out / data.name / row.name / f"seed{seed}"
     result = run / "eval-test" / "results.json"
+    if not result.is_file() and args.table_only:
+        return None
     if not result.is_file():
         env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
         train = [sys.executable, "-m", "effloc.train", "--format", fmt, "--data", str(data), "--out", str(run),
@@ -100,6 +102,9 @@ def table(runs: list[dict], rows: list[Row], scenes: list[str], seeds: list[int]
         for s in scenes:
             got = [r for r in runs if r["row"] == row.name and r["scene"] == s]
             got.sort(key=lambda r: r["seed"])
+            if not got:
+                cells += ["not run", "", "", ""]
+                continue
             m = [r["effloc"]["median_m"] for r in got]
             deg = [r["effloc"]["median_deg"] for r in got]
             base, retrieval = got[0]["mean_pose"], got[0]["retrieval"]
@@ -157,6 +162,8 @@ def main(argv: list[str] | None = None) -> int:
                    help=f"which rows (default: {' '.join(DEFAULT_ROWS)}); all: {' '.join(ROWS)}")
     p.add_argument("--val-every", type=int, default=5)
     p.add_argument("--jobs", type=int, default=1, help="runs trained at once (each with cores / jobs threads)")
+    p.add_argument("--table-only", action="store_true",
+                   help="train nothing: the table and figure of the runs already in OUT (the others: 'not run')")
     args = p.parse_args(argv)
     for data in args.data:
         if not data.is_dir():
@@ -169,11 +176,11 @@ def main(argv: list[str] | None = None) -> int:
           file=sys.stderr, flush=True)
     with ThreadPoolExecutor(args.jobs) as pool:
         try:
-            runs = list(pool.map(lambda job: run_one(*job[:2], args.format, job[2], args, threads), plan))
+            runs = [r for r in pool.map(lambda job: run_one(*job[:2], args.format, job[2], args, threads), plan) if r]
         except RuntimeError as e:
             print(f"error: {e}", file=sys.stderr)
             return 1
-    scenes = [d.name for d in args.data]
+    scenes = [d.name for d in args.data if any(r["scene"] == d.name for r in runs)]
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps({"variant": args.variant, "epochs": args.epochs,
                                                        "seeds": args.seeds, "runs": runs}, indent=2) + "\n")

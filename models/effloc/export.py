@@ -251,7 +251,8 @@ def main(argv: list[str] | None = None) -> int:
                       scene=args.scene, name=args.name, img_size=args.img_size, resize=args.resize,
                       seed=args.seed, exporter=args.exporter)
         try:
-            scene = read_dataset(args.format, args.calibration, **dataset_options(args))
+            # Calibration wants the scene's images, not a validation split: none held out.
+            scene = read_dataset(args.format, args.calibration, **{**dataset_options(args), "val_fraction": None})
         except DatasetError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2

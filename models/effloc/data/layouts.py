@@ -61,14 +61,16 @@ def _drives(text: str) -> list[str]:
     return [s for s in text.split(",") if s]
 
 
-def add_dataset_options(parser: argparse.ArgumentParser) -> None:
-    """The readers' options (validation split; RobotCar's), for every command that reads a dataset."""
+def add_dataset_options(parser: argparse.ArgumentParser, val_fraction: float | None = 0.1) -> None:
+    """The readers' options (validation split; RobotCar's), for every command that reads a
+    dataset. Commands that look at a dataset as it is (`effloc.data`) pass val_fraction=None:
+    no training frames held out unless asked."""
     parser.add_argument("--val-sequences", type=_drives, metavar="SEQ,SEQ",
                         help="hold these training sequences out as the validation split (default: the "
                              "layout's own, e.g. 7-Scenes' ValSplit.txt, which the synthetic room writes)")
-    parser.add_argument("--val-fraction", type=float, default=0.1, metavar="F",
+    parser.add_argument("--val-fraction", type=float, default=val_fraction, metavar="F",
                         help="where the scene has no validation split (and no --val-sequences), hold out the last "
-                             "F of every training sequence for it (default: 0.1; 0: none)")
+                             f"F of every training sequence for it (default: {val_fraction or 'none'}; 0: none)")
     group = parser.add_argument_group("RobotCar (--format robotcar)")
     group.add_argument("--robotcar-split", choices=sorted(robotcar.SPLITS),
                        help="a named split: loop, full (the paper's Table II), mapnet-loop, mapnet-full "
