@@ -1,11 +1,13 @@
 """Training recipes: the hyper-parameters `effloc.train` starts from.
 
-`effloc` is the default, chosen by measurement (`python -m effloc.ablation`, its table in
-models/RESULTS.md): the paper's recipe with AtLoc's initial loss weights (alpha = 0,
+`effloc` is the default: the paper's recipe with AtLoc's initial loss weights (alpha = 0,
 beta = -3), batch 32 and no ColorJitter. The paper's initial weights (alpha = -5,
 beta = -1) weigh position 55:1 over rotation (e^5 / e^1), and the learnable weights
 move too slowly to correct that in any budget short of the paper's 340 epochs: a short
-run learns position and barely learns rotation.
+run learns position and barely learns rotation. Measured so far (`python -m
+effloc.ablation`, models/RESULTS.md "Training defaults"): `tiny`, 25 epochs, two rooms
+x two seeds: rotation 0.2x the mean training pose's error with `effloc`, ~1x (nothing
+learnt) with `paper`; the full EffLoc's rows are still to run.
 
 `paper` is shared/paper/effloc.tex's Implementation details, exactly: 340 epochs, AdamW,
 lr 1e-3 with a per-epoch cosine schedule, weight decay 3.5e-2, batch 64, dropout 0.5,
@@ -48,4 +50,4 @@ def describe(name: str) -> str:
     jitter = "ColorJitter" + str(tuple(r["color_jitter"])) if r["color_jitter"] else "no ColorJitter"
     return (f"{name}: alpha {r['alpha']:g} / beta {r['beta']:g}, batch {r['batch_size']}, lr {r['lr']:g} "
             f"({r['schedule']} cosine{', warm-up ' + str(r['warmup_epochs']) + ' epochs' if r['warmup_epochs'] else ''}), "
-            f"dropout {r['dropout']:g}, {jitter}, {r['epochs']} epochs")
+            f"dropout {r['dropout']:g}, {jitter}")

@@ -4,7 +4,7 @@
                            [--recipe effloc|paper] [--epochs N] [--from-scratch] [--resume]
 
 Recipes (effloc/recipes.py; any flag given wins over the recipe):
-- `effloc` (default), chosen by measurement (`python -m effloc.ablation`, models/RESULTS.md):
+- `effloc` (default; `python -m effloc.ablation` measures it, models/RESULTS.md "Training defaults"):
   AdamW, lr 1e-3 cosine per epoch, weight decay 3.5e-2, dropout 0.5, 340 epochs, batch
   32, the eq. 7 loss with learnable weights starting at AtLoc's alpha = 0, beta = -3,
   no ColorJitter.
