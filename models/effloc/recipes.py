@@ -48,6 +48,6 @@ RECIPES = {"effloc": EFFLOC, "paper": PAPER}
 def describe(name: str) -> str:
     r = RECIPES[name]
     jitter = "ColorJitter" + str(tuple(r["color_jitter"])) if r["color_jitter"] else "no ColorJitter"
+    warmup = f", warm-up {r['warmup_epochs']} epochs" if r["warmup_epochs"] else ""
     return (f"{name}: alpha {r['alpha']:g} / beta {r['beta']:g}, batch {r['batch_size']}, lr {r['lr']:g} "
-            f"({r['schedule']} cosine{', warm-up ' + str(r['warmup_epochs']) + ' epochs' if r['warmup_epochs'] else ''}), "
-            f"dropout {r['dropout']:g}, {jitter}")
+            f"({r['schedule']} cosine{warmup}), dropout {r['dropout']:g}, {jitter}")

@@ -244,8 +244,9 @@ def initialise_backbone(model: EffLoc, args: argparse.Namespace) -> str:
                                      pretrained_cfg_overlay=overlay)
     except Exception as e:  # the hub's, torch.load's and timm's errors: all mean "not here"
         if overlay:
+            first_line = str(e).strip().splitlines()[0][:160] if str(e).strip() else ""
             raise InitError(f"--init-backbone {args.init_backbone}: not a timm checkpoint of {timm_name} "
-                            f"({type(e).__name__}{': ' + str(e).strip().splitlines()[0][:160] if str(e).strip() else ''})") from None
+                            f"({type(e).__name__}{': ' + first_line if first_line else ''})") from None
         raise InitError(f"ImageNet weights for {timm_name} cannot be downloaded here ({type(e).__name__}); "
                         f"fetch them where there is a network (timm.create_model('{timm_name}', pretrained=True) "
                         f"caches them) and pass --init-backbone FILE, or train --from-scratch") from None

@@ -83,5 +83,5 @@ def add_dataset_options(parser: argparse.ArgumentParser, val_fraction: float | N
 
 
 def dataset_options(args: argparse.Namespace) -> dict:
-    return {"val_sequences": args.val_sequences, "val_fraction": args.val_fraction, "split": args.robotcar_split, "train_sequences": args.train_drives,
-            "test_sequences": args.test_drives, "poses": args.robotcar_poses}
+    return {"val_sequences": args.val_sequences, "val_fraction": args.val_fraction, "split": args.robotcar_split,
+            "train_sequences": args.train_drives, "test_sequences": args.test_drives, "poses": args.robotcar_poses}
