@@ -63,7 +63,7 @@ def run_one(row: Row, data: Path, fmt: str, seed: int, args: argparse.Namespace,
     result = run / "eval-test" / "results.json"
     if not result.is_file() and args.table_only:
         return None
-    if not result.is_file():
+    if not result.is_file():  # else trained and evaluated before: an interrupted ablation goes on
         env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
         train = [sys.executable, "-m", "effloc.train", "--format", fmt, "--data", str(data), "--out", str(run),
                  "--variant", args.variant, "--epochs", str(args.epochs), "--seed", str(seed), "--from-scratch",
@@ -90,9 +90,11 @@ def run_one(row: Row, data: Path, fmt: str, seed: int, args: argparse.Namespace,
 
 
 def table(runs: list[dict], rows: list[Row], scenes: list[str], seeds: list[int]) -> str:
+    def mean(values: list[float]) -> float:
+        return sum(values) / len(values)
+
     def cell(values: list[float], unit: str, fmt: str) -> str:
-        mean = sum(values) / len(values)
-        return f"{mean:{fmt}}{unit} ({' / '.join(f'{v:{fmt}}' for v in values)})"
+        return f"{mean(values):{fmt}}{unit} ({' / '.join(f'{v:{fmt}}' for v in values)})"
 
     head = ["recipe", "change"]
     for s in scenes:
@@ -109,7 +111,7 @@ def table(runs: list[dict], rows: list[Row], scenes: list[str], seeds: list[int]
             m = [r["effloc"]["median_m"] for r in got]
             deg = [r["effloc"]["median_deg"] for r in got]
             base, retrieval = got[0]["mean_pose"], got[0]["retrieval"]
-            mm, md = sum(m) / len(m), sum(deg) / len(deg)
+            mm, md = mean(m), mean(deg)
             cells += [cell(m, " m", ".2f"), cell(deg, "°", ".1f"),
                       f"{mm / base['median_m']:.2f} / {md / base['median_deg']:.2f}",
                       f"{mm / retrieval['median_m']:.2f} / {md / retrieval['median_deg']:.2f}"]
