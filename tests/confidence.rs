@@ -52,8 +52,13 @@ fn indexed(extra: &[&str]) -> Server {
     Server::start_with(&args)
 }
 
+/// The service (ONNX Runtime) and the evaluation (PyTorch) compute the descriptor in
+/// fp32 with different kernels, and ONNX Runtime picks its kernels by CPU: on an AMD
+/// EPYC the largest difference from the golden was 1.16e-6 of the value (an expected
+/// rotation error of 51.49996 vs 51.49990 deg), where the machines CI passed on stayed
+/// under 1e-6. 1e-5 leaves room for other CPUs and still catches any real change.
 fn close(a: f64, b: f64) -> bool {
-    (a - b).abs() <= 1e-6 * b.abs().max(1e-3)
+    (a - b).abs() <= 1e-5 * b.abs().max(1e-3)
 }
 
 #[tokio::test]
