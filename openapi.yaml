@@ -250,7 +250,7 @@ components:
         application/json:
           schema: {$ref: "#/components/schemas/Error"}
     BodyTimeout:
-      description: The body did not arrive within --request-timeout-ms (body_timeout)
+      description: The body did not arrive within --request-timeout-ms (body_timeout), or fell below --min-upload-rate after its first second (body_too_slow)
       content:
         application/json:
           schema: {$ref: "#/components/schemas/Error"}
@@ -265,7 +265,7 @@ components:
         application/json:
           schema: {$ref: "#/components/schemas/Error"}
     ImageUnprocessable:
-      description: "Shorter side under --min-image-side (image_too_small) or more than --max-pixels pixels, checked from the header before decoding (image_too_large); or, on a server run with --refuse-out-of-scene, a frame that does not look like the scene (out_of_scene, with `error.confidence`)"
+      description: "Shorter side under --min-image-side (image_too_small) or more than --max-pixels pixels, checked from the header before decoding (image_too_large); a longer side over 10 times the shorter (image_too_elongated); or, on a server run with --refuse-out-of-scene, a frame that does not look like the scene (out_of_scene, with `error.confidence`)"
       content:
         application/json:
           schema: {$ref: "#/components/schemas/Error"}

@@ -152,6 +152,10 @@ pub struct EngineArgs {
     /// quarter of the memory limit (the container's cgroup limit, else the machine's).
     #[arg(long, env = "EFFLOC_MAX_INFLIGHT_BYTES")]
     pub max_inflight_bytes: Option<usize>,
+    /// Largest model file loaded; larger ones are refused (the scene reports the error)
+    /// before they are read. A model folder also refuses links that lead outside it.
+    #[arg(long, env = "EFFLOC_MAX_MODEL_BYTES", default_value_t = 1 << 30)]
+    pub max_model_bytes: u64,
     /// Time a request may take from arrival to answer.
     #[arg(long, env = "EFFLOC_REQUEST_TIMEOUT_MS", default_value_t = 10_000)]
     pub request_timeout_ms: u64,
@@ -178,7 +182,7 @@ pub struct ServeArgs {
     pub grpc_addr: SocketAddr,
     /// A second HTTP listen address for /metrics and the admin routes (then no longer
     /// on --addr), e.g. 127.0.0.1:9090 or a port only the cluster reaches. The probes
-    /// and GET /v1/models answer on both.
+    /// and GET /v1/models answer on both (there behind the admin token, when set).
     #[arg(long, env = "EFFLOC_ADMIN_ADDR")]
     pub admin_addr: Option<SocketAddr>,
     /// File holding the bearer token the relocalization API (HTTP and gRPC) then
@@ -186,15 +190,49 @@ pub struct ServeArgs {
     /// ingress.
     #[arg(long, env = "EFFLOC_API_TOKEN_FILE")]
     pub api_token_file: Option<PathBuf>,
-    /// HTTP connections open at once (each listener); at the cap new ones wait in the
-    /// kernel's backlog until one closes.
+    /// Connections open at once, on each listener (HTTP, admin, gRPC); at the cap new
+    /// ones wait in the kernel's backlog until one closes.
     #[arg(long, env = "EFFLOC_MAX_CONNECTIONS", default_value_t = 1024)]
     pub max_connections: usize,
     /// Time a client may take to send a request's headers, counted from when its
     /// connection is ready for one: a slow (or trickling) client is disconnected after
-    /// it, and so is a keep-alive connection left idle that long.
+    /// it, and so is an HTTP keep-alive connection (HTTP/1 or h2c) left idle that long.
+    /// On every listener a new connection that has begun no request by then (say, one
+    /// that sent only the HTTP/2 preface) is closed.
     #[arg(long, env = "EFFLOC_HEADER_TIMEOUT_MS", default_value_t = 10_000)]
     pub header_timeout_ms: u64,
+    /// A gRPC connection with no call in progress for this long is closed (GOAWAY;
+    /// clients reconnect when they next call).
+    #[arg(long, env = "EFFLOC_GRPC_IDLE_TIMEOUT_MS", default_value_t = 120_000)]
+    pub grpc_idle_timeout_ms: u64,
+    /// A gRPC connection is closed gracefully at this age (GOAWAY; its streams end after
+    /// the frames they took), so a load balancer can spread long-lived clients over new
+    /// pods. 0: no limit.
+    #[arg(long, env = "EFFLOC_GRPC_MAX_CONNECTION_AGE_MS", default_value_t = 300_000)]
+    pub grpc_max_connection_age_ms: u64,
+    /// After --grpc-max-connection-age-ms, how long calls still in progress get before
+    /// the connection is dropped.
+    #[arg(long, env = "EFFLOC_GRPC_MAX_CONNECTION_AGE_GRACE_MS", default_value_t = 30_000)]
+    pub grpc_max_connection_age_grace_ms: u64,
+    /// HTTP/2 (gRPC, h2c): requests one connection may have open at once, advertised
+    /// as SETTINGS_MAX_CONCURRENT_STREAMS.
+    #[arg(long, env = "EFFLOC_HTTP2_MAX_CONCURRENT_STREAMS", default_value_t = 100)]
+    pub http2_max_concurrent_streams: u32,
+    /// HTTP/2: a PING this often on each connection; a peer that does not answer
+    /// within --http2-keepalive-timeout-ms is disconnected (it vanished).
+    #[arg(long, env = "EFFLOC_HTTP2_KEEPALIVE_INTERVAL_MS", default_value_t = 30_000)]
+    pub http2_keepalive_interval_ms: u64,
+    #[arg(long, env = "EFFLOC_HTTP2_KEEPALIVE_TIMEOUT_MS", default_value_t = 10_000)]
+    pub http2_keepalive_timeout_ms: u64,
+    /// Serve gRPC server reflection (grpcurl's `list` / `describe` without the .proto
+    /// file). Off by default: it tells any caller the whole API surface.
+    #[arg(long, env = "EFFLOC_GRPC_REFLECTION")]
+    pub grpc_reflection: bool,
+    /// Bytes a second an HTTP upload must keep up with, on average, after its first
+    /// second; slower, it is ended with 408 `body_too_slow` and its reserved bytes go
+    /// back to the budget (a trickling client cannot hold them for the request timeout).
+    #[arg(long, env = "EFFLOC_MIN_UPLOAD_RATE", default_value_t = 64 * 1024)]
+    pub min_upload_rate: u64,
     /// Largest request body (and gRPC message), in bytes.
     #[arg(long, env = "EFFLOC_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
     pub max_body_bytes: usize,

@@ -7,7 +7,7 @@ use effloc::cli::{BenchArgs, Cli, Command, InspectArgs, LogFormat, PredictArgs};
 use effloc::engine::model::{Engine, EngineOptions};
 use effloc::engine::runtime;
 use effloc::metrics::Metrics;
-use effloc::service::Relocalizer;
+use effloc::service::{Relocalizer, Upload};
 use effloc::{bench, server};
 use tracing_subscriber::EnvFilter;
 
@@ -23,6 +23,18 @@ fn init_logging(format: LogFormat) {
         LogFormat::Text => builder.init(),
         LogFormat::Json => builder.json().flatten_event(true).init(),
     }
+    // A panic (one the decoder catches, or a bug) is a log line like any other, not
+    // the default hook's free text in the middle of a JSON log.
+    std::panic::set_hook(Box::new(|info| {
+        let message = info
+            .payload()
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| info.payload().downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "(no message)".into());
+        let location = info.location().map(|l| format!("{}:{}", l.file(), l.line())).unwrap_or_default();
+        tracing::error!(panic = %message, %location, "panicked");
+    }));
 }
 
 fn main() {
@@ -71,7 +83,7 @@ async fn predict(args: PredictArgs) -> anyhow::Result<()> {
             tokio::spawn(async move {
                 let bytes = tokio::fs::read(&path).await.with_context(|| format!("cannot read {}", path.display()))?;
                 let result = service
-                    .relocalize(scene.as_deref(), bytes.into())
+                    .relocalize(scene.as_deref(), Upload::unbudgeted(bytes.into()))
                     .await
                     .with_context(|| path.display().to_string())?;
                 anyhow::Ok(serde_json::json!({

@@ -7,11 +7,13 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
+use hyper_util::service::TowerToHyperService;
 use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 
 use crate::api::auth::BearerToken;
-use crate::api::connections::{self, ConnectionLimits};
+use crate::api::connections::{self, ConnectionLimits, Http2Limits, Protocols};
+use crate::api::upload_rate::UploadRate;
 use crate::api::{grpc, http};
 use crate::cli::{EngineArgs, ExifOrientation, JpegDecoding, PoseSource, ServeArgs};
 use crate::engine::batcher::BatchConfig;
@@ -49,6 +51,7 @@ pub fn open_repository(
         limits: ImageLimits { max_pixels: args.max_pixels, min_side: args.min_image_side },
         dct_scaling: args.jpeg_decoding == JpegDecoding::DctScaled || args.dct_scaling,
         apply_exif_orientation: args.exif_orientation == ExifOrientation::Apply,
+        max_model_bytes: args.max_model_bytes,
     };
     Ok(Arc::new(Repository::open(env, source, settings, args.default_scene.clone(), metrics)?))
 }
@@ -65,6 +68,44 @@ pub fn service_config(args: &EngineArgs) -> ServiceConfig {
     }
 }
 
+/// How long a body may take to get going before --min-upload-rate applies (a
+/// connection's first round trips, a phone waking its radio).
+const UPLOAD_GRACE: Duration = Duration::from_secs(1);
+
+/// HTTP/2 header lists larger than this are refused (gRPC metadata and HTTP headers
+/// here are a few hundred bytes; hyper's own default is 16 MiB).
+const MAX_HEADER_LIST_BYTES: u32 = 16 << 10;
+
+/// The HTTP listeners' limits and the gRPC listener's.
+fn connection_limits(args: &ServeArgs) -> (ConnectionLimits, ConnectionLimits) {
+    let ms = Duration::from_millis;
+    let http2 = Http2Limits {
+        max_concurrent_streams: args.http2_max_concurrent_streams.max(1),
+        max_header_list_size: MAX_HEADER_LIST_BYTES,
+        keep_alive_interval: ms(args.http2_keepalive_interval_ms),
+        keep_alive_timeout: ms(args.http2_keepalive_timeout_ms),
+    };
+    let http = ConnectionLimits {
+        max_connections: args.max_connections,
+        header_timeout: ms(args.header_timeout_ms),
+        idle_timeout: ms(args.header_timeout_ms),
+        max_age: None,
+        max_age_grace: Duration::ZERO,
+        http2,
+    };
+    let grpc = ConnectionLimits {
+        idle_timeout: ms(args.grpc_idle_timeout_ms),
+        max_age: (args.grpc_max_connection_age_ms > 0).then(|| ms(args.grpc_max_connection_age_ms)),
+        max_age_grace: ms(args.grpc_max_connection_age_grace_ms),
+        ..http
+    };
+    (http, grpc)
+}
+
+fn http_service(router: axum::Router) -> TowerToHyperService<axum::Router> {
+    TowerToHyperService::new(router)
+}
+
 fn read_tokens(args: &ServeArgs) -> anyhow::Result<AccessTokens> {
     let read = |path: &Option<std::path::PathBuf>| path.as_deref().map(BearerToken::read).transpose();
     Ok(AccessTokens { admin: read(&args.admin_token_file)?, api: read(&args.api_token_file)? })
@@ -79,7 +120,8 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
                    workers = args.engine.inference_workers, "models loaded");
     let service = Arc::new(Relocalizer::start(repository.clone(), service_config(&args.engine), metrics.clone()));
     let timeout = Duration::from_millis(args.engine.request_timeout_ms);
-    let state = Arc::new(AppState::new(service, metrics, args.max_body_bytes, timeout, tokens));
+    let upload_rate = UploadRate { min_bytes_per_sec: args.min_upload_rate, grace: UPLOAD_GRACE };
+    let state = Arc::new(AppState::new(service, metrics, args.max_body_bytes, timeout, upload_rate, tokens));
 
     let http_listener =
         TcpListener::bind(args.addr).await.with_context(|| format!("cannot listen on {}", args.addr))?;
@@ -102,21 +144,20 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         tokio::spawn(poll_models(state.clone(), Duration::from_millis(args.poll_interval_ms), stop.clone()));
     }
 
-    let limits = ConnectionLimits {
-        max_connections: args.max_connections,
-        header_timeout: Duration::from_millis(args.header_timeout_ms),
-    };
+    let (http_limits, grpc_limits) = connection_limits(&args);
     let public = http::router(state.clone(), admin_listener.is_some());
-    let http_server = connections::serve(http_listener, public, limits, stop.clone());
+    let http_server =
+        connections::serve(http_listener, http_service(public), Protocols::Http1AndH2c, http_limits, stop.clone());
     let admin_server = async {
         match admin_listener {
             Some(listener) => {
-                connections::serve(listener, http::admin_router(state.clone()), limits, stop.clone()).await
+                let admin = http_service(http::admin_router(state.clone()));
+                connections::serve(listener, admin, Protocols::Http1AndH2c, http_limits, stop.clone()).await
             }
             None => Ok(()),
         }
     };
-    let grpc_server = grpc::serve(grpc_listener, state.clone(), stop.clone());
+    let grpc_server = grpc::serve(grpc_listener, state.clone(), grpc_limits, args.grpc_reflection, stop.clone());
     let (http_result, admin_result, grpc_result) = tokio::join!(http_server, admin_server, grpc_server);
     http_result.context("HTTP server failed")?;
     admin_result.context("admin HTTP server failed")?;

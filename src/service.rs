@@ -10,12 +10,13 @@ use serde::Serialize;
 use tokio::sync::{oneshot, watch};
 
 use crate::api::auth::BearerToken;
+use crate::api::upload_rate::UploadRate;
 use crate::confidence::{score, Confidence, SceneIndex};
 use crate::engine::batcher::{BatchConfig, Batcher, InferenceError, Job};
 use crate::engine::repository::{Repository, RouteError, SceneModel};
 use crate::fair_gate::FairGate;
 use crate::image::preprocess::PreprocessError;
-use crate::memory::{ByteBudget, OverBudget};
+use crate::memory::{ByteBudget, OverBudget, Reservation};
 use crate::metrics::{GaugeGuard, Metrics};
 use crate::pose::Pose;
 
@@ -52,7 +53,9 @@ pub enum ServiceError {
     OverBudget(#[from] OverBudget),
     #[error("the request did not finish within {timeout:?}")]
     DeadlineExceeded { timeout: Duration },
-    #[error("inference failed: {0}")]
+    /// The cause (ONNX Runtime's own words, which may name files and internals) goes
+    /// to the log, not to the client.
+    #[error("inference failed; the cause is in the server's log")]
     Inference(String),
     #[error(
         "the frame does not look like scene `{scene}` (confidence score {score:.3}, similarity {similarity:.3} \
@@ -80,6 +83,7 @@ impl ServiceError {
                 PreprocessError::Undecodable(_) => "undecodable_image",
                 PreprocessError::TooSmall { .. } => "image_too_small",
                 PreprocessError::TooManyPixels { .. } => "image_too_large",
+                PreprocessError::Elongated { .. } => "image_too_elongated",
             },
         }
     }
@@ -105,6 +109,25 @@ pub struct Relocalization {
     pub confidence: Option<Confidence>,
     /// The model version that answered.
     pub model: Arc<SceneModel>,
+}
+
+/// An uploaded image with the budget's bytes held for it. Both go with the image
+/// into its decode and are given back when that ends, not when the caller leaves:
+/// a request that times out mid-decode still holds what its decode holds.
+pub struct Upload {
+    bytes: Bytes,
+    _reservation: Option<Reservation>,
+}
+
+impl Upload {
+    pub fn new(bytes: Bytes, reservation: Reservation) -> Upload {
+        Upload { bytes, _reservation: Some(reservation) }
+    }
+
+    /// An image outside any budget (the one-shot command line).
+    pub fn unbudgeted(bytes: Bytes) -> Upload {
+        Upload { bytes, _reservation: None }
+    }
 }
 
 /// The pipeline over every scene: the repository routes, the batcher's workers and
@@ -148,9 +171,10 @@ impl Relocalizer {
     }
 
     /// One image in, one pose out, from `scene`'s model (`None`: the default scene).
-    /// Dropping the future (client gone) releases its place at once, and the batcher
-    /// skips the job if it is still queued.
-    pub async fn relocalize(&self, scene: Option<&str>, image: Bytes) -> Result<Relocalization, ServiceError> {
+    /// Dropping the future (client gone) gives back its admission at once and its
+    /// decoding place and bytes when its decode ends; the batcher skips the job if it
+    /// is still queued.
+    pub async fn relocalize(&self, scene: Option<&str>, image: Upload) -> Result<Relocalization, ServiceError> {
         let arrived = Instant::now();
         let model = self.repository.resolve(scene)?;
         let _admitted = model.admission.clone().try_acquire_owned().map_err(|_| ServiceError::Overloaded {
@@ -160,33 +184,42 @@ impl Relocalizer {
         let _counted = GaugeGuard::new(self.metrics.admitted(&model.spec.scene));
         let timeout = self.config.request_timeout;
         let deadline = arrived + timeout;
-        tokio::time::timeout_at(deadline.into(), self.run(model, image, arrived, deadline))
+        let result = tokio::time::timeout_at(deadline.into(), self.run(model, image, arrived, deadline))
             .await
-            .map_err(|_| ServiceError::DeadlineExceeded { timeout })?
+            .map_err(|_| ServiceError::DeadlineExceeded { timeout })?;
+        if let Err(ServiceError::Inference(cause)) = &result {
+            tracing::error!(%cause, scene = scene.unwrap_or("(default)"), "request failed");
+        }
+        result
     }
 
     async fn run(
         &self,
         model: Arc<SceneModel>,
-        image: Bytes,
+        image: Upload,
         arrived: Instant,
         deadline: Instant,
     ) -> Result<Relocalization, ServiceError> {
         let scene = model.spec.scene.as_str();
-        // The decoded frame (4 bytes a pixel: CMYK) and the tensor, until the answer:
+        // What the decode holds at its peak (by image kind) and the tensor, until the answer:
         // from the header, before any pixel is allocated. An image over --max-pixels
         // reserves nothing: the decoder refuses it (422) from the same header.
-        let frame_bytes = model.preprocessor.decoded_bytes(&image) + model.preprocessor.output_len() * 4;
-        let _frame = self.budget.try_reserve(frame_bytes)?;
+        let frame_bytes = model.preprocessor.decoded_bytes(&image.bytes) + model.preprocessor.output_len() * 4;
+        let frame = self.budget.try_reserve(frame_bytes)?;
         let place = self.preprocess_gate.enter(scene).await;
         let preprocessor = model.preprocessor.clone();
-        let (input, prep) = tokio::task::spawn_blocking(move || {
+        // The place, the body and the frame's bytes move into the decode: a dropped
+        // JoinHandle does not stop a blocking task, so if the caller goes they are
+        // given back when the decode ends, and no more decodes run than places.
+        let (input, prep, _frame) = tokio::task::spawn_blocking(move || {
+            let _place = place;
             let mut input = vec![0f32; preprocessor.output_len()];
-            preprocessor.prepare(&image, &mut input).map(|timing| (input, timing))
+            let prepared = preprocessor.prepare(&image.bytes, &mut input);
+            drop(image);
+            prepared.map(|timing| (input, timing, frame))
         })
         .await
         .map_err(|e| ServiceError::Inference(format!("preprocessing task failed: {e}")))??;
-        drop(place);
         self.metrics.observe_preprocess(scene, prep.decode, prep.transform);
 
         let (reply, answer) = oneshot::channel();
@@ -281,6 +314,8 @@ pub struct AppState {
     pub max_body_bytes: usize,
     /// Also bounds how long a client may take to send its image.
     pub request_timeout: Duration,
+    /// The rate an HTTP body must keep up with once its bytes are reserved.
+    pub upload_rate: UploadRate,
     /// Bearer token of the admin routes; `None`: they are disabled.
     pub admin_token: Option<BearerToken>,
     /// Bearer token of the relocalization API; `None`: open.
@@ -303,12 +338,13 @@ impl AppState {
         metrics: Arc<Metrics>,
         max_body_bytes: usize,
         request_timeout: Duration,
+        upload_rate: UploadRate,
         tokens: AccessTokens,
     ) -> AppState {
         metrics.set_ready(false);
         let (readiness, _) = watch::channel(Readiness::WarmingUp);
         let AccessTokens { admin: admin_token, api: api_token } = tokens;
-        AppState { metrics, max_body_bytes, request_timeout, admin_token, api_token, service, readiness }
+        AppState { metrics, max_body_bytes, request_timeout, upload_rate, admin_token, api_token, service, readiness }
     }
 
     /// Re-reads the repository's readiness (after warm-up, and after every reload).

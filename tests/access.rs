@@ -31,23 +31,30 @@ async fn post(client: &Client, url: String, token: Option<&str>) -> (StatusCode,
 
 #[tokio::test(flavor = "multi_thread")]
 async fn metrics_and_admin_routes_move_to_the_admin_address() {
-    let admin_token = token_file("access-admin", "admin-secret");
+    let admin_token = token_file("access-admin", "admin-secret-0123456789");
     let server = Server::start(&["--admin-addr", "127.0.0.1:0", "--admin-token-file", &admin_token]);
     server.wait_ready().await;
     let admin = server.admin.expect("the admin address is logged");
     let client = Client::new();
     // The public address no longer serves them...
     assert_eq!(client.get(server.url("/metrics")).send().await.unwrap().status(), 404);
-    let reload = client.post(server.url("/v1/models/fixture/reload")).bearer_auth("admin-secret").send().await;
+    let reload =
+        client.post(server.url("/v1/models/fixture/reload")).bearer_auth("admin-secret-0123456789").send().await;
     assert_eq!(reload.unwrap().status(), 404);
     // ... the admin address does, and answers its probes.
     let metrics = client.get(format!("http://{admin}/metrics")).send().await.unwrap();
     assert_eq!(metrics.status(), 200);
     assert!(metrics.text().await.unwrap().contains("effloc_ready 1"));
-    let reload = client.post(format!("http://{admin}/v1/models/fixture/reload")).bearer_auth("admin-secret").send();
+    let reload =
+        client.post(format!("http://{admin}/v1/models/fixture/reload")).bearer_auth("admin-secret-0123456789").send();
     let outcome: Value = reload.await.unwrap().json().await.unwrap();
     assert_eq!(outcome["changed"], false, "{outcome}");
     assert_eq!(client.get(format!("http://{admin}/readyz")).send().await.unwrap().status(), 200);
+    // The model list there names files and versions: the admin token's.
+    let models = format!("http://{admin}/v1/models");
+    assert_eq!(client.get(&models).send().await.unwrap().status(), 401);
+    assert_eq!(client.get(&models).bearer_auth("wrong-token-0123456789").send().await.unwrap().status(), 401);
+    assert_eq!(client.get(&models).bearer_auth("admin-secret-0123456789").send().await.unwrap().status(), 200);
     // The API stays on the public address only.
     let (status, _) = post(&client, server.url("/v1/relocalize"), None).await;
     assert_eq!(status, 200);
@@ -57,7 +64,7 @@ async fn metrics_and_admin_routes_move_to_the_admin_address() {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn the_api_token_guards_relocalization_over_http_and_grpc() {
-    let api_token = token_file("access-api", "api-secret");
+    let api_token = token_file("access-api", "api-secret-0123456789");
     let server = Server::start(&["--api-token-file", &api_token]);
     server.wait_ready().await;
     let client = Client::new();
@@ -67,13 +74,16 @@ async fn the_api_token_guards_relocalization_over_http_and_grpc() {
         assert_eq!(body["error"]["code"], "unauthorized");
         let (status, _) = post(&client, server.url(path), Some("wrong")).await;
         assert_eq!(status, 401, "{path}");
-        let (status, body) = post(&client, server.url(path), Some("api-secret")).await;
+        let (status, body) = post(&client, server.url(path), Some("api-secret-0123456789")).await;
         assert_eq!(status, 200, "{path}: {body}");
     }
     let r = client.get(server.url("/v1/models")).send().await.unwrap();
     assert_eq!(r.status(), 401);
     assert_eq!(r.headers()["www-authenticate"], "Bearer");
-    assert_eq!(client.get(server.url("/v1/models")).bearer_auth("api-secret").send().await.unwrap().status(), 200);
+    assert_eq!(
+        client.get(server.url("/v1/models")).bearer_auth("api-secret-0123456789").send().await.unwrap().status(),
+        200
+    );
     // Probes, metrics and the API description stay open (they carry no poses).
     for path in ["/livez", "/readyz", "/openapi.yaml", "/metrics"] {
         assert_eq!(client.get(server.url(path)).send().await.unwrap().status(), 200, "{path}");
@@ -87,24 +97,32 @@ async fn the_api_token_guards_relocalization_over_http_and_grpc() {
     assert_eq!(refused.code(), Code::Unauthenticated, "{refused:?}");
     assert_eq!(grpc.list_models(ListModelsRequest {}).await.unwrap_err().code(), Code::Unauthenticated);
     let mut request = tonic::Request::new(frame());
-    request.metadata_mut().insert("authorization", "Bearer api-secret".parse().unwrap());
+    request.metadata_mut().insert("authorization", "Bearer api-secret-0123456789".parse().unwrap());
     let answer = grpc.relocalize(request).await.unwrap().into_inner();
     assert_eq!(answer.model.unwrap().scene, "fixture");
     let health = HealthClient::new(channel).check(HealthCheckRequest { service: String::new() }).await;
     assert!(health.is_ok(), "health stays open: {health:?}");
 }
 
+/// An empty, short or two-word token file stops start-up with a line that names the
+/// file and the problem.
 #[tokio::test(flavor = "multi_thread")]
-async fn an_empty_token_file_stops_start_up() {
-    let path = common::scratch_dir("access-empty").join("token");
-    std::fs::write(&path, "  \n").unwrap();
-    let out = std::process::Command::new(common::binary())
-        .args(["serve", "--model", "tests/fixtures/tiny.onnx", "--api-token-file", path.to_str().unwrap()])
-        .args(["--addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0"])
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success());
-    assert!(stderr.contains("the token file is empty") && stderr.contains(path.to_str().unwrap()), "{stderr}");
+async fn a_bad_token_file_stops_start_up() {
+    for (name, content, says) in [
+        ("access-empty", "  \n", "the token file is empty"),
+        ("access-short", "s3cret\n", "the token is 6 characters; use at least 16"),
+        ("access-two", "first-token-0123 second-token-4567\n", "the token contains whitespace"),
+    ] {
+        let path = common::scratch_dir(name).join("token");
+        std::fs::write(&path, content).unwrap();
+        let out = std::process::Command::new(common::binary())
+            .args(["serve", "--model", "tests/fixtures/tiny.onnx", "--api-token-file", path.to_str().unwrap()])
+            .args(["--addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0"])
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{name}");
+        assert!(stderr.contains(says) && stderr.contains(path.to_str().unwrap()), "{name}: {stderr}");
+    }
 }

@@ -151,6 +151,7 @@ async fn errors_map_to_grpc_codes() {
         ("garbage", b"nope".to_vec(), Code::InvalidArgument, "unsupported_image_format"),
         ("truncated", fixture(FRAMES[0])[..5000].to_vec(), Code::InvalidArgument, "undecodable_image"),
         ("too small", grey_png(8, 8, 100), Code::InvalidArgument, "image_too_small"),
+        ("a strip", common::png_header_claiming(32, 4000), Code::InvalidArgument, "image_too_elongated"),
         ("over the size limit", fixture("plaza_1280x960_q90.jpg"), Code::ResourceExhausted, "body_too_large"),
     ];
     for (what, image, code, reason) in cases {
@@ -231,21 +232,27 @@ async fn health_reports_not_serving_until_warm_up_is_done() {
     );
 }
 
+/// Reflection is opt-in (`--grpc-reflection`): off, it is UNIMPLEMENTED.
 #[tokio::test(flavor = "multi_thread")]
-async fn reflection_lists_the_services() {
+async fn reflection_lists_the_services_only_when_enabled() {
     use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
     use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
     use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
     use tonic_reflection::pb::v1::ServerReflectionRequest;
 
-    let server = Server::start(&[]);
-    let channel = Channel::from_shared(format!("http://{}", server.grpc)).unwrap().connect().await.unwrap();
-    let mut reflection = ServerReflectionClient::new(channel);
-    let ask = ServerReflectionRequest {
+    let ask = || ServerReflectionRequest {
         host: String::new(),
         message_request: Some(MessageRequest::ListServices(String::new())),
     };
-    let mut answers = reflection.server_reflection_info(futures::stream::iter(vec![ask])).await.unwrap().into_inner();
+    let closed = Server::start(&[]);
+    let channel = Channel::from_shared(format!("http://{}", closed.grpc)).unwrap().connect().await.unwrap();
+    let refused = ServerReflectionClient::new(channel).server_reflection_info(futures::stream::iter(vec![ask()])).await;
+    assert_eq!(refused.unwrap_err().code(), Code::Unimplemented);
+
+    let server = Server::start(&["--grpc-reflection"]);
+    let channel = Channel::from_shared(format!("http://{}", server.grpc)).unwrap().connect().await.unwrap();
+    let mut reflection = ServerReflectionClient::new(channel);
+    let mut answers = reflection.server_reflection_info(futures::stream::iter(vec![ask()])).await.unwrap().into_inner();
     let Some(MessageResponse::ListServicesResponse(list)) = answers.next().await.unwrap().unwrap().message_response
     else {
         panic!("no service list");

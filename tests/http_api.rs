@@ -157,6 +157,7 @@ async fn every_bad_request_gets_its_status_and_the_server_keeps_serving() {
         ("truncated JPEG", JPEG, good[..good.len() / 2].to_vec(), 400, "undecodable_image"),
         ("JPEG header only", JPEG, good[..600].to_vec(), 400, "undecodable_image"),
         ("too small", "image/png", grey_png(16, 12, 128), 422, "image_too_small"),
+        ("a strip", "image/png", common::png_header_claiming(32, 4000), 422, "image_too_elongated"),
         ("decompression bomb", "image/png", png_header_claiming(60_000, 60_000), 422, "image_too_large"),
         ("over max pixels", "image/png", png_header_claiming(2000, 1001), 422, "image_too_large"),
         ("body over the limit", JPEG, fixture("plaza_1280x960_q90.jpg"), 413, "body_too_large"),
@@ -192,9 +193,15 @@ async fn inference_failure_is_a_500_and_the_server_keeps_serving() {
         let (status, _, body) = post(&client, &server, "image/png", grey_png(64, 64, 250)).await;
         assert_eq!(status, 500, "{body}");
         assert_eq!(body["error"]["code"], "inference_failed");
+        // ONNX Runtime's own message (node names, file paths) is logged, not answered.
+        assert_eq!(body["error"]["message"], "inference failed; the cause is in the server's log", "{body}");
         let (status, _, body) = post(&client, &server, "image/png", grey_png(64, 64, 40)).await;
         assert_eq!(status, 200, "{body}");
     }
+    assert!(
+        server.logs().iter().any(|l| l.contains("request failed") && l.contains("cause")),
+        "the cause was not logged"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread")]

@@ -110,3 +110,177 @@ async fn concurrent_maximum_size_uploads_keep_memory_within_the_budget() {
     assert!(grew <= budget + 48 * MIB, "peak RSS grew by {} MiB", grew / MIB);
     assert_eq!(inflight_bytes(&client, &server).await, 0.0);
 }
+
+/// 48 uploads of a 16-megapixel PNG, in rounds, whose requests time out mid-decode: the decodes
+/// keep their places and bytes until they end, so no more run than
+/// --preprocess-workers, peak RSS grows by about the budget, the blocking pool does not
+/// pile up threads, and the next normal request is answered.
+#[tokio::test(flavor = "multi_thread")]
+async fn abandoned_decodes_keep_their_place_and_bytes_until_they_end() {
+    let budget = 256 * MIB;
+    let server = Server::start(&[
+        "--max-inflight-bytes",
+        &budget.to_string(),
+        "--request-timeout-ms",
+        "40",
+        "--preprocess-workers",
+        "2",
+    ]);
+    server.wait_ready().await;
+    let client = Client::new();
+    let frame = || client.post(server.url("/v1/relocalize")).header("content-type", "image/jpeg");
+    assert_eq!(frame().body(fixture("street_640x480_q75.jpg")).send().await.unwrap().status(), 200);
+    let (_, peak_before) = server.memory();
+    let threads_before = server.threads();
+    let big = common::grey_png(4000, 4000, 90);
+    // 16 rounds of 3: each round is answered (past its deadline) while its decodes
+    // still run, and the next round follows at once.
+    let mut most_threads = 0;
+    let mut statuses = Vec::new();
+    for _ in 0..16 {
+        let round: Vec<_> = (0..3)
+            .map(|_| {
+                let (client, url, body) = (Client::new(), server.url("/v1/relocalize"), big.clone());
+                tokio::spawn(async move {
+                    let r = client.post(url).header("content-type", "image/png").body(body).send().await;
+                    r.map(|r| r.status().as_u16()).unwrap_or(0)
+                })
+            })
+            .collect();
+        for upload in round {
+            statuses.push(upload.await.unwrap());
+        }
+        most_threads = most_threads.max(server.threads());
+    }
+    // The abandoned decodes finish on their own: wait until every byte is back.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while inflight_bytes(&client, &server).await != 0.0 {
+        most_threads = most_threads.max(server.threads());
+        assert!(Instant::now() < deadline, "the decodes' bytes were never given back");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let (_, peak_after) = server.memory();
+    let grew = peak_after.saturating_sub(peak_before) as usize;
+    println!(
+        "statuses {statuses:?}; peak RSS grew by {} MiB (budget {} MiB); threads {threads_before} -> at most {most_threads}",
+        grew / MIB,
+        budget / MIB
+    );
+    // Past the deadline or over the budget (503), or the body itself late under the
+    // 40 ms deadline (408); none dropped or failed.
+    assert!(statuses.iter().all(|s| [200, 408, 503].contains(s)), "{statuses:?}");
+    assert!(grew <= budget + 64 * MIB, "peak RSS grew by {} MiB", grew / MIB);
+    assert!(most_threads <= threads_before + 4, "threads {threads_before} -> {most_threads}");
+    assert_eq!(frame().body(fixture("street_640x480_q75.jpg")).send().await.unwrap().status(), 200);
+}
+
+/// 64 clients declare 4 MiB bodies and send a byte a second, holding a 256 MiB
+/// budget: each is ended with 408 once it falls below --min-upload-rate (after its
+/// first second), so a normal client is answered 200 within seconds, not after the
+/// 10 s request timeout.
+#[tokio::test(flavor = "multi_thread")]
+async fn trickled_uploads_give_their_bytes_back_and_others_are_answered() {
+    let server =
+        Server::start(&["--max-body-bytes", &(4 * MIB).to_string(), "--max-inflight-bytes", &(256 * MIB).to_string()]);
+    server.wait_ready().await;
+    let client = Client::new();
+    let started = Instant::now();
+    let tricklers: Vec<_> = (0..64)
+        .map(|_| {
+            let addr = server.http;
+            tokio::spawn(async move {
+                let mut socket = TcpStream::connect(addr).await.unwrap();
+                let head = format!(
+                    "POST /v1/relocalize HTTP/1.1\r\nHost: x\r\nContent-Type: image/jpeg\r\nContent-Length: {}\r\n\r\n",
+                    4 * MIB
+                );
+                socket.write_all(head.as_bytes()).await.unwrap();
+                let mut answer = vec![0u8; 4096];
+                for _ in 0..15 {
+                    if socket.write_all(&[0xFF]).await.is_err() {
+                        break;
+                    }
+                    if let Ok(read) = tokio::time::timeout(Duration::from_secs(1), socket.read(&mut answer)).await {
+                        let n = read.unwrap_or(0);
+                        return String::from_utf8_lossy(&answer[..n]).to_string();
+                    }
+                }
+                String::new()
+            })
+        })
+        .collect();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while inflight_bytes(&client, &server).await < (200 * MIB) as f64 {
+        assert!(Instant::now() < deadline, "the trickled uploads were never reserved");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let frame = || client.post(server.url("/v1/relocalize")).header("content-type", "image/jpeg");
+    let mut refused = 0;
+    let answered_after = loop {
+        match frame().body(fixture("street_640x480_q75.jpg")).send().await.unwrap().status().as_u16() {
+            200 => break started.elapsed(),
+            503 => refused += 1,
+            other => panic!("a normal client got {other}"),
+        }
+        assert!(started.elapsed() < Duration::from_secs(5), "no normal client answered within 5 s of the trickle");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    let mut answers = Vec::new();
+    for trickler in tricklers {
+        answers.push(trickler.await.unwrap());
+    }
+    let slow = answers.iter().filter(|a| a.starts_with("HTTP/1.1 408") && a.contains("body_too_slow")).count();
+    println!("a normal client answered 200 after {answered_after:?} ({refused} refused first); {slow} of 64 tricklers got 408");
+    assert!(refused > 0, "the trickle never held the budget");
+    assert!(answered_after < Duration::from_secs(4), "{answered_after:?}");
+    assert!(slow >= 60, "{slow} of 64 tricklers got 408 body_too_slow: {:?}", &answers[..3]);
+}
+
+/// 16-bit PNGs cost 6 bytes a pixel decoded, plus the 8-bit copy: 24 concurrent
+/// 12-megapixel ones against a 256 MiB budget keep peak RSS growth within the budget
+/// (plus the allocator's slack), because each reserves what its decode holds (at 4
+/// bytes a pixel, as before, five decoded at once and RSS grew by 451 MiB).
+#[tokio::test(flavor = "multi_thread")]
+async fn costly_image_kinds_reserve_what_they_cost() {
+    let budget = 256 * MIB;
+    // Eight decoding places: the budget, not the places, must be what binds.
+    let server = Server::start(&["--max-inflight-bytes", &budget.to_string(), "--preprocess-workers", "8"]);
+    server.wait_ready().await;
+    let (width, height) = (4000u32, 3000u32);
+    let rgb16 = image::ImageBuffer::from_fn(width, height, |x, y| {
+        // Flat 200-pixel tiles: compresses to a small body, decodes at full cost.
+        image::Rgb([(x / 200 * 3000) as u16, (y / 200 * 4000) as u16, 30_000])
+    });
+    let mut png = Vec::new();
+    image::DynamicImage::ImageRgb16(rgb16)
+        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .unwrap();
+    let client = Client::new();
+    let frame = || client.post(server.url("/v1/relocalize")).header("content-type", "image/jpeg");
+    assert_eq!(frame().body(fixture("street_640x480_q75.jpg")).send().await.unwrap().status(), 200);
+    let (_, peak_before) = server.memory();
+    let uploads: Vec<_> = (0..24)
+        .map(|_| {
+            let (client, url, body) = (Client::new(), server.url("/v1/relocalize"), png.clone());
+            tokio::spawn(async move {
+                let r = client.post(url).header("content-type", "image/png").body(body).send().await;
+                r.map(|r| r.status().as_u16()).unwrap_or(0)
+            })
+        })
+        .collect();
+    let mut statuses = Vec::new();
+    for upload in uploads {
+        statuses.push(upload.await.unwrap());
+    }
+    let (_, peak_after) = server.memory();
+    let grew = peak_after.saturating_sub(peak_before) as usize;
+    println!(
+        "24 x {width}x{height} RGB16 PNG ({} KiB each): statuses {statuses:?}; peak RSS grew by {} MiB (budget {} MiB)",
+        png.len() / 1024,
+        grew / MIB,
+        budget / MIB
+    );
+    assert!(statuses.iter().all(|s| [200, 503].contains(s)), "{statuses:?}");
+    assert!(statuses.contains(&200), "none was served: {statuses:?}");
+    assert!(grew <= budget + 48 * MIB, "peak RSS grew by {} MiB", grew / MIB);
+}

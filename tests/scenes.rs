@@ -294,7 +294,7 @@ async fn a_corrupt_replacement_keeps_the_old_version_serving() {
     let good = std::fs::read(&lobby).unwrap();
     let old_version = version_of(&good);
     let token_file = dir.join("admin-token");
-    std::fs::write(&token_file, "s3cret-token\n").unwrap();
+    std::fs::write(&token_file, "s3cret-token-0123456789\n").unwrap();
     let server = serve(&[
         "--models",
         dir.to_str().unwrap(),
@@ -326,7 +326,7 @@ async fn a_corrupt_replacement_keeps_the_old_version_serving() {
     assert_eq!(r.status(), 401);
     assert_eq!(r.headers()["www-authenticate"], "Bearer");
     assert_eq!(client.post(&reload).bearer_auth("wrong").send().await.unwrap().status(), 401);
-    let r = client.post(&reload).bearer_auth("s3cret-token").send().await.unwrap();
+    let r = client.post(&reload).bearer_auth("s3cret-token-0123456789").send().await.unwrap();
     assert_eq!(r.status(), 422);
     let body: Value = r.json().await.unwrap();
     assert_eq!(body["error"]["code"], "reload_failed", "{body}");
@@ -336,7 +336,7 @@ async fn a_corrupt_replacement_keeps_the_old_version_serving() {
     let staged = scratch_dir("corrupt-replacement-staged");
     let fixed = std::fs::read(scene_file(&staged, "lobby.onnx", "lobby", Some(GARAGE_TRANSLATION_MEAN))).unwrap();
     std::fs::write(&lobby, &fixed).unwrap();
-    let r = client.post(&reload).bearer_auth("s3cret-token").send().await.unwrap();
+    let r = client.post(&reload).bearer_auth("s3cret-token-0123456789").send().await.unwrap();
     assert_eq!(r.status(), 200);
     let outcome: Value = r.json().await.unwrap();
     assert!(openapi_validator("ReloadOutcome").is_valid(&outcome), "{outcome}");
@@ -349,7 +349,8 @@ async fn a_corrupt_replacement_keeps_the_old_version_serving() {
     let text = metrics_text(&client, &server).await;
     assert_eq!(metric(&text, r#"effloc_model_reload_failed{scene="lobby"}"#), Some(0.0), "{text}");
     // Again: the bytes are those serving, nothing changes.
-    let outcome: Value = client.post(&reload).bearer_auth("s3cret-token").send().await.unwrap().json().await.unwrap();
+    let outcome: Value =
+        client.post(&reload).bearer_auth("s3cret-token-0123456789").send().await.unwrap().json().await.unwrap();
     assert_eq!(outcome["changed"], false, "{outcome}");
 }
 

@@ -4,12 +4,22 @@
 
 use std::path::{Path, PathBuf};
 
+use sha2::{Digest, Sha256};
+
+/// Shorter tokens are refused at start-up: 16 random characters are out of reach of
+/// guessing over the network; fewer may be a placeholder left in a Secret.
+pub const MIN_TOKEN_CHARS: usize = 16;
+
 #[derive(Debug, thiserror::Error)]
 pub enum TokenFileError {
     #[error("{}: cannot read the token: {message}", .path.display())]
     Unreadable { path: PathBuf, message: String },
     #[error("{}: the token file is empty", .path.display())]
     Empty { path: PathBuf },
+    #[error("{}: the token is {chars} characters; use at least {MIN_TOKEN_CHARS} (e.g. `openssl rand -hex 32`)", .path.display())]
+    TooShort { path: PathBuf, chars: usize },
+    #[error("{}: the token contains whitespace (two tokens in one file?); a token is one word", .path.display())]
+    Whitespace { path: PathBuf },
 }
 
 /// Why a request was refused.
@@ -21,8 +31,10 @@ pub enum AuthError {
     Wrong,
 }
 
+/// A token, kept as its SHA-256: comparing digests takes the same time whatever the
+/// given token's length or content, so timing tells a caller nothing of the token.
 #[derive(Clone)]
-pub struct BearerToken(String);
+pub struct BearerToken([u8; 32]);
 
 impl std::fmt::Debug for BearerToken {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -32,15 +44,26 @@ impl std::fmt::Debug for BearerToken {
 }
 
 impl BearerToken {
-    /// The file's content, trimmed; an empty or unreadable file is an error, not "no token".
+    /// The file's content, trimmed; an empty, unreadable, short or multi-word file is
+    /// an error, not "no token".
     pub fn read(path: &Path) -> Result<BearerToken, TokenFileError> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| TokenFileError::Unreadable { path: path.to_path_buf(), message: e.to_string() })?;
-        let token = text.trim();
+        BearerToken::parse(text.trim()).map_err(|problem| problem.at(path))
+    }
+
+    fn parse(token: &str) -> Result<BearerToken, TokenProblem> {
         if token.is_empty() {
-            return Err(TokenFileError::Empty { path: path.to_path_buf() });
+            return Err(TokenProblem::Empty);
         }
-        Ok(BearerToken(token.to_string()))
+        if token.chars().any(char::is_whitespace) {
+            return Err(TokenProblem::Whitespace);
+        }
+        let chars = token.chars().count();
+        if chars < MIN_TOKEN_CHARS {
+            return Err(TokenProblem::TooShort(chars));
+        }
+        Ok(BearerToken(Sha256::digest(token.as_bytes()).into()))
     }
 
     /// Checks an `Authorization` header value.
@@ -49,7 +72,8 @@ impl BearerToken {
             .and_then(|v| v.strip_prefix("Bearer ").or_else(|| v.strip_prefix("bearer ")))
             .map(str::trim)
             .ok_or(AuthError::Missing)?;
-        if constant_time_eq(given.as_bytes(), self.0.as_bytes()) {
+        let given: [u8; 32] = Sha256::digest(given.as_bytes()).into();
+        if constant_time_eq(&given, &self.0) {
             Ok(())
         } else {
             Err(AuthError::Wrong)
@@ -57,9 +81,27 @@ impl BearerToken {
     }
 }
 
-/// Compares without an early exit, so the time taken says nothing of the token.
-fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
-    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+/// What is wrong with a token, before we know which file it came from.
+enum TokenProblem {
+    Empty,
+    Whitespace,
+    TooShort(usize),
+}
+
+impl TokenProblem {
+    fn at(self, path: &Path) -> TokenFileError {
+        let path = path.to_path_buf();
+        match self {
+            TokenProblem::Empty => TokenFileError::Empty { path },
+            TokenProblem::Whitespace => TokenFileError::Whitespace { path },
+            TokenProblem::TooShort(chars) => TokenFileError::TooShort { path, chars },
+        }
+    }
+}
+
+/// Compares two digests without an early exit.
+fn constant_time_eq(a: &[u8; 32], b: &[u8; 32]) -> bool {
+    a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
 #[cfg(test)]
@@ -68,13 +110,28 @@ mod tests {
 
     #[test]
     fn only_the_exact_token_passes() {
-        let token = BearerToken("s3cret".into());
-        assert_eq!(token.check(Some("Bearer s3cret")), Ok(()));
-        assert_eq!(token.check(Some("Bearer s3cret ")), Ok(()));
-        assert_eq!(token.check(Some("Bearer s3cre")), Err(AuthError::Wrong));
-        assert_eq!(token.check(Some("Bearer s3crets")), Err(AuthError::Wrong));
-        assert_eq!(token.check(Some("Basic s3cret")), Err(AuthError::Missing));
+        let Ok(token) = BearerToken::parse("s3cret-s3cret-s3cret") else { panic!("a good token refused") };
+        assert_eq!(token.check(Some("Bearer s3cret-s3cret-s3cret")), Ok(()));
+        assert_eq!(token.check(Some("Bearer s3cret-s3cret-s3cret ")), Ok(()));
+        assert_eq!(token.check(Some("Bearer s3cret-s3cret-s3cre")), Err(AuthError::Wrong));
+        assert_eq!(token.check(Some("Bearer s3cret-s3cret-s3crets")), Err(AuthError::Wrong));
+        assert_eq!(token.check(Some("Bearer ")), Err(AuthError::Wrong));
+        assert_eq!(token.check(Some("Basic s3cret-s3cret-s3cret")), Err(AuthError::Missing));
         assert_eq!(token.check(None), Err(AuthError::Missing));
         assert_eq!(format!("{token:?}"), "BearerToken(..)");
+    }
+
+    #[test]
+    fn short_multi_word_and_empty_tokens_are_refused() {
+        assert!(matches!(BearerToken::parse(""), Err(TokenProblem::Empty)));
+        assert!(matches!(BearerToken::parse("s3cret"), Err(TokenProblem::TooShort(6))));
+        assert!(matches!(BearerToken::parse("0123456789abcde"), Err(TokenProblem::TooShort(15))));
+        assert!(BearerToken::parse("0123456789abcdef").is_ok());
+        assert!(matches!(BearerToken::parse("first-token-0123 second-token-456"), Err(TokenProblem::Whitespace)));
+        let error = TokenProblem::TooShort(6).at(Path::new("/run/secrets/api"));
+        assert_eq!(
+            error.to_string(),
+            "/run/secrets/api: the token is 6 characters; use at least 16 (e.g. `openssl rand -hex 32`)"
+        );
     }
 }

@@ -1,42 +1,94 @@
-//! The HTTP accept loop, in place of `axum::serve`, for what it cannot bound: how many
-//! connections are open at once, and how long a client may take to send a request's
-//! headers. The header timeout also closes keep-alive connections left idle that
-//! long (hyper starts it whenever the connection is ready for the next request), so
-//! neither a trickling client nor an abandoned socket holds a connection forever.
+//! The accept loop of every listener (HTTP, admin, gRPC), in place of `axum::serve`
+//! and tonic's server, for what they cannot bound: how many connections are open at
+//! once, how long a connection may stay open without a request in progress, how old
+//! it may grow, and what HTTP/2 lets one connection hold (streams, header bytes, a
+//! peer that stopped answering pings). A connection that never begins a request is
+//! closed after the header timeout whatever protocol it speaks: neither an HTTP/1
+//! trickler nor a client that sends the HTTP/2 preface and then idles holds a place.
 //! On shutdown: stop accepting, let every request in progress finish, close the rest.
 
+use std::future::Future;
+use std::pin::Pin;
 use std::sync::Arc;
-use std::time::Duration;
+use std::task::{Context, Poll};
+use std::time::{Duration, Instant};
 
-use axum::Router;
+use http_body::{Body, Frame, SizeHint};
+use hyper::body::Incoming;
+use hyper::{Request, Response};
 use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
 use hyper_util::server::conn::auto;
-use hyper_util::server::graceful::GracefulShutdown;
-use hyper_util::service::TowerToHyperService;
 use tokio::net::TcpListener;
-use tokio::sync::Semaphore;
+use tokio::sync::{watch, Semaphore};
 use tokio_util::sync::CancellationToken;
+
+/// After a connection is told to close (HTTP/2: GOAWAY) with no request in
+/// progress, how long the peer gets to go before the socket is dropped.
+const CLOSE_GRACE: Duration = Duration::from_secs(1);
 
 #[derive(Debug, Clone, Copy)]
 pub struct ConnectionLimits {
     /// Connections open at once; at the cap the server stops accepting (the kernel's
     /// backlog holds the next ones) until one closes.
     pub max_connections: usize,
-    /// From the moment a connection is ready for a request to its headers' end.
+    /// A new connection must begin its first request within it (any protocol); HTTP/1
+    /// also from each moment the connection is ready for a request to its headers' end.
     pub header_timeout: Duration,
+    /// A connection with no request in progress for this long is closed.
+    pub idle_timeout: Duration,
+    /// Connections are closed gracefully (GOAWAY; a stream is asked to end) at this age,
+    /// and dropped `max_age_grace` later: lets a load balancer spread long-lived
+    /// clients over new pods. `None`: no limit.
+    pub max_age: Option<Duration>,
+    pub max_age_grace: Duration,
+    pub http2: Http2Limits,
 }
 
-/// Serves `router` on `listener` until `stop`, then drains.
-pub async fn serve(
+#[derive(Debug, Clone, Copy)]
+pub struct Http2Limits {
+    /// SETTINGS_MAX_CONCURRENT_STREAMS: requests one connection may have open at once.
+    pub max_concurrent_streams: u32,
+    /// SETTINGS_MAX_HEADER_LIST_SIZE, in bytes.
+    pub max_header_list_size: u32,
+    /// A PING this often; a peer that does not answer within `keep_alive_timeout` is
+    /// dropped (a vanished client, not an idle one: the idle timeout is for those).
+    pub keep_alive_interval: Duration,
+    pub keep_alive_timeout: Duration,
+}
+
+/// Which protocols a listener speaks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Protocols {
+    /// HTTP/1.1, and cleartext HTTP/2 for a client that opens with its preface.
+    Http1AndH2c,
+    /// HTTP/2 only (gRPC).
+    Http2,
+}
+
+/// In each request's extensions: cancelled when its connection starts to close (idle,
+/// max age, shutdown), so a long stream can end itself cleanly rather than be cut.
+#[derive(Debug, Clone)]
+pub struct ConnectionDraining(pub CancellationToken);
+
+/// Serves `service` on `listener` until `stop`, then drains.
+pub async fn serve<S, B>(
     listener: TcpListener,
-    router: Router,
+    service: S,
+    protocols: Protocols,
     limits: ConnectionLimits,
     stop: CancellationToken,
-) -> std::io::Result<()> {
-    let mut builder = auto::Builder::new(TokioExecutor::new());
-    builder.http1().timer(TokioTimer::new()).header_read_timeout(limits.header_timeout);
-    let open = Arc::new(Semaphore::new(limits.max_connections.max(1)));
-    let graceful = GracefulShutdown::new();
+) -> std::io::Result<()>
+where
+    S: hyper::service::Service<Request<Incoming>, Response = Response<B>> + Clone + Send + Sync + 'static,
+    S::Future: Send + 'static,
+    S::Error: Into<Box<dyn std::error::Error + Send + Sync>>,
+    B: Body + Unpin + Send + 'static,
+    B::Data: Send,
+    B::Error: Into<Box<dyn std::error::Error + Send + Sync>>,
+{
+    let builder = Arc::new(builder(protocols, &limits));
+    let places = limits.max_connections.clamp(1, Semaphore::MAX_PERMITS);
+    let open = Arc::new(Semaphore::new(places));
     loop {
         let place = tokio::select! {
             place = open.clone().acquire_owned() => place.expect("the semaphore is never closed"),
@@ -54,18 +106,331 @@ pub async fn serve(
             },
             _ = stop.cancelled() => break,
         };
-        let service = TowerToHyperService::new(router.clone());
-        let connection = builder.serve_connection(TokioIo::new(stream), service).into_owned();
-        let connection = graceful.watch(connection);
+        let _ = stream.set_nodelay(true);
+        let (builder, service, stop) = (builder.clone(), service.clone(), stop.clone());
         tokio::spawn(async move {
-            if let Err(error) = connection.await {
-                // Header timeouts, resets, clients that vanish: routine, not errors.
-                tracing::debug!(%peer, error = %error, "connection ended");
-            }
+            serve_connection(&builder, TokioIo::new(stream), service, limits, stop).await;
+            tracing::debug!(%peer, "connection closed");
             drop(place);
         });
     }
     drop(listener);
-    graceful.shutdown().await;
+    // Every connection holds a place until it has closed: all places back, all closed.
+    let _all = open.acquire_many(places as u32).await;
     Ok(())
+}
+
+fn builder(protocols: Protocols, limits: &ConnectionLimits) -> auto::Builder<TokioExecutor> {
+    let mut builder = auto::Builder::new(TokioExecutor::new());
+    if protocols == Protocols::Http2 {
+        builder = builder.http2_only();
+    }
+    builder.http1().timer(TokioTimer::new()).header_read_timeout(limits.header_timeout);
+    let h2 = limits.http2;
+    builder
+        .http2()
+        .timer(TokioTimer::new())
+        .max_concurrent_streams(h2.max_concurrent_streams)
+        .max_header_list_size(h2.max_header_list_size)
+        .keep_alive_interval(h2.keep_alive_interval)
+        .keep_alive_timeout(h2.keep_alive_timeout)
+        // Streams a client opens and resets at once (the "rapid reset" attack).
+        .max_pending_accept_reset_streams(Some(20));
+    builder
+}
+
+/// Drives one connection to its end under the close policy ([`verdict`]).
+async fn serve_connection<S, B>(
+    builder: &auto::Builder<TokioExecutor>,
+    io: TokioIo<tokio::net::TcpStream>,
+    service: S,
+    limits: ConnectionLimits,
+    stop: CancellationToken,
+) where
+    S: hyper::service::Service<Request<Incoming>, Response = Response<B>> + Clone + Send + Sync + 'static,
+    S::Future: Send + 'static,
+    S::Error: Into<Box<dyn std::error::Error + Send + Sync>>,
+    B: Body + Unpin + Send + 'static,
+    B::Data: Send,
+    B::Error: Into<Box<dyn std::error::Error + Send + Sync>>,
+{
+    let opened = Instant::now();
+    let (activity, mut changes) = watch::channel(Activity::default());
+    let draining = CancellationToken::new();
+    let tracked = Tracked { inner: service, activity: Arc::new(activity), draining: draining.clone() };
+    let connection = builder.serve_connection(io, tracked);
+    tokio::pin!(connection);
+    let mut closing: Option<Closing> = None;
+    loop {
+        let now = Instant::now();
+        let activity = *changes.borrow_and_update();
+        let recheck = match verdict(opened, activity, closing, stop.is_cancelled(), now, &limits) {
+            Verdict::Open { recheck } => recheck,
+            Verdict::Close(reason) => {
+                tracing::debug!(?reason, "closing connection");
+                connection.as_mut().graceful_shutdown();
+                draining.cancel();
+                let forced = (reason == CloseReason::MaxAge).then(|| now + limits.max_age_grace);
+                closing = Some(Closing { since: now, forced });
+                continue;
+            }
+            Verdict::Drop => return,
+        };
+        let sleep = async {
+            match recheck {
+                Some(at) => tokio::time::sleep_until(at.into()).await,
+                None => std::future::pending().await,
+            }
+        };
+        tokio::select! {
+            result = connection.as_mut() => {
+                if let Err(error) = result {
+                    // Header timeouts, resets, clients that vanish: routine, not errors.
+                    tracing::debug!(error = %error, "connection ended");
+                }
+                return;
+            }
+            _ = changes.changed() => {}
+            _ = sleep => {}
+            _ = stop.cancelled(), if closing.is_none() => {}
+        }
+    }
+}
+
+/// What a connection is doing, as its requests report it.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub(crate) struct Activity {
+    /// Requests begun whose responses have not ended.
+    pub in_progress: usize,
+    /// When the last request ended; `None`: none has.
+    pub last_ended: Option<Instant>,
+    /// Whether any request has begun.
+    pub used: bool,
+}
+
+/// A connection told to close.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Closing {
+    pub since: Instant,
+    /// Dropped then even with requests in progress (max age's grace).
+    pub forced: Option<Instant>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum CloseReason {
+    Shutdown,
+    Idle,
+    MaxAge,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Verdict {
+    /// Keep serving; decide again at `recheck` (or on the next change).
+    Open { recheck: Option<Instant> },
+    /// Close gracefully: HTTP/1 after the request in progress, HTTP/2 with GOAWAY.
+    Close(CloseReason),
+    /// Drop the socket now: nothing on it is worth waiting for.
+    Drop,
+}
+
+/// The close policy, a pure function of the connection's state and the time.
+pub(crate) fn verdict(
+    opened: Instant,
+    activity: Activity,
+    closing: Option<Closing>,
+    stopping: bool,
+    now: Instant,
+    limits: &ConnectionLimits,
+) -> Verdict {
+    let idle = activity.in_progress == 0;
+    if let Some(closing) = closing {
+        let quiet_by = idle.then_some(closing.since + CLOSE_GRACE);
+        let drop_at = [quiet_by, closing.forced].into_iter().flatten().min();
+        return match drop_at {
+            Some(at) if now >= at => Verdict::Drop,
+            recheck => Verdict::Open { recheck },
+        };
+    }
+    if idle && !activity.used {
+        // Never spoke (or is still trickling its first headers): nothing to drain.
+        let silent_until = opened + limits.header_timeout;
+        if stopping || now >= silent_until {
+            return Verdict::Drop;
+        }
+    }
+    if stopping {
+        return Verdict::Close(CloseReason::Shutdown);
+    }
+    let idle_until = match (idle, activity.last_ended) {
+        (true, Some(ended)) => Some(ended + limits.idle_timeout),
+        (true, None) => Some(opened + limits.header_timeout),
+        (false, _) => None,
+    };
+    if idle_until.is_some_and(|at| now >= at) {
+        return Verdict::Close(CloseReason::Idle);
+    }
+    let old_at = limits.max_age.map(|age| opened + age);
+    if old_at.is_some_and(|at| now >= at) {
+        return Verdict::Close(CloseReason::MaxAge);
+    }
+    Verdict::Open { recheck: [idle_until, old_at].into_iter().flatten().min() }
+}
+
+/// The connection's service: counts each request from its start to its response
+/// body's end (a gRPC stream is in progress until it ends), and hands it the
+/// connection's draining signal.
+#[derive(Clone)]
+struct Tracked<S> {
+    inner: S,
+    activity: Arc<watch::Sender<Activity>>,
+    draining: CancellationToken,
+}
+
+/// One request in progress on a connection, until dropped.
+struct InProgress(Arc<watch::Sender<Activity>>);
+
+impl InProgress {
+    fn begin(activity: &Arc<watch::Sender<Activity>>) -> InProgress {
+        activity.send_modify(|a| {
+            a.in_progress += 1;
+            a.used = true;
+        });
+        InProgress(activity.clone())
+    }
+}
+
+impl Drop for InProgress {
+    fn drop(&mut self) {
+        self.0.send_modify(|a| {
+            a.in_progress -= 1;
+            a.last_ended = Some(Instant::now());
+        });
+    }
+}
+
+impl<S, B> hyper::service::Service<Request<Incoming>> for Tracked<S>
+where
+    S: hyper::service::Service<Request<Incoming>, Response = Response<B>>,
+    S::Future: Send + 'static,
+{
+    type Response = Response<TrackedBody<B>>;
+    type Error = S::Error;
+    type Future = Pin<Box<dyn Future<Output = Result<Self::Response, Self::Error>> + Send>>;
+
+    fn call(&self, mut request: Request<Incoming>) -> Self::Future {
+        request.extensions_mut().insert(ConnectionDraining(self.draining.clone()));
+        let in_progress = InProgress::begin(&self.activity);
+        let response = self.inner.call(request);
+        Box::pin(async move {
+            let response = response.await?;
+            Ok(response.map(|body| TrackedBody { body, _in_progress: in_progress }))
+        })
+    }
+}
+
+/// A response body that keeps its request counted in progress until it is done.
+pub struct TrackedBody<B> {
+    body: B,
+    _in_progress: InProgress,
+}
+
+impl<B: Body + Unpin> Body for TrackedBody<B> {
+    type Data = B::Data;
+    type Error = B::Error;
+
+    fn poll_frame(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Option<Result<Frame<B::Data>, B::Error>>> {
+        Pin::new(&mut self.body).poll_frame(cx)
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.body.is_end_stream()
+    }
+
+    fn size_hint(&self) -> SizeHint {
+        self.body.size_hint()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn limits() -> ConnectionLimits {
+        ConnectionLimits {
+            max_connections: 4,
+            header_timeout: Duration::from_secs(2),
+            idle_timeout: Duration::from_secs(10),
+            max_age: Some(Duration::from_secs(100)),
+            max_age_grace: Duration::from_secs(5),
+            http2: Http2Limits {
+                max_concurrent_streams: 8,
+                max_header_list_size: 16 << 10,
+                keep_alive_interval: Duration::from_secs(20),
+                keep_alive_timeout: Duration::from_secs(10),
+            },
+        }
+    }
+
+    fn secs(t0: Instant, s: u64) -> Instant {
+        t0 + Duration::from_secs(s)
+    }
+
+    const BUSY: Activity = Activity { in_progress: 1, last_ended: None, used: true };
+
+    #[test]
+    fn a_connection_that_never_begins_a_request_is_dropped_at_the_header_timeout() {
+        let t0 = Instant::now();
+        let silent = Activity::default();
+        assert_eq!(
+            verdict(t0, silent, None, false, secs(t0, 1), &limits()),
+            Verdict::Open { recheck: Some(secs(t0, 2)) }
+        );
+        assert_eq!(verdict(t0, silent, None, false, secs(t0, 2), &limits()), Verdict::Drop);
+        // At shutdown there is nothing to wait for.
+        assert_eq!(verdict(t0, silent, None, true, secs(t0, 1), &limits()), Verdict::Drop);
+    }
+
+    #[test]
+    fn an_idle_connection_closes_gracefully_then_is_dropped() {
+        let t0 = Instant::now();
+        let idle = Activity { in_progress: 0, last_ended: Some(secs(t0, 3)), used: true };
+        assert_eq!(
+            verdict(t0, idle, None, false, secs(t0, 12), &limits()),
+            Verdict::Open { recheck: Some(secs(t0, 13)) }
+        );
+        assert_eq!(verdict(t0, idle, None, false, secs(t0, 13), &limits()), Verdict::Close(CloseReason::Idle));
+        let closing = Some(Closing { since: secs(t0, 13), forced: None });
+        let grace_end = secs(t0, 13) + CLOSE_GRACE;
+        assert_eq!(
+            verdict(t0, idle, closing, false, secs(t0, 13), &limits()),
+            Verdict::Open { recheck: Some(grace_end) }
+        );
+        assert_eq!(verdict(t0, idle, closing, false, grace_end, &limits()), Verdict::Drop);
+    }
+
+    #[test]
+    fn a_request_in_progress_is_never_idle_and_finishes_at_shutdown() {
+        let t0 = Instant::now();
+        assert_eq!(
+            verdict(t0, BUSY, None, false, secs(t0, 50), &limits()),
+            Verdict::Open { recheck: Some(secs(t0, 100)) }
+        );
+        assert_eq!(verdict(t0, BUSY, None, true, secs(t0, 50), &limits()), Verdict::Close(CloseReason::Shutdown));
+        let closing = Some(Closing { since: secs(t0, 50), forced: None });
+        assert_eq!(verdict(t0, BUSY, closing, true, secs(t0, 500), &limits()), Verdict::Open { recheck: None });
+    }
+
+    #[test]
+    fn an_old_connection_is_closed_and_dropped_after_the_grace_even_when_busy() {
+        let t0 = Instant::now();
+        assert_eq!(verdict(t0, BUSY, None, false, secs(t0, 100), &limits()), Verdict::Close(CloseReason::MaxAge));
+        let closing = Some(Closing { since: secs(t0, 100), forced: Some(secs(t0, 105)) });
+        assert_eq!(
+            verdict(t0, BUSY, closing, false, secs(t0, 104), &limits()),
+            Verdict::Open { recheck: Some(secs(t0, 105)) }
+        );
+        assert_eq!(verdict(t0, BUSY, closing, false, secs(t0, 105), &limits()), Verdict::Drop);
+        let unlimited = ConnectionLimits { max_age: None, ..limits() };
+        assert_eq!(verdict(t0, BUSY, None, false, secs(t0, 10_000), &unlimited), Verdict::Open { recheck: None });
+    }
 }

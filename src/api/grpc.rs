@@ -1,23 +1,28 @@
 //! The gRPC API (proto/effloc.proto): tonic over the same `AppState` and batcher as
-//! HTTP, plus grpc.health.v1 (following readiness) and server reflection.
+//! HTTP, plus grpc.health.v1 (following readiness) and, with --grpc-reflection, server
+//! reflection; served by the accept loop every listener shares (connections.rs).
 
+use std::convert::Infallible;
+use std::future::Future;
 use std::pin::Pin;
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use bytes::Bytes;
 use futures::{Stream, StreamExt};
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
 use tokio_util::sync::CancellationToken;
+use tonic::codegen::http;
 use tonic::service::interceptor::InterceptedService;
+use tonic::service::Routes;
 use tonic::{Code, Request, Response, Status, Streaming};
 
+use crate::api::connections::{self, ConnectionDraining, ConnectionLimits, Protocols};
 use crate::confidence::Confidence;
 use crate::engine::model::ModelSpec;
 use crate::engine::repository::{RouteError, SceneModel, SceneStatus};
 use crate::metrics::{GaugeGuard, Protocol, NO_SCENE};
-use crate::service::{AppState, Readiness, Relocalization, ServiceError};
+use crate::service::{AppState, Readiness, Relocalization, ServiceError, Upload};
 
 pub mod pb {
     tonic::include_proto!("effloc.v1");
@@ -68,8 +73,6 @@ impl From<FrameFailure> for Status {
 
 pub struct RelocalizerService {
     state: Arc<AppState>,
-    /// Cancelled at shutdown: open streams stop taking frames and end.
-    stop: CancellationToken,
 }
 
 impl RelocalizerService {
@@ -105,8 +108,8 @@ impl RelocalizerService {
             });
         }
         // tonic has read the message already: count it from here on.
-        let _message = service.budget().try_reserve(image.len()).map_err(ServiceError::from)?;
-        Ok(service.relocalize(scene, image).await?)
+        let message = service.budget().try_reserve(image.len()).map_err(ServiceError::from)?;
+        Ok(service.relocalize(scene, Upload::new(image, message)).await?)
     }
 }
 
@@ -223,14 +226,34 @@ impl Relocalizer for RelocalizerService {
         &self,
         request: Request<Streaming<pb::RelocalizeRequest>>,
     ) -> Result<Response<Self::RelocalizeStreamStream>, Status> {
-        let service = Arc::new(RelocalizerService { state: self.state.clone(), stop: self.stop.clone() });
-        // At shutdown a stream stops taking frames, answers the ones it took, and
-        // ends: a camera that streams forever must not hold the server up.
+        let service = Arc::new(RelocalizerService { state: self.state.clone() });
+        // When its connection starts to close (shutdown, idle, max age) a stream stops
+        // taking frames, answers the ones it took, and ends: a camera that streams
+        // forever must hold neither the server nor its connection. A stream whose next
+        // frame does not arrive whole within --request-timeout-ms is ended too
+        // (DEADLINE_EXCEEDED): a stalled message would hold its buffer.
         // `buffered` runs up to STREAM_CONCURRENCY frames at once (so they batch)
         // and yields their answers in the order the frames came in.
-        let responses = request
-            .into_inner()
-            .take_until(self.stop.clone().cancelled_owned())
+        let draining = match request.extensions().get::<ConnectionDraining>() {
+            Some(ConnectionDraining(token)) => token.clone(),
+            None => CancellationToken::new(),
+        };
+        let gap = self.state.request_timeout;
+        let frames = tokio_stream::StreamExt::timeout(request.into_inner().take_until(draining.cancelled_owned()), gap);
+        let frames = frames.scan(false, move |ended, frame| {
+            let next = match frame {
+                _ if *ended => None,
+                Ok(frame) => Some(frame),
+                Err(_) => {
+                    *ended = true;
+                    Some(Err(Status::deadline_exceeded(format!(
+                        "deadline_exceeded: no whole frame arrived within {gap:?}; open a new stream to go on"
+                    ))))
+                }
+            };
+            std::future::ready(next)
+        });
+        let responses = frames
             .map(move |frame| {
                 let service = service.clone();
                 async move {
@@ -286,19 +309,27 @@ impl Relocalizer for RelocalizerService {
     }
 }
 
+/// The longest a unary call may take beyond --request-timeout-ms before the call
+/// itself is ended: the pipeline's own deadline (which counts from the message's
+/// arrival and labels the answer with its scene) fires first; this one ends a call
+/// whose message never finishes arriving.
+const RECEIVE_MARGIN: Duration = Duration::from_millis(250);
+
 /// Serves until `stop` is cancelled, then finishes the calls in progress.
-pub async fn serve(listener: TcpListener, state: Arc<AppState>, stop: CancellationToken) -> anyhow::Result<()> {
+pub async fn serve(
+    listener: TcpListener,
+    state: Arc<AppState>,
+    limits: ConnectionLimits,
+    reflection: bool,
+    stop: CancellationToken,
+) -> anyhow::Result<()> {
     let (health, health_service) = tonic_health::server::health_reporter();
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()?;
     let limit = state.max_body_bytes + MESSAGE_OVERHEAD;
-    let relocalizer = RelocalizerServer::new(RelocalizerService { state: state.clone(), stop: stop.clone() })
+    let relocalizer = RelocalizerServer::new(RelocalizerService { state: state.clone() })
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit);
     // With --api-token-file every Relocalizer call needs `authorization: Bearer <token>`
-    // metadata; health and reflection stay open.
+    // metadata; health (and reflection, when enabled) stay open.
     let token = state.api_token.clone();
     let relocalizer = InterceptedService::new(relocalizer, move |request: Request<()>| match &token {
         None => Ok(request),
@@ -310,6 +341,14 @@ pub async fn serve(listener: TcpListener, state: Arc<AppState>, stop: Cancellati
             }
         }
     });
+    let mut routes = Routes::new(health_service).add_service(relocalizer);
+    if reflection {
+        let reflection = tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+            .build_v1()?;
+        routes = routes.add_service(reflection);
+    }
 
     // Health follows readiness: NOT_SERVING while warming up and once shutting down.
     let mut readiness = state.watch_readiness();
@@ -328,11 +367,47 @@ pub async fn serve(listener: TcpListener, state: Arc<AppState>, stop: Cancellati
         }
     });
 
-    tonic::transport::Server::builder()
-        .add_service(health_service)
-        .add_service(reflection)
-        .add_service(relocalizer)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), stop.cancelled_owned())
-        .await?;
+    let calls = Calls { routes: routes.prepare(), deadline: state.request_timeout + RECEIVE_MARGIN, state };
+    connections::serve(listener, calls, Protocols::Http2, limits, stop).await?;
     Ok(())
+}
+
+/// Every gRPC call, each bounded by a deadline from its start: a unary call whose
+/// message stalls half-sent is ended (DEADLINE_EXCEEDED) rather than held.
+#[derive(Clone)]
+struct Calls {
+    routes: Routes,
+    deadline: Duration,
+    state: Arc<AppState>,
+}
+
+impl hyper::service::Service<http::Request<hyper::body::Incoming>> for Calls {
+    type Response = http::Response<tonic::body::Body>;
+    type Error = Infallible;
+    type Future = Pin<Box<dyn Future<Output = Result<Self::Response, Infallible>> + Send>>;
+
+    fn call(&self, request: http::Request<hyper::body::Incoming>) -> Self::Future {
+        // The method's name, for the metrics: only ours (a label per path a client
+        // makes up would grow without bound).
+        let method = request.uri().path().strip_prefix("/effloc.v1.Relocalizer/").and_then(|m| {
+            ["Relocalize", "RelocalizeStream", "GetModel", "ListModels"].into_iter().find(|known| *known == m)
+        });
+        let (deadline, state) = (self.deadline, self.state.clone());
+        let call = tonic::codegen::Service::call(&mut self.routes.clone(), request);
+        Box::pin(async move {
+            match tokio::time::timeout(deadline, call).await {
+                Ok(response) => response,
+                Err(_) => {
+                    if let Some(method) = method {
+                        state.metrics.observe_request(Protocol::Grpc, method, "DEADLINE_EXCEEDED", NO_SCENE, None);
+                    }
+                    let status = Status::deadline_exceeded(format!(
+                        "deadline_exceeded: the call did not finish within {deadline:?} (its message never \
+                         arrived whole?)"
+                    ));
+                    Ok(status.into_http())
+                }
+            }
+        })
+    }
 }

@@ -15,12 +15,13 @@ use serde::Serialize;
 use serde_json::json;
 
 use crate::api::auth::AuthError;
+use crate::api::upload_rate;
 use crate::confidence::Confidence;
 use crate::engine::repository::{ReloadError, RouteError, SceneModel, SceneStatus};
 use crate::image::preprocess::PreprocessError;
 use crate::metrics::{GaugeGuard, Protocol, NO_SCENE};
 use crate::pose::{Pose, Quaternion};
-use crate::service::{AppState, Readiness, Relocalization, Relocalizer, ServiceError, Timing};
+use crate::service::{AppState, Readiness, Relocalization, Relocalizer, ServiceError, Timing, Upload};
 
 pub const OPENAPI_YAML: &str = include_str!("../../openapi.yaml");
 /// Seconds a client should wait before retrying an overloaded or warming server.
@@ -66,7 +67,11 @@ impl From<ServiceError> for ApiError {
                 StatusCode::NOT_FOUND
             }
             ServiceError::Inference(_) => StatusCode::INTERNAL_SERVER_ERROR,
-            ServiceError::Image(PreprocessError::TooSmall { .. } | PreprocessError::TooManyPixels { .. })
+            ServiceError::Image(
+                PreprocessError::TooSmall { .. }
+                | PreprocessError::TooManyPixels { .. }
+                | PreprocessError::Elongated { .. },
+            )
             | ServiceError::OutOfScene { .. } => StatusCode::UNPROCESSABLE_ENTITY,
             ServiceError::Image(_) => StatusCode::BAD_REQUEST,
         };
@@ -185,11 +190,16 @@ pub fn router(state: Arc<AppState>, separate_admin: bool) -> Router {
         .with_state(state)
 }
 
-/// What `--admin-addr` serves: /metrics, the admin routes, the model list and the probes.
+/// What `--admin-addr` serves: /metrics, the admin routes, the model list (behind
+/// `--admin-token-file`'s token when there is one: it names files and versions) and
+/// the probes.
 pub fn admin_router(state: Arc<AppState>) -> Router {
+    let models_list = Router::new()
+        .route("/v1/models", get(models))
+        .route_layer(middleware::from_fn_with_state(state.clone(), require_admin_token_if_set));
     admin_routes()
         .merge(probes())
-        .route("/v1/models", get(models))
+        .merge(models_list)
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(middleware::from_fn_with_state(state.clone(), count_requests))
@@ -209,6 +219,16 @@ async fn require_api_token(State(state): State<Arc<AppState>>, request: Request,
     if let Some(token) = &state.api_token {
         if let Err(error) = token.check(authorization(request.headers())) {
             return closing_connection(ApiError::unauthorized(error, "--api-token-file").into_response());
+        }
+    }
+    next.run(request).await
+}
+
+/// With `--admin-token-file`, 401 without its token; without the flag, open.
+async fn require_admin_token_if_set(State(state): State<Arc<AppState>>, request: Request, next: Next) -> Response {
+    if let Some(token) = &state.admin_token {
+        if let Err(error) = token.check(authorization(request.headers())) {
+            return ApiError::unauthorized(error, "--admin-token-file").into_response();
         }
     }
     next.run(request).await
@@ -283,13 +303,28 @@ async fn relocalize_upload(
         .and_then(|v| v.to_str().ok()?.parse::<usize>().ok())
         .unwrap_or(state.max_body_bytes)
         .min(state.max_body_bytes);
-    let _body = match service.budget().try_reserve(declared) {
+    let body = match service.budget().try_reserve(declared) {
         Ok(reservation) => reservation,
         Err(error) => return Ok(closing_connection(ApiError::from(ServiceError::from(error)).into_response())),
     };
-    // A client trickling its upload must not hold a connection and a task forever.
+    // A client trickling its upload must hold neither a connection and a task nor
+    // the bytes reserved for it: ended below the minimum rate, and at the timeout.
+    let (parts, body_stream) = request.into_parts();
+    let (body_stream, slow) = upload_rate::limit(body_stream, state.upload_rate);
+    let request = Request::from_parts(parts, body_stream);
     let image = match tokio::time::timeout(state.request_timeout, read_image(state, request)).await {
         Ok(Ok(image)) => image,
+        Ok(Err(_)) if slow.was_too_slow() => {
+            let error = ApiError::new(
+                StatusCode::REQUEST_TIMEOUT,
+                "body_too_slow",
+                format!(
+                    "the image arrived slower than {} bytes/s (--min-upload-rate); send it faster or retry",
+                    state.upload_rate.min_bytes_per_sec
+                ),
+            );
+            return Ok(closing_connection(error.into_response()));
+        }
         Ok(Err(error)) => return Ok(closing_connection(error.into_response())),
         Err(_) => {
             let error = ApiError::new(
@@ -300,7 +335,7 @@ async fn relocalize_upload(
             return Ok(closing_connection(error.into_response()));
         }
     };
-    let result = service.relocalize(scene, image).await?;
+    let result = service.relocalize(scene, Upload::new(image, body)).await?;
     Ok(Json(to_response(&result)).into_response())
 }
 

@@ -5,3 +5,4 @@ pub mod auth;
 pub mod connections;
 pub mod grpc;
 pub mod http;
+pub mod upload_rate;

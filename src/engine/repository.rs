@@ -59,6 +59,8 @@ pub struct LoadSettings {
     pub dct_scaling: bool,
     /// Turn frames upright by their EXIF orientation before preprocessing.
     pub apply_exif_orientation: bool,
+    /// Larger model files are refused before they are read.
+    pub max_model_bytes: u64,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -83,7 +85,9 @@ pub enum RouteError {
     NoDefaultScene { known: Vec<String> },
     #[error("scene `{scene}` is still loading or warming up; retry shortly")]
     Loading { scene: String },
-    #[error("scene `{scene}` has no working model: {reason}")]
+    /// The reason (a load error that names server files) is for the log and the admin
+    /// listing, not for clients.
+    #[error("scene `{scene}` has no working model (its file failed to load; the server's log says why)")]
     Failed { scene: String, reason: String },
 }
 
@@ -599,6 +603,11 @@ impl Repository {
         if !path.is_file() {
             return Err(open("no such file (the README's first command puts the default model in place)".into()));
         }
+        let folder = match &self.source {
+            Source::Directory(folder) => Some(folder.as_path()),
+            Source::File(_) => None,
+        };
+        admissible(folder, path, self.settings.max_model_bytes).map_err(open)?;
         let file = std::fs::read(path).map_err(|e| open(e.to_string()))?;
         let version = version_of(&file);
         if unchanged_from == Some(version.as_str()) {
@@ -674,6 +683,31 @@ impl Repository {
     }
 }
 
+/// Whether a model file may be read: within `max_bytes`, and, in a model folder, not a
+/// link to somewhere outside it (a folder is what an operator grants; a symlink must not
+/// widen that to the whole file system). Links within the folder (Kubernetes' `..data`
+/// of a ConfigMap or Secret volume) are fine.
+fn admissible(folder: Option<&Path>, path: &Path, max_bytes: u64) -> Result<(), String> {
+    if let Some(folder) = folder {
+        let (real_folder, real_file) = match (folder.canonicalize(), path.canonicalize()) {
+            (Ok(folder), Ok(file)) => (folder, file),
+            (Err(e), _) | (_, Err(e)) => return Err(e.to_string()),
+        };
+        if !real_file.starts_with(&real_folder) {
+            return Err(format!(
+                "it links to {}, outside the model folder {}; copy the file in instead",
+                real_file.display(),
+                real_folder.display()
+            ));
+        }
+    }
+    let len = std::fs::metadata(path).map_err(|e| e.to_string())?.len();
+    if len > max_bytes {
+        return Err(format!("{len} bytes, over --max-model-bytes ({max_bytes})"));
+    }
+    Ok(())
+}
+
 fn stamp_of(path: &Path) -> std::io::Result<Stamp> {
     let meta = std::fs::metadata(path)?;
     Ok(Stamp { modified: meta.modified().ok(), len: meta.len() })
@@ -694,4 +728,32 @@ pub fn resident_bytes() -> u64 {
     // SAFETY: sysconf has no preconditions.
     let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) };
     pages * u64::try_from(page).unwrap_or(4096)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_model_folder_admits_its_own_files_and_links_within_it_only() {
+        let root = std::env::temp_dir().join(format!("effloc-admissible-{}", std::process::id()));
+        let (folder, outside) = (root.join("scenes"), root.join("elsewhere"));
+        std::fs::create_dir_all(folder.join("..data")).unwrap();
+        std::fs::create_dir_all(&outside).unwrap();
+        std::fs::write(folder.join("lobby.onnx"), [0u8; 100]).unwrap();
+        std::fs::write(folder.join("..data/garage.onnx"), [0u8; 100]).unwrap();
+        std::fs::write(outside.join("secret.onnx"), [0u8; 100]).unwrap();
+        std::os::unix::fs::symlink(folder.join("..data/garage.onnx"), folder.join("garage.onnx")).unwrap();
+        std::os::unix::fs::symlink(outside.join("secret.onnx"), folder.join("escape.onnx")).unwrap();
+
+        assert_eq!(admissible(Some(&folder), &folder.join("lobby.onnx"), 1000), Ok(()));
+        assert_eq!(admissible(Some(&folder), &folder.join("garage.onnx"), 1000), Ok(()), "a link within the folder");
+        let escape = admissible(Some(&folder), &folder.join("escape.onnx"), 1000).unwrap_err();
+        assert!(escape.contains("outside the model folder"), "{escape}");
+        // A lone --model file may be anywhere; the size cap holds for both.
+        assert_eq!(admissible(None, &folder.join("escape.onnx"), 1000), Ok(()));
+        let big = admissible(None, &folder.join("lobby.onnx"), 99).unwrap_err();
+        assert_eq!(big, "100 bytes, over --max-model-bytes (99)");
+        std::fs::remove_dir_all(&root).unwrap();
+    }
 }

@@ -20,7 +20,14 @@ pub enum DecodeError {
     TooSmall { width: usize, height: usize, min_side: usize },
     #[error("image is {width}x{height} = {pixels} pixels, over the limit of {max_pixels}")]
     TooManyPixels { width: usize, height: usize, pixels: u64, max_pixels: u64 },
+    #[error("image is {width}x{height}; its longer side may be at most {MAX_ASPECT_RATIO} times its shorter")]
+    Elongated { width: usize, height: usize },
 }
+
+/// The longest side over the shorter that a frame may have. Camera frames are 4:3 to
+/// 16:9, equirectangular panoramas 2:1; a 32 x 1,400,000 strip is an attack on the
+/// resampler, whose buffers scale with the resized longer side.
+pub const MAX_ASPECT_RATIO: usize = 10;
 
 #[derive(Debug, Clone, Copy)]
 pub struct ImageLimits {
@@ -41,13 +48,17 @@ thread_local! {
 }
 
 impl ImageLimits {
-    fn check(&self, width: usize, height: usize) -> Result<(), DecodeError> {
+    /// Whether an image of this size is accepted at all (from its header).
+    pub(crate) fn check(&self, width: usize, height: usize) -> Result<(), DecodeError> {
         let pixels = width as u64 * height as u64;
         if pixels > self.max_pixels {
             return Err(DecodeError::TooManyPixels { width, height, pixels, max_pixels: self.max_pixels });
         }
         if width.min(height) < self.min_side as usize {
             return Err(DecodeError::TooSmall { width, height, min_side: self.min_side as usize });
+        }
+        if width.max(height) > width.min(height).saturating_mul(MAX_ASPECT_RATIO) {
+            return Err(DecodeError::Elongated { width, height });
         }
         Ok(())
     }
@@ -80,6 +91,75 @@ pub fn decoded_size(bytes: &[u8]) -> Option<(usize, usize)> {
         _ => return None,
     };
     Some((width, height))
+}
+
+/// What decoding an image holds at its peak, from its header: the bytes per pixel of
+/// every full-size buffer alive at once. Reserved in the byte budget before decoding.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DecodeCost {
+    pub width: usize,
+    pub height: usize,
+    pub bytes_per_pixel: usize,
+}
+
+impl DecodeCost {
+    pub fn bytes(&self) -> usize {
+        self.width * self.height * self.bytes_per_pixel
+    }
+}
+
+/// Below this, libjpeg's and the png crate's own buffers (rows, Huffman state) are
+/// not worth counting apart; every kind reserves at least it.
+const MIN_BYTES_PER_PIXEL: usize = 4;
+
+pub fn decode_cost(bytes: &[u8]) -> Option<DecodeCost> {
+    let (width, height) = decoded_size(bytes)?;
+    let bytes_per_pixel = match image::guess_format(bytes).ok()? {
+        ImageFormat::Jpeg => {
+            let header = turbojpeg::read_header(bytes).ok()?;
+            // CMYK (or YCCK) is decoded to 4 bytes a pixel, then converted to RGB.
+            let output = match header.colorspace {
+                turbojpeg::Colorspace::CMYK | turbojpeg::Colorspace::YCCK => 4 + 3,
+                _ => 3,
+            };
+            // A progressive JPEG keeps every DCT coefficient of the image (2 bytes per
+            // sample, up to 3 samples a pixel) until its last scan.
+            output + if is_progressive_jpeg(bytes) { 6 } else { 0 }
+        }
+        ImageFormat::Png => {
+            let (bit_depth, color_type) = (*bytes.get(24)?, *bytes.get(25)?);
+            let channels = match color_type {
+                0 => 1, // grey
+                2 => 3, // RGB
+                3 => 4, // palette, expanded to RGB(A)
+                4 => 2, // grey + alpha
+                _ => 4, // RGBA
+            };
+            let native = channels * if bit_depth == 16 { 2 } else { 1 };
+            // Then the RGB8 copy, unless the decoded image is RGB8 already.
+            native + if (color_type, bit_depth) == (2, 8) { 0 } else { 3 }
+        }
+        _ => return None,
+    };
+    Some(DecodeCost { width, height, bytes_per_pixel: bytes_per_pixel.max(MIN_BYTES_PER_PIXEL) })
+}
+
+/// Whether a JPEG's frame header is SOF2 (progressive, Huffman) or SOF6/SOF10/SOF14
+/// (the other progressive kinds): walks the markers up to the first frame header.
+fn is_progressive_jpeg(bytes: &[u8]) -> bool {
+    let mut at = 2; // after SOI
+    while at + 4 <= bytes.len() {
+        if bytes[at] != 0xFF {
+            return false;
+        }
+        let marker = bytes[at + 1];
+        match marker {
+            0xC0..=0xCF if !matches!(marker, 0xC4 | 0xC8 | 0xCC) => return matches!(marker, 0xC2 | 0xC6 | 0xCA | 0xCE),
+            0xD8 | 0x01 | 0xD0..=0xD7 => at += 2,
+            _ => at += 2 + u16::from_be_bytes([bytes[at + 2], bytes[at + 3]]) as usize,
+        }
+    }
+    false
 }
 
 pub fn decode_rgb(bytes: &[u8], limits: &ImageLimits, scaling: JpegScaling) -> Result<RgbImage, DecodeError> {
@@ -256,12 +336,37 @@ mod tests {
     }
 
     #[test]
+    fn each_kind_reserves_what_its_decode_holds() {
+        let cost = |name: &str| decode_cost(&fixture(&format!("variants/{name}"))).expect(name).bytes_per_pixel;
+        let street = decode_cost(&fixture("street_640x480_q75.jpg"));
+        assert_eq!(
+            street,
+            Some(DecodeCost { width: 640, height: 480, bytes_per_pixel: 4 }),
+            "baseline RGB JPEG: the floor"
+        );
+        assert_eq!(cost("cmyk.jpg"), 7, "CMYK buffer + RGB");
+        assert_eq!(cost("progressive.jpg"), 9, "RGB + the coefficients");
+        assert_eq!(cost("rgb16.png"), 6 + 3, "RGB16 + RGB8");
+        assert_eq!(cost("grey16.png"), 2 + 3, "grey16 + RGB8");
+        assert_eq!(cost("rgba.png"), 4 + 3);
+        assert_eq!(cost("palette.png"), 4 + 3);
+        assert!(
+            !is_progressive_jpeg(&fixture("variants/cmyk.jpg"))
+                && !is_progressive_jpeg(&fixture("street_640x480_q90.jpg"))
+        );
+        assert_eq!(decode_cost(b"GIF89a"), None);
+    }
+
+    #[test]
     fn limits_are_checked_from_the_header() {
         let big = fixture("plaza_1280x960_q90.jpg");
         let tight = ImageLimits { max_pixels: 1280 * 960 - 1, min_side: 1 };
         assert!(matches!(decode_rgb(&big, &tight, JpegScaling::Exact), Err(DecodeError::TooManyPixels { .. })));
         let picky = ImageLimits { max_pixels: u64::MAX, min_side: 961 };
         assert!(matches!(decode_rgb(&big, &picky, JpegScaling::Exact), Err(DecodeError::TooSmall { .. })));
+        assert!(ANY.check(320, 32).is_ok() && ANY.check(32, 320).is_ok(), "10:1 is allowed");
+        assert!(matches!(ANY.check(32, 321), Err(DecodeError::Elongated { width: 32, height: 321 })));
+        assert!(matches!(ANY.check(32, 1_400_000), Err(DecodeError::Elongated { .. })));
         assert!(matches!(decode_rgb(&[], &ANY, JpegScaling::Exact), Err(DecodeError::Empty)));
         assert!(matches!(decode_rgb(b"GIF89a....", &ANY, JpegScaling::Exact), Err(DecodeError::UnsupportedFormat)));
     }

@@ -9,7 +9,7 @@
 use std::time::{Duration, Instant};
 
 use crate::engine::model::ModelSpec;
-use crate::image::decode::{decode_rgb, decoded_size, DecodeError, ImageLimits, JpegScaling};
+use crate::image::decode::{decode_cost, decode_rgb, DecodeError, ImageLimits, JpegScaling};
 use crate::image::exif;
 use crate::image::resample::{resize_crop, Rgb};
 
@@ -62,12 +62,15 @@ impl Preprocessor {
         self
     }
 
-    /// Bytes the decoded frame of `bytes` will take, from its header (0 when the header
-    /// is unreadable or over the limits: the decoder refuses those before allocating).
+    /// Bytes decoding `bytes` holds at its peak, from its header (what each kind really
+    /// costs, `decode_cost`, plus the upright copy with `--exif-orientation apply`; 0 when
+    /// the header is unreadable or over the limits: the decoder refuses those before
+    /// allocating).
     pub fn decoded_bytes(&self, bytes: &[u8]) -> usize {
-        decoded_size(bytes)
-            .filter(|&(width, height)| (width as u64) * (height as u64) <= self.limits.max_pixels)
-            .map_or(0, |(width, height)| width * height * 4)
+        let upright_copy = if self.apply_exif_orientation { 3 } else { 0 };
+        decode_cost(bytes)
+            .filter(|cost| self.limits.check(cost.width, cost.height).is_ok())
+            .map_or(0, |cost| cost.bytes() + cost.width * cost.height * upright_copy)
     }
 
     /// Floats written by `prepare`.

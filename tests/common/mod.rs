@@ -155,6 +155,12 @@ impl Server {
         (field("VmRSS:"), field("VmHWM:"))
     }
 
+    /// Threads of the server process (the blocking pool's among them).
+    pub fn threads(&self) -> usize {
+        let status = std::fs::read_to_string(format!("/proc/{}/status", self.child.id())).expect("/proc status");
+        status.lines().find_map(|l| l.strip_prefix("Threads:")?.trim().parse().ok()).expect("Threads:")
+    }
+
     pub fn signal_terminate(&self) {
         self.signal(libc::SIGTERM);
     }
