@@ -40,6 +40,14 @@ spec:
             - {name: EFFLOC_MODELS, value: /models}
             - {name: EFFLOC_ADDR, value: "0.0.0.0:8080"}
             - {name: EFFLOC_GRPC_ADDR, value: "0.0.0.0:50051"}
+            # /metrics and the reload route on a port of their own, which the
+            # NetworkPolicy opens to Prometheus only; the probes answer on both.
+            - {name: EFFLOC_ADMIN_ADDR, value: "0.0.0.0:9090"}
+            # Bearer tokens from the effloc-tokens Secret (secret.yaml): the API needs
+            # one, and so do the admin routes. A token that is short or still the
+            # placeholder stops start-up with a line saying so.
+            - {name: EFFLOC_API_TOKEN_FILE, value: /run/secrets/effloc/api-token}
+            - {name: EFFLOC_ADMIN_TOKEN_FILE, value: /run/secrets/effloc/admin-token}
             - {name: EFFLOC_LOG_FORMAT, value: json}
             - {name: EFFLOC_REQUEST_TIMEOUT_MS, value: "10000"}
             # 64 admitted requests x 4 MiB bodies stay far below the memory limit; a
@@ -51,6 +59,7 @@ spec:
           ports:
             - {name: http, containerPort: 8080, protocol: TCP}
             - {name: grpc, containerPort: 50051, protocol: TCP}
+            - {name: admin, containerPort: 9090, protocol: TCP}
           # Start-up: model load + warm-up took 1.6-1.9 s to /readyz on 2 cores; allow
           # 30 s (slow volumes, busy nodes) before liveness takes over.
           startupProbe:
@@ -86,7 +95,12 @@ spec:
           volumeMounts:
             - {name: models, mountPath: /models, readOnly: true}
             - {name: tmp, mountPath: /tmp}
+            - {name: tokens, mountPath: /run/secrets/effloc, readOnly: true}
       volumes:
+        # Owner-read only; the kubelet adds group read for the pod's fsGroup (10001),
+        # so the effloc user, and no one else in the container, can read them.
+        - name: tokens
+          secret: {secretName: effloc-tokens, defaultMode: 0400}
         # The scene models, e.g. a ReadOnlyMany volume the training pipeline writes
         # one <scene>.onnx per scene to (write aside, then rename: hidden files are
         # skipped). Drop this volume (and its mount) to serve the model baked into

@@ -8,3 +8,5 @@ resources:
   - pvc.yaml
   - servicemonitor.yaml
   - prometheusrule.yaml
+  - secret.yaml
+  - networkpolicy.yaml

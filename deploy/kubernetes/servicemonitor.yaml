@@ -8,7 +8,7 @@ spec:
   selector:
     matchLabels: {app.kubernetes.io/name: effloc}
   endpoints:
-    - port: http
+    - port: admin
       path: /metrics
       interval: 15s
       scrapeTimeout: 5s

@@ -38,7 +38,7 @@ def test_the_kustomization_lists_every_manifest():
 
 
 @pytest.mark.parametrize("kind", ["Deployment", "Service", "HorizontalPodAutoscaler", "PodDisruptionBudget",
-                                  "PersistentVolumeClaim"])
+                                  "PersistentVolumeClaim", "Secret", "NetworkPolicy"])
 def test_manifest_is_valid_against_the_kubernetes_schema(kind):
     kubernetes_validate.validate(manifests()[kind], VERSION, strict=True)
 
@@ -95,7 +95,9 @@ def test_the_deployment_matches_the_image_and_the_service(effloc):
     assert (pod["securityContext"]["runAsUser"], pod["securityContext"]["runAsGroup"]) == (uid, gid)
     # Ports: the addresses effloc listens on, named as the Service and ServiceMonitor use them.
     ports = {p["name"]: p["containerPort"] for p in c["ports"]}
-    assert ports == {"http": int(env["EFFLOC_ADDR"].rsplit(":", 1)[1]), "grpc": int(env["EFFLOC_GRPC_ADDR"].rsplit(":", 1)[1])}
+    port_of = lambda name: int(env[name].rsplit(":", 1)[1])  # noqa: E731
+    assert ports == {"http": port_of("EFFLOC_ADDR"), "grpc": port_of("EFFLOC_GRPC_ADDR"),
+                     "admin": port_of("EFFLOC_ADMIN_ADDR")}
     assert {p["targetPort"] for p in m["Service"]["spec"]["ports"]} == set(ports)
     assert {e["port"] for e in m["ServiceMonitor"]["spec"]["endpoints"]} <= {p["name"] for p in m["Service"]["spec"]["ports"]}
     # Probes hit routes that exist and answer as they should on a ready server.
@@ -116,3 +118,37 @@ def test_the_deployment_matches_the_image_and_the_service(effloc):
                      m["Deployment"]["spec"]["selector"]["matchLabels"]):
         assert selector.items() <= labels.items()
     assert m["HorizontalPodAutoscaler"]["spec"]["scaleTargetRef"]["name"] == m["Deployment"]["metadata"]["name"]
+
+
+def test_the_deployment_is_locked_down_by_default(tmp_path):
+    """Tokens from the Secret (owner-read), both flags passed, metrics only on the admin
+    port, a NetworkPolicy over every port, and the shipped placeholder tokens refused by
+    effloc itself, so an unedited Secret cannot go live."""
+    m = manifests()
+    pod = m["Deployment"]["spec"]["template"]["spec"]
+    c = container()
+    env = {e["name"]: e["value"] for e in c["env"]}
+    volumes = {v["name"]: v for v in pod["volumes"]}
+    mounts = {v["name"]: v for v in c["volumeMounts"]}
+    secret = m["Secret"]
+    tokens = volumes["tokens"]["secret"]
+    assert tokens["secretName"] == secret["metadata"]["name"] and tokens["defaultMode"] == 0o400
+    assert mounts["tokens"]["readOnly"]
+    for flag, key in [("EFFLOC_API_TOKEN_FILE", "api-token"), ("EFFLOC_ADMIN_TOKEN_FILE", "admin-token")]:
+        assert env[flag] == f"{mounts['tokens']['mountPath']}/{key}" and key in secret["stringData"], flag
+    # Metrics are scraped from the admin port; the public port no longer serves them.
+    assert [e["port"] for e in m["ServiceMonitor"]["spec"]["endpoints"]] == ["admin"]
+    # Every port of the pod is admitted from somewhere named, nothing else; no egress.
+    policy = m["NetworkPolicy"]["spec"]
+    assert policy["podSelector"]["matchLabels"].items() <= m["Deployment"]["spec"]["template"]["metadata"]["labels"].items()
+    admitted = {p["port"] for rule in policy["ingress"] for p in rule["ports"]}
+    assert admitted == {p["name"] for p in c["ports"]}
+    assert all(rule.get("from") for rule in policy["ingress"]), "a rule without `from` admits everyone"
+    assert policy["egress"] == [] and set(policy["policyTypes"]) == {"Ingress", "Egress"}
+    # The placeholder tokens stop start-up, with a line that says why.
+    token = tmp_path / "api-token"
+    token.write_text(secret["stringData"]["api-token"])
+    run = subprocess.run([str(BINARY), "serve", "--model", str(ROOT / "tests/fixtures/tiny.onnx"),
+                          "--api-token-file", str(token), "--addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0"],
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode != 0 and "the token contains whitespace" in run.stderr, run.stderr
