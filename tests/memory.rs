@@ -30,6 +30,25 @@ async fn held_upload(server: &Server, len: usize) -> TcpStream {
     socket
 }
 
+/// Sends `count` uploads of `body` at once, each on its own client; their statuses
+/// (0: the connection closed before an answer).
+async fn concurrent_uploads(server: &Server, count: usize, content_type: &'static str, body: &[u8]) -> Vec<u16> {
+    let uploads: Vec<_> = (0..count)
+        .map(|_| {
+            let (client, url, body) = (Client::new(), server.url("/v1/relocalize"), body.to_vec());
+            tokio::spawn(async move {
+                let r = client.post(url).header("content-type", content_type).body(body).send().await;
+                r.map(|r| r.status().as_u16()).unwrap_or(0)
+            })
+        })
+        .collect();
+    let mut statuses = Vec::new();
+    for upload in uploads {
+        statuses.push(upload.await.unwrap());
+    }
+    statuses
+}
+
 #[tokio::test(flavor = "multi_thread")]
 async fn uploads_beyond_the_budget_are_refused_at_once_and_small_ones_still_served() {
     let server =
@@ -85,19 +104,7 @@ async fn concurrent_maximum_size_uploads_keep_memory_within_the_budget() {
     let (_, peak_before) = server.memory();
     let mut junk = vec![0u8; 8 * MIB];
     junk[..3].copy_from_slice(&[0xFF, 0xD8, 0xFF]); // a JPEG's first bytes, then nothing decodable
-    let uploads: Vec<_> = (0..24)
-        .map(|_| {
-            let (client, url, body) = (Client::new(), server.url("/v1/relocalize"), junk.clone());
-            tokio::spawn(async move {
-                let r = client.post(url).header("content-type", "image/jpeg").body(body).send().await;
-                r.map(|r| r.status().as_u16()).unwrap_or(0)
-            })
-        })
-        .collect();
-    let mut statuses = Vec::new();
-    for upload in uploads {
-        statuses.push(upload.await.unwrap());
-    }
+    let statuses = concurrent_uploads(&server, 24, "image/jpeg", &junk).await;
     let (_, peak_after) = server.memory();
     let grew = peak_after.saturating_sub(peak_before) as usize;
     let refused = statuses.iter().filter(|s| **s == 503 || **s == 0).count();
@@ -138,18 +145,7 @@ async fn abandoned_decodes_keep_their_place_and_bytes_until_they_end() {
     let mut most_threads = 0;
     let mut statuses = Vec::new();
     for _ in 0..16 {
-        let round: Vec<_> = (0..3)
-            .map(|_| {
-                let (client, url, body) = (Client::new(), server.url("/v1/relocalize"), big.clone());
-                tokio::spawn(async move {
-                    let r = client.post(url).header("content-type", "image/png").body(body).send().await;
-                    r.map(|r| r.status().as_u16()).unwrap_or(0)
-                })
-            })
-            .collect();
-        for upload in round {
-            statuses.push(upload.await.unwrap());
-        }
+        statuses.extend(concurrent_uploads(&server, 3, "image/png", &big).await);
         most_threads = most_threads.max(server.threads());
     }
     // The abandoned decodes finish on their own: wait until every byte is back.
@@ -259,19 +255,7 @@ async fn costly_image_kinds_reserve_what_they_cost() {
     let frame = || client.post(server.url("/v1/relocalize")).header("content-type", "image/jpeg");
     assert_eq!(frame().body(fixture("street_640x480_q75.jpg")).send().await.unwrap().status(), 200);
     let (_, peak_before) = server.memory();
-    let uploads: Vec<_> = (0..24)
-        .map(|_| {
-            let (client, url, body) = (Client::new(), server.url("/v1/relocalize"), png.clone());
-            tokio::spawn(async move {
-                let r = client.post(url).header("content-type", "image/png").body(body).send().await;
-                r.map(|r| r.status().as_u16()).unwrap_or(0)
-            })
-        })
-        .collect();
-    let mut statuses = Vec::new();
-    for upload in uploads {
-        statuses.push(upload.await.unwrap());
-    }
+    let statuses = concurrent_uploads(&server, 24, "image/png", &png).await;
     let (_, peak_after) = server.memory();
     let grew = peak_after.saturating_sub(peak_before) as usize;
     println!(

@@ -70,14 +70,25 @@ pub enum Protocols {
 #[derive(Debug, Clone)]
 pub struct ConnectionDraining(pub CancellationToken);
 
-/// Serves `service` on `listener` until `stop`, then drains.
-pub async fn serve<S, B>(
-    listener: TcpListener,
-    service: S,
-    protocols: Protocols,
-    limits: ConnectionLimits,
-    stop: CancellationToken,
-) -> std::io::Result<()>
+type BoxError = Box<dyn std::error::Error + Send + Sync>;
+
+/// What a listener serves: a hyper service (per request, shared by the connections)
+/// whose responses hyper can send.
+pub trait ListenerService:
+    hyper::service::Service<
+        Request<Incoming>,
+        Response = Response<Self::ResponseBody>,
+        Error: Into<BoxError>,
+        Future: Send + 'static,
+    > + Clone
+    + Send
+    + Sync
+    + 'static
+{
+    type ResponseBody: Body<Data: Send, Error: Into<BoxError>> + Unpin + Send + 'static;
+}
+
+impl<S, B> ListenerService for S
 where
     S: hyper::service::Service<Request<Incoming>, Response = Response<B>> + Clone + Send + Sync + 'static,
     S::Future: Send + 'static,
@@ -86,6 +97,17 @@ where
     B::Data: Send,
     B::Error: Into<Box<dyn std::error::Error + Send + Sync>>,
 {
+    type ResponseBody = B;
+}
+
+/// Serves `service` on `listener` until `stop`, then drains.
+pub async fn serve<S: ListenerService>(
+    listener: TcpListener,
+    service: S,
+    protocols: Protocols,
+    limits: ConnectionLimits,
+    stop: CancellationToken,
+) -> std::io::Result<()> {
     let builder = Arc::new(builder(protocols, &limits));
     let places = limits.max_connections.clamp(1, Semaphore::MAX_PERMITS);
     let open = Arc::new(Semaphore::new(places));
@@ -140,20 +162,13 @@ fn builder(protocols: Protocols, limits: &ConnectionLimits) -> auto::Builder<Tok
 }
 
 /// Drives one connection to its end under the close policy ([`verdict`]).
-async fn serve_connection<S, B>(
+async fn serve_connection<S: ListenerService>(
     builder: &auto::Builder<TokioExecutor>,
     io: TokioIo<tokio::net::TcpStream>,
     service: S,
     limits: ConnectionLimits,
     stop: CancellationToken,
-) where
-    S: hyper::service::Service<Request<Incoming>, Response = Response<B>> + Clone + Send + Sync + 'static,
-    S::Future: Send + 'static,
-    S::Error: Into<Box<dyn std::error::Error + Send + Sync>>,
-    B: Body + Unpin + Send + 'static,
-    B::Data: Send,
-    B::Error: Into<Box<dyn std::error::Error + Send + Sync>>,
-{
+) {
     let opened = Instant::now();
     let (activity, mut changes) = watch::channel(Activity::default());
     let draining = CancellationToken::new();
