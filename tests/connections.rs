@@ -359,5 +359,13 @@ async fn at_the_maximum_connection_age_a_stream_ends_cleanly_and_the_client_goes
     assert!(lived >= Duration::from_millis(1300) && lived < Duration::from_millis(5000), "{lived:?}");
     assert!(answered >= 5, "{answered} frames");
     feeder.abort();
-    grpc.relocalize(RelocalizeRequest { image: fixture(FRAME), ..Default::default() }).await.expect("next call");
+    // A call that races the GOAWAY can end CANCELLED / UNAVAILABLE: grpc-go and
+    // grpc-java retry such a call transparently, tonic does not, so the client retries
+    // once, as gRPC's guidance says for UNAVAILABLE. The retry must then succeed.
+    let frame = || RelocalizeRequest { image: fixture(FRAME), ..Default::default() };
+    if let Err(status) = grpc.relocalize(frame()).await {
+        println!("the first call after the age raced the GOAWAY: {status}");
+        assert!(matches!(status.code(), tonic::Code::Cancelled | tonic::Code::Unavailable), "{status}");
+        grpc.relocalize(frame()).await.expect("the retry, over a new connection");
+    }
 }

@@ -5,6 +5,8 @@
 //! peer that stopped answering pings). A connection that never begins a request is
 //! closed after the header timeout whatever protocol it speaks: neither an HTTP/1
 //! trickler nor a client that sends the HTTP/2 preface and then idles holds a place.
+//! A closing connection lingers (reads and drops what its client still sends, bounded)
+//! so a client refused mid-upload reads its answer instead of a reset.
 //! On shutdown: stop accepting, let every request in progress finish, close the rest.
 
 use std::future::Future;
@@ -18,8 +20,9 @@ use hyper::body::Incoming;
 use hyper::{Request, Response};
 use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
 use hyper_util::server::conn::auto;
-use tokio::net::TcpListener;
-use tokio::sync::{watch, Semaphore};
+use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt, ReadBuf};
+use tokio::net::{TcpListener, TcpStream};
+use tokio::sync::{oneshot, watch, Semaphore};
 use tokio_util::sync::CancellationToken;
 
 /// After a connection is told to close (HTTP/2: GOAWAY) with no request in
@@ -131,7 +134,13 @@ pub async fn serve<S: ListenerService>(
         let _ = stream.set_nodelay(true);
         let (builder, service, stop) = (builder.clone(), service.clone(), stop.clone());
         tokio::spawn(async move {
-            serve_connection(&builder, TokioIo::new(stream), service, limits, stop).await;
+            let (socket, returned) = ReturnedSocket::new(stream);
+            let spoke = serve_connection(&builder, TokioIo::new(socket), service, limits, stop).await;
+            // HTTP/2 ends with GOAWAY, which tells the client what was not read; only an
+            // HTTP/1 close needs the linger.
+            if let (true, Ok(stream)) = (spoke.http1, returned.await) {
+                linger(stream).await;
+            }
             tracing::debug!(%peer, "connection closed");
             drop(place);
         });
@@ -140,6 +149,87 @@ pub async fn serve<S: ListenerService>(
     // Every connection holds a place until it has closed: all places back, all closed.
     let _all = open.acquire_many(places as u32).await;
     Ok(())
+}
+
+/// How long a closing connection goes on reading (and dropping) what its client still
+/// sends, in all and between reads.
+const LINGER_TIME: Duration = Duration::from_secs(2);
+const LINGER_QUIET: Duration = Duration::from_millis(250);
+
+/// Closes a connection as nginx's lingering close does. A client refused before its
+/// upload was read goes on sending it; closing a socket with unread bytes sends a reset,
+/// which destroys the answer before the client reads it (most clients send their whole
+/// body first). So: end our side (FIN), read and drop what still comes until the client
+/// closes, goes quiet, or the bounded time is up, then close.
+async fn linger(mut stream: TcpStream) {
+    let _ = stream.shutdown().await;
+    let until = Instant::now() + LINGER_TIME;
+    let mut sink = [0u8; 16 * 1024];
+    loop {
+        let wait = LINGER_QUIET.min(until.saturating_duration_since(Instant::now()));
+        match tokio::time::timeout(wait, stream.read(&mut sink)).await {
+            Ok(Ok(n)) if n > 0 => continue,
+            _ => return,
+        }
+    }
+}
+
+/// A connection's socket that hyper owns while serving and hands back when it drops
+/// it, so the close can linger.
+struct ReturnedSocket {
+    stream: Option<TcpStream>,
+    back: Option<oneshot::Sender<TcpStream>>,
+}
+
+impl ReturnedSocket {
+    fn new(stream: TcpStream) -> (ReturnedSocket, oneshot::Receiver<TcpStream>) {
+        let (back, returned) = oneshot::channel();
+        (ReturnedSocket { stream: Some(stream), back: Some(back) }, returned)
+    }
+
+    fn stream(&mut self) -> Pin<&mut TcpStream> {
+        Pin::new(self.stream.as_mut().expect("present until dropped"))
+    }
+}
+
+impl Drop for ReturnedSocket {
+    fn drop(&mut self) {
+        if let (Some(stream), Some(back)) = (self.stream.take(), self.back.take()) {
+            let _ = back.send(stream);
+        }
+    }
+}
+
+impl AsyncRead for ReturnedSocket {
+    fn poll_read(mut self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &mut ReadBuf<'_>) -> Poll<std::io::Result<()>> {
+        self.stream().poll_read(cx, buf)
+    }
+}
+
+impl AsyncWrite for ReturnedSocket {
+    fn poll_write(mut self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &[u8]) -> Poll<std::io::Result<usize>> {
+        self.stream().poll_write(cx, buf)
+    }
+
+    fn poll_write_vectored(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        bufs: &[std::io::IoSlice<'_>],
+    ) -> Poll<std::io::Result<usize>> {
+        self.stream().poll_write_vectored(cx, bufs)
+    }
+
+    fn is_write_vectored(&self) -> bool {
+        self.stream.as_ref().is_some_and(|s| s.is_write_vectored())
+    }
+
+    fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
+        self.stream().poll_flush(cx)
+    }
+
+    fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
+        self.stream().poll_shutdown(cx)
+    }
 }
 
 fn builder(protocols: Protocols, limits: &ConnectionLimits) -> auto::Builder<TokioExecutor> {
@@ -161,14 +251,14 @@ fn builder(protocols: Protocols, limits: &ConnectionLimits) -> auto::Builder<Tok
     builder
 }
 
-/// Drives one connection to its end under the close policy ([`verdict`]).
+/// Drives one connection to its end under the close policy ([`verdict`]); what it did.
 async fn serve_connection<S: ListenerService>(
     builder: &auto::Builder<TokioExecutor>,
-    io: TokioIo<tokio::net::TcpStream>,
+    io: TokioIo<ReturnedSocket>,
     service: S,
     limits: ConnectionLimits,
     stop: CancellationToken,
-) {
+) -> Activity {
     let opened = Instant::now();
     let (activity, mut changes) = watch::channel(Activity::default());
     let draining = CancellationToken::new();
@@ -189,7 +279,7 @@ async fn serve_connection<S: ListenerService>(
                 closing = Some(Closing { since: now, forced });
                 continue;
             }
-            Verdict::Drop => return,
+            Verdict::Drop => return activity,
         };
         let sleep = async {
             match recheck {
@@ -203,7 +293,7 @@ async fn serve_connection<S: ListenerService>(
                     // Header timeouts, resets, clients that vanish: routine, not errors.
                     tracing::debug!(error = %error, "connection ended");
                 }
-                return;
+                return *changes.borrow();
             }
             _ = changes.changed() => {}
             _ = sleep => {}
@@ -221,6 +311,8 @@ pub(crate) struct Activity {
     pub last_ended: Option<Instant>,
     /// Whether any request has begun.
     pub used: bool,
+    /// Whether a request came over HTTP/1.
+    pub http1: bool,
 }
 
 /// A connection told to close.
@@ -305,10 +397,11 @@ struct Tracked<S> {
 struct InProgress(Arc<watch::Sender<Activity>>);
 
 impl InProgress {
-    fn begin(activity: &Arc<watch::Sender<Activity>>) -> InProgress {
+    fn begin(activity: &Arc<watch::Sender<Activity>>, http1: bool) -> InProgress {
         activity.send_modify(|a| {
             a.in_progress += 1;
             a.used = true;
+            a.http1 |= http1;
         });
         InProgress(activity.clone())
     }
@@ -334,7 +427,7 @@ where
 
     fn call(&self, mut request: Request<Incoming>) -> Self::Future {
         request.extensions_mut().insert(ConnectionDraining(self.draining.clone()));
-        let in_progress = InProgress::begin(&self.activity);
+        let in_progress = InProgress::begin(&self.activity, request.version() < hyper::Version::HTTP_2);
         let response = self.inner.call(request);
         Box::pin(async move {
             let response = response.await?;
@@ -390,7 +483,7 @@ mod tests {
         t0 + Duration::from_secs(s)
     }
 
-    const BUSY: Activity = Activity { in_progress: 1, last_ended: None, used: true };
+    const BUSY: Activity = Activity { in_progress: 1, last_ended: None, used: true, http1: false };
 
     #[test]
     fn a_connection_that_never_begins_a_request_is_dropped_at_the_header_timeout() {
@@ -408,7 +501,7 @@ mod tests {
     #[test]
     fn an_idle_connection_closes_gracefully_then_is_dropped() {
         let t0 = Instant::now();
-        let idle = Activity { in_progress: 0, last_ended: Some(secs(t0, 3)), used: true };
+        let idle = Activity { in_progress: 0, last_ended: Some(secs(t0, 3)), used: true, http1: true };
         assert_eq!(
             verdict(t0, idle, None, false, secs(t0, 12), &limits()),
             Verdict::Open { recheck: Some(secs(t0, 13)) }
