@@ -369,3 +369,30 @@ async fn at_the_maximum_connection_age_a_stream_ends_cleanly_and_the_client_goes
         grpc.relocalize(frame()).await.expect("the retry, over a new connection");
     }
 }
+
+/// SIGTERM while a kept-alive HTTP/1 connection is idle: a request its client sends
+/// just after (on the wire as the server began to stop) is answered, with
+/// `Connection: close`, not dropped; then the server exits cleanly.
+#[tokio::test(flavor = "multi_thread")]
+async fn at_sigterm_a_request_on_an_idle_keep_alive_connection_is_answered() {
+    let mut server = Server::start(&[]);
+    server.wait_ready().await;
+    let mut socket = TcpStream::connect(server.http).await.unwrap();
+    let probe = b"GET /livez HTTP/1.1\r\nHost: x\r\n\r\n";
+    socket.write_all(probe).await.unwrap();
+    let mut answer = [0u8; 1024];
+    let n = socket.read(&mut answer).await.unwrap();
+    let first = String::from_utf8_lossy(&answer[..n]).to_ascii_lowercase();
+    assert!(first.starts_with("http/1.1 200") && !first.contains("connection: close"), "{first}");
+    server.signal_terminate();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let sent = socket.write_all(probe).await;
+    let mut text = Vec::new();
+    let read = tokio::time::timeout(Duration::from_secs(5), socket.read_to_end(&mut text)).await;
+    let text = String::from_utf8_lossy(&text).to_ascii_lowercase();
+    println!("sent {sent:?}, read {read:?}: {text:?}");
+    assert!(text.starts_with("http/1.1 "), "the request sent after SIGTERM got no answer: {text:?}");
+    assert!(text.contains("connection: close"), "{text}");
+    let status = server.wait_exit(Duration::from_secs(15));
+    assert!(status.success(), "{status}");
+}

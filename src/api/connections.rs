@@ -151,6 +151,11 @@ pub async fn serve<S: ListenerService>(
     Ok(())
 }
 
+/// At shutdown, how long an idle HTTP/1 keep-alive connection stays open for a request
+/// its client may already have sent (HTTP/1 has no GOAWAY: the client learns of the
+/// close only from `Connection: close` on an answer, or from the FIN).
+const SHUTDOWN_DRAIN: Duration = Duration::from_secs(1);
+
 /// How long a closing connection goes on reading (and dropping) what its client still
 /// sends, in all and between reads.
 const LINGER_TIME: Duration = Duration::from_secs(2);
@@ -266,10 +271,16 @@ async fn serve_connection<S: ListenerService>(
     let connection = builder.serve_connection(io, tracked);
     tokio::pin!(connection);
     let mut closing: Option<Closing> = None;
+    let mut stopped: Option<Instant> = None;
     loop {
         let now = Instant::now();
+        if stopped.is_none() && stop.is_cancelled() {
+            // From now on HTTP/1 answers say `Connection: close` and streams end.
+            stopped = Some(now);
+            draining.cancel();
+        }
         let activity = *changes.borrow_and_update();
-        let recheck = match verdict(opened, activity, closing, stop.is_cancelled(), now, &limits) {
+        let recheck = match verdict(opened, activity, closing, stopped, now, &limits) {
             Verdict::Open { recheck } => recheck,
             Verdict::Close(reason) => {
                 tracing::debug!(?reason, "closing connection");
@@ -297,7 +308,7 @@ async fn serve_connection<S: ListenerService>(
             }
             _ = changes.changed() => {}
             _ = sleep => {}
-            _ = stop.cancelled(), if closing.is_none() => {}
+            _ = stop.cancelled(), if stopped.is_none() => {}
         }
     }
 }
@@ -345,7 +356,7 @@ pub(crate) fn verdict(
     opened: Instant,
     activity: Activity,
     closing: Option<Closing>,
-    stopping: bool,
+    stopped: Option<Instant>,
     now: Instant,
     limits: &ConnectionLimits,
 ) -> Verdict {
@@ -361,12 +372,19 @@ pub(crate) fn verdict(
     if idle && !activity.used {
         // Never spoke (or is still trickling its first headers): nothing to drain.
         let silent_until = opened + limits.header_timeout;
-        if stopping || now >= silent_until {
+        if stopped.is_some() || now >= silent_until {
             return Verdict::Drop;
         }
     }
-    if stopping {
-        return Verdict::Close(CloseReason::Shutdown);
+    if let Some(stopped) = stopped {
+        // An idle HTTP/1 keep-alive connection may have a request on the wire: keep
+        // it a moment (its answer will say `Connection: close`). Everything else
+        // closes now: HTTP/2 with GOAWAY, HTTP/1 after the answer in progress.
+        let drained_at = stopped + SHUTDOWN_DRAIN;
+        return match idle && activity.http1 && now < drained_at {
+            true => Verdict::Open { recheck: Some(drained_at) },
+            false => Verdict::Close(CloseReason::Shutdown),
+        };
     }
     let idle_until = match (idle, activity.last_ended) {
         (true, Some(ended)) => Some(ended + limits.idle_timeout),
@@ -427,10 +445,18 @@ where
 
     fn call(&self, mut request: Request<Incoming>) -> Self::Future {
         request.extensions_mut().insert(ConnectionDraining(self.draining.clone()));
-        let in_progress = InProgress::begin(&self.activity, request.version() < hyper::Version::HTTP_2);
+        let http1 = request.version() < hyper::Version::HTTP_2;
+        let in_progress = InProgress::begin(&self.activity, http1);
         let response = self.inner.call(request);
+        let draining = self.draining.clone();
         Box::pin(async move {
-            let response = response.await?;
+            let mut response = response.await?;
+            if http1 && draining.is_cancelled() {
+                // Closing after this answer: say so, or a keep-alive client sends its
+                // next request into a socket that is about to close.
+                let close = hyper::header::HeaderValue::from_static("close");
+                response.headers_mut().insert(hyper::header::CONNECTION, close);
+            }
             Ok(response.map(|body| TrackedBody { body, _in_progress: in_progress }))
         })
     }
@@ -490,12 +516,12 @@ mod tests {
         let t0 = Instant::now();
         let silent = Activity::default();
         assert_eq!(
-            verdict(t0, silent, None, false, secs(t0, 1), &limits()),
+            verdict(t0, silent, None, None, secs(t0, 1), &limits()),
             Verdict::Open { recheck: Some(secs(t0, 2)) }
         );
-        assert_eq!(verdict(t0, silent, None, false, secs(t0, 2), &limits()), Verdict::Drop);
+        assert_eq!(verdict(t0, silent, None, None, secs(t0, 2), &limits()), Verdict::Drop);
         // At shutdown there is nothing to wait for.
-        assert_eq!(verdict(t0, silent, None, true, secs(t0, 1), &limits()), Verdict::Drop);
+        assert_eq!(verdict(t0, silent, None, Some(secs(t0, 1)), secs(t0, 1), &limits()), Verdict::Drop);
     }
 
     #[test]
@@ -503,42 +529,64 @@ mod tests {
         let t0 = Instant::now();
         let idle = Activity { in_progress: 0, last_ended: Some(secs(t0, 3)), used: true, http1: true };
         assert_eq!(
-            verdict(t0, idle, None, false, secs(t0, 12), &limits()),
+            verdict(t0, idle, None, None, secs(t0, 12), &limits()),
             Verdict::Open { recheck: Some(secs(t0, 13)) }
         );
-        assert_eq!(verdict(t0, idle, None, false, secs(t0, 13), &limits()), Verdict::Close(CloseReason::Idle));
+        assert_eq!(verdict(t0, idle, None, None, secs(t0, 13), &limits()), Verdict::Close(CloseReason::Idle));
         let closing = Some(Closing { since: secs(t0, 13), forced: None });
         let grace_end = secs(t0, 13) + CLOSE_GRACE;
         assert_eq!(
-            verdict(t0, idle, closing, false, secs(t0, 13), &limits()),
+            verdict(t0, idle, closing, None, secs(t0, 13), &limits()),
             Verdict::Open { recheck: Some(grace_end) }
         );
-        assert_eq!(verdict(t0, idle, closing, false, grace_end, &limits()), Verdict::Drop);
+        assert_eq!(verdict(t0, idle, closing, None, grace_end, &limits()), Verdict::Drop);
     }
 
     #[test]
     fn a_request_in_progress_is_never_idle_and_finishes_at_shutdown() {
         let t0 = Instant::now();
         assert_eq!(
-            verdict(t0, BUSY, None, false, secs(t0, 50), &limits()),
+            verdict(t0, BUSY, None, None, secs(t0, 50), &limits()),
             Verdict::Open { recheck: Some(secs(t0, 100)) }
         );
-        assert_eq!(verdict(t0, BUSY, None, true, secs(t0, 50), &limits()), Verdict::Close(CloseReason::Shutdown));
+        assert_eq!(
+            verdict(t0, BUSY, None, Some(secs(t0, 50)), secs(t0, 50), &limits()),
+            Verdict::Close(CloseReason::Shutdown)
+        );
         let closing = Some(Closing { since: secs(t0, 50), forced: None });
-        assert_eq!(verdict(t0, BUSY, closing, true, secs(t0, 500), &limits()), Verdict::Open { recheck: None });
+        assert_eq!(
+            verdict(t0, BUSY, closing, Some(secs(t0, 50)), secs(t0, 500), &limits()),
+            Verdict::Open { recheck: None }
+        );
+    }
+
+    #[test]
+    fn at_shutdown_an_idle_http1_connection_waits_a_moment_for_a_request_on_the_wire() {
+        let t0 = Instant::now();
+        let stop = secs(t0, 20);
+        let drained = stop + SHUTDOWN_DRAIN;
+        let idle_h1 = Activity { in_progress: 0, last_ended: Some(secs(t0, 19)), used: true, http1: true };
+        assert_eq!(verdict(t0, idle_h1, None, Some(stop), stop, &limits()), Verdict::Open { recheck: Some(drained) });
+        assert_eq!(verdict(t0, idle_h1, None, Some(stop), drained, &limits()), Verdict::Close(CloseReason::Shutdown));
+        // A request arriving meanwhile is answered, then the connection closes.
+        let busy_h1 = Activity { in_progress: 1, ..idle_h1 };
+        assert_eq!(verdict(t0, busy_h1, None, Some(stop), stop, &limits()), Verdict::Close(CloseReason::Shutdown));
+        // HTTP/2 has GOAWAY: it closes at once.
+        let idle_h2 = Activity { http1: false, ..idle_h1 };
+        assert_eq!(verdict(t0, idle_h2, None, Some(stop), stop, &limits()), Verdict::Close(CloseReason::Shutdown));
     }
 
     #[test]
     fn an_old_connection_is_closed_and_dropped_after_the_grace_even_when_busy() {
         let t0 = Instant::now();
-        assert_eq!(verdict(t0, BUSY, None, false, secs(t0, 100), &limits()), Verdict::Close(CloseReason::MaxAge));
+        assert_eq!(verdict(t0, BUSY, None, None, secs(t0, 100), &limits()), Verdict::Close(CloseReason::MaxAge));
         let closing = Some(Closing { since: secs(t0, 100), forced: Some(secs(t0, 105)) });
         assert_eq!(
-            verdict(t0, BUSY, closing, false, secs(t0, 104), &limits()),
+            verdict(t0, BUSY, closing, None, secs(t0, 104), &limits()),
             Verdict::Open { recheck: Some(secs(t0, 105)) }
         );
-        assert_eq!(verdict(t0, BUSY, closing, false, secs(t0, 105), &limits()), Verdict::Drop);
+        assert_eq!(verdict(t0, BUSY, closing, None, secs(t0, 105), &limits()), Verdict::Drop);
         let unlimited = ConnectionLimits { max_age: None, ..limits() };
-        assert_eq!(verdict(t0, BUSY, None, false, secs(t0, 10_000), &unlimited), Verdict::Open { recheck: None });
+        assert_eq!(verdict(t0, BUSY, None, None, secs(t0, 10_000), &unlimited), Verdict::Open { recheck: None });
     }
 }
