@@ -331,6 +331,9 @@ async fn a_corrupt_replacement_keeps_the_old_version_serving() {
     let body: Value = r.json().await.unwrap();
     assert_eq!(body["error"]["code"], "reload_failed", "{body}");
     assert!(body["error"]["message"].as_str().unwrap().contains(&old_version), "{body}");
+    // It names the file, not where the server keeps it.
+    let message = body["error"]["message"].as_str().unwrap();
+    assert!(message.contains("lobby.onnx") && !message.contains(&dir.display().to_string()), "{body}");
 
     // A good new file, through the admin route: loaded and swapped before it answers.
     let staged = scratch_dir("corrupt-replacement-staged");

@@ -448,7 +448,21 @@ impl Repository {
         self.metrics.reloaded(scene, false);
         tracing::error!(%scene, %reason, serving = serving.as_deref().unwrap_or("none"),
                         "model reload failed: the previous version keeps serving");
-        ReloadError::Failed { reason, serving: serving.unwrap_or_else(|| "none".into()) }
+        ReloadError::Failed { reason: self.without_folder(&reason), serving: serving.unwrap_or_else(|| "none".into()) }
+    }
+
+    /// `text` with the model folder's path taken out (file names stay): a reason that
+    /// goes to a client names no server paths. The log keeps the whole text.
+    fn without_folder(&self, text: &str) -> String {
+        let folder = match &self.source {
+            Source::Directory(folder) => folder.as_path(),
+            Source::File(file) => file.parent().unwrap_or(Path::new("")),
+        };
+        let mut prefixes = vec![folder.to_path_buf()];
+        prefixes.extend(folder.canonicalize().ok());
+        prefixes.iter().filter(|p| !p.as_os_str().is_empty()).fold(text.to_string(), |text, prefix| {
+            text.replace(&format!("{}/", prefix.display()), "")
+        })
     }
 
     /// A file that cannot serve: the scene it served (if any) keeps its version and
