@@ -460,9 +460,10 @@ impl Repository {
         };
         let mut prefixes = vec![folder.to_path_buf()];
         prefixes.extend(folder.canonicalize().ok());
-        prefixes.iter().filter(|p| !p.as_os_str().is_empty()).fold(text.to_string(), |text, prefix| {
-            text.replace(&format!("{}/", prefix.display()), "")
-        })
+        prefixes
+            .iter()
+            .filter(|p| !p.as_os_str().is_empty())
+            .fold(text.to_string(), |text, prefix| text.replace(&format!("{}/", prefix.display()), ""))
     }
 
     /// A file that cannot serve: the scene it served (if any) keeps its version and

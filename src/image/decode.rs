@@ -144,6 +144,16 @@ pub fn decode_cost(bytes: &[u8]) -> Option<DecodeCost> {
     Some(DecodeCost { width, height, bytes_per_pixel: bytes_per_pixel.max(MIN_BYTES_PER_PIXEL) })
 }
 
+/// Scans a JPEG may have: a progressive one has about 10; libjpeg-turbo's own tools
+/// suggest limiting them to 500.
+const MAX_JPEG_SCANS: usize = 100;
+
+/// Start-of-scan markers in a JPEG. Entropy-coded data stuffs every 0xFF with a 0x00, so
+/// 0xFF 0xDA can only be a marker.
+fn scan_count(bytes: &[u8]) -> usize {
+    bytes.windows(2).filter(|pair| pair == &[0xFF, 0xDA]).count()
+}
+
 /// Whether a JPEG's frame header is SOF2 (progressive, Huffman) or SOF6/SOF10/SOF14
 /// (the other progressive kinds): walks the markers up to the first frame header.
 fn is_progressive_jpeg(bytes: &[u8]) -> bool {
@@ -207,6 +217,13 @@ fn decode_jpeg_with(
 ) -> Result<RgbImage, DecodeError> {
     let header = decompressor.read_header(bytes).map_err(undecodable_jpeg)?;
     limits.check(header.width, header.height)?;
+    let scans = scan_count(bytes);
+    if scans > MAX_JPEG_SCANS {
+        // Each scan of a progressive JPEG passes over the whole image: thousands of tiny
+        // scans make a small file cost minutes of CPU (libjpeg-turbo 3's TJPARAM_SCANLIMIT;
+        // the 2.1 library Debian ships has no such setting, so we count them here).
+        return Err(DecodeError::Undecodable(format!("{scans} scans, more than the {MAX_JPEG_SCANS} allowed")));
+    }
     let eighths = match scaling {
         JpegScaling::Exact => 8,
         JpegScaling::KeepShorterSide(min) => {
@@ -355,6 +372,13 @@ mod tests {
                 && !is_progressive_jpeg(&fixture("street_640x480_q90.jpg"))
         );
         assert_eq!(decode_cost(b"GIF89a"), None);
+        let progressive = fixture("variants/progressive.jpg");
+        assert_eq!(scan_count(&fixture("street_640x480_q90.jpg")), 1);
+        assert!((2..=MAX_JPEG_SCANS).contains(&scan_count(&progressive)), "{}", scan_count(&progressive));
+        let mut many = fixture("street_640x480_q90.jpg");
+        many.extend([0xFF, 0xDA].repeat(MAX_JPEG_SCANS));
+        let refused = decode_rgb(&many, &ANY, JpegScaling::Exact).err().expect("refused");
+        assert!(refused.to_string().contains("101 scans, more than the 100 allowed"), "{refused}");
     }
 
     #[test]
