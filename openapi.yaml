@@ -240,7 +240,7 @@ components:
         application/json:
           schema: {$ref: "#/components/schemas/Relocalization"}
     BadImage:
-      description: "Empty body (empty_body), not a JPEG/PNG (unsupported_image_format), undecodable or truncated image (undecodable_image), malformed multipart (bad_multipart, missing_image_field)"
+      description: "Empty body (empty_body), not a JPEG/PNG (unsupported_image_format), undecodable or truncated image, or a JPEG of more than 100 scans (undecodable_image), malformed multipart (bad_multipart, missing_image_field)"
       content:
         application/json:
           schema: {$ref: "#/components/schemas/Error"}
