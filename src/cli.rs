@@ -105,7 +105,7 @@ pub struct EngineArgs {
     /// request does not wait.
     #[arg(long, env = "EFFLOC_MAX_DELAY_MS", default_value_t = 0)]
     pub max_delay_ms: u64,
-    /// Requests each scene admits at once (decoding, queued or running); more get
+    /// Requests each scene admits at once (uploading, decoding, queued or running); more get
     /// 503. Per scene, so a saturated scene cannot refuse a quiet one's requests.
     #[arg(long, env = "EFFLOC_QUEUE_CAPACITY", default_value_t = 64)]
     pub queue_capacity: usize,

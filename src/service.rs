@@ -130,6 +130,14 @@ impl Upload {
     }
 }
 
+/// A request admitted to its scene: the model version that will answer it and its
+/// place in that scene's queue (--queue-capacity), given back when dropped.
+pub struct Admission {
+    model: Arc<SceneModel>,
+    _permit: tokio::sync::OwnedSemaphorePermit,
+    _counted: GaugeGuard,
+}
+
 /// The pipeline over every scene: the repository routes, the batcher's workers and
 /// the decoding places are shared.
 pub struct Relocalizer {
@@ -171,25 +179,43 @@ impl Relocalizer {
     }
 
     /// One image in, one pose out, from `scene`'s model (`None`: the default scene).
-    /// Dropping the future (client gone) gives back its admission at once and its
-    /// decoding place and bytes when its decode ends; the batcher skips the job if it
-    /// is still queued.
     pub async fn relocalize(&self, scene: Option<&str>, image: Upload) -> Result<Relocalization, ServiceError> {
-        let arrived = Instant::now();
+        let admission = self.admit(scene)?;
+        self.relocalize_admitted(admission, image).await
+    }
+
+    /// Routes to `scene`'s model and takes a place in its queue, or says why not: what a
+    /// front end does before it reads an upload, so a full scene refuses it unread.
+    pub fn admit(&self, scene: Option<&str>) -> Result<Admission, ServiceError> {
         let model = self.repository.resolve(scene)?;
-        let _admitted = model.admission.clone().try_acquire_owned().map_err(|_| ServiceError::Overloaded {
+        let permit = model.admission.clone().try_acquire_owned().map_err(|_| ServiceError::Overloaded {
             scene: model.spec.scene.clone(),
             capacity: model.queue_capacity,
         })?;
-        let _counted = GaugeGuard::new(self.metrics.admitted(&model.spec.scene));
+        let counted = GaugeGuard::new(self.metrics.admitted(&model.spec.scene));
+        Ok(Admission { model, _permit: permit, _counted: counted })
+    }
+
+    /// The pipeline for an admitted request. Dropping the future (client gone) gives
+    /// back its admission at once and its decoding place and bytes when its decode
+    /// ends; the batcher skips the job if it is still queued.
+    pub async fn relocalize_admitted(
+        &self,
+        admission: Admission,
+        image: Upload,
+    ) -> Result<Relocalization, ServiceError> {
+        let arrived = Instant::now();
+        let model = admission.model.clone();
+        let scene = model.spec.scene.clone();
         let timeout = self.config.request_timeout;
         let deadline = arrived + timeout;
         let result = tokio::time::timeout_at(deadline.into(), self.run(model, image, arrived, deadline))
             .await
             .map_err(|_| ServiceError::DeadlineExceeded { timeout })?;
         if let Err(ServiceError::Inference(cause)) = &result {
-            tracing::error!(%cause, scene = scene.unwrap_or("(default)"), "request failed");
+            tracing::error!(%cause, %scene, "request failed");
         }
+        drop(admission);
         result
     }
 

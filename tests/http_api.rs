@@ -496,3 +496,53 @@ async fn without_a_lone_request_session_every_batch_runs_on_the_workers() {
     assert_eq!(metric(&metrics, "effloc_lone_request_batches_total"), Some(0.0));
     assert_eq!(metric(&metrics, r#"effloc_batch_size_count{scene="fixture"}"#), Some(1.0));
 }
+
+/// A scene's queue counts uploads from their headers: with --queue-capacity 2 and two
+/// uploads still arriving, a third is refused 503 `overloaded` at once, before its body
+/// is sent; once they are gone a request is served again.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_full_scene_refuses_an_upload_before_reading_it() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let server = Server::start(&["--queue-capacity", "2"]);
+    server.wait_ready().await;
+    let head = |len: usize| {
+        format!("POST /v1/relocalize HTTP/1.1\r\nHost: x\r\nContent-Type: image/jpeg\r\nContent-Length: {len}\r\n\r\n")
+    };
+    let mut uploading = Vec::new();
+    for _ in 0..2 {
+        let mut socket = tokio::net::TcpStream::connect(server.http).await.unwrap();
+        socket.write_all(head(1 << 20).as_bytes()).await.unwrap();
+        socket.write_all(&[0xFF, 0xD8]).await.unwrap();
+        uploading.push(socket);
+    }
+    let client = Client::new();
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    loop {
+        let text = client.get(server.url("/metrics")).send().await.unwrap().text().await.unwrap();
+        if metric(&text, r#"effloc_admitted_requests{scene="fixture"}"#) == Some(2.0) {
+            break;
+        }
+        assert!(std::time::Instant::now() < deadline, "the uploads were never admitted:\n{text}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let frame = fixture("street_640x480_q75.jpg");
+    let mut third = tokio::net::TcpStream::connect(server.http).await.unwrap();
+    third.write_all(head(frame.len()).as_bytes()).await.unwrap();
+    let mut answer = vec![0u8; 4096];
+    let n = tokio::time::timeout(Duration::from_secs(5), third.read(&mut answer))
+        .await
+        .expect("no answer before the body was sent")
+        .unwrap();
+    let text = String::from_utf8_lossy(&answer[..n]);
+    assert!(text.starts_with("HTTP/1.1 503") && text.contains("overloaded"), "{text}");
+    drop(uploading);
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    loop {
+        let r = client.post(server.url("/v1/relocalize")).header("content-type", JPEG).body(frame.clone());
+        match r.send().await.unwrap().status().as_u16() {
+            200 => break,
+            status => assert!(std::time::Instant::now() < deadline, "still {status} after the uploads left"),
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}

@@ -18,6 +18,15 @@ async fn inflight_bytes(client: &Client, server: &Server) -> f64 {
     metric(&text, "effloc_inflight_bytes").expect("effloc_inflight_bytes")
 }
 
+/// Waits (10 s at most) until admitted requests hold at least `bytes` of the budget.
+async fn wait_until_reserved(client: &Client, server: &Server, bytes: usize, otherwise: &str) {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while inflight_bytes(client, server).await < bytes as f64 {
+        assert!(Instant::now() < deadline, "{otherwise}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
 /// Starts an upload of `len` bytes and sends only its first MiB: the server holds
 /// the reservation for the whole body while it waits for the rest.
 async fn held_upload(server: &Server, len: usize) -> TcpStream {
@@ -60,11 +69,7 @@ async fn uploads_beyond_the_budget_are_refused_at_once_and_small_ones_still_serv
     for _ in 0..5 {
         held.push(held_upload(&server, 8 * MIB).await);
     }
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while inflight_bytes(&client, &server).await < (40 * MIB) as f64 {
-        assert!(Instant::now() < deadline, "the held uploads were never reserved");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    wait_until_reserved(&client, &server, 40 * MIB, "the held uploads were never reserved").await;
     let mut refused = held_upload(&server, 8 * MIB).await;
     let mut answer = vec![0u8; 4096];
     let started = Instant::now();
@@ -214,11 +219,7 @@ async fn trickled_uploads_give_their_bytes_back_and_others_are_answered() {
             })
         })
         .collect();
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while inflight_bytes(&client, &server).await < (200 * MIB) as f64 {
-        assert!(Instant::now() < deadline, "the trickled uploads were never reserved");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    wait_until_reserved(&client, &server, 200 * MIB, "the trickled uploads were never reserved").await;
     let frame = || client.post(server.url("/v1/relocalize")).header("content-type", "image/jpeg");
     let mut refused = 0;
     let answered_after = loop {
@@ -289,11 +290,7 @@ async fn a_refused_upload_still_reads_its_answer() {
     server.wait_ready().await;
     let client = Client::new();
     let _held = [held_upload(&server, 8 * MIB).await, held_upload(&server, 8 * MIB).await];
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while inflight_bytes(&client, &server).await < (16 * MIB) as f64 {
-        assert!(Instant::now() < deadline, "the held uploads were never reserved");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    wait_until_reserved(&client, &server, 16 * MIB, "the held uploads were never reserved").await;
     // reqwest, like most clients, sends the whole body before it reads the answer,
     // and reports a reset instead of the answer if its writes fail.
     let body = vec![0u8; 8 * MIB];

@@ -112,7 +112,7 @@ pub async fn serve<S: ListenerService>(
     stop: CancellationToken,
 ) -> std::io::Result<()> {
     let builder = Arc::new(builder(protocols, &limits));
-    let places = limits.max_connections.clamp(1, Semaphore::MAX_PERMITS);
+    let places = limits.max_connections.clamp(1, Semaphore::MAX_PERMITS.min(u32::MAX as usize));
     let open = Arc::new(Semaphore::new(places));
     loop {
         let place = tokio::select! {

@@ -295,6 +295,11 @@ async fn relocalize_upload(
     request: Request,
 ) -> Result<Response, ApiError> {
     let _in_flight = GaugeGuard::new(state.metrics.in_flight(Protocol::Http));
+    // A place in the scene's queue first: a full scene refuses the upload unread.
+    let admission = match service.admit(scene) {
+        Ok(admission) => admission,
+        Err(error) => return Ok(closing_connection(ApiError::from(error).into_response())),
+    };
     // The body's bytes, reserved before it is read (its declared size, or the largest
     // allowed when it declares none): over the budget, 503 without reading it.
     let declared = request
@@ -335,7 +340,7 @@ async fn relocalize_upload(
             return Ok(closing_connection(error.into_response()));
         }
     };
-    let result = service.relocalize(scene, Upload::new(image, body)).await?;
+    let result = service.relocalize_admitted(admission, Upload::new(image, body)).await?;
     Ok(Json(to_response(&result)).into_response())
 }
 
