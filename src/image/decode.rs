@@ -74,25 +74,6 @@ pub enum JpegScaling {
     KeepShorterSide(usize),
 }
 
-/// The frame's (width, height), from its header alone; `None` when the header does not
-/// say (the decoder will refuse it).
-pub fn decoded_size(bytes: &[u8]) -> Option<(usize, usize)> {
-    let (width, height) = match image::guess_format(bytes).ok()? {
-        ImageFormat::Jpeg => {
-            let header = turbojpeg::read_header(bytes).ok()?;
-            (header.width, header.height)
-        }
-        ImageFormat::Png => {
-            let mut reader = ImageReader::new(Cursor::new(bytes));
-            reader.set_format(ImageFormat::Png);
-            let (w, h) = reader.into_dimensions().ok()?;
-            (w as usize, h as usize)
-        }
-        _ => return None,
-    };
-    Some((width, height))
-}
-
 /// What decoding an image holds at its peak, from its header: the bytes per pixel of
 /// every full-size buffer alive at once. Reserved in the byte budget before decoding.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -112,9 +93,9 @@ impl DecodeCost {
 /// not worth counting apart; every kind reserves at least it.
 const MIN_BYTES_PER_PIXEL: usize = 4;
 
+/// `None` when the header does not say (the decoder will refuse the image).
 pub fn decode_cost(bytes: &[u8]) -> Option<DecodeCost> {
-    let (width, height) = decoded_size(bytes)?;
-    let bytes_per_pixel = match image::guess_format(bytes).ok()? {
+    let (width, height, bytes_per_pixel) = match image::guess_format(bytes).ok()? {
         ImageFormat::Jpeg => {
             let header = turbojpeg::read_header(bytes).ok()?;
             // CMYK (or YCCK) is decoded to 4 bytes a pixel, then converted to RGB.
@@ -124,9 +105,13 @@ pub fn decode_cost(bytes: &[u8]) -> Option<DecodeCost> {
             };
             // A progressive JPEG keeps every DCT coefficient of the image (2 bytes per
             // sample, up to 3 samples a pixel) until its last scan.
-            output + if is_progressive_jpeg(bytes) { 6 } else { 0 }
+            let coefficients = if is_progressive_jpeg(bytes) { 6 } else { 0 };
+            (header.width, header.height, output + coefficients)
         }
         ImageFormat::Png => {
+            let mut reader = ImageReader::new(Cursor::new(bytes));
+            reader.set_format(ImageFormat::Png);
+            let (width, height) = reader.into_dimensions().ok()?;
             let (bit_depth, color_type) = (*bytes.get(24)?, *bytes.get(25)?);
             let channels = match color_type {
                 0 => 1, // grey
@@ -137,7 +122,8 @@ pub fn decode_cost(bytes: &[u8]) -> Option<DecodeCost> {
             };
             let native = channels * if bit_depth == 16 { 2 } else { 1 };
             // Then the RGB8 copy, unless the decoded image is RGB8 already.
-            native + if (color_type, bit_depth) == (2, 8) { 0 } else { 3 }
+            let copy = if (color_type, bit_depth) == (2, 8) { 0 } else { 3 };
+            (width as usize, height as usize, native + copy)
         }
         _ => return None,
     };
