@@ -313,8 +313,9 @@ components:
       type: object
       description: Milliseconds spent in each stage
       additionalProperties: false
-      required: [decode_ms, preprocess_ms, queue_ms, inference_ms, total_ms]
+      required: [load_ms, decode_ms, preprocess_ms, queue_ms, inference_ms, total_ms]
       properties:
+        load_ms: {type: number, minimum: 0, description: "waiting for the scene's model to load (a scene not resident, --max-resident-bytes); 0 when resident"}
         decode_ms: {type: number, minimum: 0}
         preprocess_ms: {type: number, minimum: 0, description: "resize, crop and normalisation"}
         queue_ms: {type: number, minimum: 0, description: waiting for its batch to start}
@@ -425,7 +426,7 @@ components:
           required: [scene, state, default, path, version, memory_bytes, error]
           properties:
             scene: {type: string}
-            state: {type: string, enum: [loading, ready, failed]}
+            state: {type: string, enum: [on_disk, loading, ready, failed], description: "on_disk: known from its file, loads on its first request (--max-resident-bytes, --preload)"}
             default: {type: boolean, description: "the scene of /v1/relocalize"}
             path: {type: string, description: the model file}
             version: {type: string, nullable: true, description: "the version serving now (first 12 hex digits of the file's SHA-256)"}

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 
 use crate::confidence::{score, SceneIndex};
-use crate::engine::model::{Engine, EngineOptions};
+use crate::engine::model::{Engine, Threads};
 use crate::image::decode::ImageLimits;
 use crate::image::preprocess::Preprocessor;
 use crate::pose::{angle_between_deg, Pose};
@@ -117,7 +117,7 @@ fn confidence_rows(model: &Path) -> anyhow::Result<Vec<ConfidenceRow>> {
 
 pub fn run(env: &ort::environment::Environment, model: &Path, frames_dir: &Path) -> anyhow::Result<CeilingReport> {
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-    let mut engine = Engine::load(env, model, EngineOptions { intra_threads: 1, spinning: false })?;
+    let engine = Engine::load(env, model, Threads::Own { intra_threads: 1, spinning: false })?;
     let spec = engine.spec().clone();
     let limits = ImageLimits { max_pixels: u64::MAX, min_side: 1 };
     let exact = Preprocessor::new(&spec, limits);
@@ -150,7 +150,7 @@ pub fn run(env: &ort::environment::Environment, model: &Path, frames_dir: &Path)
 
     let mut inference = Vec::new();
     for (intra_threads, spinning) in [(1, false), (2, false), (2, true)] {
-        let mut engine = Engine::load(env, model, EngineOptions { intra_threads, spinning })?;
+        let engine = Engine::load(env, model, Threads::Own { intra_threads, spinning })?;
         for batch in [1, 2, 4, 8] {
             let input = vec![0.1f32; batch * spec.image_len()];
             let (cpu, wall) = measure(5, Duration::from_millis(1500), || {

@@ -5,6 +5,8 @@ use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
+pub use crate::engine::repository::Preload;
+
 #[derive(Debug, Parser)]
 #[command(
     name = "effloc",
@@ -80,18 +82,20 @@ pub struct EngineArgs {
     /// when there is one.
     #[arg(long, env = "EFFLOC_DEFAULT_SCENE")]
     pub default_scene: Option<String>,
-    /// Inference workers, each with its own ONNX Runtime session (2 x 1 thread
-    /// measured ~18% more throughput than 1 x 2 threads on 2 cores).
+    /// Inference workers: batches run at once, all on the one session of each scene
+    /// version (2 batches of 1 thread measured ~18% more throughput than 1 of 2
+    /// threads on 2 cores).
     #[arg(long, env = "EFFLOC_INFERENCE_WORKERS", default_value_t = 2)]
     pub inference_workers: usize,
-    /// ONNX Runtime intra-op threads per session.
-    #[arg(long, env = "EFFLOC_INTRA_THREADS", default_value_t = 1)]
-    pub intra_threads: usize,
-    /// Intra-op threads of an extra session that runs a lone request (a batch of one,
-    /// nothing else queued or running) on every core the workers use. Default: workers
-    /// x intra-op threads; 0 (or <= --intra-threads): no such session. Under load the
-    /// workers' own sessions run everything.
-    #[arg(long, env = "EFFLOC_LONE_REQUEST_THREADS")]
+    /// Threads of ONNX Runtime's intra-op pool, shared by every session of every
+    /// scene: a batch takes the idle ones, so a lone request runs on all of them and
+    /// concurrent batches share them. Default: one per inference worker.
+    #[arg(long, env = "EFFLOC_INTRA_THREADS")]
+    pub intra_threads: Option<usize>,
+    /// No longer has an effect (accepted so existing deployments start): every batch
+    /// now runs on the shared pool, which gives a lone request every idle core, as
+    /// the lone-request session did.
+    #[arg(long, env = "EFFLOC_LONE_REQUEST_THREADS", hide = true)]
     pub lone_request_threads: Option<usize>,
     /// Let ONNX Runtime's idle threads spin-wait (steals cores from decoding).
     #[arg(long, env = "EFFLOC_SPINNING", default_value_t = false)]
@@ -156,6 +160,19 @@ pub struct EngineArgs {
     /// before they are read. A model folder also refuses links that lead outside it.
     #[arg(long, env = "EFFLOC_MAX_MODEL_BYTES", default_value_t = 1 << 30)]
     pub max_model_bytes: u64,
+    /// What the scenes in memory may hold together; a scene not resident loads on its
+    /// first request, evicting the least recently used idle scenes to make room. Each
+    /// scene counts 1.4 x its file (measured 1.23 x for full EffLoc fp32, 1.38 x for
+    /// the INT8 export; BENCHMARKS.md "Many scenes"). Default: half the memory limit
+    /// (the container's cgroup limit, else the machine's).
+    #[arg(long, env = "EFFLOC_MAX_RESIDENT_BYTES")]
+    pub max_resident_bytes: Option<u64>,
+    /// Which scenes start-up loads before /readyz says ready. all: every scene that fits
+    /// under --max-resident-bytes, by name (and, later, new files while they fit); none:
+    /// only the default scene, the rest on their first request (pods that share a
+    /// folder behind a consistent-hashing balancer, each serving its share).
+    #[arg(long, env = "EFFLOC_PRELOAD", value_enum, default_value = "all")]
+    pub preload: Preload,
     /// Time a request may take from arrival to answer.
     #[arg(long, env = "EFFLOC_REQUEST_TIMEOUT_MS", default_value_t = 10_000)]
     pub request_timeout_ms: u64,
@@ -164,9 +181,12 @@ pub struct EngineArgs {
 }
 
 impl EngineArgs {
-    /// Intra-op threads of the lone-request session (default: every worker's).
-    pub fn lone_threads(&self) -> usize {
-        self.lone_request_threads.unwrap_or(self.inference_workers * self.intra_threads)
+    /// The intra-op pool every session shares.
+    pub fn shared_pool(&self) -> crate::engine::runtime::SharedPool {
+        crate::engine::runtime::SharedPool {
+            intra_threads: self.intra_threads.unwrap_or(self.inference_workers),
+            spinning: self.spinning,
+        }
     }
 }
 

@@ -4,8 +4,8 @@ use std::sync::Arc;
 use anyhow::Context;
 use clap::Parser;
 use effloc::cli::{BenchArgs, Cli, Command, InspectArgs, LogFormat, PredictArgs};
-use effloc::engine::model::{Engine, EngineOptions};
-use effloc::engine::runtime;
+use effloc::engine::model::{Engine, Threads};
+use effloc::engine::runtime::{self, SharedPool};
 use effloc::metrics::Metrics;
 use effloc::service::{Relocalizer, Upload};
 use effloc::{bench, server};
@@ -117,15 +117,15 @@ async fn predict(args: PredictArgs) -> anyhow::Result<()> {
 }
 
 fn inspect(args: InspectArgs) -> anyhow::Result<()> {
-    let (env, _) = runtime::init(args.runtime.onnxruntime_lib.as_deref())?;
-    let engine = Engine::load(&env, &args.model, EngineOptions { intra_threads: 1, spinning: false })?;
+    let (env, _) = runtime::init(args.runtime.onnxruntime_lib.as_deref(), SharedPool::default())?;
+    let engine = Engine::load(&env, &args.model, Threads::Shared)?;
     let report = engine.spec().describe();
     println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(())
 }
 
 fn bench(args: BenchArgs) -> anyhow::Result<()> {
-    let (env, _) = runtime::init(args.runtime.onnxruntime_lib.as_deref())?;
+    let (env, _) = runtime::init(args.runtime.onnxruntime_lib.as_deref(), SharedPool::default())?;
     let report = bench::run(&env, &args.model, &args.frames)?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);

@@ -55,7 +55,6 @@ pub struct Metrics {
     inference_failures: IntCounterVec,
     admitted: IntGaugeVec,
     admission_capacity: IntGaugeVec,
-    lone_batches: IntCounter,
     inflight_bytes: IntGauge,
     inflight_bytes_budget: IntGauge,
     ready: IntGauge,
@@ -65,6 +64,7 @@ pub struct Metrics {
     model_info: GaugeVec,
     confidence_score: HistogramVec,
     out_of_scene: IntCounterVec,
+    residency: Residency,
     /// The scenes whose series exist. Checked under this lock by every per-scene
     /// write, and changed under it with the series, so a request of a removed scene
     /// that is answered late cannot bring the scene's series back.
@@ -170,12 +170,6 @@ impl Metrics {
         )
         .expect("valid gauge");
         register(Box::new(model_info.clone()));
-        let lone_batches = IntCounter::new(
-            "effloc_lone_request_batches_total",
-            "Batches of one run on the lone-request session (more threads: nothing else was running)",
-        )
-        .expect("valid counter");
-        register(Box::new(lone_batches.clone()));
         let inflight_bytes = IntGauge::new(
             "effloc_inflight_bytes",
             "Bytes held by admitted requests (bodies, decoded frames, tensors): at the budget, 503",
@@ -186,6 +180,7 @@ impl Metrics {
             IntGauge::new("effloc_inflight_bytes_budget", "The byte budget (--max-inflight-bytes)")
                 .expect("valid gauge");
         register(Box::new(inflight_bytes_budget.clone()));
+        let residency = Residency::new(&register);
         let ready =
             IntGauge::new("effloc_ready", "1 once the default scene (or every scene) is warmed up, 0 otherwise")
                 .expect("valid gauge");
@@ -213,10 +208,10 @@ impl Metrics {
             inference_failures,
             admitted,
             admission_capacity,
-            lone_batches,
             inflight_bytes,
             inflight_bytes_budget,
             ready,
+            residency,
             scene_ready,
             reloads,
             reload_failed,
@@ -305,6 +300,27 @@ impl Metrics {
         self.ready.set(i64::from(ready));
     }
 
+    pub fn set_resident_cap(&self, bytes: u64) {
+        self.residency.cap.set(i64::try_from(bytes).unwrap_or(i64::MAX));
+    }
+
+    pub fn set_resident(&self, scenes: usize, bytes: u64) {
+        self.residency.scenes.set(scenes as i64);
+        self.residency.bytes.set(i64::try_from(bytes).unwrap_or(i64::MAX));
+    }
+
+    pub fn evicted(&self) {
+        self.residency.evictions.inc();
+    }
+
+    pub fn loaded_on_request(&self, ok: bool) {
+        self.residency.loads.with_label_values(&[if ok { "loaded" } else { "failed" }]).inc();
+    }
+
+    pub fn observe_cold_start(&self, waited: std::time::Duration) {
+        self.residency.cold_start_seconds.observe(waited.as_secs_f64());
+    }
+
     pub fn set_scene_ready(&self, scene: &str, ready: bool) {
         self.if_live(scene, || self.scene_ready.with_label_values(&[scene]).set(i64::from(ready)));
     }
@@ -383,10 +399,6 @@ impl Metrics {
         self.inflight_bytes.clone()
     }
 
-    pub fn lone_batch(&self) {
-        self.lone_batches.inc();
-    }
-
     /// The scene's admitted-requests gauge; a removed scene's is detached (its
     /// changes go nowhere).
     pub fn admitted(&self, scene: &str) -> IntGauge {
@@ -429,6 +441,57 @@ fn remove_scene_series<T: MetricVecBuilder>(vec: &MetricVec<T>, scene: &str) {
 impl Default for Metrics {
     fn default() -> Self {
         Metrics::new()
+    }
+}
+
+/// Which scenes are in memory, and what loading and evicting them costs
+/// (`--max-resident-bytes`; not per scene, so a fleet's worth of scenes adds no series).
+struct Residency {
+    scenes: IntGauge,
+    bytes: IntGauge,
+    cap: IntGauge,
+    loads: IntCounterVec,
+    evictions: IntCounter,
+    cold_start_seconds: prometheus::Histogram,
+}
+
+impl Residency {
+    fn new(register: &dyn Fn(Box<dyn prometheus::core::Collector>)) -> Residency {
+        let gauge = |name: &str, help: &str| {
+            let g = IntGauge::new(name, help).expect("valid gauge");
+            register(Box::new(g.clone()));
+            g
+        };
+        let loads = IntCounterVec::new(
+            Opts::new("effloc_scene_loads_total", "Scenes loaded on a request (cold), by outcome"),
+            &["outcome"],
+        )
+        .expect("valid counter");
+        register(Box::new(loads.clone()));
+        for outcome in ["loaded", "failed"] {
+            loads.with_label_values(&[outcome]);
+        }
+        let evictions =
+            IntCounter::new("effloc_scene_evictions_total", "Resident scenes evicted to make room under the cap")
+                .expect("valid counter");
+        register(Box::new(evictions.clone()));
+        let cold_start_seconds = prometheus::Histogram::with_opts(
+            HistogramOpts::new(
+                "effloc_cold_start_duration_seconds",
+                "How long a request for a scene not resident waited for its load",
+            )
+            .buckets(vec![0.05, 0.1, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0]),
+        )
+        .expect("valid histogram");
+        register(Box::new(cold_start_seconds.clone()));
+        Residency {
+            scenes: gauge("effloc_resident_scenes", "Scenes whose model is in memory"),
+            bytes: gauge("effloc_resident_bytes", "What the resident scenes count against --max-resident-bytes"),
+            cap: gauge("effloc_resident_bytes_cap", "--max-resident-bytes"),
+            loads,
+            evictions,
+            cold_start_seconds,
+        }
     }
 }
 

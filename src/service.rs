@@ -13,7 +13,7 @@ use crate::api::auth::BearerToken;
 use crate::api::upload_rate::UploadRate;
 use crate::confidence::{score, Confidence, SceneIndex};
 use crate::engine::batcher::{BatchConfig, Batcher, InferenceError, Job};
-use crate::engine::repository::{Repository, RouteError, SceneModel};
+use crate::engine::repository::{Acquired, Repository, RouteError, SceneModel};
 use crate::fair_gate::FairGate;
 use crate::image::preprocess::PreprocessError;
 use crate::memory::{ByteBudget, OverBudget, Reservation};
@@ -77,6 +77,7 @@ impl ServiceError {
             ServiceError::Route(RouteError::UnknownScene { .. }) => "unknown_scene",
             ServiceError::Route(RouteError::NoDefaultScene { .. }) => "no_default_scene",
             ServiceError::Route(RouteError::Failed { .. }) => "scene_unavailable",
+            ServiceError::Route(RouteError::NoRoom { .. }) => "overloaded",
             ServiceError::Image(e) => match e {
                 PreprocessError::Empty => "empty_body",
                 PreprocessError::UnsupportedFormat => "unsupported_image_format",
@@ -92,6 +93,8 @@ impl ServiceError {
 /// Milliseconds spent in each stage of one request.
 #[derive(Debug, Clone, Copy, Serialize)]
 pub struct Timing {
+    /// Waiting for the scene's model to load (a cold scene; 0 when resident).
+    pub load_ms: f64,
     pub decode_ms: f64,
     pub preprocess_ms: f64,
     pub queue_ms: f64,
@@ -134,6 +137,8 @@ impl Upload {
 /// place in that scene's queue (--queue-capacity), given back when dropped.
 pub struct Admission {
     model: Arc<SceneModel>,
+    /// How long it waited for its scene to load (zero when resident).
+    load: Duration,
     _permit: tokio::sync::OwnedSemaphorePermit,
     _counted: GaugeGuard,
 }
@@ -180,20 +185,30 @@ impl Relocalizer {
 
     /// One image in, one pose out, from `scene`'s model (`None`: the default scene).
     pub async fn relocalize(&self, scene: Option<&str>, image: Upload) -> Result<Relocalization, ServiceError> {
-        let admission = self.admit(scene)?;
+        let admission = self.admit(scene).await?;
         self.relocalize_admitted(admission, image).await
     }
 
     /// Routes to `scene`'s model and takes a place in its queue, or says why not: what a
-    /// front end does before it reads an upload, so a full scene refuses it unread.
-    pub fn admit(&self, scene: Option<&str>) -> Result<Admission, ServiceError> {
-        let model = self.repository.resolve(scene)?;
+    /// front end does before it reads an upload, so a full scene refuses it unread. A
+    /// scene not resident is loaded first; that wait is bounded by the request timeout
+    /// (past it, 503 `not_ready`: the load goes on and a retry finds the scene) and
+    /// reported apart, as `load_ms`.
+    pub async fn admit(&self, scene: Option<&str>) -> Result<Admission, ServiceError> {
+        let acquire = self.repository.acquire(scene);
+        let Acquired { model, cold_wait } = match tokio::time::timeout(self.config.request_timeout, acquire).await {
+            Ok(acquired) => acquired?,
+            Err(_) => {
+                let scene = self.repository.scene_name(scene)?;
+                return Err(ServiceError::Route(RouteError::Loading { scene }));
+            }
+        };
         let permit = model.admission.clone().try_acquire_owned().map_err(|_| ServiceError::Overloaded {
             scene: model.spec.scene.clone(),
             capacity: model.queue_capacity,
         })?;
         let counted = GaugeGuard::new(self.metrics.admitted(&model.spec.scene));
-        Ok(Admission { model, _permit: permit, _counted: counted })
+        Ok(Admission { model, load: cold_wait.unwrap_or_default(), _permit: permit, _counted: counted })
     }
 
     /// The pipeline for an admitted request. Dropping the future (client gone) gives
@@ -211,7 +226,14 @@ impl Relocalizer {
         let deadline = arrived + timeout;
         let result = tokio::time::timeout_at(deadline.into(), self.run(model, image, arrived, deadline))
             .await
-            .map_err(|_| ServiceError::DeadlineExceeded { timeout })?;
+            .map_err(|_| ServiceError::DeadlineExceeded { timeout })
+            .map(|answer| {
+                answer.map(|mut answer| {
+                    answer.timing.load_ms = ms(admission.load);
+                    answer.timing.total_ms += answer.timing.load_ms;
+                    answer
+                })
+            })?;
         if let Err(ServiceError::Inference(cause)) = &result {
             tracing::error!(%cause, %scene, "request failed");
         }
@@ -250,7 +272,7 @@ impl Relocalizer {
 
         let (reply, answer) = oneshot::channel();
         self.batcher
-            .submit(&model.sessions, Job { input, enqueued: Instant::now(), deadline, reply })
+            .submit(&model.runner, Job { input, enqueued: Instant::now(), deadline, reply })
             .map_err(|_| ServiceError::ShuttingDown)?;
         let out =
             answer.await.map_err(|_| ServiceError::Inference("the inference worker stopped".into()))?.map_err(|e| {
@@ -287,6 +309,7 @@ impl Relocalizer {
             confidence,
             batch_size: out.batch_size,
             timing: Timing {
+                load_ms: 0.0,
                 decode_ms: ms(prep.decode),
                 preprocess_ms: ms(prep.transform),
                 queue_ms: ms(out.queued),

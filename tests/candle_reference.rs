@@ -8,7 +8,7 @@ mod reference;
 use std::path::Path;
 
 use common::{angle_deg, fixture, golden, Quat, Server};
-use effloc::engine::model::{Engine, EngineOptions};
+use effloc::engine::model::{Engine, Threads};
 use effloc::image::decode::ImageLimits;
 use effloc::image::preprocess::Preprocessor;
 use effloc::pose::{Pose, TranslationStats};
@@ -19,8 +19,9 @@ const FRAMES: [&str; 4] =
     ["street_640x480_q90.jpg", "plaza_1280x960_q90.jpg", "portrait_480x640_q90.jpg", "corridor_800x600.png"];
 
 fn engine(model: &Path) -> Engine {
-    let (env, _) = effloc::engine::runtime::init(None).expect("ONNX Runtime (scripts/fetch-onnxruntime.sh)");
-    Engine::load(&env, model, EngineOptions { intra_threads: 1, spinning: false }).expect("model loads")
+    let (env, _) =
+        effloc::engine::runtime::init(None, Default::default()).expect("ONNX Runtime (scripts/fetch-onnxruntime.sh)");
+    Engine::load(&env, model, Threads::Shared).expect("model loads")
 }
 
 /// The fixture frames through the server's own preprocessing.
@@ -43,7 +44,7 @@ fn max_diff(a: &[[f32; 6]], b: &[[f32; 6]]) -> f32 {
 
 /// candle vs ONNX Runtime on the same tensors at batch 1 and 4; returns the worst.
 fn candle_vs_onnxruntime(model: &Path, weights: &Path, label: &str) -> f32 {
-    let mut engine = engine(model);
+    let engine = engine(model);
     let reference = EffLocReference::load(weights).expect("safetensors load");
     let slots = inputs(&engine, &FRAMES);
     let size = engine.spec().input_size as usize;
@@ -129,7 +130,7 @@ async fn served_poses_are_the_reference_network_poses() {
 #[test]
 fn the_cross_check_catches_deliberate_breakage() {
     let f = common::fixtures();
-    let mut engine = engine(&f.join("tiny.onnx"));
+    let engine = engine(&f.join("tiny.onnx"));
     let slots = inputs(&engine, &FRAMES);
     let flat: Vec<f32> = slots.iter().flatten().copied().collect();
     let served: Vec<[f32; 6]> = engine.run(&flat, slots.len()).unwrap().into_iter().map(|o| o.pose).collect();

@@ -487,3 +487,130 @@ async fn a_busy_scene_cannot_starve_a_quiet_one() {
     println!("quiet frame answered while {done_during} of {waiting} waiting busy frames were answered");
     assert!(done_during * 2 < waiting, "the quiet frame waited for {done_during} of {waiting} busy frames");
 }
+
+/// More scenes than memory: 200 scene files (190 copies of the tiny fixture and 10 of
+/// the INT8 room model, each under its own name with its own translation statistics)
+/// in a service whose resident cap holds about 20 of them. Clients cycling through
+/// every scene twice get only 200s, each with its own scene's pose; the scenes load on
+/// request and the least recently used are evicted; the resident bytes never pass the
+/// cap, and neither does the process's RSS growth.
+#[tokio::test(flavor = "multi_thread")]
+async fn two_hundred_scenes_share_a_cap_of_twenty() {
+    const TINY: usize = 190;
+    const INT8: usize = 10;
+    let dir = scratch_dir("two-hundred");
+    let int8 = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/zoo/synthetic-room-int8.onnx");
+    let scene_of = |i: usize| format!("s{i:03}");
+    let mean_of = |i: usize| format!("[{i}.0, 0.0, 0.0]");
+    for i in 0..TINY + INT8 {
+        let source = if i < TINY { fixtures().join("tiny.onnx") } else { int8.clone() };
+        let (scene, mean) = (scene_of(i), mean_of(i));
+        let replace = [("effloc.scene", scene.as_str()), ("effloc.translation_mean", mean.as_str())];
+        model_with_metadata(&source, &dir.join(format!("{scene}.onnx")), &replace);
+    }
+    let cost = |path: PathBuf| effloc::engine::residency::expected_bytes(std::fs::metadata(path).unwrap().len());
+    let (tiny_cost, int8_cost) = (cost(dir.join("s000.onnx")), cost(dir.join(format!("{}.onnx", scene_of(TINY)))));
+    let cap = 2 * int8_cost + 18 * tiny_cost;
+    let server = serve(&[
+        "--models",
+        dir.to_str().unwrap(),
+        "--preload",
+        "none",
+        "--max-resident-bytes",
+        &cap.to_string(),
+        "--poll-interval-ms",
+        "0",
+    ]);
+    server.wait_ready().await;
+    let client = Client::new();
+    let listed = models(&client, &server).await;
+    let states: Vec<&str> = listed["models"].as_array().unwrap().iter().map(|m| m["state"].as_str().unwrap()).collect();
+    assert_eq!(states.len(), TINY + INT8);
+    assert!(states.iter().all(|s| *s == "on_disk"), "nothing loads before its request: {states:?}");
+    assert!(openapi_validator("SceneStatus").is_valid(scene_entry(&listed, "s000")));
+
+    // Position of each scene = the frame's regressed position + its translation mean
+    // (the network and its std are the same in every copy of one model).
+    let (_, base_tiny) = relocalize(&client, &server, "/v1/scenes/s000/relocalize", FRAMES[0]).await;
+    let (_, base_int8) =
+        relocalize(&client, &server, &format!("/v1/scenes/{}/relocalize", scene_of(TINY)), FRAMES[0]).await;
+    let (base_tiny, base_int8) = (position(&base_tiny), position(&base_int8));
+    // The process with ONNX Runtime initialised and two scenes (inside the cap) resident.
+    let rss_at_start = server.memory().0;
+    let next = Arc::new(AtomicUsize::new(0));
+    let peak_resident = Arc::new(AtomicUsize::new(0));
+    let started = Instant::now();
+    let clients: Vec<_> = (0..4)
+        .map(|_| {
+            let (client, next, peak) = (client.clone(), next.clone(), peak_resident.clone());
+            let url = server.url("");
+            tokio::spawn(async move {
+                let mut cold = 0usize;
+                loop {
+                    let n = next.fetch_add(1, Ordering::SeqCst);
+                    if n >= 2 * (TINY + INT8) {
+                        return cold;
+                    }
+                    let i = n % (TINY + INT8);
+                    let r = client
+                        .post(format!("{url}/v1/scenes/s{i:03}/relocalize"))
+                        .header("content-type", "image/jpeg")
+                        .body(fixture(FRAMES[0]))
+                        .send()
+                        .await
+                        .unwrap();
+                    let status = r.status().as_u16();
+                    let body: Value = r.json().await.unwrap();
+                    assert_eq!(status, 200, "scene s{i:03}: {body}");
+                    assert_eq!(body["model"]["scene"], format!("s{i:03}"));
+                    let (base, of) = if i < TINY { (base_tiny, 0) } else { (base_int8, TINY) };
+                    let expected = [base[0] + (i - of) as f64, base[1], base[2]];
+                    assert!(max_difference(position(&body), expected) < 1e-3, "s{i:03}: {body} vs {expected:?}");
+                    if body["timing"]["load_ms"].as_f64().unwrap() > 0.0 {
+                        cold += 1;
+                    }
+                    let text = client.get(format!("{url}/metrics")).send().await.unwrap().text().await.unwrap();
+                    let resident = metric(&text, "effloc_resident_bytes").unwrap() as usize;
+                    peak.fetch_max(resident, Ordering::SeqCst);
+                }
+            })
+        })
+        .collect();
+    let mut cold = 0;
+    for c in clients {
+        cold += c.await.unwrap();
+    }
+    let elapsed = started.elapsed();
+    let text = metrics_text(&client, &server).await;
+    let loads = metric(&text, r#"effloc_scene_loads_total{outcome="loaded"}"#).unwrap();
+    let evictions = metric(&text, "effloc_scene_evictions_total").unwrap();
+    let resident_scenes = metric(&text, "effloc_resident_scenes").unwrap();
+    let (rss, hwm) = server.memory();
+    println!(
+        "{} requests in {elapsed:?}: {cold} cold (load_ms > 0), {loads} loads, {evictions} evictions, {resident_scenes} resident; \
+         cap {} MiB, peak resident {} MiB; RSS {} MiB with 2 scenes, {} MiB after (peak {} MiB, with loads in flight)",
+        4 * (TINY + INT8) / 2,
+        cap >> 20,
+        peak_resident.load(Ordering::SeqCst) >> 20,
+        rss_at_start >> 20,
+        rss >> 20,
+        hwm >> 20
+    );
+    assert!(peak_resident.load(Ordering::SeqCst) as u64 <= cap, "the resident bytes passed the cap");
+    // Two passes over 200 scenes with room for ~20: nearly every request is cold.
+    assert!(loads >= (2 * (TINY + INT8) - 40) as f64, "{loads} loads");
+    assert!(evictions >= loads - 22.0, "{evictions} evictions for {loads} loads");
+    assert!(resident_scenes <= 20.0 + 2.0, "{resident_scenes} resident");
+    // What was loaded and evicted went back: the process grew by no more than the cap
+    // (plus the shared arena's growth and the allocator's slack, 64 MiB). Loads in
+    // flight hold their file's bytes and ONNX Runtime's graph beside the cap: the peak
+    // is printed above, not bounded here.
+    assert!(
+        rss <= rss_at_start + cap + (64 << 20),
+        "RSS {} MiB from {} MiB, cap {} MiB",
+        rss >> 20,
+        rss_at_start >> 20,
+        cap >> 20
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

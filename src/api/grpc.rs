@@ -44,7 +44,9 @@ fn status_code(error: &ServiceError) -> Code {
         | ServiceError::ShuttingDown
         | ServiceError::Overloaded { .. }
         | ServiceError::OverBudget(_)
-        | ServiceError::Route(RouteError::Loading { .. } | RouteError::Failed { .. }) => Code::Unavailable,
+        | ServiceError::Route(RouteError::Loading { .. } | RouteError::Failed { .. } | RouteError::NoRoom { .. }) => {
+            Code::Unavailable
+        }
         ServiceError::Route(RouteError::UnknownScene { .. } | RouteError::NoDefaultScene { .. }) => Code::NotFound,
         ServiceError::DeadlineExceeded { .. } => Code::DeadlineExceeded,
         ServiceError::Inference(_) => Code::Internal,
@@ -84,7 +86,7 @@ impl RelocalizerService {
         let started = Instant::now();
         let scene = (!request.scene.is_empty()).then_some(request.scene.as_str());
         // The scene label only names a loaded scene.
-        let served = self.state.repository().resolve(scene).map(|m| m.spec.scene.clone()).ok();
+        let served = self.state.repository().scene_name(scene).ok();
         let result = self.run_frame(scene, request.image.into()).await;
         let code = match &result {
             Ok(_) => Code::Ok,
@@ -184,6 +186,7 @@ fn to_response(frame_id: String, r: &Relocalization) -> pb::RelocalizeResponse {
             queue_ms: r.timing.queue_ms,
             inference_ms: r.timing.inference_ms,
             total_ms: r.timing.total_ms,
+            load_ms: r.timing.load_ms,
         }),
         error: None,
         confidence: r.confidence.as_ref().map(confidence),
@@ -286,9 +289,10 @@ impl Relocalizer for RelocalizerService {
             None => statuses.iter().find(|s| s.default && s.serving.is_some()),
         };
         let Some(status) = found else {
-            let error = match self.state.repository().resolve(scene) {
+            let error = match self.state.repository().scene_name(scene) {
                 Err(route) => ServiceError::Route(route),
-                Ok(_) => ServiceError::NotReady,
+                // Known but not resident: it loads on its first relocalization.
+                Ok(scene) => ServiceError::Route(RouteError::Loading { scene }),
             };
             let failure = FrameFailure::from(error);
             self.state.metrics.observe_request(Protocol::Grpc, "GetModel", code_label(failure.code), NO_SCENE, None);

@@ -61,7 +61,7 @@ impl From<ServiceError> for ApiError {
             | ServiceError::ShuttingDown
             | ServiceError::Overloaded { .. }
             | ServiceError::OverBudget(_)
-            | ServiceError::Route(RouteError::Loading { .. } | RouteError::Failed { .. })
+            | ServiceError::Route(RouteError::Loading { .. } | RouteError::Failed { .. } | RouteError::NoRoom { .. })
             | ServiceError::DeadlineExceeded { .. } => StatusCode::SERVICE_UNAVAILABLE,
             ServiceError::Route(RouteError::UnknownScene { .. } | RouteError::NoDefaultScene { .. }) => {
                 StatusCode::NOT_FOUND
@@ -275,9 +275,10 @@ async fn relocalize(state: Arc<AppState>, scene: Option<String>, request: Reques
         Ok(service) => service.clone(),
         Err(error) => return Ok(closing_connection(ApiError::from(error).into_response())),
     };
-    // An unknown, loading or failed scene is refused before the upload is read.
-    let served = match service.repository().resolve(scene.as_deref()) {
-        Ok(model) => ServedScene(model.spec.scene.clone()),
+    // An unknown scene is refused before the upload is read (a loading or failed one
+    // by the admission that follows, before the upload too).
+    let served = match service.repository().scene_name(scene.as_deref()) {
+        Ok(scene) => ServedScene(scene),
         Err(error) => return Ok(closing_connection(ApiError::from(ServiceError::from(error)).into_response())),
     };
     let mut response = match relocalize_upload(&state, &service, scene.as_deref(), request).await {
@@ -296,7 +297,7 @@ async fn relocalize_upload(
 ) -> Result<Response, ApiError> {
     let _in_flight = GaugeGuard::new(state.metrics.in_flight(Protocol::Http));
     // A place in the scene's queue first: a full scene refuses the upload unread.
-    let admission = match service.admit(scene) {
+    let admission = match service.admit(scene).await {
         Ok(admission) => admission,
         Err(error) => return Ok(closing_connection(ApiError::from(error).into_response())),
     };

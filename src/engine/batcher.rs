@@ -8,16 +8,15 @@
 //! are dropped before they cost inference. Closing the queue lets the workers finish
 //! every job already in it, then exit.
 //!
-//! Each model version has one session per worker (worker i runs session i: ONNX
-//! Runtime sessions take `&mut` to run), so the threads are per worker, never per
-//! scene, and many scenes do not oversubscribe the cores. A lone request (a batch of
-//! one, nothing else waiting, no other worker running) goes to the version's
-//! lone-request session when it has one: more intra-op threads, so an idle service
-//! answers one client on every core.
+//! Each model version has one session, which every worker runs at once
+//! (`engine::shared_run`), on the intra-op pool every session shares: the threads are
+//! per process, never per scene, so many scenes do not oversubscribe the cores, and a
+//! lone request spreads over the pool's idle threads, answering one client on every
+//! core.
 
 use std::collections::VecDeque;
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -58,25 +57,34 @@ pub struct Job {
     pub reply: oneshot::Sender<Result<BatchOutput, InferenceError>>,
 }
 
-/// The sessions of one model version: worker i runs `workers[i]`, so those locks are
-/// never contended; `lone` is tried, and skipped when another worker holds it.
-pub struct Sessions {
+/// One model version as the batcher runs it: its session, which every worker may run
+/// at once, and an id that gives the version's jobs one lane.
+pub struct Runner {
     id: u64,
     spec: Arc<ModelSpec>,
-    workers: Vec<Mutex<Engine>>,
-    lone: Option<Mutex<Engine>>,
+    engine: Engine,
+    /// Declared after `engine`, so dropped after it: the freed weights go back to
+    /// the system (glibc keeps freed heap memory otherwise, and an evicted scene
+    /// would not lower the RSS).
+    _trim: TrimOnDrop,
 }
 
-impl Sessions {
-    /// `workers` must hold one engine per inference worker, all of the same file.
-    pub fn new(workers: Vec<Engine>, lone: Option<Engine>) -> Sessions {
+struct TrimOnDrop;
+
+impl Drop for TrimOnDrop {
+    fn drop(&mut self) {
+        crate::memory::return_freed_memory();
+    }
+}
+
+impl Runner {
+    pub fn new(engine: Engine) -> Runner {
         static NEXT_ID: AtomicU64 = AtomicU64::new(0);
-        assert!(!workers.is_empty(), "a model version needs a session per worker");
-        Sessions {
+        Runner {
             id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
-            spec: Arc::new(workers[0].spec().clone()),
-            workers: workers.into_iter().map(Mutex::new).collect(),
-            lone: lone.map(Mutex::new),
+            spec: Arc::new(engine.spec().clone()),
+            engine,
+            _trim: TrimOnDrop,
         }
     }
 
@@ -84,26 +92,17 @@ impl Sessions {
         &self.spec
     }
 
-    pub fn has_lone_session(&self) -> bool {
-        self.lone.is_some()
+    /// Runs batches of 1 and of `max_batch` `runs` times each, from `workers` threads
+    /// at once, so the first real requests do not pay for ONNX Runtime's lazy
+    /// initialisation (or grow the shared arena). Blocking.
+    pub fn warm_up(&self, max_batch: usize, runs: usize, workers: usize) -> Result<(), EngineError> {
+        std::thread::scope(|scope| {
+            let runs: Vec<_> =
+                (0..workers.max(1)).map(|_| scope.spawn(|| self.engine.warm_up(&[1, max_batch], runs))).collect();
+            runs.into_iter()
+                .try_for_each(|run| run.join().unwrap_or_else(|_| Err(EngineError::Run("warm-up panicked".into()))))
+        })
     }
-
-    /// Runs each batch size `runs` times in every session, so the first real request
-    /// does not pay for ONNX Runtime's lazy initialisation. Blocking.
-    pub fn warm_up(&self, max_batch: usize, runs: usize) -> Result<(), EngineError> {
-        for engine in &self.workers {
-            lock(engine).warm_up(&[1, max_batch], runs)?;
-        }
-        if let Some(lone) = &self.lone {
-            lock(lone).warm_up(&[1], runs)?;
-        }
-        Ok(())
-    }
-}
-
-fn lock<T>(mutex: &Mutex<T>) -> MutexGuard<'_, T> {
-    // A run that panicked left the session usable: ONNX Runtime holds no Rust state.
-    mutex.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -117,7 +116,7 @@ struct Queue {
 
 /// One model version's waiting jobs.
 struct Lane {
-    sessions: Arc<Sessions>,
+    runner: Arc<Runner>,
     jobs: VecDeque<Job>,
 }
 
@@ -131,11 +130,10 @@ struct QueueState {
 
 /// A batch taken from the queue, with what was left waiting (read under the same lock).
 struct Taken {
-    sessions: Arc<Sessions>,
+    runner: Arc<Runner>,
     jobs: Vec<Job>,
-    /// Jobs left in this lane, and in all lanes.
+    /// Jobs left in this lane.
     left_in_lane: usize,
-    left_in_all: usize,
 }
 
 impl Queue {
@@ -177,7 +175,7 @@ impl Queue {
             let lane = &mut state.lanes[i];
             let n = lane.jobs.len().min(config.max_batch);
             let jobs: Vec<Job> = lane.jobs.drain(..n).collect();
-            let sessions = lane.sessions.clone();
+            let runner = lane.runner.clone();
             let left_in_lane = lane.jobs.len();
             if left_in_lane == 0 {
                 state.lanes.remove(i);
@@ -185,8 +183,7 @@ impl Queue {
             } else {
                 state.next = (i + 1) % state.lanes.len();
             }
-            let left_in_all = state.lanes.iter().map(|l| l.jobs.len()).sum();
-            return Some(Taken { sessions, jobs, left_in_lane, left_in_all });
+            return Some(Taken { runner, jobs, left_in_lane });
         }
     }
 }
@@ -199,8 +196,7 @@ pub struct Batcher {
 }
 
 impl Batcher {
-    /// Starts `worker_count` inference threads; every model version submitted must
-    /// have that many sessions.
+    /// Starts `worker_count` inference threads.
     pub fn start(worker_count: usize, config: BatchConfig, metrics: Arc<Metrics>) -> Batcher {
         assert!(config.max_batch >= 1, "max_batch must be at least 1");
         assert!(worker_count >= 1, "at least one inference worker");
@@ -208,13 +204,12 @@ impl Batcher {
             state: Mutex::new(QueueState { lanes: Vec::new(), next: 0, closed: false }),
             changed: Condvar::new(),
         });
-        let running = Arc::new(AtomicUsize::new(0));
         let workers = (0..worker_count)
             .map(|index| {
-                let (queue, metrics, running) = (queue.clone(), metrics.clone(), running.clone());
+                let (queue, metrics) = (queue.clone(), metrics.clone());
                 std::thread::Builder::new()
                     .name(format!("effloc-infer-{index}"))
-                    .spawn(move || run_worker(index, &queue, config, &metrics, &running))
+                    .spawn(move || run_worker(&queue, config, &metrics))
                     .expect("spawn inference thread")
             })
             .collect();
@@ -225,24 +220,23 @@ impl Batcher {
         self.worker_count
     }
 
-    /// Queues one job for `sessions`' model.
-    pub fn submit(&self, sessions: &Arc<Sessions>, job: Job) -> Result<(), Closed> {
-        assert_eq!(sessions.workers.len(), self.worker_count, "one session per inference worker");
+    /// Queues one job for `runner`'s model.
+    pub fn submit(&self, runner: &Arc<Runner>, job: Job) -> Result<(), Closed> {
         let mut state = self.queue.lock();
         if state.closed {
             return Err(Closed);
         }
-        let waiting = match state.lanes.iter_mut().find(|lane| lane.sessions.id == sessions.id) {
+        let waiting = match state.lanes.iter_mut().find(|lane| lane.runner.id == runner.id) {
             Some(lane) => {
                 lane.jobs.push_back(job);
                 lane.jobs.len()
             }
             None => {
-                state.lanes.push(Lane { sessions: sessions.clone(), jobs: VecDeque::from([job]) });
+                state.lanes.push(Lane { runner: runner.clone(), jobs: VecDeque::from([job]) });
                 1
             }
         };
-        self.metrics.set_queue_depth(&sessions.spec.scene, waiting);
+        self.metrics.set_queue_depth(&runner.spec.scene, waiting);
         drop(state);
         // Every idle worker may be waiting for a batch to fill: wake them all.
         self.queue.changed.notify_all();
@@ -261,12 +255,10 @@ impl Batcher {
     }
 }
 
-/// `running` counts the workers running a batch now (the lone session is for when
-/// none other is).
-fn run_worker(index: usize, queue: &Queue, config: BatchConfig, metrics: &Metrics, running: &AtomicUsize) {
+fn run_worker(queue: &Queue, config: BatchConfig, metrics: &Metrics) {
     let mut input = Vec::new();
-    while let Some(Taken { sessions, jobs, left_in_lane, left_in_all }) = queue.next_batch(config) {
-        let scene = sessions.spec.scene.as_str();
+    while let Some(Taken { runner, jobs, left_in_lane }) = queue.next_batch(config) {
+        let scene = runner.spec.scene.as_str();
         metrics.set_queue_depth(scene, left_in_lane);
         let now = Instant::now();
         let jobs: Vec<Job> = jobs
@@ -294,19 +286,8 @@ fn run_worker(index: usize, queue: &Queue, config: BatchConfig, metrics: &Metric
         let started = Instant::now();
         // A failing (or panicking) run answers its own batch with an error; the
         // worker, and the server, keep serving.
-        let others_running = running.fetch_add(1, Ordering::SeqCst) > 0;
-        // Alone in every sense: one job, none waiting, no other batch running.
-        let lone = (jobs.len() == 1 && left_in_all == 0 && !others_running)
-            .then(|| sessions.lone.as_ref().and_then(|m| m.try_lock().ok()))
-            .flatten();
-        if lone.is_some() {
-            metrics.lone_batch();
-        }
-        let result = catch_unwind(AssertUnwindSafe(|| match lone {
-            Some(mut lone_engine) => lone_engine.run(&input, jobs.len()),
-            None => lock(&sessions.workers[index]).run(&input, jobs.len()),
-        }));
-        running.fetch_sub(1, Ordering::SeqCst);
+        // A lone batch spreads over the shared pool's idle threads by itself.
+        let result = catch_unwind(AssertUnwindSafe(|| runner.engine.run(&input, jobs.len())));
         let inference = started.elapsed();
         metrics.observe_batch(scene, jobs.len(), inference);
         let batch_size = jobs.len();

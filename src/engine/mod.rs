@@ -5,4 +5,6 @@ pub mod batcher;
 pub mod model;
 pub mod onnx_metadata;
 pub mod repository;
+pub mod residency;
 pub mod runtime;
+pub mod shared_run;

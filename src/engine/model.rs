@@ -11,6 +11,7 @@ use ort::value::{TensorElementType, TensorRef, ValueType};
 use serde::Serialize;
 
 use crate::engine::onnx_metadata::split_off;
+use crate::engine::shared_run::{self, RunNames};
 use crate::pose::TranslationStats;
 
 /// Number of values per image in the network's output: [t_norm (3), log q (3)].
@@ -238,21 +239,27 @@ pub struct RawOutput {
     pub descriptor: Vec<f32>,
 }
 
-/// Session settings. On 2 cores, spinning threads steal the cores JPEG decoding needs.
+/// Whose threads a session runs on.
 #[derive(Debug, Clone, Copy)]
-pub struct EngineOptions {
-    pub intra_threads: usize,
-    pub spinning: bool,
+pub enum Threads {
+    /// The environment's pool and activation arena, shared by every served session
+    /// (`runtime::SharedPool`): what the service uses.
+    Shared,
+    /// A pool of its own (`effloc bench` compares thread counts this way).
+    Own { intra_threads: usize, spinning: bool },
 }
 
-/// One ONNX Runtime session. `Session::run` takes `&mut self`: one engine per worker.
+/// One ONNX Runtime session of one model version. `run` takes `&self` and may be
+/// called from every inference worker at once (`engine::shared_run`): one session,
+/// one copy of the weights, per version.
 pub struct Engine {
     session: Session,
     spec: ModelSpec,
+    names: RunNames,
 }
 
 impl Engine {
-    pub fn load(env: &Environment, path: &Path, options: EngineOptions) -> Result<Engine, ModelError> {
+    pub fn load(env: &Environment, path: &Path, threads: Threads) -> Result<Engine, ModelError> {
         let open = |message: String| ModelError::Open { path: path.to_path_buf(), message };
         if !path.is_file() {
             return Err(open("no such file (the README's first command exports the default model)".into()));
@@ -260,28 +267,33 @@ impl Engine {
         let bytes = std::fs::read(path).map_err(|e| open(e.to_string()))?;
         // Without its scene index (kept apart by the repository; not part of a session).
         let (bytes, _) = split_off(&bytes, crate::confidence::index::KEY_PREFIX).map_err(|e| open(e.to_string()))?;
-        Engine::from_bytes(env, path, &bytes, options)
+        Engine::from_bytes(env, path, &bytes, threads)
     }
 
-    /// A session over a model already read into memory: every session of one scene
-    /// version comes from the same bytes, even if the file changes while they load.
-    pub fn from_bytes(
-        env: &Environment,
-        path: &Path,
-        bytes: &[u8],
-        options: EngineOptions,
-    ) -> Result<Engine, ModelError> {
+    /// A session over a model already read into memory.
+    pub fn from_bytes(env: &Environment, path: &Path, bytes: &[u8], threads: Threads) -> Result<Engine, ModelError> {
         let open = |message: String| ModelError::Open { path: path.to_path_buf(), message };
-        let session = Session::builder(env)
+        let builder = Session::builder(env)
             .and_then(|b| Ok(b.with_optimization_level(GraphOptimizationLevel::All)?))
-            .and_then(|b| Ok(b.with_intra_threads(options.intra_threads)?))
             .and_then(|b| Ok(b.with_inter_threads(1)?))
-            .and_then(|b| Ok(b.with_intra_op_spinning(options.spinning)?))
             .and_then(|b| Ok(b.with_inter_op_spinning(false)?))
-            .and_then(|mut b| b.commit_from_memory(bytes))
-            .map_err(|e| open(e.to_string()))?;
+            // The weights go to the plain allocator, not an arena: freed with the
+            // session (an evicted scene gives its memory back).
+            .and_then(|b| Ok(b.with_config_entry("session.use_device_allocator_for_initializers", "1")?));
+        let builder = match threads {
+            Threads::Shared => builder.and_then(|b| Ok(b.with_env_allocators()?)),
+            Threads::Own { intra_threads, spinning } => builder
+                .and_then(|b| Ok(b.with_independent_thread_pool()?))
+                .and_then(|b| Ok(b.with_intra_threads(intra_threads)?))
+                .and_then(|b| Ok(b.with_intra_op_spinning(spinning)?)),
+        };
+        let session = builder.and_then(|mut b| b.commit_from_memory(bytes)).map_err(|e| open(e.to_string()))?;
         let spec = ModelSpec::from_session(path, &session)?;
-        Ok(Engine { session, spec })
+        let mut outputs = vec![spec.output_name.as_str()];
+        outputs.extend(spec.descriptor.as_ref().map(|(name, _)| name.as_str()));
+        let names = RunNames::new(&spec.input_name, &outputs)
+            .map_err(|problem| ModelError::NotEffLoc { path: path.to_path_buf(), problem })?;
+        Ok(Engine { session, spec, names })
     }
 
     pub fn spec(&self) -> &ModelSpec {
@@ -289,36 +301,32 @@ impl Engine {
     }
 
     /// Runs `batch` images laid out contiguously in `input` (NCHW); returns one raw
-    /// output per image.
-    pub fn run(&mut self, input: &[f32], batch: usize) -> Result<Vec<RawOutput>, EngineError> {
+    /// output per image. Safe to call from several threads at once.
+    pub fn run(&self, input: &[f32], batch: usize) -> Result<Vec<RawOutput>, EngineError> {
         let s = self.spec.input_size as usize;
         debug_assert_eq!(input.len(), batch * self.spec.image_len());
         let tensor =
             TensorRef::from_array_view(([batch, 3, s, s], input)).map_err(|e| EngineError::Run(e.to_string()))?;
-        let outputs = self
-            .session
-            .run(ort::inputs![self.spec.input_name.as_str() => tensor])
-            .map_err(|e| EngineError::Run(e.to_string()))?;
-        let (_, values) = outputs[self.spec.output_name.as_str()]
-            .try_extract_tensor::<f32>()
-            .map_err(|e| EngineError::Run(e.to_string()))?;
+        let mut outputs = shared_run::run(&self.session, &self.names, &tensor).map_err(EngineError::Run)?.into_iter();
+        let values = outputs.next().unwrap_or_default();
         if values.len() != batch * OUTPUT_WIDTH {
             return Err(EngineError::OutputShape { got: values.len(), batch, expected: batch * OUTPUT_WIDTH });
         }
         let descriptors = match &self.spec.descriptor {
             None => None,
-            Some((name, width)) => {
-                let (_, d) =
-                    outputs[name.as_str()].try_extract_tensor::<f32>().map_err(|e| EngineError::Run(e.to_string()))?;
+            Some((_, width)) => {
+                let d = outputs.next().unwrap_or_default();
                 if d.len() != batch * width {
                     return Err(EngineError::OutputShape { got: d.len(), batch, expected: batch * width });
                 }
-                Some(d.chunks_exact(*width))
+                Some((d, *width))
             }
         };
         let poses = values.chunks_exact(OUTPUT_WIDTH).map(|row| std::array::from_fn(|i| row[i]));
-        Ok(match descriptors {
-            Some(d) => poses.zip(d).map(|(pose, d)| RawOutput { pose, descriptor: d.to_vec() }).collect(),
+        Ok(match &descriptors {
+            Some((d, width)) => {
+                poses.zip(d.chunks_exact(*width)).map(|(pose, d)| RawOutput { pose, descriptor: d.to_vec() }).collect()
+            }
             None => poses.map(|pose| RawOutput { pose, descriptor: Vec::new() }).collect(),
         })
     }
@@ -327,7 +335,7 @@ impl Engine {
 impl Engine {
     /// Runs each batch size `runs` times on a blank image, so the first real request
     /// does not pay for ONNX Runtime's lazy initialisation.
-    pub fn warm_up(&mut self, batch_sizes: &[usize], runs: usize) -> Result<(), EngineError> {
+    pub fn warm_up(&self, batch_sizes: &[usize], runs: usize) -> Result<(), EngineError> {
         let largest = batch_sizes.iter().copied().max().unwrap_or(1);
         let input = vec![0f32; largest * self.spec.image_len()];
         for &batch in batch_sizes {

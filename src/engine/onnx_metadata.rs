@@ -148,6 +148,63 @@ pub fn split_off(model: &[u8], prefix: &str) -> Result<(Vec<u8>, Vec<(String, St
     Ok((out, taken))
 }
 
+/// Largest metadata entry read from a file (a scene index of 100 k frames is ~60 MB).
+const MAX_ENTRY_BYTES: u64 = 256 << 20;
+
+/// The metadata entries of a model file whose key does not start with `skip_prefix`,
+/// read without reading the rest: every other field (the graph and its weights) is
+/// skipped by seeking, so naming the scene of a 50 MB file reads a few KiB. The
+/// repository knows every file's scene this way before it loads any.
+pub fn read_file_metadata(path: &std::path::Path, skip_prefix: &str) -> std::io::Result<Vec<(String, String)>> {
+    use std::io::{BufReader, Read, Seek};
+    let invalid = |e: MetadataError| std::io::Error::new(std::io::ErrorKind::InvalidData, e.to_string());
+    let file = std::fs::File::open(path)?;
+    let len = file.metadata()?.len();
+    let mut reader = BufReader::with_capacity(16 << 10, file);
+    let read_varint = |reader: &mut BufReader<std::fs::File>| -> std::io::Result<Option<u64>> {
+        let mut value = 0u64;
+        for (i, shift) in (0..64).step_by(7).enumerate() {
+            let mut byte = [0u8];
+            if reader.read(&mut byte)? == 0 {
+                return if i == 0 { Ok(None) } else { Err(invalid(MetadataError::Truncated)) };
+            }
+            value |= u64::from(byte[0] & 0x7f) << shift;
+            if byte[0] & 0x80 == 0 {
+                return Ok(Some(value));
+            }
+        }
+        Err(invalid(MetadataError::Truncated))
+    };
+    let mut entries = Vec::new();
+    while let Some(tag) = read_varint(&mut reader)? {
+        let skip = match tag & 7 {
+            0 => {
+                read_varint(&mut reader)?.ok_or_else(|| invalid(MetadataError::Truncated))?;
+                0
+            }
+            1 => 8,
+            5 => 4,
+            2 => read_varint(&mut reader)?.ok_or_else(|| invalid(MetadataError::Truncated))?,
+            other => return Err(invalid(MetadataError::WireType(other))),
+        };
+        if tag & 7 == 2 && tag >> 3 == METADATA_PROPS && skip <= MAX_ENTRY_BYTES {
+            let mut body = vec![0u8; skip as usize];
+            reader.read_exact(&mut body).map_err(|_| invalid(MetadataError::Truncated))?;
+            let (key, value) = entry(&body).map_err(invalid)?;
+            if !key.starts_with(skip_prefix) {
+                entries.push((key, value));
+            }
+        } else {
+            let offset = i64::try_from(skip).map_err(|_| invalid(MetadataError::Truncated))?;
+            if reader.stream_position()?.saturating_add(skip) > len {
+                return Err(invalid(MetadataError::Truncated));
+            }
+            reader.seek_relative(offset)?;
+        }
+    }
+    Ok(entries)
+}
+
 /// One StringStringEntryProto: (key, value).
 fn entry(body: &[u8]) -> Result<(String, String), MetadataError> {
     let (mut at, mut key, mut value) = (0usize, String::new(), String::new());
@@ -195,6 +252,22 @@ mod tests {
         let (rest, taken) = split_off(&before, "effloc.index").unwrap();
         assert_eq!(rest, model(&[("effloc.scene", "room")]));
         assert_eq!(taken, vec![("effloc.index".into(), "{}".into()), ("effloc.index.names".into(), "a\nb".into())]);
+    }
+
+    #[test]
+    fn a_file_s_metadata_is_read_past_the_fields_it_skips() {
+        let dir = std::env::temp_dir().join(format!("effloc-metadata-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut bytes = vec![0x08, 0x07];
+        put_field(&mut bytes, 7, &vec![0xAB; 100_000]); // a "graph" to skip
+        bytes.extend(model(&[("effloc.scene", "attic"), ("effloc.index", "big")]));
+        std::fs::write(dir.join("m.onnx"), &bytes).unwrap();
+        let entries = read_file_metadata(&dir.join("m.onnx"), "effloc.index").unwrap();
+        assert_eq!(entries, vec![("effloc.scene".to_string(), "attic".to_string())]);
+        std::fs::write(dir.join("short.onnx"), &bytes[..50_000]).unwrap();
+        let error = read_file_metadata(&dir.join("short.onnx"), "effloc.index").unwrap_err();
+        assert!(error.to_string().contains("ends inside a field"), "{error}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

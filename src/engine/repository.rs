@@ -6,7 +6,15 @@
 //! those bytes, checked and warmed up off the serving path, and only then swapped in.
 //! A request holds the `Arc` of the version that admitted it, so it finishes on that
 //! version even if a newer one is swapped in or the scene is removed meanwhile; the
-//! old sessions are freed when the last such request is answered.
+//! old session is freed when the last such request is answered.
+//!
+//! Every file in the folder is a known scene, named from its metadata alone (a few KiB
+//! read, `onnx_metadata::read_file_metadata`); a scene is *resident* once its session
+//! is built. Start-up loads the scenes that fit under `--max-resident-bytes` (or, with
+//! `--preload none`, only the default scene); any other loads on its first request,
+//! which waits for it, and the least recently used idle scene is evicted when the cap
+//! needs room (`residency::make_room`). Loads of different scenes run at once, off the
+//! serving path.
 //!
 //! At start-up any bad or duplicate file is an error (a deployment with a broken model
 //! should not start). Later, a file that fails to load leaves the scene's previous
@@ -15,17 +23,20 @@
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, RwLock, RwLockReadGuard, RwLockWriteGuard};
-use std::time::{Instant, SystemTime};
+use std::time::{Duration, Instant, SystemTime};
 
 use ort::environment::Environment;
 use serde::Serialize;
 use sha2::{Digest, Sha256};
-use tokio::sync::Semaphore;
+use tokio::sync::{watch, Semaphore};
 
 use crate::confidence::{IndexError, SceneIndex};
-use crate::engine::batcher::Sessions;
-use crate::engine::model::{Engine, EngineOptions, ModelSpec};
+use crate::engine::batcher::Runner;
+use crate::engine::model::{Engine, ModelSpec, Threads};
+use crate::engine::onnx_metadata::read_file_metadata;
+use crate::engine::residency::{self, Resident};
 use crate::image::decode::ImageLimits;
 use crate::image::preprocess::Preprocessor;
 use crate::metrics::Metrics;
@@ -46,11 +57,8 @@ pub enum Source {
 /// How every version is loaded and served.
 #[derive(Debug, Clone)]
 pub struct LoadSettings {
+    /// Threads that run one version's batches at once (its warm-up runs as many).
     pub inference_workers: usize,
-    pub intra_threads: usize,
-    /// Intra-op threads of the lone-request session; <= `intra_threads`: none.
-    pub lone_request_threads: usize,
-    pub spinning: bool,
     pub max_batch: usize,
     pub warmup_runs: usize,
     /// Requests each version admits at once.
@@ -61,6 +69,20 @@ pub struct LoadSettings {
     pub apply_exif_orientation: bool,
     /// Larger model files are refused before they are read.
     pub max_model_bytes: u64,
+    /// What resident scenes may hold together (`residency::expected_bytes` of each).
+    pub max_resident_bytes: u64,
+    pub preload: Preload,
+}
+
+/// Which scenes start-up loads before the service is ready.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Preload {
+    /// Every scene that fits under the resident cap, by name (new files too, while they
+    /// fit); the rest on their first request.
+    All,
+    /// Only the default scene; every other on its first request (many scenes shared
+    /// by pods behind a consistent-hashing balancer: each loads only its share).
+    None,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -89,6 +111,8 @@ pub enum RouteError {
     /// listing, not for clients.
     #[error("scene `{scene}` has no working model (its file failed to load; the server's log says why)")]
     Failed { scene: String, reason: String },
+    #[error("scene `{scene}` cannot be loaded now: {reason}")]
+    NoRoom { scene: String, reason: String },
 }
 
 fn list(names: &[String]) -> String {
@@ -108,7 +132,7 @@ pub struct SceneModel {
     /// Resident memory the process grew by while this version loaded (approximate:
     /// measured around a load that runs alone).
     pub memory_bytes: u64,
-    pub sessions: Arc<Sessions>,
+    pub runner: Arc<Runner>,
     pub preprocessor: Preprocessor,
     /// The training frames' descriptors and poses, when the export has them: then
     /// every answer carries a confidence.
@@ -120,6 +144,8 @@ pub struct SceneModel {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SceneState {
+    /// Known from its file, not resident: loads on its first request.
+    OnDisk,
     Loading,
     Ready,
     Failed,
@@ -164,11 +190,60 @@ pub enum ReloadError {
 
 struct Slot {
     path: PathBuf,
+    /// What the scene counts against the resident cap (from its file's size).
+    cost: u64,
     serving: Option<Arc<SceneModel>>,
     /// The serving version has been warmed up (start-up versions warm after binding).
     warm: bool,
     error: Option<String>,
+    /// A load on request in flight: its requests wait until it says `true`.
+    loading: Option<watch::Receiver<bool>>,
+    /// The repository's tick when a request last resolved to it.
+    last_used: AtomicU64,
 }
+
+impl Slot {
+    fn on_disk(path: PathBuf, cost: u64) -> Slot {
+        Slot { path, cost, serving: None, warm: false, error: None, loading: None, last_used: AtomicU64::new(0) }
+    }
+
+    fn serving(path: PathBuf, cost: u64, model: Arc<SceneModel>, warm: bool) -> Slot {
+        Slot { serving: Some(model), warm, ..Slot::on_disk(path, cost) }
+    }
+
+    fn state(&self) -> SceneState {
+        match (&self.serving, self.warm) {
+            (Some(_), true) => SceneState::Ready,
+            (Some(_), false) => SceneState::Loading,
+            (None, _) if self.loading.is_some() => SceneState::Loading,
+            (None, _) if self.error.is_some() => SceneState::Failed,
+            (None, _) => SceneState::OnDisk,
+        }
+    }
+
+    /// Counts against the cap: resident, or loading.
+    fn holds_memory(&self) -> bool {
+        self.serving.is_some() || self.loading.is_some()
+    }
+}
+
+/// A request's model, and how long it waited for its scene to load (cold start).
+pub struct Acquired {
+    pub model: Arc<SceneModel>,
+    pub cold_wait: Option<Duration>,
+}
+
+/// One step of acquiring a scene: its version now, or a load to wait for.
+enum Step {
+    Ready(Arc<SceneModel>),
+    Wait(watch::Receiver<bool>),
+    /// The cap is held by scenes in use (running requests, loads): look again shortly.
+    Full,
+}
+
+/// How often a request waiting for room under the cap looks again (a scene in use
+/// frees its room when its last request ends, which nothing announces).
+const ROOM_POLL: Duration = Duration::from_millis(20);
 
 /// What was last seen of a file, so a poll reads only files that changed.
 #[derive(Clone, PartialEq)]
@@ -196,6 +271,10 @@ pub struct Repository {
     inner: RwLock<Inner>,
     /// One pass over the files at a time: polls, SIGHUP and admin reloads queue up.
     syncing: tokio::sync::Mutex<()>,
+    /// Grows by one per resolved request: the recency the eviction policy reads.
+    tick: AtomicU64,
+    /// Start-up's loads and warm-ups are done.
+    started: AtomicBool,
 }
 
 impl Repository {
@@ -216,40 +295,28 @@ impl Repository {
             metrics,
             inner: RwLock::new(Inner::default()),
             syncing: tokio::sync::Mutex::new(()),
+            tick: AtomicU64::new(0),
+            started: AtomicBool::new(false),
         };
+        repository.metrics.set_resident_cap(repository.settings.max_resident_bytes);
         let files = repository.scan().map_err(|message| match &repository.source {
             Source::Directory(path) => RepositoryError::Folder { path: path.clone(), message },
             Source::File(_) => RepositoryError::Load(message),
         })?;
+        // Every file's scene first, from its metadata: the scenes are known before any loads.
+        let mut preloaded = Vec::new();
         for (path, stamp) in files {
-            let started = Instant::now();
-            let model = repository
-                .load_version(&path, false, None)
-                .map_err(RepositoryError::Load)?
-                .expect("a load with no serving version always loads");
+            let (scene, loaded) = repository.scene_of_file(&path).map_err(RepositoryError::Load)?;
             let mut inner = repository.write();
-            if let Some(first) = inner.scenes.get(&model.spec.scene) {
-                return Err(RepositoryError::DuplicateScene {
-                    scene: model.spec.scene.clone(),
-                    first: first.path.clone(),
-                    second: path,
-                });
+            if let Some(first) = inner.scenes.get(&scene) {
+                return Err(RepositoryError::DuplicateScene { scene, first: first.path.clone(), second: path });
             }
-            tracing::info!(scene = %model.spec.scene, version = %model.version, path = %path.display(),
-                           name = %model.spec.name, variant = %model.spec.variant, precision = %model.spec.precision,
-                           input_size = model.spec.input_size, memory_mib = model.memory_bytes >> 20,
-                           lone_request_session = model.sessions.has_lone_session(),
-                           elapsed_ms = started.elapsed().as_millis() as u64, "scene loaded");
-            if !model.spec.trained {
-                tracing::warn!(scene = %model.spec.scene,
-                    "the model is NOT trained (seeded random weights): its poses are meaningless; \
-                     export a trained checkpoint with `python -m effloc.export --checkpoint ...`");
-            }
-            repository.metrics.add_scene(&model.spec.scene, model.queue_capacity);
-            repository.metrics.set_model(&model.spec, &model.version);
-            let scene = model.spec.scene.clone();
+            let cost = residency::expected_bytes(stamp.len);
             inner.stamps.insert(path.clone(), stamp);
-            inner.scenes.insert(scene, Slot { path, serving: Some(Arc::new(model)), warm: false, error: None });
+            inner.scenes.insert(scene.clone(), Slot::on_disk(path, cost));
+            if let Some(model) = loaded {
+                preloaded.push(model);
+            }
         }
         if let Some(scene) = &repository.default_scene {
             let known = repository.scene_names();
@@ -257,7 +324,81 @@ impl Repository {
                 return Err(RepositoryError::UnknownDefault { scene: scene.clone(), known });
             }
         }
+        // Then the loads: every scene that fits (by name, the default first), or the default only.
+        let default = repository.default_scene();
+        let mut order: Vec<String> = default.iter().cloned().collect();
+        if repository.settings.preload == Preload::All {
+            order.extend(repository.scene_names().into_iter().filter(|s| Some(s) != default.as_ref()));
+        }
+        let mut held = 0u64;
+        for scene in order {
+            let (path, cost) = {
+                let inner = repository.read();
+                let slot = &inner.scenes[&scene];
+                (slot.path.clone(), slot.cost)
+            };
+            if held + cost > repository.settings.max_resident_bytes {
+                tracing::info!(%scene, cost_mib = cost >> 20, held_mib = held >> 20,
+                               cap_mib = repository.settings.max_resident_bytes >> 20,
+                               "not loaded at start-up: over --max-resident-bytes; it loads on its first request");
+                continue;
+            }
+            let started = Instant::now();
+            let model = match preloaded.iter().position(|m: &SceneModel| m.spec.scene == scene) {
+                Some(i) => preloaded.swap_remove(i),
+                None => repository
+                    .load_version(&path, false, None)
+                    .map_err(RepositoryError::Load)?
+                    .expect("a load with no serving version always loads"),
+            };
+            held += cost;
+            repository.log_loaded(&model, &path, started);
+            repository.metrics.add_scene(&scene, model.queue_capacity);
+            repository.metrics.set_model(&model.spec, &model.version);
+            repository.write().scenes.insert(scene, Slot::serving(path, cost, Arc::new(model), false));
+        }
+        repository.update_resident_metrics();
         Ok(repository)
+    }
+
+    fn log_loaded(&self, model: &SceneModel, path: &Path, started: Instant) {
+        tracing::info!(scene = %model.spec.scene, version = %model.version, path = %path.display(),
+                       name = %model.spec.name, variant = %model.spec.variant, precision = %model.spec.precision,
+                       input_size = model.spec.input_size, memory_mib = model.memory_bytes >> 20,
+                       elapsed_ms = started.elapsed().as_millis() as u64, "scene loaded");
+        if !model.spec.trained {
+            tracing::warn!(scene = %model.spec.scene,
+                "the model is NOT trained (seeded random weights): its poses are meaningless; \
+                 export a trained checkpoint with `python -m effloc.export --checkpoint ...`");
+        }
+    }
+
+    /// The scene a file serves, from its metadata alone. A file whose metadata does not
+    /// say is loaded whole instead: then the error is the load's own (which says what is
+    /// wrong with the file), or the model comes back with its scene. Blocking.
+    fn scene_of_file(&self, path: &Path) -> Result<(String, Option<SceneModel>), String> {
+        let folder = match &self.source {
+            Source::Directory(folder) => Some(folder.as_path()),
+            Source::File(_) => None,
+        };
+        let named = admissible(folder, path, self.settings.max_model_bytes)
+            .ok()
+            .and_then(|()| read_file_metadata(path, crate::confidence::index::KEY_PREFIX).ok())
+            .and_then(|entries| entries.into_iter().find(|(key, _)| key == "effloc.scene").map(|(_, v)| v));
+        match named {
+            Some(scene) => Ok((scene, None)),
+            None => {
+                let model = self.load_version(path, false, None)?.expect("a load with no serving version always loads");
+                Ok((model.spec.scene.clone(), Some(model)))
+            }
+        }
+    }
+
+    /// Resident scenes and the bytes they count, for the metrics.
+    fn update_resident_metrics(&self) {
+        let inner = self.read();
+        let resident: Vec<&Slot> = inner.scenes.values().filter(|slot| slot.serving.is_some()).collect();
+        self.metrics.set_resident(resident.len(), resident.iter().map(|slot| slot.cost).sum());
     }
 
     /// Warms up every version loaded by `open`. Blocking; a scene whose warm-up
@@ -272,7 +413,8 @@ impl Repository {
             .collect();
         for (scene, model) in pending {
             let started = Instant::now();
-            let result = model.sessions.warm_up(self.settings.max_batch, self.settings.warmup_runs);
+            let s = &self.settings;
+            let result = model.runner.warm_up(s.max_batch, s.warmup_runs, s.inference_workers);
             let mut inner = self.write();
             let Some(slot) = inner.scenes.get_mut(&scene) else { continue };
             match result {
@@ -288,18 +430,21 @@ impl Repository {
                 }
             }
         }
+        self.update_resident_metrics();
+        self.started.store(true, Ordering::SeqCst);
     }
 
-    /// Ready to take traffic: the default scene is warm, or with no default every
-    /// scene has finished loading (ready or failed) and at least one is ready.
+    /// Ready to take traffic: start-up's loads are warm, and the default scene (or,
+    /// with none, some scene) can answer: resident, or on disk to load on request. A
+    /// cold load in flight keeps the service ready: its requests wait for it.
     pub fn is_ready(&self) -> bool {
-        let statuses = self.list();
-        match self.current_default(&self.read()) {
-            Some(scene) => statuses.iter().any(|s| s.scene == scene && s.state == SceneState::Ready),
-            None => {
-                statuses.iter().all(|s| s.state != SceneState::Loading)
-                    && statuses.iter().any(|s| s.state == SceneState::Ready)
-            }
+        if !self.started.load(Ordering::SeqCst) {
+            return false;
+        }
+        let inner = self.read();
+        match self.current_default(&inner) {
+            Some(scene) => inner.scenes.get(&scene).is_some_and(|slot| slot.state() != SceneState::Failed),
+            None => inner.scenes.values().any(|slot| slot.state() != SceneState::Failed),
         }
     }
 
@@ -319,25 +464,162 @@ impl Repository {
         self.read().scenes.keys().cloned().collect()
     }
 
-    /// The version a request for `scene` (or the default scene) runs on.
-    pub fn resolve(&self, scene: Option<&str>) -> Result<Arc<SceneModel>, RouteError> {
+    /// The scene a request for `scene` (or the default scene) names, loaded or not.
+    pub fn scene_name(&self, scene: Option<&str>) -> Result<String, RouteError> {
         let inner = self.read();
         let known = || inner.scenes.keys().cloned().collect::<Vec<_>>();
         let name = match scene {
             Some(name) => name.to_string(),
             None => self.current_default(&inner).ok_or_else(|| RouteError::NoDefaultScene { known: known() })?,
         };
-        let Some(slot) = inner.scenes.get(&name) else {
+        if !inner.scenes.contains_key(&name) {
             return Err(RouteError::UnknownScene { scene: name, known: known() });
-        };
-        match (&slot.serving, slot.warm) {
-            (Some(model), true) => Ok(model.clone()),
-            (Some(_), false) => Err(RouteError::Loading { scene: name }),
-            (None, _) => match &slot.error {
-                Some(reason) => Err(RouteError::Failed { scene: name, reason: reason.clone() }),
-                None => Err(RouteError::Loading { scene: name }),
-            },
         }
+        Ok(name)
+    }
+
+    /// The version a request for `scene` (or the default scene) runs on; a scene not
+    /// resident is loaded first, and this waits for it (the caller bounds the wait).
+    pub async fn acquire(self: &Arc<Self>, scene: Option<&str>) -> Result<Acquired, RouteError> {
+        let started = Instant::now();
+        let mut cold = false;
+        loop {
+            match self.resident_or_load(scene)? {
+                Step::Ready(model) => {
+                    if cold {
+                        self.metrics.observe_cold_start(started.elapsed());
+                    }
+                    return Ok(Acquired { model, cold_wait: cold.then(|| started.elapsed()) });
+                }
+                Step::Wait(mut done) => {
+                    cold = true;
+                    // An error means the load's task ended without a word: look again.
+                    let _ = done.wait_for(|done| *done).await;
+                }
+                Step::Full => {
+                    cold = true;
+                    tokio::time::sleep(ROOM_POLL).await;
+                }
+            }
+        }
+    }
+
+    /// The warm version of the scene, or a load of it to wait for (started here if none
+    /// is under way, after evicting what the cap needs), or why neither.
+    fn resident_or_load(self: &Arc<Self>, scene: Option<&str>) -> Result<Step, RouteError> {
+        let name = self.scene_name(scene)?;
+        let check = |slot: &Slot| -> Option<Result<Step, RouteError>> {
+            match (slot.state(), &slot.serving, &slot.loading) {
+                (SceneState::Ready, Some(model), _) => {
+                    slot.last_used.store(self.tick.fetch_add(1, Ordering::Relaxed), Ordering::Relaxed);
+                    Some(Ok(Step::Ready(model.clone())))
+                }
+                (SceneState::Loading, _, Some(done)) => Some(Ok(Step::Wait(done.clone()))),
+                (SceneState::Loading, ..) => Some(Err(RouteError::Loading { scene: name.clone() })),
+                (SceneState::Failed, ..) => Some(Err(RouteError::Failed {
+                    scene: name.clone(),
+                    reason: slot.error.clone().unwrap_or_default(),
+                })),
+                _ => None, // on disk: load it
+            }
+        };
+        let gone = |inner: &Inner| RouteError::UnknownScene {
+            scene: name.clone(),
+            known: inner.scenes.keys().cloned().collect(),
+        };
+        {
+            let inner = self.read();
+            let Some(slot) = inner.scenes.get(&name) else { return Err(gone(&inner)) };
+            if let Some(step) = check(slot) {
+                return step;
+            }
+        }
+        let mut inner = self.write();
+        let Some(slot) = inner.scenes.get(&name) else { return Err(gone(&inner)) };
+        if let Some(step) = check(slot) {
+            return step;
+        }
+        let (path, cost) = (slot.path.clone(), slot.cost);
+        let resident: Vec<Resident> = inner
+            .scenes
+            .iter()
+            .filter(|(_, slot)| slot.holds_memory())
+            .map(|(scene, slot)| Resident {
+                scene: scene.clone(),
+                bytes: slot.cost,
+                last_used: slot.last_used.load(Ordering::Relaxed),
+                in_use: slot.loading.is_some() || slot.serving.as_ref().is_some_and(|m| Arc::strong_count(m) > 1),
+            })
+            .collect();
+        let victims = match residency::make_room(&resident, cost, self.settings.max_resident_bytes) {
+            Ok(victims) => victims,
+            Err(residency::NoRoom::InUse { .. }) => return Ok(Step::Full),
+            Err(no_room) => return Err(RouteError::NoRoom { scene: name.clone(), reason: no_room.to_string() }),
+        };
+        for victim in victims {
+            if let Some(slot) = inner.scenes.get_mut(&victim) {
+                // Requests hold their version's Arc: none does (the policy checked).
+                slot.serving = None;
+                slot.warm = false;
+                self.metrics.set_scene_ready(&victim, false);
+                self.metrics.evicted();
+                tracing::info!(scene = %victim, freed_mib = slot.cost >> 20, for_scene = %name, "scene evicted (least recently used)");
+            }
+        }
+        let (tell, done) = watch::channel(false);
+        let slot = inner.scenes.get_mut(&name).expect("looked up under this lock");
+        slot.loading = Some(done.clone());
+        drop(inner);
+        self.update_resident_metrics();
+        let repository = self.clone();
+        tokio::spawn(async move { repository.load_on_request(name, path, tell).await });
+        Ok(Step::Wait(done))
+    }
+
+    /// The load a request started: off the async threads; every waiting request is
+    /// told when it ends, loaded or not.
+    async fn load_on_request(self: Arc<Self>, scene: String, path: PathBuf, tell: watch::Sender<bool>) {
+        let started = Instant::now();
+        let loader = self.clone();
+        let load_path = path.clone();
+        let loaded = tokio::task::spawn_blocking(move || loader.load_version(&load_path, true, None))
+            .await
+            .unwrap_or_else(|e| Err(format!("{}: the loading task failed: {e}", path.display())))
+            .map(|model| model.expect("a load with no serving version always loads"));
+        let mut inner = self.write();
+        if let Some(slot) = inner.scenes.get_mut(&scene) {
+            slot.loading = None;
+            match loaded {
+                Ok(model) if model.spec.scene == scene => {
+                    self.log_loaded(&model, &path, started);
+                    self.metrics.add_scene(&scene, model.queue_capacity);
+                    self.metrics.set_model(&model.spec, &model.version);
+                    self.metrics.set_scene_ready(&scene, true);
+                    self.metrics.loaded_on_request(true);
+                    slot.serving = Some(Arc::new(model));
+                    slot.warm = true;
+                    slot.error = None;
+                }
+                Ok(model) => {
+                    let reason = format!(
+                        "{}: the file now names scene `{}`; it is renamed at the next scan of the folder",
+                        path.display(),
+                        model.spec.scene
+                    );
+                    tracing::error!(%scene, %reason, "load on request failed");
+                    self.metrics.loaded_on_request(false);
+                    slot.error = Some(reason);
+                }
+                Err(reason) => {
+                    tracing::error!(%scene, %reason, "load on request failed");
+                    self.metrics.loaded_on_request(false);
+                    slot.error = Some(reason);
+                }
+            }
+        }
+        drop(inner);
+        self.update_resident_metrics();
+        let _ = tell.send(true);
     }
 
     /// Every scene, then every file that never loaded and every new one loading
@@ -350,11 +632,7 @@ impl Repository {
             .iter()
             .map(|(scene, slot)| SceneStatus {
                 scene: scene.clone(),
-                state: match (&slot.serving, slot.warm) {
-                    (Some(_), true) => SceneState::Ready,
-                    (None, _) if slot.error.is_some() => SceneState::Failed,
-                    _ => SceneState::Loading,
-                },
+                state: slot.state(),
                 default: default.as_deref() == Some(scene),
                 path: slot.path.clone(),
                 serving: slot.serving.as_ref().map(|m| m.spec.clone()),
@@ -411,8 +689,75 @@ impl Repository {
             self.remove_file(&path);
         }
         for (path, stamp) in changed {
-            let _ = self.load_and_swap(path, stamp).await;
+            let (resident, loading) = {
+                let inner = self.read();
+                let slot = inner.scenes.values().find(|slot| slot.path == path);
+                (slot.is_some_and(|s| s.serving.is_some()), slot.is_some_and(|s| s.loading.is_some()))
+            };
+            if loading {
+                continue; // its load on request reads the file; the next pass looks again
+            }
+            if resident || (self.settings.preload == Preload::All && self.fits(residency::expected_bytes(stamp.len))) {
+                let _ = self.load_and_swap(path, stamp).await;
+            } else {
+                self.note_on_disk(path, stamp).await;
+            }
         }
+        self.update_resident_metrics();
+    }
+
+    /// Fits under the resident cap beside what is resident and loading now.
+    fn fits(&self, bytes: u64) -> bool {
+        let held: u64 = self.read().scenes.values().filter(|slot| slot.holds_memory()).map(|slot| slot.cost).sum();
+        held + bytes <= self.settings.max_resident_bytes
+    }
+
+    /// A new or changed file whose scene is not resident: its scene is read from the
+    /// metadata and listed on disk (loaded on its first request); a file that says no
+    /// scene is listed failed, with the reason.
+    async fn note_on_disk(self: &Arc<Self>, path: PathBuf, stamp: Stamp) {
+        let reader = self.clone();
+        let read_path = path.clone();
+        let named = tokio::task::spawn_blocking(move || reader.scene_of_file(&read_path).map(|(scene, _)| scene))
+            .await
+            .unwrap_or_else(|e| Err(format!("{}: the reading task failed: {e}", path.display())));
+        let cost = residency::expected_bytes(stamp.len);
+        let mut inner = self.write();
+        inner.stamps.insert(path.clone(), stamp);
+        let previous = inner.scenes.iter().find(|(_, slot)| slot.path == path).map(|(scene, _)| scene.clone());
+        let scene = match named {
+            Ok(scene) => scene,
+            Err(reason) => {
+                tracing::error!(path = %path.display(), %reason, "model file refused");
+                match previous.and_then(|scene| inner.scenes.get_mut(&scene)) {
+                    Some(slot) => slot.error = Some(reason),
+                    None => {
+                        inner.broken.insert(path, reason);
+                    }
+                }
+                return;
+            }
+        };
+        if let Some(other) = inner.scenes.get(&scene).filter(|slot| slot.path != path) {
+            let reason = format!(
+                "{}: scene `{scene}` is already served from {}; each scene needs one file",
+                path.display(),
+                other.path.display()
+            );
+            tracing::error!(path = %path.display(), %reason, "model file refused");
+            inner.broken.insert(path, reason);
+            return;
+        }
+        inner.broken.remove(&path);
+        if let Some(old) = previous.filter(|old| *old != scene) {
+            inner.scenes.remove(&old);
+            self.metrics.remove_scene(&old);
+            tracing::info!(scene = %old, path = %path.display(), new_scene = %scene, "scene renamed by its file");
+        }
+        if !inner.scenes.contains_key(&scene) {
+            tracing::info!(%scene, path = %path.display(), cost_mib = cost >> 20, "scene found: loads on its first request");
+        }
+        inner.scenes.insert(scene, Slot::on_disk(path, cost));
     }
 
     /// Reloads the file of one scene now, changed or not (`POST /v1/models/{scene}/reload`).
@@ -490,7 +835,7 @@ impl Repository {
                 .map(|(scene, slot)| (scene.clone(), slot.serving.clone()))
         };
         // The same bytes as the serving version (a touch, or a reload that asked for
-        // nothing new) keep that version and its warm sessions.
+        // nothing new) keep that version and its warm session.
         let serving_version = serving_here.as_ref().and_then(|(_, m)| m.as_ref().map(|m| m.version.clone()));
         if serving_here.is_none() {
             self.write().pending.insert(path.clone());
@@ -545,10 +890,15 @@ impl Repository {
             tracing::info!(scene = %old_scene, path = %path.display(), new_scene = %scene, "scene renamed by its file");
         }
         let model = Arc::new(model);
-        let previous = inner
-            .scenes
-            .insert(scene.clone(), Slot { path: path.clone(), serving: Some(model.clone()), warm: true, error: None });
-        let previous_version = previous.and_then(|slot| slot.serving.map(|m| m.version.clone()));
+        let cost = residency::expected_bytes(inner.stamps.get(&path).map_or(0, |stamp| stamp.len));
+        let slot = Slot::serving(path.clone(), cost, model.clone(), true);
+        let previous = inner.scenes.insert(scene.clone(), slot);
+        // A new version keeps its scene's place in the eviction order.
+        let last_used = previous
+            .as_ref()
+            .map_or(self.tick.fetch_add(1, Ordering::Relaxed), |slot| slot.last_used.load(Ordering::Relaxed));
+        inner.scenes[&scene].last_used.store(last_used, Ordering::Relaxed);
+        let previous_version = previous.as_ref().and_then(|slot| slot.serving.as_ref().map(|m| m.version.clone()));
         if previous_version.is_none() {
             self.metrics.add_scene(&scene, model.queue_capacity);
         }
@@ -628,7 +978,7 @@ impl Repository {
         if unchanged_from == Some(version.as_str()) {
             return Ok(None);
         }
-        // The index is read here once; the sessions get the model without it.
+        // The index is read here once; the session gets the model without it.
         let (bytes, index) = SceneIndex::split_from_model(&file).map_err(|e| match e {
             // Not a protobuf at all: the file is no model, whatever its index.
             IndexError::Model(e) => open(e.to_string()),
@@ -636,26 +986,17 @@ impl Repository {
         })?;
         drop(file);
         let s = &self.settings;
-        let options = EngineOptions { intra_threads: s.intra_threads, spinning: s.spinning };
-        let workers = (0..s.inference_workers)
-            .map(|_| Engine::from_bytes(&self.env, path, &bytes, options))
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(|e| e.to_string())?;
-        let lone = (s.lone_request_threads > s.intra_threads)
-            .then(|| {
-                let options = EngineOptions { intra_threads: s.lone_request_threads, ..options };
-                Engine::from_bytes(&self.env, path, &bytes, options)
-            })
-            .transpose()
-            .map_err(|e| e.to_string())?;
+        let engine = Engine::from_bytes(&self.env, path, &bytes, Threads::Shared).map_err(|e| e.to_string())?;
         drop(bytes);
-        let sessions = Sessions::new(workers, lone);
+        // What parsing and optimising the graph allocated and freed goes back now.
+        crate::memory::return_freed_memory();
+        let runner = Runner::new(engine);
         if warm {
-            sessions
-                .warm_up(s.max_batch, s.warmup_runs)
+            runner
+                .warm_up(s.max_batch, s.warmup_runs, s.inference_workers)
                 .map_err(|e| format!("{}: warm-up inference failed: {e}", path.display()))?;
         }
-        let spec = sessions.spec().clone();
+        let spec = runner.spec().clone();
         if let Some(index) = &index {
             match &spec.descriptor {
                 Some((_, width)) if *width == index.dim() => {}
@@ -682,7 +1023,7 @@ impl Repository {
             spec,
             version,
             memory_bytes: resident_bytes().saturating_sub(rss_before),
-            sessions: Arc::new(sessions),
+            runner: Arc::new(runner),
             admission: Arc::new(Semaphore::new(s.queue_capacity)),
             queue_capacity: s.queue_capacity,
         }))

@@ -8,7 +8,9 @@
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use ort::environment::Environment;
+use ort::environment::{Environment, GlobalThreadPoolOptions};
+
+use crate::engine::shared_run::register_shared_arena;
 
 /// Environment variable ort itself honours; we honour it too, before the defaults.
 pub const ORT_DYLIB_ENV: &str = "ORT_DYLIB_PATH";
@@ -54,16 +56,43 @@ pub fn locate(explicit: Option<&Path>) -> Result<PathBuf, RuntimeError> {
     searched.iter().find(|p| p.is_file()).cloned().ok_or(RuntimeError::NotFound { searched })
 }
 
+/// The threads every session of every scene shares (sessions built with
+/// `Threads::Shared`).
+#[derive(Debug, Clone, Copy)]
+pub struct SharedPool {
+    /// Intra-op threads, the caller's included: a run takes whichever are idle, so a
+    /// lone request spreads over all of them and concurrent runs share them.
+    pub intra_threads: usize,
+    /// Let idle pool threads spin-wait (on 2 cores they steal JPEG decoding's cores).
+    pub spinning: bool,
+}
+
+impl Default for SharedPool {
+    fn default() -> SharedPool {
+        SharedPool { intra_threads: 1, spinning: false }
+    }
+}
+
 /// Loads the library and builds the ort environment, once per process: ONNX
-/// Runtime allows one environment, so later calls share the first one.
-pub fn init(explicit: Option<&Path>) -> Result<(Environment, PathBuf), RuntimeError> {
+/// Runtime allows one environment, so later calls share the first one (and its
+/// pool). The environment owns the thread pool and the activation arena that every
+/// served session shares: a scene then costs its weights, not threads and an arena.
+pub fn init(explicit: Option<&Path>, pool: SharedPool) -> Result<(Environment, PathBuf), RuntimeError> {
     static RUNTIME: OnceLock<(Environment, PathBuf)> = OnceLock::new();
     if let Some(ready) = RUNTIME.get() {
         return Ok(ready.clone());
     }
     let path = locate(explicit)?;
     let load_error = |message: String| RuntimeError::Load { path: path.clone(), message };
+    // First: everything below calls into the library this names.
     let builder = ort::init_from(&path).map_err(|e| load_error(e.to_string()))?;
-    let env = builder.with_name("effloc").build().map_err(|e| load_error(e.to_string()))?;
+    let threads = GlobalThreadPoolOptions::default()
+        .with_intra_threads(pool.intra_threads.max(1))
+        .and_then(|t| t.with_inter_threads(1))
+        .and_then(|t| t.with_spin_control(pool.spinning))
+        .map_err(|e| load_error(e.to_string()))?;
+    let env =
+        builder.with_name("effloc").with_global_thread_pool(threads).build().map_err(|e| load_error(e.to_string()))?;
+    register_shared_arena(&env).map_err(load_error)?;
     Ok(RUNTIME.get_or_init(|| (env, path)).clone())
 }

@@ -1,0 +1,108 @@
+//! Which scenes stay in memory: the eviction policy, a pure function of the resident
+//! scenes, so it is tested without models.
+//!
+//! Every scene's file is known; a scene is resident (its session built) from its first
+//! request until it is evicted to make room for another under `--max-resident-bytes`.
+//! The least recently used scene goes first; a scene with a request in flight (or a
+//! load, which holds its bytes before it has a version) is never chosen.
+
+/// One resident (or loading) scene, as the policy sees it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Resident {
+    pub scene: String,
+    /// What it counts against the cap.
+    pub bytes: u64,
+    /// When it was last used: any number that grows with time (a tick).
+    pub last_used: u64,
+    /// A request holds its version, or it is loading: not evictable now.
+    pub in_use: bool,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum NoRoom {
+    #[error("the scene needs {needed} bytes resident, more than --max-resident-bytes ({cap}) allows")]
+    LargerThanCap { needed: u64, cap: u64 },
+    #[error(
+        "the resident scenes hold {held_in_use} of --max-resident-bytes ({cap}) in requests that are running; \
+         this scene needs {needed} bytes; retry shortly"
+    )]
+    InUse { needed: u64, cap: u64, held_in_use: u64 },
+}
+
+/// The scenes to evict, least recently used first, so that `needed` more bytes fit
+/// under `cap`; or why that cannot be done without evicting a scene in use.
+pub fn make_room(resident: &[Resident], needed: u64, cap: u64) -> Result<Vec<String>, NoRoom> {
+    if needed > cap {
+        return Err(NoRoom::LargerThanCap { needed, cap });
+    }
+    let held: u64 = resident.iter().map(|r| r.bytes).sum();
+    let mut over = (held + needed).saturating_sub(cap);
+    if over == 0 {
+        return Ok(Vec::new());
+    }
+    let mut idle: Vec<&Resident> = resident.iter().filter(|r| !r.in_use).collect();
+    idle.sort_by(|a, b| a.last_used.cmp(&b.last_used).then_with(|| a.scene.cmp(&b.scene)));
+    let mut victims = Vec::new();
+    for r in idle {
+        if over == 0 {
+            break;
+        }
+        victims.push(r.scene.clone());
+        over = over.saturating_sub(r.bytes);
+    }
+    if over > 0 {
+        let held_in_use = resident.iter().filter(|r| r.in_use).map(|r| r.bytes).sum();
+        return Err(NoRoom::InUse { needed, cap, held_in_use });
+    }
+    Ok(victims)
+}
+
+/// What a scene's file is expected to cost resident: measured at 1.23 x the file for
+/// full EffLoc fp32 and 1.38 x for the mixed INT8 export (one shared session, the
+/// weights plus graph state; BENCHMARKS.md "Many scenes"), so 1.4 x, rounded up to a
+/// MiB. An estimate known before the load, which is when the room must be made.
+pub fn expected_bytes(file_bytes: u64) -> u64 {
+    (file_bytes.saturating_mul(7) / 5).div_ceil(1 << 20) << 20
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn r(scene: &str, bytes: u64, last_used: u64, in_use: bool) -> Resident {
+        Resident { scene: scene.into(), bytes, last_used, in_use }
+    }
+
+    #[test]
+    fn nothing_goes_while_the_new_scene_fits() {
+        assert_eq!(make_room(&[r("a", 30, 1, false), r("b", 30, 2, false)], 40, 100), Ok(vec![]));
+        assert_eq!(make_room(&[], 100, 100), Ok(vec![]), "exactly the cap fits");
+    }
+
+    #[test]
+    fn the_least_recently_used_go_first_and_only_as_many_as_needed() {
+        let resident = [r("a", 30, 5, false), r("b", 30, 1, false), r("c", 30, 3, false)];
+        assert_eq!(make_room(&resident, 30, 100), Ok(vec!["b".to_string()]));
+        assert_eq!(make_room(&resident, 60, 100), Ok(vec!["b".to_string(), "c".to_string()]));
+        assert_eq!(make_room(&resident, 100, 100), Ok(vec!["b".to_string(), "c".to_string(), "a".to_string()]));
+    }
+
+    #[test]
+    fn a_scene_in_use_is_never_chosen() {
+        let resident = [r("old-but-busy", 50, 1, true), r("newer", 40, 2, false)];
+        assert_eq!(make_room(&resident, 40, 100), Ok(vec!["newer".to_string()]));
+        assert_eq!(make_room(&resident, 60, 100), Err(NoRoom::InUse { needed: 60, cap: 100, held_in_use: 50 }));
+    }
+
+    #[test]
+    fn a_scene_larger_than_the_cap_is_refused_outright() {
+        assert_eq!(make_room(&[], 101, 100), Err(NoRoom::LargerThanCap { needed: 101, cap: 100 }));
+    }
+
+    #[test]
+    fn the_estimate_is_the_measured_ratio_in_whole_mib() {
+        assert_eq!(expected_bytes(52_332_751), 70 << 20); // the fp32 room: 69.9 MiB -> 70
+        assert_eq!(expected_bytes(1 << 20), 2 << 20);
+        assert_eq!(expected_bytes(0), 0);
+    }
+}
