@@ -82,20 +82,19 @@ pub struct EngineArgs {
     /// when there is one.
     #[arg(long, env = "EFFLOC_DEFAULT_SCENE")]
     pub default_scene: Option<String>,
-    /// Inference workers: batches run at once, all on the one session of each scene
-    /// version (2 batches of 1 thread measured ~18% more throughput than 1 of 2
-    /// threads on 2 cores).
+    /// Inference workers: batches run at once, all on each scene version's one worker
+    /// session (2 x 1 thread measured ~18% more throughput than 1 x 2 threads on 2 cores).
     #[arg(long, env = "EFFLOC_INFERENCE_WORKERS", default_value_t = 2)]
     pub inference_workers: usize,
-    /// Threads of ONNX Runtime's intra-op pool, shared by every session of every
-    /// scene: a batch takes the idle ones, so a lone request runs on all of them and
-    /// concurrent batches share them. Default: one per inference worker.
-    #[arg(long, env = "EFFLOC_INTRA_THREADS")]
-    pub intra_threads: Option<usize>,
-    /// No longer has an effect (accepted so existing deployments start): every batch
-    /// now runs on the shared pool, which gives a lone request every idle core, as
-    /// the lone-request session did.
-    #[arg(long, env = "EFFLOC_LONE_REQUEST_THREADS", hide = true)]
+    /// ONNX Runtime intra-op threads of the workers' session (each worker's run).
+    #[arg(long, env = "EFFLOC_INTRA_THREADS", default_value_t = 1)]
+    pub intra_threads: usize,
+    /// Intra-op threads of the lone-request session (one per scene version, sharing its
+    /// weights), which runs a lone request (a batch of one, nothing else queued or
+    /// running) on every core the workers use; its threads are one pool shared by every
+    /// scene. Default: workers x intra-op threads; 0 (or <= --intra-threads): no such
+    /// session. Under load the workers' session runs everything.
+    #[arg(long, env = "EFFLOC_LONE_REQUEST_THREADS")]
     pub lone_request_threads: Option<usize>,
     /// Let ONNX Runtime's idle threads spin-wait (steals cores from decoding).
     #[arg(long, env = "EFFLOC_SPINNING", default_value_t = false)]
@@ -162,8 +161,9 @@ pub struct EngineArgs {
     pub max_model_bytes: u64,
     /// What the scenes in memory may hold together; a scene not resident loads on its
     /// first request, evicting the least recently used idle scenes to make room. Each
-    /// scene counts 1.4 x its file (measured 1.23 x for full EffLoc fp32, 1.38 x for
-    /// the INT8 export; BENCHMARKS.md "Many scenes"). Default: half the memory limit
+    /// scene counts 1.6 x its file + 8 MiB (measured: 72 MiB for the 50 MiB full-EffLoc
+    /// fp32 file, 65 MiB for the 36 MiB INT8 one; BENCHMARKS.md "Many scenes"). Default:
+    /// half the memory limit
     /// (the container's cgroup limit, else the machine's).
     #[arg(long, env = "EFFLOC_MAX_RESIDENT_BYTES")]
     pub max_resident_bytes: Option<u64>,
@@ -181,12 +181,14 @@ pub struct EngineArgs {
 }
 
 impl EngineArgs {
-    /// The intra-op pool every session shares.
+    /// Intra-op threads of the lone-request session (default: every worker's).
+    pub fn lone_threads(&self) -> usize {
+        self.lone_request_threads.unwrap_or(self.inference_workers * self.intra_threads)
+    }
+
+    /// The intra-op pool the lone-request sessions of every scene share.
     pub fn shared_pool(&self) -> crate::engine::runtime::SharedPool {
-        crate::engine::runtime::SharedPool {
-            intra_threads: self.intra_threads.unwrap_or(self.inference_workers),
-            spinning: self.spinning,
-        }
+        crate::engine::runtime::SharedPool { intra_threads: self.lone_threads().max(1), spinning: self.spinning }
     }
 }
 

@@ -112,13 +112,23 @@ pub fn memory_limit() -> u64 {
     let machine = std::fs::read_to_string("/proc/meminfo").ok().and_then(|s| {
         s.lines().find(|l| l.starts_with("MemTotal:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<u64>().ok())
     });
-    let available = match (cgroup, machine.map(|kib| kib * 1024)) {
+    match (cgroup, machine.map(|kib| kib * 1024)) {
         (Some(limit), Some(total)) => limit.min(total),
         (Some(limit), None) => limit,
         (None, Some(total)) => total,
         (None, None) => 1 << 30,
-    };
-    available
+    }
+}
+
+/// Gives freed heap memory back to the system. glibc keeps what a freed session
+/// held (tens of MiB of weights) for reuse, so without this an evicted or replaced
+/// scene would not lower the process's RSS, and the resident cap could not be kept.
+pub fn return_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim has no preconditions.
+    unsafe {
+        libc::malloc_trim(0);
+    }
 }
 
 #[cfg(test)]
@@ -142,13 +152,3 @@ mod tests {
     }
 }
 
-/// Gives freed heap memory back to the system. glibc keeps what a freed session
-/// held (tens of MiB of weights) for reuse, so without this an evicted or replaced
-/// scene would not lower the process's RSS, and the resident cap could not be kept.
-pub fn return_freed_memory() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: malloc_trim has no preconditions.
-    unsafe {
-        libc::malloc_trim(0);
-    }
-}

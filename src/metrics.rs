@@ -64,6 +64,7 @@ pub struct Metrics {
     model_info: GaugeVec,
     confidence_score: HistogramVec,
     out_of_scene: IntCounterVec,
+    lone_batches: IntCounter,
     residency: Residency,
     /// The scenes whose series exist. Checked under this lock by every per-scene
     /// write, and changed under it with the series, so a request of a removed scene
@@ -170,6 +171,12 @@ impl Metrics {
         )
         .expect("valid gauge");
         register(Box::new(model_info.clone()));
+        let lone_batches = IntCounter::new(
+            "effloc_lone_request_batches_total",
+            "Batches of one run on the lone-request session (more threads: nothing else was running)",
+        )
+        .expect("valid counter");
+        register(Box::new(lone_batches.clone()));
         let inflight_bytes = IntGauge::new(
             "effloc_inflight_bytes",
             "Bytes held by admitted requests (bodies, decoded frames, tensors): at the budget, 503",
@@ -211,6 +218,7 @@ impl Metrics {
             inflight_bytes,
             inflight_bytes_budget,
             ready,
+            lone_batches,
             residency,
             scene_ready,
             reloads,
@@ -298,6 +306,10 @@ impl Metrics {
 
     pub fn set_ready(&self, ready: bool) {
         self.ready.set(i64::from(ready));
+    }
+
+    pub fn lone_batch(&self) {
+        self.lone_batches.inc();
     }
 
     pub fn set_resident_cap(&self, bytes: u64) {

@@ -31,13 +31,7 @@ pub fn open_repository(
     metrics: Arc<Metrics>,
 ) -> anyhow::Result<Arc<Repository>> {
     anyhow::ensure!(args.inference_workers >= 1, "--inference-workers must be at least 1");
-    anyhow::ensure!(args.intra_threads != Some(0), "--intra-threads must be at least 1");
-    if args.lone_request_threads.is_some() {
-        tracing::warn!(
-            "--lone-request-threads no longer has an effect: every batch runs on the shared \
-                        intra-op pool (--intra-threads), which gives a lone request every idle core"
-        );
-    }
+    anyhow::ensure!(args.intra_threads >= 1, "--intra-threads must be at least 1");
     anyhow::ensure!(args.max_batch >= 1, "--max-batch must be at least 1");
     anyhow::ensure!(args.queue_capacity >= 1, "--queue-capacity must be at least 1");
     let (env, library) = runtime::init(args.runtime.onnxruntime_lib.as_deref(), args.shared_pool())?;
@@ -48,6 +42,9 @@ pub fn open_repository(
     };
     let settings = LoadSettings {
         inference_workers: args.inference_workers,
+        intra_threads: args.intra_threads,
+        lone_request_threads: args.lone_threads(),
+        spinning: args.spinning,
         max_batch: args.max_batch,
         warmup_runs,
         queue_capacity: args.queue_capacity,

@@ -288,6 +288,8 @@ async fn metrics_have_a_protocol_dimension_and_pass_promtool() {
         r#"effloc_requests_total{endpoint="/v1/relocalize",protocol="http",scene="fixture",status="400"} 1"#,
         r#"effloc_request_duration_seconds_count{protocol="grpc",scene="fixture"} 1"#,
         model_info.as_str(),
+        // One request at a time: each ran alone, on the lone-request session.
+        "effloc_lone_request_batches_total 2",
         r#"effloc_inference_failures_total{kind="error"} 0"#,
         r#"effloc_admission_capacity{scene="fixture"} 64"#,
         r#"effloc_scene_ready{scene="fixture"} 1"#,

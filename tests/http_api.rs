@@ -256,6 +256,10 @@ async fn concurrent_clients_form_batches_and_batching_changes_no_result() {
         metric(&metrics, r#"effloc_batch_size_sum{scene="fixture"}"#).unwrap(),
     );
     assert!(images > batches, "metrics show no batching: {images} images in {batches} batches");
+    // The four lone requests ran on the two-thread lone-request session, the batches on
+    // the worker's own: the results above agree to 1e-5 across both.
+    let lone = metric(&metrics, "effloc_lone_request_batches_total").unwrap();
+    assert!((4.0..batches).contains(&lone), "{lone} lone batches of {batches}");
     assert_eq!(
         metric(
             &metrics,
@@ -481,19 +485,16 @@ async fn a_trickling_upload_times_out_with_408() {
     assert_still_serving(&Client::new(), &server).await;
 }
 
-/// The retired --lone-request-threads flag is still accepted (deployments that set it
-/// start), says in the log that it does nothing, and the service serves.
 #[tokio::test(flavor = "multi_thread")]
-async fn the_retired_lone_request_flag_starts_and_says_it_does_nothing() {
+async fn without_a_lone_request_session_every_batch_runs_on_the_workers() {
     let server = Server::start(&["--lone-request-threads", "0"]);
     server.wait_ready().await;
     let client = Client::new();
     let (status, _, _) = post(&client, &server, JPEG, fixture("street_640x480_q90.jpg")).await;
     assert_eq!(status, StatusCode::OK);
     let metrics = client.get(server.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    assert_eq!(metric(&metrics, "effloc_lone_request_batches_total"), Some(0.0));
     assert_eq!(metric(&metrics, r#"effloc_batch_size_count{scene="fixture"}"#), Some(1.0));
-    let logs = server.logs();
-    assert!(logs.iter().any(|line| line.contains("--lone-request-threads no longer has an effect")), "{logs:?}");
 }
 
 /// A scene's queue counts uploads from their headers: with --queue-capacity 2 and two

@@ -4,26 +4,31 @@
 //! A worker takes the next lane in turn that has a batch due (round robin, so a busy
 //! scene cannot starve a quiet one), up to `max_batch` of that lane's jobs: a batch
 //! holds frames of one model. When a lane has fewer, the batch is due once its oldest
-//! job has waited `max_delay`. Jobs whose client went away or whose deadline passed
+//! job has waited `max_delay` (that decision is `engine::batch_policy`, a pure function). Jobs whose client went away or whose deadline passed
 //! are dropped before they cost inference. Closing the queue lets the workers finish
 //! every job already in it, then exit.
 //!
-//! Each model version has one session, which every worker runs at once
-//! (`engine::shared_run`), on the intra-op pool every session shares: the threads are
-//! per process, never per scene, so many scenes do not oversubscribe the cores, and a
-//! lone request spreads over the pool's idle threads, answering one client on every
-//! core.
+//! Each model version has one worker session, which every worker runs at once
+//! (`engine::shared_run`) on its own thread (no intra-op pool: the workers never
+//! contend for one), so the threads are per worker, never per scene, and many scenes
+//! do not oversubscribe the cores. A lone request (a batch of one, nothing else
+//! waiting, no other worker running) goes to the version's lone-request session, on
+//! the intra-op pool every scene shares: an idle service answers one client on every
+//! core. Both sessions read their weights from one optimised model (`OptimizedModel`).
 
 use std::collections::VecDeque;
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use ort::environment::Environment;
 use tokio::sync::oneshot;
 
-use crate::engine::model::{Engine, EngineError, ModelSpec, RawOutput};
+use crate::engine::batch_policy::{self, Decision, LaneView};
+use crate::engine::model::{Engine, EngineError, ModelError, ModelSpec, OptimizedModel, RawOutput, Threads};
 use crate::metrics::{DropReason, Metrics};
 
 #[derive(Debug, Clone, Copy)]
@@ -57,15 +62,20 @@ pub struct Job {
     pub reply: oneshot::Sender<Result<BatchOutput, InferenceError>>,
 }
 
-/// One model version as the batcher runs it: its session, which every worker may run
-/// at once, and an id that gives the version's jobs one lane.
+/// One model version as the batcher runs it: the session every worker runs at once,
+/// the lone-request session (more threads, for a batch of one while nothing else runs),
+/// and the optimised model whose bytes both use as their weights.
 pub struct Runner {
     id: u64,
     spec: Arc<ModelSpec>,
-    engine: Engine,
-    /// Declared after `engine`, so dropped after it: the freed weights go back to
-    /// the system (glibc keeps freed heap memory otherwise, and an evicted scene
-    /// would not lower the RSS).
+    workers: Engine,
+    lone: Option<Engine>,
+    /// Taken while the lone session runs (it is for one batch at a time).
+    lone_busy: AtomicBool,
+    /// Declared after the sessions, so dropped after them: they read its bytes.
+    _model: OptimizedModel,
+    /// Declared last, so dropped last: the freed weights go back to the system (glibc
+    /// keeps freed heap memory otherwise, and an evicted scene would not lower the RSS).
     _trim: TrimOnDrop,
 }
 
@@ -77,31 +87,68 @@ impl Drop for TrimOnDrop {
     }
 }
 
+fn panicked(path: &Path) -> ModelError {
+    ModelError::Open { path: path.to_path_buf(), message: "building a session panicked".into() }
+}
+
 impl Runner {
-    pub fn new(engine: Engine) -> Runner {
+    /// Both sessions of a version over `model`: the workers' with `worker_threads`
+    /// intra-op threads of its own (1: the calling worker only, so the workers never
+    /// contend for a pool), and, when `lone_request` is set, one on the environment's
+    /// shared pool for a lone request. Blocking.
+    pub fn new(
+        env: &Environment,
+        path: &Path,
+        model: OptimizedModel,
+        worker_threads: usize,
+        spinning: bool,
+        lone_request: bool,
+    ) -> Result<Runner, ModelError> {
         static NEXT_ID: AtomicU64 = AtomicU64::new(0);
-        Runner {
+        let own = Threads::Own { intra_threads: worker_threads, spinning };
+        // SAFETY: both sessions are fields of the Runner that owns `model`, declared
+        // before it, so they are dropped before its bytes.
+        // Built side by side (two cores: about the time of one).
+        let (workers, lone) = std::thread::scope(|scope| {
+            let lone = lone_request.then(|| scope.spawn(|| unsafe { model.session(env, path, Threads::Shared) }));
+            let workers = unsafe { model.session(env, path, own) };
+            let lone = lone.map(|built| built.join().unwrap_or_else(|_| Err(panicked(path)))).transpose();
+            (workers, lone)
+        });
+        let (workers, lone) = (workers?, lone?);
+        Ok(Runner {
             id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
-            spec: Arc::new(engine.spec().clone()),
-            engine,
+            spec: Arc::new(workers.spec().clone()),
+            workers,
+            lone,
+            lone_busy: AtomicBool::new(false),
+            _model: model,
             _trim: TrimOnDrop,
-        }
+        })
     }
 
     pub fn spec(&self) -> &Arc<ModelSpec> {
         &self.spec
     }
 
+    pub fn has_lone_session(&self) -> bool {
+        self.lone.is_some()
+    }
+
     /// Runs batches of 1 and of `max_batch` `runs` times each, from `workers` threads
-    /// at once, so the first real requests do not pay for ONNX Runtime's lazy
-    /// initialisation (or grow the shared arena). Blocking.
+    /// at once (and the lone session's batch of one), so the first real requests do
+    /// not pay for ONNX Runtime's lazy initialisation or grow the shared arena. Blocking.
     pub fn warm_up(&self, max_batch: usize, runs: usize, workers: usize) -> Result<(), EngineError> {
         std::thread::scope(|scope| {
             let runs: Vec<_> =
-                (0..workers.max(1)).map(|_| scope.spawn(|| self.engine.warm_up(&[1, max_batch], runs))).collect();
+                (0..workers.max(1)).map(|_| scope.spawn(|| self.workers.warm_up(&[1, max_batch], runs))).collect();
             runs.into_iter()
                 .try_for_each(|run| run.join().unwrap_or_else(|_| Err(EngineError::Run("warm-up panicked".into()))))
-        })
+        })?;
+        match &self.lone {
+            Some(lone) => lone.warm_up(&[1], runs),
+            None => Ok(()),
+        }
     }
 }
 
@@ -132,8 +179,9 @@ struct QueueState {
 struct Taken {
     runner: Arc<Runner>,
     jobs: Vec<Job>,
-    /// Jobs left in this lane.
+    /// Jobs left in this lane, and in all lanes.
     left_in_lane: usize,
+    left_in_all: usize,
 }
 
 impl Queue {
@@ -142,48 +190,42 @@ impl Queue {
         self.state.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 
-    /// Blocks until a batch is due; `None` once closed and drained.
+    /// Blocks until a batch is due; `None` once closed and drained. What to take, or
+    /// how long to wait, is `batch_policy::decide`'s.
     fn next_batch(&self, config: BatchConfig) -> Option<Taken> {
         let mut state = self.lock();
         loop {
-            if state.lanes.is_empty() {
-                if state.closed {
-                    return None;
-                }
-                state = self.changed.wait(state).unwrap_or_else(|p| p.into_inner());
-                continue;
-            }
             let now = Instant::now();
-            let count = state.lanes.len();
-            let mut earliest_due: Option<Instant> = None;
-            let mut chosen = None;
-            for step in 0..count {
-                let i = (state.next + step) % count;
-                let lane = &state.lanes[i];
-                let due = lane.jobs.front().map_or(now, |oldest| oldest.enqueued + config.max_delay);
-                if lane.jobs.len() >= config.max_batch || now >= due || state.closed {
-                    chosen = Some(i);
-                    break;
+            let views: Vec<LaneView> = state
+                .lanes
+                .iter()
+                .map(|lane| LaneView {
+                    waiting: lane.jobs.len(),
+                    oldest: lane.jobs.front().map_or(now, |j| j.enqueued),
+                })
+                .collect();
+            match batch_policy::decide(&views, state.next, state.closed, now, config.max_batch, config.max_delay) {
+                Decision::Done => return None,
+                Decision::WaitForWork => {
+                    state = self.changed.wait(state).unwrap_or_else(|p| p.into_inner());
                 }
-                earliest_due = Some(earliest_due.map_or(due, |e| e.min(due)));
+                Decision::WaitUntil(due) => {
+                    let wait = due.saturating_duration_since(now);
+                    state = self.changed.wait_timeout(state, wait).unwrap_or_else(|p| p.into_inner()).0;
+                }
+                Decision::Take { lane: i, count } => {
+                    let lane = &mut state.lanes[i];
+                    let jobs: Vec<Job> = lane.jobs.drain(..count).collect();
+                    let runner = lane.runner.clone();
+                    let left_in_lane = lane.jobs.len();
+                    if left_in_lane == 0 {
+                        state.lanes.remove(i);
+                    }
+                    state.next = batch_policy::next_after(i, left_in_lane == 0, state.lanes.len());
+                    let left_in_all = state.lanes.iter().map(|l| l.jobs.len()).sum();
+                    return Some(Taken { runner, jobs, left_in_lane, left_in_all });
+                }
             }
-            let Some(i) = chosen else {
-                let wait = earliest_due.map_or(config.max_delay, |due| due.saturating_duration_since(now));
-                state = self.changed.wait_timeout(state, wait).unwrap_or_else(|p| p.into_inner()).0;
-                continue;
-            };
-            let lane = &mut state.lanes[i];
-            let n = lane.jobs.len().min(config.max_batch);
-            let jobs: Vec<Job> = lane.jobs.drain(..n).collect();
-            let runner = lane.runner.clone();
-            let left_in_lane = lane.jobs.len();
-            if left_in_lane == 0 {
-                state.lanes.remove(i);
-                state.next = if state.lanes.is_empty() { 0 } else { i % state.lanes.len() };
-            } else {
-                state.next = (i + 1) % state.lanes.len();
-            }
-            return Some(Taken { runner, jobs, left_in_lane });
         }
     }
 }
@@ -204,12 +246,13 @@ impl Batcher {
             state: Mutex::new(QueueState { lanes: Vec::new(), next: 0, closed: false }),
             changed: Condvar::new(),
         });
+        let running = Arc::new(AtomicUsize::new(0));
         let workers = (0..worker_count)
             .map(|index| {
-                let (queue, metrics) = (queue.clone(), metrics.clone());
+                let (queue, metrics, running) = (queue.clone(), metrics.clone(), running.clone());
                 std::thread::Builder::new()
                     .name(format!("effloc-infer-{index}"))
-                    .spawn(move || run_worker(&queue, config, &metrics))
+                    .spawn(move || run_worker(&queue, config, &metrics, &running))
                     .expect("spawn inference thread")
             })
             .collect();
@@ -255,9 +298,11 @@ impl Batcher {
     }
 }
 
-fn run_worker(queue: &Queue, config: BatchConfig, metrics: &Metrics) {
+/// `running` counts the workers running a batch now (the lone session is for when
+/// none other is).
+fn run_worker(queue: &Queue, config: BatchConfig, metrics: &Metrics, running: &AtomicUsize) {
     let mut input = Vec::new();
-    while let Some(Taken { runner, jobs, left_in_lane }) = queue.next_batch(config) {
+    while let Some(Taken { runner, jobs, left_in_lane, left_in_all }) = queue.next_batch(config) {
         let scene = runner.spec.scene.as_str();
         metrics.set_queue_depth(scene, left_in_lane);
         let now = Instant::now();
@@ -286,8 +331,20 @@ fn run_worker(queue: &Queue, config: BatchConfig, metrics: &Metrics) {
         let started = Instant::now();
         // A failing (or panicking) run answers its own batch with an error; the
         // worker, and the server, keep serving.
-        // A lone batch spreads over the shared pool's idle threads by itself.
-        let result = catch_unwind(AssertUnwindSafe(|| runner.engine.run(&input, jobs.len())));
+        let others_running = running.fetch_add(1, Ordering::SeqCst) > 0;
+        // Alone in every sense: one job, none waiting, no other batch running.
+        let lone = (jobs.len() == 1 && left_in_all == 0 && !others_running)
+            .then_some(runner.lone.as_ref())
+            .flatten()
+            .filter(|_| !runner.lone_busy.swap(true, Ordering::SeqCst));
+        if lone.is_some() {
+            metrics.lone_batch();
+        }
+        let result = catch_unwind(AssertUnwindSafe(|| lone.unwrap_or(&runner.workers).run(&input, jobs.len())));
+        if lone.is_some() {
+            runner.lone_busy.store(false, Ordering::SeqCst);
+        }
+        running.fetch_sub(1, Ordering::SeqCst);
         let inference = started.elapsed();
         metrics.observe_batch(scene, jobs.len(), inference);
         let batch_size = jobs.len();

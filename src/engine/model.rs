@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use ort::environment::Environment;
-use ort::session::builder::GraphOptimizationLevel;
+use ort::session::builder::{GraphOptimizationLevel, PrepackedWeights};
 use ort::session::Session;
 use ort::value::{TensorElementType, TensorRef, ValueType};
 use serde::Serialize;
@@ -242,16 +242,73 @@ pub struct RawOutput {
 /// Whose threads a session runs on.
 #[derive(Debug, Clone, Copy)]
 pub enum Threads {
-    /// The environment's pool and activation arena, shared by every served session
-    /// (`runtime::SharedPool`): what the service uses.
+    /// The environment's intra-op pool (`runtime::SharedPool`), shared by every
+    /// session built this way: the lone-request sessions of every scene.
     Shared,
-    /// A pool of its own (`effloc bench` compares thread counts this way).
+    /// A pool of its own; with 1 thread, none: the calling thread runs the graph (the
+    /// inference workers' sessions, run by every worker at once).
     Own { intra_threads: usize, spinning: bool },
 }
 
+/// A model optimised once by ONNX Runtime (every graph optimisation, for this CPU)
+/// and kept in ONNX Runtime's own format, whose bytes the sessions built from it use
+/// in place as their weights: a version's worker and lone-request sessions then share
+/// one copy of the weights, and building each takes no optimisation.
+pub struct OptimizedModel {
+    bytes: Box<[u8]>,
+    /// The weights ONNX Runtime repacks for its kernels, shared by the sessions too.
+    prepacked: PrepackedWeights,
+}
+
+impl OptimizedModel {
+    /// Optimises `onnx` (a model without its scene index). ONNX Runtime writes the
+    /// result to a file only; it is written under the temporary folder, read back and
+    /// removed at once. Blocking.
+    pub fn optimize(env: &Environment, path: &Path, onnx: &[u8]) -> Result<OptimizedModel, ModelError> {
+        static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let open = |message: String| ModelError::Open { path: path.to_path_buf(), message };
+        let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let out = std::env::temp_dir().join(format!(".effloc-{}-{n}.ort", std::process::id()));
+        let optimized = Session::builder(env)
+            .and_then(|b| Ok(b.with_optimization_level(GraphOptimizationLevel::All)?))
+            .and_then(|b| Ok(b.with_independent_thread_pool()?))
+            .and_then(|b| Ok(b.with_intra_threads(1)?))
+            .and_then(|b| Ok(b.with_config_entry("session.save_model_format", "ORT")?))
+            .and_then(|b| Ok(b.with_optimized_model_path(&out)?))
+            .and_then(|mut b| b.commit_from_memory(onnx))
+            .map(drop)
+            .map_err(|e| open(format!("optimising: {e}")))
+            .and_then(|()| std::fs::read(&out).map_err(|e| open(format!("reading the optimised model back: {e}"))));
+        let _ = std::fs::remove_file(&out);
+        Ok(OptimizedModel { bytes: optimized?.into_boxed_slice(), prepacked: PrepackedWeights::new() })
+    }
+
+    pub fn len(&self) -> usize {
+        self.bytes.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.bytes.is_empty()
+    }
+
+    /// A session whose weights are these bytes.
+    ///
+    /// # Safety
+    /// The session reads `self`'s bytes for as long as it lives: the caller drops it
+    /// before `self` (`batcher::Runner` declares its sessions before its model).
+    pub unsafe fn session(&self, env: &Environment, path: &Path, threads: Threads) -> Result<Engine, ModelError> {
+        let builder = Session::builder(env)
+            .and_then(|b| Ok(b.with_optimization_level(GraphOptimizationLevel::Disable)?))
+            .and_then(|b| Ok(b.with_config_entry("session.use_ort_model_bytes_directly", "1")?))
+            .and_then(|b| Ok(b.with_config_entry("session.use_ort_model_bytes_for_initializers", "1")?))
+            .and_then(|b| Ok(b.with_prepacked_weights(&self.prepacked)?));
+        Engine::commit(builder, path, &self.bytes, threads)
+    }
+}
+
 /// One ONNX Runtime session of one model version. `run` takes `&self` and may be
-/// called from every inference worker at once (`engine::shared_run`): one session,
-/// one copy of the weights, per version.
+/// called from several threads at once (`engine::shared_run`): every inference worker
+/// runs a version's one worker session.
 pub struct Engine {
     session: Session,
     spec: ModelSpec,
@@ -270,18 +327,27 @@ impl Engine {
         Engine::from_bytes(env, path, &bytes, threads)
     }
 
-    /// A session over a model already read into memory.
+    /// A session over a model already read into memory (optimised as it loads).
     pub fn from_bytes(env: &Environment, path: &Path, bytes: &[u8], threads: Threads) -> Result<Engine, ModelError> {
+        let builder = Session::builder(env).and_then(|b| Ok(b.with_optimization_level(GraphOptimizationLevel::All)?));
+        Engine::commit(builder, path, bytes, threads)
+    }
+
+    fn commit(
+        builder: ort::Result<ort::session::builder::SessionBuilder>,
+        path: &Path,
+        bytes: &[u8],
+        threads: Threads,
+    ) -> Result<Engine, ModelError> {
         let open = |message: String| ModelError::Open { path: path.to_path_buf(), message };
-        let builder = Session::builder(env)
-            .and_then(|b| Ok(b.with_optimization_level(GraphOptimizationLevel::All)?))
+        let builder = builder
             .and_then(|b| Ok(b.with_inter_threads(1)?))
             .and_then(|b| Ok(b.with_inter_op_spinning(false)?))
-            // The weights go to the plain allocator, not an arena: freed with the
-            // session (an evicted scene gives its memory back).
-            .and_then(|b| Ok(b.with_config_entry("session.use_device_allocator_for_initializers", "1")?));
+            // Activations from the arena every session shares (runtime::init), not one
+            // arena per session that each keeps its high-water mark.
+            .and_then(|b| Ok(b.with_env_allocators()?));
         let builder = match threads {
-            Threads::Shared => builder.and_then(|b| Ok(b.with_env_allocators()?)),
+            Threads::Shared => builder,
             Threads::Own { intra_threads, spinning } => builder
                 .and_then(|b| Ok(b.with_independent_thread_pool()?))
                 .and_then(|b| Ok(b.with_intra_threads(intra_threads)?))

@@ -34,7 +34,7 @@ use tokio::sync::{watch, Semaphore};
 
 use crate::confidence::{IndexError, SceneIndex};
 use crate::engine::batcher::Runner;
-use crate::engine::model::{Engine, ModelSpec, Threads};
+use crate::engine::model::{ModelSpec, OptimizedModel};
 use crate::engine::onnx_metadata::read_file_metadata;
 use crate::engine::residency::{self, Resident};
 use crate::image::decode::ImageLimits;
@@ -59,6 +59,11 @@ pub enum Source {
 pub struct LoadSettings {
     /// Threads that run one version's batches at once (its warm-up runs as many).
     pub inference_workers: usize,
+    /// Intra-op threads of the workers' session.
+    pub intra_threads: usize,
+    /// Intra-op threads of the lone-request session; <= `intra_threads`: none.
+    pub lone_request_threads: usize,
+    pub spinning: bool,
     pub max_batch: usize,
     pub warmup_runs: usize,
     /// Requests each version admits at once.
@@ -365,7 +370,7 @@ impl Repository {
         tracing::info!(scene = %model.spec.scene, version = %model.version, path = %path.display(),
                        name = %model.spec.name, variant = %model.spec.variant, precision = %model.spec.precision,
                        input_size = model.spec.input_size, memory_mib = model.memory_bytes >> 20,
-                       elapsed_ms = started.elapsed().as_millis() as u64, "scene loaded");
+                       lone_request_session = model.runner.has_lone_session(), elapsed_ms = started.elapsed().as_millis() as u64, "scene loaded");
         if !model.spec.trained {
             tracing::warn!(scene = %model.spec.scene,
                 "the model is NOT trained (seeded random weights): its poses are meaningless; \
@@ -986,11 +991,13 @@ impl Repository {
         })?;
         drop(file);
         let s = &self.settings;
-        let engine = Engine::from_bytes(&self.env, path, &bytes, Threads::Shared).map_err(|e| e.to_string())?;
+        let optimized = OptimizedModel::optimize(&self.env, path, &bytes).map_err(|e| e.to_string())?;
         drop(bytes);
         // What parsing and optimising the graph allocated and freed goes back now.
         crate::memory::return_freed_memory();
-        let runner = Runner::new(engine);
+        let lone_request = s.lone_request_threads > s.intra_threads;
+        let runner = Runner::new(&self.env, path, optimized, s.intra_threads, s.spinning, lone_request)
+            .map_err(|e| e.to_string())?;
         if warm {
             runner
                 .warm_up(s.max_batch, s.warmup_runs, s.inference_workers)

@@ -57,12 +57,14 @@ pub fn make_room(resident: &[Resident], needed: u64, cap: u64) -> Result<Vec<Str
     Ok(victims)
 }
 
-/// What a scene's file is expected to cost resident: measured at 1.23 x the file for
-/// full EffLoc fp32 and 1.38 x for the mixed INT8 export (one shared session, the
-/// weights plus graph state; BENCHMARKS.md "Many scenes"), so 1.4 x, rounded up to a
-/// MiB. An estimate known before the load, which is when the room must be made.
+/// What a scene's file is expected to cost resident, known before the load (which is
+/// when the room must be made): 1.6 x the file plus 8 MiB, rounded up to a MiB.
+/// Measured per added scene (BENCHMARKS.md "Many scenes"; the optimised model's bytes,
+/// which are the weights, plus two sessions' graphs): full EffLoc fp32 72 MiB for a
+/// 50 MiB file (estimate 88), the INT8 export 65 MiB for 36 MiB (66), the tiny test
+/// model 8.6 MiB for 1.5 MiB (10.4). Over, not under: the cap is a promise.
 pub fn expected_bytes(file_bytes: u64) -> u64 {
-    (file_bytes.saturating_mul(7) / 5).div_ceil(1 << 20) << 20
+    (file_bytes.saturating_mul(8) / 5 + (8 << 20)).div_ceil(1 << 20) << 20
 }
 
 #[cfg(test)]
@@ -100,9 +102,10 @@ mod tests {
     }
 
     #[test]
-    fn the_estimate_is_the_measured_ratio_in_whole_mib() {
-        assert_eq!(expected_bytes(52_332_751), 70 << 20); // the fp32 room: 69.9 MiB -> 70
-        assert_eq!(expected_bytes(1 << 20), 2 << 20);
-        assert_eq!(expected_bytes(0), 0);
+    fn the_estimate_covers_what_was_measured_in_whole_mib() {
+        assert_eq!(expected_bytes(52_332_751), 88 << 20); // the fp32 room (measured 72 MiB): 87.9 -> 88
+        assert_eq!(expected_bytes(38_169_422), 67 << 20); // the INT8 room (measured 65 MiB)
+        assert_eq!(expected_bytes(1_566_962), 11 << 20); // the tiny model (measured 8.6 MiB)
+        assert_eq!(expected_bytes(0), 8 << 20);
     }
 }

@@ -56,12 +56,11 @@ pub fn locate(explicit: Option<&Path>) -> Result<PathBuf, RuntimeError> {
     searched.iter().find(|p| p.is_file()).cloned().ok_or(RuntimeError::NotFound { searched })
 }
 
-/// The threads every session of every scene shares (sessions built with
-/// `Threads::Shared`).
+/// The intra-op pool that sessions built with `Threads::Shared` share: the
+/// lone-request sessions of every scene (one runs at a time, while nothing else does).
 #[derive(Debug, Clone, Copy)]
 pub struct SharedPool {
-    /// Intra-op threads, the caller's included: a run takes whichever are idle, so a
-    /// lone request spreads over all of them and concurrent runs share them.
+    /// Intra-op threads, the caller's included.
     pub intra_threads: usize,
     /// Let idle pool threads spin-wait (on 2 cores they steal JPEG decoding's cores).
     pub spinning: bool,
@@ -75,8 +74,8 @@ impl Default for SharedPool {
 
 /// Loads the library and builds the ort environment, once per process: ONNX
 /// Runtime allows one environment, so later calls share the first one (and its
-/// pool). The environment owns the thread pool and the activation arena that every
-/// served session shares: a scene then costs its weights, not threads and an arena.
+/// pool). The environment owns that pool and the activation arena every served session
+/// shares: a scene then costs its weights, not threads and an arena of its own.
 pub fn init(explicit: Option<&Path>, pool: SharedPool) -> Result<(Environment, PathBuf), RuntimeError> {
     static RUNTIME: OnceLock<(Environment, PathBuf)> = OnceLock::new();
     if let Some(ready) = RUNTIME.get() {

@@ -5,10 +5,10 @@
 //! provider, whose sessions are stateless between runs and for which ONNX Runtime's
 //! maintainers document concurrent `Run` as supported (onnxruntime issues #114, #13571,
 //! #22967): every run gets its own execution frame, and the arena allocator is locked.
-//! So a scene version holds one session, shared by every inference worker, instead of
-//! one copy of its weights per worker (BENCHMARKS.md "Many scenes": 213 -> ~85 MiB per
-//! full-EffLoc scene). This module is the one place that calls the C API for that; it
-//! owns every pointer it is handed back and releases each on every path.
+//! So a scene version holds one worker session, run by every inference worker at once,
+//! instead of one session (and one copy of its weights) per worker (BENCHMARKS.md "Many
+//! scenes"). This module is the one place that calls the C API for that; it owns every
+//! pointer it is handed back and releases each on every path.
 
 use std::ffi::{c_char, CStr, CString};
 use std::ptr;
