@@ -33,6 +33,8 @@ struct Options {
     /// Only the cost of the confidence: the default model with and without its
     /// scene index (`--confidence-only`).
     confidence_only: bool,
+    /// Another build's binary to compare the scenes measurements with (`--baseline BIN`).
+    baseline: Option<PathBuf>,
 }
 
 fn options() -> Options {
@@ -44,6 +46,7 @@ fn options() -> Options {
         scenes_only: false,
         overload_only: false,
         confidence_only: false,
+        baseline: None,
     };
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut it = args.iter();
@@ -56,6 +59,7 @@ fn options() -> Options {
             "--scenes-only" => o.scenes_only = true,
             "--overload-only" => o.overload_only = true,
             "--confidence-only" => o.confidence_only = true,
+            "--baseline" => o.baseline = Some(PathBuf::from(it.next().expect("--baseline BIN"))),
             _ => {} // cargo bench passes --bench
         }
     }
@@ -330,7 +334,8 @@ struct Config {
 
 /// The trained scene model in fp32 and int8, exact and DCT-scaled decoding; each
 /// against its in-process ceiling and the Python peer serving the same file; and the
-/// lone-request session against its absence at c=1. Returns markdown.
+/// shared intra-op pool (a lone request on both cores) against a one-thread pool at c=1.
+/// Returns markdown.
 fn cheaper_poses(effloc: &Path, o: &Options) -> String {
     const FP32: &str = "models/zoo/synthetic-room.onnx";
     const INT8: &str = "models/zoo/synthetic-room-int8.onnx";
@@ -340,9 +345,9 @@ fn cheaper_poses(effloc: &Path, o: &Options) -> String {
         Config { name: "int8, exact decoding", model: INT8, flags: &["--jpeg-decoding", "exact"] },
         Config { name: "int8, DCT-scaled decoding", model: INT8, flags: &["--jpeg-decoding", "dct-scaled"] },
         Config {
-            name: "fp32, exact, no lone-request session",
+            name: "fp32, exact, one-thread intra-op pool",
             model: FP32,
-            flags: &["--jpeg-decoding", "exact", "--lone-request-threads", "0"],
+            flags: &["--jpeg-decoding", "exact", "--intra-threads", "1"],
         },
     ];
     let ceilings = [(FP32, ceiling(effloc, FP32)), (INT8, ceiling(effloc, INT8))];
@@ -412,7 +417,7 @@ fn cheaper_poses(effloc: &Path, o: &Options) -> String {
         fp32.inference.iter().find(|r| r.batch == 1 && r.intra_threads == 2 && !r.spinning).unwrap().wall_ms_per_batch;
     let best = (0..4).max_by(|&a, &b| c16[a].rps.partial_cmp(&c16[b].rps).unwrap()).unwrap();
     md.push_str(&format!(
-        "\nc=1: p50 {:.1} ms with the lone-request session vs {:.1} ms without; preprocessing ({pre_ms:.1} ms) + \
+        "\nc=1: p50 {:.1} ms with the shared two-thread pool vs {:.1} ms with one thread; preprocessing ({pre_ms:.1} ms) + \
          two-thread batch-1 inference ({two_threads:.1} ms) = {:.1} ms: {:.2} x.\n\
          Fastest at c=16: {} at {:.1} req/s = {:.2} x the fp32 peer (accuracy of each configuration: \
          `python -m effloc.served_accuracy`, BENCHMARKS.md).\n",
@@ -439,8 +444,14 @@ fn cheaper_poses(effloc: &Path, o: &Options) -> String {
 /// A model repository of `n` scenes (`s0`..), each the trained model under another
 /// scene name: `target/bench/scenes/<n>/s<i>.onnx`.
 fn scene_repository(n: usize) -> PathBuf {
-    let model = std::fs::read("models/zoo/synthetic-room.onnx").expect("the trained zoo model");
-    let dir = Path::new("target/bench/scenes").join(n.to_string());
+    scene_repository_of("models/zoo/synthetic-room.onnx", n)
+}
+
+/// `n` copies of `model` under scene names `s0`.. : `target/bench/scenes/<file stem>-<n>/`.
+fn scene_repository_of(model: &str, n: usize) -> PathBuf {
+    let stem = Path::new(model).file_stem().expect("a model file").to_string_lossy().into_owned();
+    let model = std::fs::read(model).expect("the trained zoo model");
+    let dir = Path::new("target/bench/scenes").join(format!("{stem}-{n}"));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).expect("create the repository folder");
     for i in 0..n {
@@ -465,135 +476,243 @@ fn start_repository(binary: &Path, repository: &Path, extra: &[&str]) -> Guard {
     )
 }
 
+/// One HTTP/1.0 POST of the benchmark frame: (status, latency in ms, JSON body).
+fn post_frame(addr: &str, path: &str, frame: &[u8]) -> (u16, f64, Value) {
+    let started = Instant::now();
+    let mut s = TcpStream::connect(addr).expect("connect");
+    write!(
+        s,
+        "POST {path} HTTP/1.0\r\nHost: {addr}\r\nContent-Type: image/jpeg\r\nContent-Length: {}\r\n\r\n",
+        frame.len()
+    )
+    .expect("send");
+    s.write_all(frame).expect("send the frame");
+    let mut text = String::new();
+    s.read_to_string(&mut text).expect("read");
+    let ms = started.elapsed().as_secs_f64() * 1e3;
+    let status = text.get(9..12).and_then(|c| c.parse().ok()).unwrap_or(0);
+    let body = text.split_once("\r\n\r\n").map(|(_, b)| b).unwrap_or_default();
+    (status, ms, serde_json::from_str(body).unwrap_or(Value::Null))
+}
+
 /// The model repository: start-up and RSS per added scene, throughput with 1 and 8
-/// scenes loaded under the same total load, and a quiet scene's latency while
-/// another is saturated. Returns markdown.
-fn scenes(effloc: &Path, o: &Options) -> String {
+/// scenes loaded under the same total load (beside `baseline`'s, interleaved, when
+/// given: `--baseline BIN`), cold against warm requests, and a quiet scene's latency
+/// while another is saturated. Returns markdown.
+fn scenes(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String {
     let mut md = format!("## Many scenes in one service\n\nMachine: {}.\n\n", machine());
     md += "The trained synthetic-room model (full EffLoc fp32) copied under other scene names, served with \
            `--models DIR` and the defaults (2 workers, DCT-scaled decoding); wrk POSTs the 1280x960 q90 frame.\n\n";
+    let mut builds: Vec<(&str, &Path)> = vec![("this build", effloc)];
+    if let Some(baseline) = baseline {
+        builds.push(("baseline", baseline));
+    }
 
     eprintln!("[bench] scenes: start-up and memory per scene");
-    md += "| scenes loaded | start to /readyz | RSS when ready | RSS after 1 s of requests to every scene |\n|---:|---:|---:|---:|\n";
-    let mut points = Vec::new();
-    for n in [1usize, 2, 4, 8] {
-        let repository = scene_repository(n);
-        let started = Instant::now();
-        let server = start_repository(effloc, &repository, &[]);
-        wait_for(EFFLOC_ADDR, "/readyz", "effloc --models");
-        let ready_s = started.elapsed().as_secs_f64();
-        let (rss_ready, _) = rss_mib(server.0.id());
-        let paths: Vec<String> = (0..n).map(|i| format!("/v1/scenes/s{i}/relocalize")).collect();
-        let paths: Vec<&str> = paths.iter().map(String::as_str).collect();
-        let touched = wrk_paths(EFFLOC_ADDR, 1, 1, &paths);
-        assert_eq!(touched.errors, 0, "errors while touching every scene");
-        let (rss_used, _) = rss_mib(server.0.id());
-        eprintln!(
-            "[bench] {n} scenes: ready in {ready_s:.1} s, RSS {rss_ready:.0} MiB, {rss_used:.0} MiB after requests"
+    md += "| build | scenes loaded | start to /readyz | RSS when ready | RSS after 1 s of requests to every scene |\n|---|---:|---:|---:|---:|\n";
+    let mut per_scene = String::new();
+    for (label, binary) in &builds {
+        let mut points = Vec::new();
+        for n in [1usize, 2, 4, 8] {
+            let repository = scene_repository(n);
+            let started = Instant::now();
+            let server = start_repository(binary, &repository, &[]);
+            wait_for(EFFLOC_ADDR, "/readyz", "effloc --models");
+            let ready_s = started.elapsed().as_secs_f64();
+            let (rss_ready, _) = rss_mib(server.0.id());
+            let paths: Vec<String> = (0..n).map(|i| format!("/v1/scenes/s{i}/relocalize")).collect();
+            let paths: Vec<&str> = paths.iter().map(String::as_str).collect();
+            let touched = wrk_paths(EFFLOC_ADDR, 1, 1, &paths);
+            assert_eq!(touched.errors, 0, "errors while touching every scene");
+            let (rss_used, _) = rss_mib(server.0.id());
+            eprintln!("[bench] {label}, {n} scenes: ready in {ready_s:.1} s, RSS {rss_ready:.0} MiB, {rss_used:.0} MiB after requests");
+            md += &format!("| {label} | {n} | {ready_s:.1} s | {rss_ready:.0} MiB | {rss_used:.0} MiB |\n");
+            points.push((n as f64, ready_s, rss_ready, rss_used));
+            drop(server);
+        }
+        let (first, last) = (points[0], points[points.len() - 1]);
+        let per = |a: f64, b: f64| (b - a) / (last.0 - first.0);
+        per_scene += &format!(
+            "- {label}: per added scene (1 -> 8) **{:.2} s** of start-up (load and warm-up), **{:.0} MiB** RSS when ready, \
+             {:.0} MiB after requests.\n",
+            per(first.1, last.1),
+            per(first.2, last.2),
+            per(first.3, last.3)
         );
-        md += &format!("| {n} | {ready_s:.1} s | {rss_ready:.0} MiB | {rss_used:.0} MiB |\n");
-        points.push((n as f64, ready_s, rss_ready, rss_used));
-        drop(server);
     }
-    let (first, last) = (points[0], points[points.len() - 1]);
-    let per = |a: f64, b: f64| (b - a) / (last.0 - first.0);
-    md += &format!(
-        "\nPer added scene (1 -> 8): **{:.2} s** of start-up, **{:.0} MiB** RSS when ready, {:.0} MiB after requests \
-         (each scene has one session per worker plus the lone-request session: `--lone-request-threads 0` saves one).\n\n",
-        per(first.1, last.1),
-        per(first.2, last.2),
-        per(first.3, last.3)
-    );
+    let weights = |model: &str| std::fs::metadata(model).map(|m| m.len() as f64 / 1048576.0).unwrap_or(0.0);
+    md += &format!("\n{per_scene}\nThe model file is {:.0} MiB.\n\n", weights("models/zoo/synthetic-room.onnx"));
 
-    eprintln!("[bench] scenes: throughput, 1 vs 8 scenes loaded, c=16");
+    eprintln!("[bench] scenes: memory per INT8 scene");
+    const INT8: &str = "models/zoo/synthetic-room-int8.onnx";
+    md += "The INT8 export (`models/zoo/synthetic-room-int8.onnx`; depthwise convolutions and stage 2 kept in fp32):\n\n\
+           | build | scenes loaded | start to /readyz | RSS when ready | RSS after requests | per added scene |\n|---|---:|---:|---:|---:|---:|\n";
+    for (label, binary) in &builds {
+        let mut points = Vec::new();
+        for n in [1usize, 8] {
+            let repository = scene_repository_of(INT8, n);
+            let started = Instant::now();
+            let server = start_repository(binary, &repository, &[]);
+            wait_for(EFFLOC_ADDR, "/readyz", "effloc --models (INT8)");
+            let ready_s = started.elapsed().as_secs_f64();
+            let (rss_ready, _) = rss_mib(server.0.id());
+            let paths: Vec<String> = (0..n).map(|i| format!("/v1/scenes/s{i}/relocalize")).collect();
+            let paths: Vec<&str> = paths.iter().map(String::as_str).collect();
+            assert_eq!(wrk_paths(EFFLOC_ADDR, 1, 1, &paths).errors, 0, "errors while touching every INT8 scene");
+            let (rss_used, _) = rss_mib(server.0.id());
+            points.push((ready_s, rss_ready, rss_used));
+            let per = if n == 8 {
+                format!("{:.2} s, {:.0} MiB", (ready_s - points[0].0) / 7.0, (rss_ready - points[0].1) / 7.0)
+            } else {
+                "".into()
+            };
+            eprintln!("[bench] {label}, {n} INT8 scenes: ready in {ready_s:.1} s, RSS {rss_ready:.0} MiB");
+            md += &format!("| {label} | {n} | {ready_s:.1} s | {rss_ready:.0} MiB | {rss_used:.0} MiB | {per} |\n");
+            drop(server);
+        }
+    }
+    md += &format!("\nThe INT8 file is {:.0} MiB.\n\n", weights(INT8));
+
+    eprintln!("[bench] scenes: throughput, 1 vs 8 scenes loaded, c=16 (and c=1 on one)");
     let one = scene_repository(1);
     let eight = scene_repository(8);
     let all_eight: Vec<String> = (0..8).map(|i| format!("/v1/scenes/s{i}/relocalize")).collect();
     let all_eight: Vec<&str> = all_eight.iter().map(String::as_str).collect();
-    let configs: [(&str, &Path, Vec<&str>); 3] = [
-        ("1 scene loaded", &one, vec!["/v1/scenes/s0/relocalize"]),
-        ("8 scenes loaded, load on one", &eight, vec!["/v1/scenes/s0/relocalize"]),
-        ("8 scenes loaded, load spread over all 8", &eight, all_eight.clone()),
+    let configs: [(&str, &Path, Vec<&str>, usize); 4] = [
+        ("1 scene loaded", &one, vec!["/v1/scenes/s0/relocalize"], 16),
+        ("8 scenes loaded, load on one", &eight, vec!["/v1/scenes/s0/relocalize"], 16),
+        ("8 scenes loaded, load spread over all 8", &eight, all_eight.clone(), 16),
+        ("1 scene loaded, 1 client", &one, vec!["/v1/scenes/s0/relocalize"], 1),
     ];
-    let mut runs: Vec<Vec<Run>> = vec![Vec::new(); configs.len()];
-    let mut mean_batches: Vec<Vec<f64>> = vec![Vec::new(); configs.len()];
+    let mut runs: Vec<Vec<Vec<Run>>> = vec![vec![Vec::new(); configs.len()]; builds.len()];
+    let mut mean_batches: Vec<Vec<Vec<f64>>> = vec![vec![Vec::new(); configs.len()]; builds.len()];
     for round in 0..o.rounds {
-        for (i, (name, repository, paths)) in configs.iter().enumerate() {
-            let server = start_repository(effloc, repository, &[]);
-            wait_for(EFFLOC_ADDR, "/readyz", "effloc --models");
-            wrk_paths(EFFLOC_ADDR, 16, 2, paths); // warm every scene's sessions
-            let before = batch_totals(EFFLOC_ADDR);
-            let run = wrk_paths(EFFLOC_ADDR, 16, o.seconds, paths);
-            let after = batch_totals(EFFLOC_ADDR);
-            let mean_batch = (after.0 - before.0) / (after.1 - before.1).max(1.0);
-            eprintln!(
-                "[bench] round {round} {name:<40} {:6.1} req/s  p99 {:6.1} ms  mean batch {mean_batch:.2}  errors {}",
-                run.rps, run.p99_ms, run.errors
-            );
-            runs[i].push(run);
-            mean_batches[i].push(mean_batch);
-            drop(server);
+        for (i, (name, repository, paths, clients)) in configs.iter().enumerate() {
+            // Alternate which build goes first: the machine's noise drifts.
+            let mut order: Vec<usize> = (0..builds.len()).collect();
+            if (round + i) % 2 == 1 {
+                order.reverse();
+            }
+            for b in order {
+                let (label, binary) = builds[b];
+                let server = start_repository(binary, repository, &[]);
+                wait_for(EFFLOC_ADDR, "/readyz", "effloc --models");
+                wrk_paths(EFFLOC_ADDR, 16, 2, paths); // warm every scene's sessions
+                let before = batch_totals(EFFLOC_ADDR);
+                let run = wrk_paths(EFFLOC_ADDR, *clients, o.seconds, paths);
+                let after = batch_totals(EFFLOC_ADDR);
+                let mean_batch = (after.0 - before.0) / (after.1 - before.1).max(1.0);
+                eprintln!(
+                    "[bench] round {round} {label:<10} {name:<40} {:6.1} req/s  p50 {:6.1} ms  p99 {:6.1} ms  mean batch {mean_batch:.2}  errors {}",
+                    run.rps, run.p50_ms, run.p99_ms, run.errors
+                );
+                runs[b][i].push(run);
+                mean_batches[b][i].push(mean_batch);
+                drop(server);
+            }
         }
     }
-    let base = summarize(&runs[0]);
     md += &format!(
-        "Throughput at c=16, medians of {} rounds of {} s (each round restarts the server per configuration):\n\n\
-         | configuration | req/s | vs 1 scene | p50 | p99 | mean batch | errors |\n|---|---:|---:|---:|---:|---:|---:|\n",
-        o.rounds, o.seconds
+        "Throughput, medians of {} rounds of {} s (each round restarts the server per configuration{}):\n\n\
+         | build | configuration | clients | req/s | vs 1 scene | vs baseline | p50 | p99 | mean batch | errors |\n\
+         |---|---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        o.rounds,
+        o.seconds,
+        if builds.len() > 1 { "; the builds interleaved, alternating which goes first" } else { "" }
     );
-    for (((name, _, _), r), batches) in configs.iter().zip(&runs).zip(&mean_batches) {
-        let r = summarize(r);
-        md += &format!(
-            "| {name} | {:.1} | {:.2}x | {:.1} ms | {:.1} ms | {:.2} | {} |\n",
-            r.rps,
-            r.rps / base.rps,
-            r.p50_ms,
-            r.p99_ms,
-            median(batches.clone()),
-            r.errors
-        );
+    for (b, (label, _)) in builds.iter().enumerate() {
+        let base = summarize(&runs[b][0]);
+        for (i, (name, _, _, clients)) in configs.iter().enumerate() {
+            let r = summarize(&runs[b][i]);
+            let vs_baseline = match builds.len() {
+                1 => "-".to_string(),
+                _ => format!("{:.2}x", r.rps / summarize(&runs[builds.len() - 1][i]).rps),
+            };
+            let vs_one = if *clients == 16 { format!("{:.2}x", r.rps / base.rps) } else { "-".into() };
+            md += &format!(
+                "| {label} | {name} | {clients} | {:.1} | {vs_one} | {vs_baseline} | {:.1} ms | {:.1} ms | {:.2} | {} |\n",
+                r.rps,
+                r.p50_ms,
+                r.p99_ms,
+                median(mean_batches[b][i].clone()),
+                r.errors
+            );
+        }
     }
     md += "\nA batch holds frames of one scene: spread over 8 scenes, 16 clients fill smaller batches.\n";
 
-    eprintln!("[bench] scenes: a quiet scene while another is saturated");
-    let two = scene_repository(2);
-    let server = start_repository(effloc, &two, &[]);
-    wait_for(EFFLOC_ADDR, "/readyz", "effloc --models");
-    wrk_paths(EFFLOC_ADDR, 16, 2, &["/v1/scenes/s0/relocalize", "/v1/scenes/s1/relocalize"]);
-    let mut alone = Vec::new();
-    // (busy clients, the quiet scene's runs, the busy scene's runs)
-    let mut beside: Vec<(usize, Vec<Run>, Vec<Run>)> = [16, 48].iter().map(|&c| (c, Vec::new(), Vec::new())).collect();
-    for round in 0..o.rounds {
-        alone.push(wrk_paths(EFFLOC_ADDR, 1, o.seconds, &["/v1/scenes/s1/relocalize"]));
-        for (clients, quiet, busy) in beside.iter_mut() {
-            let (seconds, clients) = (o.seconds, *clients);
-            let saturating =
-                std::thread::spawn(move || wrk_paths(EFFLOC_ADDR, clients, seconds + 2, &["/v1/scenes/s0/relocalize"]));
-            std::thread::sleep(Duration::from_secs(1));
-            quiet.push(wrk_paths(EFFLOC_ADDR, 1, o.seconds, &["/v1/scenes/s1/relocalize"]));
-            busy.push(saturating.join().expect("the saturating load"));
-            eprintln!(
-                "[bench] round {round} s0 at c={clients}: quiet s1 p99 {:.1} ms (alone {:.1} ms), busy s0 p99 {:.1} ms",
-                quiet[round].p99_ms, alone[round].p99_ms, busy[round].p99_ms
-            );
+    eprintln!("[bench] scenes: cold against warm requests (--preload none)");
+    let frame = std::fs::read(FRAME).expect("the benchmark frame");
+    let server = start_repository(effloc, &eight, &["--preload", "none"]);
+    wait_for(EFFLOC_ADDR, "/readyz", "effloc --models --preload none");
+    let (mut cold, mut loads, mut warm) = (Vec::new(), Vec::new(), Vec::new());
+    for i in 0..8 {
+        let path = format!("/v1/scenes/s{i}/relocalize");
+        let (status, ms, body) = post_frame(EFFLOC_ADDR, &path, &frame);
+        assert_eq!(status, 200, "cold request: {body}");
+        cold.push(ms);
+        loads.push(body["timing"]["load_ms"].as_f64().unwrap_or(0.0));
+        for _ in 0..3 {
+            let (status, ms, body) = post_frame(EFFLOC_ADDR, &path, &frame);
+            assert_eq!(status, 200, "warm request: {body}");
+            warm.push(ms);
         }
     }
     drop(server);
     md += &format!(
-        "\nFairness: scene s0 saturated by closed-loop clients while one client sends to s1 (2 scenes loaded), \
-         medians of {} rounds:\n\n| traffic | req/s | p50 | p90 | p99 | errors |\n|---|---:|---:|---:|---:|---:|\n",
-        o.rounds
+        "\nCold against warm, one client, 8 scenes served with `--preload none` (each scene's first request loads it): \
+         cold requests p50 **{:.0} ms** (of which `load_ms`, reading the file to a warm session, p50 **{:.0} ms**, \
+         max {:.0} ms), warm requests p50 {:.1} ms (8 cold, 24 warm).\n",
+        median(cold),
+        median(loads.clone()),
+        loads.iter().cloned().fold(0.0, f64::max),
+        median(warm)
     );
-    let mut rows = vec![("s1 alone (1 client)".to_string(), summarize(&alone))];
-    for (clients, quiet, busy) in &beside {
-        rows.push((format!("s1 (1 client) beside s0 at {clients} clients"), summarize(quiet)));
-        rows.push((format!("s0 ({clients} clients)"), summarize(busy)));
-    }
-    for (name, r) in rows {
-        md += &format!(
-            "| {name} | {:.1} | {:.1} ms | {:.1} ms | {:.1} ms | {} |\n",
-            r.rps, r.p50_ms, r.p90_ms, r.p99_ms, r.errors
-        );
+
+    eprintln!("[bench] scenes: a quiet scene while another is saturated");
+    let two = scene_repository(2);
+    md += &format!(
+        "\nFairness: scene s0 saturated by closed-loop clients while one client sends to s1 (2 scenes loaded), \
+         medians of {} rounds{}:\n\n| build | traffic | req/s | p50 | p90 | p99 | errors |\n|---|---|---:|---:|---:|---:|---:|\n",
+        o.rounds,
+        if builds.len() > 1 { ", the builds one after the other" } else { "" }
+    );
+    for (label, binary) in &builds {
+        let server = start_repository(binary, &two, &[]);
+        wait_for(EFFLOC_ADDR, "/readyz", "effloc --models");
+        wrk_paths(EFFLOC_ADDR, 16, 2, &["/v1/scenes/s0/relocalize", "/v1/scenes/s1/relocalize"]);
+        let mut alone = Vec::new();
+        // (busy clients, the quiet scene's runs, the busy scene's runs)
+        let mut beside: Vec<(usize, Vec<Run>, Vec<Run>)> =
+            [16, 48].iter().map(|&c| (c, Vec::new(), Vec::new())).collect();
+        for round in 0..o.rounds {
+            alone.push(wrk_paths(EFFLOC_ADDR, 1, o.seconds, &["/v1/scenes/s1/relocalize"]));
+            for (clients, quiet, busy) in beside.iter_mut() {
+                let (seconds, clients) = (o.seconds, *clients);
+                let saturating = std::thread::spawn(move || {
+                    wrk_paths(EFFLOC_ADDR, clients, seconds + 2, &["/v1/scenes/s0/relocalize"])
+                });
+                std::thread::sleep(Duration::from_secs(1));
+                quiet.push(wrk_paths(EFFLOC_ADDR, 1, o.seconds, &["/v1/scenes/s1/relocalize"]));
+                busy.push(saturating.join().expect("the saturating load"));
+                eprintln!(
+                    "[bench] {label} round {round} s0 at c={clients}: quiet s1 p99 {:.1} ms (alone {:.1} ms), busy s0 p99 {:.1} ms",
+                    quiet[round].p99_ms, alone[round].p99_ms, busy[round].p99_ms
+                );
+            }
+        }
+        drop(server);
+        let mut rows = vec![("s1 alone (1 client)".to_string(), summarize(&alone))];
+        for (clients, quiet, busy) in &beside {
+            rows.push((format!("s1 (1 client) beside s0 at {clients} clients"), summarize(quiet)));
+            rows.push((format!("s0 ({clients} clients)"), summarize(busy)));
+        }
+        for (name, r) in rows {
+            md += &format!(
+                "| {label} | {name} | {:.1} | {:.1} ms | {:.1} ms | {:.1} ms | {} |\n",
+                r.rps, r.p50_ms, r.p90_ms, r.p99_ms, r.errors
+            );
+        }
     }
     md
 }
@@ -737,7 +856,7 @@ fn main() {
         } else if o.confidence_only {
             confidence(&effloc, &o)
         } else if o.scenes_only {
-            scenes(&effloc, &o)
+            scenes(&effloc, o.baseline.as_deref(), &o)
         } else {
             overload(&effloc)
         };
@@ -891,7 +1010,7 @@ fn main() {
     md.push('\n');
     md.push_str(&cheaper_poses(&effloc, &o));
     md.push('\n');
-    md.push_str(&scenes(&effloc, &o));
+    md.push_str(&scenes(&effloc, o.baseline.as_deref(), &o));
     md.push('\n');
     md.push_str(&overload(&effloc));
     println!("{md}");

@@ -224,7 +224,7 @@ def serve_and_check(stage: Stage, rootfs: Path) -> dict:
     command = [*stage.entrypoint, *stage.cmd]
     root = shlex.quote(str(rootfs))
     script = (f"mount --bind {root} {root} && mount -o remount,bind,ro {root} && "
-              f"mount -t proc proc {root}/proc && mount -t tmpfs -o size=64m tmpfs {root}/tmp && "
+              f"mount -t proc proc {root}/proc && mount -t tmpfs -o size=256m tmpfs {root}/tmp && "
               f"exec chroot --userspec={uid}:{gid} --groups={gid} {root} /usr/bin/env -i "
               + " ".join(shlex.quote(f"{k}={v}") for k, v in env.items()) + " "
               + " ".join(shlex.quote(c) for c in command))

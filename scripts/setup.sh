@@ -7,7 +7,7 @@
 #   --python: also the Python venv for models/ (.venv: PyTorch, ~3 GB the first time),
 #             needed to train, evaluate and export, not to serve.
 #   --test:   --python, and what the tests check with: promtool and Prometheus,
-#             debootstrap, the deployment and API validators (deploy/requirements-test.txt
+#             nginx, debootstrap, the deployment and API validators (deploy/requirements-test.txt
 #             into .venv, the Prometheus Operator's CRD schemas from npm), and the
 #             random full-size export.
 # Usage: scripts/setup.sh [--python | --test]
@@ -33,6 +33,8 @@ if [ "$WITH_TEST" = 1 ]; then
   command -v promtool >/dev/null || packages+=(prometheus)
   command -v debootstrap >/dev/null || packages+=(debootstrap)
   command -v npm >/dev/null || packages+=(nodejs npm)
+  # The balancer in front of sharded processes (deploy/tests/test_sharding.py).
+  command -v nginx >/dev/null || [ -x /usr/sbin/nginx ] || packages+=(nginx)
 fi
 if [ ${#packages[@]} -gt 0 ]; then
   log "installing ${packages[*]}"

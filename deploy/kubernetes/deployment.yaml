@@ -56,6 +56,10 @@ spec:
             # container's limit (256 MiB of 1 Gi): beyond it, 503 + Retry-After.
             - {name: EFFLOC_MAX_BODY_BYTES, value: "4194304"}
             - {name: EFFLOC_QUEUE_CAPACITY, value: "64"}
+            # Scenes load on their first request (the ingress hashes each scene to one
+            # pod: ingress.yaml) and the least recently used go when the resident cap,
+            # half the 1 GiB limit by default (5 full-EffLoc fp32 scenes), needs room.
+            - {name: EFFLOC_PRELOAD, value: "none"}
           ports:
             - {name: http, containerPort: 8080, protocol: TCP}
             - {name: grpc, containerPort: 50051, protocol: TCP}
@@ -108,4 +112,6 @@ spec:
         - name: models
           persistentVolumeClaim: {claimName: effloc-models, readOnly: true}
         - name: tmp
-          emptyDir: {sizeLimit: 64Mi}
+          # Each scene load in flight writes its ONNX Runtime-optimised model (about the
+          # size of its file) here and removes it at once: room for several at a time.
+          emptyDir: {sizeLimit: 512Mi}

@@ -10,3 +10,4 @@ resources:
   - prometheusrule.yaml
   - secret.yaml
   - networkpolicy.yaml
+  - ingress.yaml

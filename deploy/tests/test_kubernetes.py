@@ -38,7 +38,7 @@ def test_the_kustomization_lists_every_manifest():
 
 
 @pytest.mark.parametrize("kind", ["Deployment", "Service", "HorizontalPodAutoscaler", "PodDisruptionBudget",
-                                  "PersistentVolumeClaim", "Secret", "NetworkPolicy"])
+                                  "PersistentVolumeClaim", "Secret", "NetworkPolicy", "Ingress"])
 def test_manifest_is_valid_against_the_kubernetes_schema(kind):
     kubernetes_validate.validate(manifests()[kind], VERSION, strict=True)
 
@@ -152,3 +152,20 @@ def test_the_deployment_is_locked_down_by_default(tmp_path):
                           "--api-token-file", str(token), "--addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0"],
                          capture_output=True, text=True, timeout=60)
     assert run.returncode != 0 and "the token contains whitespace" in run.stderr, run.stderr
+
+
+def test_the_ingress_keeps_each_scene_on_one_pod():
+    m = manifests()
+    ingress, service = m["Ingress"], m["Service"]
+    annotations = ingress["metadata"]["annotations"]
+    # The scene is in the URI (/v1/scenes/{scene}/relocalize): hashing it keeps a scene on one pod.
+    assert annotations["nginx.ingress.kubernetes.io/upstream-hash-by"] == "$request_uri"
+    backend = ingress["spec"]["rules"][0]["http"]["paths"][0]["backend"]["service"]
+    assert backend["name"] == service["metadata"]["name"]
+    assert backend["port"]["name"] in {p["name"] for p in service["spec"]["ports"]}
+    # Each pod loads only the scenes hashed to it, on their first request.
+    env = {e["name"]: e.get("value") for e in m["Deployment"]["spec"]["template"]["spec"]["containers"][0]["env"]}
+    assert env["EFFLOC_PRELOAD"] == "none"
+    # The ingress controller is the one the NetworkPolicy admits.
+    policy = m["NetworkPolicy"]["spec"]["ingress"][0]["from"][0]["namespaceSelector"]["matchLabels"]
+    assert policy["kubernetes.io/metadata.name"] == "ingress-nginx" and ingress["spec"]["ingressClassName"] == "nginx"

@@ -1,0 +1,39 @@
+# The HTTP API behind ingress-nginx, each scene kept on one pod by consistent hashing
+# of the request URI (/v1/scenes/{scene}/relocalize names the scene): every pod can
+# serve every scene (the model folder is a shared read-only volume, pvc.yaml), but
+# each loads only the scenes hashed to it (EFFLOC_PRELOAD=none in deployment.yaml),
+# so N pods hold about 1/N of the scenes each, and a pod that joins or leaves moves
+# only about 1/N of them. ingress-nginx's `upstream-hash-by` balances with a
+# consistent-hash ring over the pods' endpoints (its Lua chash balancer); the same
+# scheme with plain nginx (`hash $request_uri consistent`) is deploy/nginx/ and is
+# tested there with three processes (deploy/tests/test_sharding.py).
+#
+# Why ingress-nginx: the controller the NetworkPolicy already admits, and the most
+# widely deployed one; Envoy's ring_hash (a Gateway's BackendTrafficPolicy, or a
+# route's hash_policy on :path) is the equivalent elsewhere.
+# gRPC carries the scene in the message, not the path, so gRPC clients that want the
+# same locality send the `x-effloc-scene` header and a gRPC Ingress hashes by
+# `$http_x_effloc_scene` (not shipped: add one beside this with
+# backend-protocol GRPC). Sizing pods and replicas: README, "Many scenes".
+apiVersion: networking.k8s.io/v1
+kind: Ingress
+metadata:
+  name: effloc
+  labels: {app.kubernetes.io/name: effloc}
+  annotations:
+    nginx.ingress.kubernetes.io/upstream-hash-by: "$request_uri"
+    # effloc answers larger frames with its own JSON 413 (EFFLOC_MAX_BODY_BYTES: 4 MiB).
+    nginx.ingress.kubernetes.io/proxy-body-size: "8m"
+    # A cold scene's first request waits for its load (up to the request timeout).
+    nginx.ingress.kubernetes.io/proxy-read-timeout: "30"
+spec:
+  ingressClassName: nginx
+  rules:
+    - http:
+        paths:
+          - path: /v1/
+            pathType: Prefix
+            backend:
+              service:
+                name: effloc
+                port: {name: http}

@@ -1,0 +1,130 @@
+"""Scenes sharded over processes by a real balancer: Debian's nginx with the shipped
+deploy/nginx/scene-sharding.conf (`hash $request_uri consistent`) in front of three
+`effloc serve --preload none` processes on one model folder of 60 scenes. Each process
+loads only its share; stopping one moves only its scenes."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import signal
+import subprocess
+import urllib.request
+from pathlib import Path
+
+import onnx
+import pytest
+from conftest import BINARY, DEPLOY, FRAME, ROOT, free_port, get, wait_for
+
+SCENES = 60
+PROCESSES = 3
+
+
+def scene_folder(folder: Path) -> list[str]:
+    """The tiny fixture under 60 scene names, each with its own translation mean."""
+    folder.mkdir()
+    names = [f"s{i:02d}" for i in range(SCENES)]
+    for i, name in enumerate(names):
+        model = onnx.load(str(ROOT / "tests/fixtures/tiny.onnx"))
+        for prop in model.metadata_props:
+            if prop.key == "effloc.scene":
+                prop.value = name
+            if prop.key == "effloc.translation_mean":
+                prop.value = json.dumps([float(i), 0.0, 0.0])
+        onnx.save(model, str(folder / f"{name}.onnx"))
+    return names
+
+
+def nginx_config(work: Path, listen: int, upstreams: list[int]) -> Path:
+    """The shipped file with only its ports (and the pid file's place) changed."""
+    text = (DEPLOY / "nginx/scene-sharding.conf").read_text()
+    shipped = re.findall(r"server 127\.0\.0\.1:(\d+) ", text)
+    assert len(shipped) == len(upstreams), "the shipped file lists three processes"
+    for old, new in zip(shipped, upstreams):
+        text = text.replace(f"127.0.0.1:{old} ", f"127.0.0.1:{new} ")
+    text = text.replace("listen 127.0.0.1:18100;", f"listen 127.0.0.1:{listen};")
+    text = f"pid {work / 'nginx.pid'};\n" + text
+    path = work / "nginx.conf"
+    path.write_text(text)
+    return path
+
+
+def post(base: str, scene: str) -> dict:
+    request = urllib.request.Request(f"{base}/v1/scenes/{scene}/relocalize", data=FRAME.read_bytes(), method="POST",
+                                     headers={"Content-Type": "image/jpeg"})
+    with urllib.request.urlopen(request, timeout=30) as r:
+        assert r.status == 200
+        return json.loads(r.read())
+
+
+def resident(base: str) -> set[str]:
+    status, body = get(f"{base}/v1/models")
+    assert status == 200
+    return {m["scene"] for m in json.loads(body)["models"] if m["state"] == "ready"}
+
+
+@pytest.fixture
+def sharded(tmp_path):
+    nginx = shutil.which("nginx") or "/usr/sbin/nginx"
+    assert Path(nginx).exists(), "nginx (Debian's package; scripts/setup.sh --test installs it)"
+    assert BINARY.is_file(), f"{BINARY}: build it first (scripts/setup.sh)"
+    names = scene_folder(tmp_path / "scenes")
+    ports = [free_port() for _ in range(PROCESSES)]
+    processes = []
+    for port in ports:
+        log = open(tmp_path / f"effloc-{port}.log", "w")
+        processes.append(subprocess.Popen(
+            [str(BINARY), "serve", "--models", str(tmp_path / "scenes"), "--preload", "none",
+             "--addr", f"127.0.0.1:{port}", "--grpc-addr", f"127.0.0.1:{free_port()}", "--poll-interval-ms", "0"],
+            stdout=log, stderr=subprocess.STDOUT))
+    bases = [f"http://127.0.0.1:{port}" for port in ports]
+    for base, process in zip(bases, processes):
+        wait_for(f"{base}/readyz", lambda base=base: get(f"{base}/readyz")[0] == 200, process=process)
+    listen = free_port()
+    config = nginx_config(tmp_path, listen, ports)
+    balancer = subprocess.Popen([nginx, "-p", str(tmp_path), "-c", str(config), "-e", "stderr", "-g", "daemon off;"],
+                                stdout=open(tmp_path / "nginx.log", "w"), stderr=subprocess.STDOUT)
+    front = f"http://127.0.0.1:{listen}"
+    try:
+        wait_for("nginx", lambda: get(f"{front}/livez")[0] == 200, process=balancer)
+        yield names, front, bases, processes
+    finally:
+        balancer.send_signal(signal.SIGQUIT)
+        balancer.wait(timeout=30)
+        for process in processes:
+            if process.poll() is None:
+                process.terminate()
+                process.wait(timeout=30)
+
+
+def test_each_process_loads_only_its_share_and_a_leaving_one_moves_only_its_scenes(sharded):
+    names, front, bases, processes = sharded
+    for name in names:
+        answer = post(front, name)
+        assert answer["model"]["scene"] == name
+    shares = [resident(base) for base in bases]
+    print("scenes per process:", [len(share) for share in shares])
+    # Every scene loaded once, on one process: the shares are disjoint and cover all.
+    assert sum(len(share) for share in shares) == SCENES
+    assert set().union(*shares) == set(names)
+    # About a third each (ketama over 3 servers: 160 points each; 60 keys).
+    assert all(8 <= len(share) <= 32 for share in shares), [len(share) for share in shares]
+
+    # A second pass changes nothing: the same scene goes to the same process.
+    for name in names:
+        post(front, name)
+    assert [resident(base) for base in bases] == shares
+
+    # One process leaves: its scenes move to the others; theirs stay where they were.
+    processes[2].terminate()
+    assert processes[2].wait(timeout=30) == 0
+    for name in names:
+        answer = post(front, name)
+        assert answer["model"]["scene"] == name
+    after = [resident(base) for base in bases[:2]]
+    print("after one left:", [len(share) for share in after])
+    for before, now in zip(shares[:2], after):
+        assert before <= now, "a scene moved away from a process that stayed"
+        assert now - before <= shares[2], "a process took a scene that was not the leaving one's"
+    assert after[0] | after[1] == set(names)
