@@ -476,6 +476,21 @@ fn start_repository(binary: &Path, repository: &Path, extra: &[&str]) -> Guard {
     )
 }
 
+/// Serves `repository` (scenes `s0`..`s{n-1}`) until ready, then one second of requests to
+/// every scene: (seconds to /readyz, RSS when ready, RSS after the requests), in MiB. The
+/// server stops when this returns.
+fn start_and_touch(binary: &Path, repository: &Path, n: usize) -> (f64, f64, f64) {
+    let started = Instant::now();
+    let server = start_repository(binary, repository, &[]);
+    wait_for(EFFLOC_ADDR, "/readyz", "effloc --models");
+    let ready_s = started.elapsed().as_secs_f64();
+    let (rss_ready, _) = rss_mib(server.0.id());
+    let paths: Vec<String> = (0..n).map(|i| format!("/v1/scenes/s{i}/relocalize")).collect();
+    let paths: Vec<&str> = paths.iter().map(String::as_str).collect();
+    assert_eq!(wrk_paths(EFFLOC_ADDR, 1, 1, &paths).errors, 0, "errors while touching every scene");
+    (ready_s, rss_ready, rss_mib(server.0.id()).0)
+}
+
 /// One HTTP/1.0 POST of the benchmark frame: (status, latency in ms, JSON body).
 fn post_frame(addr: &str, path: &str, frame: &[u8]) -> (u16, f64, Value) {
     let started = Instant::now();
@@ -514,21 +529,10 @@ fn scenes(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String {
     for (label, binary) in &builds {
         let mut points = Vec::new();
         for n in [1usize, 2, 4, 8] {
-            let repository = scene_repository(n);
-            let started = Instant::now();
-            let server = start_repository(binary, &repository, &[]);
-            wait_for(EFFLOC_ADDR, "/readyz", "effloc --models");
-            let ready_s = started.elapsed().as_secs_f64();
-            let (rss_ready, _) = rss_mib(server.0.id());
-            let paths: Vec<String> = (0..n).map(|i| format!("/v1/scenes/s{i}/relocalize")).collect();
-            let paths: Vec<&str> = paths.iter().map(String::as_str).collect();
-            let touched = wrk_paths(EFFLOC_ADDR, 1, 1, &paths);
-            assert_eq!(touched.errors, 0, "errors while touching every scene");
-            let (rss_used, _) = rss_mib(server.0.id());
+            let (ready_s, rss_ready, rss_used) = start_and_touch(binary, &scene_repository(n), n);
             eprintln!("[bench] {label}, {n} scenes: ready in {ready_s:.1} s, RSS {rss_ready:.0} MiB, {rss_used:.0} MiB after requests");
             md += &format!("| {label} | {n} | {ready_s:.1} s | {rss_ready:.0} MiB | {rss_used:.0} MiB |\n");
             points.push((n as f64, ready_s, rss_ready, rss_used));
-            drop(server);
         }
         let (first, last) = (points[0], points[points.len() - 1]);
         let per = |a: f64, b: f64| (b - a) / (last.0 - first.0);
@@ -550,16 +554,7 @@ fn scenes(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String {
     for (label, binary) in &builds {
         let mut points = Vec::new();
         for n in [1usize, 8] {
-            let repository = scene_repository_of(INT8, n);
-            let started = Instant::now();
-            let server = start_repository(binary, &repository, &[]);
-            wait_for(EFFLOC_ADDR, "/readyz", "effloc --models (INT8)");
-            let ready_s = started.elapsed().as_secs_f64();
-            let (rss_ready, _) = rss_mib(server.0.id());
-            let paths: Vec<String> = (0..n).map(|i| format!("/v1/scenes/s{i}/relocalize")).collect();
-            let paths: Vec<&str> = paths.iter().map(String::as_str).collect();
-            assert_eq!(wrk_paths(EFFLOC_ADDR, 1, 1, &paths).errors, 0, "errors while touching every INT8 scene");
-            let (rss_used, _) = rss_mib(server.0.id());
+            let (ready_s, rss_ready, rss_used) = start_and_touch(binary, &scene_repository_of(INT8, n), n);
             points.push((ready_s, rss_ready, rss_used));
             let per = if n == 8 {
                 format!("{:.2} s, {:.0} MiB", (ready_s - points[0].0) / 7.0, (rss_ready - points[0].1) / 7.0)
@@ -568,7 +563,6 @@ fn scenes(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String {
             };
             eprintln!("[bench] {label}, {n} INT8 scenes: ready in {ready_s:.1} s, RSS {rss_ready:.0} MiB");
             md += &format!("| {label} | {n} | {ready_s:.1} s | {rss_ready:.0} MiB | {rss_used:.0} MiB | {per} |\n");
-            drop(server);
         }
     }
     md += &format!("\nThe INT8 file is {:.0} MiB.\n\n", weights(INT8));

@@ -151,4 +151,3 @@ mod tests {
         assert!(default_budget() >= 64 << 20);
     }
 }
-
