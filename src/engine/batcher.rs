@@ -4,8 +4,9 @@
 //! A worker takes the next lane in turn that has a batch due (round robin, so a busy
 //! scene cannot starve a quiet one), up to `max_batch` of that lane's jobs: a batch
 //! holds frames of one model. When a lane has fewer, the batch is due once its oldest
-//! job has waited `max_delay` (that decision is `engine::batch_policy`, a pure function). Jobs whose client went away or whose deadline passed
-//! are dropped before they cost inference. Closing the queue lets the workers finish
+//! job has waited `max_delay` (that decision is `engine::batch_policy`, a pure
+//! function). Jobs whose client went away or whose deadline passed are dropped before
+//! they cost inference. Closing the queue lets the workers finish
 //! every job already in it, then exit.
 //!
 //! Each model version has one worker session, which every worker runs at once
@@ -106,9 +107,9 @@ impl Runner {
     ) -> Result<Runner, ModelError> {
         static NEXT_ID: AtomicU64 = AtomicU64::new(0);
         let own = Threads::Own { intra_threads: worker_threads, spinning };
-        // SAFETY: both sessions are fields of the Runner that owns `model`, declared
-        // before it, so they are dropped before its bytes.
         // Built side by side (two cores: about the time of one).
+        // SAFETY: both sessions become fields of the Runner that owns `model`, declared
+        // before it, so they are dropped before its bytes.
         let (workers, lone) = std::thread::scope(|scope| {
             let lone = lone_request.then(|| scope.spawn(|| unsafe { model.session(env, path, Threads::Shared) }));
             let workers = unsafe { model.session(env, path, own) };
