@@ -30,6 +30,8 @@ struct Options {
     scenes_only: bool,
     /// Only the open-loop overload run (`--overload-only`).
     overload_only: bool,
+    /// Only how long a scene takes to load (`--loads-only`).
+    loads_only: bool,
     /// Only the cost of the confidence: the default model with and without its
     /// scene index (`--confidence-only`).
     confidence_only: bool,
@@ -45,6 +47,7 @@ fn options() -> Options {
         cheaper_only: false,
         scenes_only: false,
         overload_only: false,
+        loads_only: false,
         confidence_only: false,
         baseline: None,
     };
@@ -58,6 +61,7 @@ fn options() -> Options {
             "--cheaper-only" => o.cheaper_only = true,
             "--scenes-only" => o.scenes_only = true,
             "--overload-only" => o.overload_only = true,
+            "--loads-only" => o.loads_only = true,
             "--confidence-only" => o.confidence_only = true,
             "--baseline" => o.baseline = Some(PathBuf::from(it.next().expect("--baseline BIN"))),
             _ => {} // cargo bench passes --bench
@@ -510,6 +514,110 @@ fn post_frame(addr: &str, path: &str, frame: &[u8]) -> (u16, f64, Value) {
     (status, ms, serde_json::from_str(body).unwrap_or(Value::Null))
 }
 
+/// How long a scene takes to load, read to ready: start-up to /readyz with 1 and with
+/// 8 full-EffLoc scenes (the slope is one scene's load and warm-up), for this build
+/// with an empty optimised-model cache (every version optimised, a scene's first
+/// load) and with a warm one (a scene loaded again: after an eviction or a restart),
+/// beside `baseline`'s; the configurations interleaved, alternating their order. Then
+/// the cold requests' `load_ms` with `--preload none`, empty against warm cache.
+fn loads(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String {
+    let cache = Path::new("target/bench/optimized-cache");
+    let cache_arg = cache.to_str().expect("UTF-8 path");
+    let empty_cache = || {
+        let _ = std::fs::remove_dir_all(cache);
+    };
+    // (label, binary, whether the cache is emptied before each start)
+    let mut configs: Vec<(&str, &Path, Option<bool>)> =
+        vec![("this build, first load (empty cache)", effloc, Some(true)), ("this build, loaded again (cache)", effloc, Some(false))];
+    if let Some(baseline) = baseline {
+        configs.push(("baseline", baseline, None));
+    }
+    let repositories = [(1usize, scene_repository(1)), (8, scene_repository(8))];
+    let mut ready: Vec<Vec<Vec<f64>>> = vec![vec![Vec::new(); repositories.len()]; configs.len()];
+    for round in 0..o.rounds {
+        let mut order: Vec<usize> = (0..configs.len()).collect();
+        if round % 2 == 1 {
+            order.reverse();
+        }
+        for (r, (n, repository)) in repositories.iter().enumerate() {
+            for &c in &order {
+                let (label, binary, empty) = configs[c];
+                let mut extra = Vec::new();
+                if let Some(empty) = empty {
+                    if empty {
+                        empty_cache();
+                    } else {
+                        // Warm it first: a start that keeps every version not there yet.
+                        let warmer = start_repository(binary, repository, &["--optimized-cache", cache_arg]);
+                        wait_for(EFFLOC_ADDR, "/readyz", "effloc --models (warming the cache)");
+                        drop(warmer);
+                    }
+                    extra = vec!["--optimized-cache", cache_arg];
+                }
+                let started = Instant::now();
+                let server = start_repository(binary, repository, &extra);
+                wait_for(EFFLOC_ADDR, "/readyz", "effloc --models");
+                let seconds = started.elapsed().as_secs_f64();
+                drop(server);
+                eprintln!("[bench] round {round} {label:<38} {n} scenes: ready in {seconds:.2} s");
+                ready[c][r].push(seconds);
+            }
+        }
+    }
+    let mut md = format!(
+        "## Loading a scene\n\nMachine: {}.\n\nThe trained synthetic-room model (full EffLoc fp32, 50 MiB) copied under \
+         other scene names; start to /readyz, medians of {} rounds (the configurations interleaved, alternating their \
+         order); per scene = (8 scenes - 1 scene) / 7: one scene's read, optimisation (or cache read), sessions and \
+         warm-up.\n\n| build | 1 scene | 8 scenes | per scene | vs baseline |\n|---|---:|---:|---:|---:|\n",
+        machine(),
+        o.rounds
+    );
+    let per_scene: Vec<f64> = ready.iter().map(|r| (median(r[1].clone()) - median(r[0].clone())) / 7.0).collect();
+    for (c, (label, _, _)) in configs.iter().enumerate() {
+        let vs = match baseline {
+            Some(_) => format!("{:.2}x", per_scene[c] / per_scene[configs.len() - 1]),
+            None => "-".into(),
+        };
+        md += &format!(
+            "| {label} | {:.2} s | {:.2} s | **{:.2} s** | {vs} |\n",
+            median(ready[c][0].clone()),
+            median(ready[c][1].clone()),
+            per_scene[c]
+        );
+    }
+
+    eprintln!("[bench] loads: cold requests, empty against warm cache (--preload none)");
+    let frame = std::fs::read(FRAME).expect("the benchmark frame");
+    let mut rows = String::new();
+    for (label, empty) in [("empty cache", true), ("warm cache", false)] {
+        if empty {
+            empty_cache();
+        }
+        let server = start_repository(effloc, &repositories[1].1, &["--preload", "none", "--optimized-cache", cache_arg]);
+        wait_for(EFFLOC_ADDR, "/readyz", "effloc --models --preload none");
+        let (mut cold, mut load) = (Vec::new(), Vec::new());
+        // Several scenes and no --default-scene: none is loaded at start-up.
+        for i in 0..8 {
+            let (status, ms, body) = post_frame(EFFLOC_ADDR, &format!("/v1/scenes/s{i}/relocalize"), &frame);
+            assert_eq!(status, 200, "cold request: {body}");
+            cold.push(ms);
+            load.push(body["timing"]["load_ms"].as_f64().unwrap_or(0.0));
+        }
+        drop(server);
+        rows += &format!(
+            "| {label} | {:.0} ms | {:.0} ms | {:.0} ms |\n",
+            median(cold),
+            median(load.clone()),
+            load.iter().cloned().fold(0.0, f64::max)
+        );
+    }
+    md += &format!(
+        "\nA scene's first request with `--preload none` (8 scenes, one client, 8 cold requests each):\n\n\
+         | optimised-model cache | cold request p50 | `load_ms` p50 | `load_ms` max |\n|---|---:|---:|---:|\n{rows}"
+    );
+    md
+}
+
 /// The model repository: start-up and RSS per added scene, throughput with 1 and 8
 /// scenes loaded under the same total load (beside `baseline`'s, interleaved, when
 /// given: `--baseline BIN`), cold against warm requests, and a quiet scene's latency
@@ -844,8 +952,10 @@ fn main() {
     std::env::set_current_dir(root).unwrap();
     let effloc = root.join("target/release/effloc");
     assert!(effloc.is_file(), "build first: cargo build --release (scripts/bench.sh does)");
-    if o.cheaper_only || o.scenes_only || o.overload_only || o.confidence_only {
-        let md = if o.cheaper_only {
+    if o.cheaper_only || o.scenes_only || o.overload_only || o.confidence_only || o.loads_only {
+        let md = if o.loads_only {
+            loads(&effloc, o.baseline.as_deref(), &o)
+        } else if o.cheaper_only {
             cheaper_poses(&effloc, &o)
         } else if o.confidence_only {
             confidence(&effloc, &o)

@@ -173,6 +173,17 @@ pub struct EngineArgs {
     /// folder behind a consistent-hashing balancer, each serving its share).
     #[arg(long, env = "EFFLOC_PRELOAD", value_enum, default_value = "all")]
     pub preload: Preload,
+    /// Folder where each version's optimised model is kept, so a scene loaded again
+    /// (after an eviction or a restart) is not optimised again: a full-EffLoc load then
+    /// takes ~0.8 s instead of ~1.5 (BENCHMARKS.md, "Loading a scene"). This machine's and
+    /// this user's only (the entries suit this CPU and ONNX Runtime build; a folder others
+    /// may write is not used). Default: effloc-optimized-<uid> in the temporary folder.
+    #[arg(long, env = "EFFLOC_OPTIMIZED_CACHE")]
+    pub optimized_cache: Option<PathBuf>,
+    /// Bytes the optimised-model cache may hold (least recently used entries go first;
+    /// an entry is about the model file's size). 0: no cache, every load optimises.
+    #[arg(long, env = "EFFLOC_OPTIMIZED_CACHE_BYTES", default_value_t = 1 << 30)]
+    pub optimized_cache_bytes: u64,
     /// Time a request may take from arrival to answer.
     #[arg(long, env = "EFFLOC_REQUEST_TIMEOUT_MS", default_value_t = 10_000)]
     pub request_timeout_ms: u64,

@@ -329,6 +329,11 @@ impl Metrics {
         self.residency.loads.with_label_values(&[if ok { "loaded" } else { "failed" }]).inc();
     }
 
+    /// A version loaded; `source` is where its optimised model came from.
+    pub fn optimized_model(&self, source: &str) {
+        self.residency.optimized_models.with_label_values(&[source]).inc();
+    }
+
     pub fn observe_cold_start(&self, waited: std::time::Duration) {
         self.residency.cold_start_seconds.observe(waited.as_secs_f64());
     }
@@ -465,6 +470,7 @@ struct Residency {
     loads: IntCounterVec,
     evictions: IntCounter,
     cold_start_seconds: prometheus::Histogram,
+    optimized_models: IntCounterVec,
 }
 
 impl Residency {
@@ -496,6 +502,18 @@ impl Residency {
         )
         .expect("valid histogram");
         register(Box::new(cold_start_seconds.clone()));
+        let optimized_models = IntCounterVec::new(
+            Opts::new(
+                "effloc_optimized_models_total",
+                "Versions loaded, by where their optimised model came from (cached: the on-disk cache; optimized: now)",
+            ),
+            &["source"],
+        )
+        .expect("valid counter");
+        register(Box::new(optimized_models.clone()));
+        for source in ["cached", "optimized"] {
+            optimized_models.with_label_values(&[source]);
+        }
         Residency {
             scenes: gauge("effloc_resident_scenes", "Scenes whose model is in memory"),
             bytes: gauge("effloc_resident_bytes", "What the resident scenes count against --max-resident-bytes"),
@@ -503,6 +521,7 @@ impl Residency {
             loads,
             evictions,
             cold_start_seconds,
+            optimized_models,
         }
     }
 }

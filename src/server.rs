@@ -17,6 +17,7 @@ use crate::api::upload_rate::UploadRate;
 use crate::api::{grpc, http};
 use crate::cli::{EngineArgs, ExifOrientation, JpegDecoding, PoseSource, ServeArgs};
 use crate::engine::batcher::BatchConfig;
+use crate::engine::optimized_cache::{self, OptimizedCache};
 use crate::engine::repository::{LoadSettings, Repository, Source};
 use crate::engine::runtime;
 use crate::image::decode::ImageLimits;
@@ -54,8 +55,25 @@ pub fn open_repository(
         max_model_bytes: args.max_model_bytes,
         max_resident_bytes: args.max_resident_bytes.unwrap_or_else(memory::default_resident_cap),
         preload: args.preload,
+        optimized_cache: optimized_cache(args),
     };
     Ok(Arc::new(Repository::open(env, source, settings, args.default_scene.clone(), metrics)?))
+}
+
+/// The optimised-model cache the flags ask for; one that cannot be used is a warning
+/// (loads then optimise every time), not a reason not to serve.
+fn optimized_cache(args: &EngineArgs) -> Option<OptimizedCache> {
+    if args.optimized_cache_bytes == 0 {
+        return None;
+    }
+    let dir = args.optimized_cache.clone().unwrap_or_else(optimized_cache::default_dir);
+    match OptimizedCache::open(&dir, args.optimized_cache_bytes) {
+        Ok(cache) => Some(cache),
+        Err(e) => {
+            tracing::warn!(error = %e, "no optimised-model cache: every scene load optimises its model");
+            None
+        }
+    }
 }
 
 pub fn service_config(args: &EngineArgs) -> ServiceConfig {

@@ -366,6 +366,101 @@ async fn without_an_admin_token_the_reload_route_is_disabled() {
     assert_eq!(r.json::<Value>().await.unwrap()["error"]["code"], "admin_disabled");
 }
 
+/// The `.ort` entries of an optimised-model cache folder (and no half-written ones).
+fn cache_entries(cache: &Path) -> Vec<PathBuf> {
+    let mut entries: Vec<PathBuf> = std::fs::read_dir(cache).unwrap().map(|e| e.unwrap().path()).collect();
+    entries.sort();
+    let hidden: Vec<&PathBuf> =
+        entries.iter().filter(|p| p.file_name().unwrap().to_string_lossy().starts_with('.')).collect();
+    assert!(hidden.is_empty(), "files written aside were left behind: {hidden:?}");
+    entries
+}
+
+/// A version is optimised once: a restart reads the optimised models from the cache
+/// and answers the same poses bit for bit; a damaged entry is optimised again, not a
+/// failed scene; the cache stays under its byte cap; a folder others may write is
+/// not used (and the service serves without it).
+#[tokio::test(flavor = "multi_thread")]
+async fn a_scene_loaded_again_reads_its_optimised_model_from_the_cache() {
+    let dir = scratch_dir("optimized-cache-models");
+    let cache = scratch_dir("optimized-cache");
+    scene_file(&dir, "a.onnx", "a", None);
+    scene_file(&dir, "b.onnx", "b", Some(GARAGE_TRANSLATION_MEAN));
+    let (dir_arg, cache_arg) = (dir.display().to_string(), cache.display().to_string());
+    let client = Client::new();
+    let serve_with_cache = |extra: &[&str]| {
+        let mut args = vec!["--models", &dir_arg, "--default-scene", "a", "--optimized-cache", &cache_arg];
+        args.extend_from_slice(extra);
+        serve(&args)
+    };
+    let answers = |server: Server| {
+        let client = client.clone();
+        async move {
+            server.wait_ready().await;
+            let mut poses = Vec::new();
+            for scene in ["a", "b"] {
+                let (status, body) = relocalize(&client, &server, &format!("/v1/scenes/{scene}/relocalize"), FRAMES[0]).await;
+                assert_eq!(status, 200, "{body}");
+                poses.push((body["position"].clone(), body["orientation"].clone()));
+            }
+            let text = metrics_text(&client, &server).await;
+            let count = |source: &str| {
+                metric(&text, &format!("effloc_optimized_models_total{{source=\"{source}\"}}")).unwrap_or(-1.0)
+            };
+            let counts = (count("optimized"), count("cached"));
+            (server, poses, counts)
+        }
+    };
+
+    // First start: both optimised and kept.
+    let (mut server, first, counts) = answers(serve_with_cache(&[])).await;
+    assert_eq!(counts, (2.0, 0.0), "a cold cache optimises every version");
+    server.signal_terminate();
+    server.wait_exit(Duration::from_secs(30));
+    let entries = cache_entries(&cache);
+    assert_eq!(entries.len(), 2, "one entry per version: {entries:?}");
+
+    // Restart: read back, the same answers.
+    let (mut server, again, counts) = answers(serve_with_cache(&[])).await;
+    assert_eq!(counts, (0.0, 2.0), "a restart optimises nothing");
+    assert_eq!(again, first, "a cached optimised model answers exactly as a fresh one");
+    server.signal_terminate();
+    server.wait_exit(Duration::from_secs(30));
+
+    // A damaged entry (here cut in half) is optimised again and replaced.
+    let damaged = &entries[0];
+    let whole = std::fs::read(damaged).unwrap();
+    std::fs::write(damaged, &whole[..whole.len() / 2]).unwrap();
+    let (mut server, after_damage, counts) = answers(serve_with_cache(&[])).await;
+    assert_eq!(counts, (1.0, 1.0), "only the damaged entry is optimised again");
+    assert_eq!(after_damage, first);
+    assert!(
+        server.logs().iter().any(|l| l.contains("the cached optimised model did not load")),
+        "the damaged entry is reported"
+    );
+    // (Optimising is not byte-for-byte repeatable: the next start shows the entry whole.)
+    assert!(std::fs::metadata(damaged).unwrap().len() > whole.len() as u64 / 2, "the damaged entry is written anew");
+    server.signal_terminate();
+    server.wait_exit(Duration::from_secs(30));
+
+    // A third version with a cap of one entry: the cache keeps the newest only.
+    scene_file(&dir, "c.onnx", "c", Some("[7.0, 7.0, 7.0]"));
+    let one_entry = (whole.len() + 1).to_string();
+    let (mut server, _, counts) = answers(serve_with_cache(&["--optimized-cache-bytes", &one_entry])).await;
+    assert_eq!(counts, (1.0, 2.0), "the rewritten entry is read back; only the new version is optimised");
+    server.signal_terminate();
+    server.wait_exit(Duration::from_secs(30));
+    assert_eq!(cache_entries(&cache).len(), 1, "the cap holds one entry");
+
+    // A folder anyone may write is not trusted: a warning, then loads without it.
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&cache, std::fs::Permissions::from_mode(0o777)).unwrap();
+    let (server, unusable, counts) = answers(serve_with_cache(&[])).await;
+    assert_eq!(counts, (3.0, 0.0), "without the cache every load optimises");
+    assert_eq!(unusable, first);
+    assert!(server.logs().iter().any(|l| l.contains("others may write to it")), "the refusal says why");
+}
+
 /// Removing a file removes its scene (new requests: 404) after the requests it had
 /// admitted are answered; adding one adds a scene; SIGHUP triggers both.
 #[tokio::test(flavor = "multi_thread")]

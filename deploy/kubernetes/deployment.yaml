@@ -60,6 +60,11 @@ spec:
             # pod: ingress.yaml) and the least recently used go when the resident cap,
             # half the 1 GiB limit by default (5 full-EffLoc fp32 scenes), needs room.
             - {name: EFFLOC_PRELOAD, value: "none"}
+            # Each version's optimised model is kept in /tmp (the emptyDir below), so a
+            # scene evicted and requested again, or loaded again after a container
+            # restart, loads in ~0.8 s instead of ~1.7: room for the 5 scenes the cap
+            # holds, and the emptyDir keeps space for loads in flight.
+            - {name: EFFLOC_OPTIMIZED_CACHE_BYTES, value: "268435456"}
           ports:
             - {name: http, containerPort: 8080, protocol: TCP}
             - {name: grpc, containerPort: 50051, protocol: TCP}
@@ -112,6 +117,7 @@ spec:
         - name: models
           persistentVolumeClaim: {claimName: effloc-models, readOnly: true}
         - name: tmp
-          # Each scene load in flight writes its ONNX Runtime-optimised model (about the
-          # size of its file) here and removes it at once: room for several at a time.
+          # The optimised-model cache (EFFLOC_OPTIMIZED_CACHE_BYTES, 256 MiB) and each
+          # load in flight's optimised model (about the size of its file) as it is
+          # written: room for several at a time.
           emptyDir: {sizeLimit: 512Mi}

@@ -112,6 +112,11 @@ def test_the_deployment_matches_the_image_and_the_service(effloc):
     mounts = {v["mountPath"]: v for v in c["volumeMounts"]}
     assert env["EFFLOC_MODELS"] == "/models" and mounts["/models"]["readOnly"]
     assert c["securityContext"]["readOnlyRootFilesystem"] and "/tmp" in mounts
+    # The optimised-model cache lives in /tmp (the default folder) and leaves the emptyDir
+    # room for two loads in flight writing theirs (each about a 50 MiB full-EffLoc file).
+    tmp = next(v for v in pod["volumes"] if v["name"] == mounts["/tmp"]["name"])
+    limit_mib = int(tmp["emptyDir"]["sizeLimit"].removesuffix("Mi"))
+    assert int(env["EFFLOC_OPTIMIZED_CACHE_BYTES"]) + 2 * (50 << 20) <= limit_mib << 20
     # Selectors select the pods.
     labels = m["Deployment"]["spec"]["template"]["metadata"]["labels"]
     for selector in (m["Service"]["spec"]["selector"], m["PodDisruptionBudget"]["spec"]["selector"]["matchLabels"],

@@ -5,6 +5,7 @@ pub mod batch_policy;
 pub mod batcher;
 pub mod model;
 pub mod onnx_metadata;
+pub mod optimized_cache;
 pub mod repository;
 pub mod residency;
 pub mod runtime;

@@ -261,26 +261,27 @@ pub struct OptimizedModel {
 }
 
 impl OptimizedModel {
-    /// Optimises `onnx` (a model without its scene index). ONNX Runtime writes the
-    /// result to a file only; it is written under the temporary folder, read back and
-    /// removed at once. Blocking.
-    pub fn optimize(env: &Environment, path: &Path, onnx: &[u8]) -> Result<OptimizedModel, ModelError> {
-        static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    /// Optimises `onnx` (a model without its scene index) and writes the result to
+    /// `out` (ONNX Runtime writes it to a file only), then reads it back; the caller
+    /// keeps or removes `out`. Blocking.
+    pub fn optimize(env: &Environment, path: &Path, onnx: &[u8], out: &Path) -> Result<OptimizedModel, ModelError> {
         let open = |message: String| ModelError::Open { path: path.to_path_buf(), message };
-        let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        let out = std::env::temp_dir().join(format!(".effloc-{}-{n}.ort", std::process::id()));
-        let optimized = Session::builder(env)
+        Session::builder(env)
             .and_then(|b| Ok(b.with_optimization_level(GraphOptimizationLevel::All)?))
             .and_then(|b| Ok(b.with_independent_thread_pool()?))
             .and_then(|b| Ok(b.with_intra_threads(1)?))
             .and_then(|b| Ok(b.with_config_entry("session.save_model_format", "ORT")?))
-            .and_then(|b| Ok(b.with_optimized_model_path(&out)?))
+            .and_then(|b| Ok(b.with_optimized_model_path(out)?))
             .and_then(|mut b| b.commit_from_memory(onnx))
             .map(drop)
-            .map_err(|e| open(format!("optimising: {e}")))
-            .and_then(|()| std::fs::read(&out).map_err(|e| open(format!("reading the optimised model back: {e}"))));
-        let _ = std::fs::remove_file(&out);
-        Ok(OptimizedModel { bytes: optimized?.into_boxed_slice(), prepacked: PrepackedWeights::new() })
+            .map_err(|e| open(format!("optimising: {e}")))?;
+        let bytes = std::fs::read(out).map_err(|e| open(format!("reading the optimised model back: {e}")))?;
+        Ok(OptimizedModel::from_bytes(bytes))
+    }
+
+    /// Bytes `optimize` wrote before (`engine::optimized_cache`).
+    pub fn from_bytes(bytes: Vec<u8>) -> OptimizedModel {
+        OptimizedModel { bytes: bytes.into_boxed_slice(), prepacked: PrepackedWeights::new() }
     }
 
     pub fn len(&self) -> usize {

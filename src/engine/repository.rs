@@ -35,6 +35,7 @@ use tokio::sync::{watch, Semaphore};
 use crate::confidence::{IndexError, SceneIndex};
 use crate::engine::batcher::Runner;
 use crate::engine::model::{ModelSpec, OptimizedModel};
+use crate::engine::optimized_cache::{optimize_uncached, OptimizedCache, Provenance};
 use crate::engine::onnx_metadata::read_file_metadata;
 use crate::engine::residency::{self, Resident};
 use crate::image::decode::ImageLimits;
@@ -77,6 +78,8 @@ pub struct LoadSettings {
     /// What resident scenes may hold together (`residency::expected_bytes` of each).
     pub max_resident_bytes: u64,
     pub preload: Preload,
+    /// Where optimised models are kept between loads (`None`: optimised at every load).
+    pub optimized_cache: Option<OptimizedCache>,
 }
 
 /// Which scenes start-up loads before the service is ready.
@@ -137,6 +140,8 @@ pub struct SceneModel {
     /// Resident memory the process grew by while this version loaded (approximate:
     /// measured around a load that runs alone).
     pub memory_bytes: u64,
+    /// Where the load's time went.
+    pub timings: LoadTimings,
     pub runner: Arc<Runner>,
     pub preprocessor: Preprocessor,
     /// The training frames' descriptors and poses, when the export has them: then
@@ -144,6 +149,25 @@ pub struct SceneModel {
     pub index: Option<Arc<SceneIndex>>,
     pub admission: Arc<Semaphore>,
     pub queue_capacity: usize,
+}
+
+/// Where a version's load spent its time (the log's `scene loaded` line).
+#[derive(Debug, Clone, Copy)]
+pub struct LoadTimings {
+    /// Where its optimised model came from.
+    pub source: Provenance,
+    /// Reading the file, checking it and splitting off the scene index.
+    pub read_ms: u64,
+    /// Optimising the graph, or reading it from the cache.
+    pub optimize_ms: u64,
+    /// Building the sessions from the optimised model.
+    pub sessions_ms: u64,
+    /// Warm-up inference (0 when it runs later, as at start-up).
+    pub warm_up_ms: u64,
+}
+
+fn elapsed_ms(since: Instant) -> u64 {
+    since.elapsed().as_millis() as u64
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -370,7 +394,10 @@ impl Repository {
         tracing::info!(scene = %model.spec.scene, version = %model.version, path = %path.display(),
                        name = %model.spec.name, variant = %model.spec.variant, precision = %model.spec.precision,
                        input_size = model.spec.input_size, memory_mib = model.memory_bytes >> 20,
-                       lone_request_session = model.runner.has_lone_session(), elapsed_ms = started.elapsed().as_millis() as u64, "scene loaded");
+                       lone_request_session = model.runner.has_lone_session(),
+                       optimized_model = model.timings.source.label(), read_ms = model.timings.read_ms,
+                       optimize_ms = model.timings.optimize_ms, sessions_ms = model.timings.sessions_ms,
+                       warm_up_ms = model.timings.warm_up_ms, elapsed_ms = elapsed_ms(started), "scene loaded");
         if !model.spec.trained {
             tracing::warn!(scene = %model.spec.scene,
                 "the model is NOT trained (seeded random weights): its poses are meaningless; \
@@ -969,6 +996,7 @@ impl Repository {
         unchanged_from: Option<&str>,
     ) -> Result<Option<SceneModel>, String> {
         let rss_before = resident_bytes();
+        let started = Instant::now();
         let open = |message: String| format!("{}: cannot open model: {message}", path.display());
         if !path.is_file() {
             return Err(open("no such file (the README's first command puts the default model in place)".into()));
@@ -991,18 +1019,36 @@ impl Repository {
         })?;
         drop(file);
         let s = &self.settings;
-        let optimized = OptimizedModel::optimize(&self.env, path, &bytes).map_err(|e| e.to_string())?;
+        let read_ms = elapsed_ms(started);
+        let built = Instant::now();
+        let (optimized, mut source) = self.optimized_model(path, &bytes)?;
+        let optimize_ms = elapsed_ms(built);
+        let lone_request = s.lone_request_threads > s.intra_threads;
+        let new_runner = |optimized| Runner::new(&self.env, path, optimized, s.intra_threads, s.spinning, lone_request);
+        let runner = match (new_runner(optimized), source, &s.optimized_cache) {
+            (Ok(runner), _, _) => runner,
+            (Err(e), Provenance::Cached, Some(cache)) => {
+                tracing::warn!(path = %path.display(), error = %e, cache = %cache.dir().display(),
+                               "the cached optimised model did not load: optimising again");
+                cache.forget(&bytes);
+                let (optimized, again) = self.optimized_model(path, &bytes)?;
+                source = again;
+                new_runner(optimized).map_err(|e| e.to_string())?
+            }
+            (Err(e), _, _) => return Err(e.to_string()),
+        };
         drop(bytes);
         // What parsing and optimising the graph allocated and freed goes back now.
         crate::memory::return_freed_memory();
-        let lone_request = s.lone_request_threads > s.intra_threads;
-        let runner = Runner::new(&self.env, path, optimized, s.intra_threads, s.spinning, lone_request)
-            .map_err(|e| e.to_string())?;
+        let sessions_ms = elapsed_ms(built) - optimize_ms;
+        let warmed = Instant::now();
         if warm {
             runner
                 .warm_up(s.max_batch, s.warmup_runs, s.inference_workers)
                 .map_err(|e| format!("{}: warm-up inference failed: {e}", path.display()))?;
         }
+        let timings = LoadTimings { source, read_ms, optimize_ms, sessions_ms, warm_up_ms: elapsed_ms(warmed) };
+        self.metrics.optimized_model(source.label());
         let spec = runner.spec().clone();
         if let Some(index) = &index {
             match &spec.descriptor {
@@ -1030,10 +1076,20 @@ impl Repository {
             spec,
             version,
             memory_bytes: resident_bytes().saturating_sub(rss_before),
+            timings,
             runner: Arc::new(runner),
             admission: Arc::new(Semaphore::new(s.queue_capacity)),
             queue_capacity: s.queue_capacity,
         }))
+    }
+
+    /// `onnx`'s optimised model, from the cache when there is one. Blocking.
+    fn optimized_model(&self, path: &Path, onnx: &[u8]) -> Result<(OptimizedModel, Provenance), String> {
+        match &self.settings.optimized_cache {
+            Some(cache) => cache.optimized(&self.env, path, onnx),
+            None => optimize_uncached(&self.env, path, onnx).map(|model| (model, Provenance::Optimized)),
+        }
+        .map_err(|e| e.to_string())
     }
 
     fn read(&self) -> RwLockReadGuard<'_, Inner> {
