@@ -276,7 +276,7 @@ fn confidence(effloc: &Path, o: &Options) -> String {
     const INDEXED: &str = "models/zoo/synthetic-room.onnx";
     const STRIPPED: &str = "target/bench/synthetic-room-no-index.onnx";
     let bytes = std::fs::read(INDEXED).expect("the default model");
-    let (stripped, index) = effloc::engine::onnx_metadata::split_off(&bytes, "effloc.index").expect("ONNX");
+    let (stripped, index) = effloc::onnx_metadata::split_off(&bytes, "effloc.index").expect("ONNX");
     assert!(!index.is_empty(), "{INDEXED} has no scene index");
     std::fs::create_dir_all("target/bench").expect("target/bench");
     std::fs::write(STRIPPED, stripped).expect("write the stripped model");
@@ -460,7 +460,7 @@ fn scene_repository_of(model: &str, n: usize) -> PathBuf {
     std::fs::create_dir_all(&dir).expect("create the repository folder");
     for i in 0..n {
         let scene = format!("s{i}");
-        let bytes = effloc::engine::onnx_metadata::with_metadata(&model, &[("effloc.scene", &scene)]).unwrap();
+        let bytes = effloc::onnx_metadata::with_metadata(&model, &[("effloc.scene", &scene)]).unwrap();
         std::fs::write(dir.join(format!("{scene}.onnx")), bytes).expect("write a scene");
     }
     dir

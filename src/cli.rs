@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
-pub use crate::engine::repository::Preload;
+pub use crate::scenes::repository::Preload;
 
 #[derive(Debug, Parser)]
 #[command(

@@ -1,5 +1,5 @@
 //! Entry points that the fuzz targets (`fuzz/`, cargo-fuzz on nightly) and their
-//! replay on stable Rust (`tests/fuzz_replay.rs`) share: arbitrary bytes through the
+//! replay on stable Rust (`tests/it/fuzz_replay.rs`) share: arbitrary bytes through the
 //! code that meets untrusted input. Errors are expected; a panic, a hang, an
 //! unbounded allocation or a non-finite tensor is a bug.
 
@@ -14,6 +14,7 @@ use crate::engine::model::ModelSpec;
 use crate::image::decode::ImageLimits;
 use crate::image::preprocess::Preprocessor;
 use crate::pose::TranslationStats;
+use crate::scenes::repository::preprocessing;
 
 /// Small enough that one input decodes in milliseconds and memory stays bounded.
 const FUZZ_LIMITS: ImageLimits = ImageLimits { max_pixels: 1 << 22, min_side: 8 };
@@ -47,9 +48,9 @@ pub fn decode_and_preprocess(data: &[u8]) {
     let preprocessors = PREPROCESSORS.get_or_init(|| {
         let spec = spec();
         [
-            Preprocessor::new(&spec, FUZZ_LIMITS),
-            Preprocessor::new(&spec, FUZZ_LIMITS).with_dct_scaling(true),
-            Preprocessor::new(&spec, FUZZ_LIMITS).with_exif_orientation(true),
+            Preprocessor::new(preprocessing(&spec), FUZZ_LIMITS),
+            Preprocessor::new(preprocessing(&spec), FUZZ_LIMITS).with_dct_scaling(true),
+            Preprocessor::new(preprocessing(&spec), FUZZ_LIMITS).with_exif_orientation(true),
         ]
     });
     for preprocessor in preprocessors {

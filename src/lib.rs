@@ -1,10 +1,14 @@
 //! EffLoc camera relocalization service.
 //!
 //! The data path, one folder per stage: a request reaches [`api`] (HTTP or gRPC);
-//! [`service`] routes it to its scene's model version in [`engine::repository`],
+//! [`service`] routes it to its scene's model version in [`scenes::repository`],
 //! decodes and preprocesses it with [`image`], and queues the tensor on
 //! [`engine::batcher`], whose workers run [`engine::model`] sessions (ONNX Runtime);
-//! the raw `[t_norm, log q]` becomes a [`pose`]. [`server`] starts and stops it all.
+//! the raw `[t_norm, log q]` becomes a [`pose`], with its [`confidence`]. [`server`]
+//! starts and stops it all.
+//!
+//! Imports follow the data path and only look down: api -> service -> scenes ->
+//! {engine, image} -> {confidence, metrics, pose, memory, onnx_metadata}.
 
 pub mod api;
 pub mod bench;
@@ -16,6 +20,8 @@ pub mod harness;
 pub mod image;
 pub mod memory;
 pub mod metrics;
+pub mod onnx_metadata;
 pub mod pose;
+pub mod scenes;
 pub mod server;
 pub mod service;

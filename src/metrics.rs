@@ -13,7 +13,17 @@ use prometheus::{
     TextEncoder,
 };
 
-use crate::engine::model::ModelSpec;
+/// What the `effloc_model_info` series of a scene's serving version says.
+#[derive(Debug, Clone, Copy)]
+pub struct ModelLabels<'a> {
+    pub scene: &'a str,
+    pub name: &'a str,
+    pub variant: &'a str,
+    pub trained: bool,
+    pub precision: &'a str,
+    /// The first hex digits of the file's SHA-256.
+    pub version: &'a str,
+}
 
 /// Which front end a request came through: the only values of the `protocol` label.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -288,19 +298,12 @@ impl Metrics {
         remove_scene_series(&self.model_info, scene);
     }
 
-    /// `spec` now serves its scene, as `version`; the previous version's series goes.
-    pub fn set_model(&self, spec: &ModelSpec, version: &str) {
-        remove_scene_series(&self.model_info, &spec.scene);
-        let trained = if spec.trained { "true" } else { "false" };
+    /// `model` now serves its scene; the previous version's series goes.
+    pub fn set_model(&self, model: ModelLabels<'_>) {
+        remove_scene_series(&self.model_info, model.scene);
+        let trained = if model.trained { "true" } else { "false" };
         self.model_info
-            .with_label_values(&[
-                spec.scene.as_str(),
-                spec.name.as_str(),
-                spec.variant.as_str(),
-                trained,
-                spec.precision.as_str(),
-                version,
-            ])
+            .with_label_values(&[model.scene, model.name, model.variant, trained, model.precision, model.version])
             .set(1.0);
     }
 

@@ -18,12 +18,13 @@ use crate::api::{grpc, http};
 use crate::cli::{EngineArgs, ExifOrientation, JpegDecoding, PoseSource, ServeArgs};
 use crate::engine::batcher::BatchConfig;
 use crate::engine::optimized_cache::{self, OptimizedCache};
-use crate::engine::repository::{LoadSettings, Repository, Source};
+use crate::scenes::repository::{LoadSettings, Repository, Source};
 use crate::engine::runtime;
 use crate::image::decode::ImageLimits;
 use crate::memory;
 use crate::metrics::Metrics;
-use crate::service::{AccessTokens, AppState, Relocalizer, ServiceConfig};
+use crate::api::state::{AccessTokens, AppState};
+use crate::service::{Relocalizer, ServiceConfig};
 
 /// Checks the flags and loads every scene (sessions built, not warmed). Blocking.
 pub fn open_repository(
@@ -199,7 +200,7 @@ async fn warm_up(state: Arc<AppState>) {
     state.refresh_readiness();
     tracing::info!(
         elapsed_ms = started.elapsed().as_millis() as u64,
-        ready = state.readiness() == crate::service::Readiness::Ready,
+        ready = state.readiness() == crate::api::state::Readiness::Ready,
         "warm-up done"
     );
 }

@@ -7,13 +7,11 @@ use std::time::{Duration, Instant};
 
 use bytes::Bytes;
 use serde::Serialize;
-use tokio::sync::{oneshot, watch};
+use tokio::sync::oneshot;
 
-use crate::api::auth::BearerToken;
-use crate::api::upload_rate::UploadRate;
 use crate::confidence::{score, Confidence, SceneIndex};
 use crate::engine::batcher::{BatchConfig, Batcher, InferenceError, Job};
-use crate::engine::repository::{Acquired, Repository, RouteError, SceneModel};
+use crate::scenes::repository::{Acquired, Repository, RouteError, SceneModel};
 use crate::fair_gate::FairGate;
 use crate::image::preprocess::PreprocessError;
 use crate::memory::{ByteBudget, OverBudget, Reservation};
@@ -64,7 +62,51 @@ pub enum ServiceError {
     OutOfScene { scene: String, score: f64, similarity: f64, threshold: f64 },
 }
 
+/// What kind of failure a `ServiceError` is: decided once (`ServiceError::kind`) and
+/// mapped once to an HTTP status (`api::http`) and once to a gRPC code (`api::grpc`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ErrorKind {
+    /// Retry shortly: warming up, shutting down, a queue or the byte budget full, the
+    /// scene loading, failed or without room.
+    Unavailable,
+    /// The request did not finish within the request timeout.
+    DeadlineExceeded,
+    /// No such scene, or no default one.
+    NotFound,
+    /// The body is no image the service can read (empty, unknown format, undecodable).
+    BadImage,
+    /// A readable image the service will not use (too small, too large, too elongated), or
+    /// a frame refused as out of scene.
+    Unprocessable,
+    /// Inference failed on the server's side.
+    Internal,
+}
+
 impl ServiceError {
+    pub fn kind(&self) -> ErrorKind {
+        match self {
+            ServiceError::NotReady
+            | ServiceError::ShuttingDown
+            | ServiceError::Overloaded { .. }
+            | ServiceError::OverBudget(_)
+            | ServiceError::Route(RouteError::Loading { .. } | RouteError::Failed { .. } | RouteError::NoRoom { .. }) => {
+                ErrorKind::Unavailable
+            }
+            ServiceError::DeadlineExceeded { .. } => ErrorKind::DeadlineExceeded,
+            ServiceError::Route(RouteError::UnknownScene { .. } | RouteError::NoDefaultScene { .. }) => {
+                ErrorKind::NotFound
+            }
+            ServiceError::Image(PreprocessError::Empty | PreprocessError::UnsupportedFormat | PreprocessError::Undecodable(_)) => {
+                ErrorKind::BadImage
+            }
+            ServiceError::Image(
+                PreprocessError::TooSmall { .. } | PreprocessError::TooManyPixels { .. } | PreprocessError::Elongated { .. },
+            )
+            | ServiceError::OutOfScene { .. } => ErrorKind::Unprocessable,
+            ServiceError::Inference(_) => ErrorKind::Internal,
+        }
+    }
+
     /// Machine-readable cause, the same in the HTTP and gRPC APIs.
     pub fn reason(&self) -> &'static str {
         match self {
@@ -348,101 +390,3 @@ impl Relocalizer {
     }
 }
 
-/// Who may call what: the admin routes' token and the relocalization API's.
-#[derive(Debug, Clone, Default)]
-pub struct AccessTokens {
-    pub admin: Option<BearerToken>,
-    pub api: Option<BearerToken>,
-}
-
-/// What both front ends share: the service, the metrics, the limits, readiness.
-/// Live from the start; ready once the repository's default scene (or every scene)
-/// is warm.
-pub struct AppState {
-    pub metrics: Arc<Metrics>,
-    pub max_body_bytes: usize,
-    /// Also bounds how long a client may take to send its image.
-    pub request_timeout: Duration,
-    /// The rate an HTTP body must keep up with once its bytes are reserved.
-    pub upload_rate: UploadRate,
-    /// Bearer token of the admin routes; `None`: they are disabled.
-    pub admin_token: Option<BearerToken>,
-    /// Bearer token of the relocalization API; `None`: open.
-    pub api_token: Option<BearerToken>,
-    service: Arc<Relocalizer>,
-    readiness: watch::Sender<Readiness>,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Readiness {
-    WarmingUp,
-    Ready,
-    ShuttingDown,
-}
-
-impl AppState {
-    pub fn new(
-        service: Arc<Relocalizer>,
-        metrics: Arc<Metrics>,
-        max_body_bytes: usize,
-        request_timeout: Duration,
-        upload_rate: UploadRate,
-        tokens: AccessTokens,
-    ) -> AppState {
-        metrics.set_ready(false);
-        let (readiness, _) = watch::channel(Readiness::WarmingUp);
-        let AccessTokens { admin: admin_token, api: api_token } = tokens;
-        AppState { metrics, max_body_bytes, request_timeout, upload_rate, admin_token, api_token, service, readiness }
-    }
-
-    /// Re-reads the repository's readiness (after warm-up, and after every reload).
-    pub fn refresh_readiness(&self) {
-        let ready = self.service.repository().is_ready();
-        let changed = self.readiness.send_if_modified(|r| {
-            let next = match *r {
-                Readiness::ShuttingDown => Readiness::ShuttingDown,
-                _ if ready => Readiness::Ready,
-                _ => Readiness::WarmingUp,
-            };
-            let changed = next != *r;
-            *r = next;
-            changed
-        });
-        if changed {
-            self.metrics.set_ready(self.readiness() == Readiness::Ready);
-        }
-    }
-
-    /// From now on new requests are refused and probes say so; accepted ones finish.
-    pub fn begin_shutdown(&self) {
-        self.readiness.send_replace(Readiness::ShuttingDown);
-        self.metrics.set_ready(false);
-    }
-
-    pub fn readiness(&self) -> Readiness {
-        *self.readiness.borrow()
-    }
-
-    /// Follows readiness changes (the gRPC health service does).
-    pub fn watch_readiness(&self) -> watch::Receiver<Readiness> {
-        self.readiness.subscribe()
-    }
-
-    /// The service, unless shutting down. Each scene says itself whether it is ready.
-    pub fn service(&self) -> Result<&Arc<Relocalizer>, ServiceError> {
-        match self.readiness() {
-            Readiness::ShuttingDown => Err(ServiceError::ShuttingDown),
-            _ => Ok(&self.service),
-        }
-    }
-
-    /// The service whatever the readiness (listing models, draining at shutdown).
-    pub fn running_service(&self) -> &Arc<Relocalizer> {
-        &self.service
-    }
-
-    pub fn repository(&self) -> &Arc<Repository> {
-        self.service.repository()
-    }
-}

@@ -20,9 +20,10 @@ use tonic::{Code, Request, Response, Status, Streaming};
 use crate::api::connections::{self, ConnectionDraining, ConnectionLimits, Protocols};
 use crate::confidence::Confidence;
 use crate::engine::model::ModelSpec;
-use crate::engine::repository::{RouteError, SceneModel, SceneStatus};
+use crate::scenes::repository::{RouteError, SceneModel, SceneStatus};
 use crate::metrics::{GaugeGuard, Protocol, NO_SCENE};
-use crate::service::{AppState, Readiness, Relocalization, ServiceError, Upload};
+use crate::api::state::{AppState, Readiness};
+use crate::service::{ErrorKind, Relocalization, ServiceError, Upload};
 
 pub mod pb {
     tonic::include_proto!("effloc.v1");
@@ -38,19 +39,15 @@ const STREAM_CONCURRENCY: usize = 8;
 const MESSAGE_OVERHEAD: usize = 64 * 1024;
 
 /// The gRPC status code of each service error.
-fn status_code(error: &ServiceError) -> Code {
-    match error {
-        ServiceError::NotReady
-        | ServiceError::ShuttingDown
-        | ServiceError::Overloaded { .. }
-        | ServiceError::OverBudget(_)
-        | ServiceError::Route(RouteError::Loading { .. } | RouteError::Failed { .. } | RouteError::NoRoom { .. }) => {
-            Code::Unavailable
+impl From<ErrorKind> for Code {
+    fn from(kind: ErrorKind) -> Code {
+        match kind {
+            ErrorKind::Unavailable => Code::Unavailable,
+            ErrorKind::DeadlineExceeded => Code::DeadlineExceeded,
+            ErrorKind::NotFound => Code::NotFound,
+            ErrorKind::BadImage | ErrorKind::Unprocessable => Code::InvalidArgument,
+            ErrorKind::Internal => Code::Internal,
         }
-        ServiceError::Route(RouteError::UnknownScene { .. } | RouteError::NoDefaultScene { .. }) => Code::NotFound,
-        ServiceError::DeadlineExceeded { .. } => Code::DeadlineExceeded,
-        ServiceError::Inference(_) => Code::Internal,
-        ServiceError::Image(_) | ServiceError::OutOfScene { .. } => Code::InvalidArgument,
     }
 }
 
@@ -63,7 +60,7 @@ struct FrameFailure {
 
 impl From<ServiceError> for FrameFailure {
     fn from(error: ServiceError) -> Self {
-        FrameFailure { code: status_code(&error), reason: error.reason(), message: error.to_string() }
+        FrameFailure { code: error.kind().into(), reason: error.reason(), message: error.to_string() }
     }
 }
 

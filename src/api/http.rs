@@ -17,11 +17,11 @@ use serde_json::json;
 use crate::api::auth::AuthError;
 use crate::api::upload_rate;
 use crate::confidence::Confidence;
-use crate::engine::repository::{ReloadError, RouteError, SceneModel, SceneStatus};
-use crate::image::preprocess::PreprocessError;
+use crate::scenes::repository::{ReloadError, RouteError, SceneModel, SceneStatus};
 use crate::metrics::{GaugeGuard, Protocol, NO_SCENE};
 use crate::pose::{Pose, Quaternion};
-use crate::service::{AppState, Readiness, Relocalization, Relocalizer, ServiceError, Timing, Upload};
+use crate::api::state::{AppState, Readiness};
+use crate::service::{ErrorKind, Relocalization, Relocalizer, ServiceError, Timing, Upload};
 
 pub const OPENAPI_YAML: &str = include_str!("../../openapi.yaml");
 /// Seconds a client should wait before retrying an overloaded or warming server.
@@ -54,27 +54,22 @@ impl ApiError {
     }
 }
 
+impl From<ErrorKind> for StatusCode {
+    fn from(kind: ErrorKind) -> StatusCode {
+        match kind {
+            // A request that ran out of time may succeed on a retry: 503 with Retry-After.
+            ErrorKind::Unavailable | ErrorKind::DeadlineExceeded => StatusCode::SERVICE_UNAVAILABLE,
+            ErrorKind::NotFound => StatusCode::NOT_FOUND,
+            ErrorKind::BadImage => StatusCode::BAD_REQUEST,
+            ErrorKind::Unprocessable => StatusCode::UNPROCESSABLE_ENTITY,
+            ErrorKind::Internal => StatusCode::INTERNAL_SERVER_ERROR,
+        }
+    }
+}
+
 impl From<ServiceError> for ApiError {
     fn from(error: ServiceError) -> ApiError {
-        let status = match &error {
-            ServiceError::NotReady
-            | ServiceError::ShuttingDown
-            | ServiceError::Overloaded { .. }
-            | ServiceError::OverBudget(_)
-            | ServiceError::Route(RouteError::Loading { .. } | RouteError::Failed { .. } | RouteError::NoRoom { .. })
-            | ServiceError::DeadlineExceeded { .. } => StatusCode::SERVICE_UNAVAILABLE,
-            ServiceError::Route(RouteError::UnknownScene { .. } | RouteError::NoDefaultScene { .. }) => {
-                StatusCode::NOT_FOUND
-            }
-            ServiceError::Inference(_) => StatusCode::INTERNAL_SERVER_ERROR,
-            ServiceError::Image(
-                PreprocessError::TooSmall { .. }
-                | PreprocessError::TooManyPixels { .. }
-                | PreprocessError::Elongated { .. },
-            )
-            | ServiceError::OutOfScene { .. } => StatusCode::UNPROCESSABLE_ENTITY,
-            ServiceError::Image(_) => StatusCode::BAD_REQUEST,
-        };
+        let status = StatusCode::from(error.kind());
         let scenes = match &error {
             ServiceError::Route(RouteError::UnknownScene { known, .. } | RouteError::NoDefaultScene { known }) => {
                 Some(known.clone())

@@ -1,8 +1,9 @@
 //! The front ends: HTTP (axum, openapi.yaml) and gRPC (tonic, proto/effloc.proto),
-//! both over the same [`crate::service::AppState`].
+//! both over the same [`state::AppState`].
 
 pub mod auth;
 pub mod connections;
 pub mod grpc;
 pub mod http;
+pub mod state;
 pub mod upload_rate;

@@ -10,7 +10,7 @@
 use base64::Engine as _;
 use serde::Deserialize;
 
-use crate::engine::onnx_metadata::{split_off, MetadataError};
+use crate::onnx_metadata::{split_off, MetadataError};
 
 /// Keys of the index in the model's metadata (all of them start with this).
 pub const KEY_PREFIX: &str = "effloc.index";

@@ -10,7 +10,7 @@ use ort::session::Session;
 use ort::value::{TensorElementType, TensorRef, ValueType};
 use serde::Serialize;
 
-use crate::engine::onnx_metadata::split_off;
+use crate::onnx_metadata::split_off;
 use crate::engine::shared_run::{self, RunNames};
 use crate::pose::TranslationStats;
 

@@ -8,7 +8,6 @@
 
 use std::time::{Duration, Instant};
 
-use crate::engine::model::ModelSpec;
 use crate::image::decode::{decode_cost, decode_rgb, DecodeError, ImageLimits, JpegScaling};
 use crate::image::exif;
 use crate::image::resample::{resize_crop, Rgb};
@@ -20,6 +19,16 @@ pub type PreprocessError = DecodeError;
 pub struct PreprocessTiming {
     pub decode: Duration,
     pub transform: Duration,
+}
+
+/// What a model's metadata says of its input: the sizes and the channel statistics.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PreprocessSpec {
+    /// Shorter-side resize before the centre crop.
+    pub resize: u32,
+    pub crop: u32,
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
 }
 
 /// The preprocessing of one model: sizes and statistics from its metadata.
@@ -37,7 +46,7 @@ pub struct Preprocessor {
 
 impl Preprocessor {
     /// The exact pipeline: decoded pixels identical to Pillow's.
-    pub fn new(spec: &ModelSpec, limits: ImageLimits) -> Preprocessor {
+    pub fn new(spec: PreprocessSpec, limits: ImageLimits) -> Preprocessor {
         Preprocessor {
             resize: spec.resize,
             crop: spec.crop,

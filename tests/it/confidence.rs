@@ -4,7 +4,7 @@
 //! computed in Python), over HTTP and gRPC; a frame of elsewhere is refused 422 /
 //! INVALID_ARGUMENT when asked; a model without an index answers without one.
 
-mod common;
+use crate::common;
 
 use common::{fixture, fixtures, metric, openapi_validator, post_fixture, Server};
 use effloc::api::grpc::pb::relocalizer_client::RelocalizerClient;

@@ -3,7 +3,7 @@
 //! removal, and fairness between a saturated scene and a quiet one. Real processes,
 //! real sockets, real ONNX files (the tiny fixture with its scene metadata rewritten).
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use common::{fixture, fixtures, metric, model_with_metadata, openapi_validator, scratch_dir, Server};
 use effloc::api::grpc::pb::relocalizer_client::RelocalizerClient;
 use effloc::api::grpc::pb::{GetModelRequest, ListModelsRequest, RelocalizeRequest};
-use effloc::engine::repository::version_of;
+use effloc::scenes::repository::version_of;
 use reqwest::Client;
 use serde_json::Value;
 use tonic::Code;
@@ -603,7 +603,7 @@ async fn two_hundred_scenes_share_a_cap_of_twenty() {
         let replace = [("effloc.scene", scene.as_str()), ("effloc.translation_mean", mean.as_str())];
         model_with_metadata(&source, &dir.join(format!("{scene}.onnx")), &replace);
     }
-    let cost = |path: PathBuf| effloc::engine::residency::expected_bytes(std::fs::metadata(path).unwrap().len());
+    let cost = |path: PathBuf| effloc::scenes::residency::expected_bytes(std::fs::metadata(path).unwrap().len());
     let (tiny_cost, int8_cost) = (cost(dir.join("s000.onnx")), cost(dir.join(format!("{}.onnx", scene_of(TINY)))));
     let cap = 2 * int8_cost + 18 * tiny_cost;
     let server = serve(&[

@@ -1,7 +1,7 @@
 //! The gRPC API against a real `effloc serve`, with a tonic client generated from
 //! proto/effloc.proto.
 
-mod common;
+use crate::common;
 
 use common::{fixture, grey_png, metric, Server};
 use effloc::api::grpc::pb::relocalizer_client::RelocalizerClient;
@@ -277,7 +277,7 @@ async fn metrics_have_a_protocol_dimension_and_pass_promtool() {
         .send()
         .await;
     let text = reqwest::get(server.url("/metrics")).await.unwrap().text().await.unwrap();
-    let version = effloc::engine::repository::version_of(&std::fs::read(common::fixtures().join("tiny.onnx")).unwrap());
+    let version = effloc::scenes::repository::version_of(&std::fs::read(common::fixtures().join("tiny.onnx")).unwrap());
     let model_info = format!(
         r#"effloc_model_info{{name="effloc-tiny-fixture",precision="fp32",scene="fixture",trained="false",variant="tiny",version="{version}"}} 1"#
     );

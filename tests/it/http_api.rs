@@ -1,6 +1,6 @@
 //! The HTTP API against a real `effloc serve` on loopback, with the tiny fixture model.
 
-mod common;
+use crate::common;
 
 use std::time::Duration;
 

@@ -3,7 +3,7 @@
 //! port, gRPC) silent connections, advertised limits, half-sent messages, idle and
 //! old connections.
 
-mod common;
+use crate::common;
 
 use std::time::{Duration, Instant};
 

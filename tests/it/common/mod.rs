@@ -1,6 +1,5 @@
 //! A real `effloc serve` process on ephemeral loopback ports, for the integration
 //! tests, plus the fixtures' golden outputs.
-#![allow(dead_code)]
 
 use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
@@ -137,10 +136,6 @@ impl Server {
         panic!("server never became ready; logs:\n{}", self.logs().join("\n"));
     }
 
-    pub fn pid(&self) -> u32 {
-        self.child.id()
-    }
-
     /// (VmRSS, VmHWM) of the server process, in bytes.
     pub fn memory(&self) -> (u64, u64) {
         let status = std::fs::read_to_string(format!("/proc/{}/status", self.child.id())).expect("/proc status");
@@ -242,7 +237,7 @@ fn crc32(bytes: &[u8]) -> u32 {
 
 /// openapi.yaml as the binary serves it (and as committed).
 pub fn binary_openapi() -> &'static str {
-    include_str!("../../openapi.yaml")
+    include_str!("../../../openapi.yaml")
 }
 
 /// POSTs a fixture frame to the server's HTTP API; returns the JSON answer.
@@ -265,7 +260,7 @@ pub async fn post_fixture(server: &Server, file: &str) -> serde_json::Value {
 /// the repository tests, without PyTorch.
 pub fn model_with_metadata(source: &Path, target: &Path, replace: &[(&str, &str)]) {
     let bytes = std::fs::read(source).expect("read model");
-    let rewritten = effloc::engine::onnx_metadata::with_metadata(&bytes, replace).expect("rewrite metadata");
+    let rewritten = effloc::onnx_metadata::with_metadata(&bytes, replace).expect("rewrite metadata");
     std::fs::write(target, rewritten).expect("write model");
 }
 

@@ -3,7 +3,7 @@
 //! fixed set of mutations (truncations, flipped bytes, appended junk) of every image
 //! fixture. A panic fails the test; see fuzz/Cargo.toml to fuzz further.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 

@@ -2,7 +2,7 @@
 //! refused at once with 503 + Retry-After, smaller requests still get through, and the
 //! server's memory stays bounded by it under concurrent maximum-size uploads.
 
-mod common;
+use crate::common;
 
 use std::time::{Duration, Instant};
 

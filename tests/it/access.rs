@@ -1,7 +1,7 @@
 //! Who may do what: a second listen address for /metrics and the admin routes, and a
 //! bearer token on the relocalization API (HTTP and gRPC), against a real server.
 
-mod common;
+use crate::common;
 
 use common::{fixture, Server};
 use effloc::api::grpc::pb::relocalizer_client::RelocalizerClient;

@@ -2,8 +2,8 @@
 //! implementation of EffLoc against ONNX Runtime, the PyTorch golden outputs and a
 //! running server. Each check prints the measured difference.
 
-mod common;
-mod reference;
+use crate::common;
+use crate::reference;
 
 use std::path::Path;
 
@@ -12,6 +12,7 @@ use effloc::engine::model::{Engine, Threads};
 use effloc::image::decode::ImageLimits;
 use effloc::image::preprocess::Preprocessor;
 use effloc::pose::{Pose, TranslationStats};
+use effloc::scenes::repository::preprocessing;
 use reference::{batch, to_rows, BiasIndexing, EffLocReference};
 
 const TOLERANCE: f32 = 1e-4;
@@ -26,7 +27,7 @@ fn engine(model: &Path) -> Engine {
 
 /// The fixture frames through the server's own preprocessing.
 fn inputs(engine: &Engine, files: &[&str]) -> Vec<Vec<f32>> {
-    let pre = Preprocessor::new(engine.spec(), ImageLimits { max_pixels: u64::MAX, min_side: 1 });
+    let pre = Preprocessor::new(preprocessing(engine.spec()), ImageLimits { max_pixels: u64::MAX, min_side: 1 });
     files
         .iter()
         .map(|f| {

@@ -36,11 +36,11 @@ use crate::confidence::{IndexError, SceneIndex};
 use crate::engine::batcher::Runner;
 use crate::engine::model::{ModelSpec, OptimizedModel};
 use crate::engine::optimized_cache::{optimize_uncached, OptimizedCache, Provenance};
-use crate::engine::onnx_metadata::read_file_metadata;
-use crate::engine::residency::{self, Resident};
+use crate::onnx_metadata::read_file_metadata;
+use crate::scenes::residency::{self, Resident};
 use crate::image::decode::ImageLimits;
-use crate::image::preprocess::Preprocessor;
-use crate::metrics::Metrics;
+use crate::image::preprocess::{PreprocessSpec, Preprocessor};
+use crate::metrics::{Metrics, ModelLabels};
 
 /// Hex digits of the SHA-256 kept as the version name: unique enough to tell files apart.
 const VERSION_DIGITS: usize = 12;
@@ -383,7 +383,7 @@ impl Repository {
             held += cost;
             repository.log_loaded(&model, &path, started);
             repository.metrics.add_scene(&scene, model.queue_capacity);
-            repository.metrics.set_model(&model.spec, &model.version);
+            repository.metrics.set_model(model_labels(&model));
             repository.write().scenes.insert(scene, Slot::serving(path, cost, Arc::new(model), false));
         }
         repository.update_resident_metrics();
@@ -625,7 +625,7 @@ impl Repository {
                 Ok(model) if model.spec.scene == scene => {
                     self.log_loaded(&model, &path, started);
                     self.metrics.add_scene(&scene, model.queue_capacity);
-                    self.metrics.set_model(&model.spec, &model.version);
+                    self.metrics.set_model(model_labels(&model));
                     self.metrics.set_scene_ready(&scene, true);
                     self.metrics.loaded_on_request(true);
                     slot.serving = Some(Arc::new(model));
@@ -934,7 +934,7 @@ impl Repository {
         if previous_version.is_none() {
             self.metrics.add_scene(&scene, model.queue_capacity);
         }
-        self.metrics.set_model(&model.spec, &model.version);
+        self.metrics.set_model(model_labels(&model));
         self.metrics.set_scene_ready(&scene, true);
         self.metrics.reloaded(&scene, true);
         tracing::info!(%scene, version = %model.version, previous_version = previous_version.as_deref().unwrap_or("none"),
@@ -1070,7 +1070,7 @@ impl Repository {
         }
         Ok(Some(SceneModel {
             index: index.map(Arc::new),
-            preprocessor: Preprocessor::new(&spec, s.limits)
+            preprocessor: Preprocessor::new(preprocessing(&spec), s.limits)
                 .with_dct_scaling(s.dct_scaling)
                 .with_exif_orientation(s.apply_exif_orientation),
             spec,
@@ -1099,6 +1099,24 @@ impl Repository {
 
     fn write(&self) -> RwLockWriteGuard<'_, Inner> {
         self.inner.write().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+/// What the image pipeline needs of a model's metadata.
+pub fn preprocessing(spec: &ModelSpec) -> PreprocessSpec {
+    PreprocessSpec { resize: spec.resize, crop: spec.crop, mean: spec.mean, std: spec.std }
+}
+
+/// The labels a version's `effloc_model_info` series carries.
+fn model_labels<'a>(model: &'a SceneModel) -> ModelLabels<'a> {
+    let spec = &model.spec;
+    ModelLabels {
+        scene: &spec.scene,
+        name: &spec.name,
+        variant: &spec.variant,
+        trained: spec.trained,
+        precision: &spec.precision,
+        version: &model.version,
     }
 }
 

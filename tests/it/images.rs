@@ -3,7 +3,7 @@
 //! paletted and 16-bit PNGs), each against the Pillow + torchvision reference of
 //! `python -m effloc.image_fixtures`.
 
-mod common;
+use crate::common;
 
 use common::{angle_deg, Quat, Server};
 use reqwest::Client;

@@ -6,7 +6,6 @@
 //! preprocessing in the served path shows up as a difference. The structure (widths,
 //! depths, heads, key/value dims, q kernels, window sizes) is read off the tensors'
 //! names and shapes; the input size comes from the file's metadata.
-#![allow(dead_code)]
 
 use std::collections::HashMap;
 use std::path::Path;
