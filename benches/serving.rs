@@ -527,8 +527,10 @@ fn loads(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String {
         let _ = std::fs::remove_dir_all(cache);
     };
     // (label, binary, whether the cache is emptied before each start)
-    let mut configs: Vec<(&str, &Path, Option<bool>)> =
-        vec![("this build, first load (empty cache)", effloc, Some(true)), ("this build, loaded again (cache)", effloc, Some(false))];
+    let mut configs: Vec<(&str, &Path, Option<bool>)> = vec![
+        ("this build, first load (empty cache)", effloc, Some(true)),
+        ("this build, loaded again (cache)", effloc, Some(false)),
+    ];
     if let Some(baseline) = baseline {
         configs.push(("baseline", baseline, None));
     }
@@ -593,7 +595,8 @@ fn loads(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String {
         if empty {
             empty_cache();
         }
-        let server = start_repository(effloc, &repositories[1].1, &["--preload", "none", "--optimized-cache", cache_arg]);
+        let server =
+            start_repository(effloc, &repositories[1].1, &["--preload", "none", "--optimized-cache", cache_arg]);
         wait_for(EFFLOC_ADDR, "/readyz", "effloc --models --preload none");
         let (mut cold, mut load) = (Vec::new(), Vec::new());
         // Several scenes and no --default-scene: none is loaded at start-up.

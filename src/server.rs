@@ -13,17 +13,17 @@ use tokio_util::sync::CancellationToken;
 
 use crate::api::auth::BearerToken;
 use crate::api::connections::{self, ConnectionLimits, Http2Limits, Protocols};
+use crate::api::state::{AccessTokens, AppState};
 use crate::api::upload_rate::UploadRate;
 use crate::api::{grpc, http};
 use crate::cli::{EngineArgs, ExifOrientation, JpegDecoding, PoseSource, ServeArgs};
 use crate::engine::batcher::BatchConfig;
 use crate::engine::optimized_cache::{self, OptimizedCache};
-use crate::scenes::repository::{LoadSettings, Repository, Source};
 use crate::engine::runtime;
 use crate::image::decode::ImageLimits;
 use crate::memory;
 use crate::metrics::Metrics;
-use crate::api::state::{AccessTokens, AppState};
+use crate::scenes::repository::{LoadSettings, Repository, Source};
 use crate::service::{Relocalizer, ServiceConfig};
 
 /// Checks the flags and loads every scene (sessions built, not warmed). Blocking.

@@ -11,12 +11,12 @@ use tokio::sync::oneshot;
 
 use crate::confidence::{score, Confidence, SceneIndex};
 use crate::engine::batcher::{BatchConfig, Batcher, InferenceError, Job};
-use crate::scenes::repository::{Acquired, Repository, RouteError, SceneModel};
 use crate::fair_gate::FairGate;
 use crate::image::preprocess::PreprocessError;
 use crate::memory::{ByteBudget, OverBudget, Reservation};
 use crate::metrics::{GaugeGuard, Metrics};
 use crate::pose::Pose;
+use crate::scenes::repository::{Acquired, Repository, RouteError, SceneModel};
 
 #[derive(Debug, Clone, Copy)]
 pub struct ServiceConfig {
@@ -96,11 +96,13 @@ impl ServiceError {
             ServiceError::Route(RouteError::UnknownScene { .. } | RouteError::NoDefaultScene { .. }) => {
                 ErrorKind::NotFound
             }
-            ServiceError::Image(PreprocessError::Empty | PreprocessError::UnsupportedFormat | PreprocessError::Undecodable(_)) => {
-                ErrorKind::BadImage
-            }
             ServiceError::Image(
-                PreprocessError::TooSmall { .. } | PreprocessError::TooManyPixels { .. } | PreprocessError::Elongated { .. },
+                PreprocessError::Empty | PreprocessError::UnsupportedFormat | PreprocessError::Undecodable(_),
+            ) => ErrorKind::BadImage,
+            ServiceError::Image(
+                PreprocessError::TooSmall { .. }
+                | PreprocessError::TooManyPixels { .. }
+                | PreprocessError::Elongated { .. },
             )
             | ServiceError::OutOfScene { .. } => ErrorKind::Unprocessable,
             ServiceError::Inference(_) => ErrorKind::Internal,
@@ -389,4 +391,3 @@ impl Relocalizer {
         self.batcher.shutdown();
     }
 }
-

@@ -18,11 +18,11 @@ use tonic::service::Routes;
 use tonic::{Code, Request, Response, Status, Streaming};
 
 use crate::api::connections::{self, ConnectionDraining, ConnectionLimits, Protocols};
+use crate::api::state::{AppState, Readiness};
 use crate::confidence::Confidence;
 use crate::engine::model::ModelSpec;
-use crate::scenes::repository::{RouteError, SceneModel, SceneStatus};
 use crate::metrics::{GaugeGuard, Protocol, NO_SCENE};
-use crate::api::state::{AppState, Readiness};
+use crate::scenes::repository::{RouteError, SceneModel, SceneStatus};
 use crate::service::{ErrorKind, Relocalization, ServiceError, Upload};
 
 pub mod pb {

@@ -15,12 +15,12 @@ use serde::Serialize;
 use serde_json::json;
 
 use crate::api::auth::AuthError;
+use crate::api::state::{AppState, Readiness};
 use crate::api::upload_rate;
 use crate::confidence::Confidence;
-use crate::scenes::repository::{ReloadError, RouteError, SceneModel, SceneStatus};
 use crate::metrics::{GaugeGuard, Protocol, NO_SCENE};
 use crate::pose::{Pose, Quaternion};
-use crate::api::state::{AppState, Readiness};
+use crate::scenes::repository::{ReloadError, RouteError, SceneModel, SceneStatus};
 use crate::service::{ErrorKind, Relocalization, Relocalizer, ServiceError, Timing, Upload};
 
 pub const OPENAPI_YAML: &str = include_str!("../../openapi.yaml");

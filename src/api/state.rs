@@ -10,8 +10,8 @@ use tokio::sync::watch;
 
 use crate::api::auth::BearerToken;
 use crate::api::upload_rate::UploadRate;
-use crate::scenes::repository::Repository;
 use crate::metrics::Metrics;
+use crate::scenes::repository::Repository;
 use crate::service::{Relocalizer, ServiceError};
 
 /// Who may call what: the admin routes' token and the relocalization API's.

@@ -10,8 +10,8 @@ use ort::session::Session;
 use ort::value::{TensorElementType, TensorRef, ValueType};
 use serde::Serialize;
 
-use crate::onnx_metadata::split_off;
 use crate::engine::shared_run::{self, RunNames};
+use crate::onnx_metadata::split_off;
 use crate::pose::TranslationStats;
 
 /// Number of values per image in the network's output: [t_norm (3), log q (3)].

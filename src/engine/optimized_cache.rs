@@ -170,8 +170,11 @@ impl OptimizedCache {
             .filter_map(|e| {
                 let name = e.file_name().to_string_lossy().into_owned();
                 let meta = e.metadata().ok()?;
-                (name.ends_with(ENTRY_SUFFIX) && !name.starts_with('.') && meta.is_file())
-                    .then(|| Entry { name, bytes: meta.len(), used: meta.modified().unwrap_or(SystemTime::UNIX_EPOCH) })
+                (name.ends_with(ENTRY_SUFFIX) && !name.starts_with('.') && meta.is_file()).then(|| Entry {
+                    name,
+                    bytes: meta.len(),
+                    used: meta.modified().unwrap_or(SystemTime::UNIX_EPOCH),
+                })
             })
             .collect();
         for name in entries_to_remove(entries, max_bytes, keep) {

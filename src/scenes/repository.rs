@@ -36,11 +36,11 @@ use crate::confidence::{IndexError, SceneIndex};
 use crate::engine::batcher::Runner;
 use crate::engine::model::{ModelSpec, OptimizedModel};
 use crate::engine::optimized_cache::{optimize_uncached, OptimizedCache, Provenance};
-use crate::onnx_metadata::read_file_metadata;
-use crate::scenes::residency::{self, Resident};
 use crate::image::decode::ImageLimits;
 use crate::image::preprocess::{PreprocessSpec, Preprocessor};
 use crate::metrics::{Metrics, ModelLabels};
+use crate::onnx_metadata::read_file_metadata;
+use crate::scenes::residency::{self, Resident};
 
 /// Hex digits of the SHA-256 kept as the version name: unique enough to tell files apart.
 const VERSION_DIGITS: usize = 12;

@@ -399,7 +399,8 @@ async fn a_scene_loaded_again_reads_its_optimised_model_from_the_cache() {
             server.wait_ready().await;
             let mut poses = Vec::new();
             for scene in ["a", "b"] {
-                let (status, body) = relocalize(&client, &server, &format!("/v1/scenes/{scene}/relocalize"), FRAMES[0]).await;
+                let (status, body) =
+                    relocalize(&client, &server, &format!("/v1/scenes/{scene}/relocalize"), FRAMES[0]).await;
                 assert_eq!(status, 200, "{body}");
                 poses.push((body["position"].clone(), body["orientation"].clone()));
             }
