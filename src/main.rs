@@ -6,7 +6,7 @@ use clap::Parser;
 use effloc::cli::{BenchArgs, Cli, Command, InspectArgs, LogFormat, PredictArgs};
 use effloc::engine::model::{Engine, Threads};
 use effloc::engine::runtime::{self, SharedPool};
-use effloc::metrics::Metrics;
+use effloc::metrics::{Metrics, Protocol};
 use effloc::service::{Relocalizer, Upload};
 use effloc::{bench, server};
 use tracing_subscriber::EnvFilter;
@@ -83,7 +83,7 @@ async fn predict(args: PredictArgs) -> anyhow::Result<()> {
             tokio::spawn(async move {
                 let bytes = tokio::fs::read(&path).await.with_context(|| format!("cannot read {}", path.display()))?;
                 let result = service
-                    .relocalize(scene.as_deref(), Upload::unbudgeted(bytes.into()))
+                    .relocalize(Protocol::Local, scene.as_deref(), Upload::unbudgeted(bytes.into()))
                     .await
                     .with_context(|| path.display().to_string())?;
                 anyhow::Ok(serde_json::json!({

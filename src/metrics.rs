@@ -30,6 +30,8 @@ pub struct ModelLabels<'a> {
 pub enum Protocol {
     Http,
     Grpc,
+    /// The one-shot `effloc relocalize` command (no server; its metrics are never scraped).
+    Local,
 }
 
 impl Protocol {
@@ -37,6 +39,7 @@ impl Protocol {
         match self {
             Protocol::Http => "http",
             Protocol::Grpc => "grpc",
+            Protocol::Local => "local",
         }
     }
 }

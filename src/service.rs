@@ -14,7 +14,7 @@ use crate::engine::batcher::{BatchConfig, Batcher, InferenceError, Job};
 use crate::fair_gate::FairGate;
 use crate::image::preprocess::PreprocessError;
 use crate::memory::{ByteBudget, OverBudget, Reservation};
-use crate::metrics::{GaugeGuard, Metrics};
+use crate::metrics::{GaugeGuard, Metrics, Protocol};
 use crate::pose::Pose;
 use crate::scenes::repository::{Acquired, Repository, RouteError, SceneModel};
 
@@ -178,13 +178,36 @@ impl Upload {
 }
 
 /// A request admitted to its scene: the model version that will answer it and its
-/// place in that scene's queue (--queue-capacity), given back when dropped.
+/// place in that scene's queue (--queue-capacity), given back when dropped, and the
+/// front end's in-flight gauge, raised until then.
 pub struct Admission {
     model: Arc<SceneModel>,
     /// How long it waited for its scene to load (zero when resident).
     load: Duration,
     _permit: tokio::sync::OwnedSemaphorePermit,
     _counted: GaugeGuard,
+    _in_flight: GaugeGuard,
+}
+
+impl Admission {
+    /// The scene it was admitted to (the metrics' `scene` label).
+    pub fn scene(&self) -> &str {
+        &self.model.spec.scene
+    }
+}
+
+/// Why a request was not admitted, and the scene it named when that is a known one
+/// (so a refusal is still counted under its scene).
+#[derive(Debug)]
+pub struct Refusal {
+    pub scene: Option<String>,
+    pub error: ServiceError,
+}
+
+impl From<Refusal> for ServiceError {
+    fn from(refusal: Refusal) -> ServiceError {
+        refusal.error
+    }
 }
 
 /// The pipeline over every scene: the repository routes, the batcher's workers and
@@ -228,31 +251,44 @@ impl Relocalizer {
     }
 
     /// One image in, one pose out, from `scene`'s model (`None`: the default scene).
-    pub async fn relocalize(&self, scene: Option<&str>, image: Upload) -> Result<Relocalization, ServiceError> {
-        let admission = self.admit(scene).await?;
+    pub async fn relocalize(
+        &self,
+        protocol: Protocol,
+        scene: Option<&str>,
+        image: Upload,
+    ) -> Result<Relocalization, ServiceError> {
+        let admission = self.admit(protocol, scene).await?;
         self.relocalize_admitted(admission, image).await
     }
 
-    /// Routes to `scene`'s model and takes a place in its queue, or says why not: what a
-    /// front end does before it reads an upload, so a full scene refuses it unread. A
-    /// scene not resident is loaded first; that wait is bounded by the request timeout
-    /// (past it, 503 `not_ready`: the load goes on and a retry finds the scene) and
-    /// reported apart, as `load_ms`.
-    pub async fn admit(&self, scene: Option<&str>) -> Result<Admission, ServiceError> {
-        let acquire = self.repository.acquire(scene);
+    /// A request's first step, the same for both front ends, before either reads an
+    /// upload: the scene resolved once (`None`: the default scene), the front end's
+    /// in-flight gauge raised, the version that will answer, and a place in its queue;
+    /// or why not (a full scene refuses the upload unread). A scene not resident is
+    /// loaded first; that wait is bounded by the request timeout (past it, 503
+    /// `not_ready`: the load goes on and a retry finds the scene) and reported apart,
+    /// as `load_ms`.
+    pub async fn admit(&self, protocol: Protocol, scene: Option<&str>) -> Result<Admission, Refusal> {
+        let in_flight = GaugeGuard::new(self.metrics.in_flight(protocol));
+        let name = self.repository.scene_name(scene).map_err(|e| Refusal { scene: None, error: e.into() })?;
+        let refused = |error: ServiceError| Refusal { scene: Some(name.clone()), error };
+        let acquire = self.repository.acquire(&name);
         let Acquired { model, cold_wait } = match tokio::time::timeout(self.config.request_timeout, acquire).await {
-            Ok(acquired) => acquired?,
-            Err(_) => {
-                let scene = self.repository.scene_name(scene)?;
-                return Err(ServiceError::Route(RouteError::Loading { scene }));
-            }
+            Ok(acquired) => acquired.map_err(|e| refused(e.into()))?,
+            Err(_) => return Err(refused(ServiceError::Route(RouteError::Loading { scene: name.clone() }))),
         };
-        let permit = model.admission.clone().try_acquire_owned().map_err(|_| ServiceError::Overloaded {
-            scene: model.spec.scene.clone(),
-            capacity: model.queue_capacity,
-        })?;
-        let counted = GaugeGuard::new(self.metrics.admitted(&model.spec.scene));
-        Ok(Admission { model, load: cold_wait.unwrap_or_default(), _permit: permit, _counted: counted })
+        let permit =
+            model.admission.clone().try_acquire_owned().map_err(|_| {
+                refused(ServiceError::Overloaded { scene: name.clone(), capacity: model.queue_capacity })
+            })?;
+        let counted = GaugeGuard::new(self.metrics.admitted(&name));
+        Ok(Admission {
+            model,
+            load: cold_wait.unwrap_or_default(),
+            _permit: permit,
+            _counted: counted,
+            _in_flight: in_flight,
+        })
     }
 
     /// The pipeline for an admitted request. Dropping the future (client gone) gives

@@ -21,9 +21,9 @@ use crate::api::connections::{self, ConnectionDraining, ConnectionLimits, Protoc
 use crate::api::state::{AppState, Readiness};
 use crate::confidence::Confidence;
 use crate::engine::model::ModelSpec;
-use crate::metrics::{GaugeGuard, Protocol, NO_SCENE};
+use crate::metrics::{Protocol, NO_SCENE};
 use crate::scenes::repository::{RouteError, SceneModel, SceneStatus};
-use crate::service::{ErrorKind, Relocalization, ServiceError, Upload};
+use crate::service::{ErrorKind, Refusal, Relocalization, ServiceError, Upload};
 
 pub mod pb {
     tonic::include_proto!("effloc.v1");
@@ -82,33 +82,49 @@ impl RelocalizerService {
     ) -> Result<pb::RelocalizeResponse, FrameFailure> {
         let started = Instant::now();
         let scene = (!request.scene.is_empty()).then_some(request.scene.as_str());
-        // The scene label only names a loaded scene.
-        let served = self.state.repository().scene_name(scene).ok();
-        let result = self.run_frame(scene, request.image.into()).await;
+        let (served, result) = self.run_frame(scene, request.image.into()).await;
         let code = match &result {
             Ok(_) => Code::Ok,
             Err(f) => f.code,
         };
         let elapsed = matches!(code, Code::Ok).then(|| started.elapsed());
+        // The scene label only names a known scene.
         let label = served.as_deref().unwrap_or(NO_SCENE);
         self.state.metrics.observe_request(Protocol::Grpc, endpoint, code_label(code), label, elapsed);
         let relocalization = result?;
         Ok(to_response(request.frame_id, &relocalization))
     }
 
-    async fn run_frame(&self, scene: Option<&str>, image: Bytes) -> Result<Relocalization, FrameFailure> {
-        let service = self.state.service()?.clone();
-        let _in_flight = GaugeGuard::new(self.state.metrics.in_flight(Protocol::Grpc));
+    /// The frame's answer, and the scene it was for when that is a known one.
+    async fn run_frame(
+        &self,
+        scene: Option<&str>,
+        image: Bytes,
+    ) -> (Option<String>, Result<Relocalization, FrameFailure>) {
+        let service = match self.state.service() {
+            Ok(service) => service.clone(),
+            Err(error) => return (None, Err(error.into())),
+        };
+        let admission = match service.admit(Protocol::Grpc, scene).await {
+            Ok(admission) => admission,
+            Err(Refusal { scene, error }) => return (scene, Err(error.into())),
+        };
+        let served = Some(admission.scene().to_string());
         if image.len() > self.state.max_body_bytes {
-            return Err(FrameFailure {
+            let failure = FrameFailure {
                 code: Code::ResourceExhausted,
                 reason: "body_too_large",
                 message: format!("image is {} bytes, over the limit of {}", image.len(), self.state.max_body_bytes),
-            });
+            };
+            return (served, Err(failure));
         }
         // tonic has read the message already: count it from here on.
-        let message = service.budget().try_reserve(image.len()).map_err(ServiceError::from)?;
-        Ok(service.relocalize(scene, Upload::new(image, message)).await?)
+        let message = match service.budget().try_reserve(image.len()) {
+            Ok(message) => message,
+            Err(error) => return (served, Err(ServiceError::from(error).into())),
+        };
+        let answer = service.relocalize_admitted(admission, Upload::new(image, message)).await;
+        (served, answer.map_err(FrameFailure::from))
     }
 }
 

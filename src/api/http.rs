@@ -18,10 +18,10 @@ use crate::api::auth::AuthError;
 use crate::api::state::{AppState, Readiness};
 use crate::api::upload_rate;
 use crate::confidence::Confidence;
-use crate::metrics::{GaugeGuard, Protocol, NO_SCENE};
+use crate::metrics::{Protocol, NO_SCENE};
 use crate::pose::{Pose, Quaternion};
 use crate::scenes::repository::{ReloadError, RouteError, SceneModel, SceneStatus};
-use crate::service::{ErrorKind, Relocalization, Relocalizer, ServiceError, Timing, Upload};
+use crate::service::{Admission, ErrorKind, Refusal, Relocalization, Relocalizer, ServiceError, Timing, Upload};
 
 pub const OPENAPI_YAML: &str = include_str!("../../openapi.yaml");
 /// Seconds a client should wait before retrying an overloaded or warming server.
@@ -270,13 +270,19 @@ async fn relocalize(state: Arc<AppState>, scene: Option<String>, request: Reques
         Ok(service) => service.clone(),
         Err(error) => return Ok(closing_connection(ApiError::from(error).into_response())),
     };
-    // An unknown scene is refused before the upload is read (a loading or failed one
-    // by the admission that follows, before the upload too).
-    let served = match service.repository().scene_name(scene.as_deref()) {
-        Ok(scene) => ServedScene(scene),
-        Err(error) => return Ok(closing_connection(ApiError::from(ServiceError::from(error)).into_response())),
+    // Admitted before the upload is read: an unknown, loading or full scene refuses it unread.
+    let admission = match service.admit(Protocol::Http, scene.as_deref()).await {
+        Ok(admission) => admission,
+        Err(Refusal { scene, error }) => {
+            let mut response = closing_connection(ApiError::from(error).into_response());
+            if let Some(scene) = scene {
+                response.extensions_mut().insert(ServedScene(scene));
+            }
+            return Ok(response);
+        }
     };
-    let mut response = match relocalize_upload(&state, &service, scene.as_deref(), request).await {
+    let served = ServedScene(admission.scene().to_string());
+    let mut response = match relocalize_upload(&state, &service, admission, request).await {
         Ok(response) => response,
         Err(error) => error.into_response(),
     };
@@ -287,15 +293,9 @@ async fn relocalize(state: Arc<AppState>, scene: Option<String>, request: Reques
 async fn relocalize_upload(
     state: &Arc<AppState>,
     service: &Relocalizer,
-    scene: Option<&str>,
+    admission: Admission,
     request: Request,
 ) -> Result<Response, ApiError> {
-    let _in_flight = GaugeGuard::new(state.metrics.in_flight(Protocol::Http));
-    // A place in the scene's queue first: a full scene refuses the upload unread.
-    let admission = match service.admit(scene).await {
-        Ok(admission) => admission,
-        Err(error) => return Ok(closing_connection(ApiError::from(error).into_response())),
-    };
     // The body's bytes, reserved before it is read (its declared size, or the largest
     // allowed when it declares none): over the budget, 503 without reading it.
     let declared = request

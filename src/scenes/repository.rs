@@ -510,9 +510,9 @@ impl Repository {
         Ok(name)
     }
 
-    /// The version a request for `scene` (or the default scene) runs on; a scene not
+    /// The version a request for `scene` (a name `scene_name` gave) runs on; a scene not
     /// resident is loaded first, and this waits for it (the caller bounds the wait).
-    pub async fn acquire(self: &Arc<Self>, scene: Option<&str>) -> Result<Acquired, RouteError> {
+    pub async fn acquire(self: &Arc<Self>, scene: &str) -> Result<Acquired, RouteError> {
         let started = Instant::now();
         let mut cold = false;
         loop {
@@ -538,8 +538,8 @@ impl Repository {
 
     /// The warm version of the scene, or a load of it to wait for (started here if none
     /// is under way, after evicting what the cap needs), or why neither.
-    fn resident_or_load(self: &Arc<Self>, scene: Option<&str>) -> Result<Step, RouteError> {
-        let name = self.scene_name(scene)?;
+    fn resident_or_load(self: &Arc<Self>, scene: &str) -> Result<Step, RouteError> {
+        let name = scene.to_string();
         let check = |slot: &Slot| -> Option<Result<Step, RouteError>> {
             match (slot.state(), &slot.serving, &slot.loading) {
                 (SceneState::Ready, Some(model), _) => {
