@@ -1,0 +1,201 @@
+//! The folder watch: which model files there are (scan), what was last seen of each
+//! (stamps), and one pass that brings the scenes in line with them (sync): changed and
+//! added files loaded or listed on disk, scenes whose file is gone removed.
+
+use super::*;
+
+/// What was last seen of a file, so a poll reads only files that changed.
+#[derive(Clone, PartialEq)]
+pub(super) struct Stamp {
+    pub(super) modified: Option<SystemTime>,
+    pub(super) len: u64,
+}
+
+/// Whether a model file may be read: within `max_bytes`, and, in a model folder, not a
+/// link to somewhere outside it (a folder is what an operator grants; a symlink must not
+/// widen that to the whole file system). Links within the folder (Kubernetes' `..data`
+/// of a ConfigMap or Secret volume) are fine.
+pub(super) fn admissible(folder: Option<&Path>, path: &Path, max_bytes: u64) -> Result<(), String> {
+    if let Some(folder) = folder {
+        let (real_folder, real_file) = match (folder.canonicalize(), path.canonicalize()) {
+            (Ok(folder), Ok(file)) => (folder, file),
+            (Err(e), _) | (_, Err(e)) => return Err(e.to_string()),
+        };
+        if !real_file.starts_with(&real_folder) {
+            return Err(format!(
+                "it links to {}, outside the model folder {}; copy the file in instead",
+                real_file.display(),
+                real_folder.display()
+            ));
+        }
+    }
+    let len = std::fs::metadata(path).map_err(|e| e.to_string())?.len();
+    if len > max_bytes {
+        return Err(format!("{len} bytes, over --max-model-bytes ({max_bytes})"));
+    }
+    Ok(())
+}
+
+pub(super) fn stamp_of(path: &Path) -> std::io::Result<Stamp> {
+    let meta = std::fs::metadata(path)?;
+    Ok(Stamp { modified: meta.modified().ok(), len: meta.len() })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    pub(super) fn a_model_folder_admits_its_own_files_and_links_within_it_only() {
+        let root = std::env::temp_dir().join(format!("effloc-admissible-{}", std::process::id()));
+        let (folder, outside) = (root.join("scenes"), root.join("elsewhere"));
+        std::fs::create_dir_all(folder.join("..data")).unwrap();
+        std::fs::create_dir_all(&outside).unwrap();
+        std::fs::write(folder.join("lobby.onnx"), [0u8; 100]).unwrap();
+        std::fs::write(folder.join("..data/garage.onnx"), [0u8; 100]).unwrap();
+        std::fs::write(outside.join("secret.onnx"), [0u8; 100]).unwrap();
+        std::os::unix::fs::symlink(folder.join("..data/garage.onnx"), folder.join("garage.onnx")).unwrap();
+        std::os::unix::fs::symlink(outside.join("secret.onnx"), folder.join("escape.onnx")).unwrap();
+
+        assert_eq!(admissible(Some(&folder), &folder.join("lobby.onnx"), 1000), Ok(()));
+        assert_eq!(admissible(Some(&folder), &folder.join("garage.onnx"), 1000), Ok(()), "a link within the folder");
+        let escape = admissible(Some(&folder), &folder.join("escape.onnx"), 1000).unwrap_err();
+        assert!(escape.contains("outside the model folder"), "{escape}");
+        // A lone --model file may be anywhere; the size cap holds for both.
+        assert_eq!(admissible(None, &folder.join("escape.onnx"), 1000), Ok(()));
+        let big = admissible(None, &folder.join("lobby.onnx"), 99).unwrap_err();
+        assert_eq!(big, "100 bytes, over --max-model-bytes (99)");
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+}
+
+impl Repository {
+    /// One pass: loads changed and added files, removes scenes whose file is gone.
+    pub async fn sync(self: &Arc<Self>) {
+        let _one_at_a_time = self.syncing.lock().await;
+        let files = match self.scan() {
+            Ok(files) => files,
+            Err(message) => {
+                tracing::error!(%message, "cannot scan the models; nothing changes");
+                return;
+            }
+        };
+        let (changed, gone) = {
+            let inner = self.read();
+            let changed: Vec<(PathBuf, Stamp)> =
+                files.iter().filter(|(path, stamp)| inner.stamps.get(path) != Some(stamp)).cloned().collect();
+            let gone: Vec<PathBuf> =
+                inner.stamps.keys().filter(|path| !files.iter().any(|(p, _)| p == *path)).cloned().collect();
+            (changed, gone)
+        };
+        for path in gone {
+            self.remove_file(&path);
+        }
+        for (path, stamp) in changed {
+            let (resident, loading) = {
+                let inner = self.read();
+                let slot = inner.scenes.values().find(|slot| slot.path == path);
+                (slot.is_some_and(|s| s.serving.is_some()), slot.is_some_and(|s| s.loading.is_some()))
+            };
+            if loading {
+                continue; // its load on request reads the file; the next pass looks again
+            }
+            if resident || (self.settings.preload == Preload::All && self.fits(residency::expected_bytes(stamp.len))) {
+                let _ = self.load_and_swap(path, stamp).await;
+            } else {
+                self.note_on_disk(path, stamp).await;
+            }
+        }
+        self.update_resident_metrics();
+    }
+
+    /// A new or changed file whose scene is not resident: its scene is read from the
+    /// metadata and listed on disk (loaded on its first request); a file that says no
+    /// scene is listed failed, with the reason.
+    pub(super) async fn note_on_disk(self: &Arc<Self>, path: PathBuf, stamp: Stamp) {
+        let reader = self.clone();
+        let read_path = path.clone();
+        let named = tokio::task::spawn_blocking(move || reader.scene_of_file(&read_path).map(|(scene, _)| scene))
+            .await
+            .unwrap_or_else(|e| Err(format!("{}: the reading task failed: {e}", path.display())));
+        let cost = residency::expected_bytes(stamp.len);
+        let mut inner = self.write();
+        inner.stamps.insert(path.clone(), stamp);
+        let previous = inner.scenes.iter().find(|(_, slot)| slot.path == path).map(|(scene, _)| scene.clone());
+        let scene = match named {
+            Ok(scene) => scene,
+            Err(reason) => {
+                tracing::error!(path = %path.display(), %reason, "model file refused");
+                match previous.and_then(|scene| inner.scenes.get_mut(&scene)) {
+                    Some(slot) => slot.error = Some(reason),
+                    None => {
+                        inner.broken.insert(path, reason);
+                    }
+                }
+                return;
+            }
+        };
+        if let Some(other) = inner.scenes.get(&scene).filter(|slot| slot.path != path) {
+            let reason = format!(
+                "{}: scene `{scene}` is already served from {}; each scene needs one file",
+                path.display(),
+                other.path.display()
+            );
+            tracing::error!(path = %path.display(), %reason, "model file refused");
+            inner.broken.insert(path, reason);
+            return;
+        }
+        inner.broken.remove(&path);
+        if let Some(old) = previous.filter(|old| *old != scene) {
+            inner.scenes.remove(&old);
+            self.metrics.remove_scene(&old);
+            tracing::info!(scene = %old, path = %path.display(), new_scene = %scene, "scene renamed by its file");
+        }
+        if !inner.scenes.contains_key(&scene) {
+            tracing::info!(%scene, path = %path.display(), cost_mib = cost >> 20, "scene found: loads on its first request");
+        }
+        inner.scenes.insert(scene, Slot::on_disk(path, cost));
+    }
+
+    /// The file is gone: its scene goes (admitted requests finish on their version).
+    pub(super) fn remove_file(&self, path: &Path) {
+        let mut inner = self.write();
+        inner.stamps.remove(path);
+        inner.broken.remove(path);
+        if matches!(self.source, Source::File(_)) {
+            return;
+        }
+        let scene = inner.scenes.iter().find(|(_, slot)| slot.path == path).map(|(scene, _)| scene.clone());
+        if let Some(scene) = scene {
+            inner.scenes.remove(&scene);
+            self.metrics.remove_scene(&scene);
+            tracing::info!(%scene, path = %path.display(), "model file removed: scene removed");
+        }
+    }
+
+    /// The model files there are now, with their stamps.
+    pub(super) fn scan(&self) -> Result<Vec<(PathBuf, Stamp)>, String> {
+        match &self.source {
+            Source::File(path) => match stamp_of(path) {
+                Ok(stamp) => Ok(vec![(path.clone(), stamp)]),
+                // Start-up reports a missing file through the load; a poll keeps serving.
+                Err(_) if self.read().stamps.is_empty() => Ok(vec![(path.clone(), Stamp { modified: None, len: 0 })]),
+                Err(e) => Err(format!("{}: {e}", path.display())),
+            },
+            Source::Directory(folder) => {
+                let entries = std::fs::read_dir(folder).map_err(|e| e.to_string())?;
+                let mut files: Vec<(PathBuf, Stamp)> = entries
+                    .filter_map(Result::ok)
+                    .map(|entry| entry.path())
+                    .filter(|path| {
+                        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                        !name.starts_with('.') && name.ends_with(".onnx") && path.is_file()
+                    })
+                    .filter_map(|path| stamp_of(&path).ok().map(|stamp| (path, stamp)))
+                    .collect();
+                files.sort_by(|a, b| a.0.cmp(&b.0));
+                Ok(files)
+            }
+        }
+    }
+}

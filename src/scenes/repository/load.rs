@@ -1,0 +1,205 @@
+//! Loading a version: the file read once and checked, its optimised model (from the
+//! cache or made now), the sessions built from it, warmed up, and what it cost.
+
+use super::*;
+
+/// Hex digits of the SHA-256 kept as the version name: unique enough to tell files apart.
+const VERSION_DIGITS: usize = 12;
+
+/// Where a version's load spent its time (the log's `scene loaded` line).
+#[derive(Debug, Clone, Copy)]
+pub struct LoadTimings {
+    /// Where its optimised model came from.
+    pub source: Provenance,
+    /// Reading the file, checking it and splitting off the scene index.
+    pub read_ms: u64,
+    /// Optimising the graph, or reading it from the cache.
+    pub optimize_ms: u64,
+    /// Building the sessions from the optimised model.
+    pub sessions_ms: u64,
+    /// Warm-up inference (0 when it runs later, as at start-up).
+    pub warm_up_ms: u64,
+}
+
+pub(super) fn elapsed_ms(since: Instant) -> u64 {
+    since.elapsed().as_millis() as u64
+}
+
+/// What the image pipeline needs of a model's metadata.
+pub fn preprocessing(spec: &ModelSpec) -> PreprocessSpec {
+    PreprocessSpec { resize: spec.resize, crop: spec.crop, mean: spec.mean, std: spec.std }
+}
+
+/// The labels a version's `effloc_model_info` series carries.
+pub(super) fn model_labels<'a>(model: &'a SceneModel) -> ModelLabels<'a> {
+    let spec = &model.spec;
+    ModelLabels {
+        scene: &spec.scene,
+        name: &spec.name,
+        variant: &spec.variant,
+        trained: spec.trained,
+        precision: &spec.precision,
+        version: &model.version,
+    }
+}
+
+/// The version name of a model file's bytes.
+pub fn version_of(bytes: &[u8]) -> String {
+    let digest = Sha256::digest(bytes);
+    digest.iter().map(|b| format!("{b:02x}")).collect::<String>()[..VERSION_DIGITS].to_string()
+}
+
+/// This process's resident memory, from /proc (0 where there is none).
+pub fn resident_bytes() -> u64 {
+    let pages = std::fs::read_to_string("/proc/self/statm")
+        .ok()
+        .and_then(|s| s.split_whitespace().nth(1).and_then(|v| v.parse::<u64>().ok()))
+        .unwrap_or(0);
+    // SAFETY: sysconf has no preconditions.
+    let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) };
+    pages * u64::try_from(page).unwrap_or(4096)
+}
+
+impl Repository {
+    pub(super) fn log_loaded(&self, model: &SceneModel, path: &Path, started: Instant) {
+        tracing::info!(scene = %model.spec.scene, version = %model.version, path = %path.display(),
+                       name = %model.spec.name, variant = %model.spec.variant, precision = %model.spec.precision,
+                       input_size = model.spec.input_size, memory_mib = model.memory_bytes >> 20,
+                       lone_request_session = model.runner.has_lone_session(),
+                       optimized_model = model.timings.source.label(), read_ms = model.timings.read_ms,
+                       optimize_ms = model.timings.optimize_ms, sessions_ms = model.timings.sessions_ms,
+                       warm_up_ms = model.timings.warm_up_ms, elapsed_ms = elapsed_ms(started), "scene loaded");
+        if !model.spec.trained {
+            tracing::warn!(scene = %model.spec.scene,
+                "the model is NOT trained (seeded random weights): its poses are meaningless; \
+                 export a trained checkpoint with `python -m effloc.export --checkpoint ...`");
+        }
+    }
+
+    /// The scene a file serves, from its metadata alone. A file whose metadata does not
+    /// say is loaded whole instead: then the error is the load's own (which says what is
+    /// wrong with the file), or the model comes back with its scene. Blocking.
+    pub(super) fn scene_of_file(&self, path: &Path) -> Result<(String, Option<SceneModel>), String> {
+        let folder = match &self.source {
+            Source::Directory(folder) => Some(folder.as_path()),
+            Source::File(_) => None,
+        };
+        let named = admissible(folder, path, self.settings.max_model_bytes)
+            .ok()
+            .and_then(|()| read_file_metadata(path, crate::confidence::index::KEY_PREFIX).ok())
+            .and_then(|entries| entries.into_iter().find(|(key, _)| key == "effloc.scene").map(|(_, v)| v));
+        match named {
+            Some(scene) => Ok((scene, None)),
+            None => {
+                let model = self.load_version(path, false, None)?.expect("a load with no serving version always loads");
+                Ok((model.spec.scene.clone(), Some(model)))
+            }
+        }
+    }
+
+    /// Reads the file once and builds every session from those bytes; `warm` runs the
+    /// warm-up too; `None` when the bytes are `unchanged_from`'s. Blocking. The error
+    /// is one line naming the file.
+    pub(super) fn load_version(
+        &self,
+        path: &Path,
+        warm: bool,
+        unchanged_from: Option<&str>,
+    ) -> Result<Option<SceneModel>, String> {
+        let rss_before = resident_bytes();
+        let started = Instant::now();
+        let open = |message: String| format!("{}: cannot open model: {message}", path.display());
+        if !path.is_file() {
+            return Err(open("no such file (the README's first command puts the default model in place)".into()));
+        }
+        let folder = match &self.source {
+            Source::Directory(folder) => Some(folder.as_path()),
+            Source::File(_) => None,
+        };
+        admissible(folder, path, self.settings.max_model_bytes).map_err(open)?;
+        let file = std::fs::read(path).map_err(|e| open(e.to_string()))?;
+        let version = version_of(&file);
+        if unchanged_from == Some(version.as_str()) {
+            return Ok(None);
+        }
+        // The index is read here once; the session gets the model without it.
+        let (bytes, index) = SceneIndex::split_from_model(&file).map_err(|e| match e {
+            // Not a protobuf at all: the file is no model, whatever its index.
+            IndexError::Model(e) => open(e.to_string()),
+            e => format!("{}: {e}", path.display()),
+        })?;
+        drop(file);
+        let s = &self.settings;
+        let read_ms = elapsed_ms(started);
+        let built = Instant::now();
+        let (optimized, mut source) = self.optimized_model(path, &bytes)?;
+        let optimize_ms = elapsed_ms(built);
+        let lone_request = s.lone_request_threads > s.intra_threads;
+        let new_runner = |optimized| Runner::new(&self.env, path, optimized, s.intra_threads, s.spinning, lone_request);
+        let runner = match (new_runner(optimized), source, &s.optimized_cache) {
+            (Ok(runner), _, _) => runner,
+            (Err(e), Provenance::Cached, Some(cache)) => {
+                tracing::warn!(path = %path.display(), error = %e, cache = %cache.dir().display(),
+                               "the cached optimised model did not load: optimising again");
+                cache.forget(&bytes);
+                let (optimized, again) = self.optimized_model(path, &bytes)?;
+                source = again;
+                new_runner(optimized).map_err(|e| e.to_string())?
+            }
+            (Err(e), _, _) => return Err(e.to_string()),
+        };
+        drop(bytes);
+        // What parsing and optimising the graph allocated and freed goes back now.
+        crate::memory::return_freed_memory();
+        let sessions_ms = elapsed_ms(built) - optimize_ms;
+        let warmed = Instant::now();
+        if warm {
+            runner
+                .warm_up(s.max_batch, s.warmup_runs, s.inference_workers)
+                .map_err(|e| format!("{}: warm-up inference failed: {e}", path.display()))?;
+        }
+        let timings = LoadTimings { source, read_ms, optimize_ms, sessions_ms, warm_up_ms: elapsed_ms(warmed) };
+        self.metrics.optimized_model(source.label());
+        let spec = runner.spec().clone();
+        if let Some(index) = &index {
+            match &spec.descriptor {
+                Some((_, width)) if *width == index.dim() => {}
+                Some((name, width)) => {
+                    return Err(format!(
+                        "{}: the scene index holds {}-wide descriptors but output `{name}` is {width} wide",
+                        path.display(),
+                        index.dim()
+                    ))
+                }
+                None => {
+                    return Err(format!(
+                        "{}: the model has a scene index but no `descriptor` output (re-run python -m effloc.index)",
+                        path.display()
+                    ))
+                }
+            }
+        }
+        Ok(Some(SceneModel {
+            index: index.map(Arc::new),
+            preprocessor: Preprocessor::new(preprocessing(&spec), s.limits)
+                .with_dct_scaling(s.dct_scaling)
+                .with_exif_orientation(s.apply_exif_orientation),
+            spec,
+            version,
+            memory_bytes: resident_bytes().saturating_sub(rss_before),
+            timings,
+            runner: Arc::new(runner),
+            admission: Arc::new(Semaphore::new(s.queue_capacity)),
+            queue_capacity: s.queue_capacity,
+        }))
+    }
+
+    /// `onnx`'s optimised model, from the cache when there is one. Blocking.
+    pub(super) fn optimized_model(&self, path: &Path, onnx: &[u8]) -> Result<(OptimizedModel, Provenance), String> {
+        match &self.settings.optimized_cache {
+            Some(cache) => cache.optimized(&self.env, path, onnx),
+            None => optimize_uncached(&self.env, path, onnx).map(|model| (model, Provenance::Optimized)),
+        }
+        .map_err(|e| e.to_string())
+    }
+}
