@@ -424,7 +424,7 @@ fn cheaper_poses(effloc: &Path, o: &Options) -> String {
         "\nc=1: p50 {:.1} ms with the shared two-thread pool vs {:.1} ms with one thread; preprocessing ({pre_ms:.1} ms) + \
          two-thread batch-1 inference ({two_threads:.1} ms) = {:.1} ms: {:.2} x.\n\
          Fastest at c=16: {} at {:.1} req/s = {:.2} x the fp32 peer (accuracy of each configuration: \
-         `python -m effloc.served_accuracy`, BENCHMARKS.md).\n",
+         `python -m effloc.tools.served_accuracy`, BENCHMARKS.md).\n",
         c1[0].p50_ms,
         c1[4].p50_ms,
         pre_ms + two_threads,

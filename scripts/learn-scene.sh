@@ -57,6 +57,6 @@ log "evaluating the export on ONNX Runtime"
 "$PY" -m effloc.evaluate "$RUN/effloc.onnx" --format 7scenes --data "$DATA" --out "$RUN/eval-onnx" \
     --log "$RUN/train_log.csv" --ood "$OOD" --no-progress
 log "checking a running effloc serve against the ONNX evaluation"
-"$PY" -m effloc.servecheck --model "$RUN/effloc.onnx" --predictions "$RUN/eval-onnx/predictions.csv" \
+"$PY" -m effloc.tools.servecheck --model "$RUN/effloc.onnx" --predictions "$RUN/eval-onnx/predictions.csv" \
     --data "$DATA" --binary "$ROOT/target/release/effloc" --frames 8 | tee "$RUN/servecheck.txt"
 log "done: models/$RUN (table: models/$RUN/eval-onnx/table.md)"

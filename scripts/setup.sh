@@ -55,6 +55,12 @@ if [ "$WITH_PYTHON" = 1 ] && { [ ! -x "$VENV/bin/python" ] || [ "$(cat "$STAMP" 
   "$VENV/bin/pip" install --quiet -r models/requirements.txt -r deploy/requirements-test.txt
   echo "$WANT" > "$STAMP"
 fi
+# The package itself, editable (models/ is its source), with its console scripts
+# (effloc-train, effloc-export, ...; models/pyproject.toml).
+if [ "$WITH_PYTHON" = 1 ] && ! (cd / && "$VENV/bin/python" -c "import effloc.tools" 2>/dev/null); then
+  log "installing the effloc package (editable) and its commands"
+  "$VENV/bin/pip" install --quiet --no-deps -e models
+fi
 
 # --- ONNX Runtime shared library (pip download: no venv needed) ---------------
 if [ -x "$VENV/bin/python" ]; then PYTHON="$VENV/bin/python"; else PYTHON=python3; fi

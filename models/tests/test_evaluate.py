@@ -12,7 +12,7 @@ from effloc.data import Frame
 from effloc.data.cache import ImageCache, PoseDataset
 from effloc.data.geometry import matrix_from_quaternion, mean_quaternion
 from effloc.evaluate import (mean_pose_baseline, pose_errors, retrieval_baseline, summarize, table_markdown)
-from effloc.fixtures import reference_tensor
+from effloc.tools.fixtures import reference_tensor
 
 FIXTURES = Path(__file__).resolve().parents[2] / "tests/fixtures"
 

@@ -16,7 +16,7 @@ import pytest
 from effloc.evaluate import evaluate
 from effloc.export import export, read_metadata
 from effloc.index import build_index
-from effloc.servecheck import Service, compare
+from effloc.tools.servecheck import Service, compare
 from effloc.synth import Camera, render_dataset
 from effloc.train import main as train_main
 

@@ -15,7 +15,7 @@ from effloc.export import main as export_main
 from effloc.export import read_metadata
 from effloc.model import random_model
 from effloc.quantize import calibration_batches
-from effloc.servecheck import Service
+from effloc.tools.servecheck import Service
 from effloc.synth import Camera, render_dataset
 
 BINARY = Path(__file__).resolve().parents[2] / "target/release/effloc"
@@ -84,7 +84,7 @@ def test_effloc_serves_the_int8_file_as_int8(exports):
 
 
 def test_served_accuracy_compares_configurations_on_the_held_out_frames(exports, tmp_path):
-    from effloc.served_accuracy import main as served_accuracy
+    from effloc.tools.served_accuracy import main as served_accuracy
 
     data, fp32, int8, _ = exports
     out = tmp_path / "served.json"

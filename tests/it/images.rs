@@ -1,7 +1,7 @@
 //! The images people really send (tests/fixtures/variants: CMYK, progressive and
 //! arithmetic-coded JPEGs, trailing bytes, EXIF orientation, RGBA, grey+alpha, grey,
 //! paletted and 16-bit PNGs), each against the Pillow + torchvision reference of
-//! `python -m effloc.image_fixtures`.
+//! `python -m effloc.tools.image_fixtures`.
 
 use crate::common;
 

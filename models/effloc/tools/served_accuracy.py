@@ -2,7 +2,7 @@
 same held-out frames: how much a speed option (reduced-scale JPEG decoding, an INT8
 model) costs in accuracy, measured where users feel it.
 
-    python -m effloc.served_accuracy --format 7scenes --data DIR --binary target/release/effloc \\
+    python -m effloc.tools.served_accuracy --format 7scenes --data DIR --binary target/release/effloc \\
         --config "exact=models/effloc.onnx --jpeg-decoding exact" --config "dct=models/effloc.onnx" \\
         [--config "int8=models/effloc-int8.onnx"] [--jpeg-quality 90] [--out results.json]
 
@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from .data.frame import DatasetError, positions, quaternions
-from .data.layouts import FORMATS, add_dataset_options, dataset_options, read_dataset
+from ..data.frame import DatasetError, positions, quaternions
+from ..data.layouts import FORMATS, add_dataset_options, dataset_options, read_dataset
 from .servecheck import Service
 
 
@@ -39,7 +39,7 @@ def jpeg_bytes(path: Path, quality: int) -> bytes:
 def rotation_deg(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     import torch
 
-    from .pose import rotation_error_deg
+    from ..pose import rotation_error_deg
 
     return rotation_error_deg(torch.from_numpy(np.asarray(q1, np.float64)),
                               torch.from_numpy(np.asarray(q2, np.float64))).numpy()
@@ -60,7 +60,7 @@ def summarize(metres: np.ndarray, degrees: np.ndarray) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m effloc.served_accuracy", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m effloc.tools.served_accuracy", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--format", choices=sorted(FORMATS), required=True)
     parser.add_argument("--data", required=True)

@@ -1,7 +1,7 @@
 """The paper's Table III here: EffLoc, EffLoc-Small and EffLoc-XS trained with the same
 budget on the same scene, then measured the same way, as one table.
 
-    python -m effloc.variants --format 7scenes --data data/room --out runs/variants \\
+    python -m effloc.tools.variants --format 7scenes --data data/room --out runs/variants \\
         [--epochs 20] [--variants effloc,small,xs] [--noise-seeds 1] [--binary ../target/release/effloc]
 
 For each variant: train (the paper's recipe, `--epochs`, `effloc.train` defaults
@@ -26,12 +26,12 @@ from pathlib import Path
 
 import numpy as np
 
-FRAME = Path(__file__).resolve().parents[2] / "tests/fixtures/plaza_1280x960_q90.jpg"
-POST_LUA = Path(__file__).resolve().parents[2] / "bench/post.lua"
+FRAME = Path(__file__).resolve().parents[3] / "tests/fixtures/plaza_1280x960_q90.jpg"
+POST_LUA = Path(__file__).resolve().parents[3] / "bench/post.lua"
 
 
 def parameters_and_macs(variant: str, img_size: int = 256) -> tuple[int, int]:
-    from .model import EffLoc, count_macs, count_parameters
+    from ..model import EffLoc, count_macs, count_parameters
 
     model = EffLoc(variant, img_size=img_size)
     return count_parameters(model), count_macs(model, img_size)
@@ -69,9 +69,9 @@ def served_rps(binary: str, onnx_path: Path, seconds: int = 10, concurrency: int
 
 
 def train_and_evaluate(args, variant: str, seed: int) -> dict:
-    from .evaluate import evaluate
-    from .export import export
-    from .train import main as train_main
+    from ..evaluate import evaluate
+    from ..export import export
+    from ..train import main as train_main
 
     run = args.out / (variant if seed == args.seed else f"{variant}-seed{seed}")
     done = run / "eval-test/results.json"
@@ -92,9 +92,9 @@ def train_and_evaluate(args, variant: str, seed: int) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .data.layouts import FORMATS
+    from ..data.layouts import FORMATS
 
-    parser = argparse.ArgumentParser(prog="python -m effloc.variants", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m effloc.tools.variants", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--format", choices=sorted(FORMATS), required=True)
     parser.add_argument("--data", type=Path, required=True)
@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--noise-seeds", type=int, default=0)
     parser.add_argument("--train-arg", action="append", default=[], help="passed to effloc.train (repeatable)")
-    parser.add_argument("--binary", default=str(Path(__file__).resolve().parents[2] / "target/release/effloc"))
+    parser.add_argument("--binary", default=str(Path(__file__).resolve().parents[3] / "target/release/effloc"))
     args = parser.parse_args(argv)
     variants = args.variants.split(",")
     rows = {v: train_and_evaluate(args, v, args.seed) for v in variants}

@@ -1,6 +1,6 @@
 """Show that a running `effloc serve` answers what the evaluation computed.
 
-    python -m effloc.servecheck --model run/effloc.onnx --predictions run/eval-onnx/predictions.csv \
+    python -m effloc.tools.servecheck --model run/effloc.onnx --predictions run/eval-onnx/predictions.csv \
                                 --data DIR --binary target/release/effloc [--frames 8]
 
 Starts the service on the exported model (loopback, free ports), POSTs the first
@@ -149,7 +149,7 @@ def compare(binary: str | Path, model: str | Path, predictions: str | Path, data
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m effloc.servecheck", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m effloc.tools.servecheck", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model", required=True, help="the exported .onnx")
     parser.add_argument("--predictions", required=True, help="predictions.csv of effloc.evaluate on that model")

@@ -1,6 +1,6 @@
 """Regenerate the Rust tests' fixtures: tiny model, JPEG/PNG frames and golden poses.
 
-    python -m effloc.fixtures --out tests/fixtures
+    python -m effloc.tools.fixtures --out tests/fixtures
 
 Golden outputs come from PyTorch through the reference preprocessing (Pillow decode,
 torchvision Resize(shorter side), CenterCrop, ToTensor, Normalize with the file's
@@ -18,9 +18,9 @@ import torch
 from PIL import Image, ImageDraw, ImageFilter
 from torchvision import transforms
 
-from .export import export, read_metadata
-from .model import random_model
-from .pose import decode_output
+from ..export import export, read_metadata
+from ..model import random_model
+from ..pose import decode_output
 
 # name, size (w, h), format, JPEG quality, scene seed
 FRAMES = [
@@ -137,7 +137,7 @@ def write_broken_models(out: Path, meta: dict[str, str]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m effloc.fixtures", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m effloc.tools.fixtures", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("tests/fixtures"))
     parser.add_argument("--seed", type=int, default=0)
@@ -174,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
             "position": [float(v) for v in position[0]],
             "orientation": dict(zip("wxyz", (float(v) for v in orientation[0]))),
         })
-    write_golden(out / "golden.json", model_path.name, "python -m effloc.fixtures", golden)
+    write_golden(out / "golden.json", model_path.name, "python -m effloc.tools.fixtures", golden)
     write_indexed_model(out)
     print(f"wrote {len(golden)} frames, {model_path}, golden.json and the indexed model to {out}")
     return 0
@@ -193,8 +193,8 @@ def write_indexed_model(out: Path) -> None:
     import onnx
     import onnxruntime as ort
 
-    from .confidence import Calibration, SceneIndex, assess
-    from .index import DESCRIPTOR, DESCRIPTOR_OUTPUT, with_descriptor_output
+    from ..confidence import Calibration, SceneIndex, assess
+    from ..index import DESCRIPTOR, DESCRIPTOR_OUTPUT, with_descriptor_output
 
     model, _ = with_descriptor_output(onnx.load(str(out / "tiny.onnx")))
     meta = {p.key: p.value for p in model.metadata_props}
@@ -229,7 +229,7 @@ def write_indexed_model(out: Path) -> None:
                "expected_error": {"position_m": float(c.expected_m[i]), "rotation_deg": float(c.expected_deg[i])},
                "nearest": {"name": index.names[c.evidence.neighbours[i, 0]],
                            "similarity": float(c.evidence.similarity[i])}} for i, f in enumerate(files)]
-    write_golden(out / "confidence-golden.json", INDEXED, "python -m effloc.fixtures (write_indexed_model)", frames)
+    write_golden(out / "confidence-golden.json", INDEXED, "python -m effloc.tools.fixtures (write_indexed_model)", frames)
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 golden outputs through the PyPI Pillow + torchvision reference and the tiny fixture
 model (tests/fixtures/tiny.onnx, seed 0):
 
-    python -m effloc.image_fixtures --out tests/fixtures/variants
+    python -m effloc.tools.image_fixtures --out tests/fixtures/variants
 
 CMYK, progressive and arithmetic-coded JPEGs (the last made with libjpeg-turbo's
 jpegtran), trailing bytes after the image, an EXIF-rotated JPEG (golden both as
@@ -28,10 +28,10 @@ import numpy as np
 import torch
 from PIL import Image, ImageOps
 
-from .export import read_metadata
+from ..export import read_metadata
 from .fixtures import reference_transform, synthetic_scene, write_golden
-from .model import random_model
-from .pose import decode_output
+from ..model import random_model
+from ..pose import decode_output
 
 SIZE = (400, 300)
 TRAILING = b"\x00\xff\x00 trailing bytes after the image " * 64
@@ -109,7 +109,7 @@ def write_variants(out: Path, base: Image.Image) -> dict[str, Image.Image | None
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m effloc.image_fixtures", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m effloc.tools.image_fixtures", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("tests/fixtures/variants"))
     parser.add_argument("--model", type=Path, default=Path("tests/fixtures/tiny.onnx"))
@@ -141,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
             if name == "exif_rotated.jpg":
                 entry["exif_applied"] = golden(ImageOps.exif_transpose(opened))
         frames.append(entry)
-    write_golden(out / "golden.json", args.model.name, "python -m effloc.image_fixtures", frames)
+    write_golden(out / "golden.json", args.model.name, "python -m effloc.tools.image_fixtures", frames)
     print(f"wrote {len(frames)} images and golden.json to {out}")
     return 0
 
