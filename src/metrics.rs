@@ -331,6 +331,11 @@ impl Metrics {
         self.residency.evictions.inc();
     }
 
+    /// Raised while a load after start-up runs.
+    pub fn loads_running(&self) -> IntGauge {
+        self.residency.loads_running.clone()
+    }
+
     pub fn loaded_on_request(&self, ok: bool) {
         self.residency.loads.with_label_values(&[if ok { "loaded" } else { "failed" }]).inc();
     }
@@ -477,6 +482,7 @@ struct Residency {
     evictions: IntCounter,
     cold_start_seconds: prometheus::Histogram,
     optimized_models: IntCounterVec,
+    loads_running: IntGauge,
 }
 
 impl Residency {
@@ -528,6 +534,10 @@ impl Residency {
             evictions,
             cold_start_seconds,
             optimized_models,
+            loads_running: gauge(
+                "effloc_scene_loads_running",
+                "Loads running after start-up (on request, reloads); at most --max-concurrent-loads",
+            ),
         }
     }
 }

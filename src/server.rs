@@ -36,6 +36,7 @@ pub fn open_repository(
     anyhow::ensure!(args.intra_threads >= 1, "--intra-threads must be at least 1");
     anyhow::ensure!(args.max_batch >= 1, "--max-batch must be at least 1");
     anyhow::ensure!(args.queue_capacity >= 1, "--queue-capacity must be at least 1");
+    anyhow::ensure!(args.max_concurrent_loads != Some(0), "--max-concurrent-loads must be at least 1");
     let (env, library) = runtime::init(args.runtime.onnxruntime_lib.as_deref(), args.shared_pool())?;
     tracing::debug!(library = %library.display(), "ONNX Runtime loaded");
     let source = match &args.models {
@@ -57,6 +58,9 @@ pub fn open_repository(
         max_resident_bytes: args.max_resident_bytes.unwrap_or_else(memory::default_resident_cap),
         preload: args.preload,
         optimized_cache: optimized_cache(args),
+        max_concurrent_loads: args
+            .max_concurrent_loads
+            .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)),
     };
     Ok(Arc::new(Repository::open(env, source, settings, args.default_scene.clone(), metrics)?))
 }

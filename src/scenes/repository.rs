@@ -48,7 +48,7 @@ use crate::engine::model::{ModelSpec, OptimizedModel};
 use crate::engine::optimized_cache::{optimize_uncached, OptimizedCache, Provenance};
 use crate::image::decode::ImageLimits;
 use crate::image::preprocess::{PreprocessSpec, Preprocessor};
-use crate::metrics::{Metrics, ModelLabels};
+use crate::metrics::{GaugeGuard, Metrics, ModelLabels};
 use crate::onnx_metadata::read_file_metadata;
 use crate::scenes::residency::{self, Resident};
 
@@ -93,6 +93,8 @@ pub struct LoadSettings {
     pub preload: Preload,
     /// Where optimised models are kept between loads (`None`: optimised at every load).
     pub optimized_cache: Option<OptimizedCache>,
+    /// Loads that may run at once after start-up (`--max-concurrent-loads`).
+    pub max_concurrent_loads: usize,
 }
 
 /// Which scenes start-up loads before the service is ready.
@@ -234,6 +236,9 @@ pub struct Repository {
     tick: AtomicU64,
     /// Start-up's loads and warm-ups are done.
     started: AtomicBool,
+    /// Places for loads after start-up (on request, reloads): each holds its file and
+    /// ONNX Runtime's graph, ~2-3 x the file, beyond what the resident cap counts.
+    loads: Semaphore,
 }
 
 impl Repository {
@@ -246,6 +251,7 @@ impl Repository {
         default_scene: Option<String>,
         metrics: Arc<Metrics>,
     ) -> Result<Repository, RepositoryError> {
+        let settings_loads = settings.max_concurrent_loads.max(1);
         let repository = Repository {
             env,
             source,
@@ -256,6 +262,7 @@ impl Repository {
             syncing: tokio::sync::Mutex::new(()),
             tick: AtomicU64::new(0),
             started: AtomicBool::new(false),
+            loads: Semaphore::new(settings_loads),
         };
         repository.metrics.set_resident_cap(repository.settings.max_resident_bytes);
         let files = repository.scan().map_err(|message| match &repository.source {
@@ -494,7 +501,8 @@ impl Repository {
         let started = Instant::now();
         let loader = self.clone();
         let load_path = path.clone();
-        let loaded = tokio::task::spawn_blocking(move || loader.load_version(&load_path, true, None))
+        let loaded = self
+            .blocking_load(move || loader.load_version(&load_path, true, None))
             .await
             .unwrap_or_else(|e| Err(format!("{}: the loading task failed: {e}", path.display())))
             .map(|model| model.expect("a load with no serving version always loads"));
@@ -532,6 +540,17 @@ impl Repository {
         drop(inner);
         self.update_resident_metrics();
         let _ = tell.send(true);
+    }
+
+    /// Runs `load` on the blocking pool once a load place is free (`--max-concurrent-loads`):
+    /// loads beyond the cores only share them, and each holds memory the cap does not count.
+    async fn blocking_load<T: Send + 'static>(
+        &self,
+        load: impl FnOnce() -> T + Send + 'static,
+    ) -> Result<T, tokio::task::JoinError> {
+        let _place = self.loads.acquire().await.expect("the load semaphore is never closed");
+        let _running = GaugeGuard::new(self.metrics.loads_running());
+        tokio::task::spawn_blocking(load).await
     }
 
     /// Every scene, then every file that never loaded and every new one loading

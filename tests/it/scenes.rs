@@ -462,6 +462,62 @@ async fn a_scene_loaded_again_reads_its_optimised_model_from_the_cache() {
     assert!(server.logs().iter().any(|l| l.contains("others may write to it")), "the refusal says why");
 }
 
+/// Loads after start-up wait for a load place (`--max-concurrent-loads`): four cold
+/// scenes requested at once load one at a time under a bound of 1, and all four answer;
+/// without the bound they overlap (so the gauge this reads would show a broken bound).
+#[tokio::test(flavor = "multi_thread")]
+async fn cold_loads_beyond_the_bound_wait_their_turn() {
+    let dir = scratch_dir("concurrent-loads");
+    let int8 = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/zoo/synthetic-room-int8.onnx");
+    for i in 0..4 {
+        let scene = format!("s{i}");
+        model_with_metadata(&int8, &dir.join(format!("{scene}.onnx")), &[("effloc.scene", &scene)]);
+    }
+    let dir_arg = dir.display().to_string();
+    let client = Client::new();
+    let mut peaks = Vec::new();
+    for bound in ["1", "4"] {
+        // No cache: every load optimises, long enough to be seen running. The last of
+        // four loads in turn waits for all four: a request timeout to match.
+        let server = serve(&[
+            "--models",
+            &dir_arg,
+            "--preload",
+            "none",
+            "--max-concurrent-loads",
+            bound,
+            "--optimized-cache-bytes",
+            "0",
+            "--request-timeout-ms",
+            "120000",
+        ]);
+        server.wait_ready().await;
+        let server = Arc::new(server);
+        let requests: Vec<_> = (0..4)
+            .map(|i| {
+                let (client, server) = (client.clone(), server.clone());
+                tokio::spawn(async move {
+                    relocalize(&client, &server, &format!("/v1/scenes/s{i}/relocalize"), FRAMES[0]).await
+                })
+            })
+            .collect();
+        let mut peak = 0.0f64;
+        while !requests.iter().all(|r| r.is_finished()) {
+            let running = metric(&metrics_text(&client, &server).await, "effloc_scene_loads_running").unwrap();
+            peak = peak.max(running);
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        for request in requests {
+            let (status, body) = request.await.unwrap();
+            assert_eq!(status, 200, "{body}");
+            assert!(body["timing"]["load_ms"].as_f64().unwrap() > 0.0, "each was a cold load: {body}");
+        }
+        peaks.push(peak);
+    }
+    assert_eq!(peaks[0], 1.0, "a bound of 1 runs one load at a time");
+    assert!(peaks[1] >= 2.0, "without the bound the loads overlap: peak {}", peaks[1]);
+}
+
 /// Removing a file removes its scene (new requests: 404) after the requests it had
 /// admitted are answered; adding one adds a scene; SIGHUP triggers both.
 #[tokio::test(flavor = "multi_thread")]

@@ -93,7 +93,8 @@ impl Repository {
         let loader = self.clone();
         let load_path = path.clone();
         let unchanged = serving_version.clone();
-        let loaded = tokio::task::spawn_blocking(move || loader.load_version(&load_path, true, unchanged.as_deref()))
+        let loaded = self
+            .blocking_load(move || loader.load_version(&load_path, true, unchanged.as_deref()))
             .await
             .unwrap_or_else(|e| Err(format!("{}: the loading task failed: {e}", path.display())));
         self.write().pending.remove(&path);
