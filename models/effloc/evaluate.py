@@ -70,16 +70,17 @@ class CheckpointModel:
     kind = "checkpoint"
 
     def __init__(self, path: Path, variant: str | None = None, pose_stats: str | None = None, device=None):
-        from .export import PAPER_MEAN, PAPER_STD, checkpoint_info, load_checkpoint
+        from .export import PAPER_MEAN, PAPER_STD, load_checkpoint, read_checkpoint
         from .model import EffLoc
 
-        info = checkpoint_info(path)
+        checkpoint = read_checkpoint(path)
+        info = checkpoint.info
         variant = variant or info.get("variant")
         if not variant:
             raise SystemExit(f"{path}: the checkpoint does not say its variant: pass --variant")
         img_size = int(info.get("img_size", 256))
         self.model = EffLoc(variant, img_size=img_size)
-        load_checkpoint(self.model, str(path))
+        load_checkpoint(self.model, checkpoint)
         self.device = device or torch.device("cuda" if torch.cuda.is_available() else "cpu")
         self.model.to(self.device).eval()
         if pose_stats:

@@ -18,6 +18,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import onnx
@@ -77,32 +78,48 @@ def read_metadata(path: str | Path) -> dict[str, str]:
     return {p.key: p.value for p in model.metadata_props}
 
 
-def _read_checkpoint(path: str):
+@dataclass(frozen=True)
+class Checkpoint:
+    """A checkpoint read once: what effloc.train says about it (`info`: variant, img_size,
+    resize, scene, pose_stats {mean, std}, epoch; empty for a bare state_dict) and the
+    model's tensors (`state`)."""
+
+    path: str
+    info: dict
+    state: dict
+
+
+def read_checkpoint(path: str | Path) -> Checkpoint:
+    """Accept effloc.train's checkpoints, a bare state_dict, or AtLoc-style
+    {'model_state_dict': ...} / {'state_dict': ...}; one clear line for anything else."""
+    path = str(path)
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise SystemExit(f"{path}: no such checkpoint") from None
     except Exception as e:  # pickle, zip and weights-only errors all mean: not a checkpoint we can read
         raise SystemExit(f"{path}: not a readable PyTorch checkpoint ({type(e).__name__}: {e})") from None
+    info = dict(ckpt.get("effloc", {})) if isinstance(ckpt, dict) else {}
+    state = ckpt
+    for key in ("model_state_dict", "state_dict", "model"):
+        if isinstance(ckpt, dict) and key in ckpt and isinstance(ckpt[key], dict):
+            state = ckpt[key]
+            break
+    return Checkpoint(path, info, {k.removeprefix("module."): v for k, v in state.items()})
 
 
 def checkpoint_info(path: str | Path) -> dict:
-    """What a checkpoint of effloc.train says about itself: variant, img_size, resize,
-    scene, pose_stats {mean, std}, epoch. Empty for a bare state_dict."""
-    ckpt = _read_checkpoint(str(path))
-    return dict(ckpt.get("effloc", {})) if isinstance(ckpt, dict) else {}
+    """`read_checkpoint(path).info`."""
+    return read_checkpoint(path).info
 
 
-def load_checkpoint(model: EffLoc, path: str) -> None:
-    """Accept a bare state_dict or AtLoc-style {'model_state_dict': ...} / {'state_dict': ...}."""
-    ckpt = _read_checkpoint(path)
-    for key in ("model_state_dict", "state_dict", "model"):
-        if isinstance(ckpt, dict) and key in ckpt and isinstance(ckpt[key], dict):
-            ckpt = ckpt[key]
-            break
-    state = {k.removeprefix("module."): v for k, v in ckpt.items()}
+def load_checkpoint(model: EffLoc, checkpoint: Checkpoint | str) -> None:
+    """Puts the checkpoint's weights into `model` (a path is read first)."""
+    if not isinstance(checkpoint, Checkpoint):
+        checkpoint = read_checkpoint(checkpoint)
+    path = checkpoint.path
     try:
-        missing, unexpected = model.load_state_dict(state, strict=False)
+        missing, unexpected = model.load_state_dict(checkpoint.state, strict=False)
     except RuntimeError as e:  # same names, other shapes: another variant's weights
         first = next((line.strip() for line in str(e).splitlines()[1:] if line.strip()), str(e))
         raise SystemExit(f"{path}: checkpoint does not match EffLoc '{model.variant}': {first}") from None
@@ -144,7 +161,8 @@ def export(*, variant: str | None, out: Path, checkpoint: str | None = None, pos
     from .pose import load_pose_stats
 
     trained = checkpoint is not None
-    info = checkpoint_info(checkpoint) if trained else {}
+    read = read_checkpoint(checkpoint) if trained else None
+    info = read.info if read else {}
     # A checkpoint of effloc.train knows its variant, input size, statistics and scene.
     if info.get("variant") and variant and variant != info["variant"]:
         raise SystemExit(f"{checkpoint}: the checkpoint is EffLoc '{info['variant']}', not '{variant}'")
@@ -156,7 +174,7 @@ def export(*, variant: str | None, out: Path, checkpoint: str | None = None, pos
     scene = scene or info.get("scene")
     if trained:
         model = EffLoc(variant, img_size=img_size)
-        load_checkpoint(model, checkpoint)
+        load_checkpoint(model, read)
         model.eval()
     else:
         model = random_model(variant, seed, img_size)
