@@ -506,36 +506,31 @@ impl Repository {
             .await
             .unwrap_or_else(|e| Err(format!("{}: the loading task failed: {e}", path.display())))
             .map(|model| model.expect("a load with no serving version always loads"));
-        let mut inner = self.write();
-        if let Some(slot) = inner.scenes.get_mut(&scene) {
-            slot.loading = None;
-            match loaded {
-                Ok(model) if model.spec.scene == scene => {
-                    self.log_loaded(&model, &path, started);
-                    self.metrics.add_scene(&scene, model.queue_capacity);
-                    self.metrics.set_model(model_labels(&model));
-                    self.metrics.set_scene_ready(&scene, true);
-                    self.metrics.loaded_on_request(true);
-                    slot.serving = Some(Arc::new(model));
-                    slot.warm = true;
-                    slot.error = None;
-                }
-                Ok(model) => {
-                    let reason = format!(
-                        "{}: the file now names scene `{}`; it is renamed at the next scan of the folder",
-                        path.display(),
-                        model.spec.scene
-                    );
-                    tracing::error!(%scene, %reason, "load on request failed");
-                    self.metrics.loaded_on_request(false);
-                    slot.error = Some(reason);
-                }
-                Err(reason) => {
-                    tracing::error!(%scene, %reason, "load on request failed");
-                    self.metrics.loaded_on_request(false);
-                    slot.error = Some(reason);
-                }
+        // A file that now names another scene is not this scene's version.
+        let loaded = loaded.and_then(|model| {
+            if model.spec.scene == scene {
+                return Ok(model);
             }
+            Err(format!(
+                "{}: the file now names scene `{}`; it is renamed at the next scan of the folder",
+                path.display(),
+                model.spec.scene
+            ))
+        });
+        let mut inner = self.write();
+        // (A scene removed while it loaded keeps no series.)
+        if let Some(slot) = inner.scenes.get_mut(&scene) {
+            match &loaded {
+                Ok(model) => {
+                    self.log_loaded(model, &path, started);
+                    self.metrics.add_scene(&scene, model.queue_capacity);
+                    self.metrics.set_model(model_labels(model));
+                    self.metrics.set_scene_ready(&scene, true);
+                }
+                Err(reason) => tracing::error!(%scene, %reason, "load on request failed"),
+            }
+            self.metrics.loaded_on_request(loaded.is_ok());
+            slot.finish_load(loaded.map(Arc::new));
         }
         drop(inner);
         self.update_resident_metrics();

@@ -41,34 +41,6 @@ pub(super) fn stamp_of(path: &Path) -> std::io::Result<Stamp> {
     Ok(Stamp { modified: meta.modified().ok(), len: meta.len() })
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    pub(super) fn a_model_folder_admits_its_own_files_and_links_within_it_only() {
-        let root = std::env::temp_dir().join(format!("effloc-admissible-{}", std::process::id()));
-        let (folder, outside) = (root.join("scenes"), root.join("elsewhere"));
-        std::fs::create_dir_all(folder.join("..data")).unwrap();
-        std::fs::create_dir_all(&outside).unwrap();
-        std::fs::write(folder.join("lobby.onnx"), [0u8; 100]).unwrap();
-        std::fs::write(folder.join("..data/garage.onnx"), [0u8; 100]).unwrap();
-        std::fs::write(outside.join("secret.onnx"), [0u8; 100]).unwrap();
-        std::os::unix::fs::symlink(folder.join("..data/garage.onnx"), folder.join("garage.onnx")).unwrap();
-        std::os::unix::fs::symlink(outside.join("secret.onnx"), folder.join("escape.onnx")).unwrap();
-
-        assert_eq!(admissible(Some(&folder), &folder.join("lobby.onnx"), 1000), Ok(()));
-        assert_eq!(admissible(Some(&folder), &folder.join("garage.onnx"), 1000), Ok(()), "a link within the folder");
-        let escape = admissible(Some(&folder), &folder.join("escape.onnx"), 1000).unwrap_err();
-        assert!(escape.contains("outside the model folder"), "{escape}");
-        // A lone --model file may be anywhere; the size cap holds for both.
-        assert_eq!(admissible(None, &folder.join("escape.onnx"), 1000), Ok(()));
-        let big = admissible(None, &folder.join("lobby.onnx"), 99).unwrap_err();
-        assert_eq!(big, "100 bytes, over --max-model-bytes (99)");
-        std::fs::remove_dir_all(&root).unwrap();
-    }
-}
-
 impl Repository {
     /// One pass: loads changed and added files, removes scenes whose file is gone.
     pub async fn sync(self: &Arc<Self>) {
@@ -197,5 +169,33 @@ impl Repository {
                 Ok(files)
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    pub(super) fn a_model_folder_admits_its_own_files_and_links_within_it_only() {
+        let root = std::env::temp_dir().join(format!("effloc-admissible-{}", std::process::id()));
+        let (folder, outside) = (root.join("scenes"), root.join("elsewhere"));
+        std::fs::create_dir_all(folder.join("..data")).unwrap();
+        std::fs::create_dir_all(&outside).unwrap();
+        std::fs::write(folder.join("lobby.onnx"), [0u8; 100]).unwrap();
+        std::fs::write(folder.join("..data/garage.onnx"), [0u8; 100]).unwrap();
+        std::fs::write(outside.join("secret.onnx"), [0u8; 100]).unwrap();
+        std::os::unix::fs::symlink(folder.join("..data/garage.onnx"), folder.join("garage.onnx")).unwrap();
+        std::os::unix::fs::symlink(outside.join("secret.onnx"), folder.join("escape.onnx")).unwrap();
+
+        assert_eq!(admissible(Some(&folder), &folder.join("lobby.onnx"), 1000), Ok(()));
+        assert_eq!(admissible(Some(&folder), &folder.join("garage.onnx"), 1000), Ok(()), "a link within the folder");
+        let escape = admissible(Some(&folder), &folder.join("escape.onnx"), 1000).unwrap_err();
+        assert!(escape.contains("outside the model folder"), "{escape}");
+        // A lone --model file may be anywhere; the size cap holds for both.
+        assert_eq!(admissible(None, &folder.join("escape.onnx"), 1000), Ok(()));
+        let big = admissible(None, &folder.join("lobby.onnx"), 99).unwrap_err();
+        assert_eq!(big, "100 bytes, over --max-model-bytes (99)");
+        std::fs::remove_dir_all(&root).unwrap();
     }
 }

@@ -55,6 +55,20 @@ impl<M: Clone> Slot<M> {
         self.serving.is_some() || self.loading.is_some()
     }
 
+    /// The end of a load on request: its version serves, warm, or its error is kept
+    /// (and the room it held is free again).
+    pub(super) fn finish_load(&mut self, loaded: Result<M, String>) {
+        self.loading = None;
+        match loaded {
+            Ok(model) => {
+                self.serving = Some(model);
+                self.warm = true;
+                self.error = None;
+            }
+            Err(reason) => self.error = Some(reason),
+        }
+    }
+
     /// What a request for this slot's scene gets now: the warm version (marked used at
     /// `tick`), a load on request to wait for, or why neither; `None` when the scene is
     /// on disk and the caller must start its load.
@@ -107,6 +121,21 @@ mod tests {
         assert_eq!(slot.state(), SceneState::Loading);
         assert!(slot.holds_memory(), "a load in flight counts against the cap");
         assert!(matches!(slot.step("lobby", 1), Some(Ok(Step::Wait(_)))));
+    }
+
+    #[test]
+    fn a_finished_load_serves_or_fails_and_gives_its_room_back() {
+        let (_tell, done) = watch::channel(false);
+        let mut loaded = Slot { loading: Some(done.clone()), error: Some("an old failure".into()), ..slot() };
+        loaded.finish_load(Ok(7));
+        assert_eq!(loaded.state(), SceneState::Ready);
+        assert_eq!((loaded.serving, loaded.error.as_deref()), (Some(7), None));
+
+        let mut failed = Slot { loading: Some(done), ..slot() };
+        failed.finish_load(Err("no such file".into()));
+        assert_eq!(failed.state(), SceneState::Failed);
+        assert!(!failed.holds_memory(), "a failed load holds no room under the cap");
+        assert!(matches!(failed.step("lobby", 1), Some(Err(RouteError::Failed { .. }))));
     }
 
     #[test]
