@@ -134,10 +134,13 @@ pub fn with_metadata(model: &[u8], replace: &[(&str, &str)]) -> Result<Vec<u8>, 
     Ok(out)
 }
 
+/// Metadata entries, (key, value), in the file's order.
+pub type Entries = Vec<(String, String)>;
+
 /// The model without the metadata entries whose key starts with `prefix`, and those
 /// entries: the scene index is read once this way, and ONNX Runtime, which would copy
 /// the metadata into every session, never sees it.
-pub fn split_off(model: &[u8], prefix: &str) -> Result<(Vec<u8>, Vec<(String, String)>), MetadataError> {
+pub fn split_off(model: &[u8], prefix: &str) -> Result<(Vec<u8>, Entries), MetadataError> {
     let (mut out, mut taken) = (Vec::with_capacity(model.len()), Vec::new());
     for field in fields(model) {
         match field? {

@@ -127,12 +127,16 @@ impl OptimizedCache {
         let aside = self.dir.join(format!(".{name}.{}", unique_suffix()));
         let optimized = match OptimizedModel::optimize(env, path, onnx, &aside) {
             Ok(model) => model,
-            // Most likely the folder's file system is full (a cap above its free space):
-            // the cache gives its room back rather than fail the load.
             Err(e) => {
                 let _ = std::fs::remove_file(&aside);
+                // The folder's file system full (a cap above its free space): the cache
+                // gives its room back rather than fail the load. Any other failure is the
+                // model's own, and the cache stays.
+                if self.has_room_for(onnx.len()) {
+                    return Err(e);
+                }
                 tracing::warn!(cache = %self.dir.display(), error = %e,
-                               "optimising into the cache failed: emptying the cache and optimising without it");
+                               "no room to optimise into the cache: emptying it and optimising without it");
                 self.trim(0, "");
                 return Ok((optimize_uncached(env, path, onnx)?, Provenance::Optimized));
             }
@@ -145,6 +149,20 @@ impl OptimizedCache {
             }
         }
         Ok((optimized, Provenance::Optimized))
+    }
+
+    /// Whether the folder's file system has room for an optimised model of a `len`-byte
+    /// model (about its size) twice over.
+    fn has_room_for(&self, len: usize) -> bool {
+        let Ok(dir) = std::ffi::CString::new(self.dir.as_os_str().as_encoded_bytes()) else { return true };
+        // SAFETY: statvfs writes only into the struct it is given; the path is NUL-terminated.
+        let mut stats: libc::statvfs = unsafe { std::mem::zeroed() };
+        if unsafe { libc::statvfs(dir.as_ptr(), &mut stats) } != 0 {
+            return true; // cannot tell: not a reason to empty the cache
+        }
+        #[allow(clippy::useless_conversion)] // u32 on some targets
+        let free = u64::from(stats.f_bavail).saturating_mul(u64::from(stats.f_frsize));
+        free >= 2 * len as u64 + (1 << 20)
     }
 
     /// Drops the entry for `onnx` (its sessions could not be built: a file damaged on
