@@ -53,6 +53,7 @@ ABLATION = [
                                                                        "--warmup-epochs", "2")),
     Row("dropout-0.1", "effloc with dropout 0.1", ("--recipe", "effloc", "--dropout", "0.1")),
     Row("batch-16", "effloc with batch 16", ("--recipe", "effloc", "--batch-size", "16")),
+    Row("equal-dropout-0.1", "equal-start with dropout 0.1", ("--recipe", "effloc", "--alpha", "-3", "--dropout", "0.1")),
 ]
 ROWS = {r.name: r for r in ABLATION}
 DEFAULT_ROWS = ["paper", "no-jitter", "atloc-start", "effloc"]
