@@ -284,14 +284,6 @@ impl OptimizedModel {
         OptimizedModel { bytes: bytes.into_boxed_slice(), prepacked: PrepackedWeights::new() }
     }
 
-    pub fn len(&self) -> usize {
-        self.bytes.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.bytes.is_empty()
-    }
-
     /// A session whose weights are these bytes.
     ///
     /// # Safety
