@@ -199,12 +199,12 @@ pub struct EngineArgs {
 
 impl EngineArgs {
     /// Intra-op threads of the lone-request session (default: every worker's).
-    pub fn lone_threads(&self) -> usize {
+    pub(crate) fn lone_threads(&self) -> usize {
         self.lone_request_threads.unwrap_or(self.inference_workers * self.intra_threads)
     }
 
     /// The intra-op pool the lone-request sessions of every scene share.
-    pub fn shared_pool(&self) -> crate::engine::runtime::SharedPool {
+    pub(crate) fn shared_pool(&self) -> crate::engine::runtime::SharedPool {
         crate::engine::runtime::SharedPool { intra_threads: self.lone_threads().max(1), spinning: self.spinning }
     }
 }

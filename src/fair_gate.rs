@@ -18,7 +18,7 @@ struct GateState {
 }
 
 /// One place through the gate, given back when dropped.
-pub struct Permit {
+pub(crate) struct Permit {
     state: Option<Arc<Mutex<GateState>>>,
 }
 
@@ -34,7 +34,7 @@ impl FairGate {
 
     /// Waits for a place; waiters of different keys take turns. Cancel-safe: a
     /// dropped waiter's place goes to the next.
-    pub async fn enter(&self, key: &str) -> Permit {
+    pub(crate) async fn enter(&self, key: &str) -> Permit {
         let receiver = {
             let mut state = lock(&self.state);
             if state.free > 0 && state.waiting.is_empty() {

@@ -69,7 +69,7 @@ impl ByteBudget {
     }
 
     /// Reserves `bytes` now, or says the budget is spent.
-    pub fn try_reserve(&self, bytes: usize) -> Result<Reservation, OverBudget> {
+    pub(crate) fn try_reserve(&self, bytes: usize) -> Result<Reservation, OverBudget> {
         let units = bytes.div_ceil(UNIT);
         let permit = match units {
             0 => None,
@@ -86,20 +86,20 @@ impl ByteBudget {
 }
 
 /// A quarter of the memory this process may use (`memory_limit`); at least 64 MiB.
-pub fn default_budget() -> usize {
+pub(crate) fn default_budget() -> usize {
     usize::try_from(memory_limit() / 4).unwrap_or(usize::MAX).max(64 << 20)
 }
 
 /// Half of the memory this process may use (`memory_limit`), for resident scenes: with
 /// the byte budget's quarter, a quarter is left for the process itself (the runtime,
 /// the shared activation arena, connections).
-pub fn default_resident_cap() -> u64 {
+pub(crate) fn default_resident_cap() -> u64 {
     memory_limit() / 2
 }
 
 /// The memory this process may use: the cgroup's limit (a container's) where there is
 /// one, else the machine's.
-pub fn memory_limit() -> u64 {
+pub(crate) fn memory_limit() -> u64 {
     let cgroup = std::fs::read_to_string("/sys/fs/cgroup/memory.max")
         .ok()
         .and_then(|s| s.trim().parse::<u64>().ok())
@@ -123,7 +123,7 @@ pub fn memory_limit() -> u64 {
 /// Gives freed heap memory back to the system. glibc keeps what a freed session
 /// held (tens of MiB of weights) for reuse, so without this an evicted or replaced
 /// scene would not lower the process's RSS, and the resident cap could not be kept.
-pub fn return_freed_memory() {
+pub(crate) fn return_freed_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: malloc_trim has no preconditions.
     unsafe {

@@ -15,7 +15,7 @@ use prometheus::{
 
 /// What the `effloc_model_info` series of a scene's serving version says.
 #[derive(Debug, Clone, Copy)]
-pub struct ModelLabels<'a> {
+pub(crate) struct ModelLabels<'a> {
     pub scene: &'a str,
     pub name: &'a str,
     pub variant: &'a str,
@@ -91,7 +91,7 @@ fn latency_buckets() -> Vec<f64> {
 }
 
 /// The `scene` label of requests that reached no scene (other endpoints, unknown scenes).
-pub const NO_SCENE: &str = "";
+pub(crate) const NO_SCENE: &str = "";
 
 const MODEL_INFO_LABELS: [&str; 6] = ["scene", "name", "variant", "trained", "precision", "version"];
 
@@ -252,7 +252,7 @@ impl Metrics {
     }
 
     /// A scene joins the series: its per-scene series exist from now on at 0.
-    pub fn add_scene(&self, scene: &str, admission_capacity: usize) {
+    pub(crate) fn add_scene(&self, scene: &str, admission_capacity: usize) {
         let mut live = self.live_scenes.write().unwrap_or_else(|p| p.into_inner());
         live.insert(scene.to_string());
         for reason in ["cancelled", "expired"] {
@@ -281,7 +281,7 @@ impl Metrics {
 
     /// A scene left the repository: its series go too (the `scene` label stays
     /// bounded by the scenes loaded now).
-    pub fn remove_scene(&self, scene: &str) {
+    pub(crate) fn remove_scene(&self, scene: &str) {
         let mut live = self.live_scenes.write().unwrap_or_else(|p| p.into_inner());
         live.remove(scene);
         remove_scene_series(&self.requests, scene);
@@ -302,7 +302,7 @@ impl Metrics {
     }
 
     /// `model` now serves its scene; the previous version's series goes.
-    pub fn set_model(&self, model: ModelLabels<'_>) {
+    pub(crate) fn set_model(&self, model: ModelLabels<'_>) {
         remove_scene_series(&self.model_info, model.scene);
         let trained = if model.trained { "true" } else { "false" };
         self.model_info
@@ -332,7 +332,7 @@ impl Metrics {
     }
 
     /// Raised while a load after start-up runs.
-    pub fn loads_running(&self) -> IntGauge {
+    pub(crate) fn loads_running(&self) -> IntGauge {
         self.residency.loads_running.clone()
     }
 
@@ -341,7 +341,7 @@ impl Metrics {
     }
 
     /// A version loaded; `source` is where its optimised model came from.
-    pub fn optimized_model(&self, source: &str) {
+    pub(crate) fn optimized_model(&self, source: &str) {
         self.residency.optimized_models.with_label_values(&[source]).inc();
     }
 
@@ -404,7 +404,7 @@ impl Metrics {
     }
 
     /// One pose's confidence; `refused`: it was out of scene and not answered.
-    pub fn observe_confidence(&self, scene: &str, score: f64, in_scene: bool, refused: bool) {
+    pub(crate) fn observe_confidence(&self, scene: &str, score: f64, in_scene: bool, refused: bool) {
         self.if_live(scene, || {
             self.confidence_score.with_label_values(&[scene]).observe(score);
             if !in_scene {
@@ -446,7 +446,7 @@ impl Metrics {
     }
 
     /// The text exposition format.
-    pub fn render(&self) -> String {
+    pub(crate) fn render(&self) -> String {
         let mut out = Vec::new();
         TextEncoder::new().encode(&self.registry.gather(), &mut out).expect("text encoding cannot fail");
         String::from_utf8(out).expect("prometheus text is UTF-8")
@@ -543,7 +543,7 @@ impl Residency {
 }
 
 /// A gauge raised for as long as the guard lives.
-pub struct GaugeGuard(IntGauge);
+pub(crate) struct GaugeGuard(IntGauge);
 
 impl GaugeGuard {
     pub fn new(gauge: IntGauge) -> GaugeGuard {

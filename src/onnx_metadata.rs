@@ -135,7 +135,7 @@ pub fn with_metadata(model: &[u8], replace: &[(&str, &str)]) -> Result<Vec<u8>, 
 }
 
 /// Metadata entries, (key, value), in the file's order.
-pub type Entries = Vec<(String, String)>;
+pub(crate) type Entries = Vec<(String, String)>;
 
 /// The model without the metadata entries whose key starts with `prefix`, and those
 /// entries: the scene index is read once this way, and ONNX Runtime, which would copy
@@ -158,7 +158,7 @@ const MAX_ENTRY_BYTES: u64 = 256 << 20;
 /// read without reading the rest: every other field (the graph and its weights) is
 /// skipped by seeking, so naming the scene of a 50 MB file reads a few KiB. The
 /// repository knows every file's scene this way before it loads any.
-pub fn read_file_metadata(path: &std::path::Path, skip_prefix: &str) -> std::io::Result<Vec<(String, String)>> {
+pub(crate) fn read_file_metadata(path: &std::path::Path, skip_prefix: &str) -> std::io::Result<Vec<(String, String)>> {
     use std::io::{BufReader, Read, Seek};
     let invalid = |e: MetadataError| std::io::Error::new(std::io::ErrorKind::InvalidData, e.to_string());
     let file = std::fs::File::open(path)?;

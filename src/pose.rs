@@ -39,7 +39,7 @@ impl Pose {
 
 impl Pose {
     /// The same position with another orientation (its log-quaternion to match).
-    pub fn with_orientation(self, orientation: Quaternion) -> Pose {
+    pub(crate) fn with_orientation(self, orientation: Quaternion) -> Pose {
         let orientation = hemisphere(orientation);
         Pose { orientation, log_quaternion: qlog(orientation), ..self }
     }
@@ -62,7 +62,7 @@ pub fn qexp(l: [f64; 3]) -> Quaternion {
 }
 
 /// q and -q are the same rotation; keep the one with w >= 0.
-pub fn hemisphere(q: Quaternion) -> Quaternion {
+pub(crate) fn hemisphere(q: Quaternion) -> Quaternion {
     if q.w < 0.0 {
         Quaternion { w: -q.w, x: -q.x, y: -q.y, z: -q.z }
     } else {
@@ -81,7 +81,7 @@ pub fn qlog(q: Quaternion) -> [f64; 3] {
 }
 
 /// Angle between two orientations in degrees: 2 acos(|<p, q>|).
-pub fn angle_between_deg(p: Quaternion, q: Quaternion) -> f64 {
+pub(crate) fn angle_between_deg(p: Quaternion, q: Quaternion) -> f64 {
     let np = (p.w * p.w + p.x * p.x + p.y * p.y + p.z * p.z).sqrt();
     let nq = (q.w * q.w + q.x * q.x + q.y * q.y + q.z * q.z).sqrt();
     let d = ((p.w * q.w + p.x * q.x + p.y * q.y + p.z * q.z) / (np * nq)).abs().clamp(0.0, 1.0);

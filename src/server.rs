@@ -210,7 +210,7 @@ async fn warm_up(state: Arc<AppState>) {
 }
 
 /// Re-reads the model files, then readiness (a scene may have come or gone).
-pub async fn sync_models(state: &AppState) {
+pub(crate) async fn sync_models(state: &AppState) {
     state.repository().sync().await;
     state.refresh_readiness();
 }

@@ -180,7 +180,7 @@ impl Upload {
 /// A request admitted to its scene: the model version that will answer it and its
 /// place in that scene's queue (--queue-capacity), given back when dropped, and the
 /// front end's in-flight gauge, raised until then.
-pub struct Admission {
+pub(crate) struct Admission {
     model: Arc<SceneModel>,
     /// How long it waited for its scene to load (zero when resident).
     load: Duration,
@@ -199,7 +199,7 @@ impl Admission {
 /// Why a request was not admitted, and the scene it named when that is a known one
 /// (so a refusal is still counted under its scene).
 #[derive(Debug)]
-pub struct Refusal {
+pub(crate) struct Refusal {
     pub scene: Option<String>,
     pub error: ServiceError,
 }
@@ -268,7 +268,7 @@ impl Relocalizer {
     /// loaded first; that wait is bounded by the request timeout (past it, 503
     /// `not_ready`: the load goes on and a retry finds the scene) and reported apart,
     /// as `load_ms`.
-    pub async fn admit(&self, protocol: Protocol, scene: Option<&str>) -> Result<Admission, Refusal> {
+    pub(crate) async fn admit(&self, protocol: Protocol, scene: Option<&str>) -> Result<Admission, Refusal> {
         let in_flight = GaugeGuard::new(self.metrics.in_flight(protocol));
         let name = self.repository.scene_name(scene).map_err(|e| Refusal { scene: None, error: e.into() })?;
         let refused = |error: ServiceError| Refusal { scene: Some(name.clone()), error };
@@ -294,7 +294,7 @@ impl Relocalizer {
     /// The pipeline for an admitted request. Dropping the future (client gone) gives
     /// back its admission at once and its decoding place and bytes when its decode
     /// ends; the batcher skips the job if it is still queued.
-    pub async fn relocalize_admitted(
+    pub(crate) async fn relocalize_admitted(
         &self,
         admission: Admission,
         image: Upload,

@@ -8,7 +8,7 @@ use sha2::{Digest, Sha256};
 
 /// Shorter tokens are refused at start-up: 16 random characters are out of reach of
 /// guessing over the network; fewer may be a placeholder left in a Secret.
-pub const MIN_TOKEN_CHARS: usize = 16;
+pub(crate) const MIN_TOKEN_CHARS: usize = 16;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TokenFileError {

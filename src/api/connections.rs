@@ -71,7 +71,7 @@ pub enum Protocols {
 /// In each request's extensions: cancelled when its connection starts to close (idle,
 /// max age, shutdown), so a long stream can end itself cleanly rather than be cut.
 #[derive(Debug, Clone)]
-pub struct ConnectionDraining(pub CancellationToken);
+pub(crate) struct ConnectionDraining(pub CancellationToken);
 
 type BoxError = Box<dyn std::error::Error + Send + Sync>;
 
@@ -463,7 +463,7 @@ where
 }
 
 /// A response body that keeps its request counted in progress until it is done.
-pub struct TrackedBody<B> {
+pub(crate) struct TrackedBody<B> {
     body: B,
     _in_progress: InProgress,
 }

@@ -27,7 +27,7 @@ use crate::service::{ErrorKind, Refusal, Relocalization, ServiceError, Upload};
 
 pub mod pb {
     tonic::include_proto!("effloc.v1");
-    pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("effloc_descriptor");
+    pub(crate) const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("effloc_descriptor");
 }
 
 use pb::relocalizer_server::{Relocalizer, RelocalizerServer};

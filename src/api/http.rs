@@ -30,7 +30,7 @@ const RETRY_AFTER_SECONDS: &str = "1";
 /// An error answer: `{"error": {"code": ..., "message": ...}}`, plus `scenes` when
 /// the request named no scene there is.
 #[derive(Debug)]
-pub struct ApiError {
+pub(crate) struct ApiError {
     status: StatusCode,
     code: &'static str,
     message: String,
@@ -164,7 +164,7 @@ struct RelocalizeResponse<'a> {
 /// The routes a client calls: relocalization and the model list (behind
 /// `--api-token-file`'s token when there is one), probes and the API description;
 /// with `separate_admin`, /metrics and the admin routes are left to [`admin_router`].
-pub fn router(state: Arc<AppState>, separate_admin: bool) -> Router {
+pub(crate) fn router(state: Arc<AppState>, separate_admin: bool) -> Router {
     let body_limit = state.max_body_bytes;
     let api = Router::new()
         .route("/v1/scenes/{scene}/relocalize", post(relocalize_in_scene))
@@ -188,7 +188,7 @@ pub fn router(state: Arc<AppState>, separate_admin: bool) -> Router {
 /// What `--admin-addr` serves: /metrics, the admin routes, the model list (behind
 /// `--admin-token-file`'s token when there is one: it names files and versions) and
 /// the probes.
-pub fn admin_router(state: Arc<AppState>) -> Router {
+pub(crate) fn admin_router(state: Arc<AppState>) -> Router {
     let models_list = Router::new()
         .route("/v1/models", get(models))
         .route_layer(middleware::from_fn_with_state(state.clone(), require_admin_token_if_set));
@@ -360,7 +360,7 @@ fn to_response(result: &Relocalization) -> RelocalizeResponse<'_> {
 
 /// The image is the body (`image/jpeg`, `image/png`, `application/octet-stream`) or
 /// the `image` field of a `multipart/form-data` body. Public for the fuzzers.
-pub async fn read_image<S: Send + Sync>(state: &S, request: Request) -> Result<Bytes, ApiError> {
+pub(crate) async fn read_image<S: Send + Sync>(state: &S, request: Request) -> Result<Bytes, ApiError> {
     let media_type = media_type(request.headers());
     match media_type.as_deref() {
         Some("image/jpeg" | "image/jpg" | "image/png" | "application/octet-stream") => {

@@ -63,7 +63,7 @@ impl AppState {
     }
 
     /// Re-reads the repository's readiness (after warm-up, and after every reload).
-    pub fn refresh_readiness(&self) {
+    pub(crate) fn refresh_readiness(&self) {
         let ready = self.service.repository().is_ready();
         let changed = self.readiness.send_if_modified(|r| {
             let next = match *r {
@@ -81,7 +81,7 @@ impl AppState {
     }
 
     /// From now on new requests are refused and probes say so; accepted ones finish.
-    pub fn begin_shutdown(&self) {
+    pub(crate) fn begin_shutdown(&self) {
         self.readiness.send_replace(Readiness::ShuttingDown);
         self.metrics.set_ready(false);
     }
@@ -91,7 +91,7 @@ impl AppState {
     }
 
     /// Follows readiness changes (the gRPC health service does).
-    pub fn watch_readiness(&self) -> watch::Receiver<Readiness> {
+    pub(crate) fn watch_readiness(&self) -> watch::Receiver<Readiness> {
         self.readiness.subscribe()
     }
 
@@ -104,7 +104,7 @@ impl AppState {
     }
 
     /// The service whatever the readiness (listing models, draining at shutdown).
-    pub fn running_service(&self) -> &Arc<Relocalizer> {
+    pub(crate) fn running_service(&self) -> &Arc<Relocalizer> {
         &self.service
     }
 

@@ -33,7 +33,7 @@ pub fn due(started: Instant, received: u64, rate: UploadRate) -> Instant {
 
 #[derive(Debug, thiserror::Error)]
 #[error("the upload fell below {min_bytes_per_sec} bytes/s ({received} bytes in {elapsed:?})")]
-pub struct TooSlow {
+pub(crate) struct TooSlow {
     pub min_bytes_per_sec: u64,
     pub received: u64,
     pub elapsed: Duration,
@@ -45,7 +45,7 @@ pub struct TooSlow {
 pub struct SlowFlag(Arc<AtomicBool>);
 
 impl SlowFlag {
-    pub fn was_too_slow(&self) -> bool {
+    pub(crate) fn was_too_slow(&self) -> bool {
         self.0.load(Ordering::Relaxed)
     }
 }

@@ -13,7 +13,7 @@ use serde::Deserialize;
 use crate::onnx_metadata::{split_off, MetadataError};
 
 /// Keys of the index in the model's metadata (all of them start with this).
-pub const KEY_PREFIX: &str = "effloc.index";
+pub(crate) const KEY_PREFIX: &str = "effloc.index";
 const KEY_HEADER: &str = "effloc.index";
 const KEY_DESCRIPTORS: &str = "effloc.index.descriptors";
 const KEY_POSES: &str = "effloc.index.poses";
@@ -89,7 +89,7 @@ pub struct Neighbour {
 impl SceneIndex {
     /// A model file's bytes -> (the model without its index, for ONNX Runtime, which
     /// would copy the metadata into every session; the index, if it has one).
-    pub fn split_from_model(model: &[u8]) -> Result<(Vec<u8>, Option<SceneIndex>), IndexError> {
+    pub(crate) fn split_from_model(model: &[u8]) -> Result<(Vec<u8>, Option<SceneIndex>), IndexError> {
         let (rest, entries) = split_off(model, KEY_PREFIX)?;
         let index = SceneIndex::from_metadata(entries.iter().map(|(k, v)| (k.as_str(), v.as_str())))?;
         Ok((rest, index))
@@ -133,7 +133,7 @@ impl SceneIndex {
 
     /// The index in `entries` (the model's `effloc.index*` metadata); `None` when the
     /// model has none.
-    pub fn from_metadata<'a>(
+    pub(crate) fn from_metadata<'a>(
         entries: impl IntoIterator<Item = (&'a str, &'a str)>,
     ) -> Result<Option<SceneIndex>, IndexError> {
         let (mut header, mut descriptors, mut poses, mut names) = (None, None, None, None);
@@ -275,7 +275,7 @@ impl SceneIndex {
 
 /// One scale per vector, max |x| / 127 in f32, rounded half to even: what
 /// `confidence.quantize` does, bit for bit.
-pub fn quantize(v: &[f32]) -> Vec<i8> {
+pub(crate) fn quantize(v: &[f32]) -> Vec<i8> {
     let peak = v.iter().fold(0f32, |m, x| m.max(x.abs()));
     let scale = if peak > 0.0 { peak / 127.0 } else { 1.0 };
     v.iter().map(|x| (x / scale).round_ties_even().clamp(-127.0, 127.0) as i8).collect()

@@ -35,7 +35,7 @@ pub struct NearestFrame {
 }
 
 /// The confidence of `pose`, whose image had `descriptor`.
-pub fn assess(index: &SceneIndex, descriptor: &[f32], pose: &Pose) -> Option<Confidence> {
+pub(crate) fn assess(index: &SceneIndex, descriptor: &[f32], pose: &Pose) -> Option<Confidence> {
     let near = index.nearest(descriptor, index.k);
     let first = *near.first()?;
     let (distances, angles): (Vec<f64>, Vec<f64>) = near

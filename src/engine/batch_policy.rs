@@ -7,14 +7,14 @@ use std::time::{Duration, Instant};
 
 /// One lane (a model version's queue) as the policy sees it.
 #[derive(Debug, Clone, Copy)]
-pub struct LaneView {
+pub(crate) struct LaneView {
     pub waiting: usize,
     /// When its oldest job was queued.
     pub oldest: Instant,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Decision {
+pub(crate) enum Decision {
     /// Take `count` jobs from lane `lane`.
     Take { lane: usize, count: usize },
     /// Nothing is due: wait until the earliest lane is (or a job arrives).
@@ -28,7 +28,7 @@ pub enum Decision {
 /// Looks at the lanes in turn from `next` (round robin, so a busy scene cannot
 /// starve a quiet one) and takes the first that is due: a full batch waiting, its
 /// oldest job older than `max_delay`, or the queue closing (drain without waiting).
-pub fn decide(
+pub(crate) fn decide(
     lanes: &[LaneView],
     next: usize,
     closed: bool,
@@ -54,7 +54,7 @@ pub fn decide(
 
 /// Where the next look starts after taking from `lane`: the lane after it, or, when
 /// the take emptied it (and it is removed), the lane that moved into its place.
-pub fn next_after(lane: usize, emptied: bool, lanes_left: usize) -> usize {
+pub(crate) fn next_after(lane: usize, emptied: bool, lanes_left: usize) -> usize {
     match (lanes_left, emptied) {
         (0, _) => 0,
         (n, true) => lane % n,

@@ -155,7 +155,7 @@ impl Runner {
 
 #[derive(Debug, thiserror::Error)]
 #[error("the batcher is shut down")]
-pub struct Closed;
+pub(crate) struct Closed;
 
 struct Queue {
     state: Mutex<QueueState>,
@@ -265,7 +265,7 @@ impl Batcher {
     }
 
     /// Queues one job for `runner`'s model.
-    pub fn submit(&self, runner: &Arc<Runner>, job: Job) -> Result<(), Closed> {
+    pub(crate) fn submit(&self, runner: &Arc<Runner>, job: Job) -> Result<(), Closed> {
         let mut state = self.queue.lock();
         if state.closed {
             return Err(Closed);

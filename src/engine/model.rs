@@ -15,7 +15,7 @@ use crate::onnx_metadata::split_off;
 use crate::pose::TranslationStats;
 
 /// Number of values per image in the network's output: [t_norm (3), log q (3)].
-pub const OUTPUT_WIDTH: usize = 6;
+pub(crate) const OUTPUT_WIDTH: usize = 6;
 const OUTPUT_LAYOUT: &str = "t_norm_x,t_norm_y,t_norm_z,log_q_x,log_q_y,log_q_z";
 
 #[derive(Debug, thiserror::Error)]
@@ -87,7 +87,7 @@ impl ModelSpec {
     }
 
     /// Floats in one image's slot of the input tensor.
-    pub fn image_len(&self) -> usize {
+    pub(crate) fn image_len(&self) -> usize {
         3 * self.input_size as usize * self.input_size as usize
     }
 
@@ -175,7 +175,7 @@ impl ModelSpec {
 }
 
 /// Name of the optional second output, the image descriptor.
-pub const DESCRIPTOR_OUTPUT: &str = "descriptor";
+pub(crate) const DESCRIPTOR_OUTPUT: &str = "descriptor";
 
 /// A named output of the model: (name, width).
 type NamedOutput = (String, usize);
@@ -264,7 +264,12 @@ impl OptimizedModel {
     /// Optimises `onnx` (a model without its scene index) and writes the result to
     /// `out` (ONNX Runtime writes it to a file only), then reads it back; the caller
     /// keeps or removes `out`. Blocking.
-    pub fn optimize(env: &Environment, path: &Path, onnx: &[u8], out: &Path) -> Result<OptimizedModel, ModelError> {
+    pub(crate) fn optimize(
+        env: &Environment,
+        path: &Path,
+        onnx: &[u8],
+        out: &Path,
+    ) -> Result<OptimizedModel, ModelError> {
         let open = |message: String| ModelError::Open { path: path.to_path_buf(), message };
         Session::builder(env)
             .and_then(|b| Ok(b.with_optimization_level(GraphOptimizationLevel::All)?))
@@ -280,7 +285,7 @@ impl OptimizedModel {
     }
 
     /// Bytes `optimize` wrote before (`engine::optimized_cache`).
-    pub fn from_bytes(bytes: Vec<u8>) -> OptimizedModel {
+    pub(crate) fn from_bytes(bytes: Vec<u8>) -> OptimizedModel {
         OptimizedModel { bytes: bytes.into_boxed_slice(), prepacked: PrepackedWeights::new() }
     }
 
@@ -321,7 +326,12 @@ impl Engine {
     }
 
     /// A session over a model already read into memory (optimised as it loads).
-    pub fn from_bytes(env: &Environment, path: &Path, bytes: &[u8], threads: Threads) -> Result<Engine, ModelError> {
+    pub(crate) fn from_bytes(
+        env: &Environment,
+        path: &Path,
+        bytes: &[u8],
+        threads: Threads,
+    ) -> Result<Engine, ModelError> {
         let builder = Session::builder(env).and_then(|b| Ok(b.with_optimization_level(GraphOptimizationLevel::All)?));
         Engine::commit(builder, path, bytes, threads)
     }

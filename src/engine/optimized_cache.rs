@@ -61,7 +61,7 @@ pub struct OptimizedCache {
 
 /// One file of the cache, as the eviction policy sees it.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Entry {
+pub(crate) struct Entry {
     pub name: String,
     pub bytes: u64,
     /// Last written or read.
@@ -70,7 +70,7 @@ pub struct Entry {
 
 /// The entries to delete so that the rest hold at most `max_bytes`: least recently
 /// used first, never `keep` (the one just written or read).
-pub fn entries_to_remove(mut entries: Vec<Entry>, max_bytes: u64, keep: &str) -> Vec<String> {
+pub(crate) fn entries_to_remove(mut entries: Vec<Entry>, max_bytes: u64, keep: &str) -> Vec<String> {
     let mut held: u64 = entries.iter().map(|e| e.bytes).sum();
     entries.sort_by(|a, b| a.used.cmp(&b.used).then_with(|| a.name.cmp(&b.name)));
     let mut remove = Vec::new();
@@ -204,7 +204,7 @@ impl OptimizedCache {
 
 /// `onnx`'s optimised model without a cache: written under the temporary folder (ONNX
 /// Runtime writes it to a file only), read back and removed at once. Blocking.
-pub fn optimize_uncached(env: &Environment, path: &Path, onnx: &[u8]) -> Result<OptimizedModel, ModelError> {
+pub(crate) fn optimize_uncached(env: &Environment, path: &Path, onnx: &[u8]) -> Result<OptimizedModel, ModelError> {
     let aside = std::env::temp_dir().join(format!(".effloc-{}", unique_suffix()));
     let optimized = OptimizedModel::optimize(env, path, onnx, &aside);
     let _ = std::fs::remove_file(&aside);
@@ -238,7 +238,7 @@ fn cpu_fingerprint() -> String {
 }
 
 /// The default folder: this user's, under the temporary folder.
-pub fn default_dir() -> PathBuf {
+pub(crate) fn default_dir() -> PathBuf {
     // SAFETY: geteuid has no preconditions and cannot fail.
     let uid = unsafe { libc::geteuid() };
     std::env::temp_dir().join(format!("effloc-optimized-{uid}"))

@@ -13,7 +13,7 @@ use ort::environment::{Environment, GlobalThreadPoolOptions};
 use crate::engine::shared_run::register_shared_arena;
 
 /// Environment variable ort itself honours; we honour it too, before the defaults.
-pub const ORT_DYLIB_ENV: &str = "ORT_DYLIB_PATH";
+pub(crate) const ORT_DYLIB_ENV: &str = "ORT_DYLIB_PATH";
 const LIBRARY_NAME: &str = "libonnxruntime.so";
 
 #[derive(Debug, thiserror::Error)]
@@ -31,7 +31,7 @@ pub enum RuntimeError {
 /// Candidate locations, in order: the explicit path, `$ORT_DYLIB_PATH`,
 /// `./.cache/onnxruntime/` (where scripts/fetch-onnxruntime.sh puts it), then next to
 /// the executable and in `../lib` beside it (the container layout).
-pub fn candidates(explicit: Option<&Path>) -> Vec<PathBuf> {
+pub(crate) fn candidates(explicit: Option<&Path>) -> Vec<PathBuf> {
     let mut paths = Vec::new();
     if let Some(path) = explicit {
         paths.push(path.to_path_buf());

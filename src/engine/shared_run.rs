@@ -113,7 +113,7 @@ pub fn run(session: &Session, names: &RunNames, input: &TensorRef<'_, f32>) -> R
 /// with `session.use_env_allocators` = 1: the activations of all scenes then share one
 /// arena, sized by how many runs go at once, instead of one arena per scene that each
 /// keeps its high-water mark. Call once per environment.
-pub fn register_shared_arena(env: &ort::environment::Environment) -> Result<(), String> {
+pub(crate) fn register_shared_arena(env: &ort::environment::Environment) -> Result<(), String> {
     let api = ort::api();
     // SAFETY: the memory info and arena config are created, handed to the environment
     // (which copies what it keeps) and released here, whatever the outcome.

@@ -27,7 +27,7 @@ pub enum DecodeError {
 /// The longest side over the shorter that a frame may have. Camera frames are 4:3 to
 /// 16:9, equirectangular panoramas 2:1; a 32 x 1,400,000 strip is an attack on the
 /// resampler, whose buffers scale with the resized longer side.
-pub const MAX_ASPECT_RATIO: usize = 10;
+pub(crate) const MAX_ASPECT_RATIO: usize = 10;
 
 #[derive(Debug, Clone, Copy)]
 pub struct ImageLimits {
@@ -77,7 +77,7 @@ pub enum JpegScaling {
 /// What decoding an image holds at its peak, from its header: the bytes per pixel of
 /// every full-size buffer alive at once. Reserved in the byte budget before decoding.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct DecodeCost {
+pub(crate) struct DecodeCost {
     pub width: usize,
     pub height: usize,
     pub bytes_per_pixel: usize,
@@ -94,7 +94,7 @@ impl DecodeCost {
 const MIN_BYTES_PER_PIXEL: usize = 4;
 
 /// `None` when the header does not say (the decoder will refuse the image).
-pub fn decode_cost(bytes: &[u8]) -> Option<DecodeCost> {
+pub(crate) fn decode_cost(bytes: &[u8]) -> Option<DecodeCost> {
     let (width, height, bytes_per_pixel) = match image::guess_format(bytes).ok()? {
         ImageFormat::Jpeg => {
             let header = turbojpeg::read_header(bytes).ok()?;

@@ -59,14 +59,14 @@ impl Preprocessor {
     }
 
     /// Turns frames upright by their EXIF orientation first (the reference does not).
-    pub fn with_exif_orientation(mut self, apply: bool) -> Preprocessor {
+    pub(crate) fn with_exif_orientation(mut self, apply: bool) -> Preprocessor {
         self.apply_exif_orientation = apply;
         self
     }
 
     /// With `dct_scaling`, JPEGs are decoded at the smallest n/8 scale that keeps
     /// the shorter side at least the resize size (faster; no longer bit-exact).
-    pub fn with_dct_scaling(mut self, dct_scaling: bool) -> Preprocessor {
+    pub(crate) fn with_dct_scaling(mut self, dct_scaling: bool) -> Preprocessor {
         self.jpeg = if dct_scaling { JpegScaling::KeepShorterSide(self.resize as usize) } else { JpegScaling::Exact };
         self
     }
@@ -75,7 +75,7 @@ impl Preprocessor {
     /// costs, `decode_cost`, plus the upright copy with `--exif-orientation apply`; 0 when
     /// the header is unreadable or over the limits: the decoder refuses those before
     /// allocating).
-    pub fn decoded_bytes(&self, bytes: &[u8]) -> usize {
+    pub(crate) fn decoded_bytes(&self, bytes: &[u8]) -> usize {
         let upright_copy = if self.apply_exif_orientation { 3 } else { 0 };
         decode_cost(bytes)
             .filter(|cost| self.limits.check(cost.width, cost.height).is_ok())
@@ -126,7 +126,7 @@ impl Preprocessor {
 
 /// torchvision's `Resize(size)` for an int size: the shorter side becomes `size`,
 /// the longer `int(size * long / short)`.
-pub fn resized_size(width: usize, height: usize, size: usize) -> (usize, usize) {
+pub(crate) fn resized_size(width: usize, height: usize, size: usize) -> (usize, usize) {
     let (short, long) = (width.min(height), width.max(height));
     let scaled_long = size * long / short;
     if width <= height {
@@ -138,7 +138,7 @@ pub fn resized_size(width: usize, height: usize, size: usize) -> (usize, usize) 
 
 /// torchvision's CenterCrop offset: `int(round((size - crop) / 2.0))`, and Python
 /// rounds halves to even.
-pub fn crop_offset(size: usize, crop: usize) -> usize {
+pub(crate) fn crop_offset(size: usize, crop: usize) -> usize {
     let twice = size - crop;
     let half = twice / 2;
     if twice % 2 == 1 && half % 2 == 1 {

@@ -76,7 +76,7 @@ pub struct Rgb<'a> {
 
 /// The window [left, left + crop_w) x [top, top + crop_h) of `src` resized to
 /// `out_w` x `out_h`, as packed RGB8, exactly as Pillow computes the full resize.
-pub fn resize_crop(
+pub(crate) fn resize_crop(
     src: &Rgb<'_>,
     out_w: usize,
     out_h: usize,

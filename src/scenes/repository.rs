@@ -204,7 +204,7 @@ pub enum ReloadError {
 }
 
 /// A request's model, and how long it waited for its scene to load (cold start).
-pub struct Acquired {
+pub(crate) struct Acquired {
     pub model: Arc<SceneModel>,
     pub cold_wait: Option<Duration>,
 }
@@ -370,7 +370,7 @@ impl Repository {
     /// Ready to take traffic: start-up's loads are warm, and the default scene (or,
     /// with none, some scene) can answer: resident, or on disk to load on request. A
     /// cold load in flight keeps the service ready: its requests wait for it.
-    pub fn is_ready(&self) -> bool {
+    pub(crate) fn is_ready(&self) -> bool {
         if !self.started.load(Ordering::SeqCst) {
             return false;
         }
@@ -398,7 +398,7 @@ impl Repository {
     }
 
     /// The scene a request for `scene` (or the default scene) names, loaded or not.
-    pub fn scene_name(&self, scene: Option<&str>) -> Result<String, RouteError> {
+    pub(crate) fn scene_name(&self, scene: Option<&str>) -> Result<String, RouteError> {
         let inner = self.read();
         let known = || inner.scenes.keys().cloned().collect::<Vec<_>>();
         let name = match scene {
@@ -413,7 +413,7 @@ impl Repository {
 
     /// The version a request for `scene` (a name `scene_name` gave) runs on; a scene not
     /// resident is loaded first, and this waits for it (the caller bounds the wait).
-    pub async fn acquire(self: &Arc<Self>, scene: &str) -> Result<Acquired, RouteError> {
+    pub(crate) async fn acquire(self: &Arc<Self>, scene: &str) -> Result<Acquired, RouteError> {
         let started = Instant::now();
         let mut cold = false;
         loop {

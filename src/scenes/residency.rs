@@ -8,7 +8,7 @@
 
 /// One resident (or loading) scene, as the policy sees it.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Resident {
+pub(crate) struct Resident {
     pub scene: String,
     /// What it counts against the cap.
     pub bytes: u64,
@@ -19,7 +19,7 @@ pub struct Resident {
 }
 
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-pub enum NoRoom {
+pub(crate) enum NoRoom {
     #[error("the scene needs {needed} bytes resident, more than --max-resident-bytes ({cap}) allows")]
     LargerThanCap { needed: u64, cap: u64 },
     #[error(
@@ -31,7 +31,7 @@ pub enum NoRoom {
 
 /// The scenes to evict, least recently used first, so that `needed` more bytes fit
 /// under `cap`; or why that cannot be done without evicting a scene in use.
-pub fn make_room(resident: &[Resident], needed: u64, cap: u64) -> Result<Vec<String>, NoRoom> {
+pub(crate) fn make_room(resident: &[Resident], needed: u64, cap: u64) -> Result<Vec<String>, NoRoom> {
     if needed > cap {
         return Err(NoRoom::LargerThanCap { needed, cap });
     }
