@@ -98,45 +98,40 @@ impl Repository {
             .await
             .unwrap_or_else(|e| Err(format!("{}: the loading task failed: {e}", path.display())));
         self.write().pending.remove(&path);
-        if let (Ok(None), Some((scene, _)), Some(version)) = (&loaded, &serving_here, &serving_version) {
-            let mut inner = self.write();
-            inner.stamps.insert(path.clone(), stamp);
-            if let Some(slot) = inner.scenes.get_mut(scene) {
-                slot.error = None;
-            }
-            self.metrics.set_reload_failed(scene, false);
-            return Ok(ReloadOutcome {
-                scene: scene.clone(),
-                version: version.clone(),
-                previous_version: Some(version.clone()),
-                changed: false,
-            });
-        }
-        let loaded = loaded.and_then(|model| model.ok_or_else(|| format!("{}: unchanged", path.display())));
+        let serving_scene = serving_here.as_ref().map(|(scene, _)| scene.as_str());
         let mut inner = self.write();
         inner.stamps.insert(path.clone(), stamp);
-        let model = match loaded {
-            Ok(model) => model,
-            Err(reason) => {
-                drop(inner);
-                return Err(self.refuse(path, serving_here.map(|(scene, _)| scene), reason));
-            }
+        let outcome = {
+            let named = loaded.as_ref().map(|model| model.as_ref().map(|m| m.spec.scene.as_str()));
+            let served_from = |scene: &str| inner.scenes.get(scene).map(|slot| slot.path.as_path());
+            decide_swap(&path, named.map_err(String::as_str), serving_scene, served_from)
         };
-        let scene = model.spec.scene.clone();
-        if let Some(other) = inner.scenes.get(&scene).filter(|slot| slot.path != path) {
-            let reason = format!(
-                "{}: scene `{scene}` is already served from {}; each scene needs one file",
-                path.display(),
-                other.path.display()
-            );
-            drop(inner);
-            return Err(self.refuse(path, serving_here.map(|(scene, _)| scene), reason));
-        }
+        let (scene, renamed_from) = match outcome {
+            Swap::Unchanged { scene } => {
+                if let Some(slot) = inner.scenes.get_mut(&scene) {
+                    slot.error = None;
+                }
+                self.metrics.set_reload_failed(&scene, false);
+                // `load_version` says unchanged only when given the serving version.
+                let version = serving_version.expect("unchanged from a serving version");
+                return Ok(ReloadOutcome {
+                    scene,
+                    version: version.clone(),
+                    previous_version: Some(version),
+                    changed: false,
+                });
+            }
+            Swap::Refuse { serving_scene, reason } => {
+                drop(inner);
+                return Err(self.refuse(path, serving_scene, reason));
+            }
+            Swap::SwapIn { scene, renamed_from } => (scene, renamed_from),
+        };
+        let model = loaded.ok().flatten().expect("a version to swap in was loaded");
         inner.broken.remove(&path);
-        // The file now names another scene: the old name goes.
-        if let Some((old_scene, _)) = serving_here.as_ref().filter(|(old, _)| *old != scene) {
-            inner.scenes.remove(old_scene);
-            self.metrics.remove_scene(old_scene);
+        if let Some(old_scene) = renamed_from {
+            inner.scenes.remove(&old_scene);
+            self.metrics.remove_scene(&old_scene);
             tracing::info!(scene = %old_scene, path = %path.display(), new_scene = %scene, "scene renamed by its file");
         }
         let model = Arc::new(model);
@@ -160,5 +155,98 @@ impl Repository {
                        elapsed_ms = started.elapsed().as_millis() as u64,
                        "model loaded, warmed up and swapped in");
         Ok(ReloadOutcome { scene, version: model.version.clone(), previous_version, changed: true })
+    }
+}
+
+/// What a finished reload does to the scenes.
+#[derive(Debug, PartialEq, Eq)]
+pub(super) enum Swap {
+    /// The same bytes as the version serving `scene`: it keeps serving, its old error cleared.
+    Unchanged { scene: String },
+    /// The file cannot serve; the scene it served (if any) keeps its version.
+    Refuse { serving_scene: Option<String>, reason: String },
+    /// The new version serves `scene`; the file's old scene name, when it changed, goes.
+    SwapIn { scene: String, renamed_from: Option<String> },
+}
+
+/// The commit step of a reload, decided from the load's result alone: `loaded` is the
+/// scene the new version names, `None` for bytes unchanged from the serving version, or
+/// why it failed; `serving_scene` is the scene `path` served until now; `served_from`
+/// says which file serves a scene now. Pure: the tests below drive it without a model.
+pub(super) fn decide_swap<'a>(
+    path: &Path,
+    loaded: Result<Option<&str>, &str>,
+    serving_scene: Option<&str>,
+    served_from: impl Fn(&str) -> Option<&'a Path>,
+) -> Swap {
+    let refuse = |reason: String| Swap::Refuse { serving_scene: serving_scene.map(str::to_string), reason };
+    match (loaded, serving_scene) {
+        (Err(reason), _) => refuse(reason.to_string()),
+        (Ok(None), Some(scene)) => Swap::Unchanged { scene: scene.to_string() },
+        (Ok(None), None) => refuse(format!("{}: unchanged", path.display())),
+        (Ok(Some(scene)), _) => match served_from(scene).filter(|other| *other != path) {
+            Some(other) => refuse(format!(
+                "{}: scene `{scene}` is already served from {}; each scene needs one file",
+                path.display(),
+                other.display()
+            )),
+            None => Swap::SwapIn {
+                scene: scene.to_string(),
+                renamed_from: serving_scene.filter(|old| *old != scene).map(str::to_string),
+            },
+        },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn lobby_file(scene: &str) -> Option<&'static Path> {
+        (scene == "lobby").then(|| Path::new("/m/lobby.onnx"))
+    }
+
+    #[test]
+    fn a_new_version_swaps_in_for_the_scene_its_file_served() {
+        let swap = decide_swap(Path::new("/m/lobby.onnx"), Ok(Some("lobby")), Some("lobby"), lobby_file);
+        assert_eq!(swap, Swap::SwapIn { scene: "lobby".into(), renamed_from: None });
+    }
+
+    #[test]
+    fn a_new_file_adds_its_scene() {
+        let swap = decide_swap(Path::new("/m/atrium.onnx"), Ok(Some("atrium")), None, lobby_file);
+        assert_eq!(swap, Swap::SwapIn { scene: "atrium".into(), renamed_from: None });
+    }
+
+    #[test]
+    fn a_file_that_now_names_another_scene_renames_it() {
+        let swap = decide_swap(Path::new("/m/lobby.onnx"), Ok(Some("hall")), Some("lobby"), lobby_file);
+        assert_eq!(swap, Swap::SwapIn { scene: "hall".into(), renamed_from: Some("lobby".into()) });
+    }
+
+    #[test]
+    fn unchanged_bytes_keep_the_serving_version() {
+        let swap = decide_swap(Path::new("/m/lobby.onnx"), Ok(None), Some("lobby"), lobby_file);
+        assert_eq!(swap, Swap::Unchanged { scene: "lobby".into() });
+    }
+
+    #[test]
+    fn a_second_file_for_a_served_scene_is_refused_and_names_both_files() {
+        let swap = decide_swap(Path::new("/m/copy.onnx"), Ok(Some("lobby")), None, lobby_file);
+        match swap {
+            Swap::Refuse { serving_scene: None, reason } => {
+                assert!(reason.contains("/m/copy.onnx") && reason.contains("/m/lobby.onnx"), "{reason}")
+            }
+            other => panic!("expected a refusal, got {other:?}"),
+        }
+        // The file that served another scene keeps serving it.
+        let swap = decide_swap(Path::new("/m/atrium.onnx"), Ok(Some("lobby")), Some("atrium"), lobby_file);
+        assert!(matches!(swap, Swap::Refuse { serving_scene: Some(s), .. } if s == "atrium"));
+    }
+
+    #[test]
+    fn a_failed_load_leaves_the_serving_version_and_says_why() {
+        let swap = decide_swap(Path::new("/m/lobby.onnx"), Err("bad protobuf"), Some("lobby"), lobby_file);
+        assert_eq!(swap, Swap::Refuse { serving_scene: Some("lobby".into()), reason: "bad protobuf".into() });
     }
 }
