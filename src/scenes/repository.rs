@@ -459,32 +459,12 @@ impl Repository {
             return step;
         }
         let (path, cost) = (slot.path.clone(), slot.cost);
-        let resident: Vec<Resident> = inner
-            .scenes
-            .iter()
-            .filter(|(_, slot)| slot.holds_memory())
-            .map(|(scene, slot)| Resident {
-                scene: scene.clone(),
-                bytes: slot.cost,
-                last_used: slot.last_used.load(Ordering::Relaxed),
-                in_use: slot.loading.is_some() || slot.serving.as_ref().is_some_and(|m| Arc::strong_count(m) > 1),
-            })
-            .collect();
-        let victims = match residency::make_room(&resident, cost, self.settings.max_resident_bytes) {
+        let victims = match residency::make_room(&residents(&inner, &[]), cost, self.settings.max_resident_bytes) {
             Ok(victims) => victims,
             Err(residency::NoRoom::InUse { .. }) => return Ok(Step::Full),
             Err(no_room) => return Err(RouteError::NoRoom { scene: name.clone(), reason: no_room.to_string() }),
         };
-        for victim in victims {
-            if let Some(slot) = inner.scenes.get_mut(&victim) {
-                // Requests hold their version's Arc: none does (the policy checked).
-                slot.serving = None;
-                slot.warm = false;
-                self.metrics.set_scene_ready(&victim, false);
-                self.metrics.evicted();
-                tracing::info!(scene = %victim, freed_mib = slot.cost >> 20, for_scene = %name, "scene evicted (least recently used)");
-            }
-        }
+        self.evict(&mut inner, victims, &name);
         let (tell, done) = watch::channel(false);
         let slot = inner.scenes.get_mut(&name).expect("looked up under this lock");
         slot.loading = Some(done.clone());
@@ -594,6 +574,21 @@ impl Repository {
     }
 
     /// Fits under the resident cap beside what is resident and loading now.
+    /// Evicts `victims` (chosen by `residency::make_room`) to make room for `for_scene`.
+    fn evict(&self, inner: &mut Inner, victims: Vec<String>, for_scene: &str) {
+        for victim in victims {
+            if let Some(slot) = inner.scenes.get_mut(&victim) {
+                // Requests hold their version's Arc: none does (the policy checked).
+                slot.serving = None;
+                slot.warm = false;
+                self.metrics.set_scene_ready(&victim, false);
+                self.metrics.evicted();
+                tracing::info!(scene = %victim, freed_mib = slot.cost >> 20, %for_scene,
+                               "scene evicted (least recently used)");
+            }
+        }
+    }
+
     fn fits(&self, bytes: u64) -> bool {
         let held: u64 = self.read().scenes.values().filter(|slot| slot.holds_memory()).map(|slot| slot.cost).sum();
         held + bytes <= self.settings.max_resident_bytes
@@ -607,4 +602,20 @@ impl Repository {
     fn write(&self) -> RwLockWriteGuard<'_, Inner> {
         self.inner.write().unwrap_or_else(|p| p.into_inner())
     }
+}
+
+/// What the eviction policy sees of the scenes that hold memory (resident or loading),
+/// but for `except`.
+fn residents(inner: &Inner, except: &[&str]) -> Vec<Resident> {
+    inner
+        .scenes
+        .iter()
+        .filter(|(scene, slot)| slot.holds_memory() && !except.contains(&scene.as_str()))
+        .map(|(scene, slot)| Resident {
+            scene: scene.clone(),
+            bytes: slot.cost,
+            last_used: slot.last_used.load(Ordering::Relaxed),
+            in_use: slot.loading.is_some() || slot.serving.as_ref().is_some_and(|m| Arc::strong_count(m) > 1),
+        })
+        .collect()
 }

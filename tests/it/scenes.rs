@@ -766,3 +766,73 @@ async fn two_hundred_scenes_share_a_cap_of_twenty() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_reload_that_grows_a_scene_makes_room_under_the_cap() {
+    let dir = scratch_dir("reload-under-cap");
+    let zoo = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/zoo");
+    for scene in ["atrium", "lobby", "garage"] {
+        scene_file(&dir, &format!("{scene}.onnx"), scene, None);
+    }
+    let cost = |path: &Path| effloc::scenes::residency::expected_bytes(std::fs::metadata(path).unwrap().len());
+    let staged = scratch_dir("reload-under-cap-staged");
+    let int8 = staged.join("garage-int8.onnx");
+    model_with_metadata(&zoo.join("synthetic-room-int8.onnx"), &int8, &[("effloc.scene", "garage")]);
+    let fp32 = staged.join("lobby-fp32.onnx");
+    model_with_metadata(&zoo.join("synthetic-room.onnx"), &fp32, &[("effloc.scene", "lobby")]);
+    let (tiny_cost, int8_cost) = (cost(&dir.join("atrium.onnx")), cost(&int8));
+    // Three tiny scenes fit, and one tiny with the INT8 one; two tiny with it do not.
+    let cap = tiny_cost + int8_cost + tiny_cost / 2;
+    assert!(cost(&fp32) > cap, "the fp32 model must not fit the cap at all");
+    let token = "s3cret-token-0123456789";
+    let token_file = dir.join(".admin-token");
+    std::fs::write(&token_file, token).unwrap();
+    let server = serve(&[
+        "--models",
+        dir.to_str().unwrap(),
+        "--max-resident-bytes",
+        &cap.to_string(),
+        "--poll-interval-ms",
+        "0",
+        "--admin-token-file",
+        token_file.to_str().unwrap(),
+    ]);
+    server.wait_ready().await;
+    let client = Client::new();
+    // Used in this order: atrium is the least recently used.
+    for scene in ["atrium", "lobby", "garage"] {
+        let (status, body) = relocalize(&client, &server, &format!("/v1/scenes/{scene}/relocalize"), FRAMES[0]).await;
+        assert_eq!(status, 200, "{body}");
+    }
+    let reload = |scene: &str| client.post(server.url(&format!("/v1/models/{scene}/reload"))).bearer_auth(token).send();
+
+    // garage grows (tiny -> INT8): atrium makes room for it.
+    std::fs::copy(&int8, dir.join("garage.onnx")).unwrap();
+    let r = reload("garage").await.unwrap();
+    assert_eq!(r.status(), 200);
+    let outcome: Value = r.json().await.unwrap();
+    assert_eq!(outcome["changed"], true, "{outcome}");
+    let listed = models(&client, &server).await;
+    let state = |scene: &str| scene_entry(&listed, scene)["state"].as_str().unwrap().to_string();
+    assert_eq!((state("atrium"), state("lobby"), state("garage")), ("on_disk".into(), "ready".into(), "ready".into()));
+    let text = metrics_text(&client, &server).await;
+    assert_eq!(metric(&text, "effloc_scene_evictions_total"), Some(1.0), "{text}");
+    let resident = metric(&text, "effloc_resident_bytes").unwrap();
+    assert_eq!(resident, (tiny_cost + int8_cost) as f64, "{text}");
+    assert!(resident <= cap as f64);
+    let (status, body) = relocalize(&client, &server, "/v1/scenes/garage/relocalize", FRAMES[0]).await;
+    assert_eq!((status, body["model"]["precision"].as_str()), (200, Some("int8")), "{body}");
+
+    // lobby would need more than the whole cap: refused, the old version serves on.
+    let old_lobby = version_of(&std::fs::read(dir.join("lobby.onnx")).unwrap());
+    std::fs::copy(&fp32, dir.join("lobby.onnx")).unwrap();
+    let r = reload("lobby").await.unwrap();
+    assert_eq!(r.status(), 422);
+    let body: Value = r.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "reload_failed", "{body}");
+    assert!(body["error"]["message"].as_str().unwrap().contains("--max-resident-bytes"), "{body}");
+    let (status, body) = relocalize(&client, &server, "/v1/scenes/lobby/relocalize", FRAMES[0]).await;
+    assert_eq!((status, body["model"]["version"].as_str()), (200, Some(old_lobby.as_str())), "{body}");
+    let text = metrics_text(&client, &server).await;
+    assert!(metric(&text, "effloc_resident_bytes").unwrap() <= cap as f64, "{text}");
+}

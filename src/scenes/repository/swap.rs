@@ -86,6 +86,13 @@ impl Repository {
         // The same bytes as the serving version (a touch, or a reload that asked for
         // nothing new) keep that version and its warm session.
         let serving_version = serving_here.as_ref().and_then(|(_, m)| m.as_ref().map(|m| m.version.clone()));
+        // A file that could never be resident under the cap is not read at all.
+        let (needed, cap) = (residency::expected_bytes(stamp.len), self.settings.max_resident_bytes);
+        if needed > cap {
+            self.write().stamps.insert(path.clone(), stamp);
+            let reason = format!("{}: {}", path.display(), residency::NoRoom::LargerThanCap { needed, cap });
+            return Err(self.refuse(path, serving_here.map(|(scene, _)| scene), reason));
+        }
         if serving_here.is_none() {
             self.write().pending.insert(path.clone());
         }
@@ -99,6 +106,7 @@ impl Repository {
             .unwrap_or_else(|e| Err(format!("{}: the loading task failed: {e}", path.display())));
         self.write().pending.remove(&path);
         let serving_scene = serving_here.as_ref().map(|(scene, _)| scene.as_str());
+        let stamp_len = stamp.len;
         let mut inner = self.write();
         inner.stamps.insert(path.clone(), stamp);
         let outcome = {
@@ -128,6 +136,22 @@ impl Repository {
             Swap::SwapIn { scene, renamed_from } => (scene, renamed_from),
         };
         let model = loaded.ok().flatten().expect("a version to swap in was loaded");
+        // The new version replaces the old one under the resident cap: others make room
+        // for it as for a load on request, or it does not swap in.
+        let cost = residency::expected_bytes(stamp_len);
+        let replaced: Vec<&str> = [Some(scene.as_str()), renamed_from.as_deref()].into_iter().flatten().collect();
+        match residency::make_room(&residents(&inner, &replaced), cost, self.settings.max_resident_bytes) {
+            Ok(victims) => self.evict(&mut inner, victims, &scene),
+            Err(no_room) => {
+                if matches!(no_room, residency::NoRoom::InUse { .. }) {
+                    // Room may come: the next pass of the folder watch tries again.
+                    inner.stamps.remove(&path);
+                }
+                drop(inner);
+                let reason = format!("{}: no room for the new version: {no_room}", path.display());
+                return Err(self.refuse(path, serving_scene.map(str::to_string), reason));
+            }
+        }
         inner.broken.remove(&path);
         if let Some(old_scene) = renamed_from {
             inner.scenes.remove(&old_scene);
@@ -135,7 +159,6 @@ impl Repository {
             tracing::info!(scene = %old_scene, path = %path.display(), new_scene = %scene, "scene renamed by its file");
         }
         let model = Arc::new(model);
-        let cost = residency::expected_bytes(inner.stamps.get(&path).map_or(0, |stamp| stamp.len));
         let slot = Slot::serving(path.clone(), cost, model.clone(), true);
         let previous = inner.scenes.insert(scene.clone(), slot);
         // A new version keeps its scene's place in the eviction order.
@@ -154,6 +177,8 @@ impl Repository {
                        path = %path.display(), memory_mib = model.memory_bytes >> 20,
                        elapsed_ms = started.elapsed().as_millis() as u64,
                        "model loaded, warmed up and swapped in");
+        drop(inner);
+        self.update_resident_metrics();
         Ok(ReloadOutcome { scene, version: model.version.clone(), previous_version, changed: true })
     }
 }
