@@ -11,10 +11,10 @@
 # Why ingress-nginx: the controller the NetworkPolicy already admits, and the most
 # widely deployed one; Envoy's ring_hash (a Gateway's BackendTrafficPolicy, or a
 # route's hash_policy on :path) is the equivalent elsewhere.
-# gRPC carries the scene in the message, not the path, so gRPC clients that want the
-# same locality send the `x-effloc-scene` header and a gRPC Ingress hashes by
-# `$http_x_effloc_scene` (not shipped: add one beside this with
-# backend-protocol GRPC). Sizing pods and replicas: README, "Many scenes".
+# gRPC carries the scene in the message, not the path, so gRPC clients send the scene
+# in the `x-effloc-scene` metadata too, and the second Ingress below hashes on it
+# (effloc refuses a call whose metadata and message name different scenes).
+# Sizing pods and replicas: README, "Many scenes".
 apiVersion: networking.k8s.io/v1
 kind: Ingress
 metadata:
@@ -37,3 +37,38 @@ spec:
               service:
                 name: effloc
                 port: {name: http}
+---
+# gRPC, each scene on one pod by its `x-effloc-scene` metadata. ingress-nginx speaks
+# HTTP/2 to clients only over TLS (ALPN), so this Ingress needs a host and a
+# certificate: replace `effloc-grpc.example.com` and create the `effloc-grpc-tls`
+# Secret (kubectl create secret tls effloc-grpc-tls --cert ... --key ...), or let
+# cert-manager issue it. To the pods it speaks cleartext HTTP/2 (backend-protocol
+# GRPC) on the Service's grpc port. HTTP and gRPC are two rings (their ports differ),
+# so a scene used over both protocols may be resident on two pods.
+apiVersion: networking.k8s.io/v1
+kind: Ingress
+metadata:
+  name: effloc-grpc
+  labels: {app.kubernetes.io/name: effloc}
+  annotations:
+    nginx.ingress.kubernetes.io/backend-protocol: "GRPC"
+    nginx.ingress.kubernetes.io/upstream-hash-by: "$http_x_effloc_scene"
+    # A stream's body is all of its frames; effloc bounds each message and the gap
+    # between two (EFFLOC_MAX_BODY_BYTES, EFFLOC_REQUEST_TIMEOUT_MS).
+    nginx.ingress.kubernetes.io/proxy-body-size: "0"
+    nginx.ingress.kubernetes.io/proxy-read-timeout: "30"
+spec:
+  ingressClassName: nginx
+  tls:
+    - hosts: [effloc-grpc.example.com]
+      secretName: effloc-grpc-tls
+  rules:
+    - host: effloc-grpc.example.com
+      http:
+        paths:
+          - path: /effloc.v1.Relocalizer/
+            pathType: Prefix
+            backend:
+              service:
+                name: effloc
+                port: {name: grpc}

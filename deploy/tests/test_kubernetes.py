@@ -22,7 +22,9 @@ def manifests() -> dict[str, dict]:
     out = {}
     for name in listed:
         for document in load_yaml(KUBERNETES / name):
-            out[document["kind"]] = document
+            # A kind's first document by its kind, a further one by kind/name.
+            kind = document["kind"]
+            out[kind if kind not in out else f"{kind}/{document['metadata']['name']}"] = document
     return out
 
 
@@ -38,7 +40,8 @@ def test_the_kustomization_lists_every_manifest():
 
 
 @pytest.mark.parametrize("kind", ["Deployment", "Service", "HorizontalPodAutoscaler", "PodDisruptionBudget",
-                                  "PersistentVolumeClaim", "Secret", "NetworkPolicy", "Ingress"])
+                                  "PersistentVolumeClaim", "Secret", "NetworkPolicy", "Ingress",
+                                  "Ingress/effloc-grpc"])
 def test_manifest_is_valid_against_the_kubernetes_schema(kind):
     kubernetes_validate.validate(manifests()[kind], VERSION, strict=True)
 
@@ -174,3 +177,21 @@ def test_the_ingress_keeps_each_scene_on_one_pod():
     # The ingress controller is the one the NetworkPolicy admits.
     policy = m["NetworkPolicy"]["spec"]["ingress"][0]["from"][0]["namespaceSelector"]["matchLabels"]
     assert policy["kubernetes.io/metadata.name"] == "ingress-nginx" and ingress["spec"]["ingressClassName"] == "nginx"
+
+
+def test_the_grpc_ingress_keeps_each_scene_on_one_pod_by_its_metadata():
+    m = manifests()
+    ingress, service = m["Ingress/effloc-grpc"], m["Service"]
+    annotations = ingress["metadata"]["annotations"]
+    # gRPC's path is the method: the scene travels as the x-effloc-scene metadata.
+    assert annotations["nginx.ingress.kubernetes.io/upstream-hash-by"] == "$http_x_effloc_scene"
+    assert annotations["nginx.ingress.kubernetes.io/backend-protocol"] == "GRPC"
+    assert ingress["spec"]["ingressClassName"] == m["Ingress"]["spec"]["ingressClassName"]
+    # ingress-nginx speaks HTTP/2 to clients over TLS only: a host and its certificate.
+    rule = ingress["spec"]["rules"][0]
+    assert rule["host"] in ingress["spec"]["tls"][0]["hosts"] and ingress["spec"]["tls"][0]["secretName"]
+    path = rule["http"]["paths"][0]
+    assert path["path"] == "/effloc.v1.Relocalizer/"
+    assert (ROOT / "proto/effloc.proto").read_text().count("service Relocalizer {") == 1
+    port = next(p for p in service["spec"]["ports"] if p["name"] == path["backend"]["service"]["port"]["name"])
+    assert port["appProtocol"] == "kubernetes.io/h2c" and path["backend"]["service"]["name"] == service["metadata"]["name"]

@@ -18,6 +18,7 @@ use tonic::service::Routes;
 use tonic::{Code, Request, Response, Status, Streaming};
 
 use crate::api::connections::{self, ConnectionDraining, ConnectionLimits, Protocols};
+use crate::api::scene_header::{routed_scene, scene_header, SceneHeaderError};
 use crate::api::state::{AppState, Readiness};
 use crate::confidence::Confidence;
 use crate::engine::model::ModelSpec;
@@ -64,6 +65,12 @@ impl From<ServiceError> for FrameFailure {
     }
 }
 
+impl From<SceneHeaderError> for FrameFailure {
+    fn from(error: SceneHeaderError) -> Self {
+        FrameFailure { code: Code::InvalidArgument, reason: "scene_header", message: error.to_string() }
+    }
+}
+
 impl From<FrameFailure> for Status {
     fn from(f: FrameFailure) -> Status {
         Status::new(f.code, format!("{}: {}", f.reason, f.message))
@@ -75,14 +82,18 @@ pub struct RelocalizerService {
 }
 
 impl RelocalizerService {
+    /// One frame; `header` is the call's `x-effloc-scene` metadata, if it has one.
     async fn relocalize_frame(
         &self,
         request: pb::RelocalizeRequest,
+        header: Option<&str>,
         endpoint: &str,
     ) -> Result<pb::RelocalizeResponse, FrameFailure> {
         let started = Instant::now();
-        let scene = (!request.scene.is_empty()).then_some(request.scene.as_str());
-        let (served, result) = self.run_frame(scene, request.image.into()).await;
+        let (served, result) = match routed_scene(header, &request.scene) {
+            Ok(scene) => self.run_frame(scene, request.image.into()).await,
+            Err(error) => (None, Err(error.into())),
+        };
         let code = match &result {
             Ok(_) => Code::Ok,
             Err(f) => f.code,
@@ -233,7 +244,8 @@ impl Relocalizer for RelocalizerService {
         &self,
         request: Request<pb::RelocalizeRequest>,
     ) -> Result<Response<pb::RelocalizeResponse>, Status> {
-        Ok(Response::new(self.relocalize_frame(request.into_inner(), "Relocalize").await?))
+        let header = scene_header(request.metadata()).map_err(FrameFailure::from)?;
+        Ok(Response::new(self.relocalize_frame(request.into_inner(), header.as_deref(), "Relocalize").await?))
     }
 
     type RelocalizeStreamStream = ResponseStream;
@@ -243,6 +255,8 @@ impl Relocalizer for RelocalizerService {
         request: Request<Streaming<pb::RelocalizeRequest>>,
     ) -> Result<Response<Self::RelocalizeStreamStream>, Status> {
         let service = Arc::new(RelocalizerService { state: self.state.clone() });
+        // The stream's scene header holds for each of its frames.
+        let header: Option<Arc<str>> = scene_header(request.metadata()).map_err(FrameFailure::from)?.map(Into::into);
         // When its connection starts to close (shutdown, idle, max age) a stream stops
         // taking frames, answers the ones it took, and ends: a camera that streams
         // forever must hold neither the server nor its connection. A stream whose next
@@ -272,10 +286,11 @@ impl Relocalizer for RelocalizerService {
         let responses = frames
             .map(move |frame| {
                 let service = service.clone();
+                let header = header.clone();
                 async move {
                     let frame = frame?;
                     let frame_id = frame.frame_id.clone();
-                    Ok(match service.relocalize_frame(frame, "RelocalizeStream").await {
+                    Ok(match service.relocalize_frame(frame, header.as_deref(), "RelocalizeStream").await {
                         Ok(response) => response,
                         Err(f) => pb::RelocalizeResponse {
                             frame_id,

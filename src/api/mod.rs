@@ -5,5 +5,6 @@ pub mod auth;
 pub mod connections;
 pub mod grpc;
 pub mod http;
+mod scene_header;
 pub mod state;
 pub mod upload_rate;
