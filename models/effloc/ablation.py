@@ -40,20 +40,28 @@ class Row:
 
 
 PAPER = ("--recipe", "paper")
+# The `effloc` recipe with AtLoc's start pinned: the rows mean the same for every variant
+# (the recipe's own start differs for `tiny`).
+ATLOC = ("--recipe", "effloc", "--alpha", "0", "--beta", "-3")
 ABLATION = [
     Row("paper", "the paper's recipe (alpha -5 / beta -1, batch 64, ColorJitter)", PAPER),
     Row("no-jitter", "paper, no ColorJitter", (*PAPER, "--no-color-jitter")),
     Row("atloc-start", "no-jitter + AtLoc's initial weights alpha 0 / beta -3", (*PAPER, "--no-color-jitter",
                                                                                  "--alpha", "0", "--beta", "-3")),
-    Row("effloc", "the default: AtLoc's initial weights alpha 0 / beta -3, batch 32, no ColorJitter",
-        ("--recipe", "effloc")),
-    Row("equal-start", "effloc with equal initial weights alpha -3 / beta -3", ("--recipe", "effloc", "--alpha", "-3")),
-    Row("lr-3e-3", "effloc with lr 3e-3", ("--recipe", "effloc", "--lr", "3e-3")),
-    Row("warmup", "effloc with a per-step cosine and 2 warm-up epochs", ("--recipe", "effloc", "--schedule", "step",
+    Row("effloc", "AtLoc's initial weights alpha 0 / beta -3, batch 32, no ColorJitter (the full EffLoc's default)",
+        ATLOC),
+    Row("equal-start", "effloc with equal initial weights alpha -3 / beta -3 (tiny's default)",
+        ("--recipe", "effloc", "--alpha", "-3", "--beta", "-3")),
+    Row("lr-3e-3", "effloc with lr 3e-3", (*ATLOC, "--lr", "3e-3")),
+    Row("warmup", "effloc with a per-step cosine and 2 warm-up epochs", (*ATLOC, "--schedule", "step",
                                                                        "--warmup-epochs", "2")),
-    Row("dropout-0.1", "effloc with dropout 0.1", ("--recipe", "effloc", "--dropout", "0.1")),
-    Row("batch-16", "effloc with batch 16", ("--recipe", "effloc", "--batch-size", "16")),
-    Row("equal-dropout-0.1", "equal-start with dropout 0.1", ("--recipe", "effloc", "--alpha", "-3", "--dropout", "0.1")),
+    Row("dropout-0.1", "effloc with dropout 0.1", (*ATLOC, "--dropout", "0.1")),
+    Row("batch-16", "effloc with batch 16", (*ATLOC, "--batch-size", "16")),
+    Row("equal-dropout-0.1", "equal-start with dropout 0.1", ("--recipe", "effloc", "--alpha", "-3", "--beta", "-3",
+                                                              "--dropout", "0.1")),
+    Row("ci-recipe", "the CI learning test's former recipe: equal start, lr 3e-3, dropout 0.1, batch 16",
+        ("--recipe", "effloc", "--alpha", "-3", "--beta", "-3", "--lr", "3e-3", "--dropout", "0.1", "--batch-size",
+         "16")),
 ]
 ROWS = {r.name: r for r in ABLATION}
 DEFAULT_ROWS = ["paper", "no-jitter", "atloc-start", "effloc"]

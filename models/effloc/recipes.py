@@ -1,13 +1,16 @@
 """Training recipes: the hyper-parameters `effloc.train` starts from.
 
 `effloc` is the default: the paper's recipe with AtLoc's initial loss weights (alpha = 0,
-beta = -3), batch 32 and no ColorJitter. The paper's initial weights (alpha = -5,
-beta = -1) weigh position 55:1 over rotation (e^5 / e^1), and the learnable weights
-move too slowly to correct that in any budget short of the paper's 340 epochs: a short
-run learns position and barely learns rotation. Measured so far (`python -m
-effloc.ablation`, models/RESULTS.md "Training defaults"): `tiny`, 25 epochs, two rooms
-x two seeds: rotation 0.2x the mean training pose's error with `effloc`, ~1x (nothing
-learnt) with `paper`; the full EffLoc's rows are still to run.
+beta = -3), batch 32 and no ColorJitter; for `tiny`, equal initial weights (alpha = beta
+= -3). The paper's initial weights (alpha = -5, beta = -1) weigh position 55:1 over
+rotation (e^5 / e^1), and the learnable weights move too slowly to correct that in any
+budget short of the paper's 340 epochs: a short run learns position and barely learns
+rotation. Measured (`python -m effloc.ablation`, models/RESULTS.md "Training defaults"),
+`tiny`, 25 epochs, two training seeds each: rotation 0.2-0.3x the mean training pose's
+error with `effloc`, ~1x (nothing learnt) with `paper`, on two rooms; `tiny`'s position is
+its weak side, and the equal start improves it by 0.11-0.25 m on three rooms (the third,
+room-seed13, rendered after the choice was proposed and used for nothing else) for 1.6-3.9
+deg of rotation. The full EffLoc's rows are still to run, so its start stays AtLoc's.
 
 `paper` is shared/paper/effloc.tex's Implementation details, exactly: 340 epochs, AdamW,
 lr 1e-3 with a per-epoch cosine schedule, weight decay 3.5e-2, batch 64, dropout 0.5,
@@ -44,10 +47,19 @@ EFFLOC = {
 
 RECIPES = {"effloc": EFFLOC, "paper": PAPER}
 
+# What a recipe changes for one variant (measured; see the module's text).
+VARIANT_CHANGES = {"effloc": {"tiny": {"alpha": -3.0}}, "paper": {}}
 
-def describe(name: str) -> str:
-    r = RECIPES[name]
+
+def recipe_for(name: str, variant: str) -> dict:
+    """The recipe `name` as it applies to `variant`."""
+    return {**RECIPES[name], **VARIANT_CHANGES[name].get(variant, {})}
+
+
+def describe(name: str, variant: str = "effloc") -> str:
+    r = recipe_for(name, variant)
     jitter = "ColorJitter" + str(tuple(r["color_jitter"])) if r["color_jitter"] else "no ColorJitter"
     warmup = f", warm-up {r['warmup_epochs']} epochs" if r["warmup_epochs"] else ""
+    name = name if variant not in VARIANT_CHANGES[name] else f"{name} for {variant}"
     return (f"{name}: alpha {r['alpha']:g} / beta {r['beta']:g}, batch {r['batch_size']}, lr {r['lr']:g} "
             f"({r['schedule']} cosine{warmup}), dropout {r['dropout']:g}, {jitter}")

@@ -65,7 +65,7 @@ from .data.targets import PoseStats, poses_from_output, targets
 from .evaluate import pose_errors, predict, summarize
 from .loss import EffLocLoss
 from .model import VARIANTS, EffLoc
-from .recipes import RECIPES, describe
+from .recipes import RECIPES, describe, recipe_for
 
 LOG_COLUMNS = ["epoch", "lr", "loss", "alpha", "beta", "val_median_m", "val_median_deg", "val_mean_m",
                "val_mean_deg", "images_per_s", "epoch_seconds"]
@@ -151,7 +151,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--warmup-epochs", type=float, help="linear warm-up from 0, per step (recipe: 0)")
     p.add_argument("--weight-decay", type=float, help="(recipe: 3.5e-2)")
     p.add_argument("--dropout", type=float, help="of the regressor (recipe: 0.5)")
-    p.add_argument("--alpha", type=float, help="initial position weight of eq. 7 (recipe: effloc 0, paper -5)")
+    p.add_argument("--alpha", type=float, help="initial position weight of eq. 7 (recipe: effloc 0, for tiny -3; paper -5)")
     p.add_argument("--beta", type=float, help="initial rotation weight of eq. 7 (recipe: effloc -3, paper -1)")
     p.add_argument("--no-learn-weights", action="store_true", help="keep alpha and beta fixed")
     p.add_argument("--color-jitter", type=float, nargs=4, metavar=("BRIGHTNESS", "CONTRAST", "SATURATION", "HUE"),
@@ -186,7 +186,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def apply_recipe(args: argparse.Namespace) -> argparse.Namespace:
     """Every hyper-parameter the command line left out, from the recipe."""
-    recipe = RECIPES[args.recipe]
+    recipe = recipe_for(args.recipe, args.variant)
     for key, value in recipe.items():
         if key != "color_jitter" and getattr(args, key) is None:
             setattr(args, key, value)
@@ -441,7 +441,7 @@ def setup(args: argparse.Namespace, d: Distributed) -> Run:
     if d.main and (not args.resume or not log_path.is_file()):
         with open(log_path, "w", newline="") as f:
             csv.writer(f, lineterminator="\n").writerow(LOG_COLUMNS)
-    log(d, f"recipe {describe(args.recipe)}; as run: alpha {args.alpha:g} / beta {args.beta:g}, lr {args.lr:g} "
+    log(d, f"recipe {describe(args.recipe, args.variant)}; as run: alpha {args.alpha:g} / beta {args.beta:g}, lr {args.lr:g} "
            f"({args.schedule} cosine), dropout {args.dropout:g}")
     log(d, f"EffLoc {args.variant} {init} on {device}{' x' + str(d.world) if d.enabled else ''}"
            f"{', ' + str(amp_dtype).removeprefix('torch.') + ' autocast' if amp_dtype else ''}: "

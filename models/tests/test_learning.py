@@ -22,17 +22,13 @@ from effloc.train import main as train_main
 
 ROOT = Path(__file__).resolve().parents[2]
 BINARY = ROOT / "target/release/effloc"
-# `tiny` (0.34 M parameters) with equal initial loss weights, light dropout and a
-# higher rate: it learns orientation well in a minute; its position plateaus near
-# 0.7x the mean pose (capacity: a 64-d pooled feature), which is what it is asked.
-# The default recipe (`effloc`: alpha 0 / beta -3, batch 32, lr 1e-3, dropout 0.5)
-# learns orientation as well here (15.2 deg, 0.17x the mean pose) but position only to
-# 0.92x (1.07 m against 1.16 m): for this small net, lr and dropout still matter, and
-# the test keeps the recipe that asks more of it until the ablation's lr and dropout
-# rows say what tiny's default should be.
+# `tiny` (0.34 M parameters) with the defaults a user gets (`effloc` for tiny: equal
+# initial weights -3 / -3, batch 32, lr 1e-3, dropout 0.5). Measured here with training
+# seeds 0 / 1: 0.82 / 0.93 m against the mean pose's 1.16 m (0.71x / 0.80x), 16.6 / 17.8
+# deg (0.18x / 0.20x); the test trains with seed 0. Its position plateaus near 0.7x the
+# mean pose (capacity: a 64-d pooled feature), which is what it is asked.
 EPOCHS = 60
-TINY_RECIPE = ["--variant", "tiny", "--batch-size", "16", "--alpha", "-3", "--beta", "-3", "--dropout", "0.1",
-               "--lr", "3e-3", "--no-color-jitter"]
+TINY_RECIPE = ["--variant", "tiny"]
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +61,7 @@ def test_training_relocalizes_well_below_the_mean_pose(learned):
     print(f"\ntiny after {EPOCHS} epochs: {effloc['median_m']:.3f} m / {effloc['median_deg']:.2f} deg; mean pose "
           f"{mean_pose['median_m']:.3f} m / {mean_pose['median_deg']:.2f} deg; retrieval "
           f"{overall['retrieval']['median_m']:.3f} m / {overall['retrieval']['median_deg']:.2f} deg")
-    # Measured here: 0.81 m / 15.0 deg against 1.16 m / 90.8 deg (0.70x, 0.17x).
+    # Measured here (seed 0): 0.82 m / 16.6 deg against 1.16 m / 90.8 deg (0.71x, 0.18x).
     assert effloc["median_m"] < 0.85 * mean_pose["median_m"]
     assert effloc["mean_m"] < 0.85 * mean_pose["mean_m"]
     assert effloc["median_deg"] < 0.35 * mean_pose["median_deg"]
@@ -81,7 +77,7 @@ def test_the_log_and_checkpoints_are_written(learned):
     for name in ("last.pth", "best.pth", "epoch_020.pth", "epoch_060.pth", "pose_stats.txt", "config.json",
                  "summary.json"):
         assert (run / name).is_file(), name
-    # Flags win over the recipe; validation (and best.pth) on the validation walk, not on test.
+    # tiny's defaults; validation (and best.pth) on the validation walk, not on test.
     config = json.loads((run / "config.json").read_text())
     assert (config["recipe"], config["alpha"], config["beta"], config["validate_on"]) == ("effloc", -3.0, -3.0, "val")
     assert config["weight_decay"] == 3.5e-2 and config["schedule"] == "epoch"  # the rest from the recipe
@@ -137,12 +133,15 @@ def test_the_confidence_tells_the_scene_from_another_room_and_from_photos(learne
     assert index["frames"] == 240
     photos = others["photos"]
     room = next(r for name, r in others.items() if name.startswith("other scene"))
-    # Held-out frames of the room score higher than another room's frames and photos
-    # (measured when writing this: AUROC 0.84 against the room, 0.99 against photos;
-    # in_scene true for 88 % of the held-out frames).
+    # Held-out frames of the room score higher than another room's frames and photos.
+    # Measured with the defaults (seed 0): AUROC 0.854 against the room, 0.857 against
+    # photos; in_scene true for 97 % of the held-out frames. The test's former recipe
+    # (lr 3e-3, dropout 0.1, batch 16) told photos apart better (0.99) and the room
+    # alike (0.84): on this small net the descriptor depends on the recipe
+    # (models/RESULTS.md, "On a scene nothing was tuned on").
     for r in (room, photos):
         assert r["median_score"] < c["median_score"]
-    assert room["auroc_score"] >= 0.75 and photos["auroc_score"] >= 0.9
+    assert room["auroc_score"] >= 0.75 and photos["auroc_score"] >= 0.8
     assert c["in_scene_true"] >= 0.75
     # Rotation errors rank with the score (negative correlation) on this net.
     assert c["spearman_score_error_deg"] < 0

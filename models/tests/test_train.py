@@ -23,6 +23,11 @@ BASE = ["--format", "7scenes", "--data", "d", "--out", "o"]
 def test_the_default_recipe_is_effloc_and_paper_is_the_papers_exactly():
     args = parse_args(BASE)
     assert (args.recipe, args.alpha, args.beta, args.batch_size, args.color_jitter) == ("effloc", 0.0, -3.0, 32, None)
+    # tiny's own start (measured: its position learns faster); everything else as for the full EffLoc.
+    tiny = parse_args([*BASE, "--variant", "tiny"])
+    assert (tiny.alpha, tiny.beta, tiny.batch_size, tiny.lr, tiny.dropout) == (-3.0, -3.0, 32, 1e-3, 0.5)
+    assert parse_args([*BASE, "--variant", "tiny", "--alpha", "0"]).alpha == 0.0
+    assert parse_args([*BASE, "--variant", "tiny", "--recipe", "paper"]).alpha == -5.0
     paper = parse_args([*BASE, "--recipe", "paper"])
     assert {k: getattr(paper, k) for k in PAPER} == PAPER
     assert (paper.alpha, paper.beta, paper.batch_size, paper.epochs) == (-5.0, -1.0, 64, 340)
