@@ -133,7 +133,7 @@ impl Repository {
                 drop(inner);
                 return Err(self.refuse(path, serving_scene, reason));
             }
-            Swap::SwapIn { scene, renamed_from } => (scene, renamed_from),
+            Swap::Install { scene, renamed_from } => (scene, renamed_from),
         };
         let model = loaded.ok().flatten().expect("a version to swap in was loaded");
         // The new version replaces the old one under the resident cap: others make room
@@ -191,7 +191,7 @@ pub(super) enum Swap {
     /// The file cannot serve; the scene it served (if any) keeps its version.
     Refuse { serving_scene: Option<String>, reason: String },
     /// The new version serves `scene`; the file's old scene name, when it changed, goes.
-    SwapIn { scene: String, renamed_from: Option<String> },
+    Install { scene: String, renamed_from: Option<String> },
 }
 
 /// The commit step of a reload, decided from the load's result alone: `loaded` is the
@@ -215,7 +215,7 @@ pub(super) fn decide_swap<'a>(
                 path.display(),
                 other.display()
             )),
-            None => Swap::SwapIn {
+            None => Swap::Install {
                 scene: scene.to_string(),
                 renamed_from: serving_scene.filter(|old| *old != scene).map(str::to_string),
             },
@@ -234,19 +234,19 @@ mod tests {
     #[test]
     fn a_new_version_swaps_in_for_the_scene_its_file_served() {
         let swap = decide_swap(Path::new("/m/lobby.onnx"), Ok(Some("lobby")), Some("lobby"), lobby_file);
-        assert_eq!(swap, Swap::SwapIn { scene: "lobby".into(), renamed_from: None });
+        assert_eq!(swap, Swap::Install { scene: "lobby".into(), renamed_from: None });
     }
 
     #[test]
     fn a_new_file_adds_its_scene() {
         let swap = decide_swap(Path::new("/m/atrium.onnx"), Ok(Some("atrium")), None, lobby_file);
-        assert_eq!(swap, Swap::SwapIn { scene: "atrium".into(), renamed_from: None });
+        assert_eq!(swap, Swap::Install { scene: "atrium".into(), renamed_from: None });
     }
 
     #[test]
     fn a_file_that_now_names_another_scene_renames_it() {
         let swap = decide_swap(Path::new("/m/lobby.onnx"), Ok(Some("hall")), Some("lobby"), lobby_file);
-        assert_eq!(swap, Swap::SwapIn { scene: "hall".into(), renamed_from: Some("lobby".into()) });
+        assert_eq!(swap, Swap::Install { scene: "hall".into(), renamed_from: Some("lobby".into()) });
     }
 
     #[test]
