@@ -573,7 +573,6 @@ impl Repository {
         statuses
     }
 
-    /// Fits under the resident cap beside what is resident and loading now.
     /// Evicts `victims` (chosen by `residency::make_room`) to make room for `for_scene`.
     fn evict(&self, inner: &mut Inner, victims: Vec<String>, for_scene: &str) {
         for victim in victims {
@@ -589,6 +588,7 @@ impl Repository {
         }
     }
 
+    /// Fits under the resident cap beside what is resident and loading now.
     fn fits(&self, bytes: u64) -> bool {
         let held: u64 = self.read().scenes.values().filter(|slot| slot.holds_memory()).map(|slot| slot.cost).sum();
         held + bytes <= self.settings.max_resident_bytes

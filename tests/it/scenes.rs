@@ -164,6 +164,22 @@ async fn two_scenes_answer_with_their_own_poses() {
     let status = grpc.relocalize(frame("attic")).await.unwrap_err();
     assert_eq!(status.code(), Code::NotFound, "{status:?}");
     assert!(status.message().contains("unknown_scene") && status.message().contains("garage, lobby"), "{status:?}");
+    // The x-effloc-scene metadata (what a sharding balancer hashes on) names the scene
+    // a message leaves empty, and must agree with one it names.
+    let with_header = |scene: &str, header: &str| {
+        let mut request = tonic::Request::new(frame(scene));
+        request.metadata_mut().insert("x-effloc-scene", header.parse().unwrap());
+        request
+    };
+    let answer = grpc.relocalize(with_header("", "garage")).await.unwrap().into_inner();
+    assert_eq!(answer.model.unwrap().scene, "garage");
+    assert_eq!(
+        grpc.relocalize(with_header("garage", "garage")).await.unwrap().into_inner().model.unwrap().scene,
+        "garage"
+    );
+    let status = grpc.relocalize(with_header("lobby", "garage")).await.unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+    assert!(status.message().starts_with("scene_header:") && status.message().contains("`lobby`"), "{status:?}");
     let list = grpc.list_models(ListModelsRequest {}).await.unwrap().into_inner();
     let mut scenes: Vec<(String, String)> = list.scenes.iter().map(|s| (s.scene.clone(), s.state.clone())).collect();
     scenes.sort();
@@ -835,4 +851,6 @@ async fn a_reload_that_grows_a_scene_makes_room_under_the_cap() {
     assert_eq!((status, body["model"]["version"].as_str()), (200, Some(old_lobby.as_str())), "{body}");
     let text = metrics_text(&client, &server).await;
     assert!(metric(&text, "effloc_resident_bytes").unwrap() <= cap as f64, "{text}");
+    std::fs::remove_dir_all(&dir).unwrap();
+    std::fs::remove_dir_all(&staged).unwrap();
 }
