@@ -67,6 +67,14 @@ def resident(base: str) -> set[str]:
     return {m["scene"] for m in json.loads(body)["models"] if m["state"] == "ready"}
 
 
+def assert_each_scene_on_one_process(shares: list[set[str]], names: list[str]):
+    """The shares are disjoint and cover every scene, about a third each (ketama over 3
+    servers: 160 points each; 60 keys)."""
+    assert sum(len(share) for share in shares) == SCENES
+    assert set().union(*shares) == set(names)
+    assert all(8 <= len(share) <= 32 for share in shares), [len(share) for share in shares]
+
+
 @pytest.fixture
 def sharded(tmp_path):
     nginx = shutil.which("nginx") or "/usr/sbin/nginx"
@@ -109,11 +117,8 @@ def test_each_process_loads_only_its_share_and_a_leaving_one_moves_only_its_scen
         assert answer["model"]["scene"] == name
     shares = [resident(base) for base in bases]
     print("scenes per process:", [len(share) for share in shares])
-    # Every scene loaded once, on one process: the shares are disjoint and cover all.
-    assert sum(len(share) for share in shares) == SCENES
-    assert set().union(*shares) == set(names)
-    # About a third each (ketama over 3 servers: 160 points each; 60 keys).
-    assert all(8 <= len(share) <= 32 for share in shares), [len(share) for share in shares]
+    # Every scene loaded once, on one process.
+    assert_each_scene_on_one_process(shares, names)
 
     # A second pass changes nothing: the same scene goes to the same process.
     for name in names:
@@ -168,9 +173,7 @@ def test_grpc_calls_are_sharded_by_their_scene_metadata(sharded, tmp_path):
             assert answer.model.scene == name and answer.frame_id == name
         shares = [resident(base) for base in bases]
         print("scenes per process over gRPC:", [len(share) for share in shares])
-        assert sum(len(share) for share in shares) == SCENES
-        assert set().union(*shares) == set(names)
-        assert all(8 <= len(share) <= 32 for share in shares), [len(share) for share in shares]
+        assert_each_scene_on_one_process(shares, names)
 
         # A camera's stream stays on its scene's process: nothing else loads.
         frames = [pb.RelocalizeRequest(image=image, scene=names[0], frame_id=str(i)) for i in range(6)]
