@@ -151,6 +151,18 @@ pub fn split_off(model: &[u8], prefix: &str) -> Result<(Vec<u8>, Entries), Metad
     Ok((out, taken))
 }
 
+/// The value of the metadata entry `key`, when the model has one.
+pub(crate) fn metadata_value(model: &[u8], key: &str) -> Result<Option<String>, MetadataError> {
+    for field in fields(model) {
+        if let Field { entry: Some((k, value)), .. } = field? {
+            if k == key {
+                return Ok(Some(value));
+            }
+        }
+    }
+    Ok(None)
+}
+
 /// Largest metadata entry read from a file (a scene index of 100 k frames is ~60 MB).
 const MAX_ENTRY_BYTES: u64 = 256 << 20;
 

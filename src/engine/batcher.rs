@@ -15,7 +15,9 @@
 //! do not oversubscribe the cores. A lone request (a batch of one, nothing else
 //! waiting, no other worker running) goes to the version's lone-request session, on
 //! the intra-op pool every scene shares: an idle service answers one client on every
-//! core. Both sessions read their weights from one optimised model (`OptimizedModel`).
+//! core. Both sessions read their weights from one optimised model (`OptimizedModel`);
+//! a version without a lone-request session (an INT8 one, or `--lone-request-threads
+//! 0`: `engine::session_layout`) has one session that owns its weights.
 
 use std::collections::VecDeque;
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -30,6 +32,7 @@ use tokio::sync::oneshot;
 
 use crate::engine::batch_policy::{self, Decision, LaneView};
 use crate::engine::model::{Engine, EngineError, ModelError, ModelSpec, OptimizedModel, RawOutput, Threads};
+use crate::engine::session_layout::SessionLayout;
 use crate::metrics::{DropReason, Metrics};
 
 #[derive(Debug, Clone, Copy)]
@@ -65,7 +68,7 @@ pub struct Job {
 
 /// One model version as the batcher runs it: the session every worker runs at once,
 /// the lone-request session (more threads, for a batch of one while nothing else runs),
-/// and the optimised model whose bytes both use as their weights.
+/// and, when there are both, the optimised model whose bytes both use as their weights.
 pub struct Runner {
     id: u64,
     spec: Arc<ModelSpec>,
@@ -73,8 +76,9 @@ pub struct Runner {
     lone: Option<Engine>,
     /// Taken while the lone session runs (it is for one batch at a time).
     lone_busy: AtomicBool,
-    /// Declared after the sessions, so dropped after them: they read its bytes.
-    _model: OptimizedModel,
+    /// Declared after the sessions, so dropped after them: they read its bytes. None
+    /// when the workers' session is the only one and owns its weights.
+    _model: Option<OptimizedModel>,
     /// Declared last, so dropped last: the freed weights go back to the system (glibc
     /// keeps freed heap memory otherwise, and an evicted scene would not lower the RSS).
     _trim: TrimOnDrop,
@@ -93,30 +97,34 @@ fn panicked(path: &Path) -> ModelError {
 }
 
 impl Runner {
-    /// Both sessions of a version over `model`: the workers' with `worker_threads`
-    /// intra-op threads of its own (1: the calling worker only, so the workers never
-    /// contend for a pool), and, when `lone_request` is set, one on the environment's
-    /// shared pool for a lone request. Blocking.
+    /// The sessions of a version over `model` (`engine::session_layout`): the workers'
+    /// with `worker_threads` intra-op threads of its own (1: the calling worker only, so
+    /// the workers never contend for a pool), and, with a lone-request session, one on
+    /// the environment's shared pool, both reading their weights from `model`'s bytes.
+    /// Without it the workers' session owns its weights and `model` is dropped. Blocking.
     pub fn new(
         env: &Environment,
         path: &Path,
         model: OptimizedModel,
         worker_threads: usize,
         spinning: bool,
-        lone_request: bool,
+        layout: SessionLayout,
     ) -> Result<Runner, ModelError> {
         static NEXT_ID: AtomicU64 = AtomicU64::new(0);
         let own = Threads::Own { intra_threads: worker_threads, spinning };
-        // Built side by side (two cores: about the time of one).
-        // SAFETY: both sessions become fields of the Runner that owns `model`, declared
-        // before it, so they are dropped before its bytes.
-        let (workers, lone) = std::thread::scope(|scope| {
-            let lone = lone_request.then(|| scope.spawn(|| unsafe { model.session(env, path, Threads::Shared) }));
-            let workers = unsafe { model.session(env, path, own) };
-            let lone = lone.map(|built| built.join().unwrap_or_else(|_| Err(panicked(path)))).transpose();
-            (workers, lone)
-        });
-        let (workers, lone) = (workers?, lone?);
+        let (workers, lone, model) = if layout == SessionLayout::WithLoneRequest {
+            // Built side by side (two cores: about the time of one).
+            // SAFETY: both sessions become fields of the Runner that owns `model`,
+            // declared before it, so they are dropped before its bytes.
+            let (workers, lone) = std::thread::scope(|scope| {
+                let lone = scope.spawn(|| unsafe { model.session(env, path, Threads::Shared) });
+                let workers = unsafe { model.session(env, path, own) };
+                (workers, lone.join().unwrap_or_else(|_| Err(panicked(path))))
+            });
+            (workers?, Some(lone?), Some(model))
+        } else {
+            (model.into_session(env, path, own)?, None, None)
+        };
         Ok(Runner {
             id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
             spec: Arc::new(workers.spec().clone()),

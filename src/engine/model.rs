@@ -251,9 +251,11 @@ pub enum Threads {
 }
 
 /// A model optimised once by ONNX Runtime (every graph optimisation, for this CPU)
-/// and kept in ONNX Runtime's own format, whose bytes the sessions built from it use
-/// in place as their weights: a version's worker and lone-request sessions then share
-/// one copy of the weights, and building each takes no optimisation.
+/// and kept in ONNX Runtime's own format, so that building a session from it takes no
+/// optimisation. Two sessions of a version (the workers' and the lone-request one) use
+/// its bytes in place as their weights and share one copy (`session`); a version's only
+/// session owns its weights instead (`into_session`): ONNX Runtime then frees every
+/// weight it repacks for its kernels, and the bytes go once the session is built.
 pub struct OptimizedModel {
     bytes: Box<[u8]>,
     /// The weights ONNX Runtime repacks for its kernels, shared by the sessions too.
@@ -289,7 +291,8 @@ impl OptimizedModel {
         OptimizedModel { bytes: bytes.into_boxed_slice(), prepacked: PrepackedWeights::new() }
     }
 
-    /// A session whose weights are these bytes.
+    /// A session whose weights are these bytes, shared with the other sessions built
+    /// this way (and the weights ONNX Runtime repacks, where its kernels share them).
     ///
     /// # Safety
     /// The session reads `self`'s bytes for as long as it lives: the caller drops it
@@ -300,6 +303,19 @@ impl OptimizedModel {
             .and_then(|b| Ok(b.with_config_entry("session.use_ort_model_bytes_directly", "1")?))
             .and_then(|b| Ok(b.with_config_entry("session.use_ort_model_bytes_for_initializers", "1")?))
             .and_then(|b| Ok(b.with_prepacked_weights(&self.prepacked)?));
+        Engine::commit(builder, path, &self.bytes, threads)
+    }
+
+    /// The version's only session, owning its weights: ONNX Runtime copies them out of
+    /// the bytes and drops each one it repacked, so a weight is held once, in its
+    /// kernel's layout, instead of both in the bytes and repacked. (The symmetric int8
+    /// convolutions repack without sharing: with the bytes in place an INT8 version held
+    /// both.) The bytes are dropped when this returns.
+    pub fn into_session(self, env: &Environment, path: &Path, threads: Threads) -> Result<Engine, ModelError> {
+        let builder = Session::builder(env)
+            .and_then(|b| Ok(b.with_optimization_level(GraphOptimizationLevel::Disable)?))
+            .and_then(|b| Ok(b.with_config_entry("session.use_ort_model_bytes_directly", "0")?))
+            .and_then(|b| Ok(b.with_config_entry("session.use_ort_model_bytes_for_initializers", "0")?));
         Engine::commit(builder, path, &self.bytes, threads)
     }
 }

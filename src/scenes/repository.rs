@@ -46,10 +46,11 @@ use crate::confidence::{IndexError, SceneIndex};
 use crate::engine::batcher::Runner;
 use crate::engine::model::{ModelSpec, OptimizedModel};
 use crate::engine::optimized_cache::{optimize_uncached, OptimizedCache, Provenance};
+use crate::engine::session_layout::session_layout;
 use crate::image::decode::ImageLimits;
 use crate::image::preprocess::{PreprocessSpec, Preprocessor};
 use crate::metrics::{GaugeGuard, Metrics, ModelLabels};
-use crate::onnx_metadata::read_file_metadata;
+use crate::onnx_metadata::{metadata_value, read_file_metadata};
 use crate::scenes::residency::{self, Resident};
 
 use folder::{admissible, stamp_of, Stamp};

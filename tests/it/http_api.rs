@@ -2,6 +2,7 @@
 
 use crate::common;
 
+use std::path::Path;
 use std::time::Duration;
 
 use common::{angle_deg, fixture, golden, grey_png, metric, openapi_validator, png_header_claiming, Quat, Server};
@@ -485,16 +486,55 @@ async fn a_trickling_upload_times_out_with_408() {
     assert_still_serving(&Client::new(), &server).await;
 }
 
+/// Without a lone-request session a version's one session owns its weights (the
+/// optimised model's bytes are dropped): it answers what the two sessions over the
+/// shared bytes answer. An INT8 version has that one session whatever the flags
+/// (`engine::session_layout`).
 #[tokio::test(flavor = "multi_thread")]
 async fn without_a_lone_request_session_every_batch_runs_on_the_workers() {
-    let server = Server::start(&["--lone-request-threads", "0"]);
-    server.wait_ready().await;
     let client = Client::new();
-    let (status, _, _) = post(&client, &server, JPEG, fixture("street_640x480_q90.jpg")).await;
-    assert_eq!(status, StatusCode::OK);
-    let metrics = client.get(server.url("/metrics")).send().await.unwrap().text().await.unwrap();
-    assert_eq!(metric(&metrics, "effloc_lone_request_batches_total"), Some(0.0));
-    assert_eq!(metric(&metrics, r#"effloc_batch_size_count{scene="fixture"}"#), Some(1.0));
+    let metrics = |server: &Server| {
+        let (client, url) = (client.clone(), server.url("/metrics"));
+        async move { client.get(url).send().await.unwrap().text().await.unwrap() }
+    };
+    let lone = |text: &str| metric(text, "effloc_lone_request_batches_total");
+    let (shared, owned) =
+        (Server::start(&["--lone-request-threads", "2"]), Server::start(&["--lone-request-threads", "0"]));
+    shared.wait_ready().await;
+    owned.wait_ready().await;
+    let files = ["street_640x480_q90.jpg", "portrait_480x640_q90.jpg"];
+    for file in files {
+        let (status, _, with_lone) = post(&client, &shared, JPEG, fixture(file)).await;
+        assert_eq!(status, StatusCode::OK);
+        let (status, _, alone) = post(&client, &owned, JPEG, fixture(file)).await;
+        assert_eq!(status, StatusCode::OK);
+        for key in ["position", "log_quaternion"] {
+            for i in 0..3 {
+                let (a, b) = (with_lone[key][i].as_f64().unwrap(), alone[key][i].as_f64().unwrap());
+                assert!((a - b).abs() <= 1e-5, "{file} {key}[{i}]: {a} over the shared bytes, {b} owned");
+            }
+        }
+    }
+    assert_eq!(lone(&metrics(&shared).await), Some(2.0), "a lone request runs on its own session");
+    let owned_metrics = metrics(&owned).await;
+    assert_eq!(lone(&owned_metrics), Some(0.0));
+    assert_eq!(metric(&owned_metrics, r#"effloc_batch_size_count{scene="fixture"}"#), Some(2.0));
+
+    let int8 = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/zoo/synthetic-room-int8.onnx");
+    let server = Server::start_with(&[
+        "--model".into(),
+        int8.display().to_string(),
+        "--lone-request-threads".into(),
+        "2".into(),
+    ]);
+    server.wait_ready().await;
+    for file in files {
+        let (status, _, body) = post(&client, &server, JPEG, fixture(file)).await;
+        assert_eq!(status, StatusCode::OK, "{body}");
+    }
+    assert_eq!(lone(&metrics(&server).await), Some(0.0), "an INT8 version got a lone-request session");
+    let models: Value = client.get(server.url("/v1/models")).send().await.unwrap().json().await.unwrap();
+    assert_eq!(models["models"][0]["precision"], "int8", "{models}");
 }
 
 /// A scene's queue counts uploads from their headers: with --queue-capacity 2 and two

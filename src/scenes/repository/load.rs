@@ -134,8 +134,10 @@ impl Repository {
         let built = Instant::now();
         let (optimized, mut source) = self.optimized_model(path, &bytes)?;
         let optimize_ms = elapsed_ms(built);
-        let lone_request = s.lone_request_threads > s.intra_threads;
-        let new_runner = |optimized| Runner::new(&self.env, path, optimized, s.intra_threads, s.spinning, lone_request);
+        // Files exported before the key existed are fp32 (as `ModelSpec` reads them).
+        let precision = metadata_value(&bytes, "effloc.precision").ok().flatten().unwrap_or_default();
+        let layout = session_layout(&precision, s.lone_request_threads, s.intra_threads);
+        let new_runner = |optimized| Runner::new(&self.env, path, optimized, s.intra_threads, s.spinning, layout);
         let runner = match (new_runner(optimized), source, &s.optimized_cache) {
             (Ok(runner), _, _) => runner,
             (Err(e), Provenance::Cached, Some(cache)) => {
