@@ -12,6 +12,7 @@
 mod cheaper;
 mod common;
 mod confidence;
+mod memory;
 mod overload;
 mod scenes;
 
@@ -48,6 +49,9 @@ pub struct Options {
     /// Only how long a scene takes to load.
     #[arg(long)]
     pub loads_only: bool,
+    /// Only what a scene costs per export (fp32, INT8, compact INT8) and session layout.
+    #[arg(long)]
+    pub memory_only: bool,
     /// Only the cost of the confidence: the default model with and without its scene index.
     #[arg(long)]
     pub confidence_only: bool,
@@ -65,9 +69,11 @@ fn main() {
     std::env::set_current_dir(root).unwrap();
     let effloc = root.join("target/release/effloc");
     assert!(effloc.is_file(), "build first: cargo build --release (scripts/bench.sh does)");
-    if o.cheaper_only || o.scenes_only || o.overload_only || o.confidence_only || o.loads_only {
+    if o.cheaper_only || o.scenes_only || o.overload_only || o.confidence_only || o.loads_only || o.memory_only {
         let md = if o.loads_only {
             scenes::loads(&effloc, o.baseline.as_deref(), &o)
+        } else if o.memory_only {
+            memory::memory(&effloc, &o)
         } else if o.cheaper_only {
             cheaper::cheaper_poses(&effloc, &o)
         } else if o.confidence_only {

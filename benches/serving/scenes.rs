@@ -35,12 +35,12 @@ pub fn start_repository(binary: &Path, repository: &Path, extra: &[&str]) -> Ser
     Server::effloc(binary, &args)
 }
 
-/// Serves `repository` (scenes `s0`..`s{n-1}`) until ready, then one second of requests to
-/// every scene: (seconds to /readyz, RSS when ready, RSS after the requests), in MiB. The
-/// server stops when this returns.
-pub fn start_and_touch(binary: &Path, repository: &Path, n: usize) -> (f64, f64, f64) {
+/// Serves `repository` (scenes `s0`..`s{n-1}`) with `extra` flags until ready, then one
+/// second of requests to every scene: (seconds to /readyz, RSS when ready, RSS after the
+/// requests), in MiB. The server stops when this returns.
+pub fn start_and_touch(binary: &Path, repository: &Path, n: usize, extra: &[&str]) -> (f64, f64, f64) {
     let started = Instant::now();
-    let server = start_repository(binary, repository, &[]);
+    let server = start_repository(binary, repository, extra);
     wait_for(&server.addr, "/readyz", "effloc --models");
     let ready_s = started.elapsed().as_secs_f64();
     let (rss_ready, _) = rss_mib(server.pid());
@@ -176,7 +176,7 @@ pub fn scenes(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String {
     for (label, binary) in &builds {
         let mut points = Vec::new();
         for n in [1usize, 2, 4, 8] {
-            let (ready_s, rss_ready, rss_used) = start_and_touch(binary, &scene_repository(n), n);
+            let (ready_s, rss_ready, rss_used) = start_and_touch(binary, &scene_repository(n), n, &[]);
             eprintln!("[bench] {label}, {n} scenes: ready in {ready_s:.1} s, RSS {rss_ready:.0} MiB, {rss_used:.0} MiB after requests");
             md += &format!("| {label} | {n} | {ready_s:.1} s | {rss_ready:.0} MiB | {rss_used:.0} MiB |\n");
             points.push((n as f64, ready_s, rss_ready, rss_used));
@@ -201,7 +201,7 @@ pub fn scenes(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String {
     for (label, binary) in &builds {
         let mut points = Vec::new();
         for n in [1usize, 8] {
-            let (ready_s, rss_ready, rss_used) = start_and_touch(binary, &scene_repository_of(INT8, n), n);
+            let (ready_s, rss_ready, rss_used) = start_and_touch(binary, &scene_repository_of(INT8, n), n, &[]);
             points.push((ready_s, rss_ready, rss_used));
             let per = if n == 8 {
                 format!("{:.2} s, {:.0} MiB", (ready_s - points[0].0) / 7.0, (rss_ready - points[0].1) / 7.0)
