@@ -94,7 +94,7 @@ pub struct EngineArgs {
     /// running) on every core the workers use; its threads are one pool shared by every
     /// scene. Default: workers x intra-op threads; 0 (or <= --intra-threads): no such
     /// session, and each version's one session owns its weights: a full-EffLoc fp32
-    /// scene costs 57 MiB instead of 72 and a lone request takes ~20 % longer
+    /// scene costs 58 MiB instead of 72 and a lone request takes ~20 % longer
     /// (BENCHMARKS.md, "What a scene costs"). INT8 versions never have one (two INT8
     /// sessions cannot share their repacked weights). Under load the workers' session
     /// runs everything.

@@ -4,10 +4,10 @@
 //! Measured per added full-EffLoc scene (BENCHMARKS.md, "What a scene costs"): with a
 //! lone-request session beside the workers' one, both reading the weights in place from
 //! the optimised model's bytes, fp32 costs 72 MiB and c=1 p50 is ~20 % lower than with
-//! the workers' session alone (57 MiB, owning its weights). INT8 gains less from the
-//! second session (c=1 5-12 %) and pays more for it: ONNX Runtime's symmetric int8
+//! the workers' session alone (58 MiB, owning its weights). INT8 gains less from the
+//! second session (c=1 5-15 %) and pays more for it: ONNX Runtime's symmetric int8
 //! convolutions repack their weights per session without sharing them, so two sessions
-//! cost the default INT8 export 65 MiB instead of 45 and the compact one 63 instead of 26.
+//! cost the default INT8 export 65 MiB instead of 45 and the compact one 63 instead of 25-26.
 
 /// A version's sessions.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

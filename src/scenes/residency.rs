@@ -62,8 +62,8 @@ pub(crate) fn make_room(resident: &[Resident], needed: u64, cap: u64) -> Result<
 /// Measured per added scene (BENCHMARKS.md "What a scene costs"; fp32: the optimised
 /// model's bytes, which are the weights, plus two sessions' graphs; INT8: one session
 /// owning its weights, `engine::session_layout`): full EffLoc fp32 72 MiB for a 50 MiB
-/// file (estimate 88; 57 without the lone-request session), the INT8 export 45 MiB for
-/// 36 MiB (66), the compact INT8 26 MiB for 14 MiB (31), the tiny test model 8.6 MiB
+/// file (estimate 88; 58 without the lone-request session), the INT8 export 45 MiB for
+/// 36 MiB (66), the compact INT8 25-26 MiB for 14 MiB (31), the tiny test model 8.6 MiB
 /// for 1.5 MiB (10.4). Over, not under: the cap is a promise. (An INT8 version with
 /// two sessions would break it: the compact export's would cost 63 MiB.)
 pub fn expected_bytes(file_bytes: u64) -> u64 {
@@ -108,7 +108,7 @@ mod tests {
     fn the_estimate_covers_what_was_measured_in_whole_mib() {
         assert_eq!(expected_bytes(52_332_775), 88 << 20); // the fp32 room (measured 72 MiB): 87.9 -> 88
         assert_eq!(expected_bytes(38_169_420), 67 << 20); // the INT8 room (measured 45 MiB)
-        assert_eq!(expected_bytes(15_041_362), 31 << 20); // the compact INT8 room (measured 26 MiB)
+        assert_eq!(expected_bytes(15_041_362), 31 << 20); // the compact INT8 room (measured 25-26 MiB)
         assert_eq!(expected_bytes(1_566_962), 11 << 20); // the tiny model (measured 8.6 MiB)
         assert_eq!(expected_bytes(0), 8 << 20);
     }
