@@ -336,6 +336,12 @@ impl Metrics {
         self.residency.loads_running.clone()
     }
 
+    /// Raised while a version optimised by its load serves on its optimising session,
+    /// before it settles onto its own (`engine::runner::Settle`).
+    pub(crate) fn versions_settling(&self) -> IntGauge {
+        self.residency.versions_settling.clone()
+    }
+
     pub fn loaded_on_request(&self, ok: bool) {
         self.residency.loads.with_label_values(&[if ok { "loaded" } else { "failed" }]).inc();
     }
@@ -483,6 +489,7 @@ struct Residency {
     cold_start_seconds: prometheus::Histogram,
     optimized_models: IntCounterVec,
     loads_running: IntGauge,
+    versions_settling: IntGauge,
 }
 
 impl Residency {
@@ -537,6 +544,10 @@ impl Residency {
             loads_running: gauge(
                 "effloc_scene_loads_running",
                 "Loads running after start-up (on request, reloads); at most --max-concurrent-loads",
+            ),
+            versions_settling: gauge(
+                "effloc_scene_versions_settling",
+                "Versions optimised by their load that serve on the optimising session while their own sessions are built",
             ),
         }
     }

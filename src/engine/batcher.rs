@@ -18,21 +18,21 @@
 //! core. Both sessions read their weights from one optimised model (`OptimizedModel`);
 //! a version without a lone-request session (an INT8 one, or `--lone-request-threads
 //! 0`: `engine::session_layout`) has one session that owns its weights.
+//! A version optimised by its load serves on the session that optimised it until its
+//! own are built (`engine::runner::Settle`).
 
 use std::collections::VecDeque;
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::path::Path;
-use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use ort::environment::Environment;
 use tokio::sync::oneshot;
 
 use crate::engine::batch_policy::{self, Decision, LaneView};
-use crate::engine::model::{Engine, EngineError, ModelError, ModelSpec, OptimizedModel, RawOutput, Threads};
-use crate::engine::session_layout::SessionLayout;
+use crate::engine::model::RawOutput;
+use crate::engine::runner::Runner;
 use crate::metrics::{DropReason, Metrics};
 
 #[derive(Debug, Clone, Copy)]
@@ -64,101 +64,6 @@ pub struct Job {
     pub enqueued: Instant,
     pub deadline: Instant,
     pub reply: oneshot::Sender<Result<BatchOutput, InferenceError>>,
-}
-
-/// One model version as the batcher runs it: the session every worker runs at once,
-/// the lone-request session (more threads, for a batch of one while nothing else runs),
-/// and, when there are both, the optimised model whose bytes both use as their weights.
-pub struct Runner {
-    id: u64,
-    spec: Arc<ModelSpec>,
-    workers: Engine,
-    lone: Option<Engine>,
-    /// Taken while the lone session runs (it is for one batch at a time).
-    lone_busy: AtomicBool,
-    /// Declared after the sessions, so dropped after them: they read its bytes. None
-    /// when the workers' session is the only one and owns its weights.
-    _model: Option<OptimizedModel>,
-    /// Declared last, so dropped last: the freed weights go back to the system (glibc
-    /// keeps freed heap memory otherwise, and an evicted scene would not lower the RSS).
-    _trim: TrimOnDrop,
-}
-
-struct TrimOnDrop;
-
-impl Drop for TrimOnDrop {
-    fn drop(&mut self) {
-        crate::memory::return_freed_memory();
-    }
-}
-
-fn panicked(path: &Path) -> ModelError {
-    ModelError::Open { path: path.to_path_buf(), message: "building a session panicked".into() }
-}
-
-impl Runner {
-    /// The sessions of a version over `model` (`engine::session_layout`): the workers'
-    /// with `worker_threads` intra-op threads of its own (1: the calling worker only, so
-    /// the workers never contend for a pool), and, with a lone-request session, one on
-    /// the environment's shared pool, both reading their weights from `model`'s bytes.
-    /// Without it the workers' session owns its weights and `model` is dropped. Blocking.
-    pub fn new(
-        env: &Environment,
-        path: &Path,
-        model: OptimizedModel,
-        worker_threads: usize,
-        spinning: bool,
-        layout: SessionLayout,
-    ) -> Result<Runner, ModelError> {
-        static NEXT_ID: AtomicU64 = AtomicU64::new(0);
-        let own = Threads::Own { intra_threads: worker_threads, spinning };
-        let (workers, lone, model) = if layout == SessionLayout::WithLoneRequest {
-            // Built side by side (two cores: about the time of one).
-            // SAFETY: both sessions become fields of the Runner that owns `model`,
-            // declared before it, so they are dropped before its bytes.
-            let (workers, lone) = std::thread::scope(|scope| {
-                let lone = scope.spawn(|| unsafe { model.session(env, path, Threads::Shared) });
-                let workers = unsafe { model.session(env, path, own) };
-                (workers, lone.join().unwrap_or_else(|_| Err(panicked(path))))
-            });
-            (workers?, Some(lone?), Some(model))
-        } else {
-            (model.into_session(env, path, own)?, None, None)
-        };
-        Ok(Runner {
-            id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
-            spec: Arc::new(workers.spec().clone()),
-            workers,
-            lone,
-            lone_busy: AtomicBool::new(false),
-            _model: model,
-            _trim: TrimOnDrop,
-        })
-    }
-
-    pub fn spec(&self) -> &Arc<ModelSpec> {
-        &self.spec
-    }
-
-    pub fn has_lone_session(&self) -> bool {
-        self.lone.is_some()
-    }
-
-    /// Runs batches of 1 and of `max_batch` `runs` times each, from `workers` threads
-    /// at once (and the lone session's batch of one), so the first real requests do
-    /// not pay for ONNX Runtime's lazy initialisation or grow the shared arena. Blocking.
-    pub fn warm_up(&self, max_batch: usize, runs: usize, workers: usize) -> Result<(), EngineError> {
-        std::thread::scope(|scope| {
-            let runs: Vec<_> =
-                (0..workers.max(1)).map(|_| scope.spawn(|| self.workers.warm_up(&[1, max_batch], runs))).collect();
-            runs.into_iter()
-                .try_for_each(|run| run.join().unwrap_or_else(|_| Err(EngineError::Run("warm-up panicked".into()))))
-        })?;
-        match &self.lone {
-            Some(lone) => lone.warm_up(&[1], runs),
-            None => Ok(()),
-        }
-    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -342,14 +247,15 @@ fn run_worker(queue: &Queue, config: BatchConfig, metrics: &Metrics, running: &A
         // worker, and the server, keep serving.
         let others_running = running.fetch_add(1, Ordering::SeqCst) > 0;
         // Alone in every sense: one job, none waiting, no other batch running.
+        let sessions = runner.sessions();
         let lone = (jobs.len() == 1 && left_in_all == 0 && !others_running)
-            .then_some(runner.lone.as_ref())
+            .then_some(sessions.lone.as_ref())
             .flatten()
             .filter(|_| !runner.lone_busy.swap(true, Ordering::SeqCst));
         if lone.is_some() {
             metrics.lone_batch();
         }
-        let result = catch_unwind(AssertUnwindSafe(|| lone.unwrap_or(&runner.workers).run(&input, jobs.len())));
+        let result = catch_unwind(AssertUnwindSafe(|| lone.unwrap_or(&sessions.workers).run(&input, jobs.len())));
         if lone.is_some() {
             runner.lone_busy.store(false, Ordering::SeqCst);
         }

@@ -265,25 +265,27 @@ pub struct OptimizedModel {
 impl OptimizedModel {
     /// Optimises `onnx` (a model without its scene index) and writes the result to
     /// `out` (ONNX Runtime writes it to a file only), then reads it back; the caller
-    /// keeps or removes `out`. Blocking.
+    /// keeps or removes `out`. Returns the session that optimised it too, on `threads`:
+    /// it can serve (a whole session, owning its weights) while the version's own
+    /// sessions are built from the bytes. Blocking.
     pub(crate) fn optimize(
         env: &Environment,
         path: &Path,
         onnx: &[u8],
         out: &Path,
-    ) -> Result<OptimizedModel, ModelError> {
+        threads: Threads,
+    ) -> Result<(OptimizedModel, Engine), ModelError> {
         let open = |message: String| ModelError::Open { path: path.to_path_buf(), message };
-        Session::builder(env)
+        let builder = Session::builder(env)
             .and_then(|b| Ok(b.with_optimization_level(GraphOptimizationLevel::All)?))
-            .and_then(|b| Ok(b.with_independent_thread_pool()?))
-            .and_then(|b| Ok(b.with_intra_threads(1)?))
             .and_then(|b| Ok(b.with_config_entry("session.save_model_format", "ORT")?))
-            .and_then(|b| Ok(b.with_optimized_model_path(out)?))
-            .and_then(|mut b| b.commit_from_memory(onnx))
-            .map(drop)
-            .map_err(|e| open(format!("optimising: {e}")))?;
+            .and_then(|b| Ok(b.with_optimized_model_path(out)?));
+        let session = Engine::commit(builder, path, onnx, threads).map_err(|e| match e {
+            ModelError::Open { message, .. } => open(format!("optimising: {message}")),
+            e => e,
+        })?;
         let bytes = std::fs::read(out).map_err(|e| open(format!("reading the optimised model back: {e}")))?;
-        Ok(OptimizedModel::from_bytes(bytes))
+        Ok((OptimizedModel::from_bytes(bytes), session))
     }
 
     /// Bytes `optimize` wrote before (`engine::optimized_cache`).
@@ -296,7 +298,7 @@ impl OptimizedModel {
     ///
     /// # Safety
     /// The session reads `self`'s bytes for as long as it lives: the caller drops it
-    /// before `self` (`batcher::Runner` declares its sessions before its model).
+    /// before `self` (`engine::runner::Sessions` declares its sessions before its model).
     pub unsafe fn session(&self, env: &Environment, path: &Path, threads: Threads) -> Result<Engine, ModelError> {
         let builder = Session::builder(env)
             .and_then(|b| Ok(b.with_optimization_level(GraphOptimizationLevel::Disable)?))

@@ -21,7 +21,7 @@ use std::time::SystemTime;
 use ort::environment::Environment;
 use sha2::{Digest, Sha256};
 
-use crate::engine::model::{ModelError, OptimizedModel};
+use crate::engine::model::{Engine, ModelError, OptimizedModel, Threads};
 
 /// Suffix of an entry; anything else in the folder is left alone.
 const ENTRY_SUFFIX: &str = ".ort";
@@ -30,6 +30,20 @@ const ENTRY_SUFFIX: &str = ".ort";
 pub enum CacheError {
     #[error("{}: cannot use as the optimised-model cache: {message}", .dir.display())]
     Unusable { dir: PathBuf, message: String },
+}
+
+/// A version's optimised model, as a load gets it.
+pub struct Optimized {
+    pub model: OptimizedModel,
+    pub source: Provenance,
+    /// The session that optimised it, when it was optimised now (`OptimizedModel::optimize`).
+    pub optimizing_session: Option<Engine>,
+}
+
+impl Optimized {
+    fn made((model, session): (OptimizedModel, Engine)) -> Optimized {
+        Optimized { model, source: Provenance::Optimized, optimizing_session: Some(session) }
+    }
 }
 
 /// Where a load's optimised model came from.
@@ -110,22 +124,25 @@ impl OptimizedCache {
         &self.dir
     }
 
-    /// `onnx`'s optimised model: from the cache, or optimised now (then kept).
-    /// Blocking. A cache that cannot be read or written only costs the optimisation.
+    /// `onnx`'s optimised model: from the cache, or optimised now (then kept) on a
+    /// session with `threads`. Blocking. A cache that cannot be read or written only
+    /// costs the optimisation.
     pub fn optimized(
         &self,
         env: &Environment,
         path: &Path,
         onnx: &[u8],
-    ) -> Result<(OptimizedModel, Provenance), ModelError> {
+        threads: Threads,
+    ) -> Result<Optimized, ModelError> {
         let name = self.entry_name(onnx);
         let entry = self.dir.join(&name);
         if let Ok(bytes) = std::fs::read(&entry) {
             touch(&entry);
-            return Ok((OptimizedModel::from_bytes(bytes), Provenance::Cached));
+            let model = OptimizedModel::from_bytes(bytes);
+            return Ok(Optimized { model, source: Provenance::Cached, optimizing_session: None });
         }
         let aside = self.dir.join(format!(".{name}.{}", unique_suffix()));
-        let optimized = match OptimizedModel::optimize(env, path, onnx, &aside) {
+        let optimized = match OptimizedModel::optimize(env, path, onnx, &aside, threads) {
             Ok(model) => model,
             Err(e) => {
                 let _ = std::fs::remove_file(&aside);
@@ -138,7 +155,7 @@ impl OptimizedCache {
                 tracing::warn!(cache = %self.dir.display(), error = %e,
                                "no room to optimise into the cache: emptying it and optimising without it");
                 self.trim(0, "");
-                return Ok((optimize_uncached(env, path, onnx)?, Provenance::Optimized));
+                return optimize_uncached(env, path, onnx, threads);
             }
         };
         match std::fs::rename(&aside, &entry) {
@@ -148,7 +165,7 @@ impl OptimizedCache {
                 tracing::warn!(entry = %entry.display(), error = %e, "cannot keep the optimised model");
             }
         }
-        Ok((optimized, Provenance::Optimized))
+        Ok(Optimized::made(optimized))
     }
 
     /// Whether the folder's file system has room for an optimised model of a `len`-byte
@@ -204,11 +221,16 @@ impl OptimizedCache {
 
 /// `onnx`'s optimised model without a cache: written under the temporary folder (ONNX
 /// Runtime writes it to a file only), read back and removed at once. Blocking.
-pub(crate) fn optimize_uncached(env: &Environment, path: &Path, onnx: &[u8]) -> Result<OptimizedModel, ModelError> {
+pub(crate) fn optimize_uncached(
+    env: &Environment,
+    path: &Path,
+    onnx: &[u8],
+    threads: Threads,
+) -> Result<Optimized, ModelError> {
     let aside = std::env::temp_dir().join(format!(".effloc-{}", unique_suffix()));
-    let optimized = OptimizedModel::optimize(env, path, onnx, &aside);
+    let optimized = OptimizedModel::optimize(env, path, onnx, &aside, threads);
     let _ = std::fs::remove_file(&aside);
-    optimized
+    optimized.map(Optimized::made)
 }
 
 /// Marks an entry used now (its modification time is the recency `trim` reads).

@@ -43,9 +43,9 @@ use sha2::{Digest, Sha256};
 use tokio::sync::{watch, Semaphore};
 
 use crate::confidence::{IndexError, SceneIndex};
-use crate::engine::batcher::Runner;
-use crate::engine::model::{ModelSpec, OptimizedModel};
-use crate::engine::optimized_cache::{optimize_uncached, OptimizedCache, Provenance};
+use crate::engine::model::{ModelError, ModelSpec, Threads};
+use crate::engine::optimized_cache::{optimize_uncached, Optimized, OptimizedCache, Provenance};
+use crate::engine::runner::{Runner, SessionPlan, Settle, WarmUp};
 use crate::engine::session_layout::session_layout;
 use crate::image::decode::ImageLimits;
 use crate::image::preprocess::{PreprocessSpec, Preprocessor};
@@ -154,8 +154,9 @@ pub struct SceneModel {
     /// The first hex digits of the file's SHA-256.
     pub version: String,
     /// Resident memory the process grew by while this version loaded (approximate:
-    /// measured around a load that runs alone).
-    pub memory_bytes: u64,
+    /// measured around a load that runs alone); a version optimised by its load counts
+    /// from the load's start until it settled onto its own sessions.
+    pub memory_bytes: Arc<AtomicU64>,
     /// Where the load's time went.
     pub timings: LoadTimings,
     pub runner: Arc<Runner>,
@@ -237,6 +238,8 @@ pub struct Repository {
     tick: AtomicU64,
     /// Start-up's loads and warm-ups are done.
     started: AtomicBool,
+    /// Taken by the version settling now (`load::settle_later`): one at a time.
+    settling: Arc<std::sync::Mutex<()>>,
     /// Places for loads after start-up (on request, reloads): each holds its file and
     /// ONNX Runtime's graph, ~2-3 x the file, beyond what the resident cap counts.
     loads: Semaphore,
@@ -263,6 +266,7 @@ impl Repository {
             syncing: tokio::sync::Mutex::new(()),
             tick: AtomicU64::new(0),
             started: AtomicBool::new(false),
+            settling: Arc::default(),
             loads: Semaphore::new(settings_loads),
         };
         repository.metrics.set_resident_cap(repository.settings.max_resident_bytes);
@@ -347,8 +351,7 @@ impl Repository {
             .collect();
         for (scene, model) in pending {
             let started = Instant::now();
-            let s = &self.settings;
-            let result = model.runner.warm_up(s.max_batch, s.warmup_runs, s.inference_workers);
+            let result = model.runner.warm_up(self.warm_up_plan());
             let mut inner = self.write();
             let Some(slot) = inner.scenes.get_mut(&scene) else { continue };
             match result {
@@ -544,7 +547,7 @@ impl Repository {
                 path: slot.path.clone(),
                 serving: slot.serving.as_ref().map(|m| m.spec.clone()),
                 version: slot.serving.as_ref().map(|m| m.version.clone()),
-                memory_bytes: slot.serving.as_ref().map(|m| m.memory_bytes),
+                memory_bytes: slot.serving.as_ref().map(|m| m.memory_bytes.load(Ordering::Relaxed)),
                 error: slot.error.clone(),
                 index: slot.serving.as_ref().and_then(|m| m.index.clone()),
             })

@@ -65,7 +65,10 @@ pub(crate) fn make_room(resident: &[Resident], needed: u64, cap: u64) -> Result<
 /// file (estimate 88; 58 without the lone-request session), the INT8 export 45 MiB for
 /// 36 MiB (66), the compact INT8 25-26 MiB for 14 MiB (31), the tiny test model 8.6 MiB
 /// for 1.5 MiB (10.4). Over, not under: the cap is a promise. (An INT8 version with
-/// two sessions would break it: the compact export's would cost 63 MiB.)
+/// two sessions would break it: the compact export's would cost 63 MiB.) A version
+/// optimised by its load holds more until it settles (its optimising session and the
+/// optimised bytes its own sessions are built from; one version at a time builds
+/// them): a transient the cap does not count, as it does not count loads.
 pub fn expected_bytes(file_bytes: u64) -> u64 {
     (file_bytes.saturating_mul(8) / 5 + (8 << 20)).div_ceil(1 << 20) << 20
 }

@@ -478,6 +478,76 @@ async fn a_scene_loaded_again_reads_its_optimised_model_from_the_cache() {
     assert!(server.logs().iter().any(|l| l.contains("others may write to it")), "the refusal says why");
 }
 
+/// A version's first load (nothing cached) answers on the session that optimised it
+/// and settles onto its own sessions after (full EffLoc fp32: the workers' one and the
+/// lone-request one): the same poses before and after, the settling gauge back at 0,
+/// the lone-request session serving once settled. A load from the cache serves on its
+/// own sessions at once, with the same answers, and has nothing to settle.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_first_load_answers_on_its_optimising_session_then_settles() {
+    let dir = scratch_dir("settling-models");
+    let cache = scratch_dir("settling-cache");
+    let zoo = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/zoo/synthetic-room.onnx");
+    std::fs::copy(&zoo, dir.join("room.onnx")).unwrap();
+    let (dir_arg, cache_arg) = (dir.display().to_string(), cache.display().to_string());
+    let args = ["--models", dir_arg.as_str(), "--optimized-cache", cache_arg.as_str(), "--lone-request-threads", "2"];
+    let client = Client::new();
+    let pose = |body: &Value| -> Vec<f64> {
+        let p = (0..3).map(|i| &body["position"][i]);
+        let q = ["w", "x", "y", "z"].map(|k| &body["orientation"][k]);
+        p.chain(q).map(|v| v.as_f64().expect("a pose component")).collect()
+    };
+    let lone_batches = |text: &str| metric(text, "effloc_lone_request_batches_total").expect("the lone-batch counter");
+    let loaded_line = |server: &Server| {
+        server.logs().into_iter().find(|l| l.contains("\"scene loaded\"")).expect("a `scene loaded` line")
+    };
+
+    let mut server = serve(&args);
+    server.wait_answering().await;
+    let line = loaded_line(&server);
+    assert!(line.contains("\"settles\":true") && line.contains("\"optimized_model\":\"optimized\""), "{line}");
+    let settling = |text: &str| metric(text, "effloc_scene_versions_settling").expect("the settling gauge");
+    let settling_before = settling(&metrics_text(&client, &server).await);
+    let (status, body) = relocalize(&client, &server, "/v1/relocalize", FRAMES[0]).await;
+    assert_eq!(status, 200, "{body}");
+    let at_ready = pose(&body);
+    let text = metrics_text(&client, &server).await;
+    if settling_before == 1.0 && settling(&text) == 1.0 {
+        // Unsettled throughout: it ran on the optimising session, which has no lone one.
+        assert_eq!(lone_batches(&text), 0.0, "an unsettled version has no lone-request session");
+        println!("the request at ready ran on the optimising session");
+    } else {
+        println!("the version settled around the request at ready (gauge {settling_before} before)");
+    }
+    server.wait_settled().await;
+    assert!(server.logs().iter().any(|l| l.contains("scene settled")), "the settle is logged");
+    let before = lone_batches(&metrics_text(&client, &server).await);
+    let (status, body) = relocalize(&client, &server, "/v1/relocalize", FRAMES[0]).await;
+    assert_eq!(status, 200, "{body}");
+    let settled = pose(&body);
+    let text = metrics_text(&client, &server).await;
+    assert_eq!(lone_batches(&text), before + 1.0, "once settled, a lone request runs on the lone-request session");
+    assert_eq!(metric(&text, "effloc_scene_versions_settling"), Some(0.0));
+    let worst = at_ready.iter().zip(&settled).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+    println!("optimising session vs own sessions: max |difference| = {worst:.2e}");
+    assert!(worst <= 1e-5, "the optimising session answers as the version's own sessions: {at_ready:?} vs {settled:?}");
+    server.signal_terminate();
+    server.wait_exit(Duration::from_secs(30));
+
+    // From the cache: on its own sessions at once.
+    let server = serve(&args);
+    server.wait_answering().await;
+    let line = loaded_line(&server);
+    assert!(
+        line.contains("\"settles\":false") && line.contains("\"lone_request_session\":true"),
+        "a cached load serves on its own sessions: {line}"
+    );
+    assert_eq!(metric(&metrics_text(&client, &server).await, "effloc_scene_versions_settling"), Some(0.0));
+    let (status, body) = relocalize(&client, &server, "/v1/relocalize", FRAMES[0]).await;
+    assert_eq!(status, 200, "{body}");
+    assert_eq!(pose(&body), settled, "the cached version answers as the settled one, bit for bit");
+}
+
 /// Loads after start-up wait for a load place (`--max-concurrent-loads`): four cold
 /// scenes requested at once load one at a time under a bound of 1, and all four answer;
 /// without the bound they overlap (so the gauge this reads would show a broken bound).

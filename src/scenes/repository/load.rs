@@ -64,8 +64,9 @@ impl Repository {
     pub(super) fn log_loaded(&self, model: &SceneModel, path: &Path, started: Instant) {
         tracing::info!(scene = %model.spec.scene, version = %model.version, path = %path.display(),
                        name = %model.spec.name, variant = %model.spec.variant, precision = %model.spec.precision,
-                       input_size = model.spec.input_size, memory_mib = model.memory_bytes >> 20,
+                       input_size = model.spec.input_size, memory_mib = model.memory_bytes.load(Ordering::Relaxed) >> 20,
                        lone_request_session = model.runner.has_lone_session(),
+                       settles = model.timings.source == Provenance::Optimized,
                        optimized_model = model.timings.source.label(), read_ms = model.timings.read_ms,
                        optimize_ms = model.timings.optimize_ms, sessions_ms = model.timings.sessions_ms,
                        warm_up_ms = model.timings.warm_up_ms, elapsed_ms = elapsed_ms(started), "scene loaded");
@@ -132,21 +133,35 @@ impl Repository {
         let s = &self.settings;
         let read_ms = elapsed_ms(started);
         let built = Instant::now();
-        let (optimized, mut source) = self.optimized_model(path, &bytes)?;
+        let threads = Threads::Own { intra_threads: s.intra_threads, spinning: s.spinning };
+        let optimized = self.optimized_model(path, &bytes, threads)?;
         let optimize_ms = elapsed_ms(built);
         // Files exported before the key existed are fp32 (as `ModelSpec` reads them).
         let precision = metadata_value(&bytes, "effloc.precision").ok().flatten().unwrap_or_default();
         let layout = session_layout(&precision, s.lone_request_threads, s.intra_threads);
-        let new_runner = |optimized| Runner::new(&self.env, path, optimized, s.intra_threads, s.spinning, layout);
-        let runner = match (new_runner(optimized), source, &s.optimized_cache) {
-            (Ok(runner), _, _) => runner,
+        // Optimised now: it serves on the session that optimised it, and settles onto
+        // its own sessions after (`Runner::on_optimizing_session`); from the cache, on them.
+        let runner_of = |optimized: Optimized| -> Result<(Arc<Runner>, Option<Settle>), ModelError> {
+            let plan =
+                SessionPlan { model: optimized.model, worker_threads: s.intra_threads, spinning: s.spinning, layout };
+            match optimized.optimizing_session {
+                Some(first) => {
+                    let (runner, settle) = Runner::on_optimizing_session(first, plan);
+                    Ok((runner, Some(settle)))
+                }
+                None => Runner::new(&self.env, path, plan).map(|r| (Arc::new(r), None)),
+            }
+        };
+        let mut source = optimized.source;
+        let (runner, settle) = match (runner_of(optimized), source, &s.optimized_cache) {
+            (Ok(built), _, _) => built,
             (Err(e), Provenance::Cached, Some(cache)) => {
                 tracing::warn!(path = %path.display(), error = %e, cache = %cache.dir().display(),
                                "the cached optimised model did not load: optimising again");
                 cache.forget(&bytes);
-                let (optimized, again) = self.optimized_model(path, &bytes)?;
-                source = again;
-                new_runner(optimized).map_err(|e| e.to_string())?
+                let again = self.optimized_model(path, &bytes, threads)?;
+                source = again.source;
+                runner_of(again).map_err(|e| e.to_string())?
             }
             (Err(e), _, _) => return Err(e.to_string()),
         };
@@ -157,7 +172,7 @@ impl Repository {
         let warmed = Instant::now();
         if warm {
             runner
-                .warm_up(s.max_batch, s.warmup_runs, s.inference_workers)
+                .warm_up(self.warm_up_plan())
                 .map_err(|e| format!("{}: warm-up inference failed: {e}", path.display()))?;
         }
         let timings = LoadTimings { source, read_ms, optimize_ms, sessions_ms, warm_up_ms: elapsed_ms(warmed) };
@@ -181,26 +196,67 @@ impl Repository {
                 }
             }
         }
-        Ok(Some(SceneModel {
+        let model = SceneModel {
             index: index.map(Arc::new),
             preprocessor: Preprocessor::new(preprocessing(&spec), s.limits)
                 .with_dct_scaling(s.dct_scaling)
                 .with_exif_orientation(s.apply_exif_orientation),
             spec,
             version,
-            memory_bytes: resident_bytes().saturating_sub(rss_before),
+            memory_bytes: Arc::new(AtomicU64::new(resident_bytes().saturating_sub(rss_before))),
             timings,
-            runner: Arc::new(runner),
+            runner,
             admission: Arc::new(Semaphore::new(s.queue_capacity)),
             queue_capacity: s.queue_capacity,
-        }))
+        };
+        if let Some(settle) = settle {
+            self.settle_later(settle, &model, path, rss_before);
+        }
+        Ok(Some(model))
+    }
+
+    pub(super) fn warm_up_plan(&self) -> WarmUp {
+        let s = &self.settings;
+        WarmUp { max_batch: s.max_batch, runs: s.warmup_runs, workers: s.inference_workers }
+    }
+
+    /// Settles a version that serves on its optimising session onto its own sessions,
+    /// on the blocking pool (inline outside a runtime), one version at a time: the
+    /// memory a settle holds beyond the cap (the own sessions while they are built
+    /// beside the serving one) is one version's, however many loads finish at once.
+    /// The version's memory is then the RSS the process grew by from its load's start.
+    fn settle_later(&self, settle: Settle, model: &SceneModel, path: &Path, rss_before: u64) {
+        let (env, path, warm) = (self.env.clone(), path.to_path_buf(), self.warm_up_plan());
+        let one_at_a_time = self.settling.clone();
+        let (scene, version, memory) = (model.spec.scene.clone(), model.version.clone(), model.memory_bytes.clone());
+        let settling = GaugeGuard::new(self.metrics.versions_settling());
+        let job = move || {
+            let _turn = one_at_a_time.lock().unwrap_or_else(|p| p.into_inner());
+            match settle.run(&env, &path, warm) {
+                Ok(Some(settled)) => {
+                    crate::memory::return_freed_memory();
+                    memory.store(resident_bytes().saturating_sub(rss_before), Ordering::Relaxed);
+                    tracing::info!(%scene, %version, sessions_ms = settled.sessions_ms, warm_up_ms = settled.warm_up_ms,
+                                   memory_mib = memory.load(Ordering::Relaxed) >> 20,
+                                   "scene settled: serving on its own sessions, the optimising one dropped");
+                }
+                Ok(None) => tracing::debug!(%scene, %version, "version gone before it settled"),
+                Err(error) => tracing::warn!(%scene, %version, %error,
+                                             "settling failed: the version keeps serving on its optimising session"),
+            }
+            drop(settling);
+        };
+        match tokio::runtime::Handle::try_current() {
+            Ok(runtime) => drop(runtime.spawn_blocking(job)),
+            Err(_) => job(),
+        }
     }
 
     /// `onnx`'s optimised model, from the cache when there is one. Blocking.
-    pub(super) fn optimized_model(&self, path: &Path, onnx: &[u8]) -> Result<(OptimizedModel, Provenance), String> {
+    pub(super) fn optimized_model(&self, path: &Path, onnx: &[u8], threads: Threads) -> Result<Optimized, String> {
         match &self.settings.optimized_cache {
-            Some(cache) => cache.optimized(&self.env, path, onnx),
-            None => optimize_uncached(&self.env, path, onnx).map(|model| (model, Provenance::Optimized)),
+            Some(cache) => cache.optimized(&self.env, path, onnx, threads),
+            None => optimize_uncached(&self.env, path, onnx, threads),
         }
         .map_err(|e| e.to_string())
     }

@@ -174,7 +174,7 @@ impl Repository {
         self.metrics.set_scene_ready(&scene, true);
         self.metrics.reloaded(&scene, true);
         tracing::info!(%scene, version = %model.version, previous_version = previous_version.as_deref().unwrap_or("none"),
-                       path = %path.display(), memory_mib = model.memory_bytes >> 20,
+                       path = %path.display(), memory_mib = model.memory_bytes.load(Ordering::Relaxed) >> 20,
                        elapsed_ms = started.elapsed().as_millis() as u64,
                        "model loaded, warmed up and swapped in");
         drop(inner);

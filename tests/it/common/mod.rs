@@ -122,7 +122,16 @@ impl Server {
     }
 
     /// Polls /readyz until it answers 200.
+    /// Ready, and every version loaded at start-up settled onto its own sessions (a
+    /// first load answers on its optimising session until then): the steady state the
+    /// tests check. `wait_answering` is readiness alone.
     pub async fn wait_ready(&self) {
+        self.wait_answering().await;
+        self.wait_settled().await;
+    }
+
+    /// /readyz answers 200.
+    pub async fn wait_answering(&self) {
         let client = reqwest::Client::new();
         let deadline = Instant::now() + Duration::from_secs(60);
         while Instant::now() < deadline {
@@ -134,6 +143,27 @@ impl Server {
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
         panic!("server never became ready; logs:\n{}", self.logs().join("\n"));
+    }
+
+    /// No version serves on its optimising session (`effloc_scene_versions_settling` 0).
+    pub async fn wait_settled(&self) {
+        let client = reqwest::Client::new();
+        // /metrics moves to the admin address when there is one.
+        let metrics = match self.admin {
+            Some(admin) => format!("http://{admin}/metrics"),
+            None => self.url("/metrics"),
+        };
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while Instant::now() < deadline {
+            if let Ok(r) = client.get(&metrics).send().await {
+                let text = r.text().await.unwrap_or_default();
+                if metric(&text, "effloc_scene_versions_settling") == Some(0.0) {
+                    return;
+                }
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        panic!("the versions never settled; logs:\n{}", self.logs().join("\n"));
     }
 
     /// (VmRSS, VmHWM) of the server process, in bytes.
