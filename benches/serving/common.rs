@@ -169,6 +169,25 @@ pub fn wait_for(addr: &str, path: &str, what: &str) {
     }
 }
 
+/// Waits until no version serves on its optimising session (the settling gauge at 0;
+/// a build without the gauge never settles: it is settled once ready).
+pub fn wait_settled(addr: &str) {
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        let metrics = get(addr, "/metrics").map(|(_, body)| body).unwrap_or_default();
+        let settling = metrics
+            .lines()
+            .find(|l| l.starts_with("effloc_scene_versions_settling "))
+            .and_then(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+            .unwrap_or(0.0);
+        if settling == 0.0 {
+            return;
+        }
+        assert!(Instant::now() < deadline, "the versions on {addr} did not settle");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 /// (VmRSS, VmHWM) in MiB.
 pub fn rss_mib(pid: u32) -> (f64, f64) {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();

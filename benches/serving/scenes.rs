@@ -36,13 +36,14 @@ pub fn start_repository(binary: &Path, repository: &Path, extra: &[&str]) -> Ser
 }
 
 /// Serves `repository` (scenes `s0`..`s{n-1}`) with `extra` flags until ready, then one
-/// second of requests to every scene: (seconds to /readyz, RSS when ready, RSS after the
-/// requests), in MiB. The server stops when this returns.
+/// second of requests to every scene: (seconds to /readyz, RSS when ready and settled,
+/// RSS after the requests), in MiB. The server stops when this returns.
 pub fn start_and_touch(binary: &Path, repository: &Path, n: usize, extra: &[&str]) -> (f64, f64, f64) {
     let started = Instant::now();
     let server = start_repository(binary, repository, extra);
     wait_for(&server.addr, "/readyz", "effloc --models");
     let ready_s = started.elapsed().as_secs_f64();
+    wait_settled(&server.addr);
     let (rss_ready, _) = rss_mib(server.pid());
     let paths: Vec<String> = (0..n).map(|i| format!("/v1/scenes/s{i}/relocalize")).collect();
     let paths: Vec<&str> = paths.iter().map(String::as_str).collect();
@@ -72,6 +73,7 @@ pub fn loads(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String {
     }
     let repositories = [(1usize, scene_repository(1)), (8, scene_repository(8))];
     let mut ready: Vec<Vec<Vec<f64>>> = vec![vec![Vec::new(); repositories.len()]; configs.len()];
+    let mut settled = ready.clone();
     for round in 0..o.rounds {
         let mut order: Vec<usize> = (0..configs.len()).collect();
         if round % 2 == 1 {
@@ -96,9 +98,14 @@ pub fn loads(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String {
                 let server = start_repository(binary, repository, &extra);
                 wait_for(&server.addr, "/readyz", "effloc --models");
                 let seconds = started.elapsed().as_secs_f64();
+                wait_settled(&server.addr);
+                let settled_s = started.elapsed().as_secs_f64();
                 drop(server);
-                eprintln!("[bench] round {round} {label:<38} {n} scenes: ready in {seconds:.2} s");
+                eprintln!(
+                    "[bench] round {round} {label:<38} {n} scenes: ready in {seconds:.2} s, settled in {settled_s:.2} s"
+                );
                 ready[c][r].push(seconds);
+                settled[c][r].push(settled_s);
             }
         }
     }
@@ -106,28 +113,41 @@ pub fn loads(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String {
         "## Loading a scene\n\nMachine: {}.\n\nThe trained synthetic-room model (full EffLoc fp32, 50 MiB) copied under \
          other scene names; start to /readyz, medians of {} rounds (the configurations interleaved, alternating their \
          order); per scene = (8 scenes - 1 scene) / 7: one scene's read, optimisation (or cache read), sessions and \
-         warm-up.\n\n| build | 1 scene | 8 scenes | per scene | vs baseline |\n|---|---:|---:|---:|---:|\n",
+         warm-up. Settled: until no version serves on its optimising session any more (a first load answers on it \
+         and builds its own sessions after; the baseline has none).\n\n\
+         | build | 1 scene | 8 scenes | per scene | vs baseline | settled: 1 scene | 8 scenes | per scene |\n\
+         |---|---:|---:|---:|---:|---:|---:|---:|\n",
         machine(),
         o.rounds
     );
-    let per_scene: Vec<f64> = ready.iter().map(|r| (median(r[1].clone()) - median(r[0].clone())) / 7.0).collect();
+    let slope = |r: &Vec<Vec<f64>>| (median(r[1].clone()) - median(r[0].clone())) / 7.0;
+    let per_scene: Vec<f64> = ready.iter().map(slope).collect();
     for (c, (label, _, _)) in configs.iter().enumerate() {
         let vs = match baseline {
             Some(_) => format!("{:.2}x", per_scene[c] / per_scene[configs.len() - 1]),
             None => "-".into(),
         };
         md += &format!(
-            "| {label} | {:.2} s | {:.2} s | **{:.2} s** | {vs} |\n",
+            "| {label} | {:.2} s | {:.2} s | **{:.2} s** | {vs} | {:.2} s | {:.2} s | {:.2} s |\n",
             median(ready[c][0].clone()),
             median(ready[c][1].clone()),
-            per_scene[c]
+            per_scene[c],
+            median(settled[c][0].clone()),
+            median(settled[c][1].clone()),
+            slope(&settled[c])
         );
     }
 
     eprintln!("[bench] loads: cold requests, empty against warm cache (--preload none)");
     let frame = std::fs::read(FRAME).expect("the benchmark frame");
     let mut rows = String::new();
-    for (label, empty) in [("empty cache", true), ("warm cache", false)] {
+    // (label, empty the cache first, let each load settle before the next request)
+    let runs = [
+        ("empty cache, each load alone (settled before the next)", true, true),
+        ("empty cache, back to back", true, false),
+        ("warm cache", false, false),
+    ];
+    for (label, empty, alone) in runs {
         if empty {
             empty_cache();
         }
@@ -141,6 +161,9 @@ pub fn loads(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String {
             assert_eq!(status, 200, "cold request: {body}");
             cold.push(ms);
             load.push(body["timing"]["load_ms"].as_f64().unwrap_or(0.0));
+            if alone {
+                wait_settled(&server.addr);
+            }
         }
         drop(server);
         rows += &format!(
