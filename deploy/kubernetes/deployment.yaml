@@ -1,7 +1,7 @@
 # effloc on Kubernetes: one pod serves one model on 2 cores. Sizes come from
 # measurements on a 2-core box (BENCHMARKS.md, deploy/README.md): ready 1.6-1.9 s after
-# start, RSS 275 MiB idle and 360-425 MiB under load with 1280x960 JPEGs, plus ~70 MiB for
-# the lone-request session.
+# start, RSS 275 MiB idle and 360-425 MiB under load with 1280x960 JPEGs (measured when a
+# scene's sessions each held their own weights; a scene now costs less, below).
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -94,8 +94,10 @@ spec:
             requests: {cpu: "2", memory: 512Mi}
             # No CPU limit: 2 inference threads + preprocessing are sized for the 2
             # requested cores, and CFS throttling would show up as tail latency.
-            # Memory is per scene on the volume: ~210 MiB each for full EffLoc fp32
-            # (measured, BENCHMARKS.md "Many scenes"); raise both for more than 2-3.
+            # Memory is per resident scene: 72 MiB for full EffLoc fp32 (the resident
+            # cap counts 88), 45 for its INT8 export, 25 for the compact INT8 one
+            # (BENCHMARKS.md "What a scene costs"); a first load holds ~1.6 x that
+            # until it settles. README "Sizing" turns this into scenes per pod.
             limits: {memory: 1Gi}
           securityContext:
             allowPrivilegeEscalation: false
