@@ -141,6 +141,8 @@ impl Settle {
         sessions.warm_up(warm).map_err(|e| format!("{}: warm-up inference failed: {e}", path.display()))?;
         let settled = Settled { sessions_ms, warm_up_ms: warmed.elapsed().as_millis() as u64 };
         let Some(runner) = self.runner.upgrade() else { return Ok(None) };
+        // Swapped under the lock, dropped after it: freeing a session (and trimming the
+        // heap) must not hold up the workers reading the sessions meanwhile.
         let first =
             std::mem::replace(&mut *runner.sessions.write().unwrap_or_else(|p| p.into_inner()), Arc::new(sessions));
         drop(first);
