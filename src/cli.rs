@@ -188,10 +188,10 @@ pub struct EngineArgs {
     /// an entry is about the model file's size). 0: no cache, every load optimises.
     #[arg(long, env = "EFFLOC_OPTIMIZED_CACHE_BYTES", default_value_t = 1 << 30)]
     pub optimized_cache_bytes: u64,
-    /// Scene loads that may run at once after start-up (loads on request, reloads);
-    /// more wait their turn. Each holds its file and ONNX Runtime's graph, 2-3 x the
-    /// file, on top of what --max-resident-bytes counts; a load is CPU-bound. Default:
-    /// the cores.
+    /// Scene loads that may run at once (start-up's, loads on request, reloads); more
+    /// wait their turn. Each holds its file and ONNX Runtime's graph, 2-3 x the file, on
+    /// top of what --max-resident-bytes counts; a first load's optimisation keeps one
+    /// core busy. Default: the cores.
     #[arg(long, env = "EFFLOC_MAX_CONCURRENT_LOADS")]
     pub max_concurrent_loads: Option<usize>,
     /// Time a request may take from arrival to answer.

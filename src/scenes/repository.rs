@@ -14,7 +14,10 @@
 //! `--preload none`, only the default scene); any other loads on its first request,
 //! which waits for it, and the least recently used idle scene is evicted when the cap
 //! needs room (`residency::make_room`). Loads of different scenes run at once, off the
-//! serving path.
+//! serving path. Start-up's loads run side by side too, and the versions they optimise
+//! settle onto their own sessions (`engine::runner::Settle`) once the service is ready,
+//! while the cap allows (`residency::settles_after_start_up`): start-up's cores go to
+//! the loads.
 //!
 //! At start-up any bad or duplicate file is an error (a deployment with a broken model
 //! should not start). Later, a file that fails to load leaves the scene's previous
@@ -54,7 +57,7 @@ use crate::onnx_metadata::{metadata_value, read_file_metadata};
 use crate::scenes::residency::{self, Resident};
 
 use folder::{admissible, stamp_of, Stamp};
-use load::model_labels;
+use load::{elapsed_ms, model_labels, SettleJob, SettleWhen};
 pub use load::{preprocessing, resident_bytes, version_of, LoadTimings};
 pub use slot::SceneState;
 use slot::{Slot, Step};
@@ -94,7 +97,8 @@ pub struct LoadSettings {
     pub preload: Preload,
     /// Where optimised models are kept between loads (`None`: optimised at every load).
     pub optimized_cache: Option<OptimizedCache>,
-    /// Loads that may run at once after start-up (`--max-concurrent-loads`).
+    /// Loads that may run at once (`--max-concurrent-loads`): start-up's side by side,
+    /// later ones (on request, reloads) in the places of `Repository::loads`.
     pub max_concurrent_loads: usize,
 }
 
@@ -205,6 +209,14 @@ pub enum ReloadError {
     Removed { scene: String, path: PathBuf },
 }
 
+/// One scene start-up loads: `model` when it was loaded already, to learn its scene.
+struct StartUpLoad {
+    scene: String,
+    path: PathBuf,
+    cost: u64,
+    model: Option<SceneModel>,
+}
+
 /// A request's model, and how long it waited for its scene to load (cold start).
 pub(crate) struct Acquired {
     pub model: Arc<SceneModel>,
@@ -240,6 +252,8 @@ pub struct Repository {
     started: AtomicBool,
     /// Taken by the version settling now (`load::settle_later`): one at a time.
     settling: Arc<std::sync::Mutex<()>>,
+    /// The settles of start-up's versions, until start-up is done (`None` after).
+    settle_after_start_up: std::sync::Mutex<Option<Vec<SettleJob>>>,
     /// Places for loads after start-up (on request, reloads): each holds its file and
     /// ONNX Runtime's graph, ~2-3 x the file, beyond what the resident cap counts.
     loads: Semaphore,
@@ -267,6 +281,7 @@ impl Repository {
             tick: AtomicU64::new(0),
             started: AtomicBool::new(false),
             settling: Arc::default(),
+            settle_after_start_up: std::sync::Mutex::new(Some(Vec::new())),
             loads: Semaphore::new(settings_loads),
         };
         repository.metrics.set_resident_cap(repository.settings.max_resident_bytes);
@@ -302,6 +317,7 @@ impl Repository {
             order.extend(repository.scene_names().into_iter().filter(|s| Some(s) != default.as_ref()));
         }
         let mut held = 0u64;
+        let mut plan = Vec::new();
         for scene in order {
             let (path, cost) = {
                 let inner = repository.read();
@@ -314,19 +330,17 @@ impl Repository {
                                "not loaded at start-up: over --max-resident-bytes; it loads on its first request");
                 continue;
             }
-            let started = Instant::now();
-            let model = match preloaded.iter().position(|m: &SceneModel| m.spec.scene == scene) {
-                Some(i) => preloaded.swap_remove(i),
-                None => repository
-                    .load_version(&path, false, None)
-                    .map_err(RepositoryError::Load)?
-                    .expect("a load with no serving version always loads"),
-            };
             held += cost;
-            repository.log_loaded(&model, &path, started);
-            repository.metrics.add_scene(&scene, model.queue_capacity);
+            let model =
+                preloaded.iter().position(|m: &SceneModel| m.spec.scene == scene).map(|i| preloaded.swap_remove(i));
+            plan.push(StartUpLoad { scene, path, cost, model });
+        }
+        let costs: Vec<u64> = plan.iter().map(|load| load.cost).collect();
+        let deferred = residency::settles_after_start_up(&costs, repository.settings.max_resident_bytes);
+        for (load, model) in repository.load_at_start_up(plan, deferred)? {
+            repository.metrics.add_scene(&load.scene, model.queue_capacity);
             repository.metrics.set_model(model_labels(&model));
-            repository.write().scenes.insert(scene, Slot::serving(path, cost, Arc::new(model), false));
+            repository.write().scenes.insert(load.scene, Slot::serving(load.path, load.cost, Arc::new(model), false));
         }
         repository.update_resident_metrics();
         Ok(repository)
@@ -369,6 +383,83 @@ impl Repository {
         }
         self.update_resident_metrics();
         self.started.store(true, Ordering::SeqCst);
+        self.release_settles();
+    }
+
+    /// Loads `plan`'s scenes (those not loaded already) side by side, as many at once as
+    /// `--max-concurrent-loads` (a first load's optimisation runs on one core); the first
+    /// `deferred` settle after start-up. Each with its version, in `plan`'s order, or the
+    /// first error in that order. Loaded side by side, no load's growth of the process is
+    /// its own: each version counts a share, by cost, of what they grew it by together.
+    fn load_at_start_up(
+        &self,
+        plan: Vec<StartUpLoad>,
+        deferred: usize,
+    ) -> Result<Vec<(StartUpLoad, SceneModel)>, RepositoryError> {
+        let (rss_before, started) = (resident_bytes(), Instant::now());
+        let to_load: Vec<usize> = (0..plan.len()).filter(|&i| plan[i].model.is_none()).collect();
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        let failed = AtomicBool::new(false);
+        let done: std::sync::Mutex<Vec<Option<Result<SceneModel, String>>>> =
+            std::sync::Mutex::new((0..to_load.len()).map(|_| None).collect());
+        let places = self.settings.max_concurrent_loads.clamp(1, to_load.len().max(1));
+        std::thread::scope(|scope| {
+            for _ in 0..places {
+                scope.spawn(|| loop {
+                    // Claimed in order: when one fails, every load before it has run.
+                    let k = next.fetch_add(1, Ordering::Relaxed);
+                    if k >= to_load.len() || failed.load(Ordering::Relaxed) {
+                        break;
+                    }
+                    let (i, started) = (to_load[k], Instant::now());
+                    let when = if i < deferred { SettleWhen::AfterStartUp } else { SettleWhen::Loaded };
+                    let loaded = self
+                        .load_version(&plan[i].path, false, None, when)
+                        .map(|model| model.expect("a load with no serving version always loads"));
+                    match &loaded {
+                        Ok(model) => self.log_loaded(model, &plan[i].path, started, places == 1),
+                        Err(_) => failed.store(true, Ordering::Relaxed),
+                    }
+                    done.lock().unwrap_or_else(|p| p.into_inner())[k] = Some(loaded);
+                });
+            }
+        });
+        let grown = resident_bytes().saturating_sub(rss_before);
+        let mut loaded = done.into_inner().unwrap_or_else(|p| p.into_inner()).into_iter();
+        let (mut versions, mut side_by_side) = (Vec::with_capacity(plan.len()), Vec::new());
+        for mut load in plan {
+            let model = match load.model.take() {
+                Some(model) => {
+                    self.log_loaded(&model, &load.path, Instant::now(), true);
+                    model
+                }
+                None => match loaded.next().flatten() {
+                    Some(Ok(model)) => {
+                        side_by_side.push(versions.len());
+                        model
+                    }
+                    Some(Err(reason)) => return Err(RepositoryError::Load(reason)),
+                    None => return Err(RepositoryError::Load(format!("{}: not loaded", load.path.display()))),
+                },
+            };
+            versions.push((load, model));
+        }
+        let counted: u64 = side_by_side.iter().map(|&i| versions[i].0.cost).sum();
+        if places > 1 && counted > 0 {
+            for &i in &side_by_side {
+                let (load, model) = &versions[i];
+                let share = u128::from(grown) * u128::from(load.cost) / u128::from(counted);
+                model.memory_bytes.store(share as u64, Ordering::Relaxed);
+            }
+            tracing::info!(
+                scenes = side_by_side.len(),
+                places,
+                memory_mib = grown >> 20,
+                elapsed_ms = elapsed_ms(started),
+                "start-up's loads done, side by side (each version counts its share of the memory)"
+            );
+        }
+        Ok(versions)
     }
 
     /// Ready to take traffic: start-up's loads are warm, and the default scene (or,
@@ -486,7 +577,7 @@ impl Repository {
         let loader = self.clone();
         let load_path = path.clone();
         let loaded = self
-            .blocking_load(move || loader.load_version(&load_path, true, None))
+            .blocking_load(move || loader.load_version(&load_path, true, None, SettleWhen::Loaded))
             .await
             .unwrap_or_else(|e| Err(format!("{}: the loading task failed: {e}", path.display())))
             .map(|model| model.expect("a load with no serving version always loads"));
@@ -506,7 +597,7 @@ impl Repository {
         if let Some(slot) = inner.scenes.get_mut(&scene) {
             match &loaded {
                 Ok(model) => {
-                    self.log_loaded(model, &path, started);
+                    self.log_loaded(model, &path, started, true);
                     self.metrics.add_scene(&scene, model.queue_capacity);
                     self.metrics.set_model(model_labels(model));
                     self.metrics.set_scene_ready(&scene, true);

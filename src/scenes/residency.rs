@@ -68,9 +68,29 @@ pub(crate) fn make_room(resident: &[Resident], needed: u64, cap: u64) -> Result<
 /// two sessions would break it: the compact export's would cost 63 MiB.) A version
 /// optimised by its load holds more until it settles (its optimising session and the
 /// optimised bytes its own sessions are built from; one version at a time builds
-/// them): a transient the cap does not count, as it does not count loads.
+/// them): a transient the cap does not count, as it does not count loads, but for
+/// start-up's versions that settle after it (`settles_after_start_up`).
 pub fn expected_bytes(file_bytes: u64) -> u64 {
     (file_bytes.saturating_mul(8) / 5 + (8 << 20)).div_ceil(1 << 20) << 20
+}
+
+/// How many of start-up's loads (their costs in load order, every one admitted under
+/// `cap`) may settle after the service is ready instead of beside the next loads. Until
+/// it settles, a version first loaded holds its optimising session beside the optimised
+/// bytes its own sessions are built from: measured 111-119 MiB at ready for a full
+/// EffLoc fp32 version that holds 67-77 settled, so it is counted at twice its cost;
+/// the first versions defer while that fits. Settling after readiness does not change
+/// what a version answers (its optimising session answers as its own sessions, bit for
+/// bit); it lets start-up's loads have both cores.
+pub(crate) fn settles_after_start_up(costs: &[u64], cap: u64) -> usize {
+    let mut held: u64 = costs.iter().sum();
+    costs
+        .iter()
+        .take_while(|&&cost| {
+            held = held.saturating_add(cost);
+            held <= cap
+        })
+        .count()
 }
 
 #[cfg(test)]
@@ -105,6 +125,15 @@ mod tests {
     #[test]
     fn a_scene_larger_than_the_cap_is_refused_outright() {
         assert_eq!(make_room(&[], 101, 100), Err(NoRoom::LargerThanCap { needed: 101, cap: 100 }));
+    }
+
+    #[test]
+    fn start_up_defers_settles_while_every_deferred_version_fits_twice() {
+        assert_eq!(settles_after_start_up(&[10, 10, 10], 60), 3, "all of them, exactly at the cap");
+        assert_eq!(settles_after_start_up(&[10, 10, 10], 59), 2);
+        assert_eq!(settles_after_start_up(&[10, 10, 10], 30), 0, "a full cap settles every one as it loads");
+        assert_eq!(settles_after_start_up(&[40, 10, 10], 70), 0, "in load order: the first does not fit twice");
+        assert_eq!(settles_after_start_up(&[], 0), 0);
     }
 
     #[test]

@@ -548,6 +548,62 @@ async fn a_first_load_answers_on_its_optimising_session_then_settles() {
     assert_eq!(pose(&body), settled, "the cached version answers as the settled one, bit for bit");
 }
 
+/// Start-up loads its scenes side by side and, where the cap has room for a version
+/// twice (an unsettled version holds its optimising session and the bytes of its own),
+/// settles them once the service is ready instead of beside the next loads: every
+/// `scene settled` line after the warm-ups and the `start-up done` line, which counts
+/// them. A cap with room for each version once settles every one as it loads, one with
+/// room for one more defers the first only; every scene answers as its own file says.
+#[tokio::test(flavor = "multi_thread")]
+async fn start_up_settles_its_first_loads_once_ready_while_the_cap_has_room() {
+    let dir = scratch_dir("start-up-settles");
+    let files: Vec<PathBuf> = (0..3)
+        .map(|i| scene_file(&dir, &format!("s{i}.onnx"), &format!("s{i}"), (i == 1).then_some(GARAGE_TRANSLATION_MEAN)))
+        .collect();
+    let costs: Vec<u64> =
+        files.iter().map(|f| effloc::scenes::residency::expected_bytes(std::fs::metadata(f).unwrap().len())).collect();
+    let all_once: u64 = costs.iter().sum();
+    let client = Client::new();
+    // (cap, how many versions settle after start-up); `None`: the default cap (half the memory).
+    for (cap, deferred) in [(None, 3), (Some(all_once), 0), (Some(all_once + costs[0]), 1)] {
+        let cache = scratch_dir("start-up-settles-cache");
+        let (dir_arg, cache_arg) = (dir.display().to_string(), cache.display().to_string());
+        let cap_arg = cap.map(|c| c.to_string());
+        let mut args = vec!["--models", dir_arg.as_str(), "--optimized-cache", cache_arg.as_str()];
+        args.extend(["--max-concurrent-loads", "2", "--poll-interval-ms", "0"]);
+        if let Some(cap) = &cap_arg {
+            args.extend(["--max-resident-bytes", cap.as_str()]);
+        }
+        let server = serve(&args);
+        server.wait_ready().await;
+        let logs = server.logs();
+        let lines = |what: &str| -> Vec<usize> { (0..logs.len()).filter(|&i| logs[i].contains(what)).collect() };
+        let (loaded, warmed, settled) = (lines("\"scene loaded\""), lines("scene warmed up"), lines("scene settled"));
+        assert_eq!((loaded.len(), warmed.len(), settled.len()), (3, 3, 3), "cap {cap:?}:\n{}", logs.join("\n"));
+        let done = lines("start-up done");
+        match deferred {
+            0 => assert!(done.is_empty(), "nothing waits for start-up with no room: {:?}", done),
+            n => {
+                assert_eq!(done.len(), 1, "cap {cap:?}");
+                let line = &logs[done[0]];
+                assert!(line.contains(&format!("\"versions\":{n}")), "cap {cap:?}: {line}");
+                let after: Vec<&usize> = settled.iter().filter(|&&i| i > done[0]).collect();
+                assert!(after.len() >= n, "cap {cap:?}: {n} settles after start-up, lines {settled:?} vs {done:?}");
+                assert!(warmed.iter().all(|&w| w < done[0]), "start-up is done after its warm-ups");
+            }
+        }
+        let mut positions = Vec::new();
+        for i in 0..3 {
+            let (status, body) = relocalize(&client, &server, &format!("/v1/scenes/s{i}/relocalize"), FRAMES[0]).await;
+            assert_eq!(status, 200, "{body}");
+            assert_eq!(body["model"]["scene"], format!("s{i}"));
+            positions.push(position(&body));
+        }
+        assert!(max_difference(positions[0], positions[2]) < 1e-6, "s0 and s2 are the same network and statistics");
+        assert!(max_difference(positions[0], positions[1]) > 10.0, "s1's translation statistics move its poses");
+    }
+}
+
 /// Loads after start-up wait for a load place (`--max-concurrent-loads`): four cold
 /// scenes requested at once load one at a time under a bound of 1, and all four answer;
 /// without the bound they overlap (so the gauge this reads would show a broken bound).

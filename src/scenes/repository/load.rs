@@ -21,6 +21,16 @@ pub struct LoadTimings {
     pub warm_up_ms: u64,
 }
 
+/// When a version optimised by its load settles onto its own sessions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum SettleWhen {
+    /// As soon as it is loaded, beside whatever runs then.
+    Loaded,
+    /// Once start-up is done: start-up's loads keep the cores, and the service is ready
+    /// sooner (`residency::settles_after_start_up` says which versions may wait).
+    AfterStartUp,
+}
+
 pub(super) fn elapsed_ms(since: Instant) -> u64 {
     since.elapsed().as_millis() as u64
 }
@@ -60,11 +70,25 @@ pub fn resident_bytes() -> u64 {
     pages * u64::try_from(page).unwrap_or(4096)
 }
 
+/// A settle waiting for start-up to end.
+pub(super) type SettleJob = Box<dyn FnOnce() + Send>;
+
+/// Runs `job` on the blocking pool, or here where there is no runtime.
+fn run_blocking(job: impl FnOnce() + Send + 'static) {
+    match tokio::runtime::Handle::try_current() {
+        Ok(runtime) => drop(runtime.spawn_blocking(job)),
+        Err(_) => job(),
+    }
+}
+
 impl Repository {
-    pub(super) fn log_loaded(&self, model: &SceneModel, path: &Path, started: Instant) {
+    /// `alone`: the load ran by itself, so what the process grew by is its memory
+    /// (loads side by side say theirs together, `Repository::load_at_start_up`).
+    pub(super) fn log_loaded(&self, model: &SceneModel, path: &Path, started: Instant, alone: bool) {
+        let memory_mib = alone.then(|| model.memory_bytes.load(Ordering::Relaxed) >> 20);
         tracing::info!(scene = %model.spec.scene, version = %model.version, path = %path.display(),
                        name = %model.spec.name, variant = %model.spec.variant, precision = %model.spec.precision,
-                       input_size = model.spec.input_size, memory_mib = model.memory_bytes.load(Ordering::Relaxed) >> 20,
+                       input_size = model.spec.input_size, memory_mib,
                        lone_request_session = model.runner.has_lone_session(),
                        settles = model.timings.source == Provenance::Optimized,
                        optimized_model = model.timings.source.label(), read_ms = model.timings.read_ms,
@@ -92,20 +116,24 @@ impl Repository {
         match named {
             Some(scene) => Ok((scene, None)),
             None => {
-                let model = self.load_version(path, false, None)?.expect("a load with no serving version always loads");
+                let model = self
+                    .load_version(path, false, None, SettleWhen::Loaded)?
+                    .expect("a load with no serving version always loads");
                 Ok((model.spec.scene.clone(), Some(model)))
             }
         }
     }
 
     /// Reads the file once and builds every session from those bytes; `warm` runs the
-    /// warm-up too; `None` when the bytes are `unchanged_from`'s. Blocking. The error
-    /// is one line naming the file.
+    /// warm-up too; `None` when the bytes are `unchanged_from`'s. A version optimised now
+    /// settles onto its own sessions as `settle` says. Blocking. The error is one line
+    /// naming the file.
     pub(super) fn load_version(
         &self,
         path: &Path,
         warm: bool,
         unchanged_from: Option<&str>,
+        settle: SettleWhen,
     ) -> Result<Option<SceneModel>, String> {
         let rss_before = resident_bytes();
         let started = Instant::now();
@@ -153,7 +181,7 @@ impl Repository {
             }
         };
         let mut source = optimized.source;
-        let (runner, settle) = match (runner_of(optimized), source, &s.optimized_cache) {
+        let (runner, settle_job) = match (runner_of(optimized), source, &s.optimized_cache) {
             (Ok(built), _, _) => built,
             (Err(e), Provenance::Cached, Some(cache)) => {
                 tracing::warn!(path = %path.display(), error = %e, cache = %cache.dir().display(),
@@ -209,8 +237,8 @@ impl Repository {
             admission: Arc::new(Semaphore::new(s.queue_capacity)),
             queue_capacity: s.queue_capacity,
         };
-        if let Some(settle) = settle {
-            self.settle_later(settle, &model, path, rss_before);
+        if let Some(job) = settle_job {
+            self.settle_later(job, &model, path, settle);
         }
         Ok(Some(model))
     }
@@ -224,20 +252,25 @@ impl Repository {
     /// on the blocking pool (inline outside a runtime), one version at a time: the
     /// memory a settle holds beyond the cap (the own sessions while they are built
     /// beside the serving one) is one version's, however many loads finish at once.
-    /// The version's memory is then the RSS the process grew by from its load's start.
-    fn settle_later(&self, settle: Settle, model: &SceneModel, path: &Path, rss_before: u64) {
+    /// `AfterStartUp`: queued until `release_settles`, unless start-up is already done.
+    /// The version's memory then changes by what the process's RSS changed by around
+    /// the settle.
+    fn settle_later(&self, settle: Settle, model: &SceneModel, path: &Path, when: SettleWhen) {
         let (env, path, warm) = (self.env.clone(), path.to_path_buf(), self.warm_up_plan());
         let one_at_a_time = self.settling.clone();
         let (scene, version, memory) = (model.spec.scene.clone(), model.version.clone(), model.memory_bytes.clone());
         let settling = GaugeGuard::new(self.metrics.versions_settling());
         let job = move || {
             let _turn = one_at_a_time.lock().unwrap_or_else(|p| p.into_inner());
+            let rss_before = resident_bytes();
             match settle.run(&env, &path, warm) {
                 Ok(Some(settled)) => {
                     crate::memory::return_freed_memory();
-                    memory.store(resident_bytes().saturating_sub(rss_before), Ordering::Relaxed);
+                    let change = resident_bytes() as i64 - rss_before as i64;
+                    let settled_bytes = (memory.load(Ordering::Relaxed) as i64 + change).max(0) as u64;
+                    memory.store(settled_bytes, Ordering::Relaxed);
                     tracing::info!(%scene, %version, sessions_ms = settled.sessions_ms, warm_up_ms = settled.warm_up_ms,
-                                   memory_mib = memory.load(Ordering::Relaxed) >> 20,
+                                   memory_mib = settled_bytes >> 20,
                                    "scene settled: serving on its own sessions, the optimising one dropped");
                 }
                 Ok(None) => tracing::debug!(%scene, %version, "version gone before it settled"),
@@ -246,9 +279,23 @@ impl Repository {
             }
             drop(settling);
         };
-        match tokio::runtime::Handle::try_current() {
-            Ok(runtime) => drop(runtime.spawn_blocking(job)),
-            Err(_) => job(),
+        if when == SettleWhen::AfterStartUp {
+            let mut queued = self.settle_after_start_up.lock().unwrap_or_else(|p| p.into_inner());
+            if let Some(queued) = queued.as_mut() {
+                queued.push(Box::new(job));
+                return;
+            }
+        }
+        run_blocking(job);
+    }
+
+    /// Ends start-up's wait: the versions it loaded settle now, in load order, one at a
+    /// time (each waits for the one before).
+    pub(super) fn release_settles(&self) {
+        let queued = self.settle_after_start_up.lock().unwrap_or_else(|p| p.into_inner()).take().unwrap_or_default();
+        if !queued.is_empty() {
+            tracing::info!(versions = queued.len(), "start-up done: its versions settle onto their own sessions now");
+            run_blocking(move || queued.into_iter().for_each(|job| job()));
         }
     }
 

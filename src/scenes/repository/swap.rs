@@ -101,7 +101,7 @@ impl Repository {
         let load_path = path.clone();
         let unchanged = serving_version.clone();
         let loaded = self
-            .blocking_load(move || loader.load_version(&load_path, true, unchanged.as_deref()))
+            .blocking_load(move || loader.load_version(&load_path, true, unchanged.as_deref(), SettleWhen::Loaded))
             .await
             .unwrap_or_else(|e| Err(format!("{}: the loading task failed: {e}", path.display())));
         self.write().pending.remove(&path);
