@@ -289,8 +289,8 @@ impl Repository {
         run_blocking(job);
     }
 
-    /// Ends start-up's wait: the versions it loaded settle now, in load order, one at a
-    /// time (each waits for the one before).
+    /// Ends start-up's wait: the versions it loaded settle now, one at a time, in the
+    /// order their loads finished.
     pub(super) fn release_settles(&self) {
         let queued = self.settle_after_start_up.lock().unwrap_or_else(|p| p.into_inner()).take().unwrap_or_default();
         if !queued.is_empty() {
