@@ -69,6 +69,7 @@ async fn predict(args: PredictArgs) -> anyhow::Result<()> {
     let repo_metrics = metrics.clone();
     let repository = tokio::task::spawn_blocking(move || {
         let repository = server::open_repository(&engine, 1, repo_metrics)?;
+        repository.skip_settles_after_start_up();
         repository.warm_up();
         anyhow::Ok(repository)
     })

@@ -353,6 +353,14 @@ impl Repository {
         self.metrics.set_resident(resident.len(), resident.iter().map(|slot| slot.cost).sum());
     }
 
+    /// For a one-shot run (`effloc predict`): the versions start-up optimised keep
+    /// answering on their optimising sessions (the same answers, bit for bit) and do
+    /// not settle, so no session builds compete with the work and delay the exit.
+    pub fn skip_settles_after_start_up(&self) {
+        let skipped = self.settle_after_start_up.lock().unwrap_or_else(|p| p.into_inner()).take();
+        tracing::debug!(versions = skipped.map_or(0, |jobs| jobs.len()), "settles after start-up skipped");
+    }
+
     /// Warms up every version loaded by `open`. Blocking; a scene whose warm-up
     /// inference fails is marked failed and the others go on.
     pub fn warm_up(&self) {

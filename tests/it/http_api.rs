@@ -410,20 +410,22 @@ fn missing_onnx_runtime_says_what_to_run() {
     assert!(stderr.contains("scripts/fetch-onnxruntime.sh") && !stderr.contains("panicked"), "{stderr}");
 }
 
+/// `predict` answers on the session that optimised its model (an empty cache) and
+/// exits without settling onto other sessions: nothing it would use again.
 #[test]
 fn predict_and_inspect_print_json() {
+    let cache = common::scratch_dir("predict-cache");
     let out = std::process::Command::new(common::binary())
-        .args([
-            "predict",
-            "--model",
-            "tests/fixtures/tiny.onnx",
-            "tests/fixtures/street_640x480_q90.jpg",
-            "tests/fixtures/corridor_800x600.png",
-        ])
+        .args(["predict", "--model", "tests/fixtures/tiny.onnx", "--optimized-cache"])
+        .arg(&cache)
+        .args(["tests/fixtures/street_640x480_q90.jpg", "tests/fixtures/corridor_800x600.png"])
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("scene loaded") && stderr.contains("settles=true"), "a first load: {stderr}");
+    assert!(!stderr.contains("scene settled"), "a one-shot run does not settle: {stderr}");
     let lines: Vec<Value> =
         String::from_utf8(out.stdout).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     assert_eq!(lines.len(), 2);
