@@ -1,0 +1,45 @@
+"""The ablation's rows are valid `effloc.train` command lines that mean what they say, and
+its table computes the means and ratios it prints."""
+
+import pytest
+
+from effloc.ablation import ABLATION, ROWS, table
+from effloc.train import parse_args
+
+
+def trained_with(row, variant):
+    return parse_args(["--format", "7scenes", "--data", "d", "--out", "o", "--variant", variant, *ROWS[row].flags])
+
+
+@pytest.mark.parametrize("row", [r.name for r in ABLATION])
+@pytest.mark.parametrize("variant", ["tiny", "effloc"])
+def test_every_row_is_a_train_command_line(row, variant):
+    args = trained_with(row, variant)
+    assert args.alpha is not None and args.beta is not None and args.lr > 0
+
+
+@pytest.mark.parametrize("variant", ["tiny", "effloc"])
+def test_the_rows_start_from_the_weights_they_name(variant):
+    starts = {name: (trained_with(name, variant).alpha, trained_with(name, variant).beta)
+              for name in ("paper", "effloc", "equal-start", "position-start", "position-start-mild")}
+    # `effloc` pins AtLoc's start, so the row means the same for every variant (tiny's
+    # default is the equal start).
+    assert starts == {"paper": (-5, -1), "effloc": (0, -3), "equal-start": (-3, -3), "position-start": (-5, -3),
+                      "position-start-mild": (-4, -3)}
+    assert trained_with("paper", variant).color_jitter and not trained_with("effloc", variant).color_jitter
+
+
+def test_the_table_gives_each_rows_mean_over_seeds_and_its_ratios():
+    def run(row, seed, m, deg):
+        return {"row": row, "scene": "room", "seed": seed, "effloc": {"median_m": m, "median_deg": deg},
+                "mean_pose": {"median_m": 2.0, "median_deg": 80.0}, "retrieval": {"median_m": 1.0, "median_deg": 10.0}}
+
+    runs = [run("effloc", 1, 1.2, 20.0), run("effloc", 0, 1.0, 10.0)]
+    text = table(runs, [ROWS["effloc"], ROWS["paper"]], ["room"], [0, 1])
+    effloc_line = next(line for line in text.splitlines() if line.startswith("| `effloc`"))
+    # seeds in order 0 / 1 whatever order they came in; means 1.10 m / 15.0 deg
+    assert "1.10 m (1.00 / 1.20)" in effloc_line and "15.0° (10.0 / 20.0)" in effloc_line
+    assert "0.55 / 0.19" in effloc_line  # x mean pose: 1.1 / 2.0, 15 / 80
+    assert "1.10 / 1.50" in effloc_line  # x retrieval
+    assert "not run" in next(line for line in text.splitlines() if line.startswith("| `paper`"))
+    assert "mean training pose 2.00 m / 80.0°, thumbnail retrieval 1.00 m / 10.0°" in text
