@@ -34,6 +34,27 @@ def qexp(log_q: torch.Tensor) -> torch.Tensor:
     return hemisphere(torch.cat([torch.cos(n), torch.sinc(n / math.pi) * log_q], dim=-1))
 
 
+def qmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product of w-first quaternions [..., 4]: the rotation R(a) R(b)."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([aw * bw - ax * bx - ay * by - az * bz,
+                        aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx,
+                        aw * bz + ax * by - ay * bx + az * bw], dim=-1)
+
+
+def turned_to_look_through(log_q: torch.Tensor, x: float, y: float) -> torch.Tensor:
+    """log q of a camera-to-world rotation, turned about the camera centre so that the
+    optical axis goes through the normalised image point (x, y) = (du / f, dv / f) of the
+    camera (x right, y down): a yaw of atan(x) about the camera's y axis, then a pitch of
+    atan(y / sqrt(1 + x^2)) about the turned x axis (down is +y: looking down turns about -x)."""
+    yaw, pitch = math.atan(x), math.atan(y / math.sqrt(1.0 + x * x))
+    q_yaw = torch.tensor([math.cos(yaw / 2), 0.0, math.sin(yaw / 2), 0.0], dtype=log_q.dtype)
+    q_pitch = torch.tensor([math.cos(pitch / 2), -math.sin(pitch / 2), 0.0, 0.0], dtype=log_q.dtype)
+    return qlog(qmul(qexp(log_q), qmul(q_yaw, q_pitch)))
+
+
 def rotation_error_deg(q_pred: torch.Tensor, q_true: torch.Tensor) -> torch.Tensor:
     """Angle between two orientations: 2 acos(|<q, q^>|) in degrees."""
     q_pred = q_pred / q_pred.norm(dim=-1, keepdim=True)

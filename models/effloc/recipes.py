@@ -32,6 +32,8 @@ PAPER = {
     "color_jitter": [0.7, 0.7, 0.7, 0.5],
     "schedule": "epoch",
     "warmup_epochs": 0,
+    # Training crops anywhere in the resized image (AtLoc's and the paper's protocol).
+    "crop_shift": "any",
 }
 
 EFFLOC = {
@@ -61,5 +63,6 @@ def describe(name: str, variant: str = "effloc") -> str:
     jitter = "ColorJitter" + str(tuple(r["color_jitter"])) if r["color_jitter"] else "no ColorJitter"
     warmup = f", warm-up {r['warmup_epochs']} epochs" if r["warmup_epochs"] else ""
     name = name if variant not in VARIANT_CHANGES[name] else f"{name} for {variant}"
+    crops = "crops anywhere" if r["crop_shift"] == "any" else f"crops within {r['crop_shift']} px of the centre"
     return (f"{name}: alpha {r['alpha']:g} / beta {r['beta']:g}, batch {r['batch_size']}, lr {r['lr']:g} "
-            f"({r['schedule']} cosine{warmup}), dropout {r['dropout']:g}, {jitter}")
+            f"({r['schedule']} cosine{warmup}), dropout {r['dropout']:g}, {jitter}, {crops}")

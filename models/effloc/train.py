@@ -10,8 +10,8 @@ Recipes (effloc/recipes.py; any flag given wins over the recipe):
   no ColorJitter.
 - `paper`: shared/paper/effloc.tex's Implementation details exactly: batch 64, alpha =
   -5, beta = -1, ColorJitter(0.7, 0.7, 0.7, 0.5), the rest as above.
-Both: random 256 crops of the Resize(256) image for training, centre crops for
-validation; alpha and beta are optimised with the network, without weight decay (it
+Both: random 256 crops of the Resize(256) image for training (`--crop-shift` bounds how far
+off the centre), centre crops for validation; alpha and beta are optimised with the network, without weight decay (it
 would pull them towards 0).
 
 Initialisation, as in the paper: the backbone starts from timm's ImageNet-1K weights of
@@ -56,6 +56,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.distributed as dist
+from PIL import Image
 from torch import nn
 
 from .data.cache import ImageCache, PoseDataset
@@ -164,6 +165,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     init.add_argument("--init-backbone", metavar="FILE",
                       help="a local timm checkpoint for the backbone (e.g. the ImageNet weights, fetched elsewhere)")
     p.add_argument("--img-size", type=int, default=256, help="crop size (the network's input)")
+    p.add_argument("--crop-shift", type=crop_shift, metavar="PIXELS|any",
+                   help="how far a training crop may lie off the centre, each way; 0: the centre crop the service "
+                        "takes; any: anywhere in the image (recipe: any)")
+    p.add_argument("--focal-length", type=float, metavar="PX",
+                   help="the camera's focal length in the stored images' pixels (7-Scenes and the synthetic "
+                        "room: 525); given, a training crop off the centre is labelled with the rotation of the "
+                        "camera turned to look through the crop's centre, not the frame's own")
     p.add_argument("--resize", type=int, help="shorter side before cropping (default: img-size)")
     p.add_argument("--val-every", type=int, default=1, help="validate every N epochs (0: never)")
     p.add_argument("--save-every", type=int, default=20, help="keep epoch_NNN.pth every N epochs (0: never)")
@@ -182,6 +190,33 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--no-progress", action="store_true")
     add_dataset_options(p)
     return apply_recipe(p.parse_args(argv))
+
+
+def crop_shift(text: str) -> int | str:
+    """`--crop-shift`: pixels (>= 0) or `any`."""
+    if text == "any":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a number of pixels >= 0 or 'any', not {text!r}")
+    return value
+
+
+def crop_focal_lengths(frames, resize: int, focal_length: float | None) -> list[float] | None:
+    """`--focal-length` in each cached image's pixels (the cache resizes the shorter side to
+    `resize`); None without one."""
+    if focal_length is None:
+        return None
+    if focal_length <= 0:
+        raise SystemExit(f"--focal-length must be positive, not {focal_length:g}")
+    scales = []
+    for frame in frames:
+        with Image.open(frame.image) as img:  # the header only
+            scales.append(resize / min(img.size))
+    return [focal_length * s for s in scales]
 
 
 def apply_recipe(args: argparse.Namespace) -> argparse.Namespace:
@@ -395,7 +430,9 @@ def setup(args: argparse.Namespace, d: Distributed) -> Run:
     d.barrier()
     jitter = tuple(args.color_jitter) if args.color_jitter else None
     train_set = PoseDataset(ImageCache(scene.train, resize, cache_dir, False), targets(scene.train, stats),
-                            crop=args.img_size, train=True, color_jitter=jitter)
+                            crop=args.img_size, train=True, color_jitter=jitter,
+                            max_shift=None if args.crop_shift == "any" else args.crop_shift,
+                            focal_px=crop_focal_lengths(scene.train, resize, args.focal_length))
     val_set = PoseDataset(ImageCache(held_out, resize, cache_dir, False), targets(held_out, stats), crop=args.img_size)
 
     workers = args.workers if args.workers is not None else max(0, min(4, (os.cpu_count() or 1) - 1))
@@ -446,7 +483,9 @@ def setup(args: argparse.Namespace, d: Distributed) -> Run:
     log(d, f"EffLoc {args.variant} {init} on {device}{' x' + str(d.world) if d.enabled else ''}"
            f"{', ' + str(amp_dtype).removeprefix('torch.') + ' autocast' if amp_dtype else ''}: "
            f"{len(train_set)} training / {len(val_set)} validation images ({args.validate_on} split), "
-           f"batch {args.batch_size}, epochs {run.start_epoch}..{args.epochs}, color jitter {jitter or 'off'}")
+           f"batch {args.batch_size}, epochs {run.start_epoch}..{args.epochs}, color jitter {jitter or 'off'}, "
+           f"crops {'anywhere' if args.crop_shift == 'any' else f'within {args.crop_shift} px of the centre'}"
+           f"{f', rotation labels turned with the crop (f = {args.focal_length:g} px)' if args.focal_length else ''}")
     return run
 
 

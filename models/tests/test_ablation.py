@@ -21,12 +21,27 @@ def test_every_row_is_a_train_command_line(row, variant):
 @pytest.mark.parametrize("variant", ["tiny", "effloc"])
 def test_the_rows_start_from_the_weights_they_name(variant):
     starts = {name: (trained_with(name, variant).alpha, trained_with(name, variant).beta)
-              for name in ("paper", "effloc", "equal-start", "position-start", "position-start-mild")}
+              for name in ("paper", "effloc", "equal-start", "position-start", "position-start-mild", "rotation-start")}
     # `effloc` pins AtLoc's start, so the row means the same for every variant (tiny's
     # default is the equal start).
     assert starts == {"paper": (-5, -1), "effloc": (0, -3), "equal-start": (-3, -3), "position-start": (-5, -3),
-                      "position-start-mild": (-4, -3)}
+                      "position-start-mild": (-4, -3), "rotation-start": (0, -4)}
     assert trained_with("paper", variant).color_jitter and not trained_with("effloc", variant).color_jitter
+
+
+@pytest.mark.parametrize("variant", ["tiny", "effloc"])
+def test_the_crop_rows_change_the_crop_and_nothing_else(variant):
+    def crop(name):
+        args = trained_with(name, variant)
+        return args.crop_shift, args.focal_length, args.dropout, (args.alpha, args.beta)
+
+    assert crop("effloc") == ("any", None, 0.5, (0, -3))
+    assert crop("centre-crop") == (0, None, 0.5, (0, -3))
+    assert crop("crop-shift-8") == (8, None, 0.5, (0, -3))
+    assert crop("crop-labels") == ("any", 525, 0.5, (0, -3))
+    assert crop("dropout-crop-labels") == ("any", 525, 0.1, (0, -3))
+    assert crop("equal-crop-labels") == ("any", 525, 0.5, (-3, -3))
+    assert crop("equal-centre-crop") == (0, None, 0.5, (-3, -3))
 
 
 def test_the_table_gives_each_rows_mean_over_seeds_and_its_ratios():

@@ -83,3 +83,32 @@ def test_evaluation_crops_are_bit_exact_with_the_reference_the_service_matches(t
     dataset = PoseDataset(cache, torch.zeros(1, 6), crop=256)
     x, _ = dataset[0]
     assert torch.equal(x, reference_tensor(FIXTURES / name, meta))
+
+
+def test_training_crops_lie_within_the_shift_asked_for_and_shift_zero_is_the_served_crop(tmp_path):
+    name = "street_640x480_q90.jpg"  # 341 x 256 once resized: the free crop moves 0..85 px sideways
+    frame = Frame(FIXTURES / name, name, "s", np.eye(3), np.zeros(3))
+    cache = ImageCache([frame], 256, tmp_path, progress=False)
+    served, _ = PoseDataset(cache, torch.zeros(1, 6), crop=256)[0]
+    pixels = torch.from_numpy(np.array(cache[0])).permute(2, 0, 1).float() / 255.0
+    width = pixels.shape[2]
+    centre = int(round((width - 256) / 2))
+
+    def lefts(max_shift) -> set[int]:
+        """Where 200 training crops began, found by matching their pixels."""
+        dataset = PoseDataset(cache, torch.zeros(1, 6), crop=256, train=True, max_shift=max_shift)
+        torch.manual_seed(0)
+        found = set()
+        for _ in range(200):
+            x = dataset[0][0] * 0.5 + 0.5
+            left = next(l for l in range(width - 256 + 1) if torch.allclose(x, pixels[:, :, l:l + 256], atol=1e-6))
+            found.add(left)
+        return found
+
+    near = set(range(centre - 8, centre + 9))
+    assert lefts(None) - near, "a free crop should leave the centre's 8 px"
+    assert lefts(8) <= near and len(lefts(8)) > 5
+    assert lefts(0) == {centre}
+    assert torch.equal(PoseDataset(cache, torch.zeros(1, 6), crop=256, train=True, max_shift=0)[0][0], served)
+    with pytest.raises(ValueError, match="max_shift"):
+        PoseDataset(cache, torch.zeros(1, 6), crop=256, train=True, max_shift=-1)

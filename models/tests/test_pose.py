@@ -4,7 +4,8 @@ import pytest
 import torch
 
 from effloc.pose import (decode_output, denormalize_translation, hemisphere, load_pose_stats,
-                         normalize_translation, qexp, qlog, rotation_error_deg, translation_error_m)
+                         normalize_translation, qexp, qlog, qmul, rotation_error_deg, translation_error_m,
+                         turned_to_look_through)
 
 
 def random_unit_quaternions(n: int, seed: int = 0) -> torch.Tensor:
@@ -78,3 +79,29 @@ def test_load_pose_stats(tmp_path):
     bad.write_text("1 2 3\n0 1 1\n")
     with pytest.raises(ValueError, match="positive"):
         load_pose_stats(str(bad))
+
+
+def rotation_matrix(q: torch.Tensor) -> torch.Tensor:
+    w, x, y, z = q.unbind(-1)
+    return torch.stack([
+        torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
+        torch.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
+        torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]),
+    ])
+
+
+def test_qmul_composes_rotations_like_their_matrices():
+    a, b = random_unit_quaternions(2, seed=4)
+    assert torch.allclose(rotation_matrix(qmul(a, b)), rotation_matrix(a) @ rotation_matrix(b), atol=1e-12)
+
+
+@pytest.mark.parametrize("x, y", [(0.15, 0.0), (0.0, -0.1), (0.1, 0.2), (-0.3, 0.05)])
+def test_the_turned_camera_looks_through_the_image_point_and_keeps_its_horizon(x, y):
+    q = random_unit_quaternions(1, seed=7)[0]
+    turned = rotation_matrix(qexp(turned_to_look_through(qlog(q), x, y)))
+    r = rotation_matrix(q)
+    ray = r @ torch.tensor([x, y, 1.0], dtype=torch.float64)
+    assert torch.allclose(turned[:, 2], ray / ray.norm(), atol=1e-12)  # the optical axis through (x, y)
+    # A yaw, then a pitch: the turned x axis stays in the plane of the camera's own x and z axes.
+    assert abs(float(turned[:, 0] @ r[:, 1])) < 1e-12
+    assert torch.allclose(turned_to_look_through(qlog(q), 0.0, 0.0), qlog(q), atol=1e-12)

@@ -97,3 +97,51 @@ def test_train_and_test_walks_are_distinct_but_cover_the_same_space():
     # every heading is seen in training: 8 bins of 45 degrees about the vertical
     yaw = np.degrees(np.arctan2([f.rotation[1, 2] for f in train], [f.rotation[0, 2] for f in train]))
     assert len(np.unique(((yaw + 180) // 45).astype(int))) == 8
+
+
+def test_a_shifted_training_crop_is_labelled_with_the_camera_that_sees_it(tmp_path):
+    """The crop-aware rotation label, against the renderer: the room seen from the label's
+    rotation looks like the shifted crop (its centre, where a translation is exact), and
+    the frame's own rotation, or one turned the other way, does not."""
+    import torch
+    from PIL import Image
+
+    from effloc.data import Frame
+    from effloc.data.cache import ImageCache, PoseDataset
+    from effloc.data.geometry import matrix_from_quaternion
+    from effloc.data.targets import PoseStats, targets
+    from effloc.pose import qexp
+    from effloc.train import crop_focal_lengths
+
+    room, camera = Room(0), Camera()  # 640 x 480, f = 525: 341 x 256 once resized
+    frame = _split_frames("7scenes", 40, 1, 1, 0)[5]
+
+    def centre_patch(rotation, name):
+        path = tmp_path / name
+        Image.fromarray(room.render(rotation, frame.position, camera)).save(path)
+        shot = Frame(path, name, "s", rotation, frame.position)
+        x, _ = PoseDataset(ImageCache([shot], 256, tmp_path / "cache", False), torch.zeros(1, 6))[0]
+        return x[:, 80:176, 80:176]
+
+    centre_patch(frame.rotation, "frame.png")
+    shot = Frame(tmp_path / "frame.png", "frame.png", "s", frame.rotation, frame.position)
+    stats = PoseStats(np.zeros(3), np.ones(3))
+    cache = ImageCache([shot], 256, tmp_path / "cache", False)
+    dataset = PoseDataset(cache, targets([shot], stats), train=True, focal_px=crop_focal_lengths([shot], 256, 525.0))
+    assert dataset.focal_px == [pytest.approx(280.0)]
+    pixels = torch.from_numpy(np.array(cache[0])).permute(2, 0, 1).float() / 255.0
+    torch.manual_seed(3)
+    for _ in range(100):  # a crop well off the centre (42 px): the free crop begins at 0..85 px
+        x, label = dataset[0]
+        left = next(l for l in range(86) if torch.allclose(x * 0.5 + 0.5, pixels[:, :, l:l + 256], atol=1e-6))
+        if abs(left - 42) >= 25:
+            break
+    else:
+        pytest.fail("no training crop 25 px off the centre")
+    crop = x[:, 80:176, 80:176]
+    turned = matrix_from_quaternion(qexp(label[3:].double()).numpy())
+    own = frame.rotation
+    other_way = own @ (own.T @ turned).T  # the same turn, the other way
+    difference = {name: float((crop - centre_patch(r, f"{name}.png")).abs().mean())
+                  for name, r in (("label", turned), ("own", own), ("other_way", other_way))}
+    assert difference["label"] < 0.5 * min(difference["own"], difference["other_way"]), difference

@@ -35,6 +35,16 @@ def test_the_default_recipe_is_effloc_and_paper_is_the_papers_exactly():
     mixed = parse_args([*BASE, "--recipe", "paper", "--alpha", "0", "--no-color-jitter", "--epochs", "50"])
     assert (mixed.alpha, mixed.beta, mixed.color_jitter, mixed.epochs) == (0.0, -1.0, None, 50)
     assert parse_args([*BASE, "--color-jitter", "0.1", "0.2", "0.3", "0.1"]).color_jitter == [0.1, 0.2, 0.3, 0.1]
+    assert (args.crop_shift, paper.crop_shift) == ("any", "any")
+    assert parse_args([*BASE, "--crop-shift", "0"]).crop_shift == 0
+    assert parse_args([*BASE, "--crop-shift", "any"]).crop_shift == "any"
+
+
+@pytest.mark.parametrize("bad", ["-1", "left", "2.5"])
+def test_a_crop_shift_that_is_not_pixels_or_any_is_refused_by_the_parser(bad, capsys):
+    with pytest.raises(SystemExit):
+        parse_args([*BASE, "--crop-shift", bad])
+    assert "expected a number of pixels >= 0 or 'any'" in capsys.readouterr().err
 
 
 def test_the_per_epoch_schedule_is_the_papers_cosine_annealing():

@@ -23,6 +23,7 @@ from torch.utils.data import Dataset
 from torchvision import transforms
 from torchvision.transforms import functional as TF
 
+from ..pose import turned_to_look_through
 from .frame import DatasetError, Frame
 
 CACHE_VERSION = 1
@@ -121,11 +122,27 @@ class PoseDataset(Dataset):
 
     train=True: a random crop position, and ColorJitter when `color_jitter` is given;
     train=False: the centre crop, exactly the service's preprocessing.
+
+    `max_shift` bounds how far (pixels, each way) a training crop may lie off the centre;
+    None: anywhere in the image. A crop moved sideways by d pixels shows what a camera
+    turned by about atan(d / f) would see, under the same pose label: on a 4:3 frame
+    resized to 256 rows the free crop moves up to 42 px, ~8.6 degrees of yaw at 7-Scenes'
+    focal length, noise in the rotation target of the order of the error being measured.
+    `focal_px` (one per image, in the cached image's pixels) removes that noise instead
+    of the shift: a training crop's rotation target becomes the camera's turned to look
+    through the crop's centre (`turned_to_look_through`). The crop is then that camera's
+    view up to the homography a translation leaves out: exact at the crop's centre, up
+    to ~10 px off at its edges at the largest shift (8.6 degrees, f = 280 px).
     """
 
     def __init__(self, cache: ImageCache, targets: torch.Tensor, crop: int = 256, train: bool = False,
                  color_jitter: tuple[float, float, float, float] | None = None,
-                 mean=(0.5, 0.5, 0.5), std=(0.5, 0.5, 0.5)):
+                 mean=(0.5, 0.5, 0.5), std=(0.5, 0.5, 0.5), max_shift: int | None = None,
+                 focal_px: list[float] | None = None):
+        if max_shift is not None and max_shift < 0:
+            raise ValueError(f"max_shift must be >= 0 or None, not {max_shift}")
+        if focal_px is not None and (len(focal_px) != len(cache) or min(focal_px, default=1.0) <= 0):
+            raise ValueError(f"focal_px needs one positive focal length per image ({len(cache)})")
         if len(cache) != len(targets):
             raise ValueError(f"{len(cache)} images but {len(targets)} targets")
         for i, (h, w, _) in enumerate(cache.shapes):
@@ -133,6 +150,7 @@ class PoseDataset(Dataset):
                 raise DatasetError(f"{cache.frames[i].image}: {w}x{h} after resizing is smaller than the "
                                    f"{crop}x{crop} crop")
         self.cache, self.targets, self.crop, self.train = cache, targets, crop, train
+        self.max_shift, self.focal_px = max_shift, focal_px
         self.jitter = transforms.ColorJitter(*color_jitter) if (train and color_jitter) else None
         self.mean = torch.tensor(mean, dtype=torch.float32).view(3, 1, 1)
         self.std = torch.tensor(std, dtype=torch.float32).view(3, 1, 1)
@@ -142,14 +160,27 @@ class PoseDataset(Dataset):
 
     def __getitem__(self, i: int):
         img = self.cache[i]
+        target = self.targets[i]
         if self.train:
-            top = int(torch.randint(0, img.shape[0] - self.crop + 1, ()))
-            left = int(torch.randint(0, img.shape[1] - self.crop + 1, ()))
+            centre = centre_offsets(img.shape[0], img.shape[1], self.crop)
+            top, left = (self._random_offset(img.shape[axis], centre[axis]) for axis in (0, 1))
             img = img[top:top + self.crop, left:left + self.crop]
+            if self.focal_px is not None and (top, left) != centre:
+                f = self.focal_px[i]
+                # The crop's centre, against the centre crop's, in the cached image.
+                turned = turned_to_look_through(target[3:].double(), (left - centre[1]) / f, (top - centre[0]) / f)
+                target = torch.cat([target[:3], turned.to(target.dtype)])
         else:
             img = self.cache.centre_crop(i, self.crop)
         x = torch.from_numpy(np.array(img)).permute(2, 0, 1)  # a copy: the cache is read-only
         if self.jitter is not None:
             x = self.jitter(x)  # on uint8, like torchvision's PIL path, before /255
         x = (x.float() / 255.0 - self.mean) / self.std
-        return x, self.targets[i]
+        return x, target
+
+    def _random_offset(self, size: int, centre: int) -> int:
+        """A crop offset along one axis: uniform over the image, or within max_shift of the centre."""
+        low, high = 0, size - self.crop
+        if self.max_shift is not None:
+            low, high = max(low, centre - self.max_shift), min(high, centre + self.max_shift)
+        return int(torch.randint(low, high + 1, ()))
