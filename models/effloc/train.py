@@ -11,8 +11,9 @@ Recipes (effloc/recipes.py; any flag given wins over the recipe):
 - `paper`: shared/paper/effloc.tex's Implementation details exactly: batch 64, alpha =
   -5, beta = -1, ColorJitter(0.7, 0.7, 0.7, 0.5), the rest as above.
 Both: random 256 crops of the Resize(256) image for training (`--crop-shift` bounds how far
-off the centre), centre crops for validation; alpha and beta are optimised with the network, without weight decay (it
-would pull them towards 0).
+off the centre, `--focal-length` turns each crop's rotation label with it), centre crops for
+validation; alpha and beta are optimised with the network, without weight decay (it would
+pull them towards 0).
 
 Initialisation, as in the paper: the backbone starts from timm's ImageNet-1K weights of
 the variant (`--pretrained`, the default where timm has weights for the variant and they
@@ -168,7 +169,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--crop-shift", type=crop_shift, metavar="PIXELS|any",
                    help="how far a training crop may lie off the centre, each way; 0: the centre crop the service "
                         "takes; any: anywhere in the image (recipe: any)")
-    p.add_argument("--focal-length", type=float, metavar="PX",
+    p.add_argument("--focal-length", type=positive_float, metavar="PX",
                    help="the camera's focal length in the stored images' pixels (7-Scenes and the synthetic "
                         "room: 525); given, a training crop off the centre is labelled with the rotation of the "
                         "camera turned to look through the crop's centre, not the frame's own")
@@ -205,13 +206,21 @@ def crop_shift(text: str) -> int | str:
     return value
 
 
+def positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not value > 0 or math.isinf(value):
+        raise argparse.ArgumentTypeError(f"expected a positive number, not {text!r}")
+    return value
+
+
 def crop_focal_lengths(frames, resize: int, focal_length: float | None) -> list[float] | None:
     """`--focal-length` in each cached image's pixels (the cache resizes the shorter side to
     `resize`); None without one."""
     if focal_length is None:
         return None
-    if focal_length <= 0:
-        raise SystemExit(f"--focal-length must be positive, not {focal_length:g}")
     scales = []
     for frame in frames:
         with Image.open(frame.image) as img:  # the header only

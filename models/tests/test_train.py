@@ -47,6 +47,14 @@ def test_a_crop_shift_that_is_not_pixels_or_any_is_refused_by_the_parser(bad, ca
     assert "expected a number of pixels >= 0 or 'any'" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("bad", ["0", "-525", "inf", "nan", "f"])
+def test_a_focal_length_that_is_not_positive_is_refused_by_the_parser(bad, capsys):
+    assert parse_args([*BASE, "--focal-length", "525"]).focal_length == 525.0
+    with pytest.raises(SystemExit):
+        parse_args([*BASE, "--focal-length", bad])
+    assert "expected a positive number" in capsys.readouterr().err
+
+
 def test_the_per_epoch_schedule_is_the_papers_cosine_annealing():
     net = torch.nn.Linear(1, 1)
     opt = torch.optim.SGD(net.parameters(), lr=1.0)
