@@ -101,7 +101,10 @@ def test_training_crops_lie_within_the_shift_asked_for_and_shift_zero_is_the_ser
         found = set()
         for _ in range(200):
             x = dataset[0][0] * 0.5 + 0.5
-            left = next(l for l in range(width - 256 + 1) if torch.allclose(x, pixels[:, :, l:l + 256], atol=1e-6))
+            # One row tells where the crop began; the whole crop must then match there.
+            left = next(l for l in range(width - 256 + 1) if torch.allclose(x[:, 128], pixels[:, 128, l:l + 256],
+                                                                             atol=1e-6))
+            assert torch.allclose(x, pixels[:, :, left:left + 256], atol=1e-6)
             found.add(left)
         return found
 

@@ -133,7 +133,8 @@ def test_a_shifted_training_crop_is_labelled_with_the_camera_that_sees_it(tmp_pa
     torch.manual_seed(3)
     for _ in range(100):  # a crop well off the centre (42 px): the free crop begins at 0..85 px
         x, label = dataset[0]
-        left = next(l for l in range(86) if torch.allclose(x * 0.5 + 0.5, pixels[:, :, l:l + 256], atol=1e-6))
+        seen = x * 0.5 + 0.5
+        left = next(l for l in range(86) if torch.allclose(seen[:, 128], pixels[:, 128, l:l + 256], atol=1e-6))
         if abs(left - 42) >= 25:
             break
     else:
