@@ -123,7 +123,7 @@ def test_a_shifted_training_crop_is_labelled_with_the_camera_that_sees_it(tmp_pa
         x, _ = PoseDataset(ImageCache([shot], 256, tmp_path / "cache", False), torch.zeros(1, 6))[0]
         return x[:, 80:176, 80:176]
 
-    centre_patch(frame.rotation, "frame.png")
+    own_patch = centre_patch(frame.rotation, "frame.png")  # also writes the frame the crop is taken from
     shot = Frame(tmp_path / "frame.png", "frame.png", "s", frame.rotation, frame.position)
     stats = PoseStats(np.zeros(3), np.ones(3))
     cache = ImageCache([shot], 256, tmp_path / "cache", False)
@@ -144,5 +144,6 @@ def test_a_shifted_training_crop_is_labelled_with_the_camera_that_sees_it(tmp_pa
     own = frame.rotation
     other_way = own @ (own.T @ turned).T  # the same turn, the other way
     difference = {name: float((crop - centre_patch(r, f"{name}.png")).abs().mean())
-                  for name, r in (("label", turned), ("own", own), ("other_way", other_way))}
+                  for name, r in (("label", turned), ("other_way", other_way))}
+    difference["own"] = float((crop - own_patch).abs().mean())
     assert difference["label"] < 0.5 * min(difference["own"], difference["other_way"]), difference
