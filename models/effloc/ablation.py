@@ -77,6 +77,8 @@ ABLATION = [
         ("--recipe", "effloc", "--alpha", "-3", "--beta", "-3", "--crop-shift", "0")),
     Row("equal-dropout-0.1", "equal-start with dropout 0.1", ("--recipe", "effloc", "--alpha", "-3", "--beta", "-3",
                                                               "--dropout", "0.1")),
+    Row("equal-warmup", "equal-start with a per-step cosine and 2 warm-up epochs",
+        ("--recipe", "effloc", "--alpha", "-3", "--beta", "-3", "--schedule", "step", "--warmup-epochs", "2")),
     Row("ci-recipe", "the CI learning test's former recipe: equal start, lr 3e-3, dropout 0.1, batch 16",
         ("--recipe", "effloc", "--alpha", "-3", "--beta", "-3", "--lr", "3e-3", "--dropout", "0.1", "--batch-size",
          "16")),

@@ -44,6 +44,18 @@ def test_the_crop_rows_change_the_crop_and_nothing_else(variant):
     assert crop("equal-centre-crop") == (0, None, 0.5, (-3, -3))
 
 
+@pytest.mark.parametrize("variant", ["tiny", "effloc"])
+def test_the_schedule_rows_change_the_schedule_and_nothing_else(variant):
+    def schedule(name):
+        args = trained_with(name, variant)
+        return args.schedule, args.warmup_epochs, args.lr, args.dropout, (args.alpha, args.beta)
+
+    assert schedule("effloc") == ("epoch", 0, 1e-3, 0.5, (0, -3))
+    assert schedule("warmup") == ("step", 2, 1e-3, 0.5, (0, -3))
+    assert schedule("equal-start") == ("epoch", 0, 1e-3, 0.5, (-3, -3))
+    assert schedule("equal-warmup") == ("step", 2, 1e-3, 0.5, (-3, -3))
+
+
 def test_the_table_gives_each_rows_mean_over_seeds_and_its_ratios():
     def run(row, seed, m, deg):
         return {"row": row, "scene": "room", "seed": seed, "effloc": {"median_m": m, "median_deg": deg},
