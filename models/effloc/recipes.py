@@ -10,7 +10,10 @@ rotation. Measured (`python -m effloc.ablation`, models/RESULTS.md "Training def
 error with `effloc`, ~1x (nothing learnt) with `paper`, on two rooms; `tiny`'s position is
 its weak side, and the equal start improves it by 0.11-0.25 m on three rooms (the third,
 room-seed13, rendered after the choice was proposed and used for nothing else) for 1.6-3.9
-deg of rotation. The full EffLoc's rows are still to run, so its start stays AtLoc's.
+deg of rotation. The full EffLoc keeps AtLoc's start (50 epochs: below retrieval in position
+on three rooms, in rotation on one); of its other levers only dropout 0.1 lowered rotation on
+every room and seed it ran on (1.9-2.3 deg, two rooms, two seeds), not yet the default because
+the shipped model would have to be trained again with it.
 
 `paper` is shared/paper/effloc.tex's Implementation details, exactly: 340 epochs, AdamW,
 lr 1e-3 with a per-epoch cosine schedule, weight decay 3.5e-2, batch 64, dropout 0.5,
