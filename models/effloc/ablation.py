@@ -40,28 +40,32 @@ class Row:
 
 
 PAPER = ("--recipe", "paper")
-# The `effloc` recipe with AtLoc's start pinned: the rows mean the same for every variant
-# (the recipe's own start differs for `tiny`).
-ATLOC = ("--recipe", "effloc", "--alpha", "0", "--beta", "-3")
+# The `effloc` recipe as the rows measured it: dropout 0.5, the paper's, pinned since 0.1
+# became the full EffLoc's default, so that each row keeps the meaning of its results.
+EFFLOC = ("--recipe", "effloc", "--dropout", "0.5")
+# ...with AtLoc's start pinned: the rows mean the same for every variant (the recipe's own
+# start differs for `tiny`).
+ATLOC = (*EFFLOC, "--alpha", "0", "--beta", "-3")
 ABLATION = [
     Row("paper", "the paper's recipe (alpha -5 / beta -1, batch 64, ColorJitter)", PAPER),
     Row("no-jitter", "paper, no ColorJitter", (*PAPER, "--no-color-jitter")),
     Row("atloc-start", "no-jitter + AtLoc's initial weights alpha 0 / beta -3", (*PAPER, "--no-color-jitter",
                                                                                  "--alpha", "0", "--beta", "-3")),
-    Row("effloc", "AtLoc's initial weights alpha 0 / beta -3, batch 32, no ColorJitter (the full EffLoc's default)",
+    Row("effloc", "AtLoc's initial weights alpha 0 / beta -3, batch 32, no ColorJitter, dropout 0.5 "
+        "(the full EffLoc's default until dropout 0.1)",
         ATLOC),
     Row("equal-start", "effloc with equal initial weights alpha -3 / beta -3 (tiny's default)",
-        ("--recipe", "effloc", "--alpha", "-3", "--beta", "-3")),
+        (*EFFLOC, "--alpha", "-3", "--beta", "-3")),
     Row("position-start", "effloc with position weighed 7.4:1 at the start: alpha -5 / beta -3",
-        ("--recipe", "effloc", "--alpha", "-5", "--beta", "-3")),
+        (*EFFLOC, "--alpha", "-5", "--beta", "-3")),
     Row("position-start-mild", "effloc with position weighed 2.7:1 at the start: alpha -4 / beta -3",
-        ("--recipe", "effloc", "--alpha", "-4", "--beta", "-3")),
+        (*EFFLOC, "--alpha", "-4", "--beta", "-3")),
     Row("rotation-start", "effloc with rotation weighed 55:1 at the start: alpha 0 / beta -4",
-        ("--recipe", "effloc", "--alpha", "0", "--beta", "-4")),
+        (*EFFLOC, "--alpha", "0", "--beta", "-4")),
     Row("lr-3e-3", "effloc with lr 3e-3", (*ATLOC, "--lr", "3e-3")),
     Row("warmup", "effloc with a per-step cosine and 2 warm-up epochs", (*ATLOC, "--schedule", "step",
                                                                        "--warmup-epochs", "2")),
-    Row("dropout-0.1", "effloc with dropout 0.1", (*ATLOC, "--dropout", "0.1")),
+    Row("dropout-0.1", "effloc with dropout 0.1 (the full EffLoc's default)", (*ATLOC, "--dropout", "0.1")),
     Row("batch-16", "effloc with batch 16", (*ATLOC, "--batch-size", "16")),
     Row("centre-crop", "effloc training on the centre crop the service takes (no crop shift)",
         (*ATLOC, "--crop-shift", "0")),
@@ -70,21 +74,21 @@ ABLATION = [
     Row("crop-labels", "effloc with each crop's rotation label turned with the crop (f = 525 px)",
         (*ATLOC, "--focal-length", "525")),
     Row("equal-crop-labels", "equal-start with each crop's rotation label turned with the crop (f = 525 px)",
-        ("--recipe", "effloc", "--alpha", "-3", "--beta", "-3", "--focal-length", "525")),
+        (*EFFLOC, "--alpha", "-3", "--beta", "-3", "--focal-length", "525")),
     Row("dropout-crop-labels", "dropout-0.1 with each crop's rotation label turned with the crop (f = 525 px)",
         (*ATLOC, "--dropout", "0.1", "--focal-length", "525")),
     Row("equal-centre-crop", "equal-start training on the centre crop (no crop shift)",
-        ("--recipe", "effloc", "--alpha", "-3", "--beta", "-3", "--crop-shift", "0")),
-    Row("equal-dropout-0.1", "equal-start with dropout 0.1", ("--recipe", "effloc", "--alpha", "-3", "--beta", "-3",
+        (*EFFLOC, "--alpha", "-3", "--beta", "-3", "--crop-shift", "0")),
+    Row("equal-dropout-0.1", "equal-start with dropout 0.1", (*EFFLOC, "--alpha", "-3", "--beta", "-3",
                                                               "--dropout", "0.1")),
     Row("equal-warmup", "equal-start with a per-step cosine and 2 warm-up epochs",
-        ("--recipe", "effloc", "--alpha", "-3", "--beta", "-3", "--schedule", "step", "--warmup-epochs", "2")),
+        (*EFFLOC, "--alpha", "-3", "--beta", "-3", "--schedule", "step", "--warmup-epochs", "2")),
     Row("ci-recipe", "the CI learning test's former recipe: equal start, lr 3e-3, dropout 0.1, batch 16",
-        ("--recipe", "effloc", "--alpha", "-3", "--beta", "-3", "--lr", "3e-3", "--dropout", "0.1", "--batch-size",
+        (*EFFLOC, "--alpha", "-3", "--beta", "-3", "--lr", "3e-3", "--dropout", "0.1", "--batch-size",
          "16")),
 ]
 ROWS = {r.name: r for r in ABLATION}
-DEFAULT_ROWS = ["paper", "no-jitter", "atloc-start", "effloc"]
+DEFAULT_ROWS = ["paper", "no-jitter", "atloc-start", "effloc", "dropout-0.1"]
 
 
 def run_one(row: Row, data: Path, fmt: str, seed: int, args: argparse.Namespace, threads: int) -> dict | None:

@@ -1,19 +1,20 @@
 """Training recipes: the hyper-parameters `effloc.train` starts from.
 
 `effloc` is the default: the paper's recipe with AtLoc's initial loss weights (alpha = 0,
-beta = -3), batch 32 and no ColorJitter; for `tiny`, equal initial weights (alpha = beta
-= -3). The paper's initial weights (alpha = -5, beta = -1) weigh position 55:1 over
-rotation (e^5 / e^1), and the learnable weights move too slowly to correct that in any
-budget short of the paper's 340 epochs: a short run learns position and barely learns
-rotation. Measured (`python -m effloc.ablation`, models/RESULTS.md "Training defaults"),
-`tiny`, 25 epochs, two training seeds each: rotation 0.2-0.3x the mean training pose's
-error with `effloc`, ~1x (nothing learnt) with `paper`, on two rooms; `tiny`'s position is
-its weak side, and the equal start improves it by 0.11-0.25 m on three rooms (the third,
-room-seed13, rendered after the choice was proposed and used for nothing else) for 1.6-3.9
-deg of rotation. The full EffLoc keeps AtLoc's start (50 epochs: below retrieval in position
-on three rooms, in rotation on one); of its other levers only dropout 0.1 lowered rotation on
-every room and seed it ran on (1.9-2.3 deg, two rooms, two seeds), not yet the default because
-the shipped model would have to be trained again with it.
+beta = -3), batch 32, dropout 0.1 and no ColorJitter; for `tiny`, equal initial weights
+(alpha = beta = -3) and the paper's dropout 0.5. The paper's initial weights (alpha = -5,
+beta = -1) weigh position 55:1 over rotation (e^5 / e^1), and the learnable weights move too
+slowly to correct that in any budget short of the paper's 340 epochs: a short run learns
+position and barely learns rotation. Measured (`python -m effloc.ablation`, models/RESULTS.md
+"Training defaults"), `tiny`, 25 epochs, two training seeds each: rotation 0.2-0.3x the mean
+training pose's error with `effloc`, ~1x (nothing learnt) with `paper`, on two rooms; `tiny`'s
+position is its weak side, and the equal start improves it by 0.11-0.25 m on three rooms (the
+third, room-seed13, rendered after the choice was proposed and used for nothing else) for
+1.6-3.9 deg of rotation. The full EffLoc keeps AtLoc's start (50 epochs: below retrieval in
+position on three rooms, in rotation on one); of its other levers only dropout 0.1 lowered
+rotation on every room and seed it ran on (1.9-2.3 deg, two rooms, two seeds each), so it is
+the default. For `tiny` dropout 0.1 moved rotation the same way by less than its seeds' spread
+and position both ways, so the CI's small net keeps 0.5.
 
 `paper` is shared/paper/effloc.tex's Implementation details, exactly: 340 epochs, AdamW,
 lr 1e-3 with a per-epoch cosine schedule, weight decay 3.5e-2, batch 64, dropout 0.5,
@@ -44,6 +45,9 @@ EFFLOC = {
     "alpha": 0.0,
     "beta": -3.0,
     "batch_size": 32,
+    # Measured on the full EffLoc (M5), 50 epochs: 1.9-2.3 deg less rotation error than the
+    # paper's 0.5 on two rooms, every seed below every seed of 0.5 (RESULTS.md).
+    "dropout": 0.1,
     # The paper jitters colour for RobotCar's weather and daylight; a scene whose light
     # does not change gains nothing from it (ablation) and learns slower. --color-jitter
     # turns it back on.
@@ -53,7 +57,7 @@ EFFLOC = {
 RECIPES = {"effloc": EFFLOC, "paper": PAPER}
 
 # What a recipe changes for one variant (measured; see the module's text).
-VARIANT_CHANGES = {"effloc": {"tiny": {"alpha": -3.0}}, "paper": {}}
+VARIANT_CHANGES = {"effloc": {"tiny": {"alpha": -3.0, "dropout": 0.5}}, "paper": {}}
 
 
 def recipe_for(name: str, variant: str) -> dict:

@@ -5,11 +5,11 @@
 
 Recipes (effloc/recipes.py; any flag given wins over the recipe):
 - `effloc` (default; `python -m effloc.ablation` measures it, models/RESULTS.md "Training defaults"):
-  AdamW, lr 1e-3 cosine per epoch, weight decay 3.5e-2, dropout 0.5, 340 epochs, batch
-  32, the eq. 7 loss with learnable weights starting at AtLoc's alpha = 0, beta = -3,
-  no ColorJitter.
-- `paper`: shared/paper/effloc.tex's Implementation details exactly: batch 64, alpha =
-  -5, beta = -1, ColorJitter(0.7, 0.7, 0.7, 0.5), the rest as above.
+  AdamW, lr 1e-3 cosine per epoch, weight decay 3.5e-2, dropout 0.1 (0.5 for `tiny`),
+  340 epochs, batch 32, the eq. 7 loss with learnable weights starting at AtLoc's alpha =
+  0, beta = -3, no ColorJitter.
+- `paper`: shared/paper/effloc.tex's Implementation details exactly: batch 64, dropout
+  0.5, alpha = -5, beta = -1, ColorJitter(0.7, 0.7, 0.7, 0.5), the rest as above.
 Both: random 256 crops of the Resize(256) image for training (`--crop-shift` bounds how far
 off the centre, `--focal-length` turns each crop's rotation label with it), centre crops for
 validation; alpha and beta are optimised with the network, without weight decay (it would
@@ -152,7 +152,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="cosine decay once per epoch (the paper's) or at every step (recipe: epoch)")
     p.add_argument("--warmup-epochs", type=float, help="linear warm-up from 0, per step (recipe: 0)")
     p.add_argument("--weight-decay", type=float, help="(recipe: 3.5e-2)")
-    p.add_argument("--dropout", type=float, help="of the regressor (recipe: 0.5)")
+    p.add_argument("--dropout", type=float, help="of the regressor (recipe effloc: 0.1, 0.5 for tiny; paper: 0.5)")
     p.add_argument("--alpha", type=float, help="initial position weight of eq. 7 (recipe: effloc 0, for tiny -3; paper -5)")
     p.add_argument("--beta", type=float, help="initial rotation weight of eq. 7 (recipe: effloc -3, paper -1)")
     p.add_argument("--no-learn-weights", action="store_true", help="keep alpha and beta fixed")

@@ -30,6 +30,15 @@ def test_the_rows_start_from_the_weights_they_name(variant):
 
 
 @pytest.mark.parametrize("variant", ["tiny", "effloc"])
+def test_the_rows_keep_the_dropout_they_were_measured_with(variant):
+    # The full EffLoc's default became 0.1 after the rows had run with the paper's 0.5:
+    # a row that does not name 0.1 must still train with 0.5, for either variant.
+    with_01 = {"dropout-0.1", "dropout-crop-labels", "equal-dropout-0.1", "ci-recipe"}
+    assert {r.name: trained_with(r.name, variant).dropout for r in ABLATION} == {
+        r.name: 0.1 if r.name in with_01 else 0.5 for r in ABLATION}
+
+
+@pytest.mark.parametrize("variant", ["tiny", "effloc"])
 def test_the_crop_rows_change_the_crop_and_nothing_else(variant):
     def crop(name):
         args = trained_with(name, variant)

@@ -23,6 +23,8 @@ BASE = ["--format", "7scenes", "--data", "d", "--out", "o"]
 def test_the_default_recipe_is_effloc_and_paper_is_the_papers_exactly():
     args = parse_args(BASE)
     assert (args.recipe, args.alpha, args.beta, args.batch_size, args.color_jitter) == ("effloc", 0.0, -3.0, 32, None)
+    # Dropout 0.1 (measured on the full EffLoc); the paper's two smaller models share its head.
+    assert [parse_args([*BASE, "--variant", v]).dropout for v in ("effloc", "small", "xs")] == [0.1, 0.1, 0.1]
     # tiny's own start (measured: its position learns faster); everything else as for the full EffLoc.
     tiny = parse_args([*BASE, "--variant", "tiny"])
     assert (tiny.alpha, tiny.beta, tiny.batch_size, tiny.lr, tiny.dropout) == (-3.0, -3.0, 32, 1e-3, 0.5)
