@@ -12,8 +12,8 @@ position is its weak side, and the equal start improves it by 0.11-0.25 m on thr
 third, room-seed13, rendered after the choice was proposed and used for nothing else) for
 1.6-3.9 deg of rotation. The full EffLoc keeps AtLoc's start (50 epochs: below retrieval in
 position on three rooms, in rotation on one); of its other levers only dropout 0.1 lowered
-rotation on every room and seed it ran on (1.9-2.3 deg, two rooms, two seeds each), so it is
-the default. For `tiny` dropout 0.1 moved rotation the same way by less than its seeds' spread
+rotation on every room and seed it ran on (1.9-2.3 deg on two rooms, 0.4 on the shipped room,
+two seeds each), so it is the default. For `tiny` dropout 0.1 moved rotation the same way by less than its seeds' spread
 and position both ways, so the CI's small net keeps 0.5.
 
 `paper` is shared/paper/effloc.tex's Implementation details, exactly: 340 epochs, AdamW,
@@ -46,7 +46,8 @@ EFFLOC = {
     "beta": -3.0,
     "batch_size": 32,
     # Measured on the full EffLoc (M5), 50 epochs: 1.9-2.3 deg less rotation error than the
-    # paper's 0.5 on two rooms, every seed below every seed of 0.5 (RESULTS.md).
+    # paper's 0.5 on two rooms and 0.4 on the third, every seed below every seed of 0.5
+    # (RESULTS.md).
     "dropout": 0.1,
     # The paper jitters colour for RobotCar's weather and daylight; a scene whose light
     # does not change gains nothing from it (ablation) and learns slower. --color-jitter
