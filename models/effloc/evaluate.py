@@ -317,7 +317,10 @@ def evaluate(model_path: str | Path, fmt: str, data: str | Path, *, out: str | P
         convergence_figure(log, out / "convergence.png",
                            {"mean pose": (overall["mean_pose"]["median_m"], overall["mean_pose"]["median_deg"]),
                             "retrieval": (overall["retrieval"]["median_m"], overall["retrieval"]["median_deg"])},
-                           title=f"Convergence: {model_path.parent.name} (held-out {split} split)")
+                           # The curve is what training validated on (its log), the baselines
+                           # this evaluation's split: the title says both.
+                           title=f"Convergence: {model_path.parent.name} (curve: training's validation; "
+                                 f"baselines: the {split} split)")
     if indexed:
         from . import trust
 
