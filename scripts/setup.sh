@@ -50,9 +50,17 @@ STAMP="$VENV/.requirements.sha256"
 WANT=$(cat models/requirements.txt deploy/requirements-test.txt | sha256sum | cut -d' ' -f1)
 if [ "$WITH_PYTHON" = 1 ] && { [ ! -x "$VENV/bin/python" ] || [ "$(cat "$STAMP" 2>/dev/null)" != "$WANT" ]; }; then
   log "creating the Python venv (PyTorch is a ~3 GB download the first time)"
+  # The venv takes ~6 GB once installed and the downloads another ~3 GB on the way:
+  # say so before pip runs out of space half-way through.
+  free_kib=$(df -Pk "$ROOT" | awk 'NR == 2 { print $4 }')
+  if [ "${free_kib:-0}" -lt $((10 * 1024 * 1024)) ]; then
+    log "warning: $((free_kib / 1024 / 1024)) GiB free on $ROOT's disk; the venv needs ~10 GiB while it installs"
+  fi
   python3 -m venv "$VENV"
   "$VENV/bin/pip" install --quiet --upgrade pip
-  "$VENV/bin/pip" install --quiet -r models/requirements.txt -r deploy/requirements-test.txt
+  # No wheel cache: it would keep another ~3 GB of PyTorch and CUDA wheels on disk
+  # that nothing reads again (the venv is re-made only when the requirements change).
+  "$VENV/bin/pip" install --quiet --no-cache-dir -r models/requirements.txt -r deploy/requirements-test.txt
   echo "$WANT" > "$STAMP"
 fi
 # The package itself, editable (models/ is its source), with its console scripts
