@@ -69,6 +69,7 @@ ABLATION = [
     Row("batch-16", "effloc with batch 16", (*ATLOC, "--batch-size", "16")),
     Row("dropout-batch-16", "dropout-0.1 with batch 16 (twice the steps for the same images)",
         (*ATLOC, "--dropout", "0.1", "--batch-size", "16")),
+    Row("dropout-lr-3e-3", "dropout-0.1 with lr 3e-3", (*ATLOC, "--dropout", "0.1", "--lr", "3e-3")),
     Row("centre-crop", "effloc training on the centre crop the service takes (no crop shift)",
         (*ATLOC, "--crop-shift", "0")),
     Row("crop-shift-8", "effloc with training crops within 8 px of the centre (~1.6 deg of yaw)",

@@ -33,7 +33,8 @@ def test_the_rows_start_from_the_weights_they_name(variant):
 def test_the_rows_keep_the_dropout_they_were_measured_with(variant):
     # The full EffLoc's default became 0.1 after the rows had run with the paper's 0.5:
     # a row that does not name 0.1 must still train with 0.5, for either variant.
-    with_01 = {"dropout-0.1", "dropout-crop-labels", "dropout-batch-16", "equal-dropout-0.1", "ci-recipe"}
+    with_01 = {"dropout-0.1", "dropout-crop-labels", "dropout-batch-16", "dropout-lr-3e-3",
+               "equal-dropout-0.1", "ci-recipe"}
     assert {r.name: trained_with(r.name, variant).dropout for r in ABLATION} == {
         r.name: 0.1 if r.name in with_01 else 0.5 for r in ABLATION}
 
@@ -66,7 +67,7 @@ def test_the_schedule_rows_change_the_schedule_and_nothing_else(variant):
 
 
 @pytest.mark.parametrize("variant", ["tiny", "effloc"])
-def test_the_batch_rows_change_the_batch_and_nothing_else(variant):
+def test_the_batch_and_lr_rows_change_those_and_nothing_else(variant):
     def batch(name):
         args = trained_with(name, variant)
         return args.batch_size, args.lr, args.schedule, args.dropout, (args.alpha, args.beta)
@@ -75,6 +76,8 @@ def test_the_batch_rows_change_the_batch_and_nothing_else(variant):
     assert batch("batch-16") == (16, 1e-3, "epoch", 0.5, (0, -3))
     assert batch("dropout-0.1") == (32, 1e-3, "epoch", 0.1, (0, -3))
     assert batch("dropout-batch-16") == (16, 1e-3, "epoch", 0.1, (0, -3))
+    assert batch("lr-3e-3") == (32, 3e-3, "epoch", 0.5, (0, -3))
+    assert batch("dropout-lr-3e-3") == (32, 3e-3, "epoch", 0.1, (0, -3))
 
 
 def test_the_table_gives_each_rows_mean_over_seeds_and_its_ratios():
