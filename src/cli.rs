@@ -32,6 +32,136 @@ pub enum Command {
     Inspect(InspectArgs),
     /// Measure the in-process ceiling: decode/preprocess and inference CPU per image.
     Bench(BenchArgs),
+    /// Scene maps for geometric refinement: build one from a recorded scene, or
+    /// evaluate regressed and refined poses over a split.
+    #[command(subcommand)]
+    Map(MapCommand),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum MapCommand {
+    /// Build a scene map (ORB features of the training frames, lifted to 3D by their
+    /// registered depth) from a 7-Scenes-layout folder.
+    Build(MapBuildArgs),
+    /// Write a model that carries a map (its `effloc.map` metadata): what a model
+    /// repository loads, swaps and serves as one file.
+    Attach(MapAttachArgs),
+    /// Relocalize every frame of a split through the service's pipeline (regression,
+    /// then refinement against the model's map), and print Table I for both.
+    Evaluate(MapEvaluateArgs),
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct MapAttachArgs {
+    /// The scene's model (python -m effloc.export).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Its map (effloc map build --scene <the model's scene>).
+    #[arg(long)]
+    pub map: PathBuf,
+    /// The model with the map (any map it had replaced).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct MapBuildArgs {
+    /// The scene's folder (7-Scenes layout: seq-XX/frame-NNNNNN.{color,depth}.png and
+    /// .pose.txt, TrainSplit.txt).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// The frames to map.
+    #[arg(long, default_value = "train")]
+    pub split: String,
+    /// The camera: a file `width height fx fy cx cy`, or `fx,fy,cx,cy` for the images'
+    /// own size. Default: DATA/intrinsics.txt (the synthetic room writes it).
+    #[arg(long)]
+    pub intrinsics: Option<String>,
+    /// Scene name the map records (the model's `effloc.scene`). Default: the folder's name.
+    #[arg(long)]
+    pub scene: Option<String>,
+    /// Map every Nth frame of each walk only (1: all).
+    #[arg(long, default_value_t = 1)]
+    pub every: usize,
+    /// Most ORB keypoints per frame.
+    #[arg(long, default_value_t = 1000)]
+    pub max_keypoints: usize,
+    /// Where to write the map (.effmap).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct MapEvaluateArgs {
+    /// The model (--model, carrying its map: effloc map attach) and the service's settings.
+    #[command(flatten)]
+    pub engine: EngineArgs,
+    /// The scene's folder (7-Scenes layout), whose split is evaluated.
+    #[arg(long)]
+    pub data: PathBuf,
+    #[arg(long, default_value = "test")]
+    pub split: String,
+    /// Evaluate only the first N frames of the split.
+    #[arg(long)]
+    pub limit: Option<usize>,
+    /// Write one row per frame (truth, regressed and refined poses, outcome) here.
+    #[arg(long)]
+    pub csv: Option<PathBuf>,
+    /// Print the summary as JSON instead of markdown.
+    #[arg(long)]
+    pub json: bool,
+    /// Frames of another scene: count how many of them refinement accepts (none should be).
+    #[arg(long)]
+    pub out_of_scene: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum RefineDefault {
+    On,
+    Off,
+}
+
+/// The geometric refinement's settings (defaults measured on the shipped room).
+#[derive(Debug, Clone, Args)]
+pub struct RefineArgs {
+    /// Whether poses of scenes whose model carries a map are refined when a request
+    /// does not say (HTTP `?refine=true|false`, gRPC `refine`).
+    #[arg(long, env = "EFFLOC_REFINE", value_enum, default_value = "on")]
+    pub refine: RefineDefault,
+    /// Refinements run at once, one thread each (their own pool: the regressed path
+    /// keeps its cores' share).
+    #[arg(long, env = "EFFLOC_REFINE_WORKERS", default_value_t = 1)]
+    pub refine_workers: usize,
+    /// Mapped frames nearest the pose matched in each pass.
+    #[arg(long, env = "EFFLOC_REFINE_FRAMES", default_value_t = 5)]
+    pub refine_frames: usize,
+    /// Fewest PnP inliers of a refined pose.
+    #[arg(long, env = "EFFLOC_REFINE_MIN_INLIERS", default_value_t = 30)]
+    pub refine_min_inliers: usize,
+    /// RANSAC's inlier threshold, pixels.
+    #[arg(long, env = "EFFLOC_REFINE_THRESHOLD_PX", default_value_t = 4.0)]
+    pub refine_threshold_px: f32,
+    /// Farthest a refined pose may lie from the regressed one, metres.
+    #[arg(long, env = "EFFLOC_REFINE_MAX_SHIFT_M", default_value_t = 4.0)]
+    pub refine_max_shift_m: f64,
+    /// Largest turn of a refined pose from the regressed one, degrees (180: none; the
+    /// network sometimes confuses opposite walls, and the refined pose is then right).
+    #[arg(long, env = "EFFLOC_REFINE_MAX_TURN_DEG", default_value_t = 180.0)]
+    pub refine_max_turn_deg: f64,
+}
+
+impl RefineArgs {
+    pub fn params(&self) -> crate::geometry::RefineParams {
+        let d = crate::geometry::RefineParams::default();
+        crate::geometry::RefineParams {
+            frames_by_pose: self.refine_frames,
+            min_inliers: self.refine_min_inliers,
+            pnp: crate::geometry::pnp::PnpParams { threshold_px: self.refine_threshold_px, ..d.pnp },
+            max_shift_m: self.refine_max_shift_m,
+            max_turn_deg: self.refine_max_turn_deg,
+            ..d
+        }
+    }
 }
 
 /// Which pose the service answers (scenes with a scene index).
@@ -197,6 +327,8 @@ pub struct EngineArgs {
     /// Time a request may take from arrival to answer.
     #[arg(long, env = "EFFLOC_REQUEST_TIMEOUT_MS", default_value_t = 10_000)]
     pub request_timeout_ms: u64,
+    #[command(flatten)]
+    pub refine: RefineArgs,
     #[command(flatten)]
     pub runtime: RuntimeArgs,
 }

@@ -3,12 +3,13 @@ use std::sync::Arc;
 
 use anyhow::Context;
 use clap::Parser;
-use effloc::cli::{BenchArgs, Cli, Command, InspectArgs, LogFormat, PredictArgs};
+use effloc::cli::{BenchArgs, Cli, Command, InspectArgs, LogFormat, MapCommand, PredictArgs};
 use effloc::engine::model::{Engine, Threads};
 use effloc::engine::runtime::{self, SharedPool};
 use effloc::metrics::{Metrics, Protocol};
+use effloc::refinement::RefineRequest;
 use effloc::service::{Relocalizer, Upload};
-use effloc::{bench, server};
+use effloc::{bench, map_commands, server};
 use tracing_subscriber::EnvFilter;
 
 fn init_logging(format: LogFormat) {
@@ -50,6 +51,12 @@ fn main() {
         }
         Command::Inspect(args) => inspect(args),
         Command::Bench(args) => bench(args),
+        Command::Map(MapCommand::Build(args)) => map_commands::build(args),
+        Command::Map(MapCommand::Attach(args)) => map_commands::attach(args),
+        Command::Map(MapCommand::Evaluate(args)) => {
+            init_logging(LogFormat::Text);
+            tokio_runtime().and_then(|rt| rt.block_on(map_commands::evaluate(args)))
+        }
     };
     if let Err(error) = result {
         // One line, naming the file and the problem: `{:#}` joins the causes.
@@ -84,7 +91,7 @@ async fn predict(args: PredictArgs) -> anyhow::Result<()> {
             tokio::spawn(async move {
                 let bytes = tokio::fs::read(&path).await.with_context(|| format!("cannot read {}", path.display()))?;
                 let result = service
-                    .relocalize(Protocol::Local, scene.as_deref(), Upload::unbudgeted(bytes.into()))
+                    .relocalize(Protocol::Local, scene.as_deref(), Upload::unbudgeted(bytes.into()), RefineRequest::default())
                     .await
                     .with_context(|| path.display().to_string())?;
                 anyhow::Ok(serde_json::json!({

@@ -77,6 +77,8 @@ pub struct Metrics {
     model_info: GaugeVec,
     confidence_score: HistogramVec,
     out_of_scene: IntCounterVec,
+    refine_seconds: HistogramVec,
+    refinements: IntCounterVec,
     lone_batches: IntCounter,
     residency: Residency,
     /// The scenes whose series exist. Checked under this lock by every per-scene
@@ -89,6 +91,19 @@ pub struct Metrics {
 fn latency_buckets() -> Vec<f64> {
     vec![0.001, 0.0025, 0.005, 0.01, 0.015, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0]
 }
+
+/// Every `outcome` of `effloc_refinements_total` (each exists at 0 from a scene's start).
+pub(crate) const REFINE_OUTCOMES: [&str; 9] = [
+    "refined",
+    "no_nearby_frames",
+    "few_matches",
+    "no_pose",
+    "few_inliers",
+    "unconfirmed",
+    "far_from_regressed",
+    "out_of_scene",
+    "failed",
+];
 
 /// The `scene` label of requests that reached no scene (other endpoints, unknown scenes).
 pub(crate) const NO_SCENE: &str = "";
@@ -178,6 +193,11 @@ impl Metrics {
             "Frames judged not of the scene (in_scene false), by scene and action (answered, refused)",
             &["scene", "action"],
         );
+        let refinements = counters(
+            "effloc_refinements_total",
+            "Geometric refinements, by scene and outcome (refined, or why the regressed pose was kept)",
+            &["scene", "outcome"],
+        );
         let model_info = GaugeVec::new(
             Opts::new("effloc_model_info", "The model version serving each scene (value 1)"),
             &MODEL_INFO_LABELS,
@@ -218,6 +238,11 @@ impl Metrics {
             preprocess_seconds: stage("effloc_preprocess_duration_seconds", "Resize, crop and normalisation time"),
             queue_seconds: stage("effloc_queue_duration_seconds", "Time from enqueue to the start of its batch"),
             inference_seconds: stage("effloc_inference_duration_seconds", "ONNX Runtime time per batch"),
+            refine_seconds: stage(
+                "effloc_refine_duration_seconds",
+                "Geometric refinement time (waiting for a place, decoding, features, matching, PnP)",
+            ),
+            refinements,
             registry,
             requests,
             request_seconds,
@@ -272,6 +297,10 @@ impl Metrics {
         for action in ["answered", "refused"] {
             self.out_of_scene.with_label_values(&[scene, action]);
         }
+        self.refine_seconds.with_label_values(&[scene]);
+        for outcome in REFINE_OUTCOMES {
+            self.refinements.with_label_values(&[scene, outcome]);
+        }
         self.admitted.with_label_values(&[scene]);
         self.admission_capacity.with_label_values(&[scene]).set(admission_capacity as i64);
         self.queue_depth.with_label_values(&[scene]);
@@ -292,6 +321,8 @@ impl Metrics {
         remove_scene_series(&self.batch_size, scene);
         remove_scene_series(&self.confidence_score, scene);
         remove_scene_series(&self.out_of_scene, scene);
+        remove_scene_series(&self.refine_seconds, scene);
+        remove_scene_series(&self.refinements, scene);
         remove_scene_series(&self.dropped, scene);
         remove_scene_series(&self.reloads, scene);
         for vec in [&self.admitted, &self.admission_capacity, &self.queue_depth, &self.scene_ready, &self.reload_failed]
@@ -416,6 +447,14 @@ impl Metrics {
             if !in_scene {
                 self.out_of_scene.with_label_values(&[scene, if refused { "refused" } else { "answered" }]).inc();
             }
+        });
+    }
+
+    /// One refinement's outcome and duration.
+    pub(crate) fn observe_refinement(&self, scene: &str, outcome: &str, took: std::time::Duration) {
+        self.if_live(scene, || {
+            self.refine_seconds.with_label_values(&[scene]).observe(took.as_secs_f64());
+            self.refinements.with_label_values(&[scene, outcome]).inc();
         });
     }
 

@@ -134,6 +134,26 @@ pub fn with_metadata(model: &[u8], replace: &[(&str, &str)]) -> Result<Vec<u8>, 
     Ok(out)
 }
 
+/// The model with metadata entry `key` set to `value`: replaced where the model has
+/// it, appended where it does not (a repeated protobuf field may follow the others).
+pub fn with_entry(model: &[u8], key: &str, value: &str) -> Result<Vec<u8>, MetadataError> {
+    let (mut out, _) = split_off_exact(model, key)?;
+    put_entry(&mut out, key, value);
+    Ok(out)
+}
+
+/// The model without entry `key` (exactly that key), and its value if it had one.
+fn split_off_exact(model: &[u8], key: &str) -> Result<(Vec<u8>, Option<String>), MetadataError> {
+    let (mut out, mut taken) = (Vec::with_capacity(model.len()), None);
+    for field in fields(model) {
+        match field? {
+            Field { entry: Some((k, value)), .. } if k == key => taken = Some(value),
+            Field { bytes, .. } => out.extend_from_slice(bytes),
+        }
+    }
+    Ok((out, taken))
+}
+
 /// Metadata entries, (key, value), in the file's order.
 pub(crate) type Entries = Vec<(String, String)>;
 
@@ -283,6 +303,18 @@ mod tests {
         let error = read_file_metadata(&dir.join("short.onnx"), "effloc.index").unwrap_err();
         assert!(error.to_string().contains("ends inside a field"), "{error}");
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn an_entry_is_replaced_where_it_exists_and_appended_where_it_does_not() {
+        let before = model(&[("effloc.scene", "room")]);
+        let added = with_entry(&before, "effloc.map", "AAAA").unwrap();
+        assert_eq!(metadata_value(&added, "effloc.map").unwrap().as_deref(), Some("AAAA"));
+        assert_eq!(metadata_value(&added, "effloc.scene").unwrap().as_deref(), Some("room"));
+        let replaced = with_entry(&added, "effloc.map", "BB").unwrap();
+        let (rest, taken) = split_off(&replaced, "effloc.map").unwrap();
+        assert_eq!(taken, vec![("effloc.map".to_string(), "BB".to_string())]);
+        assert_eq!(rest, before);
     }
 
     #[test]

@@ -16,7 +16,7 @@ use crate::api::connections::{self, ConnectionLimits, Http2Limits, Protocols};
 use crate::api::state::{AccessTokens, AppState};
 use crate::api::upload_rate::UploadRate;
 use crate::api::{grpc, http};
-use crate::cli::{EngineArgs, ExifOrientation, JpegDecoding, PoseSource, ServeArgs};
+use crate::cli::{EngineArgs, ExifOrientation, JpegDecoding, PoseSource, RefineDefault, ServeArgs};
 use crate::engine::batcher::BatchConfig;
 use crate::engine::optimized_cache::{self, OptimizedCache};
 use crate::engine::runtime;
@@ -24,7 +24,7 @@ use crate::image::decode::ImageLimits;
 use crate::memory;
 use crate::metrics::Metrics;
 use crate::scenes::repository::{LoadSettings, Repository, Source};
-use crate::service::{Relocalizer, ServiceConfig};
+use crate::service::{RefineConfig, Relocalizer, ServiceConfig};
 
 /// Checks the flags and loads every scene (sessions built, not warmed). Blocking.
 pub fn open_repository(
@@ -90,6 +90,12 @@ pub fn service_config(args: &EngineArgs) -> ServiceConfig {
         memory_budget: args.max_inflight_bytes.unwrap_or_else(memory::default_budget),
         refuse_out_of_scene: args.refuse_out_of_scene,
         fused_pose: args.pose == PoseSource::Fused,
+        refine: RefineConfig {
+            workers: args.refine.refine_workers,
+            params: args.refine.params(),
+            default_on: args.refine.refine == RefineDefault::On,
+            limits: ImageLimits { max_pixels: args.max_pixels, min_side: args.min_image_side },
+        },
     }
 }
 

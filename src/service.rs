@@ -15,7 +15,11 @@ use crate::fair_gate::FairGate;
 use crate::image::preprocess::PreprocessError;
 use crate::memory::{ByteBudget, OverBudget, Reservation};
 use crate::metrics::{GaugeGuard, Metrics, Protocol};
-use crate::pose::Pose;
+use crate::geometry::refine::{Outcome, Refinement};
+use crate::geometry::{IntrinsicsError, RefineParams};
+use crate::image::decode::ImageLimits;
+use crate::pose::{Pose, Quaternion};
+use crate::refinement::{RefineError, RefineRequest, RefineStage};
 use crate::scenes::repository::{Acquired, Repository, RouteError, SceneModel};
 
 #[derive(Debug, Clone, Copy)]
@@ -33,6 +37,20 @@ pub struct ServiceConfig {
     /// Answer the nearest training frame's orientation with the regressed position
     /// (scenes with a scene index only).
     pub fused_pose: bool,
+    /// Geometric refinement (scenes whose model carries a map).
+    pub refine: RefineConfig,
+}
+
+/// The refinement stage's settings.
+#[derive(Debug, Clone, Copy)]
+pub struct RefineConfig {
+    /// Refinements run at once, one thread each.
+    pub workers: usize,
+    pub params: RefineParams,
+    /// Refine when a request does not say.
+    pub default_on: bool,
+    /// The decoder's limits (the refinement decodes the frame at full size again).
+    pub limits: ImageLimits,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -60,6 +78,15 @@ pub enum ServiceError {
          below the scene's threshold {threshold:.3}); this server refuses out-of-scene frames"
     )]
     OutOfScene { scene: String, score: f64, similarity: f64, threshold: f64 },
+    /// The request's camera cannot be used for refinement.
+    #[error("intrinsics: {0}")]
+    Intrinsics(String),
+}
+
+impl From<IntrinsicsError> for ServiceError {
+    fn from(e: IntrinsicsError) -> ServiceError {
+        ServiceError::Intrinsics(e.to_string().trim_start_matches("intrinsics: ").to_string())
+    }
 }
 
 /// What kind of failure a `ServiceError` is: decided once (`ServiceError::kind`) and
@@ -75,6 +102,8 @@ pub enum ErrorKind {
     NotFound,
     /// The body is no image the service can read (empty, unknown format, undecodable).
     BadImage,
+    /// A request parameter is malformed (the camera's intrinsics).
+    BadRequest,
     /// A readable image the service will not use (too small, too large, too elongated), or
     /// a frame refused as out of scene.
     Unprocessable,
@@ -106,6 +135,7 @@ impl ServiceError {
             )
             | ServiceError::OutOfScene { .. } => ErrorKind::Unprocessable,
             ServiceError::Inference(_) => ErrorKind::Internal,
+            ServiceError::Intrinsics(_) => ErrorKind::BadRequest,
         }
     }
 
@@ -118,6 +148,7 @@ impl ServiceError {
             ServiceError::DeadlineExceeded { .. } => "deadline_exceeded",
             ServiceError::Inference(_) => "inference_failed",
             ServiceError::OutOfScene { .. } => "out_of_scene",
+            ServiceError::Intrinsics(_) => "invalid_intrinsics",
             ServiceError::Route(RouteError::UnknownScene { .. }) => "unknown_scene",
             ServiceError::Route(RouteError::NoDefaultScene { .. }) => "no_default_scene",
             ServiceError::Route(RouteError::Failed { .. }) => "scene_unavailable",
@@ -143,12 +174,19 @@ pub struct Timing {
     pub preprocess_ms: f64,
     pub queue_ms: f64,
     pub inference_ms: f64,
+    /// Geometric refinement (0 when it did not run).
+    pub refine_ms: f64,
     pub total_ms: f64,
 }
 
 #[derive(Clone)]
 pub struct Relocalization {
+    /// The answer: refined where refinement was accepted, else the network's.
     pub pose: Pose,
+    /// The network's pose, when the answer is another (refined).
+    pub regressed: Option<Pose>,
+    /// What refinement did, when it ran (scenes with a map, unless the request opted out).
+    pub refinement: Option<Refinement>,
     /// Images in the batch this one ran in.
     pub batch_size: usize,
     pub timing: Timing,
@@ -215,6 +253,7 @@ impl From<Refusal> for ServiceError {
 pub struct Relocalizer {
     repository: Arc<Repository>,
     batcher: Batcher,
+    refine: RefineStage,
     preprocess_gate: FairGate,
     budget: ByteBudget,
     config: ServiceConfig,
@@ -234,6 +273,12 @@ impl Relocalizer {
         Relocalizer {
             repository,
             batcher: Batcher::start(config.inference_workers, config.batch, metrics.clone()),
+            refine: RefineStage::new(
+                config.refine.workers,
+                config.refine.params,
+                config.refine.default_on,
+                config.refine.limits,
+            ),
             preprocess_gate: FairGate::new(config.preprocess_workers),
             budget: ByteBudget::new(config.memory_budget, metrics.inflight_bytes(config.memory_budget)),
             config,
@@ -256,9 +301,10 @@ impl Relocalizer {
         protocol: Protocol,
         scene: Option<&str>,
         image: Upload,
+        refine: RefineRequest,
     ) -> Result<Relocalization, ServiceError> {
         let admission = self.admit(protocol, scene).await?;
-        self.relocalize_admitted(admission, image).await
+        self.relocalize_admitted(admission, image, refine).await
     }
 
     /// A request's first step, the same for both front ends, before either reads an
@@ -298,13 +344,14 @@ impl Relocalizer {
         &self,
         admission: Admission,
         image: Upload,
+        refine: RefineRequest,
     ) -> Result<Relocalization, ServiceError> {
         let arrived = Instant::now();
         let model = admission.model.clone();
         let scene = model.spec.scene.clone();
         let timeout = self.config.request_timeout;
         let deadline = arrived + timeout;
-        let result = tokio::time::timeout_at(deadline.into(), self.run(model, image, arrived, deadline))
+        let result = tokio::time::timeout_at(deadline.into(), self.run(model, image, refine, arrived, deadline))
             .await
             .map_err(|_| ServiceError::DeadlineExceeded { timeout })
             .map(|answer| {
@@ -325,10 +372,14 @@ impl Relocalizer {
         &self,
         model: Arc<SceneModel>,
         image: Upload,
+        refine: RefineRequest,
         arrived: Instant,
         deadline: Instant,
     ) -> Result<Relocalization, ServiceError> {
         let scene = model.spec.scene.as_str();
+        // A scene with a map refines (unless the request opts out); the upload (and
+        // its bytes in the budget) then stays until the refinement has decoded it.
+        let map = model.map.clone().filter(|_| self.refine.wanted(&refine));
         // What the decode holds at its peak (by image kind) and the tensor, until the answer:
         // from the header, before any pixel is allocated. An image over --max-pixels
         // reserves nothing: the decoder refuses it (422) from the same header.
@@ -339,12 +390,13 @@ impl Relocalizer {
         // The place, the body and the frame's bytes move into the decode: a dropped
         // JoinHandle does not stop a blocking task, so if the caller goes they are
         // given back when the decode ends, and no more decodes run than places.
-        let (input, prep, _frame) = tokio::task::spawn_blocking(move || {
+        let keep_upload = map.is_some();
+        let (input, prep, _frame, upload) = tokio::task::spawn_blocking(move || {
             let _place = place;
             let mut input = vec![0f32; preprocessor.output_len()];
             let prepared = preprocessor.prepare(&image.bytes, &mut input);
-            drop(image);
-            prepared.map(|timing| (input, timing, frame))
+            let upload = keep_upload.then_some(image);
+            prepared.map(|timing| (input, timing, frame, upload))
         })
         .await
         .map_err(|e| ServiceError::Inference(format!("preprocessing task failed: {e}")))??;
@@ -364,6 +416,7 @@ impl Relocalizer {
                 }
             })?;
         let mut pose = Pose::from_output(&out.raw.pose, &model.spec.translation);
+        let network_pose = pose;
         let confidence = match &model.index {
             Some(index) => {
                 let confidence = self.assess(index.clone(), out.raw.descriptor, pose).await?;
@@ -384,8 +437,41 @@ impl Relocalizer {
             }
             None => None,
         };
+        let (mut regressed, mut refinement, mut refine_ms) = (None, None, 0.0);
+        if let (Some(map), Some(upload)) = (map, upload) {
+            // The network's nearest training frame is matched first: where the regressed
+            // pose is far off, it is often the frame that sees the same place.
+            let extra: Vec<usize> =
+                confidence.as_ref().and_then(|c| map.frame_named(&c.nearest.name)).into_iter().collect();
+            let started = Instant::now();
+            let in_scene = confidence.as_ref().map(|c| c.in_scene);
+            let refined = self.refine.refine(map, upload.bytes.clone(), refine, network_pose, extra, in_scene).await;
+            drop(upload);
+            refine_ms = ms(started.elapsed());
+            match refined {
+                Ok(r) => {
+                    self.metrics.observe_refinement(scene, outcome_label(&r), started.elapsed());
+                    if let Outcome::Refined { position, orientation } = r.outcome {
+                        regressed = Some(pose);
+                        let [w, x, y, z] = orientation;
+                        pose = Pose { position, ..pose }.with_orientation(Quaternion { w, x, y, z });
+                    }
+                    refinement = Some(r);
+                }
+                Err(RefineError::Failed(cause)) => {
+                    // The regressed pose still answers; the cause goes to the log.
+                    tracing::warn!(%cause, %scene, "refinement failed; answering the regressed pose");
+                    self.metrics.observe_refinement(scene, "failed", started.elapsed());
+                }
+                Err(e @ (RefineError::Intrinsics(_) | RefineError::OtherCamera { .. })) => {
+                    return Err(ServiceError::Intrinsics(e.to_string().trim_start_matches("intrinsics: ").to_string()))
+                }
+            }
+        }
         Ok(Relocalization {
             pose,
+            regressed,
+            refinement,
             confidence,
             batch_size: out.batch_size,
             timing: Timing {
@@ -394,6 +480,7 @@ impl Relocalizer {
                 preprocess_ms: ms(prep.transform),
                 queue_ms: ms(out.queued),
                 inference_ms: ms(out.inference),
+                refine_ms,
                 total_ms: ms(arrived.elapsed()),
             },
             model,
@@ -423,7 +510,27 @@ impl Relocalizer {
     }
 
     /// Finishes every queued job, then stops the workers. Blocking.
+    ///
+    /// (Refinements in progress belong to requests still being answered: the front
+    /// ends' drain waits for those.)
     pub fn shutdown(&self) {
         self.batcher.shutdown();
+    }
+}
+
+/// The `outcome` label of the refinement metrics: `refined`, or why the regressed pose was kept.
+fn outcome_label(r: &Refinement) -> &'static str {
+    use crate::geometry::Rejection;
+    match &r.outcome {
+        Outcome::Refined { .. } => "refined",
+        Outcome::Regressed(why) => match why {
+            Rejection::NoNearbyFrames => "no_nearby_frames",
+            Rejection::FewMatches { .. } => "few_matches",
+            Rejection::NoPose { .. } => "no_pose",
+            Rejection::FewInliers { .. } => "few_inliers",
+            Rejection::Unconfirmed { .. } => "unconfirmed",
+            Rejection::FarFromRegressed { .. } => "far_from_regressed",
+            Rejection::OutOfScene => "out_of_scene",
+        },
     }
 }

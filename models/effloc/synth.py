@@ -6,9 +6,12 @@
 
 An 8 x 6 x 3 m room (floor, ceiling, four walls, furniture along the walls), every
 surface textured with pictures that scikit-image ships, seen by a 640x480 pinhole
-camera along smooth hand-held-like walks. Train and test walks are distinct (their
-own seeds) but wander over the same floor space and look in every direction, as
-7-Scenes' sequences do. Validation walks (7scenes layout, ValSplit.txt) come after
+camera along smooth hand-held-like walks. Every frame's depth is written beside it
+(7-Scenes' format: `frame-NNNNNN.depth.png`, 16-bit millimetres, registered to the
+colour image) and the camera's intrinsics to `intrinsics.txt`, so a scene map for
+geometric refinement can be built from the same folder (`effloc map build`).
+Train and test walks are distinct (their own seeds) but wander over the same floor
+space and look in every direction, as 7-Scenes' sequences do. Validation walks (7scenes layout, ValSplit.txt) come after
 the test walks, so adding them leaves every train and test frame as it was; another
 --seed is another room (other pictures, colours, furniture textures) and other walks.
 Rendering is ray casting in numpy (no GPU, no OpenGL),
@@ -216,8 +219,10 @@ class Room:
                 surfaces.append(Surface(tex, u_axis, v_axis, low, flip_v=(v_axis == 2)))
         return Box(low, high, surfaces)
 
-    def render(self, rotation: np.ndarray, position: np.ndarray, camera: Camera, rng=None) -> np.ndarray:
-        """uint8 [H, W, 3] image of the camera at (camera-to-world rotation, centre)."""
+    def render(self, rotation: np.ndarray, position: np.ndarray, camera: Camera, rng=None,
+               with_depth: bool = False):
+        """uint8 [H, W, 3] image of the camera at (camera-to-world rotation, centre); with
+        `with_depth`, also each pixel's depth (its camera z, metres, float32 [H, W])."""
         h, w = camera.height, camera.width
         xs = (np.arange(w, dtype=np.float32) - camera.cx) / camera.fx
         ys = (np.arange(h, dtype=np.float32) - camera.cy) / camera.fy
@@ -259,6 +264,9 @@ class Room:
                 on_axis = hit & (near[a] == t_near)
                 # Entering through the low face when the ray travels towards +axis.
                 sw[on_axis] = 6 + 6 * b + 2 * a + (dw[a][on_axis] < 0)
+        # The ray of pixel (u, v) is R [x, y, 1]: its camera z is 1, so the ray's
+        # parameter at the hit is the pixel's depth.
+        depth = t.copy() if with_depth else None
         t, surface = t.ravel(), surface.ravel()
         points = np.stack([o[a] + d[a].ravel() * t for a in range(3)], axis=1)
         colour = np.empty((len(t), 3), np.float32)
@@ -282,7 +290,8 @@ class Room:
             # per frame would cost more than the ray casting).
             r0, c0 = rng.integers(0, NOISE_MARGIN, 2)
             img += self._noise(h, w)[r0:r0 + h, c0:c0 + w].reshape(-1, 3)
-        return np.clip(img, 0, 255).astype(np.uint8).reshape(h, w, 3)
+        img = np.clip(img, 0, 255).astype(np.uint8).reshape(h, w, 3)
+        return (img, depth) if with_depth else img
 
     def _noise(self, h: int, w: int) -> np.ndarray:
         if getattr(self, "_noise_field", None) is None or self._noise_field.shape[:2] != (h + NOISE_MARGIN,
@@ -358,11 +367,28 @@ def _init_worker(scene_seed: int) -> None:
     _worker_room = Room(scene_seed)
 
 
+def depth_path(image: Path) -> Path:
+    """Where a frame's depth map lies: 7-Scenes' `frame-NNNNNN.depth.png` beside its
+    `frame-NNNNNN.color.png`; in the other layouts `NAME.depth.png` beside `NAME.png`."""
+    name = image.name
+    stem = name.removesuffix(".color.png") if name.endswith(".color.png") else image.stem
+    return image.with_name(f"{stem}.depth.png")
+
+
+def write_depth(path: Path, depth: np.ndarray) -> None:
+    """7-Scenes' depth format: 16-bit PNG of millimetres, registered to the colour
+    image (pixel for pixel), 0 where there is no depth (beyond 65.535 m)."""
+    mm = np.round(depth.astype(np.float64) * 1000.0)
+    mm[~np.isfinite(mm) | (mm <= 0) | (mm > 65535)] = 0
+    Image.fromarray(mm.astype(np.uint16)).save(path, compress_level=1)
+
+
 def _render_job(job) -> None:
     path, rotation, position, camera, noise_seed = job
-    img = _worker_room.render(rotation, position, camera, np.random.default_rng(noise_seed))
+    img, depth = _worker_room.render(rotation, position, camera, np.random.default_rng(noise_seed), with_depth=True)
     # compress_level 1: PNG stays lossless, and writing costs a third of level 6.
     Image.fromarray(img).save(path, compress_level=1)
+    write_depth(depth_path(path), depth)
 
 
 def _split_frames(fmt: str, total: int, walks: int, first_walk: int, seed: int) -> list[Frame]:
@@ -375,6 +401,18 @@ def _split_frames(fmt: str, total: int, walks: int, first_walk: int, seed: int) 
             frames.append(Frame(image=Path(), name=mod.image_name(sequence, j), sequence=sequence,
                                 rotation=rotation, position=position))
     return frames
+
+
+INTRINSICS_FILE = "intrinsics.txt"
+
+
+def write_intrinsics(root: Path, camera: Camera) -> None:
+    """The pinhole camera every frame was rendered with, in the one-line form the map
+    builder (`effloc map build`) reads: `width height fx fy cx cy` (pixels; cx, cy
+    with the first pixel's centre at 0, OpenCV's convention)."""
+    values = " ".join(f"{v:.6f}" if isinstance(v, float) else str(v) for v in camera.as_colmap())
+    (Path(root) / INTRINSICS_FILE).write_text(
+        "# width height fx fy cx cy (pixels; pixel centres at integers, OpenCV's convention)\n" + values + "\n")
 
 
 def render_dataset(out: Path, fmt: str = "7scenes", *, train_frames: int = 600, test_frames: int = 200,
@@ -408,6 +446,7 @@ def render_dataset(out: Path, fmt: str = "7scenes", *, train_frames: int = 600, 
         bar.close()
     seconds = time.perf_counter() - started
     write_dataset(fmt, out, train, test, camera=camera.as_colmap(), val=val)
+    write_intrinsics(out, camera)
     info = {"format": fmt, "seed": seed, "train_frames": len(train), "test_frames": len(test),
             "train_walks": train_walks, "test_walks": test_walks, "val_frames": len(val),
             "val_walks": val_walks if val else 0, "width": camera.width, "height": camera.height,

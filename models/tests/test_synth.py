@@ -147,3 +147,50 @@ def test_a_shifted_training_crop_is_labelled_with_the_camera_that_sees_it(tmp_pa
                   for name, r in (("label", turned), ("other_way", other_way))}
     difference["own"] = float((crop - own_patch).abs().mean())
     assert difference["label"] < 0.5 * min(difference["own"], difference["other_way"]), difference
+
+
+def _on_a_surface(points: np.ndarray, room: Room, tol: float = 2e-3) -> np.ndarray:
+    """Which scene points lie on the room's walls, floor or ceiling, or on a box's face."""
+    from effloc.synth import ROOM
+
+    on = (np.abs(points) < tol).any(axis=1) | (np.abs(points - ROOM) < tol).any(axis=1)
+    for box in room.boxes:
+        inside = ((points >= box.low - tol) & (points <= box.high + tol)).all(axis=1)
+        face = (np.abs(points - box.low) < tol).any(axis=1) | (np.abs(points - box.high) < tol).any(axis=1)
+        on |= inside & face
+    return on
+
+
+def test_depth_is_written_registered_to_colour_and_lifts_pixels_onto_the_scene(tmp_path):
+    """Every pixel's depth (16-bit millimetres), back-projected through the written
+    intrinsics and the frame's pose, lands on a surface of the room (to the millimetre
+    of rounding), and on the same point that another frame's depth sees."""
+    from PIL import Image
+
+    from effloc.synth import INTRINSICS_FILE, depth_path
+
+    render_dataset(tmp_path, "7scenes", seed=3, **SMALL)
+    scene = read_dataset("7scenes", tmp_path)
+    width, height, fx, fy, cx, cy = (float(v) for v in (tmp_path / INTRINSICS_FILE).read_text().split("\n")[1].split())
+    assert (width, height, fx, fy, cx, cy) == (160, 120, 131.25, 131.25, 79.5, 59.5)
+    room = Room(3)
+    frame = scene.train[0]
+    depth_file = depth_path(frame.image)
+    assert depth_file.name == frame.image.name.replace(".color.png", ".depth.png")
+    depth = np.asarray(Image.open(depth_file)).astype(np.float64) / 1000.0
+    assert depth.shape == (120, 160) and depth.min() > 0.1
+    v, u = np.mgrid[0:120, 0:160]
+    camera = np.stack([(u - cx) / fx * depth, (v - cy) / fy * depth, depth], axis=-1).reshape(-1, 3)
+    world = camera @ frame.rotation.T + frame.position
+    assert _on_a_surface(world, room).mean() > 0.98
+    # The same point seen from the next frame: project, and compare with its own depth.
+    other = scene.train[1]
+    in_other = (world - other.position) @ other.rotation
+    z = in_other[:, 2]
+    pu = np.round(fx * in_other[:, 0] / z + cx).astype(int)
+    pv = np.round(fy * in_other[:, 1] / z + cy).astype(int)
+    seen = (z > 0) & (pu >= 0) & (pu < 160) & (pv >= 0) & (pv < 120)
+    assert seen.mean() > 0.3
+    other_depth = np.asarray(Image.open(depth_path(other.image))).astype(np.float64) / 1000.0
+    agree = np.abs(other_depth[pv[seen], pu[seen]] - z[seen]) < 0.02 * z[seen]
+    assert agree.mean() > 0.8  # the rest is hidden from there, or a pixel's rounding off an edge

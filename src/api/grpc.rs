@@ -21,6 +21,8 @@ use crate::api::connections::{self, ConnectionDraining, ConnectionLimits, Protoc
 use crate::api::scene_header::{routed_scene, scene_header, SceneHeaderError};
 use crate::api::state::{AppState, Readiness};
 use crate::confidence::Confidence;
+use crate::geometry::refine::{Outcome, Refinement};
+use crate::refinement::{RefineMode, RefineRequest};
 use crate::engine::model::ModelSpec;
 use crate::metrics::{Protocol, NO_SCENE};
 use crate::scenes::repository::{RouteError, SceneModel, SceneStatus};
@@ -46,7 +48,7 @@ impl From<ErrorKind> for Code {
             ErrorKind::Unavailable => Code::Unavailable,
             ErrorKind::DeadlineExceeded => Code::DeadlineExceeded,
             ErrorKind::NotFound => Code::NotFound,
-            ErrorKind::BadImage | ErrorKind::Unprocessable => Code::InvalidArgument,
+            ErrorKind::BadImage | ErrorKind::Unprocessable | ErrorKind::BadRequest => Code::InvalidArgument,
             ErrorKind::Internal => Code::Internal,
         }
     }
@@ -91,7 +93,10 @@ impl RelocalizerService {
     ) -> Result<pb::RelocalizeResponse, FrameFailure> {
         let started = Instant::now();
         let (served, result) = match routed_scene(header, &request.scene) {
-            Ok(scene) => self.run_frame(scene, request.image.into()).await,
+            Ok(scene) => match refine_request(&request) {
+                Ok(refine) => self.run_frame(scene, request.image.into(), refine).await,
+                Err(error) => (None, Err(error.into())),
+            },
             Err(error) => (None, Err(error.into())),
         };
         let code = match &result {
@@ -111,6 +116,7 @@ impl RelocalizerService {
         &self,
         scene: Option<&str>,
         image: Bytes,
+        refine: RefineRequest,
     ) -> (Option<String>, Result<Relocalization, FrameFailure>) {
         let service = match self.state.service() {
             Ok(service) => service.clone(),
@@ -134,9 +140,24 @@ impl RelocalizerService {
             Ok(message) => message,
             Err(error) => return (served, Err(ServiceError::from(error).into())),
         };
-        let answer = service.relocalize_admitted(admission, Upload::new(image, message)).await;
+        let answer = service.relocalize_admitted(admission, Upload::new(image, message), refine).await;
         (served, answer.map_err(FrameFailure::from))
     }
+}
+
+/// The request's refinement choice and camera, checked before it is admitted.
+fn refine_request(request: &pb::RelocalizeRequest) -> Result<RefineRequest, ServiceError> {
+    let mode = match pb::RefineMode::try_from(request.refine) {
+        Ok(pb::RefineMode::RefineOn) => RefineMode::On,
+        Ok(pb::RefineMode::RefineOff) => RefineMode::Off,
+        // An unknown value from a newer client: the server's default.
+        _ => RefineMode::SceneDefault,
+    };
+    let intrinsics = match &request.intrinsics {
+        Some(k) => Some(RefineRequest::parse_intrinsics(&format!("{},{},{},{}", k.fx, k.fy, k.cx, k.cy))?),
+        None => None,
+    };
+    Ok(RefineRequest { mode, intrinsics })
 }
 
 fn code_label(code: Code) -> &'static str {
@@ -211,9 +232,35 @@ fn to_response(frame_id: String, r: &Relocalization) -> pb::RelocalizeResponse {
             inference_ms: r.timing.inference_ms,
             total_ms: r.timing.total_ms,
             load_ms: r.timing.load_ms,
+            refine_ms: r.timing.refine_ms,
         }),
         error: None,
         confidence: r.confidence.as_ref().map(confidence),
+        pose_source: if r.regressed.is_some() { "refined" } else { "regressed" }.to_string(),
+        refinement: r.refinement.as_ref().map(refinement),
+        regressed_position: r.regressed.map(|p| pb::Position { x: p.position[0], y: p.position[1], z: p.position[2] }),
+        regressed_orientation: r.regressed.map(|p| {
+            let q = p.orientation;
+            pb::Quaternion { w: q.w, x: q.x, y: q.y, z: q.z }
+        }),
+    }
+}
+
+fn refinement(r: &Refinement) -> pb::Refinement {
+    let reason = match &r.outcome {
+        Outcome::Refined { .. } => String::new(),
+        Outcome::Regressed(why) => serde_json::to_value(why)
+            .ok()
+            .and_then(|v| v["reason"].as_str().map(String::from))
+            .unwrap_or_default(),
+    };
+    pb::Refinement {
+        reason,
+        matches: r.matches as u32,
+        inliers: r.inliers as u32,
+        reprojection_error_px: r.reprojection_error_px.unwrap_or(0.0),
+        frames: r.frames.clone(),
+        elapsed_ms: r.elapsed_ms,
     }
 }
 

@@ -18,8 +18,10 @@ use crate::api::auth::AuthError;
 use crate::api::state::{AppState, Readiness};
 use crate::api::upload_rate;
 use crate::confidence::Confidence;
+use crate::geometry::refine::{Outcome, Refinement};
 use crate::metrics::{Protocol, NO_SCENE};
 use crate::pose::{Pose, Quaternion};
+use crate::refinement::{RefineMode, RefineRequest};
 use crate::scenes::repository::{ReloadError, RouteError, SceneModel, SceneStatus};
 use crate::service::{Admission, ErrorKind, Refusal, Relocalization, Relocalizer, ServiceError, Timing, Upload};
 
@@ -60,7 +62,7 @@ impl From<ErrorKind> for StatusCode {
             // A request that ran out of time may succeed on a retry: 503 with Retry-After.
             ErrorKind::Unavailable | ErrorKind::DeadlineExceeded => StatusCode::SERVICE_UNAVAILABLE,
             ErrorKind::NotFound => StatusCode::NOT_FOUND,
-            ErrorKind::BadImage => StatusCode::BAD_REQUEST,
+            ErrorKind::BadImage | ErrorKind::BadRequest => StatusCode::BAD_REQUEST,
             ErrorKind::Unprocessable => StatusCode::UNPROCESSABLE_ENTITY,
             ErrorKind::Internal => StatusCode::INTERNAL_SERVER_ERROR,
         }
@@ -153,12 +155,110 @@ struct RelocalizeResponse<'a> {
     position: [f64; 3],
     orientation: Quaternion,
     log_quaternion: [f64; 3],
+    /// `refined` (the pose came from the scene's geometry) or `regressed` (the network's).
+    pose_source: &'static str,
+    /// The network's pose, when the answer is the refined one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    regressed: Option<RegressedPose>,
+    /// What refinement did (scenes with a map, unless the request opted out).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    refinement: Option<RefinementBody<'a>>,
     /// Absent when the model has no scene index.
     #[serde(skip_serializing_if = "Option::is_none")]
     confidence: Option<&'a Confidence>,
     model: ModelRef<'a>,
     batch_size: usize,
     timing: Timing,
+}
+
+#[derive(Serialize)]
+struct RegressedPose {
+    position: [f64; 3],
+    orientation: Quaternion,
+}
+
+/// The refinement's evidence; `reason` says why the regressed pose was kept.
+#[derive(Serialize)]
+struct RefinementBody<'a> {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    reason: Option<serde_json::Value>,
+    matches: usize,
+    inliers: usize,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    reprojection_error_px: Option<f64>,
+    frames: &'a [String],
+    elapsed_ms: f64,
+}
+
+impl<'a> From<&'a Refinement> for RefinementBody<'a> {
+    fn from(r: &'a Refinement) -> RefinementBody<'a> {
+        let reason = match &r.outcome {
+            Outcome::Refined { .. } => None,
+            Outcome::Regressed(why) => serde_json::to_value(why).ok(),
+        };
+        RefinementBody {
+            reason,
+            matches: r.matches,
+            inliers: r.inliers,
+            reprojection_error_px: r.reprojection_error_px,
+            frames: &r.frames,
+            elapsed_ms: r.elapsed_ms,
+        }
+    }
+}
+
+/// `?refine=true|false` and `?intrinsics=fx,fy,cx,cy`: read before anything is admitted,
+/// so a malformed one is refused at once (400) and holds nothing.
+fn refine_request(query: Option<&str>) -> Result<RefineRequest, ApiError> {
+    let bad = |message: String| ApiError::new(StatusCode::BAD_REQUEST, "invalid_parameter", message);
+    let mut request = RefineRequest::default();
+    for pair in query.unwrap_or("").split('&').filter(|p| !p.is_empty()) {
+        let (key, value) = pair.split_once('=').unwrap_or((pair, ""));
+        let value = percent_decoded(value);
+        match key {
+            "refine" => {
+                request.mode = match value.as_str() {
+                    "true" | "1" | "on" => RefineMode::On,
+                    "false" | "0" | "off" => RefineMode::Off,
+                    other => {
+                        let other: String = other.chars().take(40).collect();
+                        return Err(bad(format!("refine={other:?}: expected true or false")));
+                    }
+                }
+            }
+            "intrinsics" => {
+                let k = RefineRequest::parse_intrinsics(&value)
+                    .map_err(|e| ApiError::from(ServiceError::from(e)))?;
+                request.intrinsics = Some(k);
+            }
+            _ => {}
+        }
+    }
+    Ok(request)
+}
+
+/// `%2C` -> `,` (clients encode the commas of `intrinsics`); other escapes as they come.
+fn percent_decoded(value: &str) -> String {
+    let bytes = value.as_bytes();
+    let mut out = Vec::with_capacity(bytes.len());
+    let mut i = 0;
+    while i < bytes.len() {
+        let hex = |b: u8| (b as char).to_digit(16).map(|d| d as u8);
+        match bytes[i] {
+            b'%' if i + 2 < bytes.len() => match (hex(bytes[i + 1]), hex(bytes[i + 2])) {
+                (Some(h), Some(l)) => {
+                    out.push(h * 16 + l);
+                    i += 3;
+                    continue;
+                }
+                _ => out.push(b'%'),
+            },
+            b'+' => out.push(b' '),
+            b => out.push(b),
+        }
+        i += 1;
+    }
+    String::from_utf8_lossy(&out).into_owned()
 }
 
 /// The routes a client calls: relocalization and the model list (behind
@@ -270,6 +370,10 @@ async fn relocalize(state: Arc<AppState>, scene: Option<String>, request: Reques
         Ok(service) => service.clone(),
         Err(error) => return Ok(closing_connection(ApiError::from(error).into_response())),
     };
+    let refine = match refine_request(request.uri().query()) {
+        Ok(refine) => refine,
+        Err(error) => return Ok(closing_connection(error.into_response())),
+    };
     // Admitted before the upload is read: an unknown, loading or full scene refuses it unread.
     let admission = match service.admit(Protocol::Http, scene.as_deref()).await {
         Ok(admission) => admission,
@@ -282,7 +386,7 @@ async fn relocalize(state: Arc<AppState>, scene: Option<String>, request: Reques
         }
     };
     let served = ServedScene(admission.scene().to_string());
-    let mut response = match relocalize_upload(&state, &service, admission, request).await {
+    let mut response = match relocalize_upload(&state, &service, admission, request, refine).await {
         Ok(response) => response,
         Err(error) => error.into_response(),
     };
@@ -295,6 +399,7 @@ async fn relocalize_upload(
     service: &Relocalizer,
     admission: Admission,
     request: Request,
+    refine: RefineRequest,
 ) -> Result<Response, ApiError> {
     // The body's bytes, reserved before it is read (its declared size, or the largest
     // allowed when it declares none): over the budget, 503 without reading it.
@@ -336,7 +441,7 @@ async fn relocalize_upload(
             return Ok(closing_connection(error.into_response()));
         }
     };
-    let result = service.relocalize_admitted(admission, Upload::new(image, body)).await?;
+    let result = service.relocalize_admitted(admission, Upload::new(image, body), refine).await?;
     Ok(Json(to_response(&result)).into_response())
 }
 
@@ -351,6 +456,9 @@ fn to_response(result: &Relocalization) -> RelocalizeResponse<'_> {
         position,
         orientation,
         log_quaternion,
+        pose_source: if result.regressed.is_some() { "refined" } else { "regressed" },
+        regressed: result.regressed.map(|p| RegressedPose { position: p.position, orientation: p.orientation }),
+        refinement: result.refinement.as_ref().map(RefinementBody::from),
         confidence: result.confidence.as_ref(),
         model: result.model.as_ref().into(),
         batch_size: result.batch_size,

@@ -338,8 +338,9 @@ impl Engine {
             return Err(open("no such file (the README's first command exports the default model)".into()));
         }
         let bytes = std::fs::read(path).map_err(|e| open(e.to_string()))?;
-        // Without its scene index (kept apart by the repository; not part of a session).
+        // Without its scene index and map (kept apart by the repository; not part of a session).
         let (bytes, _) = split_off(&bytes, crate::confidence::index::KEY_PREFIX).map_err(|e| open(e.to_string()))?;
+        let (bytes, _) = split_off(&bytes, crate::geometry::map::METADATA_KEY).map_err(|e| open(e.to_string()))?;
         Engine::from_bytes(env, path, &bytes, threads)
     }
 

@@ -53,6 +53,7 @@ use crate::engine::session_layout::session_layout;
 use crate::image::decode::ImageLimits;
 use crate::image::preprocess::{PreprocessSpec, Preprocessor};
 use crate::metrics::{GaugeGuard, Metrics, ModelLabels};
+use crate::geometry::SceneMap;
 use crate::onnx_metadata::{metadata_value, read_file_metadata};
 use crate::scenes::residency::{self, Resident};
 
@@ -168,6 +169,9 @@ pub struct SceneModel {
     /// The training frames' descriptors and poses, when the export has them: then
     /// every answer carries a confidence.
     pub index: Option<Arc<SceneIndex>>,
+    /// The scene's map (`effloc map attach`), when the file carries one: then its
+    /// poses can be refined against the scene's geometry.
+    pub map: Option<Arc<SceneMap>>,
     pub admission: Arc<Semaphore>,
     pub queue_capacity: usize,
 }

@@ -158,6 +158,9 @@ impl Repository {
             e => format!("{}: {e}", path.display()),
         })?;
         drop(file);
+        // So is the map (a corrupt one refuses the whole version: better the old
+        // version than a new one that silently lost its refinement).
+        let (bytes, map) = SceneMap::split_from_model(&bytes).map_err(|e| format!("{}: {e}", path.display()))?;
         let s = &self.settings;
         let read_ms = elapsed_ms(started);
         let built = Instant::now();
@@ -224,8 +227,20 @@ impl Repository {
                 }
             }
         }
+        if let Some(map) = &map {
+            if map.scene != spec.scene {
+                return Err(format!(
+                    "{}: its map is of scene `{}`, the model of `{}` (rebuild it with --scene {})",
+                    path.display(),
+                    map.scene,
+                    spec.scene,
+                    spec.scene
+                ));
+            }
+        }
         let model = SceneModel {
             index: index.map(Arc::new),
+            map: map.map(Arc::new),
             preprocessor: Preprocessor::new(preprocessing(&spec), s.limits)
                 .with_dct_scaling(s.dct_scaling)
                 .with_exif_orientation(s.apply_exif_orientation),

@@ -1,0 +1,303 @@
+//! One frame's refinement: the mapped frames near the regressed pose (and those the
+//! network's descriptor found), the query's features matched with theirs, PnP over
+//! the 2D-3D pairs, and the policy that accepts the refined pose or keeps the
+//! regressed one, saying why.
+
+use std::time::Instant;
+
+use serde::Serialize;
+
+use super::camera::Intrinsics;
+use super::features::Features;
+use super::map::SceneMap;
+use super::matching::{self, MatchParams};
+use super::pnp::{self, PnpParams, Solved};
+use super::rotation;
+
+/// Every setting of the refinement, with the defaults measured on the shipped room.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RefineParams {
+    /// Mapped frames nearest the regressed pose that are matched (and, in the second
+    /// pass, nearest the first pass's pose).
+    pub frames_by_pose: usize,
+    /// Their optical axes must lie within this angle of the pose's ...
+    pub max_view_angle_deg: f64,
+    /// ... and they are ranked by distance plus a metre per this many degrees.
+    pub deg_per_m: f64,
+    pub matching: MatchParams,
+    pub pnp: PnpParams,
+    /// Fewest PnP inliers of an accepted pose (in both passes).
+    pub min_inliers: usize,
+    /// The second pass, from the frames around the first pass's pose, must land within
+    /// this of the first: a wrong place that matched one repeated picture does not
+    /// find the rest of the scene around it.
+    pub max_disagreement_m: f64,
+    pub max_disagreement_deg: f64,
+    /// Farthest an accepted pose may lie from the regressed one.
+    pub max_shift_m: f64,
+    pub max_turn_deg: f64,
+}
+
+impl Default for RefineParams {
+    fn default() -> Self {
+        RefineParams {
+            frames_by_pose: 5,
+            max_view_angle_deg: 45.0,
+            deg_per_m: 15.0,
+            matching: MatchParams::default(),
+            pnp: PnpParams::default(),
+            min_inliers: 30,
+            max_disagreement_m: 0.25,
+            max_disagreement_deg: 5.0,
+            // The shipped room's regressed poses: 97 % within 3 m, but 7 % of them
+            // turned 80-170 degrees (opposite walls look alike to the network) while
+            // their refined poses were right: the bound is on position only.
+            max_shift_m: 4.0,
+            max_turn_deg: 180.0,
+        }
+    }
+}
+
+/// Why the regressed pose was kept.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "reason", rename_all = "snake_case")]
+pub enum Rejection {
+    /// The map has no frame near the regressed pose.
+    NoNearbyFrames,
+    /// Too few 2D-3D matches for a pose.
+    FewMatches { matches: usize },
+    /// PnP found no pose.
+    NoPose { detail: String },
+    /// A pose, with too little support.
+    FewInliers { inliers: usize, min_inliers: usize },
+    /// The frames around the pose found do not confirm it.
+    Unconfirmed { disagreement_m: f64, disagreement_deg: f64 },
+    /// A well-supported pose too far from the regressed one: the repeated pictures
+    /// of a scene can make a wrong place match.
+    FarFromRegressed { shift_m: f64, turn_deg: f64 },
+    /// The network judged the frame not of the scene (its confidence's `in_scene`): a
+    /// picture that hangs in this scene and in another matches as well in both.
+    OutOfScene,
+}
+
+/// Refined or not.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "pose_source", rename_all = "snake_case")]
+pub enum Outcome {
+    Refined { position: [f64; 3], orientation: [f64; 4] },
+    Regressed(Rejection),
+}
+
+/// What the refinement did for one frame, for the answer and the logs.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Refinement {
+    #[serde(flatten)]
+    pub outcome: Outcome,
+    /// 2D-3D matches and PnP inliers of the last pass that ran.
+    pub matches: usize,
+    pub inliers: usize,
+    /// RMS reprojection error of the inliers, pixels (absent without a pose).
+    pub reprojection_error_px: Option<f64>,
+    /// The mapped frames matched in the last pass.
+    pub frames: Vec<String>,
+    /// The pose PnP found, accepted or not (for evaluation and the logs).
+    #[serde(skip)]
+    pub candidate: Option<([f64; 3], [f64; 4])>,
+    pub matching_ms: f64,
+    pub pnp_ms: f64,
+    /// The whole stage for this frame (decode, features, matching, PnP), milliseconds;
+    /// set by whoever timed it.
+    pub elapsed_ms: f64,
+}
+
+/// The acceptance policy, a pure function of the evidence. `in_scene`: the network's
+/// judgement of the frame, where the model has a scene index.
+pub fn decide(
+    params: &RefineParams,
+    inliers: usize,
+    shift_m: f64,
+    turn_deg: f64,
+    in_scene: Option<bool>,
+) -> Result<(), Rejection> {
+    if in_scene == Some(false) {
+        return Err(Rejection::OutOfScene);
+    }
+    if inliers < params.min_inliers {
+        return Err(Rejection::FewInliers { inliers, min_inliers: params.min_inliers });
+    }
+    if shift_m > params.max_shift_m || turn_deg > params.max_turn_deg {
+        return Err(Rejection::FarFromRegressed { shift_m, turn_deg });
+    }
+    Ok(())
+}
+
+/// The frames to match: `extra` (say, the descriptor's nearest training frames) first,
+/// then the nearest by pose, without repeats.
+pub fn candidate_frames(
+    map: &SceneMap,
+    position: [f64; 3],
+    orientation: [f64; 4],
+    extra: &[usize],
+    params: &RefineParams,
+) -> Vec<usize> {
+    let mut frames: Vec<usize> = extra.iter().copied().filter(|&i| i < map.frames.len()).collect();
+    for i in map.nearest_by_pose(position, orientation, params.frames_by_pose, params.max_view_angle_deg, params.deg_per_m) {
+        if !frames.contains(&i) {
+            frames.push(i);
+        }
+    }
+    frames
+}
+
+/// One pass: match against `frames`, solve.
+struct Pass {
+    frames: Vec<usize>,
+    matches: usize,
+    solved: Result<Solved, Rejection>,
+}
+
+/// Each frame's matches with the query, computed once for both passes.
+type MatchCache = Vec<(usize, Vec<(usize, usize)>)>;
+
+fn pass(
+    map: &SceneMap,
+    features: &Features,
+    k: &Intrinsics,
+    frames: Vec<usize>,
+    params: &RefineParams,
+    clock: &mut (f64, f64),
+    cache: &mut MatchCache,
+) -> Pass {
+    let started = Instant::now();
+    let mut points = Vec::new();
+    let mut pixels = Vec::new();
+    for &f in &frames {
+        let frame = &map.frames[f];
+        let at = match cache.iter().position(|(g, _)| *g == f) {
+            Some(at) => at,
+            None => {
+                let found = matching::match_descriptors(&features.descriptors, &frame.descriptors, &params.matching);
+                cache.push((f, found));
+                cache.len() - 1
+            }
+        };
+        for &(q, m) in &cache[at].1 {
+            points.push(frame.points[m]);
+            pixels.push(features.keypoints[q]);
+        }
+    }
+    clock.0 += started.elapsed().as_secs_f64() * 1e3;
+    let matches = points.len();
+    let solved = if frames.is_empty() {
+        Err(Rejection::NoNearbyFrames)
+    } else if matches < params.min_inliers.max(4) {
+        Err(Rejection::FewMatches { matches })
+    } else {
+        let started = Instant::now();
+        let solved = pnp::solve(&points, &pixels, k, &params.pnp);
+        clock.1 += started.elapsed().as_secs_f64() * 1e3;
+        solved.map_err(|e| Rejection::NoPose { detail: e.to_string() })
+    };
+    Pass { frames, matches, solved }
+}
+
+/// Refines the regressed pose (`position`, camera-to-world `orientation`) of a query
+/// with `features`, seen by camera `k`: a first pass from the frames near the
+/// regressed pose (and `extra`), a second from the frames near the first pass's pose,
+/// which confirms it and, from closer viewpoints, sharpens it. `in_scene` is the
+/// network's judgement of the frame (`None` without a scene index).
+#[allow(clippy::too_many_arguments)]
+pub fn refine(
+    map: &SceneMap,
+    features: &Features,
+    k: &Intrinsics,
+    position: [f64; 3],
+    orientation: [f64; 4],
+    extra: &[usize],
+    in_scene: Option<bool>,
+    params: &RefineParams,
+) -> Refinement {
+    let (mut clock, mut cache) = ((0.0, 0.0), MatchCache::new());
+    let frames = candidate_frames(map, position, orientation, extra, params);
+    let first = pass(map, features, k, frames, params, &mut clock, &mut cache);
+    let done = |p: &Pass, outcome: Outcome, clock: (f64, f64)| {
+        let solved = p.solved.as_ref().ok();
+        Refinement {
+            outcome,
+            matches: p.matches,
+            inliers: solved.map_or(0, |s| s.inliers.len()),
+            reprojection_error_px: solved.map(|s| s.rmse_px),
+            frames: p.frames.iter().map(|&f| map.frames[f].name.clone()).collect(),
+            candidate: solved.map(|s| (s.position, s.orientation)),
+            matching_ms: clock.0,
+            pnp_ms: clock.1,
+            elapsed_ms: clock.0 + clock.1,
+        }
+    };
+    let found = match &first.solved {
+        Err(why) => return done(&first, Outcome::Regressed(why.clone()), clock),
+        Ok(s) if s.inliers.len() < params.min_inliers => {
+            let why = Rejection::FewInliers { inliers: s.inliers.len(), min_inliers: params.min_inliers };
+            return done(&first, Outcome::Regressed(why), clock);
+        }
+        Ok(s) => s.clone(),
+    };
+    let around = map.nearest_by_pose(
+        found.position,
+        found.orientation,
+        params.frames_by_pose,
+        params.max_view_angle_deg,
+        params.deg_per_m,
+    );
+    let second = pass(map, features, k, around, params, &mut clock, &mut cache);
+    let confirmed = match &second.solved {
+        Err(why) => return done(&second, Outcome::Regressed(why.clone()), clock),
+        Ok(s) => s.clone(),
+    };
+    let disagreement_m = distance(confirmed.position, found.position);
+    let disagreement_deg = rotation::angle_deg(confirmed.orientation, found.orientation);
+    if disagreement_m > params.max_disagreement_m || disagreement_deg > params.max_disagreement_deg {
+        let why = Rejection::Unconfirmed { disagreement_m, disagreement_deg };
+        return done(&second, Outcome::Regressed(why), clock);
+    }
+    let shift_m = distance(confirmed.position, position);
+    let turn_deg = rotation::angle_deg(confirmed.orientation, orientation);
+    let outcome = match decide(params, confirmed.inliers.len(), shift_m, turn_deg, in_scene) {
+        Ok(()) => Outcome::Refined { position: confirmed.position, orientation: confirmed.orientation },
+        Err(why) => Outcome::Regressed(why),
+    };
+    done(&second, outcome, clock)
+}
+
+fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
+    (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_policy_needs_support_and_a_pose_near_the_regressed_one() {
+        let p = RefineParams::default();
+        assert_eq!(decide(&p, 200, 0.5, 10.0, None), Ok(()));
+        assert_eq!(decide(&p, 200, 0.5, 170.0, Some(true)), Ok(()), "no bound on the turn by default");
+        assert_eq!(decide(&p, 29, 0.5, 10.0, None), Err(Rejection::FewInliers { inliers: 29, min_inliers: 30 }));
+        assert_eq!(decide(&p, 200, 4.5, 10.0, None), Err(Rejection::FarFromRegressed { shift_m: 4.5, turn_deg: 10.0 }));
+        let bounded = RefineParams { max_turn_deg: 60.0, ..p };
+        assert_eq!(
+            decide(&bounded, 200, 0.5, 61.0, None),
+            Err(Rejection::FarFromRegressed { shift_m: 0.5, turn_deg: 61.0 })
+        );
+        assert_eq!(decide(&p, 900, 0.1, 1.0, Some(false)), Err(Rejection::OutOfScene));
+    }
+
+    #[test]
+    fn candidates_put_the_extra_frames_first_without_repeats() {
+        let map = crate::geometry::map::tests::small_map();
+        let ahead = [1.0, 0.0, 0.0, 0.0];
+        let params = RefineParams { frames_by_pose: 2, ..RefineParams::default() };
+        assert_eq!(candidate_frames(&map, [0.9, 0.0, 1.5], ahead, &[0, 7], &params), vec![0, 1]);
+        assert_eq!(candidate_frames(&map, [0.9, 0.0, 1.5], ahead, &[2], &params), vec![2, 1, 0]);
+    }
+}
