@@ -21,7 +21,8 @@ RUN scripts/setup.sh
 # deploy/runtime-check.sh assembles exactly this stage in a debootstrapped bookworm
 # root and serves from it as the `effloc` user (no container engine needed).
 FROM debian:bookworm-slim
-ARG MODEL=models/zoo/synthetic-room.onnx
+# The default: the trained synthetic-room model with its scene map, as setup.sh made it.
+ARG MODEL=models/effloc.onnx
 RUN apt-get update \
  && apt-get install -y --no-install-recommends libturbojpeg0 curl \
  && rm -rf /var/lib/apt/lists/* \
@@ -29,7 +30,7 @@ RUN apt-get update \
  && useradd --system --uid 10001 --gid 10001 --no-create-home effloc
 COPY --from=build /src/target/release/effloc /usr/local/bin/effloc
 COPY --from=build /src/.cache/onnxruntime/libonnxruntime.so.1.31.1 /usr/local/lib/libonnxruntime.so
-COPY ${MODEL} /models/effloc.onnx
+COPY --from=build /src/${MODEL} /models/effloc.onnx
 ENV ORT_DYLIB_PATH=/usr/local/lib/libonnxruntime.so \
     EFFLOC_MODELS=/models \
     EFFLOC_ADDR=0.0.0.0:8080 \

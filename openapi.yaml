@@ -28,9 +28,14 @@ paths:
         cropped and normalised exactly as the scene's model metadata says. The
         response names the model version that answered: while a new version of the
         scene's file is swapped in, each request runs wholly on the old or the new one.
+        When the scene's model carries a map (`effloc map attach`), the regressed pose
+        is refined against the scene's geometry (local features, PnP): `pose_source`
+        says which pose answered, `refinement` what the refinement found.
       operationId: relocalizeInScene
       parameters:
         - {$ref: "#/components/parameters/Scene"}
+        - {$ref: "#/components/parameters/Refine"}
+        - {$ref: "#/components/parameters/Intrinsics"}
       security: [{}, {apiToken: []}]
       requestBody: {$ref: "#/components/requestBodies/Image"}
       responses:
@@ -52,6 +57,9 @@ paths:
         the only scene loaded). With several scenes and no default: 404
         no_default_scene.
       operationId: relocalize
+      parameters:
+        - {$ref: "#/components/parameters/Refine"}
+        - {$ref: "#/components/parameters/Intrinsics"}
       security: [{}, {apiToken: []}]
       requestBody: {$ref: "#/components/requestBodies/Image"}
       responses:
@@ -69,6 +77,9 @@ paths:
     post:
       summary: Relocalize one camera frame in the default scene (the path fleet backends are told to call)
       operationId: relocalizePlain
+      parameters:
+        - {$ref: "#/components/parameters/Refine"}
+        - {$ref: "#/components/parameters/Intrinsics"}
       security: [{}, {apiToken: []}]
       requestBody: {$ref: "#/components/requestBodies/Image"}
       responses:
@@ -209,6 +220,19 @@ components:
       required: true
       description: "A scene: the `effloc.scene` metadata of one model file"
       schema: {type: string}
+    Refine:
+      name: refine
+      in: query
+      required: false
+      description: "Refine the pose against the scene's map: true or false; absent: the server's --refine (on by default). Scenes without a map answer the regressed pose either way."
+      schema: {type: boolean}
+    Intrinsics:
+      name: intrinsics
+      in: query
+      required: false
+      description: "The camera of the image as sent, `fx,fy,cx,cy` in pixels (pixel centres at integers); absent: the map's camera, scaled to the image's size (same aspect ratio only). Malformed or impossible values: 400 invalid_intrinsics."
+      schema: {type: string, pattern: "^[^,]+,[^,]+,[^,]+,[^,]+$"}
+      example: "525,525,319.5,239.5"
   requestBodies:
     Image:
       required: true
@@ -240,7 +264,7 @@ components:
         application/json:
           schema: {$ref: "#/components/schemas/Relocalization"}
     BadImage:
-      description: "Empty body (empty_body), not a JPEG/PNG (unsupported_image_format), undecodable or truncated image, or a JPEG of more than 100 scans (undecodable_image), malformed multipart (bad_multipart, missing_image_field)"
+      description: "Empty body (empty_body), not a JPEG/PNG (unsupported_image_format), undecodable or truncated image, or a JPEG of more than 100 scans (undecodable_image), malformed multipart (bad_multipart, missing_image_field); a malformed query parameter (invalid_parameter) or intrinsics no camera has, or of another shape than the image when refining (invalid_intrinsics)"
       content:
         application/json:
           schema: {$ref: "#/components/schemas/Error"}
@@ -313,22 +337,36 @@ components:
       type: object
       description: Milliseconds spent in each stage
       additionalProperties: false
-      required: [load_ms, decode_ms, preprocess_ms, queue_ms, inference_ms, total_ms]
+      required: [load_ms, decode_ms, preprocess_ms, queue_ms, inference_ms, refine_ms, total_ms]
       properties:
         load_ms: {type: number, minimum: 0, description: "waiting for the scene's model to load (a scene not resident, --max-resident-bytes); 0 when resident"}
         decode_ms: {type: number, minimum: 0}
         preprocess_ms: {type: number, minimum: 0, description: "resize, crop and normalisation"}
         queue_ms: {type: number, minimum: 0, description: waiting for its batch to start}
         inference_ms: {type: number, minimum: 0, description: the batch's ONNX Runtime run}
+        refine_ms: {type: number, minimum: 0, description: "geometric refinement, waiting for its place included; 0 when it did not run"}
         total_ms: {type: number, minimum: 0, description: arrival to answer}
     Relocalization:
       type: object
       additionalProperties: false
-      required: [position, orientation, log_quaternion, model, batch_size, timing]
+      required: [position, orientation, log_quaternion, pose_source, model, batch_size, timing]
       properties:
         position:
           allOf: [{$ref: "#/components/schemas/Vector3"}]
           description: Camera position [x, y, z] in metres
+        pose_source:
+          type: string
+          enum: [refined, regressed]
+          description: "refined: the pose PnP found against the scene's map; regressed: the network's (no map, the request opted out, or refinement was not accepted: see refinement.reason)"
+        regressed:
+          type: object
+          description: The network's pose, when the answer is the refined one
+          additionalProperties: false
+          required: [position, orientation]
+          properties:
+            position: {$ref: "#/components/schemas/Vector3"}
+            orientation: {$ref: "#/components/schemas/Quaternion"}
+        refinement: {$ref: "#/components/schemas/Refinement"}
         orientation: {$ref: "#/components/schemas/Quaternion"}
         log_quaternion:
           allOf: [{$ref: "#/components/schemas/Vector3"}]
@@ -337,6 +375,27 @@ components:
         batch_size: {type: integer, minimum: 1, description: images in the inference batch this one ran in}
         timing: {$ref: "#/components/schemas/Timing"}
         confidence: {$ref: "#/components/schemas/Confidence"}
+    Refinement:
+      type: object
+      description: What geometric refinement found (present when it ran)
+      additionalProperties: false
+      required: [matches, inliers, frames, elapsed_ms]
+      properties:
+        reason:
+          type: string
+          enum: [no_nearby_frames, few_matches, no_pose, few_inliers, unconfirmed, far_from_regressed, out_of_scene]
+          description: "Why the regressed pose answered (absent when the refined one did): too few matches or inliers, the frames around the pose found did not confirm it, it lay more than --refine-max-shift-m from the regressed pose, or the network judged the frame out of the scene"
+        detail:
+          type: object
+          description: "The rejection's numbers, e.g. {inliers, min_inliers}, {shift_m, turn_deg}, {disagreement_m, disagreement_deg}"
+        matches: {type: integer, minimum: 0, description: "2D-3D matches of the last pass"}
+        inliers: {type: integer, minimum: 0, description: "PnP inliers among them"}
+        reprojection_error_px: {type: number, minimum: 0, description: "RMS reprojection error of the inliers"}
+        frames:
+          type: array
+          items: {type: string}
+          description: The mapped training frames matched in the last pass
+        elapsed_ms: {type: number, minimum: 0, description: "decoding, features, matching and PnP"}
     Confidence:
       type: object
       description: |

@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Sets up everything effloc needs on a fresh Debian machine, idempotently:
 #   system packages (libjpeg-turbo's TurboJPEG library, pkg-config; with --test also
-#   promtool), ONNX Runtime's shared library (.cache/onnxruntime), the default model
-#   (models/effloc.onnx: a copy of the trained synthetic-room model in models/zoo/
-#   unless you put your own there) and the release binary.
+#   promtool), ONNX Runtime's shared library (.cache/onnxruntime), the release binary
+#   and the default model (models/effloc.onnx: the trained synthetic-room model in
+#   models/zoo/ with its scene map, unless you put your own there).
 #   --python: also the Python venv for models/ (.venv: PyTorch, ~3 GB the first time),
 #             needed to train, evaluate and export, not to serve.
 #   --test:   --python, and what the tests check with: promtool and Prometheus,
@@ -74,12 +74,6 @@ fi
 if [ -x "$VENV/bin/python" ]; then PYTHON="$VENV/bin/python"; else PYTHON=python3; fi
 PYTHON="$PYTHON" scripts/fetch-onnxruntime.sh
 
-# --- default model: no PyTorch needed to serve ----------------------------------
-DEFAULT_MODEL=models/zoo/synthetic-room.onnx
-if [ ! -f models/effloc.onnx ]; then
-  log "default model: $DEFAULT_MODEL (EffLoc trained on the synthetic room, models/RESULTS.md); put your own export at models/effloc.onnx"
-  cp "$DEFAULT_MODEL" models/effloc.onnx
-fi
 
 # --- for the tests: a seeded random full-size export whose every layer matters ----
 if [ "$WITH_TEST" = 1 ] && [ ! -f .cache/test-models/effloc-random.safetensors ]; then
@@ -97,3 +91,22 @@ fi
 # --- the binary ------------------------------------------------------------------
 log "building effloc (release)"
 cargo build --release --locked --quiet
+
+# --- default model: no PyTorch needed to serve ----------------------------------
+# The trained synthetic-room model with its scene map (the training frames' features
+# and 3D points), one file: its poses are refined against the room's geometry.
+DEFAULT_MODEL=models/zoo/synthetic-room.onnx
+DEFAULT_MAP=models/zoo/synthetic-room.effmap
+if [ ! -f models/effloc.onnx ]; then
+  log "default model: $DEFAULT_MODEL with its map $DEFAULT_MAP (EffLoc trained on the synthetic room, models/RESULTS.md); put your own export at models/effloc.onnx"
+  target/release/effloc map attach --model "$DEFAULT_MODEL" --map "$DEFAULT_MAP" --out models/effloc.onnx
+fi
+
+# --- for the tests: held-out frames of the shipped room, with depth ------------------
+# A few frames of one of its test walks (walk 5 of seed 0, sampled at 12 points): what
+# the refinement tests send to the default model and its map.
+if [ "$WITH_TEST" = 1 ] && [ ! -f .cache/test-room/TestSplit.txt ]; then
+  log "rendering held-out frames of the synthetic room for the refinement tests (.cache/test-room)"
+  (cd models && "$VENV/bin/python" -m effloc.synth --out ../.cache/test-room --seed 0 --train-frames 4 --train-walks 4 \
+      --test-frames 12 --test-walks 1 --no-progress)
+fi

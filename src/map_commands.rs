@@ -235,8 +235,7 @@ fn summarise(rows: &[Row], out_of_scene: bool) -> serde_json::Value {
     let mut reasons = std::collections::BTreeMap::<String, usize>::new();
     for r in rows {
         if let Outcome::Regressed(why) = &r.refinement.outcome {
-            let key = serde_json::to_value(why).ok().and_then(|v| v["reason"].as_str().map(String::from));
-            *reasons.entry(key.unwrap_or_default()).or_default() += 1;
+            *reasons.entry(why.label().to_string()).or_default() += 1;
         }
     }
     let times: Vec<f64> = rows.iter().map(|r| r.refinement.elapsed_ms).collect();
@@ -329,10 +328,7 @@ fn write_csv(path: &Path, rows: &[Row]) -> anyhow::Result<()> {
         let a = r.answered();
         let (source, reason) = match &r.refinement.outcome {
             Outcome::Refined { .. } => ("refined", String::new()),
-            Outcome::Regressed(why) => (
-                "regressed",
-                serde_json::to_value(why).ok().and_then(|v| v["reason"].as_str().map(String::from)).unwrap_or_default(),
-            ),
+            Outcome::Regressed(why) => ("regressed", why.label().to_string()),
         };
         let (em, ed) = errors(r.truth, a);
         let (rm, rd) = errors(r.truth, r.regressed);

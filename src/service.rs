@@ -520,17 +520,8 @@ impl Relocalizer {
 
 /// The `outcome` label of the refinement metrics: `refined`, or why the regressed pose was kept.
 fn outcome_label(r: &Refinement) -> &'static str {
-    use crate::geometry::Rejection;
     match &r.outcome {
         Outcome::Refined { .. } => "refined",
-        Outcome::Regressed(why) => match why {
-            Rejection::NoNearbyFrames => "no_nearby_frames",
-            Rejection::FewMatches { .. } => "few_matches",
-            Rejection::NoPose { .. } => "no_pose",
-            Rejection::FewInliers { .. } => "few_inliers",
-            Rejection::Unconfirmed { .. } => "unconfirmed",
-            Rejection::FarFromRegressed { .. } => "far_from_regressed",
-            Rejection::OutOfScene => "out_of_scene",
-        },
+        Outcome::Regressed(why) => why.label(),
     }
 }

@@ -249,10 +249,7 @@ fn to_response(frame_id: String, r: &Relocalization) -> pb::RelocalizeResponse {
 fn refinement(r: &Refinement) -> pb::Refinement {
     let reason = match &r.outcome {
         Outcome::Refined { .. } => String::new(),
-        Outcome::Regressed(why) => serde_json::to_value(why)
-            .ok()
-            .and_then(|v| v["reason"].as_str().map(String::from))
-            .unwrap_or_default(),
+        Outcome::Regressed(why) => why.label().to_string(),
     };
     pb::Refinement {
         reason,

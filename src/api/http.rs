@@ -177,11 +177,14 @@ struct RegressedPose {
     orientation: Quaternion,
 }
 
-/// The refinement's evidence; `reason` says why the regressed pose was kept.
+/// The refinement's evidence; `reason` (and its numbers, `detail`) say why the
+/// regressed pose was kept.
 #[derive(Serialize)]
 struct RefinementBody<'a> {
     #[serde(skip_serializing_if = "Option::is_none")]
-    reason: Option<serde_json::Value>,
+    reason: Option<&'static str>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    detail: Option<serde_json::Value>,
     matches: usize,
     inliers: usize,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -192,12 +195,21 @@ struct RefinementBody<'a> {
 
 impl<'a> From<&'a Refinement> for RefinementBody<'a> {
     fn from(r: &'a Refinement) -> RefinementBody<'a> {
-        let reason = match &r.outcome {
-            Outcome::Refined { .. } => None,
-            Outcome::Regressed(why) => serde_json::to_value(why).ok(),
+        let (reason, detail) = match &r.outcome {
+            Outcome::Refined { .. } => (None, None),
+            Outcome::Regressed(why) => {
+                // The rejection's own numbers (inliers, shift, ...), without its tag.
+                let mut detail = serde_json::to_value(why).unwrap_or_default();
+                if let Some(map) = detail.as_object_mut() {
+                    map.remove("reason");
+                }
+                let detail = detail.as_object().is_some_and(|m| !m.is_empty()).then_some(detail);
+                (Some(why.label()), detail)
+            }
         };
         RefinementBody {
             reason,
+            detail,
             matches: r.matches,
             inliers: r.inliers,
             reprojection_error_px: r.reprojection_error_px,

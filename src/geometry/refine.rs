@@ -80,6 +80,21 @@ pub enum Rejection {
     OutOfScene,
 }
 
+impl Rejection {
+    /// Its machine-readable name, as the answers and the metrics spell it.
+    pub fn label(&self) -> &'static str {
+        match self {
+            Rejection::NoNearbyFrames => "no_nearby_frames",
+            Rejection::FewMatches { .. } => "few_matches",
+            Rejection::NoPose { .. } => "no_pose",
+            Rejection::FewInliers { .. } => "few_inliers",
+            Rejection::Unconfirmed { .. } => "unconfirmed",
+            Rejection::FarFromRegressed { .. } => "far_from_regressed",
+            Rejection::OutOfScene => "out_of_scene",
+        }
+    }
+}
+
 /// Refined or not.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(tag = "pose_source", rename_all = "snake_case")]

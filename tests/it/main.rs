@@ -14,4 +14,5 @@ mod grpc_api;
 mod http_api;
 mod images;
 mod memory;
+mod refinement;
 mod scenes;

@@ -1,0 +1,233 @@
+//! Geometric refinement against a real `effloc serve`: the shipped model with its map
+//! (models/zoo: `effloc map attach` makes the one file served) and held-out frames of
+//! the shipped room with their true poses (.cache/test-room, rendered by
+//! `scripts/setup.sh --test`). Refined poses land within centimetres; HTTP, gRPC and
+//! `effloc map evaluate` answer the same poses; a request can opt out or bring its own
+//! camera, and a malformed camera is a 400; a model without a map answers as before;
+//! a corrupt map stops the model from loading with the reason.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use crate::common;
+
+use common::{openapi_validator, scratch_dir, Server};
+use effloc::api::grpc::pb::relocalizer_client::RelocalizerClient;
+use effloc::api::grpc::pb::{Intrinsics, RefineMode, RelocalizeRequest};
+use serde_json::Value;
+use tonic::Code;
+
+fn root() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// The held-out frames (test walk 5 of the shipped room) and their true poses.
+fn frames() -> Vec<(PathBuf, [f64; 3], [f64; 4])> {
+    let folder = root().join(".cache/test-room");
+    let views = effloc::geometry::sevenscenes::read_split(&folder, "test")
+        .unwrap_or_else(|e| panic!("{e}: run scripts/setup.sh --test, which renders them"));
+    views.into_iter().map(|v| (v.colour, v.position, v.orientation)).collect()
+}
+
+/// The shipped model with its shipped map, attached once by the command users run.
+fn mapped_model() -> &'static Path {
+    static MODEL: OnceLock<PathBuf> = OnceLock::new();
+    MODEL.get_or_init(|| {
+        let out = scratch_dir("refinement-model").join("room.onnx");
+        let status = std::process::Command::new(common::binary())
+            .args(["map", "attach", "--model", "models/zoo/synthetic-room.onnx"])
+            .args(["--map", "models/zoo/synthetic-room.effmap", "--out"])
+            .arg(&out)
+            .current_dir(root())
+            .status()
+            .expect("run effloc map attach");
+        assert!(status.success(), "effloc map attach failed");
+        out
+    })
+}
+
+fn serve(model: &Path, extra: &[&str]) -> Server {
+    let mut args: Vec<String> = vec!["--model".into(), model.display().to_string()];
+    args.extend(extra.iter().map(|s| s.to_string()));
+    Server::start_with(&args)
+}
+
+async fn post(server: &Server, image: &Path, query: &str) -> (u16, Value) {
+    let response = reqwest::Client::new()
+        .post(server.url(&format!("/v1/relocalize{query}")))
+        .header("content-type", "image/png")
+        .body(std::fs::read(image).unwrap())
+        .send()
+        .await
+        .expect("request sent");
+    (response.status().as_u16(), response.json().await.expect("JSON answer"))
+}
+
+fn position(v: &Value) -> [f64; 3] {
+    std::array::from_fn(|i| v[i].as_f64().expect("a number"))
+}
+
+fn quaternion(v: &Value) -> [f64; 4] {
+    ["w", "x", "y", "z"].map(|k| v[k].as_f64().expect("a number"))
+}
+
+fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
+    (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt()
+}
+
+fn angle_deg(a: [f64; 4], b: [f64; 4]) -> f64 {
+    effloc::geometry::rotation::angle_deg(a, b)
+}
+
+#[tokio::test]
+async fn refined_poses_are_within_centimetres_and_http_grpc_and_evaluation_agree() {
+    let server = serve(mapped_model(), &[]);
+    server.wait_ready().await;
+    let schema = openapi_validator("Relocalization");
+    let mut grpc = RelocalizerClient::connect(format!("http://{}", server.grpc)).await.unwrap();
+    let mut refined = 0;
+    let mut answers = Vec::new();
+    let mut errors = Vec::new();
+    for (image, truth_p, truth_q) in frames() {
+        let (status, answer) = post(&server, &image, "").await;
+        assert_eq!(status, 200, "{answer}");
+        assert!(schema.is_valid(&answer), "{answer}");
+        let (p, q) = (position(&answer["position"]), quaternion(&answer["orientation"]));
+        let refinement = &answer["refinement"];
+        assert!(refinement["frames"].as_array().is_some_and(|f| !f.is_empty()), "{answer}");
+        if answer["pose_source"] == "refined" {
+            refined += 1;
+            assert!(refinement.get("reason").is_none(), "{answer}");
+            // Most land within a centimetre; a frame that sees little texture, within a few.
+            assert!(distance(p, truth_p) < 0.10 && angle_deg(q, truth_q) < 2.0, "{}: {answer}", image.display());
+            errors.push(distance(p, truth_p));
+            assert!(refinement["inliers"].as_u64().unwrap() >= 30, "{answer}");
+            // The network's pose is metre-level, and said apart.
+            let regressed = position(&answer["regressed"]["position"]);
+            assert!(distance(regressed, truth_p) > 0.1, "{answer}");
+            assert!(answer["timing"]["refine_ms"].as_f64().unwrap() > 0.0);
+        } else {
+            assert_eq!(answer["pose_source"], "regressed");
+            assert!(refinement["reason"].is_string() && answer.get("regressed").is_none(), "{answer}");
+        }
+        // gRPC: the same pose, the same source.
+        let request = RelocalizeRequest { image: std::fs::read(&image).unwrap(), ..Default::default() };
+        let g = grpc.relocalize(request).await.unwrap().into_inner();
+        let gp = g.position.unwrap();
+        assert!(distance([gp.x, gp.y, gp.z], p) < 1e-9, "{}: gRPC {gp:?}, HTTP {p:?}", image.display());
+        assert_eq!(g.pose_source, answer["pose_source"].as_str().unwrap());
+        let gr = g.refinement.expect("gRPC says what refinement did");
+        assert_eq!(u64::from(gr.inliers), refinement["inliers"].as_u64().unwrap());
+        assert_eq!(gr.reason, refinement["reason"].as_str().unwrap_or(""));
+        answers.push((image, p));
+    }
+    // 11 of these 12 refine (the last sees too little texture): a regression shows here.
+    assert!(refined >= 9, "{refined} of 12 refined");
+    errors.sort_by(f64::total_cmp);
+    assert!(errors[errors.len() / 2] < 0.01, "median refined error {} m", errors[errors.len() / 2]);
+    // The evaluation command runs the same pipeline and answers the same poses.
+    let csv = scratch_dir("refinement-evaluate").join("rows.csv");
+    let out = std::process::Command::new(common::binary())
+        .args(["map", "evaluate", "--model"])
+        .arg(mapped_model())
+        .args(["--data", ".cache/test-room", "--csv"])
+        .arg(&csv)
+        .current_dir(root())
+        .output()
+        .expect("run effloc map evaluate");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report = String::from_utf8_lossy(&out.stdout);
+    assert!(report.contains(&format!("refined {refined} of 12")), "{report}");
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    for (line, (image, p)) in text.lines().skip(1).zip(&answers) {
+        let cells: Vec<&str> = line.split(',').collect();
+        assert!(image.ends_with(cells[col("name")]), "{} vs {}", image.display(), cells[0]);
+        let evaluated = ["ans_tx", "ans_ty", "ans_tz"].map(|c| cells[col(c)].parse::<f64>().unwrap());
+        // The CSV keeps 6 decimals.
+        assert!(distance(evaluated, *p) < 2e-6, "{}: evaluate {evaluated:?}, served {p:?}", image.display());
+    }
+    let metrics = reqwest::get(server.url("/metrics")).await.unwrap().text().await.unwrap();
+    let counted = common::metric(&metrics, r#"effloc_refinements_total{outcome="refined",scene="synthetic-room"}"#);
+    // HTTP and gRPC each refined them.
+    assert_eq!(counted, Some(2.0 * refined as f64), "{metrics}");
+}
+
+#[tokio::test]
+async fn a_request_opts_out_or_brings_its_camera_and_a_malformed_camera_is_400() {
+    let server = serve(mapped_model(), &[]);
+    server.wait_ready().await;
+    let (image, truth, _) = frames().into_iter().next().unwrap();
+    let (_, refined) = post(&server, &image, "").await;
+    assert_eq!(refined["pose_source"], "refined", "{refined}");
+    let (status, plain) = post(&server, &image, "?refine=false").await;
+    assert_eq!(status, 200);
+    assert_eq!(plain["pose_source"], "regressed");
+    assert!(plain.get("refinement").is_none() && plain.get("regressed").is_none(), "{plain}");
+    assert_eq!(plain["timing"]["refine_ms"], 0.0);
+    assert_eq!(position(&plain["position"]), position(&refined["regressed"]["position"]));
+    // The room's own camera, given explicitly (commas encoded, as clients send them).
+    let (status, own) = post(&server, &image, "?intrinsics=525%2C525%2C319.5%2C239.5&refine=true").await;
+    assert_eq!((status, own["pose_source"].as_str()), (200, Some("refined")), "{own}");
+    assert!(distance(position(&own["position"]), truth) < 0.05);
+    for (query, code) in [
+        ("?intrinsics=525,525,319.5", "invalid_intrinsics"),
+        ("?intrinsics=525,0,319.5,239.5", "invalid_intrinsics"),
+        // A principal point outside this 640 x 480 image: known once it is decoded.
+        ("?intrinsics=525,525,900,239.5", "invalid_intrinsics"),
+        ("?refine=maybe", "invalid_parameter"),
+    ] {
+        let (status, error) = post(&server, &image, query).await;
+        assert_eq!((status, error["error"]["code"].as_str()), (400, Some(code)), "{query}: {error}");
+    }
+    let mut grpc = RelocalizerClient::connect(format!("http://{}", server.grpc)).await.unwrap();
+    let bytes = std::fs::read(&image).unwrap();
+    let bad = RelocalizeRequest {
+        image: bytes.clone(),
+        intrinsics: Some(Intrinsics { fx: -1.0, fy: 525.0, cx: 319.5, cy: 239.5 }),
+        ..Default::default()
+    };
+    let status = grpc.relocalize(bad).await.unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument);
+    assert!(status.message().starts_with("invalid_intrinsics"), "{}", status.message());
+    let off = RelocalizeRequest { image: bytes, refine: RefineMode::RefineOff.into(), ..Default::default() };
+    let answer = grpc.relocalize(off).await.unwrap().into_inner();
+    assert_eq!(answer.pose_source, "regressed");
+    assert!(answer.refinement.is_none());
+}
+
+#[tokio::test]
+async fn a_model_without_a_map_answers_as_before() {
+    let server = serve(&root().join("models/zoo/synthetic-room.onnx"), &["--refine", "on"]);
+    server.wait_ready().await;
+    let (image, _, _) = frames().into_iter().next().unwrap();
+    let (status, answer) = post(&server, &image, "?refine=true").await;
+    assert_eq!(status, 200);
+    assert!(openapi_validator("Relocalization").is_valid(&answer), "{answer}");
+    assert_eq!(answer["pose_source"], "regressed");
+    assert!(answer.get("refinement").is_none() && answer.get("regressed").is_none(), "{answer}");
+    assert!(answer["confidence"].is_object());
+}
+
+#[test]
+fn a_corrupt_map_stops_the_model_from_loading_with_the_reason() {
+    let dir = scratch_dir("refinement-corrupt");
+    let model = std::fs::read(root().join("models/zoo/synthetic-room.onnx")).unwrap();
+    let mut map = std::fs::read(root().join("models/zoo/synthetic-room.effmap")).unwrap();
+    let middle = map.len() / 2;
+    map[middle] ^= 0x40;
+    use base64::Engine as _;
+    let value = base64::engine::general_purpose::STANDARD.encode(&map);
+    let corrupt = dir.join("corrupt.onnx");
+    std::fs::write(&corrupt, effloc::onnx_metadata::with_entry(&model, "effloc.map", &value).unwrap()).unwrap();
+    let out = std::process::Command::new(common::binary())
+        .args(["serve", "--addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0", "--model"])
+        .arg(&corrupt)
+        .output()
+        .expect("run effloc");
+    assert!(!out.status.success(), "a model with a corrupt map served");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let last = stderr.lines().last().unwrap_or_default();
+    assert!(last.contains("corrupt.onnx") && last.contains("scene map: corrupt"), "{stderr}");
+}
