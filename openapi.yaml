@@ -230,7 +230,7 @@ components:
       name: intrinsics
       in: query
       required: false
-      description: "The camera of the image as sent, `fx,fy,cx,cy` in pixels (pixel centres at integers); absent: the map's camera, scaled to the image's size (same aspect ratio only). Malformed or impossible values: 400 invalid_intrinsics."
+      description: "The camera of the image as sent, `fx,fy,cx,cy` in pixels (pixel centres at integers); absent: the map's camera, scaled to the image's size (same aspect ratio only). Malformed or impossible values: 400 invalid_intrinsics; an image of another aspect ratio without them is answered with the regressed pose (refinement.reason unknown_camera)."
       schema: {type: string, pattern: "^[^,]+,[^,]+,[^,]+,[^,]+$"}
       example: "525,525,319.5,239.5"
   requestBodies:
@@ -264,7 +264,7 @@ components:
         application/json:
           schema: {$ref: "#/components/schemas/Relocalization"}
     BadImage:
-      description: "Empty body (empty_body), not a JPEG/PNG (unsupported_image_format), undecodable or truncated image, or a JPEG of more than 100 scans (undecodable_image), malformed multipart (bad_multipart, missing_image_field); a malformed query parameter (invalid_parameter) or intrinsics no camera has, or of another shape than the image when refining (invalid_intrinsics)"
+      description: "Empty body (empty_body), not a JPEG/PNG (unsupported_image_format), undecodable or truncated image, or a JPEG of more than 100 scans (undecodable_image), malformed multipart (bad_multipart, missing_image_field); a malformed query parameter (invalid_parameter) or intrinsics no camera has (invalid_intrinsics)"
       content:
         application/json:
           schema: {$ref: "#/components/schemas/Error"}
@@ -383,8 +383,8 @@ components:
       properties:
         reason:
           type: string
-          enum: [no_nearby_frames, few_matches, no_pose, few_inliers, unconfirmed, far_from_regressed, out_of_scene]
-          description: "Why the regressed pose answered (absent when the refined one did): too few matches or inliers, the frames around the pose found did not confirm it, it lay more than --refine-max-shift-m from the regressed pose, or the network judged the frame out of the scene"
+          enum: [no_nearby_frames, few_matches, no_pose, few_inliers, unconfirmed, far_from_regressed, out_of_scene, unknown_camera]
+          description: "Why the regressed pose answered (absent when the refined one did): too few matches or inliers, the frames around the pose found did not confirm it, it lay more than --refine-max-shift-m from the regressed pose, the network judged the frame out of the scene, or the image has another shape than the map's camera and the request gave no intrinsics"
         detail:
           type: object
           description: "The rejection's numbers, e.g. {inliers, min_inliers}, {shift_m, turn_deg}, {disagreement_m, disagreement_deg}"

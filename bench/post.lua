@@ -1,10 +1,11 @@
--- wrk script: POST the JPEG named by $WRK_BODY, then print one JSON line of results.
+-- wrk script: POST the image named by $WRK_BODY ($WRK_TYPE, default image/jpeg), then
+-- print one JSON line of results.
 -- With $WRK_PATHS (comma-separated), each connection takes those paths in turn.
 local f = assert(io.open(os.getenv("WRK_BODY"), "rb"))
 wrk.method = "POST"
 wrk.body = f:read("*a")
 f:close()
-wrk.headers["Content-Type"] = "image/jpeg"
+wrk.headers["Content-Type"] = os.getenv("WRK_TYPE") or "image/jpeg"
 
 local paths = {}
 for path in string.gmatch(os.getenv("WRK_PATHS") or "", "[^,]+") do

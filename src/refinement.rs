@@ -14,7 +14,7 @@ use tokio::sync::Semaphore;
 
 use crate::geometry::features;
 use crate::geometry::refine::{self, Refinement};
-use crate::geometry::{GreyImage, Intrinsics, IntrinsicsError, RefineParams, SceneMap};
+use crate::geometry::{GreyImage, Intrinsics, IntrinsicsError, RefineParams, Rejection, SceneMap};
 use crate::image::decode::{decode_rgb, ImageLimits, JpegScaling};
 use crate::pose::Pose;
 
@@ -52,11 +52,6 @@ impl RefineRequest {
 pub enum RefineError {
     #[error("{0}")]
     Intrinsics(#[from] IntrinsicsError),
-    #[error(
-        "the image is {width}x{height} but the scene's camera is {map_width}x{map_height} (another aspect ratio): \
-         send the image's own intrinsics (fx,fy,cx,cy)"
-    )]
-    OtherCamera { width: u32, height: u32, map_width: u32, map_height: u32 },
     #[error("refinement failed: {0}")]
     Failed(String),
 }
@@ -103,6 +98,10 @@ impl RefineStage {
         extra: Vec<usize>,
         in_scene: Option<bool>,
     ) -> Result<Refinement, RefineError> {
+        if in_scene == Some(false) {
+            // Refused whatever the geometry says: no place taken, no work done.
+            return Ok(Refinement::kept(Rejection::OutOfScene));
+        }
         let place = self.places.clone().acquire_owned().await.map_err(|e| RefineError::Failed(e.to_string()))?;
         let (pool, params, limits) = (self.pool.clone(), self.params, self.limits);
         // A dropped JoinHandle does not stop the task: the place goes with it, so no
@@ -116,25 +115,27 @@ impl RefineStage {
     }
 }
 
-/// The camera of an image of `width` x `height`: the request's, or the map's scaled
-/// to it (same aspect ratio only).
-fn camera(map: &SceneMap, request: &RefineRequest, width: u32, height: u32) -> Result<Intrinsics, RefineError> {
+/// The camera of an image of `width` x `height`: the request's (an error if it cannot
+/// be this image's), or the map's scaled to it; `None` for another aspect ratio.
+fn camera(
+    map: &SceneMap,
+    request: &RefineRequest,
+    width: u32,
+    height: u32,
+) -> Result<Option<Intrinsics>, RefineError> {
     if let Some([fx, fy, cx, cy]) = request.intrinsics {
         let k = Intrinsics { width, height, fx, fy, cx, cy };
         k.validate()?;
-        return Ok(k);
+        return Ok(Some(k));
     }
     let m = &map.intrinsics;
     if (m.width, m.height) == (width, height) {
-        return Ok(*m);
+        return Ok(Some(*m));
     }
     // Same aspect ratio to within a pixel of the longer side: the same camera resized.
     let same_shape = (u64::from(width) * u64::from(m.height)).abs_diff(u64::from(height) * u64::from(m.width))
         <= u64::from(m.width.max(m.height));
-    if !same_shape {
-        return Err(RefineError::OtherCamera { width, height, map_width: m.width, map_height: m.height });
-    }
-    Ok(m.scaled_to(width, height))
+    Ok(same_shape.then(|| m.scaled_to(width, height)))
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -149,15 +150,17 @@ fn refine_frame(
     limits: &ImageLimits,
 ) -> Result<Refinement, RefineError> {
     let started = Instant::now();
+    let o = prior.orientation;
     // The regressed path decoded this image already (and its bytes are still reserved):
     // it is readable and within the limits.
     let rgb = decode_rgb(image, limits, JpegScaling::Exact).map_err(|e| RefineError::Failed(e.to_string()))?;
     let (width, height) = (rgb.width as u32, rgb.height as u32);
-    let k = camera(map, request, width, height)?;
+    let Some(k) = camera(map, request, width, height)? else {
+        return Ok(Refinement::kept(Rejection::UnknownCamera { width, height }));
+    };
     let grey = GreyImage::from_rgb(width, height, &rgb.pixels);
     drop(rgb);
     let found = features::extract(&grey, &map.features).map_err(|e| RefineError::Failed(e.to_string()))?;
-    let o = prior.orientation;
     let mut refinement = refine::refine(map, &found, &k, prior.position, [o.w, o.x, o.y, o.z], extra, in_scene, params);
     refinement.elapsed_ms = started.elapsed().as_secs_f64() * 1e3;
     Ok(refinement)
@@ -172,13 +175,12 @@ mod tests {
     fn the_camera_is_the_request_s_or_the_map_s_resized_never_another_shape() {
         let map = small_map();
         let none = RefineRequest::default();
-        assert_eq!(camera(&map, &none, 640, 480).unwrap(), map.intrinsics);
-        let half = camera(&map, &none, 320, 240).unwrap();
+        assert_eq!(camera(&map, &none, 640, 480).unwrap(), Some(map.intrinsics));
+        let half = camera(&map, &none, 320, 240).unwrap().unwrap();
         assert_eq!((half.fx, half.cx), (262.5, 159.5));
-        let error = camera(&map, &none, 640, 640).unwrap_err().to_string();
-        assert!(error.contains("another aspect ratio"), "{error}");
+        assert_eq!(camera(&map, &none, 640, 640).unwrap(), None, "another shape: camera unknown");
         let own = RefineRequest { intrinsics: Some([500.0, 500.0, 320.0, 320.0]), ..none };
-        assert_eq!(camera(&map, &own, 640, 640).unwrap().fx, 500.0);
+        assert_eq!(camera(&map, &own, 640, 640).unwrap().unwrap().fx, 500.0);
         let outside = RefineRequest { intrinsics: Some([500.0, 500.0, 900.0, 320.0]), ..none };
         assert!(camera(&map, &outside, 640, 640).unwrap_err().to_string().contains("cx = 900"));
     }

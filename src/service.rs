@@ -463,9 +463,7 @@ impl Relocalizer {
                     tracing::warn!(%cause, %scene, "refinement failed; answering the regressed pose");
                     self.metrics.observe_refinement(scene, "failed", started.elapsed());
                 }
-                Err(e @ (RefineError::Intrinsics(_) | RefineError::OtherCamera { .. })) => {
-                    return Err(ServiceError::Intrinsics(e.to_string().trim_start_matches("intrinsics: ").to_string()))
-                }
+                Err(RefineError::Intrinsics(e)) => return Err(e.into()),
             }
         }
         Ok(Relocalization {

@@ -219,6 +219,12 @@ pub fn wrk(addr: &str, concurrency: usize, seconds: u64) -> Run {
 
 /// wrk over `paths`, each connection taking them in turn (bench/post.lua).
 pub fn wrk_paths(addr: &str, concurrency: usize, seconds: u64, paths: &[&str]) -> Run {
+    wrk_body(addr, concurrency, seconds, paths, FRAME)
+}
+
+/// wrk over `paths` POSTing `body` (a JPEG, or a PNG by its name).
+pub fn wrk_body(addr: &str, concurrency: usize, seconds: u64, paths: &[&str], body: &str) -> Run {
+    let kind = if body.ends_with(".png") { "image/png" } else { "image/jpeg" };
     let out = Command::new("wrk")
         .args([
             "-t",
@@ -231,7 +237,8 @@ pub fn wrk_paths(addr: &str, concurrency: usize, seconds: u64, paths: &[&str]) -
             "10s",
         ])
         .args(["-s", "bench/post.lua", &format!("http://{addr}{}", paths[0])])
-        .env("WRK_BODY", FRAME)
+        .env("WRK_BODY", body)
+        .env("WRK_TYPE", kind)
         .env("WRK_PATHS", paths.join(","))
         .output()
         .expect("wrk (apt-get install wrk; scripts/bench.sh does)");

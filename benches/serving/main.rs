@@ -14,6 +14,7 @@ mod common;
 mod confidence;
 mod memory;
 mod overload;
+mod refinement;
 mod scenes;
 
 use std::path::{Path, PathBuf};
@@ -55,6 +56,10 @@ pub struct Options {
     /// Only the cost of the confidence: the default model with and without its scene index.
     #[arg(long)]
     pub confidence_only: bool,
+    /// Only the cost of geometric refinement: the default model (with its map) with
+    /// refinement on and off, and with its map stripped.
+    #[arg(long)]
+    pub refinement_only: bool,
     /// Another build's binary to compare the scenes and loads measurements with.
     #[arg(long)]
     pub baseline: Option<PathBuf>,
@@ -69,7 +74,14 @@ fn main() {
     std::env::set_current_dir(root).unwrap();
     let effloc = root.join("target/release/effloc");
     assert!(effloc.is_file(), "build first: cargo build --release (scripts/bench.sh does)");
-    if o.cheaper_only || o.scenes_only || o.overload_only || o.confidence_only || o.loads_only || o.memory_only {
+    if o.cheaper_only
+        || o.scenes_only
+        || o.overload_only
+        || o.confidence_only
+        || o.loads_only
+        || o.memory_only
+        || o.refinement_only
+    {
         let md = if o.loads_only {
             scenes::loads(&effloc, o.baseline.as_deref(), &o)
         } else if o.memory_only {
@@ -78,6 +90,8 @@ fn main() {
             cheaper::cheaper_poses(&effloc, &o)
         } else if o.confidence_only {
             confidence::confidence(&effloc, &o)
+        } else if o.refinement_only {
+            refinement::refinement(&effloc, &o)
         } else if o.scenes_only {
             scenes::scenes(&effloc, o.baseline.as_deref(), &o)
         } else {
@@ -100,7 +114,8 @@ fn main() {
     let ceiling_md = report.markdown();
 
     eprintln!("[bench] starting effloc and the Python peer");
-    let server = start_effloc(&effloc, &["--jpeg-decoding", "exact"]);
+    // The regressed path, as the Python peer serves it (refinement has its own section).
+    let server = start_effloc(&effloc, &["--jpeg-decoding", "exact", "--refine", "off"]);
     let peer = start_peer("models/effloc.onnx");
     wait_for(&server.addr, "/readyz", "effloc");
 
@@ -149,7 +164,7 @@ fn main() {
     drop(server);
 
     // The opt-in DCT-scaled decoding, served the same way at c=16.
-    let scaled_server = start_effloc(&effloc, &["--jpeg-decoding", "dct-scaled"]);
+    let scaled_server = start_effloc(&effloc, &["--jpeg-decoding", "dct-scaled", "--refine", "off"]);
     wait_for(&scaled_server.addr, "/readyz", "effloc --jpeg-decoding dct-scaled");
     let mut scaled_runs = Vec::new();
     let mut peer_c16 = Vec::new();

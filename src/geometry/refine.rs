@@ -78,6 +78,9 @@ pub enum Rejection {
     /// The network judged the frame not of the scene (its confidence's `in_scene`): a
     /// picture that hangs in this scene and in another matches as well in both.
     OutOfScene,
+    /// The image has another shape than the map's camera and the request gave no
+    /// intrinsics of its own: its camera is unknown.
+    UnknownCamera { width: u32, height: u32 },
 }
 
 impl Rejection {
@@ -91,6 +94,7 @@ impl Rejection {
             Rejection::Unconfirmed { .. } => "unconfirmed",
             Rejection::FarFromRegressed { .. } => "far_from_regressed",
             Rejection::OutOfScene => "out_of_scene",
+            Rejection::UnknownCamera { .. } => "unknown_camera",
         }
     }
 }
@@ -123,6 +127,23 @@ pub struct Refinement {
     /// The whole stage for this frame (decode, features, matching, PnP), milliseconds;
     /// set by whoever timed it.
     pub elapsed_ms: f64,
+}
+
+impl Refinement {
+    /// The regressed pose kept before any matching (nothing was spent on it).
+    pub fn kept(why: Rejection) -> Refinement {
+        Refinement {
+            outcome: Outcome::Regressed(why),
+            matches: 0,
+            inliers: 0,
+            reprojection_error_px: None,
+            frames: Vec::new(),
+            candidate: None,
+            matching_ms: 0.0,
+            pnp_ms: 0.0,
+            elapsed_ms: 0.0,
+        }
+    }
 }
 
 /// The acceptance policy, a pure function of the evidence. `in_scene`: the network's
@@ -232,6 +253,10 @@ pub fn refine(
     in_scene: Option<bool>,
     params: &RefineParams,
 ) -> Refinement {
+    if in_scene == Some(false) {
+        // Refused whatever the geometry says (`decide`): spend nothing on it.
+        return Refinement::kept(Rejection::OutOfScene);
+    }
     let (mut clock, mut cache) = ((0.0, 0.0), MatchCache::new());
     let frames = candidate_frames(map, position, orientation, extra, params);
     let first = pass(map, features, k, frames, params, &mut clock, &mut cache);

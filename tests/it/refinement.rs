@@ -53,10 +53,14 @@ fn serve(model: &Path, extra: &[&str]) -> Server {
 }
 
 async fn post(server: &Server, image: &Path, query: &str) -> (u16, Value) {
+    post_bytes(server, std::fs::read(image).unwrap(), query).await
+}
+
+async fn post_bytes(server: &Server, png: Vec<u8>, query: &str) -> (u16, Value) {
     let response = reqwest::Client::new()
         .post(server.url(&format!("/v1/relocalize{query}")))
         .header("content-type", "image/png")
-        .body(std::fs::read(image).unwrap())
+        .body(png)
         .send()
         .await
         .expect("request sent");
@@ -181,6 +185,20 @@ async fn a_request_opts_out_or_brings_its_camera_and_a_malformed_camera_is_400()
         let (status, error) = post(&server, &image, query).await;
         assert_eq!((status, error["error"]["code"].as_str()), (400, Some(code)), "{query}: {error}");
     }
+    // A square crop (columns 80..560) is another camera: without its intrinsics the
+    // regressed pose answers; with them (the principal point moved by the crop) it refines.
+    let mut square = Vec::new();
+    image::open(&image)
+        .unwrap()
+        .crop_imm(80, 0, 480, 480)
+        .write_to(&mut std::io::Cursor::new(&mut square), image::ImageFormat::Png)
+        .unwrap();
+    let (status, unknown) = post_bytes(&server, square.clone(), "").await;
+    assert_eq!((status, unknown["pose_source"].as_str()), (200, Some("regressed")), "{unknown}");
+    assert_eq!(unknown["refinement"]["reason"], "unknown_camera", "{unknown}");
+    let (status, cropped) = post_bytes(&server, square, "?intrinsics=525,525,239.5,239.5").await;
+    assert_eq!((status, cropped["pose_source"].as_str()), (200, Some("refined")), "{cropped}");
+    assert!(distance(position(&cropped["position"]), truth) < 0.05, "{cropped}");
     let mut grpc = RelocalizerClient::connect(format!("http://{}", server.grpc)).await.unwrap();
     let bytes = std::fs::read(&image).unwrap();
     let bad = RelocalizeRequest {

@@ -1,0 +1,80 @@
+//! What geometric refinement costs a served pose.
+
+use std::path::Path;
+
+use crate::common::*;
+use crate::Options;
+
+/// A held-out frame of the shipped room (640 x 480 PNG, rendered by `scripts/setup.sh
+/// --test`): refinement matches it against the map, as a robot's frame would be.
+const ROOM_FRAME: &str = ".cache/test-room/seq-05/frame-000004.color.png";
+
+/// The default model with its map, served with refinement on and off (`--refine`),
+/// interleaved, c=1 and c=16, POSTing a frame of the room; and, for the regressed path,
+/// the same model with its map stripped. Returns markdown.
+pub fn refinement(effloc: &Path, o: &Options) -> String {
+    const MAPPED: &str = "models/effloc.onnx";
+    const STRIPPED: &str = "target/bench/synthetic-room-no-map.onnx";
+    assert!(Path::new(ROOM_FRAME).is_file(), "{ROOM_FRAME}: run scripts/setup.sh --test first");
+    let bytes = std::fs::read(MAPPED).expect("the default model");
+    let (stripped, map) = effloc::onnx_metadata::split_off(&bytes, "effloc.map").expect("ONNX");
+    assert!(!map.is_empty(), "{MAPPED} carries no map (scripts/setup.sh attaches the shipped one)");
+    std::fs::create_dir_all("target/bench").expect("target/bench");
+    std::fs::write(STRIPPED, stripped).expect("write the stripped model");
+    let configs: [(&str, &str, &[&str]); 3] = [
+        ("with its map, refined (--refine on)", MAPPED, &["--refine", "on"]),
+        ("with its map, --refine off", MAPPED, &["--refine", "off"]),
+        ("map stripped (the regressed path alone)", STRIPPED, &[]),
+    ];
+    let n = configs.len();
+    let (mut c1, mut c16) = (vec![Vec::new(); n], vec![Vec::new(); n]);
+    for round in 0..o.rounds {
+        // Rotate who goes first: the machine's noise drifts.
+        for k in 0..n {
+            let i = (k + round) % n;
+            let (name, model, flags) = configs[i];
+            let server = start_effloc_on(effloc, model, flags);
+            wait_for(&server.addr, "/readyz", name);
+            wrk_body(&server.addr, 4, 2, &["/v1/relocalize"], ROOM_FRAME);
+            c1[i].push(wrk_body(&server.addr, 1, o.seconds, &["/v1/relocalize"], ROOM_FRAME));
+            c16[i].push(wrk_body(&server.addr, 16, o.seconds, &["/v1/relocalize"], ROOM_FRAME));
+            eprintln!(
+                "[bench] round {round} {name:<42} c=1 p50 {:6.1} ms, c=16 {:6.1} req/s",
+                c1[i].last().unwrap().p50_ms,
+                c16[i].last().unwrap().rps
+            );
+        }
+    }
+    let c1: Vec<Run> = c1.iter().map(|r| summarize(r)).collect();
+    let c16: Vec<Run> = c16.iter().map(|r| summarize(r)).collect();
+    let mut md = format!(
+        "### What refinement costs\n\nMachine: {}. `scripts/bench.sh --refinement-only`: the default model \
+         (with its map), wrk POSTing a held-out 640x480 PNG frame of the room (`{ROOM_FRAME}`), medians of {} \
+         rounds of {} s, configurations interleaved:\n\n\
+         | server | c=1 p50 / p90 ms | c=1 req/s | c=16 req/s | vs --refine off | c=16 p50 / p99 ms | errors |\n\
+         |---|---:|---:|---:|---:|---:|---:|\n",
+        machine(),
+        o.rounds,
+        o.seconds
+    );
+    for (i, (name, _, _)) in configs.iter().enumerate() {
+        md.push_str(&format!(
+            "| {name} | {:.1} / {:.1} | {:.1} | {:.1} | {:.3} x | {:.1} / {:.1} | {} |\n",
+            c1[i].p50_ms,
+            c1[i].p90_ms,
+            c1[i].rps,
+            c16[i].rps,
+            c16[i].rps / c16[1].rps,
+            c16[i].p50_ms,
+            c16[i].p99_ms,
+            c1[i].errors + c16[i].errors
+        ));
+    }
+    md.push_str(&format!(
+        "\nRefinement adds {:.1} ms at c=1 (p50, against --refine off); the regressed path with the map loaded \
+         runs at {:.3} x the map-stripped model's c=16 throughput.\n",
+        c1[0].p50_ms - c1[1].p50_ms,
+        c16[1].rps / c16[2].rps
+    ));
+    md
+}
