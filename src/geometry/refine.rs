@@ -49,9 +49,10 @@ impl Default for RefineParams {
             min_inliers: 30,
             max_disagreement_m: 0.25,
             max_disagreement_deg: 5.0,
-            // The shipped room's regressed poses: 97 % within 3 m, but 7 % of them
-            // turned 80-170 degrees (opposite walls look alike to the network) while
-            // their refined poses were right: the bound is on position only.
+            // The shipped room's regressed poses: 98.5 % within 3 m and all within 4,
+            // but 11 of 200 turned more than 60 degrees (opposite walls look alike to
+            // the network) while their refined poses were right: the bound is on
+            // position only.
             max_shift_m: 4.0,
             max_turn_deg: 180.0,
         }
