@@ -8,6 +8,8 @@ use std::io::Cursor;
 
 use image::{ImageFormat, ImageReader, Limits};
 
+use super::png_chunks;
+
 #[derive(Debug, thiserror::Error)]
 pub enum DecodeError {
     #[error("the request body is empty; send the image bytes")]
@@ -109,10 +111,9 @@ pub(crate) fn decode_cost(bytes: &[u8]) -> Option<DecodeCost> {
             (header.width, header.height, output + coefficients)
         }
         ImageFormat::Png => {
-            let mut reader = ImageReader::new(Cursor::new(bytes));
-            reader.set_format(ImageFormat::Png);
-            let (width, height) = reader.into_dimensions().ok()?;
-            let (bit_depth, color_type) = (*bytes.get(24)?, *bytes.get(25)?);
+            // From IHDR itself: reading the header through the decoder would inflate a
+            // colour profile here, on the request's async task (png_chunks).
+            let png_chunks::PngHeader { width, height, bit_depth, color_type } = png_chunks::header(bytes)?;
             let channels = match color_type {
                 0 => 1, // grey
                 2 => 3, // RGB
@@ -123,7 +124,14 @@ pub(crate) fn decode_cost(bytes: &[u8]) -> Option<DecodeCost> {
             let native = channels * if bit_depth == 16 { 2 } else { 1 };
             // Then the RGB8 copy, unless the decoded image is RGB8 already.
             let copy = if (color_type, bit_depth) == (2, 8) { 0 } else { 3 };
-            (width as usize, height as usize, native + copy)
+            // A file with a colour profile is copied without it before decoding.
+            let (width, height) = (width as usize, height as usize);
+            let profile_copy = if png_chunks::has_profile(bytes) {
+                bytes.len().div_ceil(width.saturating_mul(height).max(1))
+            } else {
+                0
+            };
+            (width, height, native + copy + profile_copy)
         }
         _ => return None,
     };
@@ -254,20 +262,20 @@ fn cmyk_to_rgb_as_pillow(cmyk: &[u8]) -> Vec<u8> {
 }
 
 fn decode_png(bytes: &[u8], limits: &ImageLimits) -> Result<RgbImage, DecodeError> {
-    let reader = || {
-        let mut r = ImageReader::new(Cursor::new(bytes));
-        r.set_format(ImageFormat::Png);
-        r
-    };
     let undecodable = |e: image::ImageError| DecodeError::Undecodable(e.to_string());
-    let (width, height) = reader().into_dimensions().map_err(undecodable)?;
+    let png_chunks::PngHeader { width, height, .. } =
+        png_chunks::header(bytes).ok_or_else(|| DecodeError::Undecodable("a PNG must begin with its IHDR chunk".into()))?;
     limits.check(width as usize, height as usize)?;
+    // Without its colour profile (never used here): nothing the file declares is
+    // inflated beyond what the limits below allow for the pixels.
+    let bytes = png_chunks::without_profile(bytes);
     let mut bounded = Limits::default();
     bounded.max_image_width = Some(width);
     bounded.max_image_height = Some(height);
     // 16-bit RGBA of the declared size, with room for the decoder's own buffers.
     bounded.max_alloc = Some(u64::from(width) * u64::from(height) * 8 * 2 + (64 << 20));
-    let mut reader = reader();
+    let mut reader = ImageReader::new(Cursor::new(bytes.as_ref()));
+    reader.set_format(ImageFormat::Png);
     reader.limits(bounded);
     // The png crate (0.18) panics on some malformed files (a palette shorter than one
     // entry, found by fuzzing): that is an undecodable image, not a failed request.
@@ -298,6 +306,28 @@ mod tests {
         // 480 * 5/8 = 300 >= 256 > 480 * 4/8
         let small = decode_rgb(&fixture("street_640x480_q90.jpg"), &ANY, JpegScaling::KeepShorterSide(256)).unwrap();
         assert_eq!((small.width, small.height), (400, 300));
+    }
+
+    /// The review's PNG: a small image whose colour profile inflates to more than the
+    /// image crate's default 512 MiB limit. Read through the decoder, its header alone
+    /// inflated the profile (on the request's async task, before the budget saw it) and
+    /// then failed; now the profile is never inflated and the pixels decode as without it.
+    #[test]
+    fn a_colour_profile_that_inflates_to_600_mib_is_never_inflated() {
+        let plain = {
+            let img = image::RgbImage::from_fn(32, 32, |x, y| image::Rgb([x as u8 * 7, y as u8 * 5, 77]));
+            let mut out = Vec::new();
+            img.write_to(&mut Cursor::new(&mut out), ImageFormat::Png).unwrap();
+            out
+        };
+        let bomb = super::png_chunks::tests::with_profile(&plain, 600 << 20);
+        assert!(bomb.len() < 2 << 20, "{} bytes", bomb.len());
+        let cost = decode_cost(&bomb).expect("the header is read from IHDR");
+        assert_eq!((cost.width, cost.height), (32, 32));
+        // The copy without the profile is counted too.
+        assert!(cost.bytes() >= bomb.len() + 32 * 32 * 3, "{cost:?}");
+        let decoded = decode_rgb(&bomb, &ANY, JpegScaling::Exact).expect("decodes without its profile");
+        assert_eq!(decoded.pixels, decode_rgb(&plain, &ANY, JpegScaling::Exact).unwrap().pixels);
     }
 
     #[test]

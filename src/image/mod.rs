@@ -2,5 +2,6 @@
 
 pub mod decode;
 pub mod exif;
+pub(crate) mod png_chunks;
 pub mod preprocess;
 pub mod resample;
