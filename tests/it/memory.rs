@@ -310,3 +310,56 @@ async fn a_refused_upload_still_reads_its_answer() {
     );
     assert_eq!(read, 20, "{answers:?}");
 }
+
+/// The review's PNG: 32 x 32 pixels, a ~400 kB colour profile (iCCP) that inflates to
+/// 400 MiB of zeros. Four at once, 256 MiB budget: the review measured RSS +1.1 GiB and
+/// a normal frame held 2.7 s (the decoder inflated the profile on the request's async
+/// task, up to the image crate's 512 MiB limit). Now the header comes from IHDR and the
+/// profile is cut out before decoding: every upload is answered and the peak RSS barely moves.
+#[tokio::test(flavor = "multi_thread")]
+async fn png_colour_profiles_are_never_inflated() {
+    use std::io::Write as _;
+    let budget = 256 * MIB;
+    let server = Server::start(&["--max-inflight-bytes", &budget.to_string()]);
+    server.wait_ready().await;
+    let mut plain = Vec::new();
+    image::RgbImage::from_fn(32, 32, |x, y| image::Rgb([x as u8 * 7, y as u8 * 5, 77]))
+        .write_to(&mut std::io::Cursor::new(&mut plain), image::ImageFormat::Png)
+        .unwrap();
+    let mut zlib = flate2::write::ZlibEncoder::new(Vec::new(), flate2::Compression::best());
+    let zeros = vec![0u8; MIB];
+    for _ in 0..400 {
+        zlib.write_all(&zeros).unwrap();
+    }
+    let mut data = b"profile\0\0".to_vec();
+    data.extend_from_slice(&zlib.finish().unwrap());
+    let mut crc = flate2::Crc::new();
+    crc.update(b"iCCP");
+    crc.update(&data);
+    let mut bomb = plain[..33].to_vec(); // signature + IHDR
+    bomb.extend_from_slice(&(data.len() as u32).to_be_bytes());
+    bomb.extend_from_slice(b"iCCP");
+    bomb.extend_from_slice(&data);
+    bomb.extend_from_slice(&crc.sum().to_be_bytes());
+    bomb.extend_from_slice(&plain[33..]);
+    assert!(bomb.len() < MIB, "{} bytes", bomb.len());
+    let (_, peak_before) = server.memory();
+    let started = Instant::now();
+    let statuses = concurrent_uploads(&server, 4, "image/png", &bomb).await;
+    let took = started.elapsed();
+    let normal = Client::new()
+        .post(server.url("/v1/relocalize"))
+        .header("content-type", "image/jpeg")
+        .body(fixture("street_640x480_q75.jpg"))
+        .send()
+        .await
+        .unwrap()
+        .status();
+    let (_, peak_after) = server.memory();
+    let grew = peak_after.saturating_sub(peak_before) as usize;
+    println!("statuses {statuses:?} in {took:?}; peak RSS grew by {} MiB; a normal frame then: {normal}", grew / MIB);
+    assert_eq!(statuses, vec![200; 4]);
+    assert_eq!(normal, 200);
+    // 400 MiB of profile, four times over, would show; the pixels are 12 kB.
+    assert!(grew <= 64 * MIB, "peak RSS grew by {} MiB", grew / MIB);
+}
