@@ -1,4 +1,4 @@
-//! `effloc map build` and `effloc map evaluate`: the command-line edge of
+//! `effloc map build`, `effloc map attach` and `effloc map evaluate`: the command-line edge of
 //! [`crate::geometry`] (errors as `anyhow`, progress on stderr, reports on stdout).
 
 use std::path::Path;
@@ -43,7 +43,10 @@ pub fn build(args: MapBuildArgs) -> anyhow::Result<()> {
     }
     let started = Instant::now();
     let views = sevenscenes::read_split(&args.data, &args.split)?;
-    let first = build::read_grey(&views[0].colour)?;
+    let Some(first) = views.first() else {
+        bail!("{}: the {} split lists no frames", args.data.display(), args.split);
+    };
+    let first = build::read_grey(&first.colour)?;
     let k = intrinsics(args.intrinsics.as_deref(), &args.data, first.width, first.height)?;
     let params = FeatureParams { max_keypoints: args.max_keypoints, ..FeatureParams::default() };
     let chosen: Vec<&View> = views.iter().step_by(args.every).collect();
