@@ -335,9 +335,8 @@ fn write_csv(path: &Path, rows: &[Row]) -> anyhow::Result<()> {
         };
         let (em, ed) = errors(r.truth, a);
         let (rm, rd) = errors(r.truth, r.regressed);
-        let nums = |p: ([f64; 3], [f64; 4])| {
-            p.0.iter().chain(&p.1).map(|v| format!("{v:.6}")).collect::<Vec<_>>().join(",")
-        };
+        let nums =
+            |p: ([f64; 3], [f64; 4])| p.0.iter().chain(&p.1).map(|v| format!("{v:.6}")).collect::<Vec<_>>().join(",");
         let (cm, cd) = r.refinement.candidate.map_or((f64::NAN, f64::NAN), |c| errors(r.truth, c));
         writeln!(
             out,

@@ -117,12 +117,7 @@ impl RefineStage {
 
 /// The camera of an image of `width` x `height`: the request's (an error if it cannot
 /// be this image's), or the map's scaled to it; `None` for another aspect ratio.
-fn camera(
-    map: &SceneMap,
-    request: &RefineRequest,
-    width: u32,
-    height: u32,
-) -> Result<Option<Intrinsics>, RefineError> {
+fn camera(map: &SceneMap, request: &RefineRequest, width: u32, height: u32) -> Result<Option<Intrinsics>, RefineError> {
     if let Some([fx, fy, cx, cy]) = request.intrinsics {
         let k = Intrinsics { width, height, fx, fy, cx, cy };
         k.validate()?;

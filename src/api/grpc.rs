@@ -21,10 +21,10 @@ use crate::api::connections::{self, ConnectionDraining, ConnectionLimits, Protoc
 use crate::api::scene_header::{routed_scene, scene_header, SceneHeaderError};
 use crate::api::state::{AppState, Readiness};
 use crate::confidence::Confidence;
-use crate::geometry::refine::{Outcome, Refinement};
-use crate::refinement::{RefineMode, RefineRequest};
 use crate::engine::model::ModelSpec;
+use crate::geometry::refine::{Outcome, Refinement};
 use crate::metrics::{Protocol, NO_SCENE};
+use crate::refinement::{RefineMode, RefineRequest};
 use crate::scenes::repository::{RouteError, SceneModel, SceneStatus};
 use crate::service::{ErrorKind, Refusal, Relocalization, ServiceError, Upload};
 

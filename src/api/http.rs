@@ -239,8 +239,7 @@ fn refine_request(query: Option<&str>) -> Result<RefineRequest, ApiError> {
                 }
             }
             "intrinsics" => {
-                let k = RefineRequest::parse_intrinsics(&value)
-                    .map_err(|e| ApiError::from(ServiceError::from(e)))?;
+                let k = RefineRequest::parse_intrinsics(&value).map_err(|e| ApiError::from(ServiceError::from(e)))?;
                 request.intrinsics = Some(k);
             }
             _ => {}

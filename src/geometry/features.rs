@@ -75,7 +75,8 @@ pub fn extract(image: &GreyImage, params: &FeatureParams) -> Result<Features, Fe
         return Err(FeatureError::Size { width: image.width, height: image.height, len: image.pixels.len() });
     }
     let size = ImageSize { width: w, height: h };
-    let img = Image::<u8, 1>::from_size_slice(size, &image.pixels).map_err(|e| FeatureError::Detector(e.to_string()))?;
+    let img =
+        Image::<u8, 1>::from_size_slice(size, &image.pixels).map_err(|e| FeatureError::Detector(e.to_string()))?;
     let detector = OrbDetector {
         n_keypoints: params.max_keypoints,
         n_scales: params.levels,

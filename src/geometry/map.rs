@@ -78,6 +78,10 @@ pub struct SceneMap {
     pub frames: Vec<MapFrame>,
 }
 
+/// The model-file metadata key that carries a scene's map (base64 of the `.effmap`
+/// bytes), beside the scene index's `effloc.index*` keys.
+pub const METADATA_KEY: &str = "effloc.map";
+
 impl SceneMap {
     pub fn points(&self) -> usize {
         self.frames.iter().map(|f| f.points.len()).sum()
@@ -210,11 +214,8 @@ impl SceneMap {
             if need > r.remaining() {
                 return Err(r.corrupt(format!("frame {name}: {n} points declared, the file cannot hold them")));
             }
-            let descriptors = r
-                .take(n * 32, "descriptors")?
-                .chunks_exact(32)
-                .map(|c| c.try_into().expect("32 bytes"))
-                .collect();
+            let descriptors =
+                r.take(n * 32, "descriptors")?.chunks_exact(32).map(|c| c.try_into().expect("32 bytes")).collect();
             let raw = r.take(n * 12, "points")?;
             let points_of_frame: Vec<[f32; 3]> = raw
                 .chunks_exact(12)
@@ -244,13 +245,7 @@ impl SceneMap {
     pub fn read(path: &std::path::Path) -> Result<SceneMap, MapError> {
         SceneMap::from_bytes(&std::fs::read(path)?)
     }
-}
 
-/// The model-file metadata key that carries a scene's map (base64 of the `.effmap`
-/// bytes), beside the scene index's `effloc.index*` keys.
-pub const METADATA_KEY: &str = "effloc.map";
-
-impl SceneMap {
     /// The map as a metadata value.
     pub fn to_metadata(&self) -> String {
         use base64::Engine as _;

@@ -114,12 +114,7 @@ pub fn solve(points: &[[f32; 3]], pixels: &[[f32; 2]], k: &Intrinsics, params: &
     // Camera-to-world: R^T, and the centre -R^T t.
     let rt = rotation::transpose(&r);
     let c = rotation::apply(&rt, t);
-    Ok(Solved {
-        position: [-c[0], -c[1], -c[2]],
-        orientation: rotation::quaternion_from_matrix(&rt),
-        inliers,
-        rmse_px,
-    })
+    Ok(Solved { position: [-c[0], -c[1], -c[2]], orientation: rotation::quaternion_from_matrix(&rt), inliers, rmse_px })
 }
 
 /// Levenberg-Marquardt on the reprojection error of `inliers`, Huber-weighted at

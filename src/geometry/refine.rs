@@ -178,7 +178,9 @@ pub fn candidate_frames(
     params: &RefineParams,
 ) -> Vec<usize> {
     let mut frames: Vec<usize> = extra.iter().copied().filter(|&i| i < map.frames.len()).collect();
-    for i in map.nearest_by_pose(position, orientation, params.frames_by_pose, params.max_view_angle_deg, params.deg_per_m) {
+    for i in
+        map.nearest_by_pose(position, orientation, params.frames_by_pose, params.max_view_angle_deg, params.deg_per_m)
+    {
         if !frames.contains(&i) {
             frames.push(i);
         }

@@ -263,8 +263,8 @@ fn cmyk_to_rgb_as_pillow(cmyk: &[u8]) -> Vec<u8> {
 
 fn decode_png(bytes: &[u8], limits: &ImageLimits) -> Result<RgbImage, DecodeError> {
     let undecodable = |e: image::ImageError| DecodeError::Undecodable(e.to_string());
-    let png_chunks::PngHeader { width, height, .. } =
-        png_chunks::header(bytes).ok_or_else(|| DecodeError::Undecodable("a PNG must begin with its IHDR chunk".into()))?;
+    let png_chunks::PngHeader { width, height, .. } = png_chunks::header(bytes)
+        .ok_or_else(|| DecodeError::Undecodable("a PNG must begin with its IHDR chunk".into()))?;
     limits.check(width as usize, height as usize)?;
     // Without its colour profile (never used here): nothing the file declares is
     // inflated beyond what the limits below allow for the pixels.

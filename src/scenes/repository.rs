@@ -50,10 +50,10 @@ use crate::engine::model::{ModelError, ModelSpec, Threads};
 use crate::engine::optimized_cache::{optimize_uncached, Optimized, OptimizedCache, Provenance};
 use crate::engine::runner::{Runner, SessionPlan, Settle, WarmUp};
 use crate::engine::session_layout::session_layout;
+use crate::geometry::SceneMap;
 use crate::image::decode::ImageLimits;
 use crate::image::preprocess::{PreprocessSpec, Preprocessor};
 use crate::metrics::{GaugeGuard, Metrics, ModelLabels};
-use crate::geometry::SceneMap;
 use crate::onnx_metadata::{metadata_value, read_file_metadata};
 use crate::scenes::residency::{self, Resident};
 

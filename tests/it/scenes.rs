@@ -154,8 +154,12 @@ async fn two_scenes_answer_with_their_own_poses() {
 
     // gRPC: the scene field routes, an empty one is the default, ListModels lists both.
     let mut grpc = RelocalizerClient::connect(format!("http://{}", both.grpc)).await.unwrap();
-    let frame =
-        |scene: &str| RelocalizeRequest { image: fixture(FRAMES[0]), frame_id: "f".into(), scene: scene.into(), ..Default::default() };
+    let frame = |scene: &str| RelocalizeRequest {
+        image: fixture(FRAMES[0]),
+        frame_id: "f".into(),
+        scene: scene.into(),
+        ..Default::default()
+    };
     let answer = grpc.relocalize(frame("garage")).await.unwrap().into_inner();
     let p = answer.position.unwrap();
     assert!(max_difference([p.x, p.y, p.z], position(&in_garage)) < 1e-6);
