@@ -383,7 +383,7 @@ components:
       properties:
         reason:
           type: string
-          enum: [no_nearby_frames, few_matches, no_pose, few_inliers, unconfirmed, far_from_regressed, out_of_scene, unknown_camera]
+          enum: [no_nearby_frames, few_matches, no_pose, few_inliers, low_inlier_ratio, unconfirmed, far_from_regressed, out_of_scene, unknown_camera]
           description: "Why the regressed pose answered (absent when the refined one did): too few matches or inliers, the frames around the pose found did not confirm it, it lay more than --refine-max-shift-m from the regressed pose, the network judged the frame out of the scene, or the image has another shape than the map's camera and the request gave no intrinsics"
         detail:
           type: object
@@ -391,6 +391,14 @@ components:
         matches: {type: integer, minimum: 0, description: "2D-3D matches of the last pass"}
         inliers: {type: integer, minimum: 0, description: "PnP inliers among them"}
         reprojection_error_px: {type: number, minimum: 0, description: "RMS reprojection error of the inliers"}
+        uncertainty:
+          type: object
+          description: "One standard deviation of the pose its inliers allow (first-order propagation of their residuals; absent without a pose): what the geometric confidence is built on"
+          additionalProperties: false
+          required: [position_m, rotation_deg]
+          properties:
+            position_m: {type: number, minimum: 0}
+            rotation_deg: {type: number, minimum: 0}
         frames:
           type: array
           items: {type: string}
@@ -403,15 +411,20 @@ components:
         own descriptor of every training frame, with the frame's pose; added by
         `python -m effloc.index` or `python -m effloc.export --data`). Absent when the
         model has no index. Built from the similarity to the nearest training frames
-        and the agreement of the pose with theirs, calibrated on held-out frames.
+        and the agreement of the pose with theirs, calibrated on held-out frames; for a
+        refined pose of a calibrated map (`effloc map calibrate`), from its geometry.
       additionalProperties: false
-      required: [score, in_scene, expected_error, nearest]
+      required: [score, in_scene, basis, nearest]
       properties:
-        score: {type: number, minimum: 0, maximum: 1, description: "higher = more trustworthy; about 0.5 for a frame whose expected error is the scene's typical one"}
-        in_scene: {type: boolean, description: "the frame looks like the scene: its similarity reaches the model's threshold, which keeps 95 % of the calibration frames"}
+        score: {type: number, minimum: 0, maximum: 1, description: "higher = more trustworthy; about 0.5 for a frame whose expected error is the network's typical one, near 1 for a refined pose of centimetres"}
+        in_scene: {type: boolean, description: "the frame looks like the scene: its similarity reaches the model's threshold, which keeps 95 % of the calibration frames (or the scene's geometry confirmed its refined pose)"}
+        basis:
+          type: string
+          enum: [descriptor, geometry]
+          description: "What the confidence was built on: the network's descriptor (similarity to the nearest training frames, agreement with their poses), or the refined pose's geometry (its PnP inliers' deviation, calibrated by `effloc map calibrate`)"
         expected_error:
           type: object
-          description: The error frames with this evidence typically had on the calibration frames
+          description: "The error frames with this evidence typically had on the calibration frames. Absent for a frame out of the scene: no calibration frame says what the error of a pose of elsewhere is"
           additionalProperties: false
           required: [position_m, rotation_deg]
           properties:

@@ -97,9 +97,13 @@ cargo build --release --locked --quiet
 # and 3D points), one file: its poses are refined against the room's geometry.
 DEFAULT_MODEL=models/zoo/synthetic-room.onnx
 DEFAULT_MAP=models/zoo/synthetic-room.effmap
+# ... and the confidence of its refined poses, calibrated on the room's validation walk
+# (effloc map calibrate --save).
+DEFAULT_MAP_CONFIDENCE=models/zoo/synthetic-room.map-confidence.json
 if [ ! -f models/effloc.onnx ]; then
   log "default model: $DEFAULT_MODEL with its map $DEFAULT_MAP (EffLoc trained on the synthetic room, models/RESULTS.md); put your own export at models/effloc.onnx"
-  target/release/effloc map attach --model "$DEFAULT_MODEL" --map "$DEFAULT_MAP" --out models/effloc.onnx
+  target/release/effloc map attach --model "$DEFAULT_MODEL" --map "$DEFAULT_MAP" \
+    --confidence "$DEFAULT_MAP_CONFIDENCE" --out models/effloc.onnx
 fi
 
 # --- for the tests: held-out frames of the shipped room, with depth ------------------

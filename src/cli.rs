@@ -49,6 +49,28 @@ pub enum MapCommand {
     /// Relocalize every frame of a split through the service's pipeline (regression,
     /// then refinement against the model's map), and print Table I for both.
     Evaluate(MapEvaluateArgs),
+    /// Calibrate the confidence of refined poses on held-out frames with ground truth
+    /// (a walk neither the network nor the map saw), and write it into the model.
+    Calibrate(MapCalibrateArgs),
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct MapCalibrateArgs {
+    /// The model (--model, carrying its map) and the service's settings.
+    #[command(flatten)]
+    pub engine: EngineArgs,
+    /// The scene's folder (7-Scenes layout).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// The held-out frames to calibrate on (not the test split you will report).
+    #[arg(long, default_value = "val")]
+    pub split: String,
+    /// Write the model with its calibration here (default: --model, replaced atomically).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Also save the calibration as JSON (what `effloc map attach --confidence` takes).
+    #[arg(long)]
+    pub save: Option<PathBuf>,
 }
 
 #[derive(Debug, Clone, Args)]
@@ -59,9 +81,14 @@ pub struct MapAttachArgs {
     /// Its map (effloc map build --scene <the model's scene>).
     #[arg(long)]
     pub map: PathBuf,
-    /// The model with the map (any map it had replaced).
+    /// The model with the map (any map it had, and that map's calibration, replaced).
     #[arg(long)]
     pub out: PathBuf,
+    /// The refined poses' confidence calibrated with this map and model (the JSON
+    /// `effloc map calibrate --save` wrote). Without it, refined poses answer the
+    /// network's confidence until `effloc map calibrate` runs.
+    #[arg(long)]
+    pub confidence: Option<PathBuf>,
 }
 
 #[derive(Debug, Clone, Args)]
@@ -113,6 +140,14 @@ pub struct MapEvaluateArgs {
     /// Frames of another scene: count how many of them refinement accepts (none should be).
     #[arg(long)]
     pub out_of_scene: bool,
+    /// A folder of images of elsewhere (searched recursively; depth maps skipped): how
+    /// many are refined, and how well the confidence tells them from the split's frames
+    /// (AUROC).
+    #[arg(long)]
+    pub negatives: Option<PathBuf>,
+    /// Use at most this many of the negatives (spread over the sorted list).
+    #[arg(long, default_value_t = 400)]
+    pub negatives_limit: usize,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -138,6 +173,9 @@ pub struct RefineArgs {
     /// Fewest PnP inliers of a refined pose.
     #[arg(long, env = "EFFLOC_REFINE_MIN_INLIERS", default_value_t = 30)]
     pub refine_min_inliers: usize,
+    /// Smallest share of the matches a refined pose's inliers must be.
+    #[arg(long, env = "EFFLOC_REFINE_MIN_INLIER_RATIO", default_value_t = 0.33)]
+    pub refine_min_inlier_ratio: f64,
     /// RANSAC's inlier threshold, pixels.
     #[arg(long, env = "EFFLOC_REFINE_THRESHOLD_PX", default_value_t = 4.0)]
     pub refine_threshold_px: f32,
@@ -156,6 +194,7 @@ impl RefineArgs {
         crate::geometry::RefineParams {
             frames_by_pose: self.refine_frames,
             min_inliers: self.refine_min_inliers,
+            min_inlier_ratio: self.refine_min_inlier_ratio,
             pnp: crate::geometry::pnp::PnpParams { threshold_px: self.refine_threshold_px, ..d.pnp },
             max_shift_m: self.refine_max_shift_m,
             max_turn_deg: self.refine_max_turn_deg,

@@ -53,6 +53,10 @@ fn main() {
         Command::Bench(args) => bench(args),
         Command::Map(MapCommand::Build(args)) => map_commands::build(args),
         Command::Map(MapCommand::Attach(args)) => map_commands::attach(args),
+        Command::Map(MapCommand::Calibrate(args)) => {
+            init_logging(LogFormat::Text);
+            tokio_runtime().and_then(|rt| rt.block_on(map_commands::calibrate(args)))
+        }
         Command::Map(MapCommand::Evaluate(args)) => {
             init_logging(LogFormat::Text);
             tokio_runtime().and_then(|rt| rt.block_on(map_commands::evaluate(args)))

@@ -1,14 +1,16 @@
 //! `effloc map build`, `effloc map attach` and `effloc map evaluate`: the command-line edge of
 //! [`crate::geometry`] (errors as `anyhow`, progress on stderr, reports on stdout).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{bail, Context};
 use futures::StreamExt;
 
-use crate::cli::{MapAttachArgs, MapBuildArgs, MapEvaluateArgs};
+use crate::cli::{EngineArgs, MapAttachArgs, MapBuildArgs, MapCalibrateArgs, MapEvaluateArgs};
+use crate::confidence::geometric::{self, GeometricCalibration, Sample};
+use crate::confidence::{Confidence, SceneIndex};
 use crate::geometry::build::{self, View};
 use crate::geometry::features::FeatureParams;
 use crate::geometry::map::METADATA_KEY;
@@ -17,7 +19,7 @@ use crate::geometry::{rotation, sevenscenes, Intrinsics, SceneMap};
 use crate::metrics::{Metrics, Protocol};
 use crate::refinement::{RefineMode, RefineRequest};
 use crate::server;
-use crate::service::{Relocalizer, Upload};
+use crate::service::{Relocalization, Relocalizer, Upload};
 
 /// The camera of `--intrinsics` (a file, or fx,fy,cx,cy for `width` x `height`), or DATA/intrinsics.txt.
 fn intrinsics(arg: Option<&str>, data: &Path, width: u32, height: u32) -> anyhow::Result<Intrinsics> {
@@ -83,15 +85,21 @@ pub fn build(args: MapBuildArgs) -> anyhow::Result<()> {
 struct Row {
     name: String,
     truth: ([f64; 3], [f64; 4]),
-    regressed: ([f64; 3], [f64; 4]),
-    refinement: Refinement,
-    /// The network's confidence: similarity to the nearest training frame, in_scene.
-    similarity: f64,
-    in_scene: bool,
+    answer: Answered,
 }
 
-impl Row {
-    fn answered(&self) -> ([f64; 3], [f64; 4]) {
+/// What the service answered for one image, as evaluation reads it.
+struct Answered {
+    /// The network's pose.
+    regressed: ([f64; 3], [f64; 4]),
+    refinement: Refinement,
+    /// The answer's confidence (the geometry's where the pose was refined and the map
+    /// is calibrated), when the model has a scene index.
+    confidence: Option<Confidence>,
+}
+
+impl Answered {
+    fn pose(&self) -> ([f64; 3], [f64; 4]) {
         match self.refinement.outcome {
             Outcome::Refined { position, orientation } => (position, orientation),
             Outcome::Regressed(_) => self.regressed,
@@ -100,6 +108,20 @@ impl Row {
 
     fn refined(&self) -> bool {
         matches!(self.refinement.outcome, Outcome::Refined { .. })
+    }
+
+    fn score(&self) -> f64 {
+        self.confidence.as_ref().map_or(f64::NAN, |c| c.score)
+    }
+}
+
+impl Row {
+    fn answered(&self) -> ([f64; 3], [f64; 4]) {
+        self.answer.pose()
+    }
+
+    fn refined(&self) -> bool {
+        self.answer.refined()
     }
 }
 
@@ -139,47 +161,61 @@ pub fn attach(args: MapAttachArgs) -> anyhow::Result<()> {
             map.scene
         );
     }
-    let out = crate::onnx_metadata::with_entry(&model, METADATA_KEY, &map.to_metadata())
+    let calibration = match &args.confidence {
+        Some(file) => {
+            let text = std::fs::read_to_string(file).with_context(|| format!("cannot read {}", file.display()))?;
+            Some(GeometricCalibration::from_json(&text).with_context(|| file.display().to_string())?.to_json())
+        }
+        None => None,
+    };
+    let encoded = map.to_metadata();
+    let mut entries = vec![(METADATA_KEY, encoded.as_str())];
+    entries.extend(calibration.as_deref().map(|c| (geometric::METADATA_KEY, c)));
+    // Any map the model had goes, and with it what was calibrated with that map.
+    let out = crate::onnx_metadata::replace_prefixed(&model, METADATA_KEY, &entries)
         .with_context(|| args.model.display().to_string())?;
-    // Written aside, then renamed: a model repository polling the folder never reads half a file.
-    let partial = args.out.with_extension("onnx.partial");
-    std::fs::write(&partial, &out).with_context(|| format!("cannot write {}", partial.display()))?;
-    std::fs::rename(&partial, &args.out).with_context(|| format!("cannot write {}", args.out.display()))?;
+    write_model(&args.out, &out)?;
     eprintln!(
-        "wrote {} ({:.1} MB: the model's {:.1} MB and its map's {} frames, {} points)",
+        "wrote {} ({:.1} MB: the model's {:.1} MB and its map's {} frames, {} points){}",
         args.out.display(),
         out.len() as f64 / 1e6,
-        (out.len() - map.to_metadata().len()) as f64 / 1e6,
+        (out.len() - encoded.len()) as f64 / 1e6,
         map.frames.len(),
-        map.points()
+        map.points(),
+        if calibration.is_some() {
+            ", with the refined poses' confidence"
+        } else {
+            "; refined poses answer the network's confidence until `effloc map calibrate` runs"
+        }
     );
     Ok(())
 }
 
-pub async fn evaluate(args: MapEvaluateArgs) -> anyhow::Result<()> {
-    let mut views = sevenscenes::read_split(&args.data, &args.split)?;
-    if let Some(n) = args.limit {
-        views.truncate(n);
-    }
+/// Written aside, then renamed: a model repository polling the folder never reads half a file.
+fn write_model(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+    let partial = path.with_extension("onnx.partial");
+    std::fs::write(&partial, bytes).with_context(|| format!("cannot write {}", partial.display()))?;
+    std::fs::rename(&partial, path).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Every image through the service's own pipeline, a queue's worth at a time: they
+/// batch as a server's requests would, and refine on its refinement workers.
+async fn relocalize_all(engine: &EngineArgs, images: &[PathBuf], label: &str) -> anyhow::Result<Vec<Answered>> {
     let metrics = Arc::new(Metrics::new());
-    let engine = args.engine.clone();
-    let repository = tokio::task::spawn_blocking(move || {
-        let repository = server::open_repository(&engine, 1, metrics.clone())?;
+    let args = engine.clone();
+    let (repository, metrics) = tokio::task::spawn_blocking(move || {
+        let repository = server::open_repository(&args, 1, metrics.clone())?;
         repository.skip_settles_after_start_up();
         repository.warm_up();
         anyhow::Ok((repository, metrics))
     })
     .await??;
-    let (repository, metrics) = repository;
-    let service = Arc::new(Relocalizer::start(repository, server::service_config(&args.engine), metrics));
-    // Every frame through the service's own pipeline, a queue's worth at a time: they
-    // batch as a server's requests would, and refine on its refinement workers.
-    let in_flight = args.engine.queue_capacity.clamp(1, 32);
+    let service = Arc::new(Relocalizer::start(repository, server::service_config(engine), metrics));
+    let in_flight = engine.queue_capacity.clamp(1, 32);
     let request = RefineRequest { mode: RefineMode::On, ..RefineRequest::default() };
-    let mut done = 0usize;
-    let total = views.len();
-    let answers: Vec<_> = futures::stream::iter(views.iter().map(|view| {
-        let (service, path) = (service.clone(), view.colour.clone());
+    let (mut done, total) = (0usize, images.len());
+    let answers: Vec<_> = futures::stream::iter(images.iter().map(|path| {
+        let (service, path) = (service.clone(), path.clone());
         async move {
             let bytes = tokio::fs::read(&path).await.with_context(|| format!("cannot read {}", path.display()))?;
             service
@@ -192,7 +228,7 @@ pub async fn evaluate(args: MapEvaluateArgs) -> anyhow::Result<()> {
     .inspect(|_| {
         done += 1;
         if done % 50 == 0 || done == total {
-            eprintln!("[map evaluate] {done}/{total} frames");
+            eprintln!("[{label}] {done}/{total} images");
         }
     })
     .collect::<Vec<anyhow::Result<_>>>()
@@ -204,30 +240,128 @@ pub async fn evaluate(args: MapEvaluateArgs) -> anyhow::Result<()> {
         move || service.shutdown()
     })
     .await?;
-    let mut rows = Vec::with_capacity(views.len());
-    for (view, answer) in views.iter().zip(answers) {
-        let Some(refinement) = answer.refinement.clone() else {
-            bail!("{}: the model carries no map (attach one: effloc map attach)", args.engine.model.display());
-        };
-        let network = answer.regressed.unwrap_or(answer.pose);
-        let o = network.orientation;
-        rows.push(Row {
-            name: view.name.clone(),
-            truth: (view.position, view.orientation),
-            regressed: (network.position, [o.w, o.x, o.y, o.z]),
-            refinement,
-            similarity: answer.confidence.as_ref().map_or(f64::NAN, |c| c.nearest.similarity),
-            in_scene: answer.confidence.as_ref().is_none_or(|c| c.in_scene),
-        });
+    answers
+        .into_iter()
+        .map(|answer: Relocalization| {
+            let Some(refinement) = answer.refinement.clone() else {
+                bail!("{}: the model carries no map (attach one: effloc map attach)", engine.model.display());
+            };
+            let network = answer.regressed.unwrap_or(answer.pose);
+            let o = network.orientation;
+            Ok(Answered {
+                regressed: (network.position, [o.w, o.x, o.y, o.z]),
+                refinement,
+                confidence: answer.confidence.clone(),
+            })
+        })
+        .collect()
+}
+
+/// The split's frames through the service, with their ground truth.
+async fn evaluate_split(
+    engine: &EngineArgs,
+    data: &Path,
+    split: &str,
+    limit: Option<usize>,
+) -> anyhow::Result<Vec<Row>> {
+    let mut views = sevenscenes::read_split(data, split)?;
+    if let Some(n) = limit {
+        views.truncate(n);
     }
+    let images: Vec<PathBuf> = views.iter().map(|v| v.colour.clone()).collect();
+    let answers = relocalize_all(engine, &images, &format!("map evaluate {split}")).await?;
+    Ok(views
+        .into_iter()
+        .zip(answers)
+        .map(|(view, answer)| Row { name: view.name, truth: (view.position, view.orientation), answer })
+        .collect())
+}
+
+/// Images under `dir` (PNG or JPEG, depth maps skipped), sorted, at most `limit` spread over them.
+fn images_under(dir: &Path, limit: usize) -> anyhow::Result<Vec<PathBuf>> {
+    let mut found = Vec::new();
+    let mut pending = vec![dir.to_path_buf()];
+    while let Some(folder) = pending.pop() {
+        for entry in std::fs::read_dir(&folder).with_context(|| format!("cannot read {}", folder.display()))? {
+            let path = entry?.path();
+            let name = path.file_name().and_then(|n| n.to_str()).unwrap_or_default().to_ascii_lowercase();
+            if path.is_dir() {
+                pending.push(path);
+            } else if !name.ends_with(".depth.png") && [".png", ".jpg", ".jpeg"].iter().any(|ext| name.ends_with(ext)) {
+                found.push(path);
+            }
+        }
+    }
+    found.sort();
+    if found.is_empty() {
+        bail!("{}: no PNG or JPEG images found", dir.display());
+    }
+    let step = found.len().div_ceil(limit.max(1));
+    Ok(found.into_iter().step_by(step).collect())
+}
+
+pub async fn evaluate(args: MapEvaluateArgs) -> anyhow::Result<()> {
+    let rows = evaluate_split(&args.engine, &args.data, &args.split, args.limit).await?;
+    let negatives = match &args.negatives {
+        Some(dir) => {
+            let images = images_under(dir, args.negatives_limit)?;
+            Some(relocalize_all(&args.engine, &images, "map evaluate negatives").await?)
+        }
+        None => None,
+    };
     if let Some(path) = &args.csv {
         write_csv(path, &rows)?;
     }
-    let summary = summarise(&rows, args.out_of_scene);
+    let mut summary = summarise(&rows, args.out_of_scene);
+    if let Some(negatives) = &negatives {
+        summary["negatives"] = summarise_negatives(&rows, negatives);
+    }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
         print_markdown(&summary, &args);
+    }
+    Ok(())
+}
+
+pub async fn calibrate(args: MapCalibrateArgs) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let model =
+        std::fs::read(&args.engine.model).with_context(|| format!("cannot read {}", args.engine.model.display()))?;
+    let (_, index) = SceneIndex::split_from_model(&model).with_context(|| args.engine.model.display().to_string())?;
+    let rows = evaluate_split(&args.engine, &args.data, &args.split, None).await?;
+    let samples: Vec<Sample> = rows
+        .iter()
+        .filter(|r| r.refined())
+        .filter_map(|r| {
+            let (error_m, error_deg) = errors(r.truth, r.answered());
+            r.answer.refinement.uncertainty.map(|deviation| Sample { deviation, error_m, error_deg })
+        })
+        .collect();
+    let source =
+        format!("{} split of {} ({} frames, {} refined)", args.split, args.data.display(), rows.len(), samples.len());
+    // On the network's scale, so refined and regressed scores rank on one axis.
+    let scale = index.as_ref().map(|i| (i.calibration.typical_error_m, i.calibration.typical_error_deg));
+    let calibration = GeometricCalibration::fit(&samples, scale, source)?;
+    let (predicted, actual): (Vec<f64>, Vec<f64>) =
+        samples.iter().map(|s| (calibration.expected_error(&s.deviation).position_m, s.error_m)).unzip();
+    let out = args.out.clone().unwrap_or_else(|| args.engine.model.clone());
+    let written = crate::onnx_metadata::with_entry(&model, geometric::METADATA_KEY, &calibration.to_json())
+        .with_context(|| args.engine.model.display().to_string())?;
+    write_model(&out, &written)?;
+    if let Some(file) = &args.save {
+        std::fs::write(file, calibration.to_json() + "\n")
+            .with_context(|| format!("cannot write {}", file.display()))?;
+    }
+    let report = serde_json::json!({
+        "model": out,
+        "calibration": calibration,
+        "spearman_expected_vs_error_m": spearman(&predicted, &actual),
+        "seconds": (started.elapsed().as_secs_f64() * 10.0).round() / 10.0,
+    });
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    if index.is_none() {
+        eprintln!("note: the model has no scene index, so its answers carry no confidence to replace (python -m effloc.index)");
     }
     Ok(())
 }
@@ -237,11 +371,11 @@ fn summarise(rows: &[Row], out_of_scene: bool) -> serde_json::Value {
     let refined = rows.iter().filter(|r| r.refined()).count();
     let mut reasons = std::collections::BTreeMap::<String, usize>::new();
     for r in rows {
-        if let Outcome::Regressed(why) = &r.refinement.outcome {
+        if let Outcome::Regressed(why) = &r.answer.refinement.outcome {
             *reasons.entry(why.label().to_string()).or_default() += 1;
         }
     }
-    let times: Vec<f64> = rows.iter().map(|r| r.refinement.elapsed_ms).collect();
+    let times: Vec<f64> = rows.iter().map(|r| r.answer.refinement.elapsed_ms).collect();
     let mut summary = serde_json::json!({
         "frames": rows.len(),
         "refined": refined,
@@ -249,9 +383,12 @@ fn summarise(rows: &[Row], out_of_scene: bool) -> serde_json::Value {
         "kept_regressed": reasons,
         "refine_ms_p50": median(times.clone()),
         "refine_ms_p90": percentile(times, 90.0),
-        "features_ms_p50": median(rows.iter().map(|r| r.refinement.elapsed_ms - r.refinement.matching_ms - r.refinement.pnp_ms).collect()),
-        "matching_ms_p50": median(rows.iter().map(|r| r.refinement.matching_ms).collect()),
-        "pnp_ms_p50": median(rows.iter().map(|r| r.refinement.pnp_ms).collect()),
+        "features_ms_p50": median(rows.iter().map(|r| {
+            let f = &r.answer.refinement;
+            f.elapsed_ms - f.matching_ms - f.pnp_ms
+        }).collect()),
+        "matching_ms_p50": median(rows.iter().map(|r| r.answer.refinement.matching_ms).collect()),
+        "pnp_ms_p50": median(rows.iter().map(|r| r.answer.refinement.pnp_ms).collect()),
     });
     if out_of_scene {
         return summary;
@@ -266,7 +403,7 @@ fn summarise(rows: &[Row], out_of_scene: bool) -> serde_json::Value {
             "within_5cm_5deg": within(0.05, 5.0), "within_2cm_2deg": within(0.02, 2.0),
         })
     };
-    summary["regressed"] = stats(&|r: &Row| r.regressed);
+    summary["regressed"] = stats(&|r: &Row| r.answer.regressed);
     summary["answered"] = stats(&|r: &Row| r.answered());
     let refined_rows: Vec<&Row> = rows.iter().filter(|r| r.refined()).collect();
     let (t, d): (Vec<f64>, Vec<f64>) = refined_rows.iter().map(|r| errors(r.truth, r.answered())).unzip();
@@ -274,7 +411,140 @@ fn summarise(rows: &[Row], out_of_scene: bool) -> serde_json::Value {
         "median_m": median(t.clone()), "median_deg": median(d),
         "wrong_over_50cm": t.iter().filter(|v| **v > 0.5).count(),
     });
+    summary["confidence"] = summarise_confidence(rows);
     summary
+}
+
+/// How well the answers' scores sort their position errors: the sparsification curve
+/// (median and p90 of the most confident fraction, by score and by the oracle that
+/// knows the errors) and the share of the gap to the oracle that keeping the most
+/// confident half closes at the 90th percentile (`confidence.gap_closed`'s definition).
+fn summarise_confidence(rows: &[Row]) -> serde_json::Value {
+    let scored: Vec<(f64, f64)> = rows
+        .iter()
+        .filter(|r| r.answer.confidence.is_some())
+        .map(|r| (r.answer.score(), errors(r.truth, r.answered()).0))
+        .collect();
+    if scored.is_empty() {
+        return serde_json::Value::Null;
+    }
+    let by_score = {
+        let mut v = scored.clone();
+        // Stable: ties keep the split's order, as numpy's stable argsort does.
+        v.sort_by(|a, b| b.0.total_cmp(&a.0));
+        v.into_iter().map(|(_, e)| e).collect::<Vec<f64>>()
+    };
+    let by_truth = {
+        let mut v: Vec<f64> = scored.iter().map(|s| s.1).collect();
+        v.sort_by(f64::total_cmp);
+        v
+    };
+    let kept = |fraction: f64| ((fraction * scored.len() as f64).round() as usize).max(1);
+    let curve: Vec<serde_json::Value> = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0]
+        .iter()
+        .map(|&f| {
+            let n = kept(f);
+            serde_json::json!({
+                "fraction": f,
+                "median_m": median(by_score[..n].to_vec()), "oracle_median_m": median(by_truth[..n].to_vec()),
+                "p90_m": numpy_percentile(&by_score[..n], 90.0), "oracle_p90_m": numpy_percentile(&by_truth[..n], 90.0),
+            })
+        })
+        .collect();
+    let everything = numpy_percentile(&by_truth, 90.0);
+    let confident = numpy_percentile(&by_score[..kept(0.5)], 90.0);
+    let oracle = numpy_percentile(&by_truth[..kept(0.5)], 90.0);
+    let geometry = rows
+        .iter()
+        .filter(|r| r.answer.confidence.as_ref().is_some_and(|c| c.basis == crate::confidence::Basis::Geometry))
+        .count();
+    serde_json::json!({
+        "frames": scored.len(),
+        "geometry_based": geometry,
+        "gap_closed_p90_at_half": if everything > oracle { (everything - confident) / (everything - oracle) } else { f64::NAN },
+        "p90_m_all": everything, "p90_m_most_confident_half": confident, "p90_m_oracle_half": oracle,
+        "spearman_score_vs_error_m": spearman(&scored.iter().map(|s| -s.0).collect::<Vec<_>>(), &scored.iter().map(|s| s.1).collect::<Vec<_>>()),
+        "sparsification": curve,
+    })
+}
+
+/// Images of elsewhere: how many were refined, and the AUROC of the score between the
+/// split's frames (positives) and them.
+fn summarise_negatives(rows: &[Row], negatives: &[Answered]) -> serde_json::Value {
+    let positives: Vec<f64> = rows.iter().map(|r| r.answer.score()).filter(|s| s.is_finite()).collect();
+    let others: Vec<f64> = negatives.iter().map(Answered::score).filter(|s| s.is_finite()).collect();
+    let refined = negatives.iter().filter(|a| a.refined()).count();
+    serde_json::json!({
+        "images": negatives.len(),
+        "refined": refined,
+        "refined_share": refined as f64 / negatives.len().max(1) as f64,
+        "in_scene": negatives.iter().filter(|a| a.confidence.as_ref().is_some_and(|c| c.in_scene)).count(),
+        "auroc": auroc(&positives, &others),
+    })
+}
+
+/// P(score of a positive > score of a negative), ties counting half (Mann-Whitney).
+fn auroc(positives: &[f64], negatives: &[f64]) -> f64 {
+    if positives.is_empty() || negatives.is_empty() {
+        return f64::NAN;
+    }
+    let mut wins = 0.0;
+    for p in positives {
+        for n in negatives {
+            wins += if p > n {
+                1.0
+            } else if p == n {
+                0.5
+            } else {
+                0.0
+            };
+        }
+    }
+    wins / (positives.len() * negatives.len()) as f64
+}
+
+/// Spearman's rank correlation (average ranks for ties).
+fn spearman(a: &[f64], b: &[f64]) -> f64 {
+    fn ranks(x: &[f64]) -> Vec<f64> {
+        let mut order: Vec<usize> = (0..x.len()).collect();
+        order.sort_by(|&i, &j| x[i].total_cmp(&x[j]));
+        let mut r = vec![0.0; x.len()];
+        let mut at = 0;
+        while at < order.len() {
+            let mut end = at;
+            while end + 1 < order.len() && x[order[end + 1]] == x[order[at]] {
+                end += 1;
+            }
+            for &i in &order[at..=end] {
+                r[i] = (at + end) as f64 / 2.0;
+            }
+            at = end + 1;
+        }
+        r
+    }
+    let (ra, rb) = (ranks(a), ranks(b));
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let (ma, mb) = (mean(&ra), mean(&rb));
+    let cov: f64 = ra.iter().zip(&rb).map(|(x, y)| (x - ma) * (y - mb)).sum();
+    let var = |v: &[f64], m: f64| v.iter().map(|x| (x - m).powi(2)).sum::<f64>();
+    let denominator = (var(&ra, ma) * var(&rb, mb)).sqrt();
+    if denominator > 0.0 {
+        cov / denominator
+    } else {
+        f64::NAN
+    }
+}
+
+/// numpy's default percentile: linear interpolation between the closest ranks.
+fn numpy_percentile(values: &[f64], q: f64) -> f64 {
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let at = q / 100.0 * (v.len() - 1) as f64;
+    let (low, high) = (at.floor() as usize, at.ceil() as usize);
+    v[low] + (v[high] - v[low]) * (at - low as f64)
 }
 
 fn print_markdown(s: &serde_json::Value, args: &MapEvaluateArgs) {
@@ -318,6 +588,32 @@ fn print_markdown(s: &serde_json::Value, args: &MapEvaluateArgs) {
         f(&r["median_deg"]),
         r["wrong_over_50cm"]
     );
+    let c = &s["confidence"];
+    if !c.is_null() {
+        println!(
+            "\nconfidence ({} of {} built on geometry): keeping the most confident half moves the p90 position \
+             error from {:.4} m to {:.4} m (oracle {:.4} m), {:.1} % of the gap closed; Spearman(score, error) {:.2}",
+            c["geometry_based"],
+            c["frames"],
+            f(&c["p90_m_all"]),
+            f(&c["p90_m_most_confident_half"]),
+            f(&c["p90_m_oracle_half"]),
+            100.0 * f(&c["gap_closed_p90_at_half"]),
+            -f(&c["spearman_score_vs_error_m"])
+        );
+    }
+    let n = &s["negatives"];
+    if !n.is_null() {
+        println!(
+            "\nimages of elsewhere: {} of {} refined ({:.1} %), {} judged in the scene; AUROC of the score, \
+             these frames against them: {:.4}",
+            n["refined"],
+            n["images"],
+            100.0 * f(&n["refined_share"]),
+            n["in_scene"],
+            f(&n["auroc"])
+        );
+    }
 }
 
 fn write_csv(path: &Path, rows: &[Row]) -> anyhow::Result<()> {
@@ -325,32 +621,44 @@ fn write_csv(path: &Path, rows: &[Row]) -> anyhow::Result<()> {
     let mut out = String::from(
         "name,tx,ty,tz,qw,qx,qy,qz,reg_tx,reg_ty,reg_tz,reg_qw,reg_qx,reg_qy,reg_qz,pose_source,reason,\
          ans_tx,ans_ty,ans_tz,ans_qw,ans_qx,ans_qy,ans_qz,matches,inliers,reprojection_px,refine_ms,err_m,err_deg,\
-         reg_err_m,reg_err_deg,cand_err_m,cand_err_deg,similarity,in_scene\n",
+         reg_err_m,reg_err_deg,cand_err_m,cand_err_deg,similarity,in_scene,sigma_m,sigma_deg,pass_gap_m,pass_gap_deg,\
+         score,basis,expected_m,expected_deg\n",
     );
     for r in rows {
         let a = r.answered();
-        let (source, reason) = match &r.refinement.outcome {
+        let f = &r.answer.refinement;
+        let c = r.answer.confidence.as_ref();
+        let expected = c.and_then(|c| c.expected_error);
+        let (source, reason) = match &f.outcome {
             Outcome::Refined { .. } => ("refined", String::new()),
             Outcome::Regressed(why) => ("regressed", why.label().to_string()),
         };
         let (em, ed) = errors(r.truth, a);
-        let (rm, rd) = errors(r.truth, r.regressed);
+        let (rm, rd) = errors(r.truth, r.answer.regressed);
         let nums =
             |p: ([f64; 3], [f64; 4])| p.0.iter().chain(&p.1).map(|v| format!("{v:.6}")).collect::<Vec<_>>().join(",");
-        let (cm, cd) = r.refinement.candidate.map_or((f64::NAN, f64::NAN), |c| errors(r.truth, c));
+        let (cm, cd) = f.candidate.map_or((f64::NAN, f64::NAN), |c| errors(r.truth, c));
         writeln!(
             out,
-            "{},{},{},{source},{reason},{},{},{},{:.3},{:.2},{em:.5},{ed:.4},{rm:.4},{rd:.3},{cm:.4},{cd:.3},{:.4},{}",
+            "{},{},{},{source},{reason},{},{},{},{:.3},{:.2},{em:.5},{ed:.4},{rm:.4},{rd:.3},{cm:.4},{cd:.3},{:.4},{},{:.6},{:.5},{:.6},{:.5},{:.6},{},{:.6},{:.5}",
             r.name,
             nums(r.truth),
-            nums(r.regressed),
+            nums(r.answer.regressed),
             nums(a),
-            r.refinement.matches,
-            r.refinement.inliers,
-            r.refinement.reprojection_error_px.unwrap_or(f64::NAN),
-            r.refinement.elapsed_ms,
-            r.similarity,
-            r.in_scene
+            f.matches,
+            f.inliers,
+            f.reprojection_error_px.unwrap_or(f64::NAN),
+            f.elapsed_ms,
+            c.map_or(f64::NAN, |c| c.nearest.similarity),
+            c.is_none_or(|c| c.in_scene),
+            f.uncertainty.map_or(f64::NAN, |u| u.position_m),
+            f.uncertainty.map_or(f64::NAN, |u| u.rotation_deg),
+            f.disagreement.map_or(f64::NAN, |d| d.0),
+            f.disagreement.map_or(f64::NAN, |d| d.1),
+            c.map_or(f64::NAN, |c| c.score),
+            c.map_or("", |c| c.basis.label()),
+            expected.map_or(f64::NAN, |e| e.position_m),
+            expected.map_or(f64::NAN, |e| e.rotation_deg),
         )?;
     }
     std::fs::write(path, out).with_context(|| format!("cannot write {}", path.display()))

@@ -142,6 +142,16 @@ pub fn with_entry(model: &[u8], key: &str, value: &str) -> Result<Vec<u8>, Metad
     Ok(out)
 }
 
+/// The model with every metadata entry whose key starts with `prefix` replaced by
+/// `entries` (a map and its calibration are replaced together, never one alone).
+pub fn replace_prefixed(model: &[u8], prefix: &str, entries: &[(&str, &str)]) -> Result<Vec<u8>, MetadataError> {
+    let (mut out, _) = split_off(model, prefix)?;
+    for (key, value) in entries {
+        put_entry(&mut out, key, value);
+    }
+    Ok(out)
+}
+
 /// The model without entry `key` (exactly that key), and its value if it had one.
 fn split_off_exact(model: &[u8], key: &str) -> Result<(Vec<u8>, Option<String>), MetadataError> {
     let (mut out, mut taken) = (Vec::with_capacity(model.len()), None);
@@ -155,7 +165,7 @@ fn split_off_exact(model: &[u8], key: &str) -> Result<(Vec<u8>, Option<String>),
 }
 
 /// Metadata entries, (key, value), in the file's order.
-pub(crate) type Entries = Vec<(String, String)>;
+pub type Entries = Vec<(String, String)>;
 
 /// The model without the metadata entries whose key starts with `prefix`, and those
 /// entries: the scene index is read once this way, and ONNX Runtime, which would copy

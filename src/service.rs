@@ -421,8 +421,8 @@ impl Relocalizer {
             Some(index) => {
                 let confidence = self.assess(index.clone(), out.raw.descriptor, pose).await?;
                 let refused = self.config.refuse_out_of_scene && !confidence.in_scene;
-                self.metrics.observe_confidence(scene, confidence.score, confidence.in_scene, refused);
                 if refused {
+                    self.metrics.observe_confidence(scene, confidence.score, confidence.in_scene, refused);
                     return Err(ServiceError::OutOfScene {
                         scene: scene.to_string(),
                         score: confidence.score,
@@ -437,6 +437,7 @@ impl Relocalizer {
             }
             None => None,
         };
+        let mut confidence = confidence;
         let (mut regressed, mut refinement, mut refine_ms) = (None, None, 0.0);
         if let (Some(map), Some(upload)) = (map, upload) {
             // The network's nearest training frame is matched first: where the regressed
@@ -455,6 +456,10 @@ impl Relocalizer {
                         regressed = Some(pose);
                         let [w, x, y, z] = orientation;
                         pose = Pose { position, ..pose }.with_orientation(Quaternion { w, x, y, z });
+                        // A calibrated map vouches for its refined poses itself.
+                        if let (Some(calibration), Some(deviation)) = (&model.geometric, r.uncertainty) {
+                            confidence = confidence.map(|c| c.refined(calibration, &deviation));
+                        }
                     }
                     refinement = Some(r);
                 }
@@ -465,6 +470,9 @@ impl Relocalizer {
                 }
                 Err(RefineError::Intrinsics(e)) => return Err(e.into()),
             }
+        }
+        if let Some(c) = &confidence {
+            self.metrics.observe_confidence(scene, c.score, c.in_scene, false);
         }
         Ok(Relocalization {
             pose,

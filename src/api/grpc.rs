@@ -258,6 +258,9 @@ fn refinement(r: &Refinement) -> pb::Refinement {
         reprojection_error_px: r.reprojection_error_px.unwrap_or(0.0),
         frames: r.frames.clone(),
         elapsed_ms: r.elapsed_ms,
+        uncertainty: r
+            .uncertainty
+            .map(|u| pb::Uncertainty { position_m: u.position_m, rotation_deg: u.rotation_deg }),
     }
 }
 
@@ -267,10 +270,10 @@ fn confidence(c: &Confidence) -> pb::Confidence {
     pb::Confidence {
         score: c.score,
         in_scene: c.in_scene,
-        expected_error: Some(pb::ExpectedError {
-            position_m: c.expected_error.position_m,
-            rotation_deg: c.expected_error.rotation_deg,
-        }),
+        expected_error: c
+            .expected_error
+            .map(|e| pb::ExpectedError { position_m: e.position_m, rotation_deg: e.rotation_deg }),
+        basis: c.basis.label().to_string(),
         nearest: Some(pb::NearestFrame {
             name: c.nearest.name.clone(),
             similarity: c.nearest.similarity,

@@ -18,6 +18,7 @@ use crate::api::auth::AuthError;
 use crate::api::state::{AppState, Readiness};
 use crate::api::upload_rate;
 use crate::confidence::Confidence;
+use crate::geometry::Uncertainty;
 use crate::geometry::refine::{Outcome, Refinement};
 use crate::metrics::{Protocol, NO_SCENE};
 use crate::pose::{Pose, Quaternion};
@@ -189,6 +190,8 @@ struct RefinementBody<'a> {
     inliers: usize,
     #[serde(skip_serializing_if = "Option::is_none")]
     reprojection_error_px: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    uncertainty: Option<Uncertainty>,
     frames: &'a [String],
     elapsed_ms: f64,
 }
@@ -213,6 +216,7 @@ impl<'a> From<&'a Refinement> for RefinementBody<'a> {
             matches: r.matches,
             inliers: r.inliers,
             reprojection_error_px: r.reprojection_error_px,
+            uncertainty: r.uncertainty,
             frames: &r.frames,
             elapsed_ms: r.elapsed_ms,
         }

@@ -8,8 +8,10 @@
 //! cosines of int8 codes, so Rust and Python rank the same neighbours); `score` is a
 //! pure function from that evidence and the calibration to the answer.
 
+pub mod geometric;
 pub mod index;
 pub mod score;
 
 pub use index::{IndexError, SceneIndex};
-pub use score::{Confidence, ExpectedError, NearestFrame};
+pub use geometric::GeometricCalibration;
+pub use score::{Basis, Confidence, ExpectedError, NearestFrame};

@@ -3,7 +3,9 @@
 
 use serde::Serialize;
 
+use super::geometric::GeometricCalibration;
 use super::index::{Neighbour, SceneIndex};
+use crate::geometry::Uncertainty;
 use crate::pose::{angle_between_deg, Pose, Quaternion};
 
 /// What a fleet reads beside the pose.
@@ -12,10 +14,50 @@ pub struct Confidence {
     /// In [0, 1], higher = more trustworthy.
     pub score: f64,
     /// The frame looks like the scene: similarity >= the model's threshold, which
-    /// keeps 95 % of the calibration frames.
+    /// keeps 95 % of the calibration frames (or the scene's geometry confirmed the pose).
     pub in_scene: bool,
-    pub expected_error: ExpectedError,
+    /// Absent for a frame out of the scene: no calibration frame says what the error
+    /// of a pose of elsewhere is (it has none that means anything).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub expected_error: Option<ExpectedError>,
+    /// What the confidence was built on.
+    pub basis: Basis,
     pub nearest: NearestFrame,
+}
+
+/// What a confidence was built on.
+#[derive(Debug, Clone, Copy, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum Basis {
+    /// The network's descriptor: similarity to the nearest training frames and the
+    /// pose's agreement with theirs.
+    Descriptor,
+    /// The refined pose's geometry: the deviation its PnP inliers allow.
+    Geometry,
+}
+
+impl Basis {
+    pub fn label(self) -> &'static str {
+        match self {
+            Basis::Descriptor => "descriptor",
+            Basis::Geometry => "geometry",
+        }
+    }
+}
+
+impl Confidence {
+    /// The confidence of a refined pose: the geometry's score and expected error; the
+    /// nearest frame stays the network's (it is what the descriptor saw).
+    pub fn refined(self, calibration: &GeometricCalibration, deviation: &Uncertainty) -> Confidence {
+        let expected = calibration.expected_error(deviation);
+        Confidence {
+            score: calibration.score(&expected),
+            in_scene: true,
+            expected_error: Some(expected),
+            basis: Basis::Geometry,
+            nearest: self.nearest,
+        }
+    }
 }
 
 /// The error a frame with this evidence typically had on the calibration frames.
@@ -53,7 +95,8 @@ pub(crate) fn assess(index: &SceneIndex, descriptor: &[f32], pose: &Pose) -> Opt
     Some(Confidence {
         score,
         in_scene,
-        expected_error,
+        expected_error: in_scene.then_some(expected_error),
+        basis: Basis::Descriptor,
         nearest: NearestFrame {
             name: index.name(first.frame).to_string(),
             similarity: first.similarity,
@@ -130,9 +173,11 @@ mod tests {
         assert_eq!(agrees.nearest.position, [0.0, 0.0, 0.0]);
         assert!(agrees.in_scene && disagrees.in_scene);
         assert!(agrees.score > disagrees.score, "{agrees:?} vs {disagrees:?}");
-        assert!(agrees.expected_error.position_m < disagrees.expected_error.position_m);
+        let (agrees_m, disagrees_m) = (agrees.expected_error.unwrap().position_m, disagrees.expected_error.unwrap().position_m);
+        assert!(agrees_m < disagrees_m);
         // Calibration of the fixture: ln err = ln(agreement + floor), i.e. err = agreement + floor.
-        assert!((agrees.expected_error.position_m - (0.5 + 0.05)).abs() < 1e-9);
+        assert!((agrees_m - (0.5 + 0.05)).abs() < 1e-9);
+        assert_eq!(agrees.basis, Basis::Descriptor);
         assert!(agrees.score > 0.0 && agrees.score < 1.0);
     }
 
@@ -141,6 +186,7 @@ mod tests {
         let index = index();
         let outside = assess(&index, &[0.0, 0.0, 1.0], &pose_at(0.5)).unwrap();
         assert!(!outside.in_scene);
+        assert_eq!(outside.expected_error, None, "no error is expected of a frame of elsewhere");
         assert!(outside.nearest.similarity < 0.5);
         let inside = assess(&index, &[1.0, 0.0, 0.0], &pose_at(0.5)).unwrap();
         assert!(outside.score < 0.5 * inside.score, "{} vs {}", outside.score, inside.score);

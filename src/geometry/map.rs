@@ -15,6 +15,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use super::camera::Intrinsics;
+use crate::onnx_metadata::Entries;
 use super::features::FeatureParams;
 use super::rotation;
 
@@ -263,14 +264,17 @@ impl SceneMap {
 
     /// A model file's bytes -> the model without its map (ONNX Runtime would copy the
     /// metadata into every session), and the map when it carries one.
-    pub fn split_from_model(model: &[u8]) -> Result<(Vec<u8>, Option<SceneMap>), MapError> {
-        let (rest, entries) = crate::onnx_metadata::split_off(model, METADATA_KEY)
+    ///
+    /// Also returns the other entries under the map's key (`effloc.map.*`: what was
+    /// calibrated with this map travels with it).
+    pub fn split_from_model(model: &[u8]) -> Result<(Vec<u8>, Option<SceneMap>, Entries), MapError> {
+        let (rest, mut entries) = crate::onnx_metadata::split_off(model, METADATA_KEY)
             .map_err(|e| MapError::Corrupt { offset: 0, what: e.to_string() })?;
-        let map = match entries.iter().find(|(k, _)| k == METADATA_KEY) {
-            Some((_, value)) => Some(SceneMap::from_metadata(value)?),
+        let map = match entries.iter().position(|(k, _)| k == METADATA_KEY) {
+            Some(at) => Some(SceneMap::from_metadata(&entries.swap_remove(at).1)?),
             None => None,
         };
-        Ok((rest, map))
+        Ok((rest, map, entries))
     }
 }
 
@@ -369,9 +373,11 @@ pub(crate) mod tests {
         let plain = vec![0x08, 0x07];
         let map = small_map();
         let model = crate::onnx_metadata::with_entry(&plain, METADATA_KEY, &map.to_metadata()).unwrap();
-        let (rest, found) = SceneMap::split_from_model(&model).unwrap();
+        let model = crate::onnx_metadata::with_entry(&model, "effloc.map.confidence", "{}").unwrap();
+        let (rest, found, beside) = SceneMap::split_from_model(&model).unwrap();
         assert_eq!((rest, found), (plain.clone(), Some(map)));
-        assert_eq!(SceneMap::split_from_model(&plain).unwrap(), (plain.clone(), None));
+        assert_eq!(beside, vec![("effloc.map.confidence".to_string(), "{}".to_string())], "what travels with the map");
+        assert_eq!(SceneMap::split_from_model(&plain).unwrap(), (plain.clone(), None, vec![]));
         let broken = crate::onnx_metadata::with_entry(&plain, METADATA_KEY, "not base64!").unwrap();
         let error = SceneMap::split_from_model(&broken).unwrap_err().to_string();
         assert!(error.contains("not base64"), "{error}");

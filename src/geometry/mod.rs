@@ -27,4 +27,5 @@ pub mod sevenscenes;
 pub use camera::{Intrinsics, IntrinsicsError};
 pub use features::{Features, GreyImage};
 pub use map::{MapError, MapFrame, SceneMap};
+pub use pnp::Uncertainty;
 pub use refine::{Outcome, RefineParams, Refinement, Rejection};

@@ -35,6 +35,17 @@ pub struct Solved {
     pub inliers: Vec<usize>,
     /// Root-mean-square reprojection error of the inliers, pixels.
     pub rmse_px: f64,
+    /// How far the inliers let the pose move (one standard deviation).
+    pub uncertainty: Option<Uncertainty>,
+}
+
+/// One standard deviation of a solved pose, from its inliers' geometry and residuals.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Uncertainty {
+    /// Of the camera centre (the root of the covariance's trace), metres.
+    pub position_m: f64,
+    /// Of the rotation, degrees.
+    pub rotation_deg: f64,
 }
 
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -112,9 +123,16 @@ pub fn solve(points: &[[f32; 3]], pixels: &[[f32; 2]], k: &Intrinsics, params: &
         (inliers.iter().map(|&i| errors[i] * errors[i]).sum::<f64>() / inliers.len() as f64).sqrt()
     };
     // Camera-to-world: R^T, and the centre -R^T t.
+    let uncertainty = uncertainty(points, pixels, &inliers, k, &r, t);
     let rt = rotation::transpose(&r);
     let c = rotation::apply(&rt, t);
-    Ok(Solved { position: [-c[0], -c[1], -c[2]], orientation: rotation::quaternion_from_matrix(&rt), inliers, rmse_px })
+    Ok(Solved {
+        position: [-c[0], -c[1], -c[2]],
+        orientation: rotation::quaternion_from_matrix(&rt),
+        inliers,
+        rmse_px,
+        uncertainty,
+    })
 }
 
 /// Levenberg-Marquardt on the reprojection error of `inliers`, Huber-weighted at
@@ -151,18 +169,7 @@ fn refine_gauss_newton(
             let Some((e, c)) = residual(points[i], pixels[i], k, &r, t) else { continue };
             let norm = e[0].hypot(e[1]);
             let w = if norm <= huber_px { 1.0 } else { huber_px / norm };
-            let (x, y, z) = (c[0], c[1], c[2]);
-            let iz = 1.0 / z;
-            // d(u, v)/d(X_c), times dX_c/d(w, v) = [-[X_c]x | I].
-            let jp = [[k.fx * iz, 0.0, -k.fx * x * iz * iz], [0.0, k.fy * iz, -k.fy * y * iz * iz]];
-            let skew = [[0.0, z, -y], [-z, 0.0, x], [y, -x, 0.0]]; // -[X_c]x
-            let mut j = [[0.0f64; 6]; 2];
-            for row in 0..2 {
-                for col in 0..3 {
-                    j[row][col] = (0..3).map(|m| jp[row][m] * skew[m][col]).sum();
-                    j[row][col + 3] = jp[row][col];
-                }
-            }
+            let j = jacobian(k, c);
             for a in 0..6 {
                 g[a] += w * (j[0][a] * e[0] + j[1][a] * e[1]);
                 for b in 0..6 {
@@ -199,6 +206,62 @@ fn refine_gauss_newton(
 }
 
 /// Reprojection error (projected - observed) and the point in camera coordinates.
+/// d(pixel) / d(ω, δt) of a point at `c` in the camera, for the left perturbation
+/// X_c' = exp(ω) X_c + δt: d(u, v)/d(X_c) times dX_c/d(ω, δt) = [-[X_c]x | I].
+fn jacobian(k: &Intrinsics, c: [f64; 3]) -> [[f64; 6]; 2] {
+    let (x, y, z) = (c[0], c[1], c[2]);
+    let iz = 1.0 / z;
+    let jp = [[k.fx * iz, 0.0, -k.fx * x * iz * iz], [0.0, k.fy * iz, -k.fy * y * iz * iz]];
+    let skew = [[0.0, z, -y], [-z, 0.0, x], [y, -x, 0.0]]; // -[X_c]x
+    let mut j = [[0.0f64; 6]; 2];
+    for row in 0..2 {
+        for col in 0..3 {
+            j[row][col] = (0..3).map(|m| jp[row][m] * skew[m][col]).sum();
+            j[row][col + 3] = jp[row][col];
+        }
+    }
+    j
+}
+
+/// The pose's standard deviations from its inliers, by first-order propagation:
+/// Σ = σ² (JᵀJ)⁻¹, σ² the residuals' variance over 2n - 6 degrees of freedom. To first
+/// order the camera centre -Rᵀt moves by -Rᵀ δt whatever ω, so its deviation is δt's.
+/// `None` when the inliers do not constrain the pose (fewer than 4, or degenerate).
+fn uncertainty(
+    points: &[[f32; 3]],
+    pixels: &[[f32; 2]],
+    inliers: &[usize],
+    k: &Intrinsics,
+    r: &Matrix,
+    t: [f64; 3],
+) -> Option<Uncertainty> {
+    if inliers.len() < 4 {
+        return None;
+    }
+    let mut h = [[0.0f64; 6]; 6];
+    let mut squared = 0.0;
+    for &i in inliers {
+        let (e, c) = residual(points[i], pixels[i], k, r, t)?;
+        squared += e[0] * e[0] + e[1] * e[1];
+        let j = jacobian(k, c);
+        for a in 0..6 {
+            for b in 0..6 {
+                h[a][b] += j[0][a] * j[0][b] + j[1][a] * j[1][b];
+            }
+        }
+    }
+    let variance = squared / (2 * inliers.len() - 6) as f64;
+    let mut diagonal = [0.0; 6];
+    for (a, d) in diagonal.iter_mut().enumerate() {
+        let mut unit = [0.0; 6];
+        unit[a] = 1.0;
+        *d = solve6(h, unit)?[a] * variance;
+    }
+    let position_m = (diagonal[3] + diagonal[4] + diagonal[5]).sqrt();
+    let rotation_deg = (diagonal[0] + diagonal[1] + diagonal[2]).sqrt().to_degrees();
+    (position_m.is_finite() && rotation_deg.is_finite()).then_some(Uncertainty { position_m, rotation_deg })
+}
+
 fn residual(p: [f32; 3], uv: [f32; 2], k: &Intrinsics, r: &Matrix, t: [f64; 3]) -> Option<([f64; 2], [f64; 3])> {
     let c = rotation::apply(r, p.map(f64::from));
     let c = [c[0] + t[0], c[1] + t[1], c[2] + t[2]];
@@ -296,6 +359,34 @@ mod tests {
         assert!(solved.rmse_px < 0.1);
         // The same input, the same pose (seeded RANSAC).
         assert_eq!(solve(&points, &pixels, &K, &PnpParams::default()).unwrap(), solved);
+    }
+
+    /// The pose of `n` correspondences whose pixels carry a fixed pseudo-random noise of
+    /// about `amplitude` pixels.
+    fn noisy_solution(n: usize, amplitude: f32) -> (Solved, [f64; 3]) {
+        let centre = [0.5, 0.2, -1.0];
+        let (points, mut pixels) = scene([1.0, 0.0, 0.0, 0.0], centre, n);
+        for (i, p) in pixels.iter_mut().enumerate() {
+            let wave = |k: usize| ((i * k % 17) as f32 / 8.0 - 1.0) * amplitude;
+            p[0] += wave(7);
+            p[1] += wave(11);
+        }
+        (solve(&points, &pixels, &K, &PnpParams::default()).unwrap(), centre)
+    }
+
+    #[test]
+    fn the_deviation_grows_with_pixel_noise_shrinks_with_more_points_and_bounds_the_error() {
+        let (quiet, centre) = noisy_solution(200, 0.3);
+        let (loud, _) = noisy_solution(200, 1.5);
+        let (few, _) = noisy_solution(20, 1.5);
+        let d = |s: &Solved| s.uncertainty.expect("a deviation").position_m;
+        assert!(d(&loud) > 3.0 * d(&quiet), "{} vs {}", d(&loud), d(&quiet));
+        assert!(d(&few) > 1.5 * d(&loud), "{} vs {}", d(&few), d(&loud));
+        for s in [&quiet, &loud, &few] {
+            let error = (0..3).map(|i| (s.position[i] - centre[i]).powi(2)).sum::<f64>().sqrt();
+            assert!(error < 4.0 * d(s), "error {error} m against a deviation of {} m", d(s));
+            assert!(s.uncertainty.unwrap().rotation_deg > 0.0);
+        }
     }
 
     #[test]

@@ -11,7 +11,7 @@ use super::camera::Intrinsics;
 use super::features::Features;
 use super::map::SceneMap;
 use super::matching::{self, MatchParams};
-use super::pnp::{self, PnpParams, Solved};
+use super::pnp::{self, PnpParams, Solved, Uncertainty};
 use super::rotation;
 
 /// Every setting of the refinement, with the defaults measured on the shipped room.
@@ -28,6 +28,10 @@ pub struct RefineParams {
     pub pnp: PnpParams,
     /// Fewest PnP inliers of an accepted pose (in both passes).
     pub min_inliers: usize,
+    /// Smallest share of the last pass's matches that are inliers: a frame of
+    /// elsewhere that shares one picture with the scene finds a consistent pose on
+    /// that picture alone, among many matches that fit nothing.
+    pub min_inlier_ratio: f64,
     /// The second pass, from the frames around the first pass's pose, must land within
     /// this of the first: a wrong place that matched one repeated picture does not
     /// find the rest of the scene around it.
@@ -47,6 +51,10 @@ impl Default for RefineParams {
             matching: MatchParams::default(),
             pnp: PnpParams::default(),
             min_inliers: 30,
+            // The shipped room's refined held-out frames: all at 0.44 or more (1 % under
+            // 0.52); frames of another room (seed 7) that reached PnP: all at 0.22 or
+            // less. Halfway.
+            min_inlier_ratio: 0.33,
             max_disagreement_m: 0.25,
             max_disagreement_deg: 5.0,
             // The shipped room's regressed poses: 98.5 % within 3 m and all within 4,
@@ -71,6 +79,8 @@ pub enum Rejection {
     NoPose { detail: String },
     /// A pose, with too little support.
     FewInliers { inliers: usize, min_inliers: usize },
+    /// Enough inliers, but among many more matches that fit no pose.
+    LowInlierRatio { inliers: usize, matches: usize, min_ratio: f64 },
     /// The frames around the pose found do not confirm it.
     Unconfirmed { disagreement_m: f64, disagreement_deg: f64 },
     /// A well-supported pose too far from the regressed one: the repeated pictures
@@ -92,6 +102,7 @@ impl Rejection {
             Rejection::FewMatches { .. } => "few_matches",
             Rejection::NoPose { .. } => "no_pose",
             Rejection::FewInliers { .. } => "few_inliers",
+            Rejection::LowInlierRatio { .. } => "low_inlier_ratio",
             Rejection::Unconfirmed { .. } => "unconfirmed",
             Rejection::FarFromRegressed { .. } => "far_from_regressed",
             Rejection::OutOfScene => "out_of_scene",
@@ -118,6 +129,11 @@ pub struct Refinement {
     pub inliers: usize,
     /// RMS reprojection error of the inliers, pixels (absent without a pose).
     pub reprojection_error_px: Option<f64>,
+    /// One standard deviation of the last pass's pose, from its inliers.
+    pub uncertainty: Option<Uncertainty>,
+    /// How far the confirming pass landed from the first (both ran).
+    #[serde(skip)]
+    pub disagreement: Option<(f64, f64)>,
     /// The mapped frames matched in the last pass.
     pub frames: Vec<String>,
     /// The pose PnP found, accepted or not (for evaluation and the logs).
@@ -138,6 +154,8 @@ impl Refinement {
             matches: 0,
             inliers: 0,
             reprojection_error_px: None,
+            uncertainty: None,
+            disagreement: None,
             frames: Vec::new(),
             candidate: None,
             matching_ms: 0.0,
@@ -152,6 +170,7 @@ impl Refinement {
 pub fn decide(
     params: &RefineParams,
     inliers: usize,
+    matches: usize,
     shift_m: f64,
     turn_deg: f64,
     in_scene: Option<bool>,
@@ -161,6 +180,9 @@ pub fn decide(
     }
     if inliers < params.min_inliers {
         return Err(Rejection::FewInliers { inliers, min_inliers: params.min_inliers });
+    }
+    if (inliers as f64) < params.min_inlier_ratio * matches as f64 {
+        return Err(Rejection::LowInlierRatio { inliers, matches, min_ratio: params.min_inlier_ratio });
     }
     if shift_m > params.max_shift_m || turn_deg > params.max_turn_deg {
         return Err(Rejection::FarFromRegressed { shift_m, turn_deg });
@@ -270,6 +292,8 @@ pub fn refine(
             matches: p.matches,
             inliers: solved.map_or(0, |s| s.inliers.len()),
             reprojection_error_px: solved.map(|s| s.rmse_px),
+            uncertainty: solved.and_then(|s| s.uncertainty),
+            disagreement: None,
             frames: p.frames.iter().map(|&f| map.frames[f].name.clone()).collect(),
             candidate: solved.map(|s| (s.position, s.orientation)),
             matching_ms: clock.0,
@@ -301,15 +325,18 @@ pub fn refine(
     let disagreement_deg = rotation::angle_deg(confirmed.orientation, found.orientation);
     if disagreement_m > params.max_disagreement_m || disagreement_deg > params.max_disagreement_deg {
         let why = Rejection::Unconfirmed { disagreement_m, disagreement_deg };
-        return done(&second, Outcome::Regressed(why), clock);
+        return Refinement {
+            disagreement: Some((disagreement_m, disagreement_deg)),
+            ..done(&second, Outcome::Regressed(why), clock)
+        };
     }
     let shift_m = distance(confirmed.position, position);
     let turn_deg = rotation::angle_deg(confirmed.orientation, orientation);
-    let outcome = match decide(params, confirmed.inliers.len(), shift_m, turn_deg, in_scene) {
+    let outcome = match decide(params, confirmed.inliers.len(), second.matches, shift_m, turn_deg, in_scene) {
         Ok(()) => Outcome::Refined { position: confirmed.position, orientation: confirmed.orientation },
         Err(why) => Outcome::Regressed(why),
     };
-    done(&second, outcome, clock)
+    Refinement { disagreement: Some((disagreement_m, disagreement_deg)), ..done(&second, outcome, clock) }
 }
 
 fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
@@ -323,16 +350,24 @@ mod tests {
     #[test]
     fn the_policy_needs_support_and_a_pose_near_the_regressed_one() {
         let p = RefineParams::default();
-        assert_eq!(decide(&p, 200, 0.5, 10.0, None), Ok(()));
-        assert_eq!(decide(&p, 200, 0.5, 170.0, Some(true)), Ok(()), "no bound on the turn by default");
-        assert_eq!(decide(&p, 29, 0.5, 10.0, None), Err(Rejection::FewInliers { inliers: 29, min_inliers: 30 }));
-        assert_eq!(decide(&p, 200, 4.5, 10.0, None), Err(Rejection::FarFromRegressed { shift_m: 4.5, turn_deg: 10.0 }));
+        assert_eq!(decide(&p, 200, 300, 0.5, 10.0, None), Ok(()));
+        assert_eq!(decide(&p, 200, 300, 0.5, 170.0, Some(true)), Ok(()), "no bound on the turn by default");
+        assert_eq!(decide(&p, 29, 40, 0.5, 10.0, None), Err(Rejection::FewInliers { inliers: 29, min_inliers: 30 }));
+        assert_eq!(
+            decide(&p, 40, 190, 0.5, 10.0, None),
+            Err(Rejection::LowInlierRatio { inliers: 40, matches: 190, min_ratio: 0.33 }),
+            "a picture shared with elsewhere: 40 consistent matches among 190"
+        );
+        assert_eq!(
+            decide(&p, 200, 300, 4.5, 10.0, None),
+            Err(Rejection::FarFromRegressed { shift_m: 4.5, turn_deg: 10.0 })
+        );
         let bounded = RefineParams { max_turn_deg: 60.0, ..p };
         assert_eq!(
-            decide(&bounded, 200, 0.5, 61.0, None),
+            decide(&bounded, 200, 300, 0.5, 61.0, None),
             Err(Rejection::FarFromRegressed { shift_m: 0.5, turn_deg: 61.0 })
         );
-        assert_eq!(decide(&p, 900, 0.1, 1.0, Some(false)), Err(Rejection::OutOfScene));
+        assert_eq!(decide(&p, 900, 1000, 0.1, 1.0, Some(false)), Err(Rejection::OutOfScene));
     }
 
     #[test]

@@ -45,6 +45,7 @@ use serde::Serialize;
 use sha2::{Digest, Sha256};
 use tokio::sync::{watch, Semaphore};
 
+use crate::confidence::geometric::{self, GeometricCalibration};
 use crate::confidence::{IndexError, SceneIndex};
 use crate::engine::model::{ModelError, ModelSpec, Threads};
 use crate::engine::optimized_cache::{optimize_uncached, Optimized, OptimizedCache, Provenance};
@@ -172,6 +173,9 @@ pub struct SceneModel {
     /// The scene's map (`effloc map attach`), when the file carries one: then its
     /// poses can be refined against the scene's geometry.
     pub map: Option<Arc<SceneMap>>,
+    /// The confidence of the poses refined against that map, when it was calibrated:
+    /// refined poses then answer a confidence built on their geometry.
+    pub geometric: Option<Arc<GeometricCalibration>>,
     pub admission: Arc<Semaphore>,
     pub queue_capacity: usize,
 }

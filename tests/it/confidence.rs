@@ -72,12 +72,16 @@ async fn http_answers_the_confidence_evaluation_computed() {
         let c = &answer["confidence"];
         assert_eq!(c["in_scene"], g.in_scene, "{}: {c}", g.file);
         assert_eq!(c["nearest"]["name"], g.nearest.name.as_str(), "{}", g.file);
-        for (served, expected) in [
-            (&c["score"], g.score),
-            (&c["expected_error"]["position_m"], g.expected_error.position_m),
-            (&c["expected_error"]["rotation_deg"], g.expected_error.rotation_deg),
-            (&c["nearest"]["similarity"], g.nearest.similarity),
-        ] {
+        assert_eq!(c["basis"], "descriptor", "{}: no map, so no geometry: {c}", g.file);
+        let mut compared = vec![(&c["score"], g.score), (&c["nearest"]["similarity"], g.nearest.similarity)];
+        if g.in_scene {
+            compared.push((&c["expected_error"]["position_m"], g.expected_error.position_m));
+            compared.push((&c["expected_error"]["rotation_deg"], g.expected_error.rotation_deg));
+        } else {
+            // No calibration frame says what the error of a pose of elsewhere is.
+            assert!(c.get("expected_error").is_none(), "{}: {c}", g.file);
+        }
+        for (served, expected) in compared {
             assert!(close(served.as_f64().unwrap(), expected), "{}: served {served}, evaluation {expected}", g.file);
         }
     }
@@ -103,8 +107,11 @@ async fn grpc_answers_the_same_confidence() {
         let c = answer.confidence.expect("a confidence");
         assert_eq!(c.in_scene, g.in_scene, "{}", g.file);
         assert!(close(c.score, g.score), "{}: {} vs {}", g.file, c.score, g.score);
-        let expected = c.expected_error.expect("expected error");
-        assert!(close(expected.position_m, g.expected_error.position_m));
+        assert_eq!(c.basis, "descriptor");
+        match c.expected_error {
+            Some(expected) => assert!(g.in_scene && close(expected.position_m, g.expected_error.position_m)),
+            None => assert!(!g.in_scene, "{}: an in-scene frame without its expected error", g.file),
+        }
         let nearest = c.nearest.expect("nearest");
         assert_eq!(nearest.name, g.nearest.name);
         assert!(nearest.orientation.expect("orientation").w >= 0.0);

@@ -36,7 +36,8 @@ fn mapped_model() -> &'static Path {
         let out = scratch_dir("refinement-model").join("room.onnx");
         let status = std::process::Command::new(common::binary())
             .args(["map", "attach", "--model", "models/zoo/synthetic-room.onnx"])
-            .args(["--map", "models/zoo/synthetic-room.effmap", "--out"])
+            .args(["--map", "models/zoo/synthetic-room.effmap"])
+            .args(["--confidence", "models/zoo/synthetic-room.map-confidence.json", "--out"])
             .arg(&out)
             .current_dir(root())
             .status()
@@ -110,9 +111,18 @@ async fn refined_poses_are_within_centimetres_and_http_grpc_and_evaluation_agree
             let regressed = position(&answer["regressed"]["position"]);
             assert!(distance(regressed, truth_p) > 0.1, "{answer}");
             assert!(answer["timing"]["refine_ms"].as_f64().unwrap() > 0.0);
+            // The calibrated map vouches for the pose: centimetres expected, a score
+            // above any metre-level pose's (which score about 0.5).
+            let c = &answer["confidence"];
+            assert_eq!((c["basis"].as_str(), c["in_scene"].as_bool()), (Some("geometry"), Some(true)), "{answer}");
+            assert!(c["expected_error"]["position_m"].as_f64().unwrap() < 0.05, "{answer}");
+            assert!(c["score"].as_f64().unwrap() > 0.9, "{answer}");
+            let deviation = &refinement["uncertainty"];
+            assert!(deviation["position_m"].as_f64().unwrap() > 0.0, "{answer}");
         } else {
             assert_eq!(answer["pose_source"], "regressed");
             assert!(refinement["reason"].is_string() && answer.get("regressed").is_none(), "{answer}");
+            assert_eq!(answer["confidence"]["basis"], "descriptor", "{answer}");
         }
         // gRPC: the same pose, the same source.
         let request = RelocalizeRequest { image: std::fs::read(&image).unwrap(), ..Default::default() };
@@ -123,6 +133,9 @@ async fn refined_poses_are_within_centimetres_and_http_grpc_and_evaluation_agree
         let gr = g.refinement.expect("gRPC says what refinement did");
         assert_eq!(u64::from(gr.inliers), refinement["inliers"].as_u64().unwrap());
         assert_eq!(gr.reason, refinement["reason"].as_str().unwrap_or(""));
+        let gc = g.confidence.expect("gRPC answers the confidence");
+        assert_eq!(gc.basis, answer["confidence"]["basis"].as_str().unwrap());
+        assert!((gc.score - answer["confidence"]["score"].as_f64().unwrap()).abs() < 1e-12);
         answers.push((image, p));
     }
     // 11 of these 12 refine (the last sees too little texture): a regression shows here.

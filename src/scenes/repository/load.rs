@@ -160,7 +160,15 @@ impl Repository {
         drop(file);
         // So is the map (a corrupt one refuses the whole version: better the old
         // version than a new one that silently lost its refinement).
-        let (bytes, map) = SceneMap::split_from_model(&bytes).map_err(|e| format!("{}: {e}", path.display()))?;
+        let (bytes, map, beside_map) =
+            SceneMap::split_from_model(&bytes).map_err(|e| format!("{}: {e}", path.display()))?;
+        // The refined poses' confidence, calibrated with this map (`effloc map calibrate`).
+        let geometric = match beside_map.iter().find(|(key, _)| key == geometric::METADATA_KEY) {
+            Some((_, text)) if map.is_some() => {
+                Some(GeometricCalibration::from_json(text).map_err(|e| format!("{}: {e}", path.display()))?)
+            }
+            _ => None,
+        };
         let s = &self.settings;
         let read_ms = elapsed_ms(started);
         let built = Instant::now();
@@ -241,6 +249,7 @@ impl Repository {
         let model = SceneModel {
             index: index.map(Arc::new),
             map: map.map(Arc::new),
+            geometric: geometric.map(Arc::new),
             preprocessor: Preprocessor::new(preprocessing(&spec), s.limits)
                 .with_dct_scaling(s.dct_scaling)
                 .with_exif_orientation(s.apply_exif_orientation),
