@@ -148,6 +148,10 @@ pub struct MapEvaluateArgs {
     /// Use at most this many of the negatives (spread over the sorted list).
     #[arg(long, default_value_t = 400)]
     pub negatives_limit: usize,
+    /// Send every frame with this camera (fx,fy,cx,cy, as a request's `intrinsics`)
+    /// instead of the map's: what a miscalibrated client gets.
+    #[arg(long)]
+    pub intrinsics: Option<String>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]

@@ -86,6 +86,8 @@ struct Row {
     name: String,
     truth: ([f64; 3], [f64; 4]),
     answer: Answered,
+    /// Distance from the true position to the nearest training frame's.
+    nearest_train_m: f64,
 }
 
 /// What the service answered for one image, as evaluation reads it.
@@ -200,7 +202,12 @@ fn write_model(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
 
 /// Every image through the service's own pipeline, a queue's worth at a time: they
 /// batch as a server's requests would, and refine on its refinement workers.
-async fn relocalize_all(engine: &EngineArgs, images: &[PathBuf], label: &str) -> anyhow::Result<Vec<Answered>> {
+async fn relocalize_all(
+    engine: &EngineArgs,
+    images: &[PathBuf],
+    request: RefineRequest,
+    label: &str,
+) -> anyhow::Result<Vec<Answered>> {
     let metrics = Arc::new(Metrics::new());
     let args = engine.clone();
     let (repository, metrics) = tokio::task::spawn_blocking(move || {
@@ -212,7 +219,6 @@ async fn relocalize_all(engine: &EngineArgs, images: &[PathBuf], label: &str) ->
     .await??;
     let service = Arc::new(Relocalizer::start(repository, server::service_config(engine), metrics));
     let in_flight = engine.queue_capacity.clamp(1, 32);
-    let request = RefineRequest { mode: RefineMode::On, ..RefineRequest::default() };
     let (mut done, total) = (0usize, images.len());
     let answers: Vec<_> = futures::stream::iter(images.iter().map(|path| {
         let (service, path) = (service.clone(), path.clone());
@@ -263,18 +269,37 @@ async fn evaluate_split(
     data: &Path,
     split: &str,
     limit: Option<usize>,
+    request: RefineRequest,
 ) -> anyhow::Result<Vec<Row>> {
     let mut views = sevenscenes::read_split(data, split)?;
     if let Some(n) = limit {
         views.truncate(n);
     }
+    // Where the training frames stood: how far each held-out frame is from all of them.
+    let trained: Vec<[f64; 3]> = match sevenscenes::read_split(data, "train") {
+        Ok(train) => train.iter().map(|v| v.position).collect(),
+        Err(_) => Vec::new(),
+    };
     let images: Vec<PathBuf> = views.iter().map(|v| v.colour.clone()).collect();
-    let answers = relocalize_all(engine, &images, &format!("map evaluate {split}")).await?;
+    let answers = relocalize_all(engine, &images, request, &format!("map evaluate {split}")).await?;
     Ok(views
         .into_iter()
         .zip(answers)
-        .map(|(view, answer)| Row { name: view.name, truth: (view.position, view.orientation), answer })
+        .map(|(view, answer)| {
+            let nearest_train_m = trained.iter().map(|p| distance(*p, view.position)).fold(f64::INFINITY, f64::min);
+            Row { name: view.name, truth: (view.position, view.orientation), answer, nearest_train_m }
+        })
         .collect())
+}
+
+fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
+    (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt()
+}
+
+/// The request every evaluated frame is sent with: refinement on, and `--intrinsics` if given.
+fn evaluation_request(intrinsics: Option<&str>) -> anyhow::Result<RefineRequest> {
+    let intrinsics = intrinsics.map(RefineRequest::parse_intrinsics).transpose().context("--intrinsics")?;
+    Ok(RefineRequest { mode: RefineMode::On, intrinsics })
 }
 
 /// Images under `dir` (PNG or JPEG, depth maps skipped), sorted, at most `limit` spread over them.
@@ -301,11 +326,12 @@ fn images_under(dir: &Path, limit: usize) -> anyhow::Result<Vec<PathBuf>> {
 }
 
 pub async fn evaluate(args: MapEvaluateArgs) -> anyhow::Result<()> {
-    let rows = evaluate_split(&args.engine, &args.data, &args.split, args.limit).await?;
+    let request = evaluation_request(args.intrinsics.as_deref())?;
+    let rows = evaluate_split(&args.engine, &args.data, &args.split, args.limit, request).await?;
     let negatives = match &args.negatives {
         Some(dir) => {
             let images = images_under(dir, args.negatives_limit)?;
-            Some(relocalize_all(&args.engine, &images, "map evaluate negatives").await?)
+            Some(relocalize_all(&args.engine, &images, request, "map evaluate negatives").await?)
         }
         None => None,
     };
@@ -329,7 +355,7 @@ pub async fn calibrate(args: MapCalibrateArgs) -> anyhow::Result<()> {
     let model =
         std::fs::read(&args.engine.model).with_context(|| format!("cannot read {}", args.engine.model.display()))?;
     let (_, index) = SceneIndex::split_from_model(&model).with_context(|| args.engine.model.display().to_string())?;
-    let rows = evaluate_split(&args.engine, &args.data, &args.split, None).await?;
+    let rows = evaluate_split(&args.engine, &args.data, &args.split, None, evaluation_request(None)?).await?;
     let samples: Vec<Sample> = rows
         .iter()
         .filter(|r| r.refined())
@@ -412,7 +438,33 @@ fn summarise(rows: &[Row], out_of_scene: bool) -> serde_json::Value {
         "wrong_over_50cm": t.iter().filter(|v| **v > 0.5).count(),
     });
     summary["confidence"] = summarise_confidence(rows);
+    summary["by_distance_to_training"] = summarise_by_distance(rows);
     summary
+}
+
+/// Refined share and answered error of the frames by how far they stand from every
+/// training frame: what a client far from where the scene was recorded gets.
+fn summarise_by_distance(rows: &[Row]) -> serde_json::Value {
+    let bands = [(0.0, 0.1), (0.1, 0.25), (0.25, 0.5), (0.5, f64::INFINITY)];
+    let out: Vec<serde_json::Value> = bands
+        .iter()
+        .filter_map(|&(low, high)| {
+            let band: Vec<&Row> =
+                rows.iter().filter(|r| r.nearest_train_m >= low && r.nearest_train_m < high).collect();
+            if band.is_empty() {
+                return None;
+            }
+            let refined = band.iter().filter(|r| r.refined()).count();
+            let (t, d): (Vec<f64>, Vec<f64>) = band.iter().map(|r| errors(r.truth, r.answered())).unzip();
+            let within = t.iter().zip(&d).filter(|(m, g)| **m <= 0.05 && **g <= 5.0).count();
+            Some(serde_json::json!({
+                "from_m": low, "to_m": if high.is_finite() { serde_json::json!(high) } else { serde_json::Value::Null },
+                "frames": band.len(), "refined_share": refined as f64 / band.len() as f64,
+                "within_5cm_5deg": within as f64 / band.len() as f64, "median_m": median(t),
+            }))
+        })
+        .collect();
+    serde_json::Value::Array(out)
 }
 
 /// How well the answers' scores sort their position errors: the sparsification curve
@@ -588,6 +640,23 @@ fn print_markdown(s: &serde_json::Value, args: &MapEvaluateArgs) {
         f(&r["median_deg"]),
         r["wrong_over_50cm"]
     );
+    if let Some(bands) = s["by_distance_to_training"].as_array().filter(|b| !b.is_empty()) {
+        println!(
+            "\n| distance to the nearest training frame | frames | refined | within 5 cm / 5 deg | answered median |"
+        );
+        println!("| --- | --- | --- | --- | --- |");
+        for b in bands {
+            let to = b["to_m"].as_f64().map_or("...".to_string(), |v| format!("{v:.2} m"));
+            println!(
+                "| {:.2} m - {to} | {} | {:.1} % | {:.1} % | {:.4} m |",
+                f(&b["from_m"]),
+                b["frames"],
+                100.0 * f(&b["refined_share"]),
+                100.0 * f(&b["within_5cm_5deg"]),
+                f(&b["median_m"])
+            );
+        }
+    }
     let c = &s["confidence"];
     if !c.is_null() {
         println!(
@@ -622,7 +691,7 @@ fn write_csv(path: &Path, rows: &[Row]) -> anyhow::Result<()> {
         "name,tx,ty,tz,qw,qx,qy,qz,reg_tx,reg_ty,reg_tz,reg_qw,reg_qx,reg_qy,reg_qz,pose_source,reason,\
          ans_tx,ans_ty,ans_tz,ans_qw,ans_qx,ans_qy,ans_qz,matches,inliers,reprojection_px,refine_ms,err_m,err_deg,\
          reg_err_m,reg_err_deg,cand_err_m,cand_err_deg,similarity,in_scene,sigma_m,sigma_deg,pass_gap_m,pass_gap_deg,\
-         score,basis,expected_m,expected_deg\n",
+         score,basis,expected_m,expected_deg,nearest_train_m\n",
     );
     for r in rows {
         let a = r.answered();
@@ -640,7 +709,7 @@ fn write_csv(path: &Path, rows: &[Row]) -> anyhow::Result<()> {
         let (cm, cd) = f.candidate.map_or((f64::NAN, f64::NAN), |c| errors(r.truth, c));
         writeln!(
             out,
-            "{},{},{},{source},{reason},{},{},{},{:.3},{:.2},{em:.5},{ed:.4},{rm:.4},{rd:.3},{cm:.4},{cd:.3},{:.4},{},{:.6},{:.5},{:.6},{:.5},{:.6},{},{:.6},{:.5}",
+            "{},{},{},{source},{reason},{},{},{},{:.3},{:.2},{em},{ed},{rm},{rd},{cm:.4},{cd:.3},{:.4},{},{:.6},{:.5},{:.6},{:.5},{},{},{:.6},{:.5},{:.4}",
             r.name,
             nums(r.truth),
             nums(r.answer.regressed),
@@ -659,6 +728,7 @@ fn write_csv(path: &Path, rows: &[Row]) -> anyhow::Result<()> {
             c.map_or("", |c| c.basis.label()),
             expected.map_or(f64::NAN, |e| e.position_m),
             expected.map_or(f64::NAN, |e| e.rotation_deg),
+            r.nearest_train_m,
         )?;
     }
     std::fs::write(path, out).with_context(|| format!("cannot write {}", path.display()))
