@@ -383,7 +383,7 @@ components:
       properties:
         reason:
           type: string
-          enum: [no_nearby_frames, few_matches, no_pose, few_inliers, low_inlier_ratio, unconfirmed, far_from_regressed, out_of_scene, unknown_camera]
+          enum: [no_nearby_frames, few_matches, no_pose, few_inliers, low_inlier_ratio, focal_mismatch, unconfirmed, far_from_regressed, out_of_scene, unknown_camera]
           description: "Why the regressed pose answered (absent when the refined one did): too few matches or inliers, the frames around the pose found did not confirm it, it lay more than --refine-max-shift-m from the regressed pose, the network judged the frame out of the scene, or the image has another shape than the map's camera and the request gave no intrinsics"
         detail:
           type: object
@@ -399,6 +399,7 @@ components:
           properties:
             position_m: {type: number, minimum: 0}
             rotation_deg: {type: number, minimum: 0}
+        focal_ratio: {type: number, minimum: 0, description: "The focal length the inliers ask for, over the camera's (1: they agree; off by more than --refine-max-focal-error: reason focal_mismatch)"}
         frames:
           type: array
           items: {type: string}

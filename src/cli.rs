@@ -180,6 +180,10 @@ pub struct RefineArgs {
     /// Smallest share of the matches a refined pose's inliers must be.
     #[arg(long, env = "EFFLOC_REFINE_MIN_INLIER_RATIO", default_value_t = 0.33)]
     pub refine_min_inlier_ratio: f64,
+    /// Largest relative difference between the focal length a refined pose's inliers
+    /// ask for and the camera's (1 or more: no check).
+    #[arg(long, env = "EFFLOC_REFINE_MAX_FOCAL_ERROR", default_value_t = 0.05)]
+    pub refine_max_focal_error: f64,
     /// RANSAC's inlier threshold, pixels.
     #[arg(long, env = "EFFLOC_REFINE_THRESHOLD_PX", default_value_t = 4.0)]
     pub refine_threshold_px: f32,
@@ -199,6 +203,7 @@ impl RefineArgs {
             frames_by_pose: self.refine_frames,
             min_inliers: self.refine_min_inliers,
             min_inlier_ratio: self.refine_min_inlier_ratio,
+            max_focal_error: self.refine_max_focal_error,
             pnp: crate::geometry::pnp::PnpParams { threshold_px: self.refine_threshold_px, ..d.pnp },
             max_shift_m: self.refine_max_shift_m,
             max_turn_deg: self.refine_max_turn_deg,

@@ -258,9 +258,8 @@ fn refinement(r: &Refinement) -> pb::Refinement {
         reprojection_error_px: r.reprojection_error_px.unwrap_or(0.0),
         frames: r.frames.clone(),
         elapsed_ms: r.elapsed_ms,
-        uncertainty: r
-            .uncertainty
-            .map(|u| pb::Uncertainty { position_m: u.position_m, rotation_deg: u.rotation_deg }),
+        uncertainty: r.uncertainty.map(|u| pb::Uncertainty { position_m: u.position_m, rotation_deg: u.rotation_deg }),
+        focal_ratio: r.focal_ratio.unwrap_or(0.0),
     }
 }
 

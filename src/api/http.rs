@@ -18,8 +18,8 @@ use crate::api::auth::AuthError;
 use crate::api::state::{AppState, Readiness};
 use crate::api::upload_rate;
 use crate::confidence::Confidence;
-use crate::geometry::Uncertainty;
 use crate::geometry::refine::{Outcome, Refinement};
+use crate::geometry::Uncertainty;
 use crate::metrics::{Protocol, NO_SCENE};
 use crate::pose::{Pose, Quaternion};
 use crate::refinement::{RefineMode, RefineRequest};
@@ -192,6 +192,8 @@ struct RefinementBody<'a> {
     reprojection_error_px: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     uncertainty: Option<Uncertainty>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    focal_ratio: Option<f64>,
     frames: &'a [String],
     elapsed_ms: f64,
 }
@@ -217,6 +219,7 @@ impl<'a> From<&'a Refinement> for RefinementBody<'a> {
             inliers: r.inliers,
             reprojection_error_px: r.reprojection_error_px,
             uncertainty: r.uncertainty,
+            focal_ratio: r.focal_ratio,
             frames: &r.frames,
             elapsed_ms: r.elapsed_ms,
         }

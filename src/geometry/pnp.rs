@@ -37,6 +37,8 @@ pub struct Solved {
     pub rmse_px: f64,
     /// How far the inliers let the pose move (one standard deviation).
     pub uncertainty: Option<Uncertainty>,
+    /// The focal length the inliers ask for, over the one given (1: the camera agrees).
+    pub focal_ratio: Option<f64>,
 }
 
 /// One standard deviation of a solved pose, from its inliers' geometry and residuals.
@@ -124,6 +126,7 @@ pub fn solve(points: &[[f32; 3]], pixels: &[[f32; 2]], k: &Intrinsics, params: &
     };
     // Camera-to-world: R^T, and the centre -R^T t.
     let uncertainty = uncertainty(points, pixels, &inliers, k, &r, t);
+    let focal_ratio = focal_ratio(points, pixels, &inliers, k, r, t);
     let rt = rotation::transpose(&r);
     let c = rotation::apply(&rt, t);
     Ok(Solved {
@@ -132,6 +135,7 @@ pub fn solve(points: &[[f32; 3]], pixels: &[[f32; 2]], k: &Intrinsics, params: &
         inliers,
         rmse_px,
         uncertainty,
+        focal_ratio,
     })
 }
 
@@ -183,7 +187,7 @@ fn refine_gauss_newton(
             for (a, row) in damped.iter_mut().enumerate() {
                 row[a] += lambda * h[a][a].max(1e-9);
             }
-            let Some(step) = solve6(damped, g.map(|v| -v)) else { break };
+            let Some(step) = solve_linear(damped, g.map(|v| -v)) else { break };
             let exp = so3_exp([step[0], step[1], step[2]]);
             let r_new = multiply(&exp, &r);
             let t_rot = rotation::apply(&exp, t);
@@ -255,7 +259,7 @@ fn uncertainty(
     for (a, d) in diagonal.iter_mut().enumerate() {
         let mut unit = [0.0; 6];
         unit[a] = 1.0;
-        *d = solve6(h, unit)?[a] * variance;
+        *d = solve_linear(h, unit)?[a] * variance;
     }
     let position_m = (diagonal[3] + diagonal[4] + diagonal[5]).sqrt();
     let rotation_deg = (diagonal[0] + diagonal[1] + diagonal[2]).sqrt().to_degrees();
@@ -289,29 +293,81 @@ fn multiply(a: &Matrix, b: &Matrix) -> Matrix {
     std::array::from_fn(|i| std::array::from_fn(|j| (0..3).map(|m| a[i][m] * b[m][j]).sum()))
 }
 
-/// Solves the 6 x 6 system by Gaussian elimination with partial pivoting.
-fn solve6(mut a: [[f64; 6]; 6], mut b: [f64; 6]) -> Option<[f64; 6]> {
-    for col in 0..6 {
-        let pivot = (col..6).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
+/// Solves the N x N system by Gaussian elimination with partial pivoting.
+fn solve_linear<const N: usize>(mut a: [[f64; N]; N], mut b: [f64; N]) -> Option<[f64; N]> {
+    for col in 0..N {
+        let pivot = (col..N).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
         if a[pivot][col].abs() < 1e-12 {
             return None;
         }
         a.swap(col, pivot);
         b.swap(col, pivot);
-        for row in col + 1..6 {
+        for row in col + 1..N {
             let f = a[row][col] / a[col][col];
-            for c in col..6 {
-                a[row][c] -= f * a[col][c];
+            let pivot_row = a[col];
+            for (c, value) in a[row].iter_mut().enumerate().skip(col) {
+                *value -= f * pivot_row[c];
             }
             b[row] -= f * b[col];
         }
     }
-    let mut x = [0.0; 6];
-    for row in (0..6).rev() {
-        let s: f64 = (row + 1..6).map(|c| a[row][c] * x[c]).sum();
+    let mut x = [0.0; N];
+    for row in (0..N).rev() {
+        let s: f64 = (row + 1..N).map(|c| a[row][c] * x[c]).sum();
         x[row] = (b[row] - s) / a[row][row];
     }
     Some(x)
+}
+
+/// The focal length the inliers ask for, as a ratio to the one given: the pose and a
+/// common scale of fx and fy refined together (Gauss-Newton from the solved pose and
+/// ratio 1). A camera whose focal length is off is otherwise refined to a pose moved
+/// along its axis, with inliers that fit as well (models/RESULTS.md: 10 % off, ~0.36 m).
+/// `None` when the inliers do not constrain it.
+fn focal_ratio(
+    points: &[[f32; 3]],
+    pixels: &[[f32; 2]],
+    inliers: &[usize],
+    k: &Intrinsics,
+    r: Matrix,
+    t: [f64; 3],
+) -> Option<f64> {
+    if inliers.len() < 8 {
+        return None;
+    }
+    let (mut r, mut t, mut scale) = (r, t, 1.0f64);
+    for _ in 0..10 {
+        let scaled = Intrinsics { fx: k.fx * scale, fy: k.fy * scale, ..*k };
+        let mut h = [[0.0f64; 7]; 7];
+        let mut g = [0.0f64; 7];
+        for &i in inliers {
+            let Some((e, c)) = residual(points[i], pixels[i], &scaled, &r, t) else { continue };
+            let pose = jacobian(&scaled, c);
+            // d(u, v) / d(ln scale) = (fx' x / z, fy' y / z).
+            let focal = [scaled.fx * c[0] / c[2], scaled.fy * c[1] / c[2]];
+            let mut j = [[0.0f64; 7]; 2];
+            for row in 0..2 {
+                j[row][..6].copy_from_slice(&pose[row]);
+                j[row][6] = focal[row];
+            }
+            for a in 0..7 {
+                g[a] += j[0][a] * e[0] + j[1][a] * e[1];
+                for b in 0..7 {
+                    h[a][b] += j[0][a] * j[0][b] + j[1][a] * j[1][b];
+                }
+            }
+        }
+        let step = solve_linear(h, g.map(|v| -v))?;
+        let exp = so3_exp([step[0], step[1], step[2]]);
+        r = multiply(&exp, &r);
+        let t_rot = rotation::apply(&exp, t);
+        t = [t_rot[0] + step[3], t_rot[1] + step[4], t_rot[2] + step[5]];
+        scale *= step[6].exp();
+        if step.iter().map(|v| v * v).sum::<f64>() < 1e-18 {
+            break;
+        }
+    }
+    scale.is_finite().then_some(scale)
 }
 
 #[cfg(test)]

@@ -32,6 +32,10 @@ pub struct RefineParams {
     /// elsewhere that shares one picture with the scene finds a consistent pose on
     /// that picture alone, among many matches that fit nothing.
     pub min_inlier_ratio: f64,
+    /// Largest relative difference between the focal length the inliers ask for and
+    /// the camera's: a camera whose focal length is off is otherwise refined to a pose
+    /// moved along its axis (10 % off: ~0.36 m on the shipped room), as well supported.
+    pub max_focal_error: f64,
     /// The second pass, from the frames around the first pass's pose, must land within
     /// this of the first: a wrong place that matched one repeated picture does not
     /// find the rest of the scene around it.
@@ -55,6 +59,9 @@ impl Default for RefineParams {
             // 0.52); frames of another room (seed 7) that reached PnP: all at 0.22 or
             // less. Halfway.
             min_inlier_ratio: 0.33,
+            // The shipped room's validation walk, the right camera: within 3.4 % (5-95 %:
+            // 0.7 %); the camera 10 % off: 8-10 %.
+            max_focal_error: 0.05,
             max_disagreement_m: 0.25,
             max_disagreement_deg: 5.0,
             // The shipped room's regressed poses: 98.5 % within 3 m and all within 4,
@@ -81,6 +88,9 @@ pub enum Rejection {
     FewInliers { inliers: usize, min_inliers: usize },
     /// Enough inliers, but among many more matches that fit no pose.
     LowInlierRatio { inliers: usize, matches: usize, min_ratio: f64 },
+    /// The inliers ask for another focal length than the camera's (the map's, or the
+    /// request's `intrinsics`): the pose would be moved along the optical axis.
+    FocalMismatch { focal_ratio: f64, max_error: f64 },
     /// The frames around the pose found do not confirm it.
     Unconfirmed { disagreement_m: f64, disagreement_deg: f64 },
     /// A well-supported pose too far from the regressed one: the repeated pictures
@@ -103,6 +113,7 @@ impl Rejection {
             Rejection::NoPose { .. } => "no_pose",
             Rejection::FewInliers { .. } => "few_inliers",
             Rejection::LowInlierRatio { .. } => "low_inlier_ratio",
+            Rejection::FocalMismatch { .. } => "focal_mismatch",
             Rejection::Unconfirmed { .. } => "unconfirmed",
             Rejection::FarFromRegressed { .. } => "far_from_regressed",
             Rejection::OutOfScene => "out_of_scene",
@@ -131,6 +142,8 @@ pub struct Refinement {
     pub reprojection_error_px: Option<f64>,
     /// One standard deviation of the last pass's pose, from its inliers.
     pub uncertainty: Option<Uncertainty>,
+    /// The focal length the last pass's inliers ask for, over the camera's.
+    pub focal_ratio: Option<f64>,
     /// How far the confirming pass landed from the first (both ran).
     #[serde(skip)]
     pub disagreement: Option<(f64, f64)>,
@@ -155,6 +168,7 @@ impl Refinement {
             inliers: 0,
             reprojection_error_px: None,
             uncertainty: None,
+            focal_ratio: None,
             disagreement: None,
             frames: Vec::new(),
             candidate: None,
@@ -171,6 +185,7 @@ pub fn decide(
     params: &RefineParams,
     inliers: usize,
     matches: usize,
+    focal_ratio: Option<f64>,
     shift_m: f64,
     turn_deg: f64,
     in_scene: Option<bool>,
@@ -183,6 +198,9 @@ pub fn decide(
     }
     if (inliers as f64) < params.min_inlier_ratio * matches as f64 {
         return Err(Rejection::LowInlierRatio { inliers, matches, min_ratio: params.min_inlier_ratio });
+    }
+    if let Some(ratio) = focal_ratio.filter(|r| (r - 1.0).abs() > params.max_focal_error) {
+        return Err(Rejection::FocalMismatch { focal_ratio: ratio, max_error: params.max_focal_error });
     }
     if shift_m > params.max_shift_m || turn_deg > params.max_turn_deg {
         return Err(Rejection::FarFromRegressed { shift_m, turn_deg });
@@ -293,6 +311,7 @@ pub fn refine(
             inliers: solved.map_or(0, |s| s.inliers.len()),
             reprojection_error_px: solved.map(|s| s.rmse_px),
             uncertainty: solved.and_then(|s| s.uncertainty),
+            focal_ratio: solved.and_then(|s| s.focal_ratio),
             disagreement: None,
             frames: p.frames.iter().map(|&f| map.frames[f].name.clone()).collect(),
             candidate: solved.map(|s| (s.position, s.orientation)),
@@ -332,7 +351,15 @@ pub fn refine(
     }
     let shift_m = distance(confirmed.position, position);
     let turn_deg = rotation::angle_deg(confirmed.orientation, orientation);
-    let outcome = match decide(params, confirmed.inliers.len(), second.matches, shift_m, turn_deg, in_scene) {
+    let outcome = match decide(
+        params,
+        confirmed.inliers.len(),
+        second.matches,
+        confirmed.focal_ratio,
+        shift_m,
+        turn_deg,
+        in_scene,
+    ) {
         Ok(()) => Outcome::Refined { position: confirmed.position, orientation: confirmed.orientation },
         Err(why) => Outcome::Regressed(why),
     };
@@ -350,24 +377,32 @@ mod tests {
     #[test]
     fn the_policy_needs_support_and_a_pose_near_the_regressed_one() {
         let p = RefineParams::default();
-        assert_eq!(decide(&p, 200, 300, 0.5, 10.0, None), Ok(()));
-        assert_eq!(decide(&p, 200, 300, 0.5, 170.0, Some(true)), Ok(()), "no bound on the turn by default");
-        assert_eq!(decide(&p, 29, 40, 0.5, 10.0, None), Err(Rejection::FewInliers { inliers: 29, min_inliers: 30 }));
+        assert_eq!(decide(&p, 200, 300, Some(1.01), 0.5, 10.0, None), Ok(()));
+        assert_eq!(decide(&p, 200, 300, None, 0.5, 170.0, Some(true)), Ok(()), "no bound on the turn by default");
         assert_eq!(
-            decide(&p, 40, 190, 0.5, 10.0, None),
+            decide(&p, 29, 40, None, 0.5, 10.0, None),
+            Err(Rejection::FewInliers { inliers: 29, min_inliers: 30 })
+        );
+        assert_eq!(
+            decide(&p, 40, 190, None, 0.5, 10.0, None),
             Err(Rejection::LowInlierRatio { inliers: 40, matches: 190, min_ratio: 0.33 }),
             "a picture shared with elsewhere: 40 consistent matches among 190"
         );
         assert_eq!(
-            decide(&p, 200, 300, 4.5, 10.0, None),
+            decide(&p, 900, 1000, Some(1.09), 0.1, 1.0, None),
+            Err(Rejection::FocalMismatch { focal_ratio: 1.09, max_error: 0.05 }),
+            "a camera whose focal length is 9 % off"
+        );
+        assert_eq!(
+            decide(&p, 200, 300, None, 4.5, 10.0, None),
             Err(Rejection::FarFromRegressed { shift_m: 4.5, turn_deg: 10.0 })
         );
         let bounded = RefineParams { max_turn_deg: 60.0, ..p };
         assert_eq!(
-            decide(&bounded, 200, 300, 0.5, 61.0, None),
+            decide(&bounded, 200, 300, None, 0.5, 61.0, None),
             Err(Rejection::FarFromRegressed { shift_m: 0.5, turn_deg: 61.0 })
         );
-        assert_eq!(decide(&p, 900, 1000, 0.1, 1.0, Some(false)), Err(Rejection::OutOfScene));
+        assert_eq!(decide(&p, 900, 1000, None, 0.1, 1.0, Some(false)), Err(Rejection::OutOfScene));
     }
 
     #[test]

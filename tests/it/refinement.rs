@@ -188,6 +188,14 @@ async fn a_request_opts_out_or_brings_its_camera_and_a_malformed_camera_is_400()
     let (status, own) = post(&server, &image, "?intrinsics=525%2C525%2C319.5%2C239.5&refine=true").await;
     assert_eq!((status, own["pose_source"].as_str()), (200, Some("refined")), "{own}");
     assert!(distance(position(&own["position"]), truth) < 0.05);
+    // A focal length 10 % too long: PnP would move the camera ~0.35 m along its axis
+    // with inliers that fit as well; the focal length they ask for gives it away.
+    let (status, off) = post(&server, &image, "?intrinsics=577.5,577.5,319.5,239.5").await;
+    assert_eq!((status, off["pose_source"].as_str()), (200, Some("regressed")), "{off}");
+    assert_eq!(off["refinement"]["reason"], "focal_mismatch", "{off}");
+    let asked = off["refinement"]["detail"]["focal_ratio"].as_f64().unwrap();
+    assert!((asked - 525.0 / 577.5).abs() < 0.03, "the inliers ask for 525 px: {off}");
+    assert!((refined["refinement"]["focal_ratio"].as_f64().unwrap() - 1.0).abs() < 0.05, "{refined}");
     for (query, code) in [
         ("?intrinsics=525,525,319.5", "invalid_intrinsics"),
         ("?intrinsics=525,0,319.5,239.5", "invalid_intrinsics"),
