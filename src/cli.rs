@@ -437,6 +437,11 @@ pub struct ServeArgs {
     /// the connection is dropped.
     #[arg(long, env = "EFFLOC_GRPC_MAX_CONNECTION_AGE_GRACE_MS", default_value_t = 30_000)]
     pub grpc_max_connection_age_grace_ms: u64,
+    /// Longest an answer may wait for its client to take its bytes (an HTTP/2 window
+    /// left at 0, a socket nobody reads), on every listener: then the connection is
+    /// dropped and what its requests held is given back (nginx's `send_timeout`).
+    #[arg(long, env = "EFFLOC_SEND_TIMEOUT_MS", default_value_t = 10_000)]
+    pub send_timeout_ms: u64,
     /// HTTP/2 (gRPC, h2c): requests one connection may have open at once, advertised
     /// as SETTINGS_MAX_CONCURRENT_STREAMS.
     #[arg(long, env = "EFFLOC_HTTP2_MAX_CONCURRENT_STREAMS", default_value_t = 100)]

@@ -79,6 +79,7 @@ pub struct Metrics {
     out_of_scene: IntCounterVec,
     refine_seconds: HistogramVec,
     refinements: IntCounterVec,
+    connections_closed: IntCounterVec,
     lone_batches: IntCounter,
     residency: Residency,
     /// The scenes whose series exist. Checked under this lock by every per-scene
@@ -93,12 +94,14 @@ fn latency_buckets() -> Vec<f64> {
 }
 
 /// Every `outcome` of `effloc_refinements_total` (each exists at 0 from a scene's start).
-pub(crate) const REFINE_OUTCOMES: [&str; 10] = [
+pub(crate) const REFINE_OUTCOMES: [&str; 12] = [
     "refined",
     "no_nearby_frames",
     "few_matches",
     "no_pose",
     "few_inliers",
+    "low_inlier_ratio",
+    "focal_mismatch",
     "unconfirmed",
     "far_from_regressed",
     "out_of_scene",
@@ -199,6 +202,18 @@ impl Metrics {
             "Geometric refinements, by scene and outcome (refined, or why the regressed pose was kept)",
             &["scene", "outcome"],
         );
+        let connections_closed = counters(
+            "effloc_connections_closed_total",
+            "Connections closed, by listener (http, admin, grpc) and why: ended (by the client), silent (no \
+             request within the header timeout), idle, max_age, send_timeout (an answer its client did not take), \
+             shutdown",
+            &["listener", "reason"],
+        );
+        for listener in ["http", "admin", "grpc"] {
+            for reason in ["ended", "silent", "idle", "max_age", "send_timeout", "shutdown"] {
+                connections_closed.with_label_values(&[listener, reason]);
+            }
+        }
         let model_info = GaugeVec::new(
             Opts::new("effloc_model_info", "The model version serving each scene (value 1)"),
             &MODEL_INFO_LABELS,
@@ -244,6 +259,7 @@ impl Metrics {
                 "Geometric refinement time (waiting for a place, decoding, features, matching, PnP)",
             ),
             refinements,
+            connections_closed,
             registry,
             requests,
             request_seconds,
@@ -344,6 +360,10 @@ impl Metrics {
 
     pub fn set_ready(&self, ready: bool) {
         self.ready.set(i64::from(ready));
+    }
+
+    pub fn connection_closed(&self, listener: &str, reason: &str) {
+        self.connections_closed.with_label_values(&[listener, reason]).inc();
     }
 
     pub fn lone_batch(&self) {

@@ -122,6 +122,7 @@ fn connection_limits(args: &ServeArgs) -> (ConnectionLimits, ConnectionLimits) {
         idle_timeout: ms(args.header_timeout_ms),
         max_age: None,
         max_age_grace: Duration::ZERO,
+        send_timeout: ms(args.send_timeout_ms),
         http2,
     };
     let grpc = ConnectionLimits {
@@ -177,13 +178,24 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
 
     let (http_limits, grpc_limits) = connection_limits(&args);
     let public = http::router(state.clone(), admin_listener.is_some());
-    let http_server =
-        connections::serve(http_listener, http_service(public), Protocols::Http1AndH2c, http_limits, stop.clone());
+    let closes = |listener: &'static str| -> connections::CloseCounter {
+        let metrics = state.metrics.clone();
+        Arc::new(move |why: connections::Closed| metrics.connection_closed(listener, why.label()))
+    };
+    let http_server = connections::serve(
+        http_listener,
+        http_service(public),
+        Protocols::Http1AndH2c,
+        http_limits,
+        closes("http"),
+        stop.clone(),
+    );
     let admin_server = async {
         match admin_listener {
             Some(listener) => {
                 let admin = http_service(http::admin_router(state.clone()));
-                connections::serve(listener, admin, Protocols::Http1AndH2c, http_limits, stop.clone()).await
+                connections::serve(listener, admin, Protocols::Http1AndH2c, http_limits, closes("admin"), stop.clone())
+                    .await
             }
             None => Ok(()),
         }

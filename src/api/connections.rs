@@ -7,14 +7,22 @@
 //! trickler nor a client that sends the HTTP/2 preface and then idles holds a place.
 //! A closing connection lingers (reads and drops what its client still sends, bounded)
 //! so a client refused mid-upload reads its answer instead of a reset.
+//! An answer its client does not read (an HTTP/2 window left at 0, a full socket)
+//! waits at most the send timeout, as nginx's `send_timeout`: then the connection is
+//! dropped, and with it every stream's future and what it held (queue and decoding
+//! places, budget bytes).
 //! On shutdown: stop accepting, let every request in progress finish, close the rest.
+//! Every close is counted by why (`effloc_connections_closed_total`).
 
+use std::collections::HashMap;
 use std::future::Future;
 use std::pin::Pin;
-use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use std::task::{Context, Poll};
 use std::time::{Duration, Instant};
 
+use bytes::Buf;
 use http_body::{Body, Frame, SizeHint};
 use hyper::body::Incoming;
 use hyper::{Request, Response};
@@ -44,6 +52,9 @@ pub struct ConnectionLimits {
     /// clients over new pods. `None`: no limit.
     pub max_age: Option<Duration>,
     pub max_age_grace: Duration,
+    /// Longest an answer's next bytes may wait for the client to take them (its HTTP/2
+    /// window, its socket): then the connection is dropped.
+    pub send_timeout: Duration,
     pub http2: Http2Limits,
 }
 
@@ -74,6 +85,9 @@ pub enum Protocols {
 pub(crate) struct ConnectionDraining(pub CancellationToken);
 
 type BoxError = Box<dyn std::error::Error + Send + Sync>;
+
+/// Told of every connection a listener closes, with why ([`Closed::label`]).
+pub type CloseCounter = Arc<dyn Fn(Closed) + Send + Sync>;
 
 /// What a listener serves: a hyper service (per request, shared by the connections)
 /// whose responses hyper can send.
@@ -109,6 +123,7 @@ pub async fn serve<S: ListenerService>(
     service: S,
     protocols: Protocols,
     limits: ConnectionLimits,
+    closed: CloseCounter,
     stop: CancellationToken,
 ) -> std::io::Result<()> {
     let builder = Arc::new(builder(protocols, &limits));
@@ -132,16 +147,17 @@ pub async fn serve<S: ListenerService>(
             _ = stop.cancelled() => break,
         };
         let _ = stream.set_nodelay(true);
-        let (builder, service, stop) = (builder.clone(), service.clone(), stop.clone());
+        let (builder, service, stop, closed) = (builder.clone(), service.clone(), stop.clone(), closed.clone());
         tokio::spawn(async move {
             let (socket, returned) = ReturnedSocket::new(stream);
-            let spoke = serve_connection(&builder, TokioIo::new(socket), service, limits, stop).await;
+            let (spoke, why) = serve_connection(&builder, TokioIo::new(socket), service, limits, stop).await;
+            closed(why);
             // HTTP/2 ends with GOAWAY, which tells the client what was not read; only an
             // HTTP/1 close needs the linger.
             if let (true, Ok(stream)) = (spoke.http1, returned.await) {
                 linger(stream).await;
             }
-            tracing::debug!(%peer, "connection closed");
+            tracing::debug!(%peer, reason = why.label(), "connection closed");
             drop(place);
         });
     }
@@ -263,11 +279,13 @@ async fn serve_connection<S: ListenerService>(
     service: S,
     limits: ConnectionLimits,
     stop: CancellationToken,
-) -> Activity {
+) -> (Activity, Closed) {
     let opened = Instant::now();
     let (activity, mut changes) = watch::channel(Activity::default());
+    let activity = Arc::new(activity);
     let draining = CancellationToken::new();
-    let tracked = Tracked { inner: service, activity: Arc::new(activity), draining: draining.clone() };
+    let sends = Arc::new(Sends { activity: activity.clone(), next: AtomicU64::new(0), waiting: Mutex::default() });
+    let tracked = Tracked { inner: service, activity, sends, draining: draining.clone() };
     let connection = builder.serve_connection(io, tracked);
     tokio::pin!(connection);
     let mut closing: Option<Closing> = None;
@@ -287,10 +305,10 @@ async fn serve_connection<S: ListenerService>(
                 connection.as_mut().graceful_shutdown();
                 draining.cancel();
                 let forced = (reason == CloseReason::MaxAge).then(|| now + limits.max_age_grace);
-                closing = Some(Closing { since: now, forced });
+                closing = Some(Closing { since: now, forced, reason });
                 continue;
             }
-            Verdict::Drop => return activity,
+            Verdict::Drop(why) => return (activity, why),
         };
         let sleep = async {
             match recheck {
@@ -304,7 +322,8 @@ async fn serve_connection<S: ListenerService>(
                     // Header timeouts, resets, clients that vanish: routine, not errors.
                     tracing::debug!(error = %error, "connection ended");
                 }
-                return *changes.borrow();
+                let why = closing.map_or(Closed::Ended, |c| c.reason.into());
+                return (*changes.borrow(), why);
             }
             _ = changes.changed() => {}
             _ = sleep => {}
@@ -324,6 +343,8 @@ pub(crate) struct Activity {
     pub used: bool,
     /// Whether a request came over HTTP/1.
     pub http1: bool,
+    /// Since when the longest-waiting answer has had bytes its client did not take.
+    pub unsent_since: Option<Instant>,
 }
 
 /// A connection told to close.
@@ -332,6 +353,7 @@ pub(crate) struct Closing {
     pub since: Instant,
     /// Dropped then even with requests in progress (max age's grace).
     pub forced: Option<Instant>,
+    pub reason: CloseReason,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -341,6 +363,47 @@ pub(crate) enum CloseReason {
     MaxAge,
 }
 
+/// Why a connection closed, as `effloc_connections_closed_total` counts it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Closed {
+    /// The client closed it (or hyper ended it: an HTTP/1 header timeout, a protocol error).
+    Ended,
+    /// It never began a request within the header timeout.
+    Silent,
+    /// No request in progress for the idle timeout.
+    Idle,
+    MaxAge,
+    /// An answer waited longer than the send timeout for its client to take it.
+    SendTimeout,
+    Shutdown,
+}
+
+impl Closed {
+    pub const ALL: [Closed; 6] =
+        [Closed::Ended, Closed::Silent, Closed::Idle, Closed::MaxAge, Closed::SendTimeout, Closed::Shutdown];
+
+    pub fn label(self) -> &'static str {
+        match self {
+            Closed::Ended => "ended",
+            Closed::Silent => "silent",
+            Closed::Idle => "idle",
+            Closed::MaxAge => "max_age",
+            Closed::SendTimeout => "send_timeout",
+            Closed::Shutdown => "shutdown",
+        }
+    }
+}
+
+impl From<CloseReason> for Closed {
+    fn from(reason: CloseReason) -> Closed {
+        match reason {
+            CloseReason::Shutdown => Closed::Shutdown,
+            CloseReason::Idle => Closed::Idle,
+            CloseReason::MaxAge => Closed::MaxAge,
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) enum Verdict {
     /// Keep serving; decide again at `recheck` (or on the next change).
@@ -348,7 +411,7 @@ pub(crate) enum Verdict {
     /// Close gracefully: HTTP/1 after the request in progress, HTTP/2 with GOAWAY.
     Close(CloseReason),
     /// Drop the socket now: nothing on it is worth waiting for.
-    Drop,
+    Drop(Closed),
 }
 
 /// The close policy, a pure function of the connection's state and the time.
@@ -361,19 +424,28 @@ pub(crate) fn verdict(
     limits: &ConnectionLimits,
 ) -> Verdict {
     let idle = activity.in_progress == 0;
+    // An answer its client does not take: nothing graceful can end it (a GOAWAY waits
+    // for the stream), so whatever the state, the connection goes.
+    let unsent_until = activity.unsent_since.map(|since| since + limits.send_timeout);
+    if unsent_until.is_some_and(|at| now >= at) {
+        return Verdict::Drop(Closed::SendTimeout);
+    }
     if let Some(closing) = closing {
         let quiet_by = idle.then_some(closing.since + CLOSE_GRACE);
         let drop_at = [quiet_by, closing.forced].into_iter().flatten().min();
         return match drop_at {
-            Some(at) if now >= at => Verdict::Drop,
-            recheck => Verdict::Open { recheck },
+            Some(at) if now >= at => Verdict::Drop(closing.reason.into()),
+            recheck => Verdict::Open { recheck: [recheck, unsent_until].into_iter().flatten().min() },
         };
     }
     if idle && !activity.used {
         // Never spoke (or is still trickling its first headers): nothing to drain.
         let silent_until = opened + limits.header_timeout;
-        if stopped.is_some() || now >= silent_until {
-            return Verdict::Drop;
+        if stopped.is_some() {
+            return Verdict::Drop(Closed::Shutdown);
+        }
+        if now >= silent_until {
+            return Verdict::Drop(Closed::Silent);
         }
     }
     if let Some(stopped) = stopped {
@@ -398,7 +470,7 @@ pub(crate) fn verdict(
     if old_at.is_some_and(|at| now >= at) {
         return Verdict::Close(CloseReason::MaxAge);
     }
-    Verdict::Open { recheck: [idle_until, old_at].into_iter().flatten().min() }
+    Verdict::Open { recheck: [idle_until, old_at, unsent_until].into_iter().flatten().min() }
 }
 
 /// The connection's service: counts each request from its start to its response
@@ -408,7 +480,33 @@ pub(crate) fn verdict(
 struct Tracked<S> {
     inner: S,
     activity: Arc<watch::Sender<Activity>>,
+    sends: Arc<Sends>,
     draining: CancellationToken,
+}
+
+/// The answers of one connection that handed hyper bytes it has not yet sent (hyper
+/// asks a body for its next frame only once the previous one is on its way): since
+/// when each has waited, the oldest reported in [`Activity::unsent_since`].
+struct Sends {
+    activity: Arc<watch::Sender<Activity>>,
+    next: AtomicU64,
+    waiting: Mutex<HashMap<u64, Instant>>,
+}
+
+impl Sends {
+    fn set(&self, body: u64, since: Option<Instant>) {
+        let mut waiting = self.waiting.lock().expect("never poisoned: no panics under it");
+        match since {
+            Some(at) => waiting.insert(body, at),
+            None => waiting.remove(&body),
+        };
+        let oldest = waiting.values().min().copied();
+        self.activity.send_if_modified(|a| {
+            let changed = a.unsent_since != oldest;
+            a.unsent_since = oldest;
+            changed
+        });
+    }
 }
 
 /// One request in progress on a connection, until dropped.
@@ -448,7 +546,7 @@ where
         let http1 = request.version() < hyper::Version::HTTP_2;
         let in_progress = InProgress::begin(&self.activity, http1);
         let response = self.inner.call(request);
-        let draining = self.draining.clone();
+        let (draining, sends) = (self.draining.clone(), self.sends.clone());
         Box::pin(async move {
             let mut response = response.await?;
             if http1 && draining.is_cancelled() {
@@ -457,15 +555,28 @@ where
                 let close = hyper::header::HeaderValue::from_static("close");
                 response.headers_mut().insert(hyper::header::CONNECTION, close);
             }
-            Ok(response.map(|body| TrackedBody { body, _in_progress: in_progress }))
+            // Handed to hyper: it asks for the first frame once the client has room for it
+            // (HTTP/2 waits for window before it asks at all).
+            let id = sends.next.fetch_add(1, Ordering::Relaxed);
+            sends.set(id, Some(Instant::now()));
+            Ok(response.map(|body| TrackedBody { body, id, sends, _in_progress: in_progress }))
         })
     }
 }
 
-/// A response body that keeps its request counted in progress until it is done.
+/// A response body that keeps its request counted in progress until it is done, and
+/// reports when it handed hyper bytes that its client has not taken yet.
 pub(crate) struct TrackedBody<B> {
     body: B,
+    id: u64,
+    sends: Arc<Sends>,
     _in_progress: InProgress,
+}
+
+impl<B> Drop for TrackedBody<B> {
+    fn drop(&mut self) {
+        self.sends.set(self.id, None);
+    }
 }
 
 impl<B: Body + Unpin> Body for TrackedBody<B> {
@@ -473,7 +584,13 @@ impl<B: Body + Unpin> Body for TrackedBody<B> {
     type Error = B::Error;
 
     fn poll_frame(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Option<Result<Frame<B::Data>, B::Error>>> {
-        Pin::new(&mut self.body).poll_frame(cx)
+        let polled = Pin::new(&mut self.body).poll_frame(cx);
+        // Asked again: what it handed before is on its way. A frame handed now waits
+        // until the next ask.
+        let handed =
+            matches!(&polled, Poll::Ready(Some(Ok(frame))) if frame.data_ref().is_some_and(|d| d.has_remaining()));
+        self.sends.set(self.id, handed.then(Instant::now));
+        polled
     }
 
     fn is_end_stream(&self) -> bool {
@@ -496,6 +613,7 @@ mod tests {
             idle_timeout: Duration::from_secs(10),
             max_age: Some(Duration::from_secs(100)),
             max_age_grace: Duration::from_secs(5),
+            send_timeout: Duration::from_secs(10),
             http2: Http2Limits {
                 max_concurrent_streams: 8,
                 max_header_list_size: 16 << 10,
@@ -509,7 +627,7 @@ mod tests {
         t0 + Duration::from_secs(s)
     }
 
-    const BUSY: Activity = Activity { in_progress: 1, last_ended: None, used: true, http1: false };
+    const BUSY: Activity = Activity { in_progress: 1, last_ended: None, used: true, http1: false, unsent_since: None };
 
     #[test]
     fn a_connection_that_never_begins_a_request_is_dropped_at_the_header_timeout() {
@@ -519,27 +637,31 @@ mod tests {
             verdict(t0, silent, None, None, secs(t0, 1), &limits()),
             Verdict::Open { recheck: Some(secs(t0, 2)) }
         );
-        assert_eq!(verdict(t0, silent, None, None, secs(t0, 2), &limits()), Verdict::Drop);
+        assert_eq!(verdict(t0, silent, None, None, secs(t0, 2), &limits()), Verdict::Drop(Closed::Silent));
         // At shutdown there is nothing to wait for.
-        assert_eq!(verdict(t0, silent, None, Some(secs(t0, 1)), secs(t0, 1), &limits()), Verdict::Drop);
+        assert_eq!(
+            verdict(t0, silent, None, Some(secs(t0, 1)), secs(t0, 1), &limits()),
+            Verdict::Drop(Closed::Shutdown)
+        );
     }
 
     #[test]
     fn an_idle_connection_closes_gracefully_then_is_dropped() {
         let t0 = Instant::now();
-        let idle = Activity { in_progress: 0, last_ended: Some(secs(t0, 3)), used: true, http1: true };
+        let idle =
+            Activity { in_progress: 0, last_ended: Some(secs(t0, 3)), used: true, http1: true, unsent_since: None };
         assert_eq!(
             verdict(t0, idle, None, None, secs(t0, 12), &limits()),
             Verdict::Open { recheck: Some(secs(t0, 13)) }
         );
         assert_eq!(verdict(t0, idle, None, None, secs(t0, 13), &limits()), Verdict::Close(CloseReason::Idle));
-        let closing = Some(Closing { since: secs(t0, 13), forced: None });
+        let closing = Some(Closing { since: secs(t0, 13), forced: None, reason: CloseReason::Idle });
         let grace_end = secs(t0, 13) + CLOSE_GRACE;
         assert_eq!(
             verdict(t0, idle, closing, None, secs(t0, 13), &limits()),
             Verdict::Open { recheck: Some(grace_end) }
         );
-        assert_eq!(verdict(t0, idle, closing, None, grace_end, &limits()), Verdict::Drop);
+        assert_eq!(verdict(t0, idle, closing, None, grace_end, &limits()), Verdict::Drop(Closed::Idle));
     }
 
     #[test]
@@ -553,7 +675,7 @@ mod tests {
             verdict(t0, BUSY, None, Some(secs(t0, 50)), secs(t0, 50), &limits()),
             Verdict::Close(CloseReason::Shutdown)
         );
-        let closing = Some(Closing { since: secs(t0, 50), forced: None });
+        let closing = Some(Closing { since: secs(t0, 50), forced: None, reason: CloseReason::Shutdown });
         assert_eq!(
             verdict(t0, BUSY, closing, Some(secs(t0, 50)), secs(t0, 500), &limits()),
             Verdict::Open { recheck: None }
@@ -565,7 +687,8 @@ mod tests {
         let t0 = Instant::now();
         let stop = secs(t0, 20);
         let drained = stop + SHUTDOWN_DRAIN;
-        let idle_h1 = Activity { in_progress: 0, last_ended: Some(secs(t0, 19)), used: true, http1: true };
+        let idle_h1 =
+            Activity { in_progress: 0, last_ended: Some(secs(t0, 19)), used: true, http1: true, unsent_since: None };
         assert_eq!(verdict(t0, idle_h1, None, Some(stop), stop, &limits()), Verdict::Open { recheck: Some(drained) });
         assert_eq!(verdict(t0, idle_h1, None, Some(stop), drained, &limits()), Verdict::Close(CloseReason::Shutdown));
         // A request arriving meanwhile is answered, then the connection closes.
@@ -580,13 +703,35 @@ mod tests {
     fn an_old_connection_is_closed_and_dropped_after_the_grace_even_when_busy() {
         let t0 = Instant::now();
         assert_eq!(verdict(t0, BUSY, None, None, secs(t0, 100), &limits()), Verdict::Close(CloseReason::MaxAge));
-        let closing = Some(Closing { since: secs(t0, 100), forced: Some(secs(t0, 105)) });
+        let closing = Some(Closing { since: secs(t0, 100), forced: Some(secs(t0, 105)), reason: CloseReason::MaxAge });
         assert_eq!(
             verdict(t0, BUSY, closing, None, secs(t0, 104), &limits()),
             Verdict::Open { recheck: Some(secs(t0, 105)) }
         );
-        assert_eq!(verdict(t0, BUSY, closing, None, secs(t0, 105), &limits()), Verdict::Drop);
+        assert_eq!(verdict(t0, BUSY, closing, None, secs(t0, 105), &limits()), Verdict::Drop(Closed::MaxAge));
         let unlimited = ConnectionLimits { max_age: None, ..limits() };
         assert_eq!(verdict(t0, BUSY, None, None, secs(t0, 10_000), &unlimited), Verdict::Open { recheck: None });
+    }
+
+    #[test]
+    fn an_answer_its_client_does_not_take_drops_the_connection_at_the_send_timeout() {
+        let t0 = Instant::now();
+        let stuck = Activity { unsent_since: Some(secs(t0, 3)), ..BUSY };
+        assert_eq!(
+            verdict(t0, stuck, None, None, secs(t0, 5), &limits()),
+            Verdict::Open { recheck: Some(secs(t0, 13)) }
+        );
+        assert_eq!(verdict(t0, stuck, None, None, secs(t0, 13), &limits()), Verdict::Drop(Closed::SendTimeout));
+        // A graceful close (say, at shutdown) waits for the stream, so the stuck answer
+        // is still bounded by the send timeout.
+        let closing = Some(Closing { since: secs(t0, 4), forced: None, reason: CloseReason::Shutdown });
+        assert_eq!(
+            verdict(t0, stuck, closing, Some(secs(t0, 4)), secs(t0, 5), &limits()),
+            Verdict::Open { recheck: Some(secs(t0, 13)) }
+        );
+        assert_eq!(
+            verdict(t0, stuck, closing, Some(secs(t0, 4)), secs(t0, 13), &limits()),
+            Verdict::Drop(Closed::SendTimeout)
+        );
     }
 }

@@ -445,8 +445,10 @@ pub async fn serve(
         }
     });
 
+    let metrics = state.metrics.clone();
     let calls = Calls { routes: routes.prepare(), deadline: state.request_timeout + RECEIVE_MARGIN, state };
-    connections::serve(listener, calls, Protocols::Http2, limits, stop).await?;
+    let closes: connections::CloseCounter = Arc::new(move |why| metrics.connection_closed("grpc", why.label()));
+    connections::serve(listener, calls, Protocols::Http2, limits, closes, stop).await?;
     Ok(())
 }
 

@@ -185,6 +185,55 @@ async fn idle_h2c_connections_at_the_cap_are_closed_and_a_probe_is_then_answered
     println!("4 idle h2c connections closed, probe answered after {:?}", opened.elapsed());
 }
 
+/// Four h2c clients that never read their answers (a stream window of 0) hold a cap of
+/// four connections only for the send timeout: each is dropped then, a probe waiting
+/// behind them is answered, and the closes are counted by reason. (Before the send
+/// timeout, 32 such connections held a 32-connection cap for 39 s.)
+#[tokio::test(flavor = "multi_thread")]
+async fn clients_that_never_read_their_answers_are_dropped_at_the_send_timeout() {
+    let server = Server::start(&["--max-connections", "4", "--send-timeout-ms", "1000"]);
+    server.wait_ready().await;
+    let opened = Instant::now();
+    let mut stuck = Vec::new();
+    for _ in 0..4 {
+        let socket = TcpStream::connect(server.http).await.unwrap();
+        let (mut client, connection) = h2::client::Builder::new()
+            .initial_window_size(0)
+            .handshake::<_, bytes::Bytes>(socket)
+            .await
+            .expect("h2c handshake");
+        let closed = tokio::spawn(async move {
+            let _ = connection.await;
+            Instant::now()
+        });
+        let request = http::Request::get(format!("http://{}/livez", server.http)).body(()).unwrap();
+        let (response, _) = client.send_request(request, true).expect("request sent");
+        stuck.push((client, response, closed));
+    }
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let probe = tokio::spawn({
+        let url = server.url("/livez");
+        async move {
+            let r = tokio::time::timeout(Duration::from_secs(10), Client::new().get(url).send()).await;
+            (r.expect("the probe was never answered").expect("probe").status().as_u16(), Instant::now())
+        }
+    });
+    let (status, answered) = probe.await.unwrap();
+    assert_eq!(status, 200);
+    let waited = answered - opened;
+    println!("probe answered {waited:?} after 4 connections that read nothing took the cap");
+    assert!(waited < Duration::from_secs(5), "the probe waited {waited:?}");
+    for (_client, _response, closed) in stuck {
+        let closed =
+            tokio::time::timeout(Duration::from_secs(10), closed).await.expect("a stuck connection stayed open");
+        let held = closed.unwrap() - opened;
+        assert!(held >= Duration::from_millis(900) && held < Duration::from_secs(5), "dropped after {held:?}");
+    }
+    let metrics = reqwest::get(server.url("/metrics")).await.unwrap().text().await.unwrap();
+    let counted = common::metric(&metrics, r#"effloc_connections_closed_total{listener="http",reason="send_timeout"}"#);
+    assert_eq!(counted, Some(4.0), "{metrics}");
+}
+
 #[tokio::test(flavor = "multi_thread")]
 async fn http2_advertises_its_stream_and_header_list_limits() {
     let server = Server::start(&["--http2-max-concurrent-streams", "7"]);
@@ -285,6 +334,55 @@ async fn a_half_sent_grpc_message_is_ended_within_the_request_timeout() {
         assert_eq!(ended.as_deref(), Some("4"), "{method}: DEADLINE_EXCEEDED");
         assert!(took >= Duration::from_millis(800) && took < Duration::from_millis(2500), "{method}: {took:?}");
     }
+}
+
+/// RelocalizeStream calls whose client never reads (a stream window of 0) while sending
+/// frames: their connection is dropped at the send timeout, so the decoding and queue
+/// places their frozen answers held come back, and a normal call is answered.
+#[tokio::test(flavor = "multi_thread")]
+async fn grpc_streams_that_never_read_their_answers_are_dropped_at_the_send_timeout() {
+    use prost::Message as _;
+    let server = Server::start(&["--send-timeout-ms", "1000"]);
+    server.wait_ready().await;
+    let socket = TcpStream::connect(server.grpc).await.unwrap();
+    let (client, connection) =
+        h2::client::Builder::new().initial_window_size(0).handshake::<_, bytes::Bytes>(socket).await.unwrap();
+    let closed = tokio::spawn(async move {
+        let _ = connection.await;
+        Instant::now()
+    });
+    let message =
+        effloc::api::grpc::pb::RelocalizeRequest { image: fixture(FRAME), ..Default::default() }.encode_to_vec();
+    let mut framed = vec![0u8];
+    framed.extend_from_slice(&(message.len() as u32).to_be_bytes());
+    framed.extend_from_slice(&message);
+    let opened = Instant::now();
+    let mut streams = Vec::new();
+    for _ in 0..4 {
+        let mut client = client.clone().ready().await.unwrap();
+        let call = grpc_call(server.grpc, "/effloc.v1.Relocalizer/RelocalizeStream");
+        let (response, mut body) = client.send_request(call, false).unwrap();
+        for _ in 0..8 {
+            body.reserve_capacity(framed.len());
+            body.send_data(bytes::Bytes::from(framed.clone()), false).unwrap();
+        }
+        streams.push((response, body));
+    }
+    let closed = tokio::time::timeout(Duration::from_secs(10), closed).await.expect("the connection stayed open");
+    let held = closed.unwrap() - opened;
+    println!("4 streams of 8 frames, never read: dropped after {held:?}");
+    assert!(held >= Duration::from_millis(900) && held < Duration::from_secs(5), "dropped after {held:?}");
+    let mut normal =
+        effloc::api::grpc::pb::relocalizer_client::RelocalizerClient::connect(format!("http://{}", server.grpc))
+            .await
+            .unwrap();
+    let frame = effloc::api::grpc::pb::RelocalizeRequest { image: fixture(FRAME), ..Default::default() };
+    let started = Instant::now();
+    normal.relocalize(frame).await.expect("a normal call after them");
+    assert!(started.elapsed() < Duration::from_secs(2), "a normal call waited {:?}", started.elapsed());
+    let metrics = reqwest::get(server.url("/metrics")).await.unwrap().text().await.unwrap();
+    let counted = common::metric(&metrics, r#"effloc_connections_closed_total{listener="grpc",reason="send_timeout"}"#);
+    assert_eq!(counted, Some(1.0), "{metrics}");
 }
 
 /// After a call, a gRPC connection left idle is closed (GOAWAY) after the idle
