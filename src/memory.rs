@@ -39,6 +39,7 @@ impl std::fmt::Display for OverBudget {
 
 impl std::error::Error for OverBudget {}
 
+#[derive(Clone)]
 pub struct ByteBudget {
     permits: Arc<Semaphore>,
     total: usize,

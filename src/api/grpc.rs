@@ -18,11 +18,13 @@ use tonic::service::Routes;
 use tonic::{Code, Request, Response, Status, Streaming};
 
 use crate::api::connections::{self, ConnectionDraining, ConnectionLimits, Protocols};
+use crate::api::grpc_budget::{BudgetedMessages, Reservations};
 use crate::api::scene_header::{routed_scene, scene_header, SceneHeaderError};
 use crate::api::state::{AppState, Readiness};
 use crate::confidence::Confidence;
 use crate::engine::model::ModelSpec;
 use crate::geometry::refine::{Outcome, Refinement};
+use crate::memory::Reservation;
 use crate::metrics::{Protocol, NO_SCENE};
 use crate::refinement::{RefineMode, RefineRequest};
 use crate::scenes::repository::{RouteError, SceneModel, SceneStatus};
@@ -55,7 +57,7 @@ impl From<ErrorKind> for Code {
 }
 
 /// A failure of one frame, before or inside the pipeline.
-struct FrameFailure {
+pub(crate) struct FrameFailure {
     code: Code,
     reason: &'static str,
     message: String,
@@ -88,13 +90,14 @@ impl RelocalizerService {
     async fn relocalize_frame(
         &self,
         request: pb::RelocalizeRequest,
+        reserved: Option<Reservation>,
         header: Option<&str>,
         endpoint: &str,
     ) -> Result<pb::RelocalizeResponse, FrameFailure> {
         let started = Instant::now();
         let (served, result) = match routed_scene(header, &request.scene) {
             Ok(scene) => match refine_request(&request) {
-                Ok(refine) => self.run_frame(scene, request.image.into(), refine).await,
+                Ok(refine) => self.run_frame(scene, request.image.into(), reserved, refine).await,
                 Err(error) => (None, Err(error.into())),
             },
             Err(error) => (None, Err(error.into())),
@@ -116,6 +119,7 @@ impl RelocalizerService {
         &self,
         scene: Option<&str>,
         image: Bytes,
+        reserved: Option<Reservation>,
         refine: RefineRequest,
     ) -> (Option<String>, Result<Relocalization, FrameFailure>) {
         let service = match self.state.service() {
@@ -135,8 +139,9 @@ impl RelocalizerService {
             };
             return (served, Err(failure));
         }
-        // tonic has read the message already: count it from here on.
-        let message = match service.budget().try_reserve(image.len()) {
+        // Reserved at the message's prefix, before tonic buffered it (`grpc_budget`); a
+        // message that came otherwise (none here) is counted from now on.
+        let message = match reserved.map_or_else(|| service.budget().try_reserve(image.len()), Ok) {
             Ok(message) => message,
             Err(error) => return (served, Err(ServiceError::from(error).into())),
         };
@@ -291,7 +296,9 @@ impl Relocalizer for RelocalizerService {
         request: Request<pb::RelocalizeRequest>,
     ) -> Result<Response<pb::RelocalizeResponse>, Status> {
         let header = scene_header(request.metadata()).map_err(FrameFailure::from)?;
-        Ok(Response::new(self.relocalize_frame(request.into_inner(), header.as_deref(), "Relocalize").await?))
+        let reserved = request.extensions().get::<Reservations>().and_then(Reservations::take);
+        let frame = request.into_inner();
+        Ok(Response::new(self.relocalize_frame(frame, reserved, header.as_deref(), "Relocalize").await?))
     }
 
     type RelocalizeStreamStream = ResponseStream;
@@ -315,6 +322,7 @@ impl Relocalizer for RelocalizerService {
             None => CancellationToken::new(),
         };
         let gap = self.state.request_timeout;
+        let reservations = request.extensions().get::<Reservations>().cloned().unwrap_or_default();
         let frames = tokio_stream::StreamExt::timeout(request.into_inner().take_until(draining.cancelled_owned()), gap);
         let frames = frames.scan(false, move |ended, frame| {
             let next = match frame {
@@ -333,10 +341,13 @@ impl Relocalizer for RelocalizerService {
             .map(move |frame| {
                 let service = service.clone();
                 let header = header.clone();
+                // Here, in the frames' order (the futures below run out of order).
+                let reserved = frame.as_ref().ok().and_then(|_| reservations.take());
                 async move {
                     let frame = frame?;
                     let frame_id = frame.frame_id.clone();
-                    Ok(match service.relocalize_frame(frame, header.as_deref(), "RelocalizeStream").await {
+                    let answer = service.relocalize_frame(frame, reserved, header.as_deref(), "RelocalizeStream").await;
+                    Ok(match answer {
                         Ok(response) => response,
                         Err(f) => pb::RelocalizeResponse {
                             frame_id,
@@ -473,6 +484,14 @@ impl hyper::service::Service<http::Request<hyper::body::Incoming>> for Calls {
             ["Relocalize", "RelocalizeStream", "GetModel", "ListModels"].into_iter().find(|known| *known == m)
         });
         let (deadline, state) = (self.deadline, self.state.clone());
+        // Every message paid for at its prefix, before tonic buffers it.
+        let (parts, body) = request.into_parts();
+        let reservations = Reservations::default();
+        let budget = state.running_service().budget().clone();
+        let limit = state.max_body_bytes + MESSAGE_OVERHEAD;
+        let body = BudgetedMessages::new(body, budget, limit, reservations.clone(), state.upload_rate);
+        let mut request = http::Request::from_parts(parts, body);
+        request.extensions_mut().insert(reservations);
         let call = tonic::codegen::Service::call(&mut self.routes.clone(), request);
         Box::pin(async move {
             match tokio::time::timeout(deadline, call).await {

@@ -4,6 +4,7 @@
 pub mod auth;
 pub mod connections;
 pub mod grpc;
+mod grpc_budget;
 pub mod http;
 mod scene_header;
 pub mod state;

@@ -363,3 +363,121 @@ async fn png_colour_profiles_are_never_inflated() {
     // 400 MiB of profile, four times over, would show; the pixels are 12 kB.
     assert!(grew <= 64 * MIB, "peak RSS grew by {} MiB", grew / MIB);
 }
+
+/// A gRPC call on its own raw HTTP/2 connection that declares a `declared`-byte
+/// Relocalize message and sends `sent` bytes of it; its grpc-status once it ends, and
+/// when (`None` when the 20 s the test allows ran out).
+async fn partial_grpc_call(
+    server: &Server,
+    declared: usize,
+    sent: usize,
+) -> tokio::task::JoinHandle<Option<(String, Instant)>> {
+    let socket = TcpStream::connect(server.grpc).await.unwrap();
+    let (client, connection) = h2::client::handshake(socket).await.expect("h2 handshake");
+    tokio::spawn(async move {
+        let _ = connection.await;
+    });
+    let addr = server.grpc;
+    tokio::spawn(async move {
+        let mut client = client.ready().await.ok()?;
+        let call = http::Request::post(format!("http://{addr}/effloc.v1.Relocalizer/Relocalize"))
+            .header("content-type", "application/grpc")
+            .header("te", "trailers")
+            .body(())
+            .unwrap();
+        let (response, mut body) = client.send_request(call, false).ok()?;
+        let mut message = vec![0u8];
+        message.extend_from_slice(&(declared as u32).to_be_bytes());
+        // Field 1 (image), length-delimited, then zeros: the message never completes.
+        message.extend_from_slice(&[0x0a]);
+        message.resize(5 + sent, 0);
+        body.reserve_capacity(message.len());
+        let _ = body.send_data(bytes::Bytes::from(message), false);
+        let status = tokio::time::timeout(Duration::from_secs(20), async move {
+            let response = response.await.ok()?;
+            let text = |v: &http::HeaderValue| v.to_str().unwrap().to_string();
+            if let Some(status) = response.headers().get("grpc-status") {
+                return Some(text(status));
+            }
+            let mut received = response.into_body();
+            while let Some(chunk) = received.data().await {
+                let _ = received.flow_control().release_capacity(chunk.ok()?.len());
+            }
+            received.trailers().await.ok()?.and_then(|t| t.get("grpc-status").map(text))
+        })
+        .await
+        .ok()??;
+        let _keep_sending_side_open = body;
+        Some((status, Instant::now()))
+    })
+}
+
+/// 24 gRPC calls, each declaring a 12 MiB message and sending half of it, against a
+/// 64 MiB budget: what fits is reserved at each message's prefix and the rest is
+/// refused at once (before tonic buffers a byte of it), so peak RSS grows by about the
+/// budget. (Before, tonic buffered every message outside the budget: the review's 64
+/// such calls grew a 256 MiB-budget server by ~400 MiB.)
+#[tokio::test(flavor = "multi_thread")]
+async fn grpc_messages_are_paid_for_before_they_are_read() {
+    let budget = 64 * MIB;
+    let server = Server::start(&[
+        "--max-body-bytes",
+        &(12 * MIB).to_string(),
+        "--max-inflight-bytes",
+        &budget.to_string(),
+        "--request-timeout-ms",
+        "3000",
+    ]);
+    server.wait_ready().await;
+    let client = Client::new();
+    let (_, peak_before) = server.memory();
+    let started = Instant::now();
+    let mut calls = Vec::new();
+    for _ in 0..24 {
+        calls.push(partial_grpc_call(&server, 12 * MIB, 6 * MIB).await);
+    }
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let held = inflight_bytes(&client, &server).await as usize;
+    let mut statuses = Vec::new();
+    for call in calls {
+        statuses.push(call.await.unwrap().map(|(status, at)| (status, at - started)));
+    }
+    let (_, peak_after) = server.memory();
+    let grew = peak_after.saturating_sub(peak_before) as usize;
+    println!(
+        "held {} MiB of a {} MiB budget; statuses {statuses:?}; peak RSS grew by {} MiB",
+        held / MIB,
+        budget / MIB,
+        grew / MIB
+    );
+    assert!(held <= budget, "{held} bytes held");
+    // Refused at their prefix: the over-budget answer (UNAVAILABLE), within a second;
+    // the ones that fit end at the request timeout (their messages never complete).
+    let refused = statuses.iter().flatten().filter(|(s, at)| s == "14" && *at < Duration::from_secs(2)).count();
+    assert!(refused >= 24 - budget / (12 * MIB), "{statuses:?}");
+    assert!(
+        statuses.iter().all(|s| s.as_ref().is_some_and(|(code, _)| ["14", "4"].contains(&code.as_str()))),
+        "{statuses:?}"
+    );
+    assert!(grew <= budget + 64 * MIB, "peak RSS grew by {} MiB", grew / MIB);
+    assert_eq!(inflight_bytes(&client, &server).await, 0.0);
+}
+
+/// A gRPC message that trickles is held to the minimum upload rate, as HTTP bodies are:
+/// 4 MiB declared, 100 bytes sent, then nothing: ended DEADLINE_EXCEEDED after the
+/// 1 s grace, well before the 10 s request timeout, and its reservation is given back.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_trickling_grpc_message_is_ended_at_the_minimum_upload_rate() {
+    let server = Server::start(&["--request-timeout-ms", "10000"]);
+    server.wait_ready().await;
+    let client = Client::new();
+    let started = Instant::now();
+    let call = partial_grpc_call(&server, 4 * MIB, 100).await;
+    wait_until_reserved(&client, &server, 4 * MIB, "the message was not reserved at its prefix").await;
+    let (status, at) = call.await.unwrap().expect("the call was answered");
+    let took = at - started;
+    println!("a trickling gRPC message: grpc-status {status} after {took:?}");
+    assert_eq!(status, "4", "DEADLINE_EXCEEDED");
+    assert!(took >= Duration::from_millis(900) && took < Duration::from_secs(4), "{took:?}");
+    assert_eq!(inflight_bytes(&client, &server).await, 0.0);
+}

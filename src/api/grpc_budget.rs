@@ -1,0 +1,217 @@
+//! gRPC messages paid for before they are read. tonic reads a message's 5-byte prefix
+//! and then reserves and fills a buffer of the length it declares, all before the
+//! handler runs: 64 calls declaring 12 MiB each and sending half grew the server by
+//! ~400 MiB outside the byte budget. This body sits between hyper and tonic: at each
+//! prefix it reserves the declared length from the budget (refused at once, before
+//! tonic sees the prefix: the frame's usual over-budget answer), hands the reservation
+//! to the handler ([`Reservations`], in the message's order) so the upload is counted
+//! once, and holds the message to the minimum upload rate HTTP bodies have
+//! (`body_too_slow`), so a trickling client cannot sit on what it reserved.
+
+use std::collections::VecDeque;
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::{Arc, Mutex};
+use std::task::{Context, Poll};
+use std::time::Instant;
+
+use bytes::{Buf, Bytes};
+use http_body::{Body, Frame, SizeHint};
+use tokio::time::Sleep;
+use tonic::Status;
+
+use crate::api::upload_rate::{due, UploadRate};
+use crate::memory::{ByteBudget, Reservation};
+
+/// The budget reserved for each message read so far and not yet taken by its handler.
+#[derive(Clone, Default)]
+pub(crate) struct Reservations(Arc<Mutex<VecDeque<Reservation>>>);
+
+impl Reservations {
+    /// The next message's reservation (messages are decoded in the order they came).
+    pub(crate) fn take(&self) -> Option<Reservation> {
+        self.0.lock().expect("never poisoned: no panics under it").pop_front()
+    }
+
+    fn push(&self, reservation: Reservation) {
+        self.0.lock().expect("never poisoned: no panics under it").push_back(reservation);
+    }
+}
+
+/// Where the parser stands in the stream of length-prefixed messages.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Position {
+    /// In a prefix: `have` of its 5 bytes seen.
+    Prefix { have: usize, bytes: [u8; 5] },
+    /// In a message: `left` of its bytes to come, since `started`, `received` so far.
+    Message { left: u64, started: Instant, received: u64 },
+}
+
+/// What a chunk of the body said: the lengths of the messages whose prefixes ended
+/// in it, in order. A pure step over the framing, so it can be tested alone.
+fn scan(mut position: Position, mut chunk: &[u8], now: Instant) -> (Position, Vec<u64>) {
+    let mut declared = Vec::new();
+    while !chunk.is_empty() {
+        position = match position {
+            Position::Prefix { have, mut bytes } => {
+                let n = (5 - have).min(chunk.len());
+                bytes[have..have + n].copy_from_slice(&chunk[..n]);
+                chunk = &chunk[n..];
+                if have + n < 5 {
+                    Position::Prefix { have: have + n, bytes }
+                } else {
+                    let length = u64::from(u32::from_be_bytes([bytes[1], bytes[2], bytes[3], bytes[4]]));
+                    declared.push(length);
+                    match length {
+                        0 => Position::Prefix { have: 0, bytes: [0; 5] },
+                        left => Position::Message { left, started: now, received: 0 },
+                    }
+                }
+            }
+            Position::Message { left, started, received } => {
+                let n = left.min(chunk.len() as u64);
+                chunk = &chunk[n as usize..];
+                match left - n {
+                    0 => Position::Prefix { have: 0, bytes: [0; 5] },
+                    left => Position::Message { left, started, received: received + n },
+                }
+            }
+        };
+    }
+    (position, declared)
+}
+
+/// A gRPC request body, budgeted message by message (see the module's comment).
+pub(crate) struct BudgetedMessages<B> {
+    body: B,
+    budget: ByteBudget,
+    /// Longer messages are left to tonic, which refuses them at their prefix.
+    max_message: u64,
+    reservations: Reservations,
+    rate: UploadRate,
+    position: Position,
+    /// Fires when the message in progress falls behind the rate.
+    timer: Option<Pin<Box<Sleep>>>,
+    failed: bool,
+}
+
+impl<B> BudgetedMessages<B> {
+    pub(crate) fn new(
+        body: B,
+        budget: ByteBudget,
+        max_message: usize,
+        reservations: Reservations,
+        rate: UploadRate,
+    ) -> Self {
+        let position = Position::Prefix { have: 0, bytes: [0; 5] };
+        let max_message = max_message as u64;
+        BudgetedMessages { body, budget, max_message, reservations, rate, position, timer: None, failed: false }
+    }
+}
+
+/// The frame's usual answer to a spent budget (RESOURCE_EXHAUSTED or UNAVAILABLE, as
+/// the service maps it), before a byte of the message is buffered.
+fn over_budget(error: crate::memory::OverBudget) -> Status {
+    super::grpc::FrameFailure::from(crate::service::ServiceError::from(error)).into()
+}
+
+impl<B> Body for BudgetedMessages<B>
+where
+    B: Body<Data = Bytes> + Unpin,
+    B::Error: Into<Box<dyn std::error::Error + Send + Sync>>,
+{
+    type Data = Bytes;
+    type Error = Box<dyn std::error::Error + Send + Sync>;
+
+    fn poll_frame(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Option<Result<Frame<Bytes>, Self::Error>>> {
+        let this = &mut *self;
+        if this.failed {
+            return Poll::Ready(None);
+        }
+        match Pin::new(&mut this.body).poll_frame(cx) {
+            Poll::Ready(Some(Ok(frame))) => {
+                let Some(data) = frame.data_ref() else { return Poll::Ready(Some(Ok(frame))) };
+                let (position, declared) = scan(this.position, data.chunk(), Instant::now());
+                for length in declared.into_iter().filter(|&l| l <= this.max_message) {
+                    match this.budget.try_reserve(usize::try_from(length).unwrap_or(usize::MAX)) {
+                        Ok(reservation) => this.reservations.push(reservation),
+                        Err(error) => {
+                            this.failed = true;
+                            return Poll::Ready(Some(Err(Box::new(over_budget(error)))));
+                        }
+                    }
+                }
+                this.position = position;
+                this.timer = match position {
+                    Position::Message { started, received, .. } => {
+                        Some(Box::pin(tokio::time::sleep_until(due(started, received, this.rate).into())))
+                    }
+                    Position::Prefix { .. } => None,
+                };
+                Poll::Ready(Some(Ok(frame)))
+            }
+            Poll::Ready(Some(Err(error))) => Poll::Ready(Some(Err(error.into()))),
+            Poll::Ready(None) => Poll::Ready(None),
+            Poll::Pending => {
+                let Some(timer) = this.timer.as_mut() else { return Poll::Pending };
+                if timer.as_mut().poll(cx).is_pending() {
+                    return Poll::Pending;
+                }
+                let Position::Message { started, received, left } = this.position else { return Poll::Pending };
+                this.failed = true;
+                let slow = Status::deadline_exceeded(format!(
+                    "body_too_slow: the message fell below {} bytes/s ({received} bytes in {:?}, {left} to come)",
+                    this.rate.min_bytes_per_sec,
+                    started.elapsed()
+                ));
+                Poll::Ready(Some(Err(Box::new(slow))))
+            }
+        }
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.failed || self.body.is_end_stream()
+    }
+
+    fn size_hint(&self) -> SizeHint {
+        self.body.size_hint()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn prefix(length: u32) -> Vec<u8> {
+        let mut p = vec![0u8];
+        p.extend_from_slice(&length.to_be_bytes());
+        p
+    }
+
+    #[test]
+    fn the_scan_finds_every_declared_length_however_the_bytes_are_cut() {
+        let now = Instant::now();
+        let mut wire = prefix(3);
+        wire.extend_from_slice(b"abc");
+        wire.extend(prefix(0));
+        wire.extend(prefix(12 << 20));
+        wire.extend_from_slice(b"xy");
+        for cut in 1..wire.len() {
+            let start = Position::Prefix { have: 0, bytes: [0; 5] };
+            let (middle, mut first) = scan(start, &wire[..cut], now);
+            let (end, second) = scan(middle, &wire[cut..], now);
+            first.extend(second);
+            assert_eq!(first, vec![3, 0, 12 << 20], "cut at {cut}");
+            assert_eq!(end, Position::Message { left: (12 << 20) - 2, started: now, received: 2 }, "cut at {cut}");
+        }
+    }
+
+    #[test]
+    fn a_message_whose_bytes_have_all_come_returns_to_a_prefix() {
+        let now = Instant::now();
+        let mut wire = prefix(2);
+        wire.extend_from_slice(b"ok");
+        let (end, declared) = scan(Position::Prefix { have: 0, bytes: [0; 5] }, &wire, now);
+        assert_eq!((end, declared), (Position::Prefix { have: 0, bytes: [0; 5] }, vec![2]));
+    }
+}
