@@ -113,6 +113,22 @@ pub struct MapBuildArgs {
     /// Most ORB keypoints per frame.
     #[arg(long, default_value_t = 1000)]
     pub max_keypoints: usize,
+    /// Where the 3D points come from: `depth`, each frame's registered depth map
+    /// (frame-NNNNNN.depth.png); `triangulate`, matches between neighbouring frames
+    /// triangulated from their known poses (no depth needed: 7-Scenes without rendered
+    /// depth, Cambridge, a COLMAP model's images).
+    #[arg(long, value_enum, default_value_t = MapGeometry::Depth)]
+    pub geometry: MapGeometry,
+    /// `triangulate`: frames each frame is matched with (the nearest by position that
+    /// look the same way, at least --min-baseline-m away).
+    /// (Defaults chosen on the shipped room's validation walk: models/RESULTS.md.)
+    #[arg(long, default_value_t = 10)]
+    pub neighbours: usize,
+    #[arg(long, default_value_t = 0.4)]
+    pub min_baseline_m: f64,
+    /// `triangulate`: smallest angle between the two rays of a kept point.
+    #[arg(long, default_value_t = 6.0)]
+    pub min_ray_angle_deg: f64,
     /// Where to write the map (.effmap).
     #[arg(long)]
     pub out: PathBuf,
@@ -152,6 +168,12 @@ pub struct MapEvaluateArgs {
     /// instead of the map's: what a miscalibrated client gets.
     #[arg(long)]
     pub intrinsics: Option<String>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum MapGeometry {
+    Depth,
+    Triangulate,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]

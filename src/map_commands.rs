@@ -8,13 +8,14 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 use futures::StreamExt;
 
-use crate::cli::{EngineArgs, MapAttachArgs, MapBuildArgs, MapCalibrateArgs, MapEvaluateArgs};
+use crate::cli::{EngineArgs, MapAttachArgs, MapBuildArgs, MapCalibrateArgs, MapEvaluateArgs, MapGeometry};
 use crate::confidence::geometric::{self, GeometricCalibration, Sample};
 use crate::confidence::{Confidence, SceneIndex};
 use crate::geometry::build::{self, View};
 use crate::geometry::features::FeatureParams;
 use crate::geometry::map::METADATA_KEY;
 use crate::geometry::refine::{Outcome, Refinement};
+use crate::geometry::triangulate::{self, PosedFeatures, TriangulationParams};
 use crate::geometry::{rotation, sevenscenes, Intrinsics, SceneMap};
 use crate::metrics::{Metrics, Protocol};
 use crate::refinement::{RefineMode, RefineRequest};
@@ -57,11 +58,44 @@ pub fn build(args: MapBuildArgs) -> anyhow::Result<()> {
         None => args.data.file_name().and_then(|n| n.to_str()).unwrap_or("scene").to_string(),
     };
     let mut frames = Vec::with_capacity(chosen.len());
+    let mut posed = Vec::new();
     for (i, view) in chosen.iter().enumerate() {
-        frames.push(build::map_view(view, &k, &params)?);
+        match args.geometry {
+            MapGeometry::Depth => frames.push(build::map_view(view, &k, &params)?),
+            MapGeometry::Triangulate => {
+                let grey = build::read_grey(&view.colour)?;
+                if (grey.width, grey.height) != (k.width, k.height) {
+                    bail!(
+                        "{}: image is {}x{} but the intrinsics are for {}x{}",
+                        view.colour.display(),
+                        grey.width,
+                        grey.height,
+                        k.width,
+                        k.height
+                    );
+                }
+                let features = crate::geometry::features::extract(&grey, &params)?;
+                posed.push(PosedFeatures {
+                    name: view.name.clone(),
+                    position: view.position,
+                    orientation: view.orientation,
+                    features,
+                });
+            }
+        }
         if (i + 1) % 100 == 0 || i + 1 == chosen.len() {
             eprintln!("[map] {}/{} frames, {:.1} s", i + 1, chosen.len(), started.elapsed().as_secs_f64());
         }
+    }
+    if args.geometry == MapGeometry::Triangulate {
+        eprintln!("[map] triangulating matches between neighbouring frames from their known poses");
+        let params = TriangulationParams {
+            neighbours: args.neighbours,
+            min_baseline_m: args.min_baseline_m,
+            min_ray_angle_deg: args.min_ray_angle_deg,
+            ..TriangulationParams::default()
+        };
+        frames = triangulate::triangulate(&posed, &k, &params);
     }
     let map = SceneMap { scene, intrinsics: k, features: params, frames };
     let bytes = map.to_bytes();
@@ -76,6 +110,7 @@ pub fn build(args: MapBuildArgs) -> anyhow::Result<()> {
         "seconds": (started.elapsed().as_secs_f64() * 10.0).round() / 10.0,
         "intrinsics": map.intrinsics,
         "features": map.features,
+        "geometry": format!("{:?}", args.geometry).to_lowercase(),
     });
     println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(())

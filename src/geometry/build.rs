@@ -115,6 +115,13 @@ pub fn map_frame(
 /// Maps one view from its files; the depth must be the colour image's size.
 pub fn map_view(view: &View, k: &Intrinsics, params: &FeatureParams) -> Result<MapFrame, BuildError> {
     let grey = read_grey(&view.colour)?;
+    if !view.depth.exists() {
+        return Err(file_error(
+            &view.depth,
+            "no depth map beside the colour image (effloc map build --geometry triangulate maps a scene \
+             from its poses alone)",
+        ));
+    }
     let depth = read_depth(&view.depth)?;
     if (depth.width, depth.height) != (grey.width, grey.height) {
         return Err(file_error(
@@ -150,5 +157,24 @@ mod tests {
         assert_eq!(smooth_depth(&depth, 4.6, 3.2), None, "next to the hole");
         assert_eq!(smooth_depth(&depth, 2.0, 2.0), None, "on the step");
         assert_eq!(smooth_depth(&depth, 0.0, 3.0), None, "on the border");
+    }
+
+    #[test]
+    fn a_view_without_depth_names_its_file_and_the_other_way() {
+        let dir = std::env::temp_dir().join(format!("effloc-build-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let colour = dir.join("frame-000000.color.png");
+        image::RgbImage::new(64, 48).save(&colour).unwrap();
+        let view = View {
+            name: "seq-01/frame-000000.color.png".into(),
+            colour,
+            depth: dir.join("frame-000000.depth.png"),
+            position: [0.0; 3],
+            orientation: [1.0, 0.0, 0.0, 0.0],
+        };
+        let k = Intrinsics { width: 64, height: 48, fx: 50.0, fy: 50.0, cx: 31.5, cy: 23.5 };
+        let error = map_view(&view, &k, &FeatureParams::default()).unwrap_err().to_string();
+        assert!(error.contains("frame-000000.depth.png") && error.contains("--geometry triangulate"), "{error}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

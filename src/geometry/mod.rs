@@ -23,6 +23,7 @@ pub mod pnp;
 pub mod refine;
 pub mod rotation;
 pub mod sevenscenes;
+pub mod triangulate;
 
 pub use camera::{Intrinsics, IntrinsicsError};
 pub use features::{Features, GreyImage};
