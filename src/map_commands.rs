@@ -10,6 +10,7 @@ use futures::StreamExt;
 
 use crate::cli::{EngineArgs, MapAttachArgs, MapBuildArgs, MapCalibrateArgs, MapEvaluateArgs, MapGeometry};
 use crate::confidence::geometric::{self, GeometricCalibration, Sample};
+use crate::confidence::score::median;
 use crate::confidence::{Confidence, SceneIndex};
 use crate::geometry::build::{self, View};
 use crate::geometry::features::FeatureParams;
@@ -165,15 +166,6 @@ impl Row {
 fn errors(truth: ([f64; 3], [f64; 4]), pose: ([f64; 3], [f64; 4])) -> (f64, f64) {
     let d = (0..3).map(|a| (truth.0[a] - pose.0[a]).powi(2)).sum::<f64>().sqrt();
     (d, rotation::angle_deg(truth.1, pose.1))
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    match v.len() {
-        0 => f64::NAN,
-        n if n % 2 == 1 => v[n / 2],
-        n => (v[n / 2 - 1] + v[n / 2]) / 2.0,
-    }
 }
 
 fn percentile(mut v: Vec<f64>, p: f64) -> f64 {

@@ -48,11 +48,21 @@ def trajectory_figure(truth: np.ndarray, predicted: np.ndarray, sequences: list[
         panel.plot(p[:, 0], p[:, 1], color="red", linewidth=0.9, label="prediction")
         panel.plot(t[0, 0], t[0, 1], marker="*", markersize=16, color="yellow", markeredgecolor="black",
                    linestyle="none", label="start")
-        panel.set_title(name)
-        panel.set_aspect("equal", adjustable="datalim")
-        panel.set_xlabel("m")
-        panel.set_ylabel("m")
-        panel.grid(True, alpha=0.3)
+        style_top_view(panel, name)
+    save_panels(fig, panels, out, title)
+
+
+def style_top_view(panel, title: str) -> None:
+    """A panel of a walk seen from above: equal axes in metres, a light grid."""
+    panel.set_title(title)
+    panel.set_aspect("equal", adjustable="datalim")
+    panel.set_xlabel("m")
+    panel.set_ylabel("m")
+    panel.grid(True, alpha=0.3)
+
+
+def save_panels(fig, panels, out: str | Path, title: str = "") -> None:
+    """The legend on the first panel, the title above, written to `out`."""
     panels[0][0].legend(loc="best", fontsize=8)
     if title:
         fig.suptitle(title)

@@ -123,7 +123,7 @@ def trajectory_figure(rows: dict[str, np.ndarray], out: str | Path, title: str =
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .plots import top_view_axes
+    from .plots import save_panels, style_top_view, top_view_axes
 
     names = list(dict.fromkeys(rows["sequence"]))
     axes_3d = top_view_axes(rows["truth"])
@@ -137,17 +137,8 @@ def trajectory_figure(rows: dict[str, np.ndarray], out: str | Path, title: str =
         panel.plot(t[:, 0], t[:, 1], color="black", linewidth=1.6, label="ground truth")
         panel.plot(a[refined, 0], a[refined, 1], ".", color="tab:blue", markersize=4, label="refined")
         panel.plot(a[~refined, 0], a[~refined, 1], "x", color="tab:orange", markersize=5, label="kept regressed")
-        panel.set_title(f"{name}: {100 * refined.mean():.0f} % refined")
-        panel.set_aspect("equal", adjustable="datalim")
-        panel.set_xlabel("m")
-        panel.set_ylabel("m")
-        panel.grid(True, alpha=0.3)
-    panels[0][0].legend(loc="best", fontsize=8)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+        style_top_view(panel, f"{name}: {100 * refined.mean():.0f} % refined")
+    save_panels(fig, panels, out, title)
 
 
 def sparsification_figure(c: dict, out: str | Path, title: str) -> None:

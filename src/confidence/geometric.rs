@@ -12,7 +12,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::score::ExpectedError;
+use super::score::{median, ExpectedError};
 use crate::geometry::Uncertainty;
 
 /// The model-file metadata key of the calibration (JSON). It starts with the map's key,
@@ -154,15 +154,6 @@ impl GeometricCalibration {
             wrong_refined: samples.iter().filter(|s| s.error_m > 0.5).count(),
             source,
         })
-    }
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    match v.len() {
-        0 => f64::NAN,
-        n if n % 2 == 1 => v[n / 2],
-        n => (v[n / 2 - 1] + v[n / 2]) / 2.0,
     }
 }
 

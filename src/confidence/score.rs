@@ -133,7 +133,7 @@ pub fn score(index: &SceneIndex, e: &Evidence) -> (f64, bool, ExpectedError) {
 }
 
 /// numpy's median: the middle value, or the mean of the two middle ones.
-fn median(mut values: Vec<f64>) -> f64 {
+pub(crate) fn median(mut values: Vec<f64>) -> f64 {
     values.sort_by(f64::total_cmp);
     let n = values.len();
     match n {
