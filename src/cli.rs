@@ -93,8 +93,9 @@ pub struct MapAttachArgs {
 
 #[derive(Debug, Clone, Args)]
 pub struct MapBuildArgs {
-    /// The scene's folder (7-Scenes layout: seq-XX/frame-NNNNNN.{color,depth}.png and
-    /// .pose.txt, TrainSplit.txt).
+    /// The scene's folder: 7-Scenes layout (seq-XX/frame-NNNNNN.{color,depth}.png and
+    /// .pose.txt, TrainSplit.txt), or a COLMAP text model (images/, sparse/0/images.txt
+    /// and cameras.txt, train.txt; its camera is the map's; use --geometry triangulate).
     #[arg(long)]
     pub data: PathBuf,
     /// The frames to map.

@@ -41,17 +41,30 @@ fn intrinsics(arg: Option<&str>, data: &Path, width: u32, height: u32) -> anyhow
     }
 }
 
+/// The split's frames, from a COLMAP text model where the folder has one (with its
+/// camera), else from the 7-Scenes layout.
+fn read_views(data: &Path, split: &str) -> anyhow::Result<(Vec<View>, Option<Intrinsics>)> {
+    if crate::geometry::colmap::model_folder(data).is_some() {
+        let (views, k) = crate::geometry::colmap::read_split(data, split)?;
+        return Ok((views, Some(k)));
+    }
+    Ok((sevenscenes::read_split(data, split)?, None))
+}
+
 pub fn build(args: MapBuildArgs) -> anyhow::Result<()> {
     if args.every == 0 {
         bail!("--every must be at least 1");
     }
     let started = Instant::now();
-    let views = sevenscenes::read_split(&args.data, &args.split)?;
+    let (views, recorded) = read_views(&args.data, &args.split)?;
     let Some(first) = views.first() else {
         bail!("{}: the {} split lists no frames", args.data.display(), args.split);
     };
     let first = build::read_grey(&first.colour)?;
-    let k = intrinsics(args.intrinsics.as_deref(), &args.data, first.width, first.height)?;
+    let k = match (recorded, args.intrinsics.as_deref()) {
+        (Some(k), None) => k,
+        (_, given) => intrinsics(given, &args.data, first.width, first.height)?,
+    };
     let params = FeatureParams { max_keypoints: args.max_keypoints, ..FeatureParams::default() };
     let chosen: Vec<&View> = views.iter().step_by(args.every).collect();
     let scene = match args.scene {
@@ -298,13 +311,13 @@ async fn evaluate_split(
     limit: Option<usize>,
     request: RefineRequest,
 ) -> anyhow::Result<Vec<Row>> {
-    let mut views = sevenscenes::read_split(data, split)?;
+    let (mut views, _) = read_views(data, split)?;
     if let Some(n) = limit {
         views.truncate(n);
     }
     // Where the training frames stood: how far each held-out frame is from all of them.
-    let trained: Vec<[f64; 3]> = match sevenscenes::read_split(data, "train") {
-        Ok(train) => train.iter().map(|v| v.position).collect(),
+    let trained: Vec<[f64; 3]> = match read_views(data, "train") {
+        Ok((train, _)) => train.iter().map(|v| v.position).collect(),
         Err(_) => Vec::new(),
     };
     let images: Vec<PathBuf> = views.iter().map(|v| v.colour.clone()).collect();

@@ -16,6 +16,7 @@
 
 pub mod build;
 pub mod camera;
+pub mod colmap;
 pub mod features;
 pub mod map;
 pub mod matching;
