@@ -165,7 +165,7 @@ fn refine_request(request: &pb::RelocalizeRequest) -> Result<RefineRequest, Serv
     Ok(RefineRequest { mode, intrinsics })
 }
 
-fn code_label(code: Code) -> &'static str {
+pub(crate) fn code_label(code: Code) -> &'static str {
     match code {
         Code::Ok => "OK",
         Code::InvalidArgument => "INVALID_ARGUMENT",
@@ -489,7 +489,8 @@ impl hyper::service::Service<http::Request<hyper::body::Incoming>> for Calls {
         let reservations = Reservations::default();
         let budget = state.running_service().budget().clone();
         let limit = state.max_body_bytes + MESSAGE_OVERHEAD;
-        let body = BudgetedMessages::new(body, budget, limit, reservations.clone(), state.upload_rate);
+        let counted_as = method.map(|m| (m, state.metrics.clone()));
+        let body = BudgetedMessages::new(body, budget, limit, reservations.clone(), state.upload_rate, counted_as);
         let mut request = http::Request::from_parts(parts, body);
         request.extensions_mut().insert(reservations);
         let call = tonic::codegen::Service::call(&mut self.routes.clone(), request);

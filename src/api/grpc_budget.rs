@@ -6,7 +6,8 @@
 //! tonic sees the prefix: the frame's usual over-budget answer), hands the reservation
 //! to the handler ([`Reservations`], in the message's order) so the upload is counted
 //! once, and holds the message to the minimum upload rate HTTP bodies have
-//! (`body_too_slow`), so a trickling client cannot sit on what it reserved.
+//! (`body_too_slow`), so a trickling client cannot sit on what it reserved. Its
+//! refusals are counted in `effloc_requests_total` here: the handler never sees them.
 
 use std::collections::VecDeque;
 use std::future::Future;
@@ -22,6 +23,7 @@ use tonic::Status;
 
 use crate::api::upload_rate::{due, UploadRate};
 use crate::memory::{ByteBudget, Reservation};
+use crate::metrics::{Metrics, Protocol, NO_SCENE};
 
 /// The budget reserved for each message read so far and not yet taken by its handler.
 #[derive(Clone, Default)]
@@ -93,6 +95,8 @@ pub(crate) struct BudgetedMessages<B> {
     /// Fires when the message in progress falls behind the rate.
     timer: Option<Pin<Box<Sleep>>>,
     failed: bool,
+    /// Where a refusal is counted: the call's method (ours only) and the metrics.
+    counted_as: Option<(&'static str, Arc<Metrics>)>,
 }
 
 impl<B> BudgetedMessages<B> {
@@ -102,10 +106,30 @@ impl<B> BudgetedMessages<B> {
         max_message: usize,
         reservations: Reservations,
         rate: UploadRate,
+        counted_as: Option<(&'static str, Arc<Metrics>)>,
     ) -> Self {
         let position = Position::Prefix { have: 0, bytes: [0; 5] };
         let max_message = max_message as u64;
-        BudgetedMessages { body, budget, max_message, reservations, rate, position, timer: None, failed: false }
+        BudgetedMessages {
+            body,
+            budget,
+            max_message,
+            reservations,
+            rate,
+            position,
+            timer: None,
+            failed: false,
+            counted_as,
+        }
+    }
+
+    /// Ends the body with `status`, counted as the call's answer.
+    fn refuse(&mut self, status: Status) -> Box<dyn std::error::Error + Send + Sync> {
+        self.failed = true;
+        if let Some((method, metrics)) = &self.counted_as {
+            metrics.observe_request(Protocol::Grpc, method, super::grpc::code_label(status.code()), NO_SCENE, None);
+        }
+        Box::new(status)
     }
 }
 
@@ -135,10 +159,7 @@ where
                 for length in declared.into_iter().filter(|&l| l <= this.max_message) {
                     match this.budget.try_reserve(usize::try_from(length).unwrap_or(usize::MAX)) {
                         Ok(reservation) => this.reservations.push(reservation),
-                        Err(error) => {
-                            this.failed = true;
-                            return Poll::Ready(Some(Err(Box::new(over_budget(error)))));
-                        }
+                        Err(error) => return Poll::Ready(Some(Err(this.refuse(over_budget(error))))),
                     }
                 }
                 this.position = position;
@@ -158,13 +179,12 @@ where
                     return Poll::Pending;
                 }
                 let Position::Message { started, received, left } = this.position else { return Poll::Pending };
-                this.failed = true;
                 let slow = Status::deadline_exceeded(format!(
                     "body_too_slow: the message fell below {} bytes/s ({received} bytes in {:?}, {left} to come)",
                     this.rate.min_bytes_per_sec,
                     started.elapsed()
                 ));
-                Poll::Ready(Some(Err(Box::new(slow))))
+                Poll::Ready(Some(Err(this.refuse(slow))))
             }
         }
     }

@@ -461,6 +461,12 @@ async fn grpc_messages_are_paid_for_before_they_are_read() {
     );
     assert!(grew <= budget + 64 * MIB, "peak RSS grew by {} MiB", grew / MIB);
     assert_eq!(inflight_bytes(&client, &server).await, 0.0);
+    // Refused before the handler ran, and counted all the same.
+    let text = client.get(server.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    let counted =
+        metric(&text, r#"effloc_requests_total{endpoint="Relocalize",protocol="grpc",scene="",status="UNAVAILABLE"}"#);
+    let unavailable = statuses.iter().flatten().filter(|(s, _)| s == "14").count();
+    assert_eq!(counted, Some(unavailable as f64), "{text}");
 }
 
 /// A gRPC message that trickles is held to the minimum upload rate, as HTTP bodies are:
