@@ -15,7 +15,7 @@ use crate::confidence::{Confidence, SceneIndex};
 use crate::geometry::build::{self, View};
 use crate::geometry::features::FeatureParams;
 use crate::geometry::map::METADATA_KEY;
-use crate::geometry::refine::{Outcome, Refinement};
+use crate::geometry::refine::{distance, Outcome, Refinement};
 use crate::geometry::triangulate::{self, PosedFeatures, TriangulationParams};
 use crate::geometry::{rotation, sevenscenes, Intrinsics, SceneMap};
 use crate::metrics::{Metrics, Protocol};
@@ -78,16 +78,7 @@ pub fn build(args: MapBuildArgs) -> anyhow::Result<()> {
             MapGeometry::Depth => frames.push(build::map_view(view, &k, &params)?),
             MapGeometry::Triangulate => {
                 let grey = build::read_grey(&view.colour)?;
-                if (grey.width, grey.height) != (k.width, k.height) {
-                    bail!(
-                        "{}: image is {}x{} but the intrinsics are for {}x{}",
-                        view.colour.display(),
-                        grey.width,
-                        grey.height,
-                        k.width,
-                        k.height
-                    );
-                }
+                build::check_camera(&view.colour, &grey, &k)?;
                 let features = crate::geometry::features::extract(&grey, &params)?;
                 posed.push(PosedFeatures {
                     name: view.name.clone(),
@@ -177,8 +168,7 @@ impl Row {
 }
 
 fn errors(truth: ([f64; 3], [f64; 4]), pose: ([f64; 3], [f64; 4])) -> (f64, f64) {
-    let d = (0..3).map(|a| (truth.0[a] - pose.0[a]).powi(2)).sum::<f64>().sqrt();
-    (d, rotation::angle_deg(truth.1, pose.1))
+    (distance(truth.0, pose.0), rotation::angle_deg(truth.1, pose.1))
 }
 
 fn percentile(mut v: Vec<f64>, p: f64) -> f64 {
@@ -240,76 +230,91 @@ fn write_model(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     std::fs::rename(&partial, path).with_context(|| format!("cannot write {}", path.display()))
 }
 
-/// Every image through the service's own pipeline, a queue's worth at a time: they
-/// batch as a server's requests would, and refine on its refinement workers.
-async fn relocalize_all(
-    engine: &EngineArgs,
-    images: &[PathBuf],
+/// The service's own pipeline, started once for every image an evaluation sends.
+struct Evaluator {
+    service: Arc<Relocalizer>,
+    model: PathBuf,
+    in_flight: usize,
     request: RefineRequest,
-    label: &str,
-) -> anyhow::Result<Vec<Answered>> {
-    let metrics = Arc::new(Metrics::new());
-    let args = engine.clone();
-    let (repository, metrics) = tokio::task::spawn_blocking(move || {
-        let repository = server::open_repository(&args, 1, metrics.clone())?;
-        repository.skip_settles_after_start_up();
-        repository.warm_up();
-        anyhow::Ok((repository, metrics))
-    })
-    .await??;
-    let service = Arc::new(Relocalizer::start(repository, server::service_config(engine), metrics));
-    let in_flight = engine.queue_capacity.clamp(1, 32);
-    let (mut done, total) = (0usize, images.len());
-    let answers: Vec<_> = futures::stream::iter(images.iter().map(|path| {
-        let (service, path) = (service.clone(), path.clone());
-        async move {
-            let bytes = tokio::fs::read(&path).await.with_context(|| format!("cannot read {}", path.display()))?;
-            service
-                .relocalize(Protocol::Local, None, Upload::unbudgeted(bytes.into()), request)
-                .await
-                .with_context(|| path.display().to_string())
-        }
-    }))
-    .buffered(in_flight)
-    .inspect(|_| {
-        done += 1;
-        if done % 50 == 0 || done == total {
-            eprintln!("[{label}] {done}/{total} images");
-        }
-    })
-    .collect::<Vec<anyhow::Result<_>>>()
-    .await
-    .into_iter()
-    .collect::<anyhow::Result<_>>()?;
-    tokio::task::spawn_blocking({
-        let service = service.clone();
-        move || service.shutdown()
-    })
-    .await?;
-    answers
-        .into_iter()
-        .map(|answer: Relocalization| {
-            let Some(refinement) = answer.refinement.clone() else {
-                bail!("{}: the model carries no map (attach one: effloc map attach)", engine.model.display());
-            };
-            let network = answer.regressed.unwrap_or(answer.pose);
-            let o = network.orientation;
-            Ok(Answered {
-                regressed: (network.position, [o.w, o.x, o.y, o.z]),
-                refinement,
-                confidence: answer.confidence.clone(),
-            })
+}
+
+impl Evaluator {
+    async fn start(engine: &EngineArgs, request: RefineRequest) -> anyhow::Result<Evaluator> {
+        let metrics = Arc::new(Metrics::new());
+        let args = engine.clone();
+        let (repository, metrics) = tokio::task::spawn_blocking(move || {
+            let repository = server::open_repository(&args, 1, metrics.clone())?;
+            repository.skip_settles_after_start_up();
+            repository.warm_up();
+            anyhow::Ok((repository, metrics))
         })
-        .collect()
+        .await??;
+        let service = Arc::new(Relocalizer::start(repository, server::service_config(engine), metrics));
+        Ok(Evaluator { service, model: engine.model.clone(), in_flight: engine.queue_capacity.clamp(1, 32), request })
+    }
+
+    /// The served scene's index, as loaded (its calibration sets the scores' scale).
+    fn index(&self) -> Option<Arc<SceneIndex>> {
+        self.service.repository().list().into_iter().find(|s| s.default).and_then(|s| s.index)
+    }
+
+    /// Every image through the pipeline, a queue's worth at a time: they batch as a
+    /// server's requests would, and refine on its refinement workers.
+    async fn relocalize_all(&self, images: &[PathBuf], label: &str) -> anyhow::Result<Vec<Answered>> {
+        let (mut done, total) = (0usize, images.len());
+        let request = self.request;
+        let answers: Vec<_> = futures::stream::iter(images.iter().map(|path| {
+            let (service, path) = (self.service.clone(), path.clone());
+            async move {
+                let bytes = tokio::fs::read(&path).await.with_context(|| format!("cannot read {}", path.display()))?;
+                service
+                    .relocalize(Protocol::Local, None, Upload::unbudgeted(bytes.into()), request)
+                    .await
+                    .with_context(|| path.display().to_string())
+            }
+        }))
+        .buffered(self.in_flight)
+        .inspect(|_| {
+            done += 1;
+            if done % 50 == 0 || done == total {
+                eprintln!("[{label}] {done}/{total} images");
+            }
+        })
+        .collect::<Vec<anyhow::Result<_>>>()
+        .await
+        .into_iter()
+        .collect::<anyhow::Result<_>>()?;
+        answers
+            .into_iter()
+            .map(|answer: Relocalization| {
+                let Some(refinement) = answer.refinement.clone() else {
+                    bail!("{}: the model carries no map (attach one: effloc map attach)", self.model.display());
+                };
+                let network = answer.regressed.unwrap_or(answer.pose);
+                let o = network.orientation;
+                Ok(Answered {
+                    regressed: (network.position, [o.w, o.x, o.y, o.z]),
+                    refinement,
+                    confidence: answer.confidence.clone(),
+                })
+            })
+            .collect()
+    }
+
+    /// Finishes every queued job and stops the workers.
+    async fn finish(self) -> anyhow::Result<()> {
+        let service = self.service;
+        tokio::task::spawn_blocking(move || service.shutdown()).await?;
+        Ok(())
+    }
 }
 
 /// The split's frames through the service, with their ground truth.
 async fn evaluate_split(
-    engine: &EngineArgs,
+    evaluator: &Evaluator,
     data: &Path,
     split: &str,
     limit: Option<usize>,
-    request: RefineRequest,
 ) -> anyhow::Result<Vec<Row>> {
     let (mut views, _) = read_views(data, split)?;
     if let Some(n) = limit {
@@ -321,7 +326,7 @@ async fn evaluate_split(
         Err(_) => Vec::new(),
     };
     let images: Vec<PathBuf> = views.iter().map(|v| v.colour.clone()).collect();
-    let answers = relocalize_all(engine, &images, request, &format!("map evaluate {split}")).await?;
+    let answers = evaluator.relocalize_all(&images, &format!("map evaluate {split}")).await?;
     Ok(views
         .into_iter()
         .zip(answers)
@@ -330,10 +335,6 @@ async fn evaluate_split(
             Row { name: view.name, truth: (view.position, view.orientation), answer, nearest_train_m }
         })
         .collect())
-}
-
-fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
-    (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt()
 }
 
 /// The request every evaluated frame is sent with: refinement on, and `--intrinsics` if given.
@@ -366,15 +367,16 @@ fn images_under(dir: &Path, limit: usize) -> anyhow::Result<Vec<PathBuf>> {
 }
 
 pub async fn evaluate(args: MapEvaluateArgs) -> anyhow::Result<()> {
-    let request = evaluation_request(args.intrinsics.as_deref())?;
-    let rows = evaluate_split(&args.engine, &args.data, &args.split, args.limit, request).await?;
+    let evaluator = Evaluator::start(&args.engine, evaluation_request(args.intrinsics.as_deref())?).await?;
+    let rows = evaluate_split(&evaluator, &args.data, &args.split, args.limit).await?;
     let negatives = match &args.negatives {
         Some(dir) => {
             let images = images_under(dir, args.negatives_limit)?;
-            Some(relocalize_all(&args.engine, &images, request, "map evaluate negatives").await?)
+            Some(evaluator.relocalize_all(&images, "map evaluate negatives").await?)
         }
         None => None,
     };
+    evaluator.finish().await?;
     if let Some(path) = &args.csv {
         write_csv(path, &rows)?;
     }
@@ -392,10 +394,10 @@ pub async fn evaluate(args: MapEvaluateArgs) -> anyhow::Result<()> {
 
 pub async fn calibrate(args: MapCalibrateArgs) -> anyhow::Result<()> {
     let started = Instant::now();
-    let model =
-        std::fs::read(&args.engine.model).with_context(|| format!("cannot read {}", args.engine.model.display()))?;
-    let (_, index) = SceneIndex::split_from_model(&model).with_context(|| args.engine.model.display().to_string())?;
-    let rows = evaluate_split(&args.engine, &args.data, &args.split, None, evaluation_request(None)?).await?;
+    let evaluator = Evaluator::start(&args.engine, evaluation_request(None)?).await?;
+    let index = evaluator.index();
+    let rows = evaluate_split(&evaluator, &args.data, &args.split, None).await?;
+    evaluator.finish().await?;
     let samples: Vec<Sample> = rows
         .iter()
         .filter(|r| r.refined())
@@ -412,6 +414,8 @@ pub async fn calibrate(args: MapCalibrateArgs) -> anyhow::Result<()> {
     let (predicted, actual): (Vec<f64>, Vec<f64>) =
         samples.iter().map(|s| (calibration.expected_error(&s.deviation).position_m, s.error_m)).unzip();
     let out = args.out.clone().unwrap_or_else(|| args.engine.model.clone());
+    let model =
+        std::fs::read(&args.engine.model).with_context(|| format!("cannot read {}", args.engine.model.display()))?;
     let written = crate::onnx_metadata::with_entry(&model, geometric::METADATA_KEY, &calibration.to_json())
         .with_context(|| args.engine.model.display().to_string())?;
     write_model(&out, &written)?;

@@ -417,7 +417,7 @@ impl Relocalizer {
             })?;
         let mut pose = Pose::from_output(&out.raw.pose, &model.spec.translation);
         let network_pose = pose;
-        let confidence = match &model.index {
+        let mut confidence = match &model.index {
             Some(index) => {
                 let confidence = self.assess(index.clone(), out.raw.descriptor, pose).await?;
                 let refused = self.config.refuse_out_of_scene && !confidence.in_scene;
@@ -437,7 +437,6 @@ impl Relocalizer {
             }
             None => None,
         };
-        let mut confidence = confidence;
         let (mut regressed, mut refinement, mut refine_ms) = (None, None, 0.0);
         if let (Some(map), Some(upload)) = (map, upload) {
             // The network's nearest training frame is matched first: where the regressed

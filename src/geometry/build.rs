@@ -112,6 +112,17 @@ pub fn map_frame(
     })
 }
 
+/// The image at `path` must be the size the intrinsics are for.
+pub fn check_camera(path: &Path, grey: &GreyImage, k: &Intrinsics) -> Result<(), BuildError> {
+    if (grey.width, grey.height) != (k.width, k.height) {
+        return Err(file_error(
+            path,
+            format!("image is {}x{} but the intrinsics are for {}x{}", grey.width, grey.height, k.width, k.height),
+        ));
+    }
+    Ok(())
+}
+
 /// Maps one view from its files; the depth must be the colour image's size.
 pub fn map_view(view: &View, k: &Intrinsics, params: &FeatureParams) -> Result<MapFrame, BuildError> {
     let grey = read_grey(&view.colour)?;
@@ -133,12 +144,7 @@ pub fn map_view(view: &View, k: &Intrinsics, params: &FeatureParams) -> Result<M
             ),
         ));
     }
-    if (grey.width, grey.height) != (k.width, k.height) {
-        return Err(file_error(
-            &view.colour,
-            format!("image is {}x{} but the intrinsics are for {}x{}", grey.width, grey.height, k.width, k.height),
-        ));
-    }
+    check_camera(&view.colour, &grey, k)?;
     map_frame(&view.name, &grey, &depth, view.position, view.orientation, k, params)
 }
 

@@ -366,7 +366,8 @@ pub fn refine(
     Refinement { disagreement: Some((disagreement_m, disagreement_deg)), ..done(&second, outcome, clock) }
 }
 
-fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
+/// Euclidean distance between two points.
+pub(crate) fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
     (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt()
 }
 

@@ -12,6 +12,7 @@ use super::camera::Intrinsics;
 use super::features::Features;
 use super::map::MapFrame;
 use super::matching::{match_descriptors, MatchParams};
+use super::refine::distance;
 use super::rotation::{self, Matrix};
 
 /// The triangulation's settings.
@@ -92,11 +93,6 @@ fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
 fn normalised(v: [f64; 3]) -> [f64; 3] {
     let n = dot(v, v).sqrt();
     [v[0] / n, v[1] / n, v[2] / n]
-}
-
-fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
-    let d = [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
-    dot(d, d).sqrt()
 }
 
 /// The point two rays (centre, unit direction) come closest at (the midpoint of their
