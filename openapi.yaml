@@ -96,6 +96,13 @@ paths:
   /v1/models:
     get:
       summary: Every scene of the model repository, with its state, version and model
+      description: |
+        The public port lists each scene's name, state and version and what a client needs
+        to send it frames (the model's identity, input and preprocessing). The operator's
+        fields (model file, load error, memory, metadata, scene index, output layout,
+        translation statistics) are listed only by the admin listener's /v1/models
+        (--admin-addr, behind --admin-token-file's token), or, without --admin-addr, to a
+        request on the public port that carries the admin token.
       operationId: listModels
       security: [{}, {apiToken: []}]
       responses:
@@ -443,7 +450,8 @@ components:
             orientation: {$ref: "#/components/schemas/Quaternion"}
     ModelInfo:
       type: object
-      required: [name, variant, scene, trained, precision, input, output, preprocessing, translation, metadata]
+      description: "The model of a serving version. path, output, descriptor, translation, metadata and input's name and dtype are in the operator's list only (see listModels)."
+      required: [name, variant, scene, trained, precision, input, preprocessing]
       properties:
         name: {type: string}
         variant: {type: string}
@@ -453,7 +461,7 @@ components:
         path: {type: string}
         input:
           type: object
-          required: [name, shape, dtype]
+          required: [shape]
           properties:
             name: {type: string}
             shape: {type: array, items: {}}
@@ -493,10 +501,11 @@ components:
           type: object
           additionalProperties: {type: string}
     SceneStatus:
-      description: "One scene: its state and serving version, and (while a version serves) the model as ModelInfo describes it. A file that never loaded is listed by its file name's stem, failed, with the reason."
+      description: "One scene: its state and serving version, and (while a version serves) the model as ModelInfo describes it. A file that never loaded is listed by its file name's stem, failed (the operator's list says why)."
       allOf:
         - type: object
-          required: [scene, state, default, path, version, memory_bytes, error]
+          description: "path, memory_bytes, error and scene_index are in the operator's list only (see listModels)"
+          required: [scene, state, default, version]
           properties:
             scene: {type: string}
             state: {type: string, enum: [on_disk, loading, ready, failed], description: "on_disk: known from its file, loads on its first request (--max-resident-bytes, --preload)"}
@@ -549,10 +558,6 @@ components:
           properties:
             code: {type: string}
             message: {type: string}
-            scenes:
-              type: array
-              items: {type: string}
-              description: "with unknown_scene and no_default_scene: the scenes loaded"
             confidence:
               type: object
               description: "with out_of_scene: the frame's score and similarity, and the scene's threshold"

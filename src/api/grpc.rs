@@ -189,6 +189,9 @@ fn model_ref(spec: &ModelSpec, version: &str) -> pb::ModelRef {
     }
 }
 
+/// What the public port tells of a model: its identity, input and preprocessing. The
+/// operator's fields (translation statistics, output layout, metadata) stay empty, as
+/// HTTP's public model list leaves them out: they are on the admin listener's list.
 fn model_info(spec: &ModelSpec, version: &str) -> pb::ModelInfo {
     pb::ModelInfo {
         model: Some(model_ref(spec, version)),
@@ -197,24 +200,21 @@ fn model_info(spec: &ModelSpec, version: &str) -> pb::ModelInfo {
         crop: spec.crop,
         mean: spec.mean.to_vec(),
         std: spec.std.to_vec(),
-        translation_mean: spec.translation.mean.to_vec(),
-        translation_std: spec.translation.std.to_vec(),
-        output_layout: spec.output_layout.clone(),
-        metadata: spec.metadata.clone().into_iter().collect(),
+        ..Default::default()
     }
 }
 
+/// A scene as the public port lists it: name, state, version and model; its file,
+/// memory and load error are the operator's (left empty).
 fn scene_status(status: &SceneStatus) -> pb::SceneStatus {
     let version = status.version.clone().unwrap_or_default();
     pb::SceneStatus {
         scene: status.scene.clone(),
         state: serde_json::to_value(status.state).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default(),
         default: status.default,
-        path: status.path.display().to_string(),
-        memory_bytes: status.memory_bytes.unwrap_or(0),
-        error: status.error.clone().unwrap_or_default(),
         model: status.serving.as_ref().map(|spec| model_info(spec, &version)),
         version,
+        ..Default::default()
     }
 }
 

@@ -23,28 +23,27 @@ use crate::geometry::Uncertainty;
 use crate::metrics::{Protocol, NO_SCENE};
 use crate::pose::{Pose, Quaternion};
 use crate::refinement::{RefineMode, RefineRequest};
-use crate::scenes::repository::{ReloadError, RouteError, SceneModel, SceneStatus};
+use crate::scenes::repository::{ReloadError, SceneModel, SceneStatus};
 use crate::service::{Admission, ErrorKind, Refusal, Relocalization, Relocalizer, ServiceError, Timing, Upload};
 
 pub const OPENAPI_YAML: &str = include_str!("../../openapi.yaml");
 /// Seconds a client should wait before retrying an overloaded or warming server.
 const RETRY_AFTER_SECONDS: &str = "1";
 
-/// An error answer: `{"error": {"code": ..., "message": ...}}`, plus `scenes` when
-/// the request named no scene there is.
+/// An error answer: `{"error": {"code": ..., "message": ...}}`, plus `confidence`
+/// when a frame was refused as out of scene.
 #[derive(Debug)]
 pub(crate) struct ApiError {
     status: StatusCode,
     code: &'static str,
     message: String,
-    scenes: Option<Vec<String>>,
     /// An out-of-scene refusal's score, similarity and threshold.
     confidence: Option<serde_json::Value>,
 }
 
 impl ApiError {
     fn new(status: StatusCode, code: &'static str, message: impl Into<String>) -> ApiError {
-        ApiError { status, code, message: message.into(), scenes: None, confidence: None }
+        ApiError { status, code, message: message.into(), confidence: None }
     }
 
     pub fn status(&self) -> StatusCode {
@@ -73,19 +72,13 @@ impl From<ErrorKind> for StatusCode {
 impl From<ServiceError> for ApiError {
     fn from(error: ServiceError) -> ApiError {
         let status = StatusCode::from(error.kind());
-        let scenes = match &error {
-            ServiceError::Route(RouteError::UnknownScene { known, .. } | RouteError::NoDefaultScene { known }) => {
-                Some(known.clone())
-            }
-            _ => None,
-        };
         let confidence = match &error {
             ServiceError::OutOfScene { score, similarity, threshold, .. } => {
                 Some(json!({"score": score, "in_scene": false, "similarity": similarity, "threshold": threshold}))
             }
             _ => None,
         };
-        ApiError { scenes, confidence, ..ApiError::new(status, error.reason(), error.to_string()) }
+        ApiError { confidence, ..ApiError::new(status, error.reason(), error.to_string()) }
     }
 }
 
@@ -104,9 +97,6 @@ impl From<ReloadError> for ApiError {
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let mut error = json!({"code": self.code, "message": self.message});
-        if let Some(scenes) = self.scenes {
-            error["scenes"] = json!(scenes);
-        }
         if let Some(confidence) = self.confidence {
             error["confidence"] = confidence;
         }
@@ -289,11 +279,14 @@ pub(crate) fn router(state: Arc<AppState>, separate_admin: bool) -> Router {
         .route("/v1/relocalize", post(relocalize_in_default))
         // The path fleet backends are told to call: the default scene.
         .route("/relocalize", post(relocalize_in_default))
-        .route("/v1/models", get(models))
+        .route("/v1/models", if separate_admin { get(public_models) } else { get(models_for_caller) })
         .route_layer(middleware::from_fn_with_state(state.clone(), require_api_token));
     let mut router = api.merge(probes());
     if !separate_admin {
-        router = router.merge(admin_routes());
+        // On the public port, /metrics is the admin's too when an admin token is set.
+        router = router.merge(
+            admin_routes().route_layer(middleware::from_fn_with_state(state.clone(), require_admin_token_if_set)),
+        );
     }
     router
         .fallback(not_found)
@@ -303,12 +296,12 @@ pub(crate) fn router(state: Arc<AppState>, separate_admin: bool) -> Router {
         .with_state(state)
 }
 
-/// What `--admin-addr` serves: /metrics, the admin routes, the model list (behind
-/// `--admin-token-file`'s token when there is one: it names files and versions) and
-/// the probes.
+/// What `--admin-addr` serves: /metrics, the admin routes, the whole model list
+/// (behind `--admin-token-file`'s token when there is one: it names files, load errors
+/// and metadata) and the probes.
 pub(crate) fn admin_router(state: Arc<AppState>) -> Router {
     let models_list = Router::new()
-        .route("/v1/models", get(models))
+        .route("/v1/models", get(admin_models))
         .route_layer(middleware::from_fn_with_state(state.clone(), require_admin_token_if_set));
     admin_routes()
         .merge(probes())
@@ -538,26 +531,53 @@ fn body_error(status: StatusCode, text: String) -> ApiError {
     }
 }
 
-/// Every scene: its state, version and memory, and the model's own description.
-async fn models(State(state): State<Arc<AppState>>) -> Json<serde_json::Value> {
+/// The public model list: every scene's name, state and version, and what a client
+/// needs to send it frames (the model's identity and preprocessing).
+async fn public_models(State(state): State<Arc<AppState>>) -> Json<serde_json::Value> {
+    list_models(&state, Detail::Public)
+}
+
+/// The operator's model list: the public one plus each scene's file, load error,
+/// memory, metadata and scene index.
+async fn admin_models(State(state): State<Arc<AppState>>) -> Json<serde_json::Value> {
+    list_models(&state, Detail::Admin)
+}
+
+/// `/v1/models` on a public port that also serves the admin routes (no `--admin-addr`):
+/// the operator's list for a request with the admin token, the public one otherwise.
+async fn models_for_caller(State(state): State<Arc<AppState>>, headers: HeaderMap) -> Json<serde_json::Value> {
+    let admin = state.admin_token.as_ref().is_some_and(|token| token.check(authorization(&headers)).is_ok());
+    list_models(&state, if admin { Detail::Admin } else { Detail::Public })
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Detail {
+    Public,
+    Admin,
+}
+
+fn list_models(state: &AppState, detail: Detail) -> Json<serde_json::Value> {
     let repository = state.repository();
-    let models: Vec<serde_json::Value> = repository.list().iter().map(describe_scene).collect();
+    let models: Vec<serde_json::Value> = repository.list().iter().map(|status| describe_scene(status, detail)).collect();
     Json(json!({"default_scene": repository.default_scene(), "models": models}))
 }
 
-fn describe_scene(status: &SceneStatus) -> serde_json::Value {
-    let mut entry = match &status.serving {
-        Some(spec) => spec.describe(),
-        None => json!({}),
+fn describe_scene(status: &SceneStatus, detail: Detail) -> serde_json::Value {
+    let mut entry = match (&status.serving, detail) {
+        (Some(spec), Detail::Admin) => spec.describe(),
+        (Some(spec), Detail::Public) => spec.describe_public(),
+        (None, _) => json!({}),
     };
     entry["scene"] = json!(status.scene);
     entry["state"] = json!(status.state);
     entry["default"] = json!(status.default);
-    entry["path"] = json!(status.path);
     entry["version"] = json!(status.version);
-    entry["memory_bytes"] = json!(status.memory_bytes);
-    entry["error"] = json!(status.error);
-    entry["scene_index"] = status.index.as_ref().map_or(json!(null), |index| index.describe());
+    if detail == Detail::Admin {
+        entry["path"] = json!(status.path);
+        entry["memory_bytes"] = json!(status.memory_bytes);
+        entry["error"] = json!(status.error);
+        entry["scene_index"] = status.index.as_ref().map_or(json!(null), |index| index.describe());
+    }
     entry
 }
 

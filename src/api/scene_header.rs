@@ -8,6 +8,8 @@
 
 use tonic::metadata::MetadataMap;
 
+use crate::scenes::names::echoed;
+
 /// The metadata key balancers hash gRPC calls on.
 pub(crate) const SCENE_HEADER: &str = "x-effloc-scene";
 
@@ -44,7 +46,7 @@ pub(crate) fn routed_scene<'a>(header: Option<&'a str>, message: &'a str) -> Res
         (Some(header), "") => Ok(Some(header)),
         (Some(header), message) if header == message => Ok(Some(message)),
         (Some(header), message) => {
-            Err(SceneHeaderError::Mismatch { header: header.to_string(), message: message.to_string() })
+            Err(SceneHeaderError::Mismatch { header: echoed(header), message: echoed(message) })
         }
     }
 }

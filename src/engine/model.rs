@@ -86,6 +86,23 @@ impl ModelSpec {
         })
     }
 
+    /// What a client of the public port is told: the model's identity, its input and
+    /// preprocessing; not its file or metadata (those are the operator's, `describe`).
+    pub fn describe_public(&self) -> serde_json::Value {
+        serde_json::json!({
+            "name": self.name,
+            "variant": self.variant,
+            "scene": self.scene,
+            "trained": self.trained,
+            "precision": self.precision,
+            "input": {"shape": ["batch", 3, self.input_size, self.input_size]},
+            "preprocessing": {
+                "resize": self.resize, "crop": self.crop, "interpolation": self.interpolation,
+                "mean": self.mean, "std": self.std,
+            },
+        })
+    }
+
     /// Floats in one image's slot of the input tensor.
     pub(crate) fn image_len(&self) -> usize {
         3 * self.input_size as usize * self.input_size as usize

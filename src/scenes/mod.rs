@@ -3,5 +3,6 @@
 //! runs one version) and the image pipeline (which prepares its frames); below the
 //! service, which routes each request here.
 
+pub mod names;
 pub mod repository;
 pub mod residency;

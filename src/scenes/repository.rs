@@ -56,6 +56,7 @@ use crate::image::decode::ImageLimits;
 use crate::image::preprocess::{PreprocessSpec, Preprocessor};
 use crate::metrics::{GaugeGuard, Metrics, ModelLabels};
 use crate::onnx_metadata::{metadata_value, read_file_metadata};
+use crate::scenes::names::echoed;
 use crate::scenes::residency::{self, Resident};
 
 use folder::{admissible, stamp_of, Stamp};
@@ -130,11 +131,13 @@ pub enum RepositoryError {
 /// Why a request could not be given a model.
 #[derive(Debug, Clone, thiserror::Error)]
 pub enum RouteError {
-    #[error("no scene `{scene}` is loaded; scenes: {}", list(.known))]
-    UnknownScene { scene: String, known: Vec<String> },
-    #[error("no default scene (several are loaded and no --default-scene was given); \
-             call /v1/scenes/{{scene}}/relocalize with one of: {}", list(.known))]
-    NoDefaultScene { known: Vec<String> },
+    /// `scene` is the client's string as it may be echoed (`names::echoed`); the
+    /// scenes there are are not listed (GET /v1/models does, behind the API's token).
+    #[error("no scene `{scene}` is served here; GET /v1/models lists the scenes")]
+    UnknownScene { scene: String },
+    #[error("no default scene (several are served and no --default-scene was given); \
+             call /v1/scenes/{{scene}}/relocalize with a scene GET /v1/models lists")]
+    NoDefaultScene,
     #[error("scene `{scene}` is still loading or warming up; retry shortly")]
     Loading { scene: String },
     /// The reason (a load error that names server files) is for the log and the admin
@@ -511,13 +514,12 @@ impl Repository {
     /// The scene a request for `scene` (or the default scene) names, loaded or not.
     pub(crate) fn scene_name(&self, scene: Option<&str>) -> Result<String, RouteError> {
         let inner = self.read();
-        let known = || inner.scenes.keys().cloned().collect::<Vec<_>>();
         let name = match scene {
             Some(name) => name.to_string(),
-            None => self.current_default(&inner).ok_or_else(|| RouteError::NoDefaultScene { known: known() })?,
+            None => self.current_default(&inner).ok_or(RouteError::NoDefaultScene)?,
         };
         if !inner.scenes.contains_key(&name) {
-            return Err(RouteError::UnknownScene { scene: name, known: known() });
+            return Err(RouteError::UnknownScene { scene: echoed(&name) });
         }
         Ok(name)
     }
@@ -553,10 +555,7 @@ impl Repository {
     fn resident_or_load(self: &Arc<Self>, scene: &str) -> Result<Step, RouteError> {
         let name = scene.to_string();
         let check = |slot: &Slot| slot.step(&name, self.tick.fetch_add(1, Ordering::Relaxed));
-        let gone = |inner: &Inner| RouteError::UnknownScene {
-            scene: name.clone(),
-            known: inner.scenes.keys().cloned().collect(),
-        };
+        let gone = |_: &Inner| RouteError::UnknownScene { scene: echoed(&name) };
         {
             let inner = self.read();
             let Some(slot) = inner.scenes.get(&name) else { return Err(gone(&inner)) };

@@ -54,7 +54,21 @@ async fn metrics_and_admin_routes_move_to_the_admin_address() {
     let models = format!("http://{admin}/v1/models");
     assert_eq!(client.get(&models).send().await.unwrap().status(), 401);
     assert_eq!(client.get(&models).bearer_auth("wrong-token-0123456789").send().await.unwrap().status(), 401);
-    assert_eq!(client.get(&models).bearer_auth("admin-secret-0123456789").send().await.unwrap().status(), 200);
+    let full: Value =
+        client.get(&models).bearer_auth("admin-secret-0123456789").send().await.unwrap().json().await.unwrap();
+    assert!(full["models"][0]["path"].as_str().unwrap().ends_with("tiny.onnx"), "{full}");
+    assert_eq!(full["models"][0]["metadata"]["effloc.variant"], "tiny", "{full}");
+    assert_eq!(full["models"][0]["translation"]["std"], serde_json::json!([8.0, 4.0, 0.5]), "{full}");
+    // The public one names scenes, states and versions, with or without the admin token.
+    for token in [None, Some("admin-secret-0123456789")] {
+        let mut request = client.get(server.url("/v1/models"));
+        if let Some(token) = token {
+            request = request.bearer_auth(token);
+        }
+        let public: Value = request.send().await.unwrap().json().await.unwrap();
+        assert_eq!(public["models"][0]["version"], full["models"][0]["version"], "{public}");
+        assert!(public["models"][0].get("path").is_none() && public["models"][0].get("metadata").is_none(), "{public}");
+    }
     // The API stays on the public address only.
     let (status, _) = post(&client, server.url("/v1/relocalize"), None).await;
     assert_eq!(status, 200);

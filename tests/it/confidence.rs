@@ -63,7 +63,8 @@ fn close(a: f64, b: f64) -> bool {
 
 #[tokio::test]
 async fn http_answers_the_confidence_evaluation_computed() {
-    let server = indexed(&[]);
+    // The scene index is described in the operator's model list (the admin listener's).
+    let server = indexed(&["--admin-addr", "127.0.0.1:0"]);
     server.wait_ready().await;
     let schema = openapi_validator("Relocalization");
     for g in golden() {
@@ -85,13 +86,13 @@ async fn http_answers_the_confidence_evaluation_computed() {
             assert!(close(served.as_f64().unwrap(), expected), "{}: served {served}, evaluation {expected}", g.file);
         }
     }
-    let models: Value = reqwest::get(server.url("/v1/models")).await.unwrap().json().await.unwrap();
+    let models: Value = reqwest::get(server.admin_url("/v1/models")).await.unwrap().json().await.unwrap();
     assert_eq!(models["models"][0]["descriptor"]["name"], "descriptor");
     assert_eq!(models["models"][0]["scene_index"]["frames"], 6);
     assert_eq!(models["models"][0]["scene_index"]["calibration"]["source"], "none (a test fixture; set by hand)");
     // The index is not part of the metadata the model list repeats.
     assert!(models["models"][0]["metadata"].get("effloc.index.descriptors").is_none());
-    let text = reqwest::get(server.url("/metrics")).await.unwrap().text().await.unwrap();
+    let text = reqwest::get(server.admin_url("/metrics")).await.unwrap().text().await.unwrap();
     assert_eq!(metric(&text, "effloc_confidence_score_count{scene=\"fixture\"}"), Some(golden().len() as f64));
     assert_eq!(metric(&text, "effloc_out_of_scene_total{action=\"answered\",scene=\"fixture\"}"), Some(1.0));
 }

@@ -79,8 +79,8 @@ async fn unary_and_streaming_poses_equal_the_http_poses() {
 
     let info = grpc.get_model(GetModelRequest::default()).await.unwrap().into_inner();
     assert_eq!((info.input_size, info.resize, info.crop), (256, 256, 256));
-    assert_eq!(info.translation_std, vec![8.0, 4.0, 0.5]);
-    assert_eq!(info.metadata.get("effloc.variant").map(String::as_str), Some("tiny"));
+    // The operator's fields are left empty on the public port.
+    assert!(info.translation_std.is_empty() && info.metadata.is_empty() && info.output_layout.is_empty(), "{info:?}");
 }
 
 #[tokio::test(flavor = "multi_thread")]

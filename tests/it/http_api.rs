@@ -135,10 +135,11 @@ async fn responses_validate_against_openapi() {
     assert!(openapi_validator("SceneStatus").is_valid(&models["models"][0]), "{models}");
     assert_eq!(models["models"][0]["state"], "ready");
     assert_eq!(models["default_scene"], "fixture");
-    assert_eq!(models["models"][0]["metadata"]["effloc.variant"], "tiny");
+    assert_eq!(models["models"][0]["variant"], "tiny");
     // A file exported before `effloc.precision` existed is fp32.
     assert_eq!(models["models"][0]["precision"], "fp32");
-    assert_eq!(models["models"][0]["translation"]["std"], serde_json::json!([8.0, 4.0, 0.5]));
+    // No admin listener, no admin token: the public list, and /metrics open (it warns).
+    assert!(models["models"][0].get("path").is_none(), "{models}");
 
     let ready: Value = client.get(server.url("/readyz")).send().await.unwrap().json().await.unwrap();
     assert!(openapi_validator("Readiness").is_valid(&ready));

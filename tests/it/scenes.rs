@@ -41,8 +41,17 @@ fn replace_atomically(path: &Path, bytes: &[u8]) {
     std::fs::rename(&aside, path).unwrap();
 }
 
+/// The admin token of every server these tests start: the operator's model list
+/// (files, load errors, memory) and /metrics are behind it on the public port.
+const ADMIN_TOKEN: &str = "s3cret-token-0123456789";
+
 fn serve(args: &[&str]) -> Server {
+    let token_file = scratch_dir("scenes-admin-token").join("token");
+    if !token_file.exists() {
+        std::fs::write(&token_file, ADMIN_TOKEN).unwrap();
+    }
     let mut all: Vec<String> = vec!["--jpeg-decoding".into(), "exact".into()];
+    all.extend(["--admin-token-file".to_string(), token_file.display().to_string()]);
     all.extend(args.iter().map(|s| s.to_string()));
     Server::start_with(&all)
 }
@@ -68,7 +77,7 @@ fn max_difference(a: [f64; 3], b: [f64; 3]) -> f64 {
 }
 
 async fn models(client: &Client, server: &Server) -> Value {
-    client.get(server.url("/v1/models")).send().await.unwrap().json().await.unwrap()
+    client.get(server.url("/v1/models")).bearer_auth(ADMIN_TOKEN).send().await.unwrap().json().await.unwrap()
 }
 
 fn scene_entry<'a>(models: &'a Value, scene: &str) -> &'a Value {
@@ -76,7 +85,7 @@ fn scene_entry<'a>(models: &'a Value, scene: &str) -> &'a Value {
 }
 
 async fn metrics_text(client: &Client, server: &Server) -> String {
-    client.get(server.url("/metrics")).send().await.unwrap().text().await.unwrap()
+    client.get(server.url("/metrics")).bearer_auth(ADMIN_TOKEN).send().await.unwrap().text().await.unwrap()
 }
 
 /// Polls /v1/models until `check` holds (a reload is asynchronous).
@@ -134,12 +143,19 @@ async fn two_scenes_answer_with_their_own_poses() {
     let (_, in_garage) = relocalize(&client, &both, "/v1/scenes/garage/relocalize", FRAMES[0]).await;
     assert!(max_difference(position(&in_lobby), position(&in_garage)) > 10.0, "the two scenes gave one pose");
 
-    // An unknown scene is a 404 that lists the scenes there are, before the upload is read.
+    // An unknown scene is a 404 before the upload is read; it lists no scenes (the
+    // model list does) and echoes a long name cut.
     let (status, body) = relocalize(&client, &both, "/v1/scenes/attic/relocalize", FRAMES[0]).await;
     assert_eq!(status, 404, "{body}");
     assert_eq!(body["error"]["code"], "unknown_scene");
-    assert_eq!(body["error"]["scenes"], serde_json::json!(["garage", "lobby", "synthetic-room"]));
+    assert!(body["error"].get("scenes").is_none(), "{body}");
+    assert!(!body["error"]["message"].as_str().unwrap().contains("garage"), "{body}");
     assert!(openapi_validator("Error").is_valid(&body), "{body}");
+    let long = "x".repeat(4000);
+    let (status, body) = relocalize(&client, &both, &format!("/v1/scenes/{long}/relocalize"), FRAMES[0]).await;
+    assert_eq!((status, body["error"]["code"].as_str()), (404, Some("unknown_scene")), "{body}");
+    let message = body["error"]["message"].as_str().unwrap();
+    assert!(message.len() < 300 && message.contains(&format!("{}…", "x".repeat(64))), "{message}");
 
     let listed = models(&client, &both).await;
     assert_eq!(listed["default_scene"], "lobby");
@@ -150,7 +166,19 @@ async fn two_scenes_answer_with_their_own_poses() {
         assert!(entry["memory_bytes"].as_u64().unwrap() > 0, "{entry}");
         assert_eq!(entry["default"], scene == "lobby");
         assert!(openapi_validator("SceneStatus").is_valid(entry), "{entry}");
+        assert!(entry["path"].as_str().unwrap().ends_with(&format!("{scene}.onnx")), "{entry}");
     }
+    // Without the admin token, the list names scenes, states and versions, not files,
+    // memory, load errors or metadata.
+    let public: Value = client.get(both.url("/v1/models")).send().await.unwrap().json().await.unwrap();
+    for entry in public["models"].as_array().unwrap() {
+        for operators in ["path", "memory_bytes", "error", "metadata", "scene_index", "translation"] {
+            assert!(entry.get(operators).is_none(), "{operators} on the public list: {entry}");
+        }
+        assert!(entry["version"].is_string() && entry["preprocessing"]["crop"].is_u64(), "{entry}");
+        assert!(openapi_validator("SceneStatus").is_valid(entry), "{entry}");
+    }
+    assert_eq!(client.get(both.url("/metrics")).send().await.unwrap().status(), 401);
 
     // gRPC: the scene field routes, an empty one is the default, ListModels lists both.
     let mut grpc = RelocalizerClient::connect(format!("http://{}", both.grpc)).await.unwrap();
@@ -167,7 +195,7 @@ async fn two_scenes_answer_with_their_own_poses() {
     assert_eq!(grpc.relocalize(frame("")).await.unwrap().into_inner().model.unwrap().scene, "lobby");
     let status = grpc.relocalize(frame("attic")).await.unwrap_err();
     assert_eq!(status.code(), Code::NotFound, "{status:?}");
-    assert!(status.message().contains("unknown_scene") && status.message().contains("garage, lobby"), "{status:?}");
+    assert!(status.message().contains("unknown_scene") && !status.message().contains("garage"), "{status:?}");
     // The x-effloc-scene metadata (what a sharding balancer hashes on) names the scene
     // a message leaves empty, and must agree with one it names.
     let with_header = |scene: &str, header: &str| {
@@ -190,8 +218,10 @@ async fn two_scenes_answer_with_their_own_poses() {
     let ready = |scene: &str| (scene.to_string(), "ready".to_string());
     assert_eq!(scenes, [ready("garage"), ready("lobby"), ready("synthetic-room")]);
     assert_eq!(list.default_scene, "lobby");
+    assert!(list.scenes.iter().all(|s| s.path.is_empty() && s.error.is_empty() && s.memory_bytes == 0), "{list:?}");
     let info = grpc.get_model(GetModelRequest { scene: "garage".into() }).await.unwrap().into_inner();
-    assert_eq!(info.translation_mean, [100.0, -50.0, 3.0]);
+    assert_eq!(info.model.unwrap().scene, "garage");
+    assert!(info.translation_mean.is_empty() && info.metadata.is_empty(), "the operator's fields on the public port");
 
     // Every per-scene series carries its scene.
     let text = metrics_text(&client, &both).await;
@@ -313,16 +343,7 @@ async fn a_corrupt_replacement_keeps_the_old_version_serving() {
     let lobby = scene_file(&dir, "lobby.onnx", "lobby", None);
     let good = std::fs::read(&lobby).unwrap();
     let old_version = version_of(&good);
-    let token_file = dir.join("admin-token");
-    std::fs::write(&token_file, "s3cret-token-0123456789\n").unwrap();
-    let server = serve(&[
-        "--models",
-        dir.to_str().unwrap(),
-        "--poll-interval-ms",
-        "100",
-        "--admin-token-file",
-        token_file.to_str().unwrap(),
-    ]);
+    let server = serve(&["--models", dir.to_str().unwrap(), "--poll-interval-ms", "100"]);
     server.wait_ready().await;
     let client = Client::new();
 
@@ -867,7 +888,8 @@ async fn two_hundred_scenes_share_a_cap_of_twenty() {
                     if body["timing"]["load_ms"].as_f64().unwrap() > 0.0 {
                         cold += 1;
                     }
-                    let text = client.get(format!("{url}/metrics")).send().await.unwrap().text().await.unwrap();
+                    let metrics = client.get(format!("{url}/metrics")).bearer_auth(ADMIN_TOKEN).send().await;
+                    let text = metrics.unwrap().text().await.unwrap();
                     let resident = metric(&text, "effloc_resident_bytes").unwrap() as usize;
                     peak.fetch_max(resident, Ordering::SeqCst);
                 }
@@ -930,9 +952,7 @@ async fn a_reload_that_grows_a_scene_makes_room_under_the_cap() {
     // Three tiny scenes fit, and one tiny with the INT8 one; two tiny with it do not.
     let cap = tiny_cost + int8_cost + tiny_cost / 2;
     assert!(cost(&fp32) > cap, "the fp32 model must not fit the cap at all");
-    let token = "s3cret-token-0123456789";
-    let token_file = dir.join(".admin-token");
-    std::fs::write(&token_file, token).unwrap();
+    let token = ADMIN_TOKEN;
     let server = serve(&[
         "--models",
         dir.to_str().unwrap(),
@@ -940,8 +960,6 @@ async fn a_reload_that_grows_a_scene_makes_room_under_the_cap() {
         &cap.to_string(),
         "--poll-interval-ms",
         "0",
-        "--admin-token-file",
-        token_file.to_str().unwrap(),
     ]);
     server.wait_ready().await;
     let client = Client::new();

@@ -12,10 +12,7 @@ impl Repository {
             let inner = self.read();
             match inner.scenes.get(scene) {
                 Some(slot) => slot.path.clone(),
-                None => {
-                    let known = inner.scenes.keys().cloned().collect();
-                    return Err(RouteError::UnknownScene { scene: scene.to_string(), known }.into());
-                }
+                None => return Err(RouteError::UnknownScene { scene: echoed(scene) }.into()),
             }
         };
         let Ok(stamp) = stamp_of(&path) else {

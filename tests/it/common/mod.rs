@@ -63,6 +63,8 @@ pub struct Server {
     pub grpc: SocketAddr,
     /// `--admin-addr`'s, when given.
     pub admin: Option<SocketAddr>,
+    /// `--admin-token-file`'s token, when given: /metrics on the public port needs it.
+    pub admin_token: Option<String>,
     logs: Arc<Mutex<Vec<String>>>,
 }
 
@@ -110,11 +112,22 @@ impl Server {
                 panic!("server did not start; logs:\n{}", logs.lock().unwrap().join("\n"));
             }
         };
-        Server { child, http, grpc, admin, logs }
+        let admin_token = args
+            .iter()
+            .position(|a| a == "--admin-token-file")
+            .and_then(|i| args.get(i + 1))
+            .map(|file| std::fs::read_to_string(file).expect("the admin token file").trim().to_string());
+        Server { child, http, grpc, admin, admin_token, logs }
     }
 
     pub fn url(&self, path: &str) -> String {
         format!("http://{}{}", self.http, path)
+    }
+
+    /// `path` on the admin listener when the server has one (`--admin-addr`), else on
+    /// the public port: /metrics and the operator's model list are there.
+    pub fn admin_url(&self, path: &str) -> String {
+        format!("http://{}{}", self.admin.unwrap_or(self.http), path)
     }
 
     pub fn logs(&self) -> Vec<String> {
@@ -155,7 +168,11 @@ impl Server {
         };
         let deadline = Instant::now() + Duration::from_secs(60);
         while Instant::now() < deadline {
-            if let Ok(r) = client.get(&metrics).send().await {
+            let mut request = client.get(&metrics);
+            if let Some(token) = &self.admin_token {
+                request = request.bearer_auth(token);
+            }
+            if let Ok(r) = request.send().await {
                 let text = r.text().await.unwrap_or_default();
                 if metric(&text, "effloc_scene_versions_settling") == Some(0.0) {
                     return;
