@@ -306,7 +306,7 @@ components:
         application/json:
           schema: {$ref: "#/components/schemas/Error"}
     Unavailable:
-      description: "Not ready yet or the scene still loading (not_ready), the scene's queue full or the memory budget (--max-inflight-bytes) held by admitted requests (overloaded), the scene has no working model (scene_unavailable), not answered within --request-timeout-ms (deadline_exceeded) or shutting down (shutting_down); retry after Retry-After seconds"
+      description: "Not ready yet or the scene still loading (not_ready), the scene's queue full or the memory budget (--max-inflight-bytes) held by admitted requests (overloaded), the scene has no working model (scene_unavailable), the scene not resident and cold loads at --max-cold-loads-per-minute (scene_loading; nothing was loaded or evicted), not answered within --request-timeout-ms (deadline_exceeded) or shutting down (shutting_down); retry after Retry-After seconds"
       headers:
         Retry-After:
           schema: {type: integer}

@@ -398,6 +398,11 @@ impl Metrics {
         self.residency.loads.with_label_values(&[if ok { "loaded" } else { "failed" }]).inc();
     }
 
+    /// A request's cold load refused at `--max-cold-loads-per-minute`.
+    pub fn cold_load_paced(&self) {
+        self.residency.loads.with_label_values(&["paced"]).inc();
+    }
+
     /// A version loaded; `source` is where its optimised model came from.
     pub(crate) fn optimized_model(&self, source: &str) {
         self.residency.optimized_models.with_label_values(&[source]).inc();
@@ -560,12 +565,15 @@ impl Residency {
             g
         };
         let loads = IntCounterVec::new(
-            Opts::new("effloc_scene_loads_total", "Scenes loaded on a request (cold), by outcome"),
+            Opts::new(
+                "effloc_scene_loads_total",
+                "Scenes loaded on a request (cold), by outcome (paced: refused at --max-cold-loads-per-minute)",
+            ),
             &["outcome"],
         )
         .expect("valid counter");
         register(Box::new(loads.clone()));
-        for outcome in ["loaded", "failed"] {
+        for outcome in ["loaded", "failed", "paced"] {
             loads.with_label_values(&[outcome]);
         }
         let evictions =

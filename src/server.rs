@@ -23,6 +23,7 @@ use crate::engine::runtime;
 use crate::image::decode::ImageLimits;
 use crate::memory;
 use crate::metrics::Metrics;
+use crate::scenes::load_pacing::LoadPacing;
 use crate::scenes::repository::{LoadSettings, Repository, Source};
 use crate::service::{RefineConfig, Relocalizer, ServiceConfig};
 
@@ -61,6 +62,7 @@ pub fn open_repository(
         max_concurrent_loads: args
             .max_concurrent_loads
             .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)),
+        cold_load_pacing: LoadPacing::per_minute(args.max_cold_loads_per_minute),
     };
     Ok(Arc::new(Repository::open(env, source, settings, args.default_scene.clone(), metrics)?))
 }

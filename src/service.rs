@@ -118,7 +118,12 @@ impl ServiceError {
             | ServiceError::ShuttingDown
             | ServiceError::Overloaded { .. }
             | ServiceError::OverBudget(_)
-            | ServiceError::Route(RouteError::Loading { .. } | RouteError::Failed { .. } | RouteError::NoRoom { .. }) => {
+            | ServiceError::Route(
+                RouteError::Loading { .. }
+                | RouteError::Failed { .. }
+                | RouteError::NoRoom { .. }
+                | RouteError::LoadsPaced { .. },
+            ) => {
                 ErrorKind::Unavailable
             }
             ServiceError::DeadlineExceeded { .. } => ErrorKind::DeadlineExceeded,
@@ -139,6 +144,15 @@ impl ServiceError {
         }
     }
 
+    /// How long the client should wait before it retries, when the service knows
+    /// better than the usual second (HTTP `Retry-After`, gRPC `grpc-retry-pushback-ms`).
+    pub fn retry_after(&self) -> Option<Duration> {
+        match self {
+            ServiceError::Route(RouteError::LoadsPaced { retry_after, .. }) => Some(*retry_after),
+            _ => None,
+        }
+    }
+
     /// Machine-readable cause, the same in the HTTP and gRPC APIs.
     pub fn reason(&self) -> &'static str {
         match self {
@@ -153,6 +167,7 @@ impl ServiceError {
             ServiceError::Route(RouteError::NoDefaultScene { .. }) => "no_default_scene",
             ServiceError::Route(RouteError::Failed { .. }) => "scene_unavailable",
             ServiceError::Route(RouteError::NoRoom { .. }) => "overloaded",
+            ServiceError::Route(RouteError::LoadsPaced { .. }) => "scene_loading",
             ServiceError::Image(e) => match e {
                 PreprocessError::Empty => "empty_body",
                 PreprocessError::UnsupportedFormat => "unsupported_image_format",

@@ -61,23 +61,35 @@ pub(crate) struct FrameFailure {
     code: Code,
     reason: &'static str,
     message: String,
+    /// When the service knows how long a retry should wait.
+    retry_after: Option<Duration>,
 }
 
 impl From<ServiceError> for FrameFailure {
     fn from(error: ServiceError) -> Self {
-        FrameFailure { code: error.kind().into(), reason: error.reason(), message: error.to_string() }
+        let retry_after = error.retry_after();
+        FrameFailure { code: error.kind().into(), reason: error.reason(), message: error.to_string(), retry_after }
     }
 }
 
 impl From<SceneHeaderError> for FrameFailure {
     fn from(error: SceneHeaderError) -> Self {
-        FrameFailure { code: Code::InvalidArgument, reason: "scene_header", message: error.to_string() }
+        FrameFailure { code: Code::InvalidArgument, reason: "scene_header", message: error.to_string(), retry_after: None }
     }
 }
 
+/// The metadata key of gRPC's retry pushback (gRFC A6): milliseconds a client's
+/// retry policy waits before it tries again.
+const RETRY_PUSHBACK: &str = "grpc-retry-pushback-ms";
+
 impl From<FrameFailure> for Status {
     fn from(f: FrameFailure) -> Status {
-        Status::new(f.code, format!("{}: {}", f.reason, f.message))
+        let mut status = Status::new(f.code, format!("{}: {}", f.reason, f.message));
+        if let Some(after) = f.retry_after {
+            let millis = (after.as_secs_f64() * 1000.0).ceil() as u64;
+            status.metadata_mut().insert(RETRY_PUSHBACK, millis.into());
+        }
+        status
     }
 }
 
@@ -136,6 +148,7 @@ impl RelocalizerService {
                 code: Code::ResourceExhausted,
                 reason: "body_too_large",
                 message: format!("image is {} bytes, over the limit of {}", image.len(), self.state.max_body_bytes),
+                retry_after: None,
             };
             return (served, Err(failure));
         }

@@ -2,7 +2,7 @@
 //! mapping of every error to a status code and a JSON body.
 
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use axum::body::Bytes;
 use axum::extract::{DefaultBodyLimit, FromRequest, MatchedPath, Multipart, Path, Request, State};
@@ -39,11 +39,13 @@ pub(crate) struct ApiError {
     message: String,
     /// An out-of-scene refusal's score, similarity and threshold.
     confidence: Option<serde_json::Value>,
+    /// A 503's Retry-After when the service knows it (else `RETRY_AFTER_SECONDS`).
+    retry_after: Option<Duration>,
 }
 
 impl ApiError {
     fn new(status: StatusCode, code: &'static str, message: impl Into<String>) -> ApiError {
-        ApiError { status, code, message: message.into(), confidence: None }
+        ApiError { status, code, message: message.into(), confidence: None, retry_after: None }
     }
 
     pub fn status(&self) -> StatusCode {
@@ -78,7 +80,7 @@ impl From<ServiceError> for ApiError {
             }
             _ => None,
         };
-        ApiError { confidence, ..ApiError::new(status, error.reason(), error.to_string()) }
+        ApiError { confidence, retry_after: error.retry_after(), ..ApiError::new(status, error.reason(), error.to_string()) }
     }
 }
 
@@ -103,7 +105,12 @@ impl IntoResponse for ApiError {
         let body = Json(json!({ "error": error }));
         let mut response = (self.status, body).into_response();
         if self.status == StatusCode::SERVICE_UNAVAILABLE {
-            response.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static(RETRY_AFTER_SECONDS));
+            let retry_after = match self.retry_after {
+                // Whole seconds, rounded up: a client retrying earlier is refused again.
+                Some(after) => HeaderValue::from(after.as_secs_f64().ceil().max(1.0) as u64),
+                None => HeaderValue::from_static(RETRY_AFTER_SECONDS),
+            };
+            response.headers_mut().insert(header::RETRY_AFTER, retry_after);
         }
         if self.status == StatusCode::UNAUTHORIZED {
             response.headers_mut().insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));

@@ -3,6 +3,7 @@
 //! runs one version) and the image pipeline (which prepares its frames); below the
 //! service, which routes each request here.
 
+pub mod load_pacing;
 pub mod names;
 pub mod repository;
 pub mod residency;

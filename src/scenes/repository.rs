@@ -56,6 +56,7 @@ use crate::image::decode::ImageLimits;
 use crate::image::preprocess::{PreprocessSpec, Preprocessor};
 use crate::metrics::{GaugeGuard, Metrics, ModelLabels};
 use crate::onnx_metadata::{metadata_value, read_file_metadata};
+use crate::scenes::load_pacing::{Bucket, LoadPacing};
 use crate::scenes::names::echoed;
 use crate::scenes::residency::{self, Resident};
 
@@ -103,6 +104,8 @@ pub struct LoadSettings {
     /// Loads that may run at once (`--max-concurrent-loads`): start-up's side by side,
     /// later ones (on request, reloads) in the places of `Repository::loads`.
     pub max_concurrent_loads: usize,
+    /// How fast requests may make cold scenes load (`--max-cold-loads-per-minute`).
+    pub cold_load_pacing: LoadPacing,
 }
 
 /// Which scenes start-up loads before the service is ready.
@@ -146,6 +149,11 @@ pub enum RouteError {
     Failed { scene: String, reason: String },
     #[error("scene `{scene}` cannot be loaded now: {reason}")]
     NoRoom { scene: String, reason: String },
+    /// Cold loads come faster than `--max-cold-loads-per-minute`: nothing was loaded
+    /// or evicted for this request.
+    #[error("scene `{scene}` is not resident and cold loads are at their bound (--max-cold-loads-per-minute); \
+             retry in {:.1} s", .retry_after.as_secs_f64())]
+    LoadsPaced { scene: String, retry_after: Duration },
 }
 
 fn list(names: &[String]) -> String {
@@ -246,6 +254,8 @@ struct Inner {
     /// New files loading now (their scene is known once loaded).
     pending: BTreeSet<PathBuf>,
     stamps: HashMap<PathBuf, Stamp>,
+    /// The cold loads requests may still start now (`load_pacing`).
+    cold_loads: Option<Bucket>,
 }
 
 pub struct Repository {
@@ -569,6 +579,11 @@ impl Repository {
             return step;
         }
         let (path, cost) = (slot.path.clone(), slot.cost);
+        let pacing = self.settings.cold_load_pacing;
+        if let Err(retry_after) = inner.cold_loads.get_or_insert_with(|| Bucket::full(pacing)).take(pacing, Instant::now()) {
+            self.metrics.cold_load_paced();
+            return Err(RouteError::LoadsPaced { scene: name.clone(), retry_after });
+        }
         let victims = match residency::make_room(&residents(&inner, &[]), cost, self.settings.max_resident_bytes) {
             Ok(victims) => victims,
             Err(residency::NoRoom::InUse { .. }) => return Ok(Step::Full),

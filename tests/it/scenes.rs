@@ -839,6 +839,9 @@ async fn two_hundred_scenes_share_a_cap_of_twenty() {
         &cap.to_string(),
         "--poll-interval-ms",
         "0",
+        // Residency under churn is what this measures, not the pacing of cold loads.
+        "--max-cold-loads-per-minute",
+        "0",
     ]);
     server.wait_ready().await;
     let client = Client::new();
@@ -1001,4 +1004,112 @@ async fn a_reload_that_grows_a_scene_makes_room_under_the_cap() {
     assert!(metric(&text, "effloc_resident_bytes").unwrap() <= cap as f64, "{text}");
     std::fs::remove_dir_all(&dir).unwrap();
     std::fs::remove_dir_all(&staged).unwrap();
+}
+
+/// A client naming one cold scene after another, beside a client of one resident
+/// scene, with room for two scenes: at `--max-cold-loads-per-minute 12` (a burst of 3)
+/// the cycling client gets its burst of loads, then 503 `scene_loading` with
+/// Retry-After, and neither loads nor evicts anything more; the other client's scene
+/// stays resident (every answer warm). Unbounded (0), the same run loads and evicts
+/// on every cycling request (the resident scene, used between them, is the most
+/// recently used and stays: what pacing saves there is the loads' cores).
+#[tokio::test(flavor = "multi_thread")]
+async fn a_client_cycling_through_cold_scenes_is_paced() {
+    const SCENES: usize = 8;
+    let dir = scratch_dir("cold-cycling");
+    for i in 0..SCENES {
+        let (scene, mean) = (format!("s{i}"), format!("[{i}.0, 0.0, 0.0]"));
+        let replace = [("effloc.scene", scene.as_str()), ("effloc.translation_mean", mean.as_str())];
+        model_with_metadata(&fixtures().join("tiny.onnx"), &dir.join(format!("{scene}.onnx")), &replace);
+    }
+    let cost = effloc::scenes::residency::expected_bytes(std::fs::metadata(dir.join("s0.onnx")).unwrap().len());
+    let client = Client::new();
+    let mut runs = Vec::new();
+    for per_minute in ["12", "0"] {
+        let server = serve(&[
+            "--models",
+            dir.to_str().unwrap(),
+            "--default-scene",
+            "s0",
+            "--preload",
+            "none",
+            "--max-resident-bytes",
+            &(2 * cost).to_string(),
+            "--poll-interval-ms",
+            "0",
+            "--max-cold-loads-per-minute",
+            per_minute,
+        ]);
+        server.wait_ready().await;
+        let (mut paced, mut warm_answers) = (0, 0);
+        let started = Instant::now();
+        for round in 0..3 {
+            for i in 1..SCENES {
+                let r = client
+                    .post(server.url(&format!("/v1/scenes/s{i}/relocalize")))
+                    .header("content-type", "image/jpeg")
+                    .body(fixture(FRAMES[0]))
+                    .send()
+                    .await
+                    .unwrap();
+                let status = r.status().as_u16();
+                let retry_after = r.headers().get("retry-after").map(|v| v.to_str().unwrap().to_string());
+                let body: Value = r.json().await.unwrap();
+                match status {
+                    200 => assert_eq!(body["model"]["scene"], format!("s{i}"), "{body}"),
+                    503 => {
+                        assert_eq!(body["error"]["code"], "scene_loading", "round {round}, s{i}: {body}");
+                        assert!(openapi_validator("Error").is_valid(&body), "{body}");
+                        let seconds: u64 = retry_after.expect("a Retry-After").parse().unwrap();
+                        assert!((1..=5).contains(&seconds), "Retry-After {seconds} at 12 loads a minute");
+                        paced += 1;
+                    }
+                    other => panic!("s{i}: {other} {body}"),
+                }
+                let (status, body) = relocalize(&client, &server, "/v1/relocalize", FRAMES[0]).await;
+                assert_eq!(status, 200, "{body}");
+                if body["timing"]["load_ms"].as_f64().unwrap() == 0.0 {
+                    warm_answers += 1;
+                }
+            }
+        }
+        let elapsed = started.elapsed();
+        if per_minute == "12" {
+            // gRPC says the same, with the wait as gRPC's retry pushback.
+            let mut grpc = RelocalizerClient::connect(format!("http://{}", server.grpc)).await.unwrap();
+            let request = RelocalizeRequest {
+                image: fixture(FRAMES[0]),
+                frame_id: "f".into(),
+                scene: "s7".into(),
+                ..Default::default()
+            };
+            let status = grpc.relocalize(request).await.unwrap_err();
+            assert_eq!(status.code(), Code::Unavailable, "{status:?}");
+            assert!(status.message().starts_with("scene_loading:"), "{status:?}");
+            let pushback: u64 = status.metadata().get("grpc-retry-pushback-ms").unwrap().to_str().unwrap().parse().unwrap();
+            assert!((1..=5000).contains(&pushback), "{pushback} ms");
+        }
+        let text = metrics_text(&client, &server).await;
+        let count = |name: &str| metric(&text, name).unwrap();
+        let (loads, refused, evictions) = (
+            count(r#"effloc_scene_loads_total{outcome="loaded"}"#),
+            count(r#"effloc_scene_loads_total{outcome="paced"}"#),
+            count("effloc_scene_evictions_total"),
+        );
+        println!(
+            "--max-cold-loads-per-minute {per_minute}: 21 cycling requests in {elapsed:?}: {loads} loads, {refused} paced \
+             (503), {evictions} evictions; the resident scene's client: {warm_answers} of 21 answers warm"
+        );
+        runs.push((loads, paced, evictions, warm_answers, elapsed));
+    }
+    let (loads, paced, evictions, warm, elapsed) = runs[0];
+    // The burst, plus one a 5 s for the time the run took.
+    let allowed = 3.0 + (elapsed.as_secs_f64() / 5.0).floor();
+    assert!(loads <= allowed && evictions <= allowed, "{loads} loads, {evictions} evictions in {elapsed:?}");
+    // The others found their scene resident (the one the last load brought in).
+    assert!(paced as f64 >= 21.0 - loads - 3.0 && paced >= 15, "{paced} paced, {loads} loads");
+    assert_eq!(warm, 21, "the resident scene stayed resident");
+    let (loads, paced, evictions, _, _) = runs[1];
+    assert_eq!((loads, paced), (21.0, 0), "unbounded, every cycling request loads");
+    assert!(evictions >= 20.0, "{evictions} evictions unbounded");
 }
