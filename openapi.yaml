@@ -296,7 +296,7 @@ components:
         application/json:
           schema: {$ref: "#/components/schemas/Error"}
     ImageUnprocessable:
-      description: "Shorter side under --min-image-side (image_too_small) or more than --max-pixels pixels, checked from the header before decoding (image_too_large); a longer side over 10 times the shorter (image_too_elongated); or, on a server run with --refuse-out-of-scene, a frame that does not look like the scene (out_of_scene, with `error.confidence`)"
+      description: "Shorter side under --min-image-side (image_too_small) or more than --max-pixels pixels, checked from the header before decoding (image_too_large); a longer side over 10 times the shorter (image_too_elongated); a progressive JPEG whose scans x pixels pass 1.2 G (image_too_complex); or, on a server run with --refuse-out-of-scene, a frame that does not look like the scene (out_of_scene, with `error.confidence`)"
       content:
         application/json:
           schema: {$ref: "#/components/schemas/Error"}

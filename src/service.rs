@@ -136,7 +136,8 @@ impl ServiceError {
             ServiceError::Image(
                 PreprocessError::TooSmall { .. }
                 | PreprocessError::TooManyPixels { .. }
-                | PreprocessError::Elongated { .. },
+                | PreprocessError::Elongated { .. }
+                | PreprocessError::TooManyScans { .. },
             )
             | ServiceError::OutOfScene { .. } => ErrorKind::Unprocessable,
             ServiceError::Inference(_) => ErrorKind::Internal,
@@ -175,6 +176,7 @@ impl ServiceError {
                 PreprocessError::TooSmall { .. } => "image_too_small",
                 PreprocessError::TooManyPixels { .. } => "image_too_large",
                 PreprocessError::Elongated { .. } => "image_too_elongated",
+                PreprocessError::TooManyScans { .. } => "image_too_complex",
             },
         }
     }

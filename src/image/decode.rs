@@ -24,6 +24,11 @@ pub enum DecodeError {
     TooManyPixels { width: usize, height: usize, pixels: u64, max_pixels: u64 },
     #[error("image is {width}x{height}; its longer side may be at most {MAX_ASPECT_RATIO} times its shorter")]
     Elongated { width: usize, height: usize },
+    #[error(
+        "progressive JPEG of {width}x{height} in {scans} scans: each scan passes over every pixel, and \
+         scans x pixels may be at most {MAX_SCAN_PIXELS} (e.g. 24 scans at 50 megapixels; cameras write ~10)"
+    )]
+    TooManyScans { width: usize, height: usize, scans: usize },
 }
 
 /// The longest side over the shorter that a frame may have. Camera frames are 4:3 to
@@ -142,6 +147,24 @@ pub(crate) fn decode_cost(bytes: &[u8]) -> Option<DecodeCost> {
 /// suggest limiting them to 500.
 const MAX_JPEG_SCANS: usize = 100;
 
+/// The work a JPEG may ask of the decoder, as scans x pixels: every scan of a
+/// progressive JPEG passes over the whole image's coefficients. Served answers measured
+/// here, 7000 x 7000 pixels: 10 scans (the library's own progression) 0.37 s, 100
+/// one-coefficient scans (152 kB) 0.61 s, 99 successive-approximation scans (1.6 MB)
+/// 1.3 s. This bound keeps a 50-megapixel camera progressive (10-12 scans) and refuses
+/// both crafted files; the worst it accepts there, 24 successive-approximation scans,
+/// answered in 0.64 s. `--max-pixels` is the operator's lever below that.
+const MAX_SCAN_PIXELS: u64 = 1_200_000_000;
+
+/// Whether `scans` passes over `width` x `height` pixels are within [`MAX_SCAN_PIXELS`].
+fn check_scan_work(width: usize, height: usize, scans: usize) -> Result<(), DecodeError> {
+    let work = (scans as u64).saturating_mul(width as u64).saturating_mul(height as u64);
+    if work > MAX_SCAN_PIXELS {
+        return Err(DecodeError::TooManyScans { width, height, scans });
+    }
+    Ok(())
+}
+
 /// Start-of-scan markers in a JPEG. Entropy-coded data stuffs every 0xFF with a 0x00, so
 /// 0xFF 0xDA can only be a marker.
 fn scan_count(bytes: &[u8]) -> usize {
@@ -218,6 +241,7 @@ fn decode_jpeg_with(
         // the 2.1 library Debian ships has no such setting, so we count them here).
         return Err(DecodeError::Undecodable(format!("{scans} scans, more than the {MAX_JPEG_SCANS} allowed")));
     }
+    check_scan_work(header.width, header.height, scans)?;
     let eighths = match scaling {
         JpegScaling::Exact => 8,
         JpegScaling::KeepShorterSide(min) => {
@@ -395,6 +419,21 @@ mod tests {
         many.extend([0xFF, 0xDA].repeat(MAX_JPEG_SCANS));
         let refused = decode_rgb(&many, &ANY, JpegScaling::Exact).err().expect("refused");
         assert!(refused.to_string().contains("101 scans, more than the 100 allowed"), "{refused}");
+    }
+
+    #[test]
+    fn the_work_of_a_progressive_jpeg_is_bounded_by_scans_times_pixels() {
+        // A camera's progression (10-12 scans) at the 50-megapixel limit passes.
+        assert!(check_scan_work(8660, 5773, 12).is_ok());
+        // A phone frame may have the full hundred scans.
+        assert!(check_scan_work(4000, 3000, 100).is_ok());
+        // 7000 x 7000 in 99 successive-approximation scans (1.3 s measured) does not.
+        let refused = check_scan_work(7000, 7000, 99).unwrap_err();
+        assert!(matches!(refused, DecodeError::TooManyScans { scans: 99, .. }), "{refused}");
+        assert!(refused.to_string().contains("7000x7000 in 99 scans"), "{refused}");
+        assert!(check_scan_work(7000, 7000, 24).is_ok() && check_scan_work(7000, 7000, 25).is_err());
+        // A header that multiplies past u64 is refused, not wrapped.
+        assert!(check_scan_work(usize::MAX, usize::MAX, 2).is_err());
     }
 
     #[test]

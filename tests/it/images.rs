@@ -105,3 +105,29 @@ async fn a_malformed_palette_is_a_400_not_a_500() {
     let body: Value = r.json().await.unwrap();
     assert_eq!((status.as_u16(), body["error"]["code"].as_str()), (400, Some("undecodable_image")), "{body}");
 }
+
+/// A 152 kB progressive JPEG declaring 7000 x 7000 pixels in 100 scans (0.55 s of a
+/// core in libjpeg-turbo) is refused 422 `image_too_complex` from its scans and header,
+/// at once, and a normal frame after it is served.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_progressive_jpeg_of_too_many_scans_for_its_size_is_refused_undecoded() {
+    let server = Server::start(&[]);
+    server.wait_ready().await;
+    let client = Client::new();
+    let bytes = std::fs::read(common::fixtures().join("hostile/progressive-100-scans-7000x7000.jpg")).unwrap();
+    let mut elapsed = Vec::new();
+    for _ in 0..4 {
+        let started = std::time::Instant::now();
+        let r = client.post(server.url("/v1/relocalize")).header("content-type", "image/jpeg").body(bytes.clone());
+        let r = r.send().await.expect("answered");
+        elapsed.push(started.elapsed());
+        let status = r.status().as_u16();
+        let body: Value = r.json().await.unwrap();
+        assert_eq!((status, body["error"]["code"].as_str()), (422, Some("image_too_complex")), "{body}");
+        assert!(body["error"]["message"].as_str().unwrap().contains("100 scans"), "{body}");
+    }
+    elapsed.sort();
+    println!("100-scan 7000 x 7000 progressive JPEG refused in {:?} (median of 4)", elapsed[2]);
+    assert!(elapsed[2] < std::time::Duration::from_millis(300), "{elapsed:?}: decoded before it was refused?");
+    relocalize(&client, &server, "progressive.jpg").await;
+}
