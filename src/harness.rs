@@ -88,3 +88,17 @@ pub fn request_body(data: &[u8]) {
         assert!(error.status().is_client_error(), "a body was refused with {}", error.status());
     }
 }
+
+/// A model file's bytes through every parser of what its metadata declares: the
+/// protobuf walk, the scene index (`effloc.index*`), the scene map (`effloc.map`) and
+/// the calibration beside it. A crafted file must be refused with an error, never
+/// abort on an allocation its header sizes.
+pub fn model_metadata(data: &[u8]) {
+    let _ = crate::confidence::SceneIndex::split_from_model(data);
+    if let Ok((_, _, entries)) = crate::geometry::SceneMap::split_from_model(data) {
+        for (_, value) in entries {
+            let _ = crate::confidence::geometric::GeometricCalibration::from_json(&value);
+        }
+    }
+    let _ = crate::geometry::SceneMap::from_bytes(data);
+}

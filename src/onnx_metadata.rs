@@ -182,7 +182,7 @@ pub fn split_off(model: &[u8], prefix: &str) -> Result<(Vec<u8>, Entries), Metad
 }
 
 /// The value of the metadata entry `key`, when the model has one.
-pub(crate) fn metadata_value(model: &[u8], key: &str) -> Result<Option<String>, MetadataError> {
+pub fn metadata_value(model: &[u8], key: &str) -> Result<Option<String>, MetadataError> {
     for field in fields(model) {
         if let Field { entry: Some((k, value)), .. } = field? {
             if k == key {
@@ -196,11 +196,16 @@ pub(crate) fn metadata_value(model: &[u8], key: &str) -> Result<Option<String>, 
 /// Largest metadata entry read from a file (a scene index of 100 k frames is ~60 MB).
 const MAX_ENTRY_BYTES: u64 = 256 << 20;
 
-/// The metadata entries of a model file whose key does not start with `skip_prefix`,
-/// read without reading the rest: every other field (the graph and its weights) is
-/// skipped by seeking, so naming the scene of a 50 MB file reads a few KiB. The
-/// repository knows every file's scene this way before it loads any.
-pub(crate) fn read_file_metadata(path: &std::path::Path, skip_prefix: &str) -> std::io::Result<Vec<(String, String)>> {
+/// Longest key read from a file before deciding whether to skip its entry.
+const MAX_KEY_BYTES: u64 = 64 << 10;
+
+/// The metadata entries of a model file whose key starts with none of `skipped`, read
+/// without reading the rest: every other field (the graph and its weights) and every
+/// skipped entry (a scene index, a map: tens of MB) is passed by seeking, so naming
+/// the scene of a 90 MB file reads a few KiB. The repository knows every file's scene
+/// this way before it loads any. Every length the file declares is held against the
+/// file's own length before anything is allocated for it.
+pub(crate) fn read_file_metadata(path: &std::path::Path, skipped: &[&str]) -> std::io::Result<Vec<(String, String)>> {
     use std::io::{BufReader, Read, Seek};
     let invalid = |e: MetadataError| std::io::Error::new(std::io::ErrorKind::InvalidData, e.to_string());
     let file = std::fs::File::open(path)?;
@@ -232,19 +237,34 @@ pub(crate) fn read_file_metadata(path: &std::path::Path, skip_prefix: &str) -> s
             2 => read_varint(&mut reader)?.ok_or_else(|| invalid(MetadataError::Truncated))?,
             other => return Err(invalid(MetadataError::WireType(other))),
         };
+        let end = reader.stream_position()?.checked_add(skip).filter(|end| *end <= len);
+        let end = end.ok_or_else(|| invalid(MetadataError::Truncated))?;
         if tag & 7 == 2 && tag >> 3 == METADATA_PROPS && skip <= MAX_ENTRY_BYTES {
+            // The key first (StringStringEntryProto's field 1, as every writer puts it):
+            // an entry to skip is then passed by seeking, its value never read.
+            let start = reader.stream_position()?;
+            let key = match (read_varint(&mut reader)?, read_varint(&mut reader)?) {
+                (Some(0x0A), Some(key_len)) if key_len <= MAX_KEY_BYTES && reader.stream_position()? + key_len <= end => {
+                    let mut key = vec![0u8; key_len as usize];
+                    reader.read_exact(&mut key).map_err(|_| invalid(MetadataError::Truncated))?;
+                    Some(String::from_utf8(key).map_err(|_| invalid(MetadataError::NotUtf8))?)
+                }
+                _ => None,
+            };
+            if key.as_deref().is_some_and(|key| skipped.iter().any(|prefix| key.starts_with(prefix))) {
+                reader.seek(std::io::SeekFrom::Start(end))?;
+                continue;
+            }
+            reader.seek(std::io::SeekFrom::Start(start))?;
             let mut body = vec![0u8; skip as usize];
             reader.read_exact(&mut body).map_err(|_| invalid(MetadataError::Truncated))?;
             let (key, value) = entry(&body).map_err(invalid)?;
-            if !key.starts_with(skip_prefix) {
+            if !skipped.iter().any(|prefix| key.starts_with(prefix)) {
                 entries.push((key, value));
             }
         } else {
-            let offset = i64::try_from(skip).map_err(|_| invalid(MetadataError::Truncated))?;
-            if reader.stream_position()?.saturating_add(skip) > len {
-                return Err(invalid(MetadataError::Truncated));
-            }
-            reader.seek_relative(offset)?;
+            let here = reader.stream_position()?;
+            reader.seek_relative((end - here) as i64)?;
         }
     }
     Ok(entries)
@@ -307,11 +327,37 @@ mod tests {
         put_field(&mut bytes, 7, &vec![0xAB; 100_000]); // a "graph" to skip
         bytes.extend(model(&[("effloc.scene", "attic"), ("effloc.index", "big")]));
         std::fs::write(dir.join("m.onnx"), &bytes).unwrap();
-        let entries = read_file_metadata(&dir.join("m.onnx"), "effloc.index").unwrap();
+        let entries = read_file_metadata(&dir.join("m.onnx"), &["effloc.index"]).unwrap();
         assert_eq!(entries, vec![("effloc.scene".to_string(), "attic".to_string())]);
         std::fs::write(dir.join("short.onnx"), &bytes[..50_000]).unwrap();
-        let error = read_file_metadata(&dir.join("short.onnx"), "effloc.index").unwrap_err();
+        let error = read_file_metadata(&dir.join("short.onnx"), &["effloc.index"]).unwrap_err();
         assert!(error.to_string().contains("ends inside a field"), "{error}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn declared_lengths_are_checked_against_the_file_before_anything_is_allocated() {
+        let dir = std::env::temp_dir().join(format!("effloc-metadata-lengths-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        // A 20-byte file whose metadata entry declares 200 MiB (under the entry cap):
+        // refused as truncated from its length, not read into a 200 MiB buffer.
+        let mut bytes = vec![0x08, 0x07, (METADATA_PROPS << 3 | 2) as u8];
+        put_varint(&mut bytes, 200 << 20);
+        bytes.extend_from_slice(b"\x0a\x0beffloc.scene");
+        std::fs::write(dir.join("liar.onnx"), &bytes).unwrap();
+        let error = read_file_metadata(&dir.join("liar.onnx"), &[]).unwrap_err();
+        assert!(error.to_string().contains("ends inside a field"), "{error}");
+        // An entry whose key is skipped is passed by seeking; one whose key would run
+        // past its entry is read whole (and then refused by the entry parser).
+        let mut big = vec![0x08, 0x07];
+        big.extend(model(&[("effloc.map", &"M".repeat(1 << 20)), ("effloc.scene", "attic")]));
+        std::fs::write(dir.join("map.onnx"), &big).unwrap();
+        let entries = read_file_metadata(&dir.join("map.onnx"), &["effloc.index", "effloc.map"]).unwrap();
+        assert_eq!(entries, vec![("effloc.scene".to_string(), "attic".to_string())]);
+        let mut bad_key = vec![0x08, 0x07, (METADATA_PROPS << 3 | 2) as u8, 4, 0x0A, 0x7F, b'a', b'b'];
+        bad_key.extend_from_slice(&[0; 4]);
+        std::fs::write(dir.join("bad-key.onnx"), &bad_key).unwrap();
+        assert!(read_file_metadata(&dir.join("bad-key.onnx"), &[]).is_err());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -156,16 +156,35 @@ impl SceneIndex {
         if n == 0 || d == 0 || header.k == 0 {
             return Err(invalid(KEY_HEADER, format!("frames {n}, dim {d} and k {} must be positive", header.k)));
         }
-        let decode = |key: &'static str, text: Option<&str>| -> Result<Vec<u8>, IndexError> {
+        // The header is the file's word, not a size to allocate: every length it
+        // implies is computed without overflow and held against the entries' own
+        // lengths before anything is decoded, and k (a search's capacity) is at most
+        // the frames there are.
+        if header.k > n {
+            return Err(invalid(KEY_HEADER, format!("k {} is more than the {n} frames", header.k)));
+        }
+        let sized = |what: &str, count: Option<usize>| {
+            count.ok_or_else(|| invalid(KEY_HEADER, format!("{n} frames of {what} overflow a length")))
+        };
+        let code_count = sized("descriptors", n.checked_mul(d))?;
+        let pose_byte_count = sized("poses", n.checked_mul(28))?;
+        let decode = |key: &'static str, text: Option<&str>, expected: usize| -> Result<Vec<u8>, IndexError> {
             let text = text.ok_or(IndexError::Missing(key))?;
+            // Standard base64 with padding: 4 characters per 3 bytes, rounded up.
+            let encoded = expected.div_ceil(3).checked_mul(4);
+            if encoded != Some(text.len()) {
+                return Err(invalid(key, format!("{} base64 characters where {expected} bytes take {}", text.len(),
+                    encoded.map_or_else(|| "more than a length holds".to_string(), |e| e.to_string()))));
+            }
             base64::engine::general_purpose::STANDARD.decode(text).map_err(|e| invalid(key, e.to_string()))
         };
-        let codes: Vec<i8> = decode(KEY_DESCRIPTORS, descriptors)?.into_iter().map(|b| b as i8).collect();
-        if codes.len() != n * d {
+        let codes: Vec<i8> =
+            decode(KEY_DESCRIPTORS, descriptors, code_count)?.into_iter().map(|b| b as i8).collect();
+        if codes.len() != code_count {
             return Err(invalid(KEY_DESCRIPTORS, format!("{} codes for {n} frames x {d}", codes.len())));
         }
-        let pose_bytes = decode(KEY_POSES, poses)?;
-        if pose_bytes.len() != n * 28 {
+        let pose_bytes = decode(KEY_POSES, poses, pose_byte_count)?;
+        if pose_bytes.len() != pose_byte_count {
             return Err(invalid(KEY_POSES, format!("{} bytes for {n} poses of 7 f32", pose_bytes.len())));
         }
         let poses: Vec<[f32; 7]> = pose_bytes
@@ -182,6 +201,10 @@ impl SceneIndex {
             .chain(&c.position_coef)
             .chain(&c.rotation_coef)
             .all(|x| x.is_finite());
+        let floors = [header.agreement_floor_m, header.agreement_floor_deg, header.gate_steps];
+        if !floors.iter().all(|x| x.is_finite() && *x >= 0.0) {
+            return Err(invalid(KEY_HEADER, "the agreement floors and gate steps must be finite and >= 0".into()));
+        }
         if !finite || c.typical_error_m <= 0.0 || c.typical_error_deg <= 0.0 {
             return Err(invalid(KEY_HEADER, "the calibration is not finite and positive".into()));
         }
@@ -385,6 +408,34 @@ pub(crate) mod tests {
         let mut future = good;
         future[0].1 = future[0].1.replace("\"format\":\"1\"", "\"format\":\"9\"");
         assert!(matches!(parse(&future), Err(IndexError::Format(_))));
+    }
+
+    #[test]
+    fn a_crafted_header_is_refused_before_anything_is_allocated() {
+        let good = metadata(&[vec![1, 2], vec![3, 4]], &[IDENTITY; 2], 0.5);
+        let with_header = |from: &str, to: &str| {
+            let mut entries = good.clone();
+            assert!(entries[0].1.contains(from), "{}", entries[0].1);
+            entries[0].1 = entries[0].1.replace(from, to);
+            parse(&entries)
+        };
+        let refused = |result: Result<Option<SceneIndex>, IndexError>| result.err().expect("refused").to_string();
+        // A k past the frames would size every search's buffer.
+        assert!(refused(with_header("\"k\":2", &format!("\"k\":{}", 1u64 << 62))).contains("more than the 2 frames"));
+        // frames x dim past usize, and frames x 28 past it, with dim 1.
+        let huge = format!("\"frames\":{}", usize::MAX / 2 + 1);
+        let message = refused(with_header("\"frames\":2", &huge));
+        assert!(message.contains("overflow"), "{message}");
+        let with_both = {
+            let mut entries = good.clone();
+            entries[0].1 = entries[0].1.replace("\"frames\":2", &format!("\"frames\":{}", usize::MAX / 16)).replace("\"dim\":2", "\"dim\":1");
+            parse(&entries)
+        };
+        assert!(refused(with_both).contains("overflow"));
+        // A header claiming more frames than the entries hold: refused from the lengths.
+        let message = refused(with_header("\"frames\":2", "\"frames\":2000000"));
+        assert!(message.contains("base64 characters where 4000000 bytes take"), "{message}");
+        assert!(refused(with_header("\"gate_steps\":4.0", "\"gate_steps\":-1.0")).contains("gate steps"));
     }
 
     #[test]

@@ -7,7 +7,7 @@ use crate::common;
 
 use std::path::{Path, PathBuf};
 
-use effloc::harness::{decode_and_preprocess, request_body};
+use effloc::harness::{decode_and_preprocess, model_metadata, request_body};
 
 fn files(dir: &Path) -> Vec<PathBuf> {
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
@@ -84,4 +84,27 @@ fn mutated_fixtures_are_refused_or_decoded_never_a_panic() {
         }
     }
     println!("{cases} mutated inputs decoded or refused");
+}
+
+#[test]
+fn the_metadata_corpus_and_its_mutations_replay_without_a_panic() {
+    let inputs = corpus("metadata");
+    assert!(inputs.len() >= 3, "the metadata corpus is missing");
+    let mut cases = 0;
+    for path in inputs {
+        let original = std::fs::read(&path).unwrap();
+        model_metadata(&original);
+        // Truncations and flipped bytes anywhere: lengths, counts and headers included.
+        for cut in (1..original.len()).step_by(7) {
+            model_metadata(&original[..cut]);
+            cases += 1;
+        }
+        for (i, at) in positions(original.len() as u64 ^ 0x5eed, original.len(), 400).into_iter().enumerate() {
+            let mut flipped = original.clone();
+            flipped[at] ^= 1 << (i % 8);
+            model_metadata(&flipped);
+            cases += 1;
+        }
+    }
+    println!("{cases} mutated model metadata parsed or refused");
 }

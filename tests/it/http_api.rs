@@ -380,10 +380,19 @@ async fn sigterm_under_load_finishes_every_accepted_request() {
 #[test]
 fn bad_models_stop_start_up_with_one_line_naming_the_file() {
     let fixtures = common::fixtures();
+    // A scene index whose header sizes every search at 2^62 neighbours (before: each
+    // request's search asked for that capacity and panicked).
+    let crafted = common::scratch_dir("crafted-index").join("crafted.onnx");
+    let bytes = std::fs::read(fixtures.join("tiny-indexed.onnx")).unwrap();
+    let header = effloc::onnx_metadata::metadata_value(&bytes, "effloc.index").unwrap().expect("an index header");
+    let mut header: Value = serde_json::from_str(&header).unwrap();
+    header["k"] = serde_json::json!(1u64 << 62);
+    common::model_with_metadata(&fixtures.join("tiny-indexed.onnx"), &crafted, &[("effloc.index", &header.to_string())]);
     let cases = [
         (fixtures.join("does_not_exist.onnx"), "no such file"),
         (fixtures.join("golden.json"), "cannot open model"),
         (fixtures.join("not_effloc.onnx"), "not an EffLoc model"),
+        (crafted, "more than the 6 frames"),
     ];
     for (path, problem) in cases {
         let out = std::process::Command::new(common::binary())

@@ -111,7 +111,7 @@ impl Repository {
         };
         let named = admissible(folder, path, self.settings.max_model_bytes)
             .ok()
-            .and_then(|()| read_file_metadata(path, crate::confidence::index::KEY_PREFIX).ok())
+            .and_then(|()| read_file_metadata(path, &[crate::confidence::index::KEY_PREFIX, "effloc.map"]).ok())
             .and_then(|entries| entries.into_iter().find(|(key, _)| key == "effloc.scene").map(|(_, v)| v));
         match named {
             Some(scene) => Ok((scene, None)),
