@@ -205,11 +205,16 @@ const MAX_KEY_BYTES: u64 = 64 << 10;
 /// the scene of a 90 MB file reads a few KiB. The repository knows every file's scene
 /// this way before it loads any. Every length the file declares is held against the
 /// file's own length before anything is allocated for it.
-pub(crate) fn read_file_metadata(path: &std::path::Path, skipped: &[&str]) -> std::io::Result<Vec<(String, String)>> {
+///
+/// `file` is read from where it is, `len` bytes long (as its check found it: a file
+/// that grew since is read to that length only).
+pub(crate) fn read_file_metadata(
+    file: std::fs::File,
+    len: u64,
+    skipped: &[&str],
+) -> std::io::Result<Vec<(String, String)>> {
     use std::io::{BufReader, Read, Seek};
     let invalid = |e: MetadataError| std::io::Error::new(std::io::ErrorKind::InvalidData, e.to_string());
-    let file = std::fs::File::open(path)?;
-    let len = file.metadata()?.len();
     let mut reader = BufReader::with_capacity(16 << 10, file);
     let read_varint = |reader: &mut BufReader<std::fs::File>| -> std::io::Result<Option<u64>> {
         let mut value = 0u64;
@@ -244,7 +249,9 @@ pub(crate) fn read_file_metadata(path: &std::path::Path, skipped: &[&str]) -> st
             // an entry to skip is then passed by seeking, its value never read.
             let start = reader.stream_position()?;
             let key = match (read_varint(&mut reader)?, read_varint(&mut reader)?) {
-                (Some(0x0A), Some(key_len)) if key_len <= MAX_KEY_BYTES && reader.stream_position()? + key_len <= end => {
+                (Some(0x0A), Some(key_len))
+                    if key_len <= MAX_KEY_BYTES && reader.stream_position()? + key_len <= end =>
+                {
                     let mut key = vec![0u8; key_len as usize];
                     reader.read_exact(&mut key).map_err(|_| invalid(MetadataError::Truncated))?;
                     Some(String::from_utf8(key).map_err(|_| invalid(MetadataError::NotUtf8))?)
@@ -292,6 +299,12 @@ fn entry(body: &[u8]) -> Result<(String, String), MetadataError> {
 mod tests {
     use super::*;
 
+    fn read_path(path: &std::path::Path, skipped: &[&str]) -> std::io::Result<Vec<(String, String)>> {
+        let file = std::fs::File::open(path)?;
+        let len = file.metadata()?.len();
+        read_file_metadata(file, len, skipped)
+    }
+
     fn model(entries: &[(&str, &str)]) -> Vec<u8> {
         let mut out = vec![0x08, 0x07]; // ir_version = 7
         for (k, v) in entries {
@@ -327,10 +340,10 @@ mod tests {
         put_field(&mut bytes, 7, &vec![0xAB; 100_000]); // a "graph" to skip
         bytes.extend(model(&[("effloc.scene", "attic"), ("effloc.index", "big")]));
         std::fs::write(dir.join("m.onnx"), &bytes).unwrap();
-        let entries = read_file_metadata(&dir.join("m.onnx"), &["effloc.index"]).unwrap();
+        let entries = read_path(&dir.join("m.onnx"), &["effloc.index"]).unwrap();
         assert_eq!(entries, vec![("effloc.scene".to_string(), "attic".to_string())]);
         std::fs::write(dir.join("short.onnx"), &bytes[..50_000]).unwrap();
-        let error = read_file_metadata(&dir.join("short.onnx"), &["effloc.index"]).unwrap_err();
+        let error = read_path(&dir.join("short.onnx"), &["effloc.index"]).unwrap_err();
         assert!(error.to_string().contains("ends inside a field"), "{error}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
@@ -345,19 +358,19 @@ mod tests {
         put_varint(&mut bytes, 200 << 20);
         bytes.extend_from_slice(b"\x0a\x0beffloc.scene");
         std::fs::write(dir.join("liar.onnx"), &bytes).unwrap();
-        let error = read_file_metadata(&dir.join("liar.onnx"), &[]).unwrap_err();
+        let error = read_path(&dir.join("liar.onnx"), &[]).unwrap_err();
         assert!(error.to_string().contains("ends inside a field"), "{error}");
         // An entry whose key is skipped is passed by seeking; one whose key would run
         // past its entry is read whole (and then refused by the entry parser).
         let mut big = vec![0x08, 0x07];
         big.extend(model(&[("effloc.map", &"M".repeat(1 << 20)), ("effloc.scene", "attic")]));
         std::fs::write(dir.join("map.onnx"), &big).unwrap();
-        let entries = read_file_metadata(&dir.join("map.onnx"), &["effloc.index", "effloc.map"]).unwrap();
+        let entries = read_path(&dir.join("map.onnx"), &["effloc.index", "effloc.map"]).unwrap();
         assert_eq!(entries, vec![("effloc.scene".to_string(), "attic".to_string())]);
         let mut bad_key = vec![0x08, 0x07, (METADATA_PROPS << 3 | 2) as u8, 4, 0x0A, 0x7F, b'a', b'b'];
         bad_key.extend_from_slice(&[0; 4]);
         std::fs::write(dir.join("bad-key.onnx"), &bad_key).unwrap();
-        assert!(read_file_metadata(&dir.join("bad-key.onnx"), &[]).is_err());
+        assert!(read_path(&dir.join("bad-key.onnx"), &[]).is_err());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

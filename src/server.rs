@@ -171,8 +171,10 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
                    admin_token = state.admin_token.is_some(),
                    memory_budget_mib = state.running_service().budget().total() >> 20, "listening");
     if admin_addr.is_none() && state.admin_token.is_none() {
-        tracing::warn!("/metrics is served on the public port to anyone (no --admin-addr, no --admin-token-file); \
-                        give --admin-addr to move it and the operator's model list to a port of their own");
+        tracing::warn!(
+            "/metrics is served on the public port to anyone (no --admin-addr, no --admin-token-file); \
+                        give --admin-addr to move it and the operator's model list to a port of their own"
+        );
     }
 
     let stop = CancellationToken::new();

@@ -123,9 +123,7 @@ impl ServiceError {
                 | RouteError::Failed { .. }
                 | RouteError::NoRoom { .. }
                 | RouteError::LoadsPaced { .. },
-            ) => {
-                ErrorKind::Unavailable
-            }
+            ) => ErrorKind::Unavailable,
             ServiceError::DeadlineExceeded { .. } => ErrorKind::DeadlineExceeded,
             ServiceError::Route(RouteError::UnknownScene { .. } | RouteError::NoDefaultScene { .. }) => {
                 ErrorKind::NotFound

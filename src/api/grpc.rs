@@ -74,7 +74,12 @@ impl From<ServiceError> for FrameFailure {
 
 impl From<SceneHeaderError> for FrameFailure {
     fn from(error: SceneHeaderError) -> Self {
-        FrameFailure { code: Code::InvalidArgument, reason: "scene_header", message: error.to_string(), retry_after: None }
+        FrameFailure {
+            code: Code::InvalidArgument,
+            reason: "scene_header",
+            message: error.to_string(),
+            retry_after: None,
+        }
     }
 }
 

@@ -80,7 +80,11 @@ impl From<ServiceError> for ApiError {
             }
             _ => None,
         };
-        ApiError { confidence, retry_after: error.retry_after(), ..ApiError::new(status, error.reason(), error.to_string()) }
+        ApiError {
+            confidence,
+            retry_after: error.retry_after(),
+            ..ApiError::new(status, error.reason(), error.to_string())
+        }
     }
 }
 
@@ -565,7 +569,8 @@ enum Detail {
 
 fn list_models(state: &AppState, detail: Detail) -> Json<serde_json::Value> {
     let repository = state.repository();
-    let models: Vec<serde_json::Value> = repository.list().iter().map(|status| describe_scene(status, detail)).collect();
+    let models: Vec<serde_json::Value> =
+        repository.list().iter().map(|status| describe_scene(status, detail)).collect();
     Json(json!({"default_scene": repository.default_scene(), "models": models}))
 }
 

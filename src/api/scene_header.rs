@@ -45,9 +45,7 @@ pub(crate) fn routed_scene<'a>(header: Option<&'a str>, message: &'a str) -> Res
         (None, message) => Ok(Some(message)),
         (Some(header), "") => Ok(Some(header)),
         (Some(header), message) if header == message => Ok(Some(message)),
-        (Some(header), message) => {
-            Err(SceneHeaderError::Mismatch { header: echoed(header), message: echoed(message) })
-        }
+        (Some(header), message) => Err(SceneHeaderError::Mismatch { header: echoed(header), message: echoed(message) }),
     }
 }
 

@@ -173,13 +173,18 @@ impl SceneIndex {
             // Standard base64 with padding: 4 characters per 3 bytes, rounded up.
             let encoded = expected.div_ceil(3).checked_mul(4);
             if encoded != Some(text.len()) {
-                return Err(invalid(key, format!("{} base64 characters where {expected} bytes take {}", text.len(),
-                    encoded.map_or_else(|| "more than a length holds".to_string(), |e| e.to_string()))));
+                return Err(invalid(
+                    key,
+                    format!(
+                        "{} base64 characters where {expected} bytes take {}",
+                        text.len(),
+                        encoded.map_or_else(|| "more than a length holds".to_string(), |e| e.to_string())
+                    ),
+                ));
             }
             base64::engine::general_purpose::STANDARD.decode(text).map_err(|e| invalid(key, e.to_string()))
         };
-        let codes: Vec<i8> =
-            decode(KEY_DESCRIPTORS, descriptors, code_count)?.into_iter().map(|b| b as i8).collect();
+        let codes: Vec<i8> = decode(KEY_DESCRIPTORS, descriptors, code_count)?.into_iter().map(|b| b as i8).collect();
         if codes.len() != code_count {
             return Err(invalid(KEY_DESCRIPTORS, format!("{} codes for {n} frames x {d}", codes.len())));
         }
@@ -428,7 +433,10 @@ pub(crate) mod tests {
         assert!(message.contains("overflow"), "{message}");
         let with_both = {
             let mut entries = good.clone();
-            entries[0].1 = entries[0].1.replace("\"frames\":2", &format!("\"frames\":{}", usize::MAX / 16)).replace("\"dim\":2", "\"dim\":1");
+            entries[0].1 = entries[0]
+                .1
+                .replace("\"frames\":2", &format!("\"frames\":{}", usize::MAX / 16))
+                .replace("\"dim\":2", "\"dim\":1");
             parse(&entries)
         };
         assert!(refused(with_both).contains("overflow"));

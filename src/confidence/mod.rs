@@ -12,6 +12,6 @@ pub mod geometric;
 pub mod index;
 pub mod score;
 
-pub use index::{IndexError, SceneIndex};
 pub use geometric::GeometricCalibration;
+pub use index::{IndexError, SceneIndex};
 pub use score::{Basis, Confidence, ExpectedError, NearestFrame};

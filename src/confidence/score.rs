@@ -173,7 +173,8 @@ mod tests {
         assert_eq!(agrees.nearest.position, [0.0, 0.0, 0.0]);
         assert!(agrees.in_scene && disagrees.in_scene);
         assert!(agrees.score > disagrees.score, "{agrees:?} vs {disagrees:?}");
-        let (agrees_m, disagrees_m) = (agrees.expected_error.unwrap().position_m, disagrees.expected_error.unwrap().position_m);
+        let (agrees_m, disagrees_m) =
+            (agrees.expected_error.unwrap().position_m, disagrees.expected_error.unwrap().position_m);
         assert!(agrees_m < disagrees_m);
         // Calibration of the fixture: ln err = ln(agreement + floor), i.e. err = agreement + floor.
         assert!((agrees_m - (0.5 + 0.05)).abs() < 1e-9);

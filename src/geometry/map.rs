@@ -15,9 +15,9 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use super::camera::Intrinsics;
-use crate::onnx_metadata::Entries;
 use super::features::FeatureParams;
 use super::rotation;
+use crate::onnx_metadata::Entries;
 
 const MAGIC: &[u8; 8] = b"EFFMAP01";
 const DIGEST_BYTES: usize = 32;

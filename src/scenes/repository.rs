@@ -60,7 +60,7 @@ use crate::scenes::load_pacing::{Bucket, LoadPacing};
 use crate::scenes::names::echoed;
 use crate::scenes::residency::{self, Resident};
 
-use folder::{admissible, stamp_of, Stamp};
+use folder::{open_model, stamp_of, Stamp};
 use load::{elapsed_ms, model_labels, SettleJob, SettleWhen};
 pub use load::{preprocessing, resident_bytes, version_of, LoadTimings};
 pub use slot::SceneState;
@@ -138,8 +138,10 @@ pub enum RouteError {
     /// scenes there are are not listed (GET /v1/models does, behind the API's token).
     #[error("no scene `{scene}` is served here; GET /v1/models lists the scenes")]
     UnknownScene { scene: String },
-    #[error("no default scene (several are served and no --default-scene was given); \
-             call /v1/scenes/{{scene}}/relocalize with a scene GET /v1/models lists")]
+    #[error(
+        "no default scene (several are served and no --default-scene was given); \
+             call /v1/scenes/{{scene}}/relocalize with a scene GET /v1/models lists"
+    )]
     NoDefaultScene,
     #[error("scene `{scene}` is still loading or warming up; retry shortly")]
     Loading { scene: String },
@@ -580,7 +582,9 @@ impl Repository {
         }
         let (path, cost) = (slot.path.clone(), slot.cost);
         let pacing = self.settings.cold_load_pacing;
-        if let Err(retry_after) = inner.cold_loads.get_or_insert_with(|| Bucket::full(pacing)).take(pacing, Instant::now()) {
+        if let Err(retry_after) =
+            inner.cold_loads.get_or_insert_with(|| Bucket::full(pacing)).take(pacing, Instant::now())
+        {
             self.metrics.cold_load_paced();
             return Err(RouteError::LoadsPaced { scene: name.clone(), retry_after });
         }

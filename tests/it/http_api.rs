@@ -387,7 +387,11 @@ fn bad_models_stop_start_up_with_one_line_naming_the_file() {
     let header = effloc::onnx_metadata::metadata_value(&bytes, "effloc.index").unwrap().expect("an index header");
     let mut header: Value = serde_json::from_str(&header).unwrap();
     header["k"] = serde_json::json!(1u64 << 62);
-    common::model_with_metadata(&fixtures.join("tiny-indexed.onnx"), &crafted, &[("effloc.index", &header.to_string())]);
+    common::model_with_metadata(
+        &fixtures.join("tiny-indexed.onnx"),
+        &crafted,
+        &[("effloc.index", &header.to_string())],
+    );
     let cases = [
         (fixtures.join("does_not_exist.onnx"), "no such file"),
         (fixtures.join("golden.json"), "cannot open model"),

@@ -1086,7 +1086,8 @@ async fn a_client_cycling_through_cold_scenes_is_paced() {
             let status = grpc.relocalize(request).await.unwrap_err();
             assert_eq!(status.code(), Code::Unavailable, "{status:?}");
             assert!(status.message().starts_with("scene_loading:"), "{status:?}");
-            let pushback: u64 = status.metadata().get("grpc-retry-pushback-ms").unwrap().to_str().unwrap().parse().unwrap();
+            let pushback: u64 =
+                status.metadata().get("grpc-retry-pushback-ms").unwrap().to_str().unwrap().parse().unwrap();
             assert!((1..=5000).contains(&pushback), "{pushback} ms");
         }
         let text = metrics_text(&client, &server).await;

@@ -11,16 +11,36 @@ pub(super) struct Stamp {
     pub(super) len: u64,
 }
 
-/// Whether a model file may be read: within `max_bytes`, and, in a model folder, not a
-/// link to somewhere outside it (a folder is what an operator grants; a symlink must not
-/// widen that to the whole file system). Links within the folder (Kubernetes' `..data`
-/// of a ConfigMap or Secret volume) are fine.
-pub(super) fn admissible(folder: Option<&Path>, path: &Path, max_bytes: u64) -> Result<(), String> {
+/// A model file opened once, for reading: what was checked is what is read.
+pub(super) struct ModelFile {
+    pub(super) file: std::fs::File,
+    pub(super) len: u64,
+    max_bytes: u64,
+}
+
+/// Opens a model file and checks what was opened (not the path, which may change
+/// between a check and a read): a regular file (a FIFO or a device would block or
+/// never end a read; the open itself does not block on one), within `max_bytes`, and,
+/// in a model folder, not a link to somewhere outside it (a folder is what an operator
+/// grants; a symlink must not widen that to the whole file system). Links within the
+/// folder (Kubernetes' `..data` of a ConfigMap or Secret volume) are fine.
+pub(super) fn open_model(folder: Option<&Path>, path: &Path, max_bytes: u64) -> Result<ModelFile, String> {
+    use std::os::unix::fs::OpenOptionsExt;
+    let file = std::fs::OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NONBLOCK | libc::O_CLOEXEC)
+        .open(path)
+        .map_err(|e| e.to_string())?;
+    let meta = file.metadata().map_err(|e| e.to_string())?;
+    if !meta.file_type().is_file() {
+        return Err("not a regular file".to_string());
+    }
     if let Some(folder) = folder {
-        let (real_folder, real_file) = match (folder.canonicalize(), path.canonicalize()) {
-            (Ok(folder), Ok(file)) => (folder, file),
-            (Err(e), _) | (_, Err(e)) => return Err(e.to_string()),
-        };
+        let real_folder = folder.canonicalize().map_err(|e| e.to_string())?;
+        // The file this handle holds, wherever the path points by now.
+        let real_file = std::fs::read_link(format!("/proc/self/fd/{}", std::os::fd::AsRawFd::as_raw_fd(&file)))
+            .or_else(|_| path.canonicalize())
+            .map_err(|e| e.to_string())?;
         if !real_file.starts_with(&real_folder) {
             return Err(format!(
                 "it links to {}, outside the model folder {}; copy the file in instead",
@@ -29,11 +49,24 @@ pub(super) fn admissible(folder: Option<&Path>, path: &Path, max_bytes: u64) -> 
             ));
         }
     }
-    let len = std::fs::metadata(path).map_err(|e| e.to_string())?.len();
-    if len > max_bytes {
-        return Err(format!("{len} bytes, over --max-model-bytes ({max_bytes})"));
+    if meta.len() > max_bytes {
+        return Err(format!("{} bytes, over --max-model-bytes ({max_bytes})", meta.len()));
     }
-    Ok(())
+    Ok(ModelFile { file, len: meta.len(), max_bytes })
+}
+
+impl ModelFile {
+    /// The whole file, read from the handle that was checked; a file that grew past
+    /// `--max-model-bytes` since is refused, not read to its end.
+    pub(super) fn read_all(mut self) -> Result<Vec<u8>, String> {
+        use std::io::Read;
+        let mut bytes = Vec::with_capacity(self.len as usize);
+        (&mut self.file).take(self.max_bytes + 1).read_to_end(&mut bytes).map_err(|e| e.to_string())?;
+        if bytes.len() as u64 > self.max_bytes {
+            return Err(format!("it grew past --max-model-bytes ({}) while it was read", self.max_bytes));
+        }
+        Ok(bytes)
+    }
 }
 
 pub(super) fn stamp_of(path: &Path) -> std::io::Result<Stamp> {
@@ -188,14 +221,47 @@ mod tests {
         std::os::unix::fs::symlink(folder.join("..data/garage.onnx"), folder.join("garage.onnx")).unwrap();
         std::os::unix::fs::symlink(outside.join("secret.onnx"), folder.join("escape.onnx")).unwrap();
 
-        assert_eq!(admissible(Some(&folder), &folder.join("lobby.onnx"), 1000), Ok(()));
-        assert_eq!(admissible(Some(&folder), &folder.join("garage.onnx"), 1000), Ok(()), "a link within the folder");
-        let escape = admissible(Some(&folder), &folder.join("escape.onnx"), 1000).unwrap_err();
+        let admissible =
+            |folder: Option<&Path>, name: &str, max: u64| open_model(folder, &root.join(name), max).map(|_| ());
+        assert_eq!(admissible(Some(&folder), "scenes/lobby.onnx", 1000), Ok(()));
+        assert_eq!(admissible(Some(&folder), "scenes/garage.onnx", 1000), Ok(()), "a link within the folder");
+        let escape = admissible(Some(&folder), "scenes/escape.onnx", 1000).unwrap_err();
         assert!(escape.contains("outside the model folder"), "{escape}");
         // A lone --model file may be anywhere; the size cap holds for both.
-        assert_eq!(admissible(None, &folder.join("escape.onnx"), 1000), Ok(()));
-        let big = admissible(None, &folder.join("lobby.onnx"), 99).unwrap_err();
+        assert_eq!(admissible(None, "scenes/escape.onnx", 1000), Ok(()));
+        let big = admissible(None, "scenes/lobby.onnx", 99).unwrap_err();
         assert_eq!(big, "100 bytes, over --max-model-bytes (99)");
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    #[test]
+    fn what_is_read_is_the_file_that_was_checked() {
+        let root = std::env::temp_dir().join(format!("effloc-open-once-{}", std::process::id()));
+        let (folder, outside) = (root.join("scenes"), root.join("elsewhere"));
+        std::fs::create_dir_all(&folder).unwrap();
+        std::fs::create_dir_all(&outside).unwrap();
+        // A FIFO is refused at once (the open does not wait for a writer).
+        let fifo = folder.join("fifo.onnx");
+        let c_path = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+        assert_eq!(unsafe { libc::mkfifo(c_path.as_ptr(), 0o600) }, 0);
+        let started = Instant::now();
+        assert_eq!(open_model(Some(&folder), &fifo, 1000).err().as_deref(), Some("not a regular file"));
+        assert!(started.elapsed() < Duration::from_secs(1));
+        // The link is swapped to point outside after the check: the handle still
+        // reads the file that was checked.
+        std::fs::write(folder.join("a.onnx"), b"inside").unwrap();
+        std::fs::write(outside.join("secret.onnx"), b"secret").unwrap();
+        std::os::unix::fs::symlink(folder.join("a.onnx"), folder.join("link.onnx")).unwrap();
+        let opened = open_model(Some(&folder), &folder.join("link.onnx"), 1000).unwrap();
+        std::fs::remove_file(folder.join("link.onnx")).unwrap();
+        std::os::unix::fs::symlink(outside.join("secret.onnx"), folder.join("link.onnx")).unwrap();
+        assert_eq!(opened.read_all().unwrap(), b"inside");
+        // A file that grows past the cap after its check is not read to its end.
+        std::fs::write(folder.join("grows.onnx"), [0u8; 100]).unwrap();
+        let opened = open_model(Some(&folder), &folder.join("grows.onnx"), 1000).unwrap();
+        std::fs::write(folder.join("grows.onnx"), [0u8; 5000]).unwrap();
+        let grown = opened.read_all().unwrap_err();
+        assert!(grown.contains("grew past --max-model-bytes (1000)"), "{grown}");
         std::fs::remove_dir_all(&root).unwrap();
     }
 }

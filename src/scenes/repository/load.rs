@@ -109,9 +109,11 @@ impl Repository {
             Source::Directory(folder) => Some(folder.as_path()),
             Source::File(_) => None,
         };
-        let named = admissible(folder, path, self.settings.max_model_bytes)
+        let named = open_model(folder, path, self.settings.max_model_bytes)
             .ok()
-            .and_then(|()| read_file_metadata(path, &[crate::confidence::index::KEY_PREFIX, "effloc.map"]).ok())
+            .and_then(|opened| {
+                read_file_metadata(opened.file, opened.len, &[crate::confidence::index::KEY_PREFIX, "effloc.map"]).ok()
+            })
             .and_then(|entries| entries.into_iter().find(|(key, _)| key == "effloc.scene").map(|(_, v)| v));
         match named {
             Some(scene) => Ok((scene, None)),
@@ -145,8 +147,7 @@ impl Repository {
             Source::Directory(folder) => Some(folder.as_path()),
             Source::File(_) => None,
         };
-        admissible(folder, path, self.settings.max_model_bytes).map_err(open)?;
-        let file = std::fs::read(path).map_err(|e| open(e.to_string()))?;
+        let file = open_model(folder, path, self.settings.max_model_bytes).and_then(|m| m.read_all()).map_err(open)?;
         let version = version_of(&file);
         if unchanged_from == Some(version.as_str()) {
             return Ok(None);
