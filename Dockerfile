@@ -24,7 +24,7 @@ FROM debian:bookworm-slim
 # The default: the trained synthetic-room model with its scene map, as setup.sh made it.
 ARG MODEL=models/effloc.onnx
 RUN apt-get update \
- && apt-get install -y --no-install-recommends libturbojpeg0 curl \
+ && apt-get install -y --no-install-recommends libturbojpeg0 \
  && rm -rf /var/lib/apt/lists/* \
  && groupadd --system --gid 10001 effloc \
  && useradd --system --uid 10001 --gid 10001 --no-create-home effloc
@@ -38,8 +38,9 @@ ENV ORT_DYLIB_PATH=/usr/local/lib/libonnxruntime.so \
     EFFLOC_LOG_FORMAT=json
 USER effloc
 EXPOSE 8080 50051
-# Liveness only: readiness (/readyz) is for the load balancer, not for restarts.
-HEALTHCHECK --interval=10s --timeout=2s --start-period=30s CMD curl -fsS http://127.0.0.1:8080/livez || exit 1
+# Liveness only: readiness (/readyz) is for the load balancer, not for restarts. The
+# binary probes itself: the image carries no curl (nor any other HTTP client).
+HEALTHCHECK --interval=10s --timeout=2s --start-period=30s CMD ["effloc", "probe", "http://127.0.0.1:8080/livez"]
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["effloc"]
 CMD ["serve"]

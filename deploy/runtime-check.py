@@ -271,6 +271,10 @@ def serve_and_check(stage: Stage, rootfs: Path) -> dict:
             probe = subprocess.run(["chroot", f"--userspec={uid}:{gid}", str(rootfs), *check], capture_output=True)
             if probe.returncode != 0:
                 raise CheckFailed(f"HEALTHCHECK {check} failed: {probe.stderr.decode()[-300:]}")
+            result["healthcheck"] = stage.healthcheck
+        # HTTP clients in the image: whoever gets a shell in it finds none to use.
+        result["http_clients"] = sorted(tool for tool in ("curl", "wget", "nc", "python3")
+                                        if any((rootfs / d / tool).exists() for d in ("usr/bin", "bin", "usr/local/bin")))
         # The root as effloc sees it (mount point "/" in its own namespace) is read-only.
         mounts = [line.split() for line in Path(f"/proc/{process.pid}/mountinfo").read_text().splitlines()]
         root_options = [m[5].split(",") for m in mounts if m[4] == "/"][-1]

@@ -30,6 +30,8 @@ pub enum Command {
     Predict(PredictArgs),
     /// Print a model file's metadata and input/output signature.
     Inspect(InspectArgs),
+    /// GET a probe path (exit 0 on 200): the container image's health check, no curl.
+    Probe(ProbeArgs),
     /// Measure the in-process ceiling: decode/preprocess and inference CPU per image.
     Bench(BenchArgs),
     /// Scene maps for geometric refinement: build one from a recorded scene, or
@@ -518,6 +520,16 @@ pub struct PredictArgs {
     /// JPEG or PNG files.
     #[arg(required = true)]
     pub images: Vec<PathBuf>,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct ProbeArgs {
+    /// What to GET: http://host:port/path.
+    #[arg(default_value = "http://127.0.0.1:8080/livez")]
+    pub url: String,
+    /// Whole probe's deadline: connect, send, first line of the answer.
+    #[arg(long, default_value_t = 2000)]
+    pub timeout_ms: u64,
 }
 
 #[derive(Debug, Clone, Args)]

@@ -24,6 +24,7 @@ pub mod memory;
 pub mod metrics;
 pub mod onnx_metadata;
 pub mod pose;
+pub mod probe;
 pub mod refinement;
 pub mod scenes;
 pub mod server;

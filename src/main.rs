@@ -4,6 +4,7 @@ use std::sync::Arc;
 use anyhow::Context;
 use clap::Parser;
 use effloc::cli::{BenchArgs, Cli, Command, InspectArgs, LogFormat, MapCommand, PredictArgs};
+use effloc::probe::probe;
 use effloc::engine::model::{Engine, Threads};
 use effloc::engine::runtime::{self, SharedPool};
 use effloc::metrics::{Metrics, Protocol};
@@ -50,6 +51,9 @@ fn main() {
             tokio_runtime().and_then(|rt| rt.block_on(predict(args)))
         }
         Command::Inspect(args) => inspect(args),
+        Command::Probe(args) => {
+            probe(&args.url, std::time::Duration::from_millis(args.timeout_ms)).map_err(anyhow::Error::from)
+        }
         Command::Bench(args) => bench(args),
         Command::Map(MapCommand::Build(args)) => map_commands::build(args),
         Command::Map(MapCommand::Attach(args)) => map_commands::attach(args),

@@ -1,5 +1,7 @@
-# Who may reach an effloc pod: the ingress controller (HTTP and gRPC), Prometheus (the
-# admin port: /metrics), nothing else. The kubelet's probes come from the node itself,
+# Who may reach an effloc pod: the ingress controller's pods (HTTP and gRPC; not the
+# rest of its namespace: admission webhooks and whatever else runs there), Prometheus
+# (the admin port: /metrics), nothing else. Both selectors of a `from` entry must
+# match (namespace AND pod). The kubelet's probes come from the node itself,
 # which network plugins (Calico, Cilium, the cloud CNIs) admit whatever the policy;
 # where yours does not, add the nodes' CIDR as an ipBlock to the probes' port.
 # Adjust the namespace names to your cluster's (these are the charts' defaults).
@@ -17,6 +19,10 @@ spec:
     - from:
         - namespaceSelector:
             matchLabels: {kubernetes.io/metadata.name: ingress-nginx}
+          podSelector:
+            matchLabels:
+              app.kubernetes.io/name: ingress-nginx
+              app.kubernetes.io/component: controller
       ports:
         - {port: http, protocol: TCP}
         - {port: grpc, protocol: TCP}

@@ -13,4 +13,5 @@ scrape_configs:
   - job_name: effloc
     metrics_path: /metrics
     static_configs:
-      - targets: ["effloc:8080"]
+      # effloc's admin listener (EFFLOC_ADMIN_ADDR in docker-compose.yaml).
+      - targets: ["effloc:9091"]

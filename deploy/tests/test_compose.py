@@ -31,7 +31,13 @@ def test_compose_wires_effloc_prometheus_and_grafana():
             assert (ROOT / source).exists(), f"{name} mounts {source}, which does not exist"
     prometheus = load_yaml(DEPLOY / "prometheus/prometheus.yml")[0]
     targets = [t for job in prometheus["scrape_configs"] for c in job["static_configs"] for t in c["targets"]]
-    assert targets == ["effloc:8080"] and "8080:8080" in services["effloc"]["ports"]
+    # Prometheus scrapes the admin listener, which is not published; the API is.
+    admin_port = services["effloc"]["environment"]["EFFLOC_ADMIN_ADDR"].rsplit(":", 1)[1]
+    assert targets == [f"effloc:{admin_port}"] and "8080:8080" in services["effloc"]["ports"]
+    assert not any(admin_port in port for port in services["effloc"]["ports"])
     datasource = load_yaml(DEPLOY / "grafana/provisioning/datasources/prometheus.yaml")[0]["datasources"][0]
-    assert datasource["url"] == "http://prometheus:9090" and "9090:9090" in services["prometheus"]["ports"]
+    assert datasource["url"] == "http://prometheus:9090"
+    # Prometheus and Grafana (anonymous viewers) are published on loopback only.
+    for name in ("prometheus", "grafana"):
+        assert all(port.startswith("127.0.0.1:") for port in services[name]["ports"]), services[name]["ports"]
     assert services["effloc"]["build"]["dockerfile"] == "Dockerfile"

@@ -152,6 +152,9 @@ def test_the_deployment_is_locked_down_by_default(tmp_path):
     admitted = {p["port"] for rule in policy["ingress"] for p in rule["ports"]}
     assert admitted == {p["name"] for p in c["ports"]}
     assert all(rule.get("from") for rule in policy["ingress"]), "a rule without `from` admits everyone"
+    # Each source is pods of a namespace (both selectors in one entry), never a whole namespace.
+    assert all(peer.get("podSelector", {}).get("matchLabels") and peer.get("namespaceSelector")
+               for rule in policy["ingress"] for peer in rule["from"]), policy["ingress"]
     assert policy["egress"] == [] and set(policy["policyTypes"]) == {"Ingress", "Egress"}
     # The placeholder tokens stop start-up, with a line that says why.
     token = tmp_path / "api-token"
@@ -175,8 +178,10 @@ def test_the_ingress_keeps_each_scene_on_one_pod():
     env = {e["name"]: e.get("value") for e in m["Deployment"]["spec"]["template"]["spec"]["containers"][0]["env"]}
     assert env["EFFLOC_PRELOAD"] == "none"
     # The ingress controller is the one the NetworkPolicy admits.
-    policy = m["NetworkPolicy"]["spec"]["ingress"][0]["from"][0]["namespaceSelector"]["matchLabels"]
-    assert policy["kubernetes.io/metadata.name"] == "ingress-nginx" and ingress["spec"]["ingressClassName"] == "nginx"
+    peer = m["NetworkPolicy"]["spec"]["ingress"][0]["from"][0]
+    assert peer["namespaceSelector"]["matchLabels"]["kubernetes.io/metadata.name"] == "ingress-nginx"
+    assert peer["podSelector"]["matchLabels"]["app.kubernetes.io/component"] == "controller"
+    assert ingress["spec"]["ingressClassName"] == "nginx"
 
 
 def test_the_grpc_ingress_keeps_each_scene_on_one_pod_by_its_metadata():

@@ -22,6 +22,9 @@ def test_the_runtime_stage_serves_from_a_bare_debian_root():
     assert result["model"]["trained"] and result["model"]["scene"] == "synthetic-room"
     assert result["exit_code"] == 0 and "ro" in result["root_mount"].split(",")
     assert len(result["copied"]) == 3
+    # The health check is the binary's own probe; the image carries no HTTP client.
+    assert result["healthcheck"][:2] == ["effloc", "probe"], result["healthcheck"]
+    assert result["http_clients"] == [], result["http_clients"]
     print(f"runtime check: {time.monotonic() - started:.1f} s; {run.stderr.strip()}")
 
 
