@@ -119,16 +119,19 @@ pub(crate) fn decode_cost(bytes: &[u8]) -> Option<DecodeCost> {
             // From IHDR itself: reading the header through the decoder would inflate a
             // colour profile here, on the request's async task (png_chunks).
             let png_chunks::PngHeader { width, height, bit_depth, color_type } = png_chunks::header(bytes)?;
-            let channels = match color_type {
-                0 => 1, // grey
-                2 => 3, // RGB
-                3 => 4, // palette, expanded to RGB(A)
-                4 => 2, // grey + alpha
-                _ => 4, // RGBA
-            };
+            // A tRNS chunk makes grey and RGB decode with an alpha channel.
+            let alpha = usize::from(png_chunks::has_transparency(bytes) && matches!(color_type, 0 | 2));
+            let channels = alpha
+                + match color_type {
+                    0 => 1, // grey
+                    2 => 3, // RGB
+                    3 => 4, // palette, expanded to RGB(A)
+                    4 => 2, // grey + alpha
+                    _ => 4, // RGBA
+                };
             let native = channels * if bit_depth == 16 { 2 } else { 1 };
             // Then the RGB8 copy, unless the decoded image is RGB8 already.
-            let copy = if (color_type, bit_depth) == (2, 8) { 0 } else { 3 };
+            let copy = if (color_type, bit_depth, alpha) == (2, 8, 0) { 0 } else { 3 };
             // A file with a colour profile is copied without it before decoding.
             let (width, height) = (width as usize, height as usize);
             let profile_copy = if png_chunks::has_profile(bytes) {

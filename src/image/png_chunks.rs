@@ -53,6 +53,12 @@ pub(crate) fn has_profile(bytes: &[u8]) -> bool {
     leading_chunks(bytes).any(|(_, kind, _)| &kind == b"iCCP")
 }
 
+/// Whether the PNG has a transparency chunk (`tRNS`, before its pixel data): the
+/// decoder then adds an alpha channel to grey and RGB images.
+pub(crate) fn has_transparency(bytes: &[u8]) -> bool {
+    leading_chunks(bytes).any(|(_, kind, _)| &kind == b"tRNS")
+}
+
 /// The PNG without its `iCCP` chunks (borrowed as it is when it has none). Every other
 /// byte is kept, so the pixels decode the same.
 pub(crate) fn without_profile(bytes: &[u8]) -> Cow<'_, [u8]> {
@@ -116,6 +122,27 @@ pub(crate) mod tests {
         out.extend_from_slice(&chunk(b"iCCP", &data));
         out.extend_from_slice(&png[ihdr_end..]);
         out
+    }
+
+    /// `png` with a `tRNS` chunk after IHDR: for RGB8, the colour `[r, g, b]` is transparent.
+    pub(crate) fn with_transparency(png: &[u8], colour: [u16; 3]) -> Vec<u8> {
+        let ihdr_end = 8 + 25;
+        let data: Vec<u8> = colour.iter().flat_map(|c| c.to_be_bytes()).collect();
+        let mut out = png[..ihdr_end].to_vec();
+        out.extend_from_slice(&chunk(b"tRNS", &data));
+        out.extend_from_slice(&png[ihdr_end..]);
+        out
+    }
+
+    #[test]
+    fn an_rgb_png_with_a_transparent_colour_decodes_with_alpha_and_is_counted_so() {
+        let png = with_transparency(&small_png(), [0, 0, 100]);
+        assert!(has_transparency(&png) && !has_transparency(&small_png()));
+        let decoded = image::load_from_memory(&png).unwrap();
+        assert_eq!(decoded.color(), image::ColorType::Rgba8, "the decoder adds alpha");
+        // RGBA8 decoded, then the RGB8 copy: 7 bytes a pixel, where RGB8 alone is 4 (the floor).
+        assert_eq!(crate::image::decode::decode_cost(&png).unwrap().bytes_per_pixel, 4 + 3);
+        assert_eq!(crate::image::decode::decode_cost(&small_png()).unwrap().bytes_per_pixel, 4);
     }
 
     fn small_png() -> Vec<u8> {
