@@ -71,17 +71,20 @@ spec:
             - {name: admin, containerPort: 9090, protocol: TCP}
           # Start-up: model load + warm-up took 1.6-1.9 s to /readyz on 2 cores; allow
           # 30 s (slow volumes, busy nodes) before liveness takes over.
+          # The probes go to the admin listener: its connection places are its own, so
+          # clients that fill the public listener's (--max-connections) cannot fail a
+          # probe and make the kubelet restart or unlist a pod that serves.
           startupProbe:
-            httpGet: {path: /readyz, port: http}
+            httpGet: {path: /readyz, port: admin}
             periodSeconds: 1
             failureThreshold: 30
           livenessProbe:
-            httpGet: {path: /livez, port: http}
+            httpGet: {path: /livez, port: admin}
             periodSeconds: 10
             timeoutSeconds: 2
             failureThreshold: 3
           readinessProbe:
-            httpGet: {path: /readyz, port: http}
+            httpGet: {path: /readyz, port: admin}
             periodSeconds: 2
             timeoutSeconds: 2
             failureThreshold: 2

@@ -107,6 +107,8 @@ def test_the_deployment_matches_the_image_and_the_service(effloc):
     for probe in ("startupProbe", "livenessProbe", "readinessProbe"):
         path = c[probe]["httpGet"]["path"]
         assert get(f"{effloc}{path}")[0] == 200, path
+        # On the admin listener: public clients cannot take the probes' connection places.
+        assert c[probe]["httpGet"]["port"] == "admin", probe
     assert [e["path"] for e in m["ServiceMonitor"]["spec"]["endpoints"]] == ["/metrics"]
     # Shutdown: preStop, then every admitted request answered, within the grace period.
     grace = pod["terminationGracePeriodSeconds"]

@@ -124,6 +124,28 @@ async fn at_the_connection_cap_a_new_client_waits_for_a_place() {
     drop(holders);
 }
 
+/// The admin listener has connection places of its own: with the public listener's all
+/// held, the probes there (where deploy/kubernetes points the kubelet) answer at once.
+#[tokio::test(flavor = "multi_thread")]
+async fn probes_on_the_admin_listener_answer_while_the_public_one_is_full() {
+    let server =
+        Server::start(&["--max-connections", "2", "--header-timeout-ms", "5000", "--admin-addr", "127.0.0.1:0"]);
+    server.wait_ready().await;
+    let holders = [TcpStream::connect(server.http).await.unwrap(), TcpStream::connect(server.http).await.unwrap()];
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let client = Client::new();
+    let public = client.get(server.url("/livez")).timeout(Duration::from_millis(1000)).send().await;
+    assert!(public.is_err(), "the public listener had a place: {public:?}");
+    for path in ["/livez", "/readyz"] {
+        let started = Instant::now();
+        let r = client.get(server.admin_url(path)).timeout(Duration::from_millis(1000)).send().await.unwrap();
+        assert_eq!(r.status(), 200, "{path}");
+        println!("admin {path} answered in {:?} with the public listener full", started.elapsed());
+        assert!(started.elapsed() < Duration::from_millis(500), "{path}: {:?}", started.elapsed());
+    }
+    drop(holders);
+}
+
 // --- HTTP/2: h2c on the HTTP port, and the gRPC port -------------------------------
 
 const PREFACE: &[u8] = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n";
