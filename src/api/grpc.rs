@@ -18,8 +18,8 @@ use tonic::service::Routes;
 use tonic::{Code, Request, Response, Status, Streaming};
 
 use crate::api::connections::{self, ConnectionDraining, ConnectionLimits, Protocols};
-use crate::api::grpc_budget::{BudgetedMessages, Reservations};
-use crate::api::scene_header::{routed_scene, scene_header, SceneHeaderError};
+use crate::api::grpc_budget::{BudgetedMessages, QueueAhead, Reservations};
+use crate::api::scene_header::{routed_scene, scene_header, SceneHeaderError, SCENE_HEADER};
 use crate::api::state::{AppState, Readiness};
 use crate::confidence::Confidence;
 use crate::engine::model::ModelSpec;
@@ -481,6 +481,19 @@ pub async fn serve(
     Ok(())
 }
 
+/// The queue a unary call will be admitted to, when its headers say which before its
+/// message does: the `x-effloc-scene` metadata, or the only scene there is (a message
+/// naming another would be refused anyway). `None` otherwise (the message decides).
+fn queue_ahead(state: &AppState, headers: &http::HeaderMap) -> Option<QueueAhead> {
+    let repository = state.repository();
+    let scene = match headers.get(SCENE_HEADER) {
+        Some(value) => value.to_str().ok().filter(|s| !s.is_empty())?.to_string(),
+        None => repository.only_scene()?,
+    };
+    let (admission, capacity) = repository.queue_of(&scene)?;
+    Some(QueueAhead { scene, admission, capacity })
+}
+
 /// Every gRPC call, each bounded by a deadline from its start: a unary call whose
 /// message stalls half-sent is ended (DEADLINE_EXCEEDED) rather than held.
 #[derive(Clone)]
@@ -508,7 +521,9 @@ impl hyper::service::Service<http::Request<hyper::body::Incoming>> for Calls {
         let budget = state.running_service().budget().clone();
         let limit = state.max_body_bytes + MESSAGE_OVERHEAD;
         let counted_as = method.map(|m| (m, state.metrics.clone()));
-        let body = BudgetedMessages::new(body, budget, limit, reservations.clone(), state.upload_rate, counted_as);
+        let queue = if method == Some("Relocalize") { queue_ahead(&state, &parts.headers) } else { None };
+        let body = BudgetedMessages::new(body, budget, limit, reservations.clone(), state.upload_rate, counted_as)
+            .with_queue(queue);
         let mut request = http::Request::from_parts(parts, body);
         request.extensions_mut().insert(reservations);
         let call = tonic::codegen::Service::call(&mut self.routes.clone(), request);

@@ -6,8 +6,11 @@
 //! tonic sees the prefix: the frame's usual over-budget answer), hands the reservation
 //! to the handler ([`Reservations`], in the message's order) so the upload is counted
 //! once, and holds the message to the minimum upload rate HTTP bodies have
-//! (`body_too_slow`), so a trickling client cannot sit on what it reserved. Its
-//! refusals are counted in `effloc_requests_total` here: the handler never sees them.
+//! (`body_too_slow`), so a trickling client cannot sit on what it reserved. A unary
+//! call whose scene is known from its headers (`x-effloc-scene`, or the only scene
+//! there is) is refused at its prefix too when that scene's queue is full (the HTTP
+//! front end refuses such an upload from its headers). Its refusals are counted in
+//! `effloc_requests_total` here: the handler never sees them.
 
 use std::collections::VecDeque;
 use std::future::Future;
@@ -18,6 +21,7 @@ use std::time::Instant;
 
 use bytes::{Buf, Bytes};
 use http_body::{Body, Frame, SizeHint};
+use tokio::sync::Semaphore;
 use tokio::time::Sleep;
 use tonic::Status;
 
@@ -83,6 +87,13 @@ fn scan(mut position: Position, mut chunk: &[u8], now: Instant) -> (Position, Ve
     (position, declared)
 }
 
+/// The queue a unary call's message will be admitted to, known before it is read.
+pub(crate) struct QueueAhead {
+    pub scene: String,
+    pub admission: Arc<Semaphore>,
+    pub capacity: usize,
+}
+
 /// A gRPC request body, budgeted message by message (see the module's comment).
 pub(crate) struct BudgetedMessages<B> {
     body: B,
@@ -97,6 +108,8 @@ pub(crate) struct BudgetedMessages<B> {
     failed: bool,
     /// Where a refusal is counted: the call's method (ours only) and the metrics.
     counted_as: Option<(&'static str, Arc<Metrics>)>,
+    /// A unary call's queue: a message that would find it full is refused at its prefix.
+    queue: Option<QueueAhead>,
 }
 
 impl<B> BudgetedMessages<B> {
@@ -120,7 +133,14 @@ impl<B> BudgetedMessages<B> {
             timer: None,
             failed: false,
             counted_as,
+            queue: None,
         }
+    }
+
+    /// Refuses the message at its prefix while `queue` has no place.
+    pub(crate) fn with_queue(mut self, queue: Option<QueueAhead>) -> Self {
+        self.queue = queue;
+        self
     }
 
     /// Ends the body with `status`, counted as the call's answer.
@@ -157,6 +177,14 @@ where
                 let Some(data) = frame.data_ref() else { return Poll::Ready(Some(Ok(frame))) };
                 let (position, declared) = scan(this.position, data.chunk(), Instant::now());
                 for length in declared.into_iter().filter(|&l| l <= this.max_message) {
+                    if let Some(queue) = this.queue.as_ref().filter(|q| q.admission.available_permits() == 0) {
+                        let full = crate::service::ServiceError::Overloaded {
+                            scene: queue.scene.clone(),
+                            capacity: queue.capacity,
+                        };
+                        let status: Status = super::grpc::FrameFailure::from(full).into();
+                        return Poll::Ready(Some(Err(this.refuse(status))));
+                    }
                     match this.budget.try_reserve(usize::try_from(length).unwrap_or(usize::MAX)) {
                         Ok(reservation) => this.reservations.push(reservation),
                         Err(error) => return Poll::Ready(Some(Err(this.refuse(over_budget(error))))),

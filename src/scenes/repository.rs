@@ -519,8 +519,28 @@ impl Repository {
         self.current_default(&self.read())
     }
 
+    /// The scene, when there is exactly one.
+    pub(crate) fn only_scene(&self) -> Option<String> {
+        let inner = self.read();
+        match inner.scenes.len() {
+            1 => inner.scenes.keys().next().cloned(),
+            _ => None,
+        }
+    }
+
     pub fn scene_names(&self) -> Vec<String> {
         self.read().scenes.keys().cloned().collect()
+    }
+
+    /// The admission places of the version serving `scene` now, if it is resident and
+    /// warm (nothing is loaded, and the scene's recency is left as it was): what a
+    /// front end may look at before it reads a request, to refuse one that would find
+    /// the queue full. The places themselves are taken by `Relocalizer::admit`.
+    pub(crate) fn queue_of(&self, scene: &str) -> Option<(Arc<Semaphore>, usize)> {
+        let inner = self.read();
+        let slot = inner.scenes.get(scene)?;
+        let model = slot.serving.as_ref().filter(|_| slot.state() == SceneState::Ready)?;
+        Some((model.admission.clone(), model.queue_capacity))
     }
 
     /// The scene a request for `scene` (or the default scene) names, loaded or not.

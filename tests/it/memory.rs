@@ -487,3 +487,41 @@ async fn a_trickling_grpc_message_is_ended_at_the_minimum_upload_rate() {
     assert!(took >= Duration::from_millis(900) && took < Duration::from_secs(4), "{took:?}");
     assert_eq!(inflight_bytes(&client, &server).await, 0.0);
 }
+
+/// A unary gRPC call whose scene's queue is full is refused at its message's prefix
+/// (UNAVAILABLE `overloaded`), as HTTP refuses such an upload from its headers: with
+/// `--queue-capacity 2` held by two HTTP uploads, a call declaring 12 MiB that sends
+/// 100 bytes is answered at once and reserves nothing.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_grpc_call_to_a_full_queue_is_refused_at_its_prefix() {
+    use tokio::io::AsyncWriteExt;
+    let server = Server::start(&["--queue-capacity", "2", "--max-body-bytes", &(12 * MIB).to_string()]);
+    server.wait_ready().await;
+    let client = Client::new();
+    let head = "POST /v1/relocalize HTTP/1.1\r\nHost: x\r\nContent-Type: image/jpeg\r\nContent-Length: 1048576\r\n\r\n";
+    let mut uploading = Vec::new();
+    for _ in 0..2 {
+        let mut socket = TcpStream::connect(server.http).await.unwrap();
+        socket.write_all(head.as_bytes()).await.unwrap();
+        socket.write_all(&[0xFF, 0xD8]).await.unwrap();
+        uploading.push(socket);
+    }
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let text = client.get(server.url("/metrics")).send().await.unwrap().text().await.unwrap();
+        if metric(&text, r#"effloc_admitted_requests{scene="fixture"}"#) == Some(2.0) {
+            break;
+        }
+        assert!(Instant::now() < deadline, "the uploads were never admitted:\n{text}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let held = inflight_bytes(&client, &server).await;
+    let started = Instant::now();
+    let (status, at) = partial_grpc_call(&server, 12 * MIB, 100).await.await.unwrap().expect("answered");
+    let took = at - started;
+    println!("a gRPC call to a full queue: grpc-status {status} after {took:?}");
+    assert_eq!(status, "14", "UNAVAILABLE");
+    assert!(took < Duration::from_millis(500), "{took:?}: read before it was refused?");
+    assert_eq!(inflight_bytes(&client, &server).await, held, "the refused call reserved bytes");
+    drop(uploading);
+}
