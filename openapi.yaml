@@ -48,6 +48,7 @@ paths:
         "415": {$ref: "#/components/responses/UnsupportedMediaType"}
         "422": {$ref: "#/components/responses/ImageUnprocessable"}
         "500": {$ref: "#/components/responses/InferenceFailed"}
+        "429": {$ref: "#/components/responses/TooManyUploads"}
         "503": {$ref: "#/components/responses/Unavailable"}
   /v1/relocalize:
     post:
@@ -72,6 +73,7 @@ paths:
         "415": {$ref: "#/components/responses/UnsupportedMediaType"}
         "422": {$ref: "#/components/responses/ImageUnprocessable"}
         "500": {$ref: "#/components/responses/InferenceFailed"}
+        "429": {$ref: "#/components/responses/TooManyUploads"}
         "503": {$ref: "#/components/responses/Unavailable"}
   /relocalize:
     post:
@@ -92,6 +94,7 @@ paths:
         "415": {$ref: "#/components/responses/UnsupportedMediaType"}
         "422": {$ref: "#/components/responses/ImageUnprocessable"}
         "500": {$ref: "#/components/responses/InferenceFailed"}
+        "429": {$ref: "#/components/responses/TooManyUploads"}
         "503": {$ref: "#/components/responses/Unavailable"}
   /v1/models:
     get:
@@ -302,6 +305,14 @@ components:
           schema: {$ref: "#/components/schemas/Error"}
     InferenceFailed:
       description: Inference failed (inference_failed); the server keeps serving
+      content:
+        application/json:
+          schema: {$ref: "#/components/schemas/Error"}
+    TooManyUploads:
+      description: "This client address has --max-uploads-per-peer uploads arriving already (too_many_uploads); refused before the body is read; retry after Retry-After seconds, or send fewer at once"
+      headers:
+        Retry-After:
+          schema: {type: integer}
       content:
         application/json:
           schema: {$ref: "#/components/schemas/Error"}

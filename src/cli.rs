@@ -447,6 +447,14 @@ pub struct ServeArgs {
     /// ones wait in the kernel's backlog until one closes.
     #[arg(long, env = "EFFLOC_MAX_CONNECTIONS", default_value_t = 1024)]
     pub max_connections: usize,
+    /// Uploads (HTTP relocalizations, gRPC Relocalize calls and streams) one client
+    /// address may have arriving at once; more are refused 429 / RESOURCE_EXHAUSTED
+    /// `too_many_uploads` before they are admitted. The default, half of the default
+    /// --queue-capacity, keeps one slow client from holding a scene's whole queue; a
+    /// backend that sends more frames at once from one address needs more. 0:
+    /// unbounded (behind a balancer, whose address every upload has: bound them there).
+    #[arg(long, env = "EFFLOC_MAX_UPLOADS_PER_PEER", default_value_t = 32)]
+    pub max_uploads_per_peer: usize,
     /// Time a client may take to send a request's headers, counted from when its
     /// connection is ready for one: a slow (or trickling) client is disconnected after
     /// it, and so is an HTTP keep-alive connection (HTTP/1 or h2c) left idle that long.

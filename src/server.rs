@@ -155,7 +155,15 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let service = Arc::new(Relocalizer::start(repository.clone(), service_config(&args.engine), metrics.clone()));
     let timeout = Duration::from_millis(args.engine.request_timeout_ms);
     let upload_rate = UploadRate { min_bytes_per_sec: args.min_upload_rate, grace: UPLOAD_GRACE };
-    let state = Arc::new(AppState::new(service, metrics, args.max_body_bytes, timeout, upload_rate, tokens));
+    let state = Arc::new(AppState::new(
+        service,
+        metrics,
+        args.max_body_bytes,
+        timeout,
+        upload_rate,
+        args.max_uploads_per_peer,
+        tokens,
+    ));
 
     let http_listener =
         TcpListener::bind(args.addr).await.with_context(|| format!("cannot listen on {}", args.addr))?;

@@ -61,6 +61,9 @@ pub enum ServiceError {
     ShuttingDown,
     #[error("scene `{scene}`'s request queue is full ({capacity} requests); retry shortly")]
     Overloaded { scene: String, capacity: usize },
+    /// The client's address has `--max-uploads-per-peer` uploads arriving already.
+    #[error("this client address has {max} uploads arriving already (--max-uploads-per-peer); send fewer at once")]
+    TooManyUploads { max: usize },
     #[error(transparent)]
     Route(#[from] RouteError),
     #[error(transparent)]
@@ -96,6 +99,8 @@ pub enum ErrorKind {
     /// Retry shortly: warming up, shutting down, a queue or the byte budget full, the
     /// scene loading, failed or without room.
     Unavailable,
+    /// This client has too much under way: retry when some of it has finished.
+    TooManyRequests,
     /// The request did not finish within the request timeout.
     DeadlineExceeded,
     /// No such scene, or no default one.
@@ -125,6 +130,7 @@ impl ServiceError {
                 | RouteError::LoadsPaced { .. },
             ) => ErrorKind::Unavailable,
             ServiceError::DeadlineExceeded { .. } => ErrorKind::DeadlineExceeded,
+            ServiceError::TooManyUploads { .. } => ErrorKind::TooManyRequests,
             ServiceError::Route(RouteError::UnknownScene { .. } | RouteError::NoDefaultScene { .. }) => {
                 ErrorKind::NotFound
             }
@@ -158,6 +164,7 @@ impl ServiceError {
             ServiceError::NotReady | ServiceError::Route(RouteError::Loading { .. }) => "not_ready",
             ServiceError::ShuttingDown => "shutting_down",
             ServiceError::Overloaded { .. } | ServiceError::OverBudget(_) => "overloaded",
+            ServiceError::TooManyUploads { .. } => "too_many_uploads",
             ServiceError::DeadlineExceeded { .. } => "deadline_exceeded",
             ServiceError::Inference(_) => "inference_failed",
             ServiceError::OutOfScene { .. } => "out_of_scene",

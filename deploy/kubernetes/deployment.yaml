@@ -55,6 +55,10 @@ spec:
             # hold are bounded by EFFLOC_MAX_INFLIGHT_BYTES, by default a quarter of the
             # container's limit (256 MiB of 1 Gi): beyond it, 503 + Retry-After.
             - {name: EFFLOC_MAX_BODY_BYTES, value: "4194304"}
+            # Every upload comes from the ingress controller's address: the per-client
+            # bound belongs there (ingress-nginx buffers request bodies, so slow uploads
+            # never reach the pod; limit-connections bounds each client), not here.
+            - {name: EFFLOC_MAX_UPLOADS_PER_PEER, value: "0"}
             - {name: EFFLOC_QUEUE_CAPACITY, value: "64"}
             # Scenes load on their first request (the ingress hashes each scene to one
             # pod: ingress.yaml) and the least recently used go when the resident cap,

@@ -150,7 +150,7 @@ pub async fn serve<S: ListenerService>(
         let (builder, service, stop, closed) = (builder.clone(), service.clone(), stop.clone(), closed.clone());
         tokio::spawn(async move {
             let (socket, returned) = ReturnedSocket::new(stream);
-            let (spoke, why) = serve_connection(&builder, TokioIo::new(socket), service, limits, stop).await;
+            let (spoke, why) = serve_connection(&builder, TokioIo::new(socket), service, peer.ip(), limits, stop).await;
             closed(why);
             // HTTP/2 ends with GOAWAY, which tells the client what was not read; only an
             // HTTP/1 close needs the linger.
@@ -277,6 +277,7 @@ async fn serve_connection<S: ListenerService>(
     builder: &auto::Builder<TokioExecutor>,
     io: TokioIo<ReturnedSocket>,
     service: S,
+    peer: std::net::IpAddr,
     limits: ConnectionLimits,
     stop: CancellationToken,
 ) -> (Activity, Closed) {
@@ -285,7 +286,7 @@ async fn serve_connection<S: ListenerService>(
     let activity = Arc::new(activity);
     let draining = CancellationToken::new();
     let sends = Arc::new(Sends { activity: activity.clone(), next: AtomicU64::new(0), waiting: Mutex::default() });
-    let tracked = Tracked { inner: service, activity, sends, draining: draining.clone() };
+    let tracked = Tracked { inner: service, activity, sends, draining: draining.clone(), peer };
     let connection = builder.serve_connection(io, tracked);
     tokio::pin!(connection);
     let mut closing: Option<Closing> = None;
@@ -482,6 +483,8 @@ struct Tracked<S> {
     activity: Arc<watch::Sender<Activity>>,
     sends: Arc<Sends>,
     draining: CancellationToken,
+    /// The connection's peer, handed to each request (`PeerAddr`).
+    peer: std::net::IpAddr,
 }
 
 /// The answers of one connection that handed hyper bytes it has not yet sent (hyper
@@ -543,6 +546,7 @@ where
 
     fn call(&self, mut request: Request<Incoming>) -> Self::Future {
         request.extensions_mut().insert(ConnectionDraining(self.draining.clone()));
+        request.extensions_mut().insert(crate::api::peer_uploads::PeerAddr(self.peer));
         let http1 = request.version() < hyper::Version::HTTP_2;
         let in_progress = InProgress::begin(&self.activity, http1);
         let response = self.inner.call(request);

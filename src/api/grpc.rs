@@ -19,6 +19,7 @@ use tonic::{Code, Request, Response, Status, Streaming};
 
 use crate::api::connections::{self, ConnectionDraining, ConnectionLimits, Protocols};
 use crate::api::grpc_budget::{BudgetedMessages, QueueAhead, Reservations};
+use crate::api::peer_uploads::PeerAddr;
 use crate::api::scene_header::{routed_scene, scene_header, SceneHeaderError, SCENE_HEADER};
 use crate::api::state::{AppState, Readiness};
 use crate::confidence::Confidence;
@@ -48,6 +49,7 @@ impl From<ErrorKind> for Code {
     fn from(kind: ErrorKind) -> Code {
         match kind {
             ErrorKind::Unavailable => Code::Unavailable,
+            ErrorKind::TooManyRequests => Code::ResourceExhausted,
             ErrorKind::DeadlineExceeded => Code::DeadlineExceeded,
             ErrorKind::NotFound => Code::NotFound,
             ErrorKind::BadImage | ErrorKind::Unprocessable | ErrorKind::BadRequest => Code::InvalidArgument,
@@ -515,6 +517,22 @@ impl hyper::service::Service<http::Request<hyper::body::Incoming>> for Calls {
             ["Relocalize", "RelocalizeStream", "GetModel", "ListModels"].into_iter().find(|known| *known == m)
         });
         let (deadline, state) = (self.deadline, self.state.clone());
+        // A relocalization is an upload: one of its peer's places, or refused unread.
+        let place = match method {
+            Some("Relocalize" | "RelocalizeStream") => {
+                match state.start_upload(request.extensions().get::<PeerAddr>().copied()) {
+                    Ok(place) => place,
+                    Err(error) => {
+                        let failure = FrameFailure::from(error);
+                        let code = code_label(failure.code);
+                        state.metrics.observe_request(Protocol::Grpc, method.unwrap_or_default(), code, NO_SCENE, None);
+                        let response = Status::from(failure).into_http();
+                        return Box::pin(async move { Ok(response) });
+                    }
+                }
+            }
+            _ => None,
+        };
         // Every message paid for at its prefix, before tonic buffers it.
         let (parts, body) = request.into_parts();
         let reservations = Reservations::default();
@@ -523,7 +541,8 @@ impl hyper::service::Service<http::Request<hyper::body::Incoming>> for Calls {
         let counted_as = method.map(|m| (m, state.metrics.clone()));
         let queue = if method == Some("Relocalize") { queue_ahead(&state, &parts.headers) } else { None };
         let body = BudgetedMessages::new(body, budget, limit, reservations.clone(), state.upload_rate, counted_as)
-            .with_queue(queue);
+            .with_queue(queue)
+            .holding(place);
         let mut request = http::Request::from_parts(parts, body);
         request.extensions_mut().insert(reservations);
         let call = tonic::codegen::Service::call(&mut self.routes.clone(), request);

@@ -25,6 +25,7 @@ use tokio::sync::Semaphore;
 use tokio::time::Sleep;
 use tonic::Status;
 
+use crate::api::peer_uploads::UploadPlace;
 use crate::api::upload_rate::{due, UploadRate};
 use crate::memory::{ByteBudget, Reservation};
 use crate::metrics::{Metrics, Protocol, NO_SCENE};
@@ -110,6 +111,8 @@ pub(crate) struct BudgetedMessages<B> {
     counted_as: Option<(&'static str, Arc<Metrics>)>,
     /// A unary call's queue: a message that would find it full is refused at its prefix.
     queue: Option<QueueAhead>,
+    /// The peer's place for an upload arriving, held until the body ends.
+    place: Option<UploadPlace>,
 }
 
 impl<B> BudgetedMessages<B> {
@@ -134,7 +137,14 @@ impl<B> BudgetedMessages<B> {
             failed: false,
             counted_as,
             queue: None,
+            place: None,
         }
+    }
+
+    /// Holds `place` (one of the peer's uploads arriving) until the body ends.
+    pub(crate) fn holding(mut self, place: Option<UploadPlace>) -> Self {
+        self.place = place;
+        self
     }
 
     /// Refuses the message at its prefix while `queue` has no place.
@@ -146,6 +156,7 @@ impl<B> BudgetedMessages<B> {
     /// Ends the body with `status`, counted as the call's answer.
     fn refuse(&mut self, status: Status) -> Box<dyn std::error::Error + Send + Sync> {
         self.failed = true;
+        self.place = None;
         if let Some((method, metrics)) = &self.counted_as {
             metrics.observe_request(Protocol::Grpc, method, super::grpc::code_label(status.code()), NO_SCENE, None);
         }
@@ -199,8 +210,15 @@ where
                 };
                 Poll::Ready(Some(Ok(frame)))
             }
-            Poll::Ready(Some(Err(error))) => Poll::Ready(Some(Err(error.into()))),
-            Poll::Ready(None) => Poll::Ready(None),
+            Poll::Ready(Some(Err(error))) => {
+                this.place = None;
+                Poll::Ready(Some(Err(error.into())))
+            }
+            Poll::Ready(None) => {
+                // Every message has arrived: the place goes to the peer's next upload.
+                this.place = None;
+                Poll::Ready(None)
+            }
             Poll::Pending => {
                 let Some(timer) = this.timer.as_mut() else { return Poll::Pending };
                 if timer.as_mut().poll(cx).is_pending() {

@@ -15,6 +15,7 @@ use serde::Serialize;
 use serde_json::json;
 
 use crate::api::auth::AuthError;
+use crate::api::peer_uploads::{PeerAddr, UploadPlace};
 use crate::api::state::{AppState, Readiness};
 use crate::api::upload_rate;
 use crate::confidence::Confidence;
@@ -63,6 +64,7 @@ impl From<ErrorKind> for StatusCode {
         match kind {
             // A request that ran out of time may succeed on a retry: 503 with Retry-After.
             ErrorKind::Unavailable | ErrorKind::DeadlineExceeded => StatusCode::SERVICE_UNAVAILABLE,
+            ErrorKind::TooManyRequests => StatusCode::TOO_MANY_REQUESTS,
             ErrorKind::NotFound => StatusCode::NOT_FOUND,
             ErrorKind::BadImage | ErrorKind::BadRequest => StatusCode::BAD_REQUEST,
             ErrorKind::Unprocessable => StatusCode::UNPROCESSABLE_ENTITY,
@@ -108,7 +110,7 @@ impl IntoResponse for ApiError {
         }
         let body = Json(json!({ "error": error }));
         let mut response = (self.status, body).into_response();
-        if self.status == StatusCode::SERVICE_UNAVAILABLE {
+        if self.status == StatusCode::SERVICE_UNAVAILABLE || self.status == StatusCode::TOO_MANY_REQUESTS {
             let retry_after = match self.retry_after {
                 // Whole seconds, rounded up: a client retrying earlier is refused again.
                 Some(after) => HeaderValue::from(after.as_secs_f64().ceil().max(1.0) as u64),
@@ -396,6 +398,11 @@ async fn relocalize(state: Arc<AppState>, scene: Option<String>, request: Reques
         Ok(refine) => refine,
         Err(error) => return Ok(closing_connection(error.into_response())),
     };
+    // One of the peer's places for uploads arriving, until its image has arrived.
+    let place = match state.start_upload(request.extensions().get::<PeerAddr>().copied()) {
+        Ok(place) => place,
+        Err(error) => return Ok(closing_connection(ApiError::from(error).into_response())),
+    };
     // Admitted before the upload is read: an unknown, loading or full scene refuses it unread.
     let admission = match service.admit(Protocol::Http, scene.as_deref()).await {
         Ok(admission) => admission,
@@ -408,7 +415,7 @@ async fn relocalize(state: Arc<AppState>, scene: Option<String>, request: Reques
         }
     };
     let served = ServedScene(admission.scene().to_string());
-    let mut response = match relocalize_upload(&state, &service, admission, request, refine).await {
+    let mut response = match relocalize_upload(&state, &service, admission, place, request, refine).await {
         Ok(response) => response,
         Err(error) => error.into_response(),
     };
@@ -420,6 +427,7 @@ async fn relocalize_upload(
     state: &Arc<AppState>,
     service: &Relocalizer,
     admission: Admission,
+    place: Option<UploadPlace>,
     request: Request,
     refine: RefineRequest,
 ) -> Result<Response, ApiError> {
@@ -463,6 +471,8 @@ async fn relocalize_upload(
             return Ok(closing_connection(error.into_response()));
         }
     };
+    // The image is here: the peer's place goes to its next upload.
+    drop(place);
     let result = service.relocalize_admitted(admission, Upload::new(image, body), refine).await?;
     Ok(Json(to_response(&result)).into_response())
 }

@@ -9,6 +9,7 @@ use serde::Serialize;
 use tokio::sync::watch;
 
 use crate::api::auth::BearerToken;
+use crate::api::peer_uploads::{PeerAddr, PeerUploads, UploadPlace};
 use crate::api::upload_rate::UploadRate;
 use crate::metrics::Metrics;
 use crate::scenes::repository::Repository;
@@ -31,6 +32,8 @@ pub struct AppState {
     pub request_timeout: Duration,
     /// The rate an HTTP body must keep up with once its bytes are reserved.
     pub upload_rate: UploadRate,
+    /// Uploads each peer address may have arriving at once (both protocols).
+    pub(crate) peer_uploads: Arc<PeerUploads>,
     /// Bearer token of the admin routes; `None`: they are disabled.
     pub admin_token: Option<BearerToken>,
     /// Bearer token of the relocalization API; `None`: open.
@@ -54,12 +57,34 @@ impl AppState {
         max_body_bytes: usize,
         request_timeout: Duration,
         upload_rate: UploadRate,
+        max_uploads_per_peer: usize,
         tokens: AccessTokens,
     ) -> AppState {
         metrics.set_ready(false);
         let (readiness, _) = watch::channel(Readiness::WarmingUp);
         let AccessTokens { admin: admin_token, api: api_token } = tokens;
-        AppState { metrics, max_body_bytes, request_timeout, upload_rate, admin_token, api_token, service, readiness }
+        let peer_uploads = PeerUploads::new(max_uploads_per_peer);
+        AppState {
+            metrics,
+            max_body_bytes,
+            request_timeout,
+            upload_rate,
+            peer_uploads,
+            admin_token,
+            api_token,
+            service,
+            readiness,
+        }
+    }
+
+    /// A place for one more upload from `peer` (a request's `PeerAddr`; a request
+    /// without one, from a test harness, is not bounded), or the refusal.
+    pub(crate) fn start_upload(&self, peer: Option<PeerAddr>) -> Result<Option<UploadPlace>, ServiceError> {
+        let Some(PeerAddr(peer)) = peer else { return Ok(None) };
+        match self.peer_uploads.try_start(peer) {
+            Some(place) => Ok(Some(place)),
+            None => Err(ServiceError::TooManyUploads { max: self.peer_uploads.max() }),
+        }
     }
 
     /// Re-reads the repository's readiness (after warm-up, and after every reload).

@@ -525,3 +525,96 @@ async fn a_grpc_call_to_a_full_queue_is_refused_at_its_prefix() {
     assert_eq!(inflight_bytes(&client, &server).await, held, "the refused call reserved bytes");
     drop(uploading);
 }
+
+/// Opens an HTTP upload from `source` (a loopback address of its own) that declares
+/// 1 MiB and sends two bytes: it holds a queue place and its reservation until the
+/// minimum upload rate ends it.
+async fn slow_upload_from(server: &Server, source: &str) -> TcpStream {
+    use tokio::io::AsyncWriteExt;
+    let socket = tokio::net::TcpSocket::new_v4().unwrap();
+    socket.bind(format!("{source}:0").parse().unwrap()).unwrap();
+    let mut stream = socket.connect(server.http).await.unwrap();
+    let head = "POST /v1/relocalize HTTP/1.1\r\nHost: x\r\nContent-Type: image/jpeg\r\nContent-Length: 1048576\r\n\r\n";
+    stream.write_all(head.as_bytes()).await.unwrap();
+    stream.write_all(&[0xFF, 0xD8]).await.unwrap();
+    stream
+}
+
+/// The status line of whatever the server answered on `stream` within `limit`.
+async fn status_of(stream: &mut TcpStream, limit: Duration) -> Option<u16> {
+    use tokio::io::AsyncReadExt;
+    let mut answer = vec![0u8; 2048];
+    let n = tokio::time::timeout(limit, stream.read(&mut answer)).await.ok()?.ok()?;
+    std::str::from_utf8(&answer[..n]).ok()?.split_whitespace().nth(1)?.parse().ok()
+}
+
+/// One peer opening 16 slow uploads against a queue of 16: at `--max-uploads-per-peer
+/// 4`, 12 are refused 429 at once and a client at another address is answered 200;
+/// unbounded (0), the slow peer holds the whole queue and that client gets 503.
+#[tokio::test(flavor = "multi_thread")]
+async fn one_peer_cannot_hold_every_upload_place() {
+    let client_from = |source: &str| Client::builder().local_address(Some(source.parse().unwrap())).build().unwrap();
+    let mut outcomes = Vec::new();
+    for per_peer in ["4", "0"] {
+        let server = Server::start(&["--queue-capacity", "16", "--max-uploads-per-peer", per_peer]);
+        server.wait_ready().await;
+        let mut slow = Vec::new();
+        for _ in 0..16 {
+            slow.push(slow_upload_from(&server, "127.0.0.1").await);
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        // Within the 1 s the minimum upload rate gives a body before it ends it.
+        let started = Instant::now();
+        let other = client_from("127.0.0.2")
+            .post(server.url("/v1/relocalize"))
+            .header("content-type", "image/jpeg")
+            .body(fixture("street_640x480_q75.jpg"))
+            .send()
+            .await
+            .unwrap();
+        let (status, took) = (other.status().as_u16(), started.elapsed());
+        let mut refused = 0;
+        for stream in &mut slow {
+            // A refusal was answered at once; the others are answered 408 at the rate's cut.
+            if status_of(stream, Duration::from_millis(20)).await == Some(429) {
+                refused += 1;
+            }
+        }
+        println!(
+            "--max-uploads-per-peer {per_peer}: 16 slow uploads from one address, {refused} refused 429; \
+             a client at another address: {status} in {took:?}"
+        );
+        outcomes.push((refused, status));
+        drop(slow);
+    }
+    assert_eq!(outcomes[0], (12, 200), "bounded: 4 places for the slow peer, the other client served");
+    assert_eq!(outcomes[1], (0, 503), "unbounded: the slow peer held the queue");
+}
+
+/// gRPC relocalizations count against the same per-peer places: with 4, a fifth
+/// half-sent call from the address is refused RESOURCE_EXHAUSTED at once.
+#[tokio::test(flavor = "multi_thread")]
+async fn grpc_uploads_share_the_peer_s_places() {
+    let server = Server::start(&["--max-uploads-per-peer", "4", "--request-timeout-ms", "3000"]);
+    server.wait_ready().await;
+    let started = Instant::now();
+    let mut calls = Vec::new();
+    for _ in 0..5 {
+        calls.push(partial_grpc_call(&server, MIB, 100).await);
+        tokio::time::sleep(Duration::from_millis(30)).await;
+    }
+    let mut statuses = Vec::new();
+    for call in calls {
+        statuses.push(call.await.unwrap().map(|(status, at)| (status, at - started)));
+    }
+    println!("5 half-sent gRPC calls at 4 places a peer: {statuses:?}");
+    let exhausted: Vec<_> = statuses.iter().flatten().filter(|(s, _)| s == "8").collect();
+    assert_eq!(exhausted.len(), 1, "{statuses:?}");
+    assert!(exhausted[0].1 < Duration::from_millis(500), "{statuses:?}");
+    let text = Client::new().get(server.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    let counted = metric(
+        &text,
+        r#"effloc_requests_total{endpoint="Relocalize",protocol="grpc",scene="",status="RESOURCE_EXHAUSTED"}"#,
+    );
+    assert_eq!(counted, Some(1.0), "{text}");
+}
