@@ -133,8 +133,11 @@ def build_index(model_path: str | Path, fmt: str, data: str | Path, *, out: str 
     pred_pos, pred_q = poses_from_output(torch.from_numpy(raw), base.stats)
     err_m, err_deg = pose_errors(pred_pos, pred_q, held_out)
     sequences = ", ".join(dict.fromkeys(f.sequence for f in held_out))
-    index.calibration = calibrate(gather(index, held_desc, pred_pos, pred_q), err_m, err_deg,
-                                  source=f"{calibrate_on} split ({sequences}), {len(held_out)} frames")
+    optimistic = calibration_is_optimistic(scene.train, held_out)
+    source = f"{calibrate_on} split ({sequences}), {len(held_out)} frames"
+    if optimistic:
+        source += " (optimistic: from walks the network trained on)"
+    index.calibration = calibrate(gather(index, held_desc, pred_pos, pred_q), err_m, err_deg, source=source)
     check = assess(index, held_desc, pred_pos, pred_q)
 
     del model.metadata_props[:]
@@ -149,7 +152,14 @@ def build_index(model_path: str | Path, fmt: str, data: str | Path, *, out: str 
     return {"out": str(out), "frames": len(index), "dim": width, "index_bytes": int(index.codes.nbytes + 28 * len(index)),
             "seconds": round(time.perf_counter() - started, 2), "calibration": c.source,
             "threshold": c.threshold, "in_scene_kept": float(check.in_scene.mean()),
-            "typical_error": (c.typical_error_m, c.typical_error_deg)}
+            "typical_error": (c.typical_error_m, c.typical_error_deg), "optimistic": optimistic}
+
+
+def calibration_is_optimistic(train: list, held_out: list) -> bool:
+    """Whether the calibration frames come from walks the network trained on (tails of
+    training walks): their errors are smaller than a new walk's, so the confidence's
+    typical error and in-scene threshold come out optimistic."""
+    return bool({f.sequence for f in train} & {f.sequence for f in held_out})
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -181,6 +191,10 @@ def print_report(report: dict) -> None:
           f"{report['index_bytes'] / 1024:.0f} KiB with poses) in {report['seconds']} s; calibrated on the "
           f"{report['calibration']}: in_scene threshold {report['threshold']:.4f} keeps "
           f"{100 * report['in_scene_kept']:.0f} %, typical error {m:.2f} m / {deg:.1f} deg", file=sys.stderr)
+    if report.get("optimistic"):
+        print("warning: the calibration frames are tails of walks the network trained on: on a new walk expect "
+              "larger errors than the typical error above and fewer frames in scene than the threshold keeps; "
+              "hold out a whole walk (--val-sequences) to calibrate on frames like the service's", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -72,6 +72,26 @@ def test_a_scene_without_a_validation_split_holds_out_the_tail_of_every_training
         read_dataset("7scenes", tmp_path / "plain", val_fraction=1.5)
 
 
+def test_with_three_training_walks_and_no_validation_split_the_last_walk_is_held_out_whole(tmp_path):
+    from effloc.index import calibration_is_optimistic
+
+    render_dataset(tmp_path / "three", "7scenes", seed=6, **{**SMALL, "train_frames": 9, "train_walks": 3})
+    whole = read_dataset("7scenes", tmp_path / "three")
+    walks = whole.sequences("train")
+    assert len(walks) == 3
+    held = read_dataset("7scenes", tmp_path / "three", val_fraction=0.1)
+    assert held.sequences("val") == [walks[-1]] and held.sequences("train") == walks[:-1]
+    assert [f.name for f in held.val] == [f.name for f in whole.train if f.sequence == walks[-1]]
+    assert any(f"walk {walks[-1]} held out whole" in note for note in held.notes)
+    # A whole walk calibrates as the service is used; tails of training walks do not.
+    assert not calibration_is_optimistic(held.train, held.val)
+    # With two walks, the tails of both: flagged as optimistic.
+    render_dataset(tmp_path / "two", "7scenes", seed=6, **SMALL)
+    tailed = read_dataset("7scenes", tmp_path / "two", val_fraction=0.25)
+    assert tailed.sequences("val") == tailed.sequences("train")
+    assert calibration_is_optimistic(tailed.train, tailed.val)
+
+
 def test_every_view_is_textured_and_different_poses_look_different():
     room = Room(0)
     camera = Camera(160, 120, 131.25, 131.25)

@@ -80,6 +80,18 @@ class Scene:
         self.train = [f for f in self.train if f.sequence not in chosen]
         return self
 
+    def hold_out_last_walk(self) -> "Scene":
+        """The last training sequence becomes the validation split, whole: frames of a
+        walk the network never saw, as the service will see them (a tail of a training
+        walk is next to frames it trained on, and calibrates an optimistic confidence)."""
+        walks = self.sequences("train")
+        if len(walks) < 2:
+            raise DatasetError("one training walk: no whole walk can be held out")
+        self.hold_out([walks[-1]])
+        self.notes.append(f"validation: training walk {walks[-1]} held out whole ({len(self.val)} frames; "
+                          f"no validation split in the layout; --val-sequences picks another)")
+        return self
+
     def hold_out_tails(self, fraction: float) -> "Scene":
         """The last `fraction` of every training sequence becomes the validation split:
         contiguous tails, so held-out frames are not the neighbours of training frames

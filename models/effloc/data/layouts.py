@@ -24,10 +24,16 @@ def layout(fmt: str):
     return FORMATS[fmt]
 
 
+# Training walks from which one is held out whole for validation, where the layout has
+# no validation split: with fewer, holding one out would take too much of the training.
+MIN_WALKS_TO_HOLD_ONE_OUT = 3
+
+
 def read_dataset(fmt: str, root: str | Path, **options) -> Scene:
     """The scene in `root`; `val_sequences` (any layout) moves those training sequences
-    to the validation split; where there is still none, `val_fraction` holds out the
-    tail of every training sequence."""
+    to the validation split; where there is still none and `val_fraction` is set, the
+    last training walk is held out whole when there are MIN_WALKS_TO_HOLD_ONE_OUT or
+    more, else the last `val_fraction` of every training walk."""
     root = Path(root)
     if not root.is_dir():
         raise DatasetError(f"{root}: dataset folder does not exist")
@@ -40,7 +46,10 @@ def read_dataset(fmt: str, root: str | Path, **options) -> Scene:
     if val_sequences:
         scene.hold_out(val_sequences)
     if val_fraction and not scene.val:
-        scene.hold_out_tails(val_fraction)
+        if len(scene.sequences("train")) >= MIN_WALKS_TO_HOLD_ONE_OUT:
+            scene.hold_out_last_walk()
+        else:
+            scene.hold_out_tails(val_fraction)
     return scene
 
 
@@ -69,8 +78,10 @@ def add_dataset_options(parser: argparse.ArgumentParser, val_fraction: float | N
                         help="hold these training sequences out as the validation split (default: the "
                              "layout's own, e.g. 7-Scenes' ValSplit.txt, which the synthetic room writes)")
     parser.add_argument("--val-fraction", type=float, default=val_fraction, metavar="F",
-                        help="where the scene has no validation split (and no --val-sequences), hold out the last "
-                             f"F of every training sequence for it (default: {val_fraction or 'none'}; 0: none)")
+                        help="where the scene has no validation split (and no --val-sequences): with "
+                             f"{MIN_WALKS_TO_HOLD_ONE_OUT} or more training walks the last is held out whole, "
+                             "with fewer the last F of every training walk (default: "
+                             f"{val_fraction or 'none'}; 0: none)")
     group = parser.add_argument_group("RobotCar (--format robotcar)")
     group.add_argument("--robotcar-split", choices=sorted(robotcar.SPLITS),
                        help="a named split: loop, full (the paper's Table II), mapnet-loop, mapnet-full "
