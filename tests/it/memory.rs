@@ -190,8 +190,16 @@ async fn abandoned_decodes_keep_their_place_and_bytes_until_they_end() {
 /// 10 s request timeout.
 #[tokio::test(flavor = "multi_thread")]
 async fn trickled_uploads_give_their_bytes_back_and_others_are_answered() {
-    let server =
-        Server::start(&["--max-body-bytes", &(4 * MIB).to_string(), "--max-inflight-bytes", &(256 * MIB).to_string()]);
+    // 64 tricklers from this one address: the budget is what this measures, not the
+    // per-address bound (which would refuse 32 of them at once).
+    let server = Server::start(&[
+        "--max-body-bytes",
+        &(4 * MIB).to_string(),
+        "--max-inflight-bytes",
+        &(256 * MIB).to_string(),
+        "--max-uploads-per-peer",
+        "0",
+    ]);
     server.wait_ready().await;
     let client = Client::new();
     let started = Instant::now();

@@ -770,6 +770,10 @@ async fn a_busy_scene_cannot_starve_a_quiet_one() {
         "0",
         "--max-batch",
         "2",
+        // 40 uploads at once from this one address: the per-address bound is not what
+        // this measures.
+        "--max-uploads-per-peer",
+        "0",
     ]);
     server.wait_ready().await;
     let client = Client::new();
