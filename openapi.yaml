@@ -309,7 +309,7 @@ components:
         application/json:
           schema: {$ref: "#/components/schemas/Error"}
     TooManyUploads:
-      description: "This client address has --max-uploads-per-peer uploads arriving already (too_many_uploads); refused before the body is read; retry after Retry-After seconds, or send fewer at once"
+      description: "This client address has --max-uploads-per-peer uploads, or --max-upload-bytes-per-peer bytes, arriving already (too_many_uploads); refused before the body is read; retry after Retry-After seconds, or send fewer at once"
       headers:
         Retry-After:
           schema: {type: integer}

@@ -455,6 +455,12 @@ pub struct ServeArgs {
     /// unbounded (behind a balancer, whose address every upload has: bound them there).
     #[arg(long, env = "EFFLOC_MAX_UPLOADS_PER_PEER", default_value_t = 32)]
     pub max_uploads_per_peer: usize,
+    /// Bytes one client address's uploads may have reserved while they arrive (HTTP
+    /// bodies' declared sizes, gRPC messages' while they arrive); beyond, 429 /
+    /// RESOURCE_EXHAUSTED `too_many_uploads`. Default: a quarter of --max-inflight-bytes,
+    /// so a few slow clients cannot hold the whole budget. 0: unbounded.
+    #[arg(long, env = "EFFLOC_MAX_UPLOAD_BYTES_PER_PEER")]
+    pub max_upload_bytes_per_peer: Option<u64>,
     /// Time a client may take to send a request's headers, counted from when its
     /// connection is ready for one: a slow (or trickling) client is disconnected after
     /// it, and so is an HTTP keep-alive connection (HTTP/1 or h2c) left idle that long.

@@ -13,6 +13,7 @@ use tokio_util::sync::CancellationToken;
 
 use crate::api::auth::BearerToken;
 use crate::api::connections::{self, ConnectionLimits, Http2Limits, Protocols};
+use crate::api::peer_uploads::PeerLimits;
 use crate::api::state::{AccessTokens, AppState};
 use crate::api::upload_rate::UploadRate;
 use crate::api::{grpc, http};
@@ -155,15 +156,12 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let service = Arc::new(Relocalizer::start(repository.clone(), service_config(&args.engine), metrics.clone()));
     let timeout = Duration::from_millis(args.engine.request_timeout_ms);
     let upload_rate = UploadRate { min_bytes_per_sec: args.min_upload_rate, grace: UPLOAD_GRACE };
-    let state = Arc::new(AppState::new(
-        service,
-        metrics,
-        args.max_body_bytes,
-        timeout,
-        upload_rate,
-        args.max_uploads_per_peer,
-        tokens,
-    ));
+    // By default a client address may have a quarter of the byte budget arriving: a
+    // few slow clients cannot hold all of it.
+    let peer_bytes = args.max_upload_bytes_per_peer.unwrap_or(service.budget().total() as u64 / 4);
+    let peer_limits = PeerLimits { uploads: args.max_uploads_per_peer, bytes: peer_bytes };
+    let state =
+        Arc::new(AppState::new(service, metrics, args.max_body_bytes, timeout, upload_rate, peer_limits, tokens));
 
     let http_listener =
         TcpListener::bind(args.addr).await.with_context(|| format!("cannot listen on {}", args.addr))?;

@@ -61,9 +61,10 @@ pub enum ServiceError {
     ShuttingDown,
     #[error("scene `{scene}`'s request queue is full ({capacity} requests); retry shortly")]
     Overloaded { scene: String, capacity: usize },
-    /// The client's address has `--max-uploads-per-peer` uploads arriving already.
-    #[error("this client address has {max} uploads arriving already (--max-uploads-per-peer); send fewer at once")]
-    TooManyUploads { max: usize },
+    /// The client's address has `--max-uploads-per-peer` uploads, or
+    /// `--max-upload-bytes-per-peer` bytes, arriving already.
+    #[error("this client address has {0} arriving already; send fewer at once")]
+    TooManyUploads(PeerShare),
     #[error(transparent)]
     Route(#[from] RouteError),
     #[error(transparent)]
@@ -130,7 +131,7 @@ impl ServiceError {
                 | RouteError::LoadsPaced { .. },
             ) => ErrorKind::Unavailable,
             ServiceError::DeadlineExceeded { .. } => ErrorKind::DeadlineExceeded,
-            ServiceError::TooManyUploads { .. } => ErrorKind::TooManyRequests,
+            ServiceError::TooManyUploads(_) => ErrorKind::TooManyRequests,
             ServiceError::Route(RouteError::UnknownScene { .. } | RouteError::NoDefaultScene { .. }) => {
                 ErrorKind::NotFound
             }
@@ -164,7 +165,7 @@ impl ServiceError {
             ServiceError::NotReady | ServiceError::Route(RouteError::Loading { .. }) => "not_ready",
             ServiceError::ShuttingDown => "shutting_down",
             ServiceError::Overloaded { .. } | ServiceError::OverBudget(_) => "overloaded",
-            ServiceError::TooManyUploads { .. } => "too_many_uploads",
+            ServiceError::TooManyUploads(_) => "too_many_uploads",
             ServiceError::DeadlineExceeded { .. } => "deadline_exceeded",
             ServiceError::Inference(_) => "inference_failed",
             ServiceError::OutOfScene { .. } => "out_of_scene",
@@ -183,6 +184,22 @@ impl ServiceError {
                 PreprocessError::Elongated { .. } => "image_too_elongated",
                 PreprocessError::TooManyScans { .. } => "image_too_complex",
             },
+        }
+    }
+}
+
+/// What a client address has arriving at its bound.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PeerShare {
+    Uploads(usize),
+    Bytes(u64),
+}
+
+impl std::fmt::Display for PeerShare {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            PeerShare::Uploads(n) => write!(f, "{n} uploads (--max-uploads-per-peer)"),
+            PeerShare::Bytes(n) => write!(f, "uploads of {n} bytes in all (--max-upload-bytes-per-peer)"),
         }
     }
 }

@@ -59,6 +59,7 @@ spec:
             # bound belongs there (ingress-nginx buffers request bodies, so slow uploads
             # never reach the pod; limit-connections bounds each client), not here.
             - {name: EFFLOC_MAX_UPLOADS_PER_PEER, value: "0"}
+            - {name: EFFLOC_MAX_UPLOAD_BYTES_PER_PEER, value: "0"}
             - {name: EFFLOC_QUEUE_CAPACITY, value: "64"}
             # Scenes load on their first request (the ingress hashes each scene to one
             # pod: ingress.yaml) and the least recently used go when the resident cap,

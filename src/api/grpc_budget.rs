@@ -29,6 +29,7 @@ use crate::api::peer_uploads::UploadPlace;
 use crate::api::upload_rate::{due, UploadRate};
 use crate::memory::{ByteBudget, Reservation};
 use crate::metrics::{Metrics, Protocol, NO_SCENE};
+use crate::service::ServiceError;
 
 /// The budget reserved for each message read so far and not yet taken by its handler.
 #[derive(Clone, Default)]
@@ -188,6 +189,12 @@ where
                 let Some(data) = frame.data_ref() else { return Poll::Ready(Some(Ok(frame))) };
                 let (position, declared) = scan(this.position, data.chunk(), Instant::now());
                 for length in declared.into_iter().filter(|&l| l <= this.max_message) {
+                    // The client address's share of the bytes arriving (the last prefix's
+                    // message is the one arriving; those before it are whole).
+                    if let Some(Err(refusal)) = this.place.as_mut().map(|place| place.set_arriving(length)) {
+                        let status: Status = super::grpc::FrameFailure::from(ServiceError::from(refusal)).into();
+                        return Poll::Ready(Some(Err(this.refuse(status))));
+                    }
                     if let Some(queue) = this.queue.as_ref().filter(|q| q.admission.available_permits() == 0) {
                         let full = crate::service::ServiceError::Overloaded {
                             scene: queue.scene.clone(),
@@ -202,6 +209,10 @@ where
                     }
                 }
                 this.position = position;
+                if let (Position::Prefix { .. }, Some(place)) = (position, this.place.as_mut()) {
+                    // Every message so far has arrived whole: its bytes are the handler's now.
+                    let _ = place.set_arriving(0);
+                }
                 this.timer = match position {
                     Position::Message { started, received, .. } => {
                         Some(Box::pin(tokio::time::sleep_until(due(started, received, this.rate).into())))

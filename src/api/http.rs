@@ -427,7 +427,7 @@ async fn relocalize_upload(
     state: &Arc<AppState>,
     service: &Relocalizer,
     admission: Admission,
-    place: Option<UploadPlace>,
+    mut place: Option<UploadPlace>,
     request: Request,
     refine: RefineRequest,
 ) -> Result<Response, ApiError> {
@@ -439,6 +439,10 @@ async fn relocalize_upload(
         .and_then(|v| v.to_str().ok()?.parse::<usize>().ok())
         .unwrap_or(state.max_body_bytes)
         .min(state.max_body_bytes);
+    // Within the client address's share of the bytes arriving, then within the budget.
+    if let Some(Err(refusal)) = place.as_mut().map(|place| place.set_arriving(declared as u64)) {
+        return Ok(closing_connection(ApiError::from(ServiceError::from(refusal)).into_response()));
+    }
     let body = match service.budget().try_reserve(declared) {
         Ok(reservation) => reservation,
         Err(error) => return Ok(closing_connection(ApiError::from(ServiceError::from(error)).into_response())),

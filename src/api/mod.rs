@@ -6,7 +6,7 @@ pub mod connections;
 pub mod grpc;
 mod grpc_budget;
 pub mod http;
-mod peer_uploads;
+pub mod peer_uploads;
 mod scene_header;
 pub mod state;
 pub mod upload_rate;

@@ -9,7 +9,7 @@ use serde::Serialize;
 use tokio::sync::watch;
 
 use crate::api::auth::BearerToken;
-use crate::api::peer_uploads::{PeerAddr, PeerUploads, UploadPlace};
+use crate::api::peer_uploads::{PeerAddr, PeerLimits, PeerUploads, UploadPlace};
 use crate::api::upload_rate::UploadRate;
 use crate::metrics::Metrics;
 use crate::scenes::repository::Repository;
@@ -57,13 +57,13 @@ impl AppState {
         max_body_bytes: usize,
         request_timeout: Duration,
         upload_rate: UploadRate,
-        max_uploads_per_peer: usize,
+        peer_limits: PeerLimits,
         tokens: AccessTokens,
     ) -> AppState {
         metrics.set_ready(false);
         let (readiness, _) = watch::channel(Readiness::WarmingUp);
         let AccessTokens { admin: admin_token, api: api_token } = tokens;
-        let peer_uploads = PeerUploads::new(max_uploads_per_peer);
+        let peer_uploads = PeerUploads::new(peer_limits);
         AppState {
             metrics,
             max_body_bytes,
@@ -81,10 +81,7 @@ impl AppState {
     /// without one, from a test harness, is not bounded), or the refusal.
     pub(crate) fn start_upload(&self, peer: Option<PeerAddr>) -> Result<Option<UploadPlace>, ServiceError> {
         let Some(PeerAddr(peer)) = peer else { return Ok(None) };
-        match self.peer_uploads.try_start(peer) {
-            Some(place) => Ok(Some(place)),
-            None => Err(ServiceError::TooManyUploads { max: self.peer_uploads.max() }),
-        }
+        self.peer_uploads.try_start(peer).map(Some).map_err(ServiceError::from)
     }
 
     /// Re-reads the repository's readiness (after warm-up, and after every reload).

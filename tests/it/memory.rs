@@ -13,6 +13,14 @@ use tokio::net::TcpStream;
 
 const MIB: usize = 1 << 20;
 
+/// A server for the tests of the byte budget, which send every upload from this one
+/// address: the per-address bounds (tested by their own tests below) are lifted.
+fn budget_server(args: &[&str]) -> Server {
+    let mut all = args.to_vec();
+    all.extend(["--max-uploads-per-peer", "0", "--max-upload-bytes-per-peer", "0"]);
+    Server::start(&all)
+}
+
 async fn inflight_bytes(client: &Client, server: &Server) -> f64 {
     let text = client.get(server.url("/metrics")).send().await.unwrap().text().await.unwrap();
     metric(&text, "effloc_inflight_bytes").expect("effloc_inflight_bytes")
@@ -61,7 +69,7 @@ async fn concurrent_uploads(server: &Server, count: usize, content_type: &'stati
 #[tokio::test(flavor = "multi_thread")]
 async fn uploads_beyond_the_budget_are_refused_at_once_and_small_ones_still_served() {
     let server =
-        Server::start(&["--max-body-bytes", &(8 * MIB).to_string(), "--max-inflight-bytes", &(44 * MIB).to_string()]);
+        budget_server(&["--max-body-bytes", &(8 * MIB).to_string(), "--max-inflight-bytes", &(44 * MIB).to_string()]);
     server.wait_ready().await;
     let client = Client::new();
     // Five 8 MiB uploads fit in 44 MiB; the sixth does not.
@@ -98,7 +106,7 @@ async fn uploads_beyond_the_budget_are_refused_at_once_and_small_ones_still_serv
 async fn concurrent_maximum_size_uploads_keep_memory_within_the_budget() {
     let budget = 32 * MIB;
     let server =
-        Server::start(&["--max-body-bytes", &(8 * MIB).to_string(), "--max-inflight-bytes", &budget.to_string()]);
+        budget_server(&["--max-body-bytes", &(8 * MIB).to_string(), "--max-inflight-bytes", &budget.to_string()]);
     server.wait_ready().await;
     let client = Client::new();
     let r = client
@@ -130,7 +138,7 @@ async fn concurrent_maximum_size_uploads_keep_memory_within_the_budget() {
 #[tokio::test(flavor = "multi_thread")]
 async fn abandoned_decodes_keep_their_place_and_bytes_until_they_end() {
     let budget = 256 * MIB;
-    let server = Server::start(&[
+    let server = budget_server(&[
         "--max-inflight-bytes",
         &budget.to_string(),
         "--request-timeout-ms",
@@ -190,16 +198,8 @@ async fn abandoned_decodes_keep_their_place_and_bytes_until_they_end() {
 /// 10 s request timeout.
 #[tokio::test(flavor = "multi_thread")]
 async fn trickled_uploads_give_their_bytes_back_and_others_are_answered() {
-    // 64 tricklers from this one address: the budget is what this measures, not the
-    // per-address bound (which would refuse 32 of them at once).
-    let server = Server::start(&[
-        "--max-body-bytes",
-        &(4 * MIB).to_string(),
-        "--max-inflight-bytes",
-        &(256 * MIB).to_string(),
-        "--max-uploads-per-peer",
-        "0",
-    ]);
+    let server =
+        budget_server(&["--max-body-bytes", &(4 * MIB).to_string(), "--max-inflight-bytes", &(256 * MIB).to_string()]);
     server.wait_ready().await;
     let client = Client::new();
     let started = Instant::now();
@@ -259,7 +259,7 @@ async fn trickled_uploads_give_their_bytes_back_and_others_are_answered() {
 async fn costly_image_kinds_reserve_what_they_cost() {
     let budget = 256 * MIB;
     // Eight decoding places: the budget, not the places, must be what binds.
-    let server = Server::start(&["--max-inflight-bytes", &budget.to_string(), "--preprocess-workers", "8"]);
+    let server = budget_server(&["--max-inflight-bytes", &budget.to_string(), "--preprocess-workers", "8"]);
     server.wait_ready().await;
     let (width, height) = (4000u32, 3000u32);
     let rgb16 = image::ImageBuffer::from_fn(width, height, |x, y| {
@@ -294,7 +294,7 @@ async fn costly_image_kinds_reserve_what_they_cost() {
 #[tokio::test(flavor = "multi_thread")]
 async fn a_refused_upload_still_reads_its_answer() {
     let server =
-        Server::start(&["--max-body-bytes", &(8 * MIB).to_string(), "--max-inflight-bytes", &(16 * MIB).to_string()]);
+        budget_server(&["--max-body-bytes", &(8 * MIB).to_string(), "--max-inflight-bytes", &(16 * MIB).to_string()]);
     server.wait_ready().await;
     let client = Client::new();
     let _held = [held_upload(&server, 8 * MIB).await, held_upload(&server, 8 * MIB).await];
@@ -328,7 +328,7 @@ async fn a_refused_upload_still_reads_its_answer() {
 async fn png_colour_profiles_are_never_inflated() {
     use std::io::Write as _;
     let budget = 256 * MIB;
-    let server = Server::start(&["--max-inflight-bytes", &budget.to_string()]);
+    let server = budget_server(&["--max-inflight-bytes", &budget.to_string()]);
     server.wait_ready().await;
     let mut plain = Vec::new();
     image::RgbImage::from_fn(32, 32, |x, y| image::Rgb([x as u8 * 7, y as u8 * 5, 77]))
@@ -428,7 +428,7 @@ async fn partial_grpc_call(
 #[tokio::test(flavor = "multi_thread")]
 async fn grpc_messages_are_paid_for_before_they_are_read() {
     let budget = 64 * MIB;
-    let server = Server::start(&[
+    let server = budget_server(&[
         "--max-body-bytes",
         &(12 * MIB).to_string(),
         "--max-inflight-bytes",
@@ -535,14 +535,16 @@ async fn a_grpc_call_to_a_full_queue_is_refused_at_its_prefix() {
 }
 
 /// Opens an HTTP upload from `source` (a loopback address of its own) that declares
-/// 1 MiB and sends two bytes: it holds a queue place and its reservation until the
+/// `declared` bytes and sends two: it holds a queue place and its reservation until the
 /// minimum upload rate ends it.
-async fn slow_upload_from(server: &Server, source: &str) -> TcpStream {
+async fn slow_upload_from(server: &Server, source: &str, declared: usize) -> TcpStream {
     use tokio::io::AsyncWriteExt;
     let socket = tokio::net::TcpSocket::new_v4().unwrap();
     socket.bind(format!("{source}:0").parse().unwrap()).unwrap();
     let mut stream = socket.connect(server.http).await.unwrap();
-    let head = "POST /v1/relocalize HTTP/1.1\r\nHost: x\r\nContent-Type: image/jpeg\r\nContent-Length: 1048576\r\n\r\n";
+    let head = format!(
+        "POST /v1/relocalize HTTP/1.1\r\nHost: x\r\nContent-Type: image/jpeg\r\nContent-Length: {declared}\r\n\r\n"
+    );
     stream.write_all(head.as_bytes()).await.unwrap();
     stream.write_all(&[0xFF, 0xD8]).await.unwrap();
     stream
@@ -568,7 +570,7 @@ async fn one_peer_cannot_hold_every_upload_place() {
         server.wait_ready().await;
         let mut slow = Vec::new();
         for _ in 0..16 {
-            slow.push(slow_upload_from(&server, "127.0.0.1").await);
+            slow.push(slow_upload_from(&server, "127.0.0.1", MIB).await);
         }
         tokio::time::sleep(Duration::from_millis(200)).await;
         // Within the 1 s the minimum upload rate gives a body before it ends it.
@@ -597,6 +599,63 @@ async fn one_peer_cannot_hold_every_upload_place() {
     }
     assert_eq!(outcomes[0], (12, 200), "bounded: 4 places for the slow peer, the other client served");
     assert_eq!(outcomes[1], (0, 503), "unbounded: the slow peer held the queue");
+}
+
+/// Three slow clients, each opening 8 uploads declaring 16 MiB, against a 256 MiB
+/// budget: each address may have a quarter of it arriving (the default), so 4 of each
+/// are admitted, 4 refused 429, and a client at a fourth address is served; with the
+/// share unbounded, the slow clients hold the whole budget and that client gets 503.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_few_slow_clients_cannot_hold_the_whole_budget() {
+    let mut outcomes = Vec::new();
+    for share in [None, Some("0")] {
+        let mut args = vec![
+            "--max-inflight-bytes".to_string(),
+            (256 * MIB).to_string(),
+            "--max-body-bytes".to_string(),
+            (16 * MIB).to_string(),
+        ];
+        if let Some(share) = share {
+            args.extend(["--max-upload-bytes-per-peer".to_string(), share.to_string()]);
+        }
+        let server = Server::start(&args.iter().map(String::as_str).collect::<Vec<_>>());
+        server.wait_ready().await;
+        let mut slow = Vec::new();
+        for peer in ["127.0.0.1", "127.0.0.2", "127.0.0.3"] {
+            for _ in 0..8 {
+                slow.push(slow_upload_from(&server, peer, 16 * MIB).await);
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let client = Client::new();
+        let held = inflight_bytes(&client, &server).await as usize;
+        let other = Client::builder().local_address(Some("127.0.0.9".parse().unwrap())).build().unwrap();
+        let started = Instant::now();
+        let r = other
+            .post(server.url("/v1/relocalize"))
+            .header("content-type", "image/jpeg")
+            .body(fixture("street_640x480_q75.jpg"))
+            .send()
+            .await
+            .unwrap();
+        let (status, took) = (r.status().as_u16(), started.elapsed());
+        let mut refused = 0;
+        for stream in &mut slow {
+            if status_of(stream, Duration::from_millis(20)).await == Some(429) {
+                refused += 1;
+            }
+        }
+        println!(
+            "share {}: 24 slow 16 MiB uploads from 3 addresses, {refused} refused 429, {} MiB held of 256; \
+             a client at a fourth address: {status} in {took:?}",
+            share.unwrap_or("default (a quarter)"),
+            held / MIB
+        );
+        outcomes.push((refused, status));
+        drop(slow);
+    }
+    assert_eq!(outcomes[0], (12, 200), "a quarter each: 4 uploads of 16 MiB per address");
+    assert_eq!(outcomes[1].1, 503, "unbounded: the slow clients held the budget");
 }
 
 /// gRPC relocalizations count against the same per-peer places: with 4, a fifth
