@@ -65,25 +65,20 @@ pub struct ModelSpec {
 }
 
 impl ModelSpec {
-    /// The model as `GET /v1/models` and `effloc inspect` describe it.
+    /// The model as the operator's `GET /v1/models` and `effloc inspect` describe it:
+    /// the public description and the file, signature, statistics and metadata.
     pub fn describe(&self) -> serde_json::Value {
-        serde_json::json!({
-            "name": self.name,
-            "variant": self.variant,
-            "scene": self.scene,
-            "trained": self.trained,
-            "precision": self.precision,
-            "path": self.path,
-            "input": {"name": self.input_name, "shape": ["batch", 3, self.input_size, self.input_size], "dtype": "float32"},
-            "output": {"name": self.output_name, "shape": ["batch", 6], "dtype": "float32", "layout": self.output_layout},
-            "descriptor": self.descriptor.as_ref().map(|(name, width)| serde_json::json!({"name": name, "shape": ["batch", width], "dtype": "float32"})),
-            "preprocessing": {
-                "resize": self.resize, "crop": self.crop, "interpolation": self.interpolation,
-                "mean": self.mean, "std": self.std,
-            },
-            "translation": {"mean": self.translation.mean, "std": self.translation.std},
-            "metadata": self.metadata,
-        })
+        let mut description = self.describe_public();
+        description["path"] = serde_json::json!(self.path);
+        description["input"] = serde_json::json!({"name": self.input_name, "shape": ["batch", 3, self.input_size, self.input_size], "dtype": "float32"});
+        description["output"] = serde_json::json!({"name": self.output_name, "shape": ["batch", 6], "dtype": "float32", "layout": self.output_layout});
+        description["descriptor"] = serde_json::json!(self
+            .descriptor
+            .as_ref()
+            .map(|(name, width)| serde_json::json!({"name": name, "shape": ["batch", width], "dtype": "float32"})));
+        description["translation"] = serde_json::json!({"mean": self.translation.mean, "std": self.translation.std});
+        description["metadata"] = serde_json::json!(self.metadata);
+        description
     }
 
     /// What a client of the public port is told: the model's identity, its input and

@@ -550,6 +550,27 @@ async fn slow_upload_from(server: &Server, source: &str, declared: usize) -> Tcp
     stream
 }
 
+/// A normal frame from `source` (another loopback address): its status and time.
+async fn frame_from(server: &Server, source: &str) -> (u16, Duration) {
+    let client = Client::builder().local_address(Some(source.parse().unwrap())).build().unwrap();
+    let started = Instant::now();
+    let request = client.post(server.url("/v1/relocalize")).header("content-type", "image/jpeg");
+    let r = request.body(fixture("street_640x480_q75.jpg")).send().await.unwrap();
+    (r.status().as_u16(), started.elapsed())
+}
+
+/// How many of the slow uploads were refused 429 (answered at once; the others are
+/// answered 408 only at the upload rate's cut).
+async fn refused_at_once(slow: &mut [TcpStream]) -> usize {
+    let mut refused = 0;
+    for stream in slow {
+        if status_of(stream, Duration::from_millis(20)).await == Some(429) {
+            refused += 1;
+        }
+    }
+    refused
+}
+
 /// The status line of whatever the server answered on `stream` within `limit`.
 async fn status_of(stream: &mut TcpStream, limit: Duration) -> Option<u16> {
     use tokio::io::AsyncReadExt;
@@ -563,7 +584,6 @@ async fn status_of(stream: &mut TcpStream, limit: Duration) -> Option<u16> {
 /// unbounded (0), the slow peer holds the whole queue and that client gets 503.
 #[tokio::test(flavor = "multi_thread")]
 async fn one_peer_cannot_hold_every_upload_place() {
-    let client_from = |source: &str| Client::builder().local_address(Some(source.parse().unwrap())).build().unwrap();
     let mut outcomes = Vec::new();
     for per_peer in ["4", "0"] {
         let server = Server::start(&["--queue-capacity", "16", "--max-uploads-per-peer", per_peer]);
@@ -574,22 +594,8 @@ async fn one_peer_cannot_hold_every_upload_place() {
         }
         tokio::time::sleep(Duration::from_millis(200)).await;
         // Within the 1 s the minimum upload rate gives a body before it ends it.
-        let started = Instant::now();
-        let other = client_from("127.0.0.2")
-            .post(server.url("/v1/relocalize"))
-            .header("content-type", "image/jpeg")
-            .body(fixture("street_640x480_q75.jpg"))
-            .send()
-            .await
-            .unwrap();
-        let (status, took) = (other.status().as_u16(), started.elapsed());
-        let mut refused = 0;
-        for stream in &mut slow {
-            // A refusal was answered at once; the others are answered 408 at the rate's cut.
-            if status_of(stream, Duration::from_millis(20)).await == Some(429) {
-                refused += 1;
-            }
-        }
+        let (status, took) = frame_from(&server, "127.0.0.2").await;
+        let refused = refused_at_once(&mut slow).await;
         println!(
             "--max-uploads-per-peer {per_peer}: 16 slow uploads from one address, {refused} refused 429; \
              a client at another address: {status} in {took:?}"
@@ -629,22 +635,8 @@ async fn a_few_slow_clients_cannot_hold_the_whole_budget() {
         tokio::time::sleep(Duration::from_millis(200)).await;
         let client = Client::new();
         let held = inflight_bytes(&client, &server).await as usize;
-        let other = Client::builder().local_address(Some("127.0.0.9".parse().unwrap())).build().unwrap();
-        let started = Instant::now();
-        let r = other
-            .post(server.url("/v1/relocalize"))
-            .header("content-type", "image/jpeg")
-            .body(fixture("street_640x480_q75.jpg"))
-            .send()
-            .await
-            .unwrap();
-        let (status, took) = (r.status().as_u16(), started.elapsed());
-        let mut refused = 0;
-        for stream in &mut slow {
-            if status_of(stream, Duration::from_millis(20)).await == Some(429) {
-                refused += 1;
-            }
-        }
+        let (status, took) = frame_from(&server, "127.0.0.9").await;
+        let refused = refused_at_once(&mut slow).await;
         println!(
             "share {}: 24 slow 16 MiB uploads from 3 addresses, {refused} refused 429, {} MiB held of 256; \
              a client at a fourth address: {status} in {took:?}",
