@@ -196,8 +196,13 @@ paths:
   /metrics:
     get:
       summary: Prometheus metrics (text exposition format; on --admin-addr instead when it is given)
+      description: |
+        On the public port (no --admin-addr), behind --admin-token-file's token when one is
+        set (a Prometheus scrape config's `authorization` credentials), open when none is.
       operationId: metrics
+      security: [{}, {adminToken: []}]
       responses:
+        "401": {$ref: "#/components/responses/Unauthorized"}
         "200":
           description: Metrics
           content:

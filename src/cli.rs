@@ -397,9 +397,10 @@ pub struct EngineArgs {
     /// core busy. Default: the cores.
     #[arg(long, env = "EFFLOC_MAX_CONCURRENT_LOADS")]
     pub max_concurrent_loads: Option<usize>,
-    /// Cold scene loads requests may start a minute (a burst of a quarter of them at
-    /// once); a request for a scene that is not resident beyond that is answered 503
-    /// `scene_loading` with Retry-After, and loads and evicts nothing. 0: unbounded.
+    /// Cold scene loads that evict another scene requests may start a minute (a burst
+    /// of a quarter of them at once; loads into free room under --max-resident-bytes
+    /// are not counted); beyond, a request for a scene that is not resident is answered
+    /// 503 `scene_loading` with Retry-After, and loads and evicts nothing. 0: unbounded.
     #[arg(long, env = "EFFLOC_MAX_COLD_LOADS_PER_MINUTE", default_value_t = 60)]
     pub max_cold_loads_per_minute: u32,
     /// Time a request may take from arrival to answer.

@@ -1,12 +1,14 @@
 //! How fast requests may make cold scenes load: a token bucket, pure, so its policy is
 //! tested without models or clocks.
 //!
-//! A load on request costs 0.8-1.7 s of a core for a full EffLoc and usually evicts
-//! another scene. Without a bound, a client that names one cold scene after another
-//! keeps the loads' cores busy and every other client's scenes evicted. The bucket
-//! lets a burst through (a pod taking its share of a fleet's scenes after a restart)
-//! and then `--max-cold-loads-per-minute`; a request that finds it empty is answered
-//! 503 `scene_loading` with the time until the next load may start, and evicts nothing.
+//! A load on request costs 0.8-1.7 s of a core for a full EffLoc, and once the resident
+//! cap is full each evicts another scene. Without a bound, a client that names one cold
+//! scene after another keeps the loads' cores busy and every other client's scenes
+//! evicted. Loads that have to evict draw on this bucket (loads into free room do not:
+//! a pod taking its share of a fleet's scenes, bounded by the cap); it lets a burst
+//! through and then `--max-cold-loads-per-minute`; a request that finds it empty is
+//! answered 503 `scene_loading` with the time until the next load may start, and loads
+//! and evicts nothing.
 
 use std::time::{Duration, Instant};
 

@@ -601,18 +601,21 @@ impl Repository {
             return step;
         }
         let (path, cost) = (slot.path.clone(), slot.cost);
-        let pacing = self.settings.cold_load_pacing;
-        if let Err(retry_after) =
-            inner.cold_loads.get_or_insert_with(|| Bucket::full(pacing)).take(pacing, Instant::now())
-        {
-            self.metrics.cold_load_paced();
-            return Err(RouteError::LoadsPaced { scene: name.clone(), retry_after });
-        }
         let victims = match residency::make_room(&residents(&inner, &[]), cost, self.settings.max_resident_bytes) {
             Ok(victims) => victims,
             Err(residency::NoRoom::InUse { .. }) => return Ok(Step::Full),
             Err(no_room) => return Err(RouteError::NoRoom { scene: name.clone(), reason: no_room.to_string() }),
         };
+        // A load that evicts is what thrashes: paced. One into free room is not (a pod
+        // taking its share of a fleet's scenes; the cap bounds how many there are).
+        let pacing = self.settings.cold_load_pacing;
+        let bucket = inner.cold_loads.get_or_insert_with(|| Bucket::full(pacing));
+        if !victims.is_empty() {
+            if let Err(retry_after) = bucket.take(pacing, Instant::now()) {
+                self.metrics.cold_load_paced();
+                return Err(RouteError::LoadsPaced { scene: name.clone(), retry_after });
+            }
+        }
         self.evict(&mut inner, victims, &name);
         let (tell, done) = watch::channel(false);
         let slot = inner.scenes.get_mut(&name).expect("looked up under this lock");

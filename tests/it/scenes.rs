@@ -1012,7 +1012,8 @@ async fn a_reload_that_grows_a_scene_makes_room_under_the_cap() {
 
 /// A client naming one cold scene after another, beside a client of one resident
 /// scene, with room for two scenes: at `--max-cold-loads-per-minute 12` (a burst of 3)
-/// the cycling client gets its burst of loads, then 503 `scene_loading` with
+/// the cycling client gets one load into the free room and its burst of loads that
+/// evict, then 503 `scene_loading` with
 /// Retry-After, and neither loads nor evicts anything more; the other client's scene
 /// stays resident (every answer warm). Unbounded (0), the same run loads and evicts
 /// on every cycling request (the resident scene, used between them, is the most
@@ -1108,8 +1109,8 @@ async fn a_client_cycling_through_cold_scenes_is_paced() {
         runs.push((loads, paced, evictions, warm_answers, elapsed));
     }
     let (loads, paced, evictions, warm, elapsed) = runs[0];
-    // The burst, plus one a 5 s for the time the run took.
-    let allowed = 3.0 + (elapsed.as_secs_f64() / 5.0).floor();
+    // One into the free room (not paced), the burst, and one a 5 s for the time it took.
+    let allowed = 1.0 + 3.0 + (elapsed.as_secs_f64() / 5.0).floor();
     assert!(loads <= allowed && evictions <= allowed, "{loads} loads, {evictions} evictions in {elapsed:?}");
     // The others found their scene resident (the one the last load brought in).
     assert!(paced as f64 >= 21.0 - loads - 3.0 && paced >= 15, "{paced} paced, {loads} loads");
