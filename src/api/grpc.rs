@@ -519,13 +519,13 @@ impl hyper::service::Service<http::Request<hyper::body::Incoming>> for Calls {
         let (deadline, state) = (self.deadline, self.state.clone());
         // A relocalization is an upload: one of its peer's places, or refused unread.
         let place = match method {
-            Some("Relocalize" | "RelocalizeStream") => {
+            Some(upload @ ("Relocalize" | "RelocalizeStream")) => {
                 match state.start_upload(request.extensions().get::<PeerAddr>().copied()) {
                     Ok(place) => place,
                     Err(error) => {
                         let failure = FrameFailure::from(error);
                         let code = code_label(failure.code);
-                        state.metrics.observe_request(Protocol::Grpc, method.unwrap_or_default(), code, NO_SCENE, None);
+                        state.metrics.observe_request(Protocol::Grpc, upload, code, NO_SCENE, None);
                         let response = Status::from(failure).into_http();
                         return Box::pin(async move { Ok(response) });
                     }

@@ -165,10 +165,10 @@ impl<B> BudgetedMessages<B> {
     }
 }
 
-/// The frame's usual answer to a spent budget (RESOURCE_EXHAUSTED or UNAVAILABLE, as
-/// the service maps it), before a byte of the message is buffered.
-fn over_budget(error: crate::memory::OverBudget) -> Status {
-    super::grpc::FrameFailure::from(crate::service::ServiceError::from(error)).into()
+/// The frame's usual answer to `error` (a spent budget, a full queue, the peer's share
+/// taken: the status the service maps it to), before a byte of the message is buffered.
+fn refusal(error: impl Into<ServiceError>) -> Status {
+    super::grpc::FrameFailure::from(error.into()).into()
 }
 
 impl<B> Body for BudgetedMessages<B>
@@ -191,21 +191,16 @@ where
                 for length in declared.into_iter().filter(|&l| l <= this.max_message) {
                     // The client address's share of the bytes arriving (the last prefix's
                     // message is the one arriving; those before it are whole).
-                    if let Some(Err(refusal)) = this.place.as_mut().map(|place| place.set_arriving(length)) {
-                        let status: Status = super::grpc::FrameFailure::from(ServiceError::from(refusal)).into();
-                        return Poll::Ready(Some(Err(this.refuse(status))));
+                    if let Some(Err(share)) = this.place.as_mut().map(|place| place.set_arriving(length)) {
+                        return Poll::Ready(Some(Err(this.refuse(refusal(share)))));
                     }
                     if let Some(queue) = this.queue.as_ref().filter(|q| q.admission.available_permits() == 0) {
-                        let full = crate::service::ServiceError::Overloaded {
-                            scene: queue.scene.clone(),
-                            capacity: queue.capacity,
-                        };
-                        let status: Status = super::grpc::FrameFailure::from(full).into();
-                        return Poll::Ready(Some(Err(this.refuse(status))));
+                        let full = ServiceError::Overloaded { scene: queue.scene.clone(), capacity: queue.capacity };
+                        return Poll::Ready(Some(Err(this.refuse(refusal(full)))));
                     }
                     match this.budget.try_reserve(usize::try_from(length).unwrap_or(usize::MAX)) {
                         Ok(reservation) => this.reservations.push(reservation),
-                        Err(error) => return Poll::Ready(Some(Err(this.refuse(over_budget(error))))),
+                        Err(error) => return Poll::Ready(Some(Err(this.refuse(refusal(error))))),
                     }
                 }
                 this.position = position;

@@ -162,10 +162,7 @@ impl Server {
     pub async fn wait_settled(&self) {
         let client = reqwest::Client::new();
         // /metrics moves to the admin address when there is one.
-        let metrics = match self.admin {
-            Some(admin) => format!("http://{admin}/metrics"),
-            None => self.url("/metrics"),
-        };
+        let metrics = self.admin_url("/metrics");
         let deadline = Instant::now() + Duration::from_secs(60);
         while Instant::now() < deadline {
             let mut request = client.get(&metrics);
