@@ -61,7 +61,7 @@ pub struct MapCalibrateArgs {
     /// The model (--model, carrying its map) and the service's settings.
     #[command(flatten)]
     pub engine: EngineArgs,
-    /// The scene's folder (7-Scenes layout).
+    /// The scene's folder (any layout `map build` reads).
     #[arg(long)]
     pub data: PathBuf,
     /// The held-out frames to calibrate on (not the test split you will report).
@@ -96,8 +96,11 @@ pub struct MapAttachArgs {
 #[derive(Debug, Clone, Args)]
 pub struct MapBuildArgs {
     /// The scene's folder: 7-Scenes layout (seq-XX/frame-NNNNNN.{color,depth}.png and
-    /// .pose.txt, TrainSplit.txt), or a COLMAP text model (images/, sparse/0/images.txt
-    /// and cameras.txt, train.txt; its camera is the map's; use --geometry triangulate).
+    /// .pose.txt, TrainSplit.txt), a COLMAP text model (images/, sparse/0/images.txt
+    /// and cameras.txt, train.txt; its camera is the map's), or Cambridge Landmarks'
+    /// (dataset_train.txt, its camera from reconstruction.nvm). Use --geometry
+    /// triangulate for the last two; their reconstruction's points (points3D.txt, the
+    /// .nvm's) are checked against the poses and the camera before mapping.
     #[arg(long)]
     pub data: PathBuf,
     /// The frames to map.
@@ -142,7 +145,7 @@ pub struct MapEvaluateArgs {
     /// The model (--model, carrying its map: effloc map attach) and the service's settings.
     #[command(flatten)]
     pub engine: EngineArgs,
-    /// The scene's folder (7-Scenes layout), whose split is evaluated.
+    /// The scene's folder (any layout `map build` reads), whose split is evaluated.
     #[arg(long)]
     pub data: PathBuf,
     #[arg(long, default_value = "test")]

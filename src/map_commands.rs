@@ -12,12 +12,12 @@ use crate::cli::{EngineArgs, MapAttachArgs, MapBuildArgs, MapCalibrateArgs, MapE
 use crate::confidence::geometric::{self, GeometricCalibration, Sample};
 use crate::confidence::score::median;
 use crate::confidence::{Confidence, SceneIndex};
-use crate::geometry::build::{self, View};
+use crate::geometry::build::{self, RecordedSplit, View};
 use crate::geometry::features::FeatureParams;
 use crate::geometry::map::METADATA_KEY;
 use crate::geometry::refine::{distance, Outcome, Refinement};
 use crate::geometry::triangulate::{self, PosedFeatures, TriangulationParams};
-use crate::geometry::{rotation, sevenscenes, Intrinsics, SceneMap};
+use crate::geometry::{cambridge, reconstruction, rotation, sevenscenes, Intrinsics, SceneMap};
 use crate::metrics::{Metrics, Protocol};
 use crate::refinement::{RefineMode, RefineRequest};
 use crate::server;
@@ -41,14 +41,25 @@ fn intrinsics(arg: Option<&str>, data: &Path, width: u32, height: u32) -> anyhow
     }
 }
 
-/// The split's frames, from a COLMAP text model where the folder has one (with its
-/// camera), else from the 7-Scenes layout.
-fn read_views(data: &Path, split: &str) -> anyhow::Result<(Vec<View>, Option<Intrinsics>)> {
+/// The split as the folder's layout records it: a COLMAP text model where the folder
+/// has one, Cambridge Landmarks' where it has dataset_train.txt, else 7-Scenes'.
+fn read_recorded(data: &Path, split: &str) -> anyhow::Result<RecordedSplit> {
     if crate::geometry::colmap::model_folder(data).is_some() {
-        let (views, k) = crate::geometry::colmap::read_split(data, split)?;
-        return Ok((views, Some(k)));
+        return Ok(crate::geometry::colmap::read_split(data, split)?);
     }
-    Ok((sevenscenes::read_split(data, split)?, None))
+    if cambridge::is_layout(data) {
+        return Ok(cambridge::read_split(data, split)?);
+    }
+    Ok(RecordedSplit { views: sevenscenes::read_split(data, split)?, ..RecordedSplit::default() })
+}
+
+/// The split's frames (without reading a Cambridge model, which need not hold the
+/// held-out frames' cameras).
+fn read_views(data: &Path, split: &str) -> anyhow::Result<Vec<View>> {
+    if cambridge::is_layout(data) && crate::geometry::colmap::model_folder(data).is_none() {
+        return Ok(cambridge::read_split_views(data, split)?);
+    }
+    Ok(read_recorded(data, split)?.views)
 }
 
 pub fn build(args: MapBuildArgs) -> anyhow::Result<()> {
@@ -56,14 +67,32 @@ pub fn build(args: MapBuildArgs) -> anyhow::Result<()> {
         bail!("--every must be at least 1");
     }
     let started = Instant::now();
-    let (views, recorded) = read_views(&args.data, &args.split)?;
+    let RecordedSplit { views, camera, reconstruction } = read_recorded(&args.data, &args.split)?;
     let Some(first) = views.first() else {
         bail!("{}: the {} split lists no frames", args.data.display(), args.split);
     };
     let first = build::read_grey(&first.colour)?;
-    let k = match (recorded, args.intrinsics.as_deref()) {
+    let k = match (camera, args.intrinsics.as_deref()) {
         (Some(k), None) => k,
         (_, given) => intrinsics(given, &args.data, first.width, first.height)?,
+    };
+    // Before hours of features: the layout's own points must agree with its poses and
+    // the camera (a convention read wrong shows here, naming the file).
+    let checked = match &reconstruction {
+        Some(r) => {
+            let report = reconstruction::check(r, &views, &k, reconstruction::MAX_MEDIAN_REPROJECTION_PX)?;
+            eprintln!(
+                "[map] {}: {} observations of {} points in {} frames reproject {:.2} px (median), {:.2} px (90th)",
+                report.source.display(),
+                report.observations,
+                report.points,
+                report.views_checked,
+                report.median_px,
+                report.p90_px
+            );
+            Some(report)
+        }
+        None => None,
     };
     let params = FeatureParams { max_keypoints: args.max_keypoints, ..FeatureParams::default() };
     let chosen: Vec<&View> = views.iter().step_by(args.every).collect();
@@ -116,6 +145,7 @@ pub fn build(args: MapBuildArgs) -> anyhow::Result<()> {
         "intrinsics": map.intrinsics,
         "features": map.features,
         "geometry": format!("{:?}", args.geometry).to_lowercase(),
+        "reconstruction_check": checked,
     });
     println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(())
@@ -316,13 +346,13 @@ async fn evaluate_split(
     split: &str,
     limit: Option<usize>,
 ) -> anyhow::Result<Vec<Row>> {
-    let (mut views, _) = read_views(data, split)?;
+    let mut views = read_views(data, split)?;
     if let Some(n) = limit {
         views.truncate(n);
     }
     // Where the training frames stood: how far each held-out frame is from all of them.
     let trained: Vec<[f64; 3]> = match read_views(data, "train") {
-        Ok((train, _)) => train.iter().map(|v| v.position).collect(),
+        Ok(train) => train.iter().map(|v| v.position).collect(),
         Err(_) => Vec::new(),
     };
     let images: Vec<PathBuf> = views.iter().map(|v| v.colour.clone()).collect();

@@ -9,7 +9,9 @@ surface textured with pictures that scikit-image ships, seen by a 640x480 pinhol
 camera along smooth hand-held-like walks. Every frame's depth is written beside it
 (7-Scenes' format: `frame-NNNNNN.depth.png`, 16-bit millimetres, registered to the
 colour image) and the camera's intrinsics to `intrinsics.txt`, so a scene map for
-geometric refinement can be built from the same folder (`effloc map build`).
+geometric refinement can be built from the same folder (`effloc map build`); the
+COLMAP and Cambridge layouts also get a sparse reconstruction (points3D.txt,
+reconstruction.nvm) that the map builder checks the poses against.
 Train and test walks are distinct (their own seeds) but wander over the same floor
 space and look in every direction, as 7-Scenes' sequences do. Validation walks (7scenes layout, ValSplit.txt) come after
 the test walks, so adding them leaves every train and test frame as it was; another
@@ -37,6 +39,7 @@ import torch.nn.functional as F
 from PIL import Image
 
 from .data.frame import Frame
+from .data.sfm import Point
 from .data.layouts import WRITABLE, layout, write_dataset
 
 ROOM = np.array([8.0, 6.0, 3.0])  # metres: x, y, z (z up, floor at z = 0)
@@ -403,6 +406,46 @@ def _split_frames(fmt: str, total: int, walks: int, first_walk: int, seed: int) 
     return frames
 
 
+# Points of the written reconstruction (COLMAP, Cambridge layouts): sampled per frame,
+# each observed in the frames of its walk that follow, where its depth agrees.
+POINTS_PER_FRAME = 24
+POINT_FOLLOWERS = 3
+DEPTH_AGREEMENT = 0.01
+
+
+def observed_points(out: Path, frames: list[Frame], camera: Camera, seed: int) -> list[Point]:
+    """A sparse reconstruction of the rendered frames, as SfM writes one: points lifted
+    from each frame's depth map at random pixels, observed where they project in it and
+    in the next POINT_FOLLOWERS frames of its walk whose depth there agrees (not
+    occluded). Observations are exact (no detector noise)."""
+    rng = np.random.default_rng(seed)
+    depth = [np.asarray(Image.open(depth_path(out / f.name)), dtype=np.float64) / 1000.0 for f in frames]
+    points = []
+    for i, f in enumerate(frames):
+        v, u = rng.integers(0, camera.height, POINTS_PER_FRAME), rng.integers(0, camera.width, POINTS_PER_FRAME)
+        for uu, vv in zip(u, v):
+            d = depth[i][vv, uu]
+            if d <= 0:
+                continue
+            ray = np.array([(uu - camera.cx) / camera.fx, (vv - camera.cy) / camera.fy, 1.0]) * d
+            xyz = f.rotation @ ray + f.position
+            point = Point(xyz=xyz, observations=[(i, float(uu), float(vv))])
+            for j in range(i + 1, min(i + 1 + POINT_FOLLOWERS, len(frames))):
+                g = frames[j]
+                if g.sequence != f.sequence:
+                    break
+                p = g.rotation.T @ (xyz - g.position)
+                if p[2] <= 1e-6:
+                    continue
+                pu, pv = camera.fx * p[0] / p[2] + camera.cx, camera.fy * p[1] / p[2] + camera.cy
+                ru, rv = int(round(pu)), int(round(pv))
+                if 0 <= ru < camera.width and 0 <= rv < camera.height and \
+                        abs(depth[j][rv, ru] - p[2]) <= DEPTH_AGREEMENT * p[2]:
+                    point.observations.append((j, float(pu), float(pv)))
+            points.append(point)
+    return points
+
+
 INTRINSICS_FILE = "intrinsics.txt"
 
 
@@ -445,7 +488,8 @@ def render_dataset(out: Path, fmt: str = "7scenes", *, train_frames: int = 600, 
             bar.update()
         bar.close()
     seconds = time.perf_counter() - started
-    write_dataset(fmt, out, train, test, camera=camera.as_colmap(), val=val)
+    points = observed_points(out, train + test, camera, seed) if fmt in ("colmap", "cambridge") else ()
+    write_dataset(fmt, out, train, test, camera=camera.as_colmap(), val=val, points=points)
     write_intrinsics(out, camera)
     info = {"format": fmt, "seed": seed, "train_frames": len(train), "test_frames": len(test),
             "train_walks": train_walks, "test_walks": test_walks, "val_frames": len(val),

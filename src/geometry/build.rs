@@ -31,6 +31,16 @@ pub struct View {
     pub orientation: [f64; 4],
 }
 
+/// A split as its layout records it: the views, the camera where the layout records
+/// one (COLMAP's cameras.txt, Cambridge's model), and the points of its reconstruction
+/// where it has them (checked against the poses at build time).
+#[derive(Debug, Clone, Default)]
+pub struct RecordedSplit {
+    pub views: Vec<View>,
+    pub camera: Option<Intrinsics>,
+    pub reconstruction: Option<super::reconstruction::Reconstruction>,
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum BuildError {
     #[error("{path}: {problem}")]

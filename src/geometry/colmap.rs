@@ -4,13 +4,17 @@
 //! (world-to-camera: the centre is -Rᵀt) then a line of 2D points, `cameras.txt` beside
 //! it, and `ROOT/train.txt` / `test.txt` / `val.txt` listing image names or sequence
 //! folders. Frames are named `images/NAME`, as the model's scene index names them.
-//! COLMAP's model has no depth: its maps are triangulated (`--geometry triangulate`).
+//! COLMAP's points (`points3D.txt`, and each image's 2D observations of them) carry SIFT
+//! descriptors, not the map's: they check the poses and the camera
+//! ([`super::reconstruction`]), and the map triangulates its own ORB points from the
+//! same poses (`--geometry triangulate`).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use super::build::View;
+use super::build::{RecordedSplit, View};
 use super::camera::Intrinsics;
+use super::reconstruction::{self, Observation, Reconstruction};
 use super::rotation;
 use super::sevenscenes::DatasetError;
 
@@ -25,11 +29,51 @@ pub fn model_folder(root: &Path) -> Option<PathBuf> {
     MODEL_CANDIDATES.iter().map(|c| root.join(c)).find(|dir| dir.join("images.txt").is_file())
 }
 
-/// One image of the model: its camera and pose.
+/// One image of the model: its camera, pose and observations of the model's points.
 struct Posed {
     camera: u32,
     position: [f64; 3],
     orientation: [f64; 4],
+    observations: Vec<Observation>,
+}
+
+/// An image's `POINTS2D[] as (X, Y, POINT3D_ID)` line: the observed points (id -1:
+/// not triangulated), moved to pixel centres at integers.
+fn read_observations(line: &str) -> Option<Vec<Observation>> {
+    let fields: Vec<&str> = line.split_whitespace().collect();
+    if fields.len() % 3 != 0 {
+        return None;
+    }
+    let mut observations = Vec::new();
+    for triple in fields.chunks_exact(3) {
+        let (x, y) = (triple[0].parse::<f64>().ok()?, triple[1].parse::<f64>().ok()?);
+        let id = triple[2].parse::<i64>().ok()?;
+        if let Ok(point) = u64::try_from(id) {
+            observations.push(Observation { pixel: [x - 0.5, y - 0.5], point });
+        }
+    }
+    Some(observations)
+}
+
+/// `points3D.txt`: `POINT3D_ID X Y Z R G B ERROR TRACK[]` (empty: poses only).
+fn read_points(path: &Path) -> Result<std::collections::HashMap<u64, [f64; 3]>, DatasetError> {
+    let text = reconstruction::read_text(path)?;
+    let mut points = std::collections::HashMap::new();
+    for (number, line) in text.lines().enumerate().filter(|(_, l)| !l.starts_with('#') && !l.trim().is_empty()) {
+        let fields: Vec<&str> = line.split_whitespace().collect();
+        let parsed = (fields.len() >= 8).then(|| {
+            let xyz: Option<Vec<f64>> = fields[1..4].iter().map(|v| v.parse::<f64>().ok().filter(|x| x.is_finite())).collect();
+            Some((fields[0].parse::<u64>().ok()?, xyz?))
+        });
+        let Some(Some((id, xyz))) = parsed else {
+            return Err(error(
+                path,
+                format!("line {}: expected `POINT3D_ID X Y Z R G B ERROR TRACK[]`, got {:?}", number + 1, line.trim()),
+            ));
+        };
+        points.insert(id, [xyz[0], xyz[1], xyz[2]]);
+    }
+    Ok(points)
 }
 
 fn read_images(path: &Path) -> Result<BTreeMap<String, Posed>, DatasetError> {
@@ -43,6 +87,12 @@ fn read_images(path: &Path) -> Result<BTreeMap<String, Posed>, DatasetError> {
             continue;
         }
         let at = |problem: String| error(path, format!("line {}: {problem}", number + 1));
+        let observations = match pair.get(1) {
+            None => Vec::new(),
+            Some((points_number, points)) => read_observations(points).ok_or_else(|| {
+                error(path, format!("line {}: expected `X Y POINT3D_ID` triples", points_number + 1))
+            })?,
+        };
         let fields: Vec<&str> = line.split_whitespace().collect();
         if fields.len() < 10 {
             return Err(at(format!("expected `IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME`, got {:?}", line.trim())));
@@ -64,7 +114,12 @@ fn read_images(path: &Path) -> Result<BTreeMap<String, Posed>, DatasetError> {
         let name = fields[9..].join(" "); // COLMAP names may contain spaces
         images.insert(
             name,
-            Posed { camera, position: [-t[0], -t[1], -t[2]], orientation: rotation::quaternion_from_matrix(&to_world) },
+            Posed {
+                camera,
+                position: [-t[0], -t[1], -t[2]],
+                orientation: rotation::quaternion_from_matrix(&to_world),
+                observations,
+            },
         );
     }
     if images.is_empty() {
@@ -117,9 +172,9 @@ fn read_camera(path: &Path, id: u32) -> Result<Intrinsics, DatasetError> {
     Err(error(path, format!("no camera {id}")))
 }
 
-/// The frames of `split` (train, test or val) under `root`, and their camera (the
-/// model's one camera: a map holds one).
-pub fn read_split(root: &Path, split: &str) -> Result<(Vec<View>, Intrinsics), DatasetError> {
+/// The frames of `split` (train, test or val) under `root`, their camera (the model's
+/// one camera: a map holds one) and, where `points3D.txt` lists any, the model's points.
+pub fn read_split(root: &Path, split: &str) -> Result<RecordedSplit, DatasetError> {
     let model = model_folder(root).ok_or_else(|| {
         error(
             root,
@@ -165,6 +220,9 @@ pub fn read_split(root: &Path, split: &str) -> Result<(Vec<View>, Intrinsics), D
         ));
     }
     let k = read_camera(&model.join("cameras.txt"), camera)?;
+    let points_file = model.join("points3D.txt");
+    let points = if points_file.is_file() { read_points(&points_file)? } else { Default::default() };
+    let mut found = Reconstruction { source: points_file, points, observations: Default::default() };
     let mut views = Vec::with_capacity(names.len());
     for name in names {
         let colour = root.join("images").join(&name);
@@ -172,6 +230,9 @@ pub fn read_split(root: &Path, split: &str) -> Result<(Vec<View>, Intrinsics), D
             return Err(error(&colour, "the model lists this image but it does not exist"));
         }
         let posed = &images[&name];
+        if !found.points.is_empty() {
+            found.observations.insert(format!("images/{name}"), posed.observations.clone());
+        }
         views.push(View {
             name: format!("images/{name}"),
             depth: colour.with_extension("depth.png"),
@@ -180,7 +241,8 @@ pub fn read_split(root: &Path, split: &str) -> Result<(Vec<View>, Intrinsics), D
             orientation: posed.orientation,
         });
     }
-    Ok((views, k))
+    let reconstruction = (!found.points.is_empty()).then_some(found);
+    Ok(RecordedSplit { views, camera: Some(k), reconstruction })
 }
 
 #[cfg(test)]
@@ -213,7 +275,8 @@ mod tests {
     fn a_colmap_model_gives_named_views_their_centres_and_its_pinhole_camera() {
         let dir = scratch("ok");
         model(&dir, "1 PINHOLE 8 6 5.0 5.5 4.0 3.0\n");
-        let (views, k) = read_split(&dir, "train").unwrap();
+        let split = read_split(&dir, "train").unwrap();
+        let (views, k) = (split.views, split.camera.unwrap());
         assert_eq!(
             views.iter().map(|v| v.name.as_str()).collect::<Vec<_>>(),
             ["images/walk1/a.png", "images/walk1/b.png"]
@@ -225,6 +288,31 @@ mod tests {
         assert_eq!((k.fx, k.fy, k.cx, k.cy, k.width), (5.0, 5.5, 3.5, 2.5, 8), "half a pixel moved");
         let error = read_split(&dir, "test").unwrap_err().to_string();
         assert!(error.contains("test.txt") && error.contains("\"walk9\""), "{error}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn the_models_points_come_with_their_observations_and_check_the_poses() {
+        use crate::geometry::reconstruction::{check, MAX_MEDIAN_REPROJECTION_PX};
+        let dir = scratch("points");
+        model(&dir, "1 PINHOLE 8 6 5.0 5.5 4.0 3.0\n");
+        // Point 3, seen by a (at the origin, looking down z) at COLMAP's (10, 20).
+        std::fs::write(dir.join("sparse/0/points3D.txt"), "# header\n3 1.32 3.4 1.1 0 0 0 0.5 1 0\n").unwrap();
+        let split = read_split(&dir, "train").unwrap();
+        let reconstruction = split.reconstruction.expect("points3D.txt lists a point");
+        assert_eq!(reconstruction.observations["images/walk1/a.png"], [Observation { pixel: [9.5, 19.5], point: 3 }]);
+        let k = split.camera.unwrap();
+        let report = check(&reconstruction, &split.views, &k, MAX_MEDIAN_REPROJECTION_PX).unwrap();
+        assert!(report.observations == 1 && report.median_px < 1e-6, "{report:?}");
+        std::fs::write(dir.join("sparse/0/points3D.txt"), "3 3.0 3.4 1.1 0 0 0 0.5 1 0\n").unwrap();
+        let split = read_split(&dir, "train").unwrap();
+        let error = check(split.reconstruction.as_ref().unwrap(), &split.views, &k, MAX_MEDIAN_REPROJECTION_PX)
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("points3D.txt") && error.contains("walk1/a.png"), "{error}");
+        std::fs::write(dir.join("sparse/0/points3D.txt"), "3 x 3.4 1.1\n").unwrap();
+        let error = read_split(&dir, "train").unwrap_err().to_string();
+        assert!(error.contains("points3D.txt") && error.contains("line 1"), "{error}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

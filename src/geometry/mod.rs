@@ -9,18 +9,24 @@
 //! from those 2D-3D pairs in RANSAC and refines it; [`refine`] runs the whole path for
 //! one frame and decides, by a pure policy, whether the refined pose is accepted.
 //! [`camera`] holds the pinhole intrinsics and [`rotation`] the few rotation
-//! conversions the poses need.
+//! conversions the poses need. The layouts a map is built from have a reader each
+//! ([`sevenscenes`], [`cambridge`] with its VisualSFM model [`nvm`], [`colmap`]); the
+//! points of a reconstruction, where a layout has one, check its poses and camera
+//! ([`reconstruction`]) before [`triangulate`] builds the map's own points.
 //!
 //! The same feature extraction serves the map's frames and the queries, so they match
 //! exactly (one implementation, in Rust).
 
 pub mod build;
+pub mod cambridge;
 pub mod camera;
 pub mod colmap;
 pub mod features;
 pub mod map;
 pub mod matching;
+pub mod nvm;
 pub mod pnp;
+pub mod reconstruction;
 pub mod refine;
 pub mod rotation;
 pub mod sevenscenes;

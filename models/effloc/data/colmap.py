@@ -111,24 +111,36 @@ def read(root: Path) -> Scene:
                  test=_read_split(root, "test", poses, model))
 
 
-def write_poses(root: Path, train: list[Frame], test: list[Frame], camera=None) -> None:
-    """camera: (width, height, fx, fy, cx, cy) of a PINHOLE camera shared by all images."""
+def write_poses(root: Path, train: list[Frame], test: list[Frame], camera=None, points=()) -> None:
+    """camera: (width, height, fx, fy, cx, cy) of a PINHOLE camera shared by all images,
+    cx, cy with the first pixel's centre at 0 (COLMAP's file puts it at 0.5: written
+    moved by half a pixel); points: sfm.Point observed in [*train, *test]."""
     root = Path(root)
     sparse = root / "sparse/0"
     sparse.mkdir(parents=True, exist_ok=True)
-    width, height, fx, fy, cx, cy = camera or (640, 480, 525.0, 525.0, 320.0, 240.0)
+    width, height, fx, fy, cx, cy = camera or (640, 480, 525.0, 525.0, 319.5, 239.5)
     (sparse / "cameras.txt").write_text("# CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n"
-                                        f"1 PINHOLE {width} {height} {fx} {fy} {cx} {cy}\n")
+                                        f"1 PINHOLE {width} {height} {fx} {fy} {cx + 0.5} {cy + 0.5}\n")
+    frames = [*train, *test]
+    seen: list[list[str]] = [[] for _ in frames]
+    point_lines = ["# POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)"]
+    for point_id, point in enumerate(points, 1):
+        track = []
+        for index, u, v in point.observations:
+            track.append(f"{index + 1} {len(seen[index])}")
+            seen[index].append(f"{u + 0.5:.3f} {v + 0.5:.3f} {point_id}")
+        x, y, z = point.xyz
+        point_lines.append(f"{point_id} {x:.6f} {y:.6f} {z:.6f} 128 128 128 0.5 {' '.join(track)}")
     lines = ["# IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME", "#   POINTS2D[] as (X, Y, POINT3D_ID)"]
-    for image_id, f in enumerate([*train, *test], 1):
+    for image_id, f in enumerate(frames, 1):
         world_to_camera = f.rotation.T
         q = geometry.quaternion_from_matrix(world_to_camera)
         t = -world_to_camera @ f.position
         name = f.name.removeprefix("images/")
         lines.append(f"{image_id} {' '.join(f'{v:.12f}' for v in q)} {' '.join(f'{v:.9f}' for v in t)} 1 {name}")
-        lines.append("")
+        lines.append(" ".join(seen[image_id - 1]))
     (sparse / "images.txt").write_text("\n".join(lines) + "\n")
-    (sparse / "points3D.txt").write_text("# 3D point list (empty: poses only)\n")
+    (sparse / "points3D.txt").write_text("\n".join(point_lines) + "\n")
     for split, frames in (("train", train), ("test", test)):
         sequences = dict.fromkeys(f.sequence for f in frames)
         (root / SPLIT_FILES[split]).write_text("".join(f"{s}\n" for s in sequences))

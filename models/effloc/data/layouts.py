@@ -54,15 +54,18 @@ def read_dataset(fmt: str, root: str | Path, **options) -> Scene:
 
 
 def write_dataset(fmt: str, root: str | Path, train: list[Frame], test: list[Frame], camera=None,
-                  val: list[Frame] = ()) -> None:
+                  val: list[Frame] = (), points=()) -> None:
     """Write the pose and split files of `fmt` for frames whose images are already at
-    root/frame.name (names made with the layout's `image_name`)."""
+    root/frame.name (names made with the layout's `image_name`); `points` (sfm.Point,
+    observed in train + test frames), where the layout records a reconstruction."""
     if fmt not in WRITABLE:
         raise DatasetError(f"{fmt}: scenes cannot be written in this layout; choose one of {', '.join(WRITABLE)}")
     if val and fmt != "7scenes":
         raise DatasetError(f"{fmt}: validation walks are written in the 7scenes layout only (ValSplit.txt); "
                            f"elsewhere hold out training sequences with --val-sequences")
     extra = {"val": list(val)} if val else {}
+    if points:  # the layouts that record a reconstruction (COLMAP, Cambridge) take them
+        extra["points"] = list(points)
     WRITABLE[fmt].write_poses(Path(root), train, test, camera=camera, **extra)
 
 
