@@ -201,14 +201,6 @@ fn errors(truth: ([f64; 3], [f64; 4]), pose: ([f64; 3], [f64; 4])) -> (f64, f64)
     (distance(truth.0, pose.0), rotation::angle_deg(truth.1, pose.1))
 }
 
-fn percentile(mut v: Vec<f64>, p: f64) -> f64 {
-    v.sort_by(f64::total_cmp);
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v[((p / 100.0) * (v.len() - 1) as f64).round() as usize]
-}
-
 pub fn attach(args: MapAttachArgs) -> anyhow::Result<()> {
     let model = std::fs::read(&args.model).with_context(|| format!("cannot read {}", args.model.display()))?;
     let map = SceneMap::read(&args.map).with_context(|| args.map.display().to_string())?;
@@ -482,7 +474,7 @@ fn summarise(rows: &[Row], out_of_scene: bool) -> serde_json::Value {
         "refined_share": refined as f64 / n,
         "kept_regressed": reasons,
         "refine_ms_p50": median(times.clone()),
-        "refine_ms_p90": percentile(times, 90.0),
+        "refine_ms_p90": percentile(&times, 90.0),
         "features_ms_p50": median(rows.iter().map(|r| {
             let f = &r.answer.refinement;
             f.elapsed_ms - f.matching_ms - f.pnp_ms
@@ -499,7 +491,7 @@ fn summarise(rows: &[Row], out_of_scene: bool) -> serde_json::Value {
         serde_json::json!({
             "median_m": median(t.clone()), "median_deg": median(r.clone()),
             "mean_m": t.iter().sum::<f64>() / n, "mean_deg": r.iter().sum::<f64>() / n,
-            "p90_m": percentile(t.clone(), 90.0),
+            "p90_m": percentile(&t, 90.0),
             "within_5cm_5deg": within(0.05, 5.0), "within_2cm_2deg": within(0.02, 2.0),
         })
     };
@@ -573,13 +565,13 @@ fn summarise_confidence(rows: &[Row]) -> serde_json::Value {
             serde_json::json!({
                 "fraction": f,
                 "median_m": median(by_score[..n].to_vec()), "oracle_median_m": median(by_truth[..n].to_vec()),
-                "p90_m": numpy_percentile(&by_score[..n], 90.0), "oracle_p90_m": numpy_percentile(&by_truth[..n], 90.0),
+                "p90_m": percentile(&by_score[..n], 90.0), "oracle_p90_m": percentile(&by_truth[..n], 90.0),
             })
         })
         .collect();
-    let everything = numpy_percentile(&by_truth, 90.0);
-    let confident = numpy_percentile(&by_score[..kept(0.5)], 90.0);
-    let oracle = numpy_percentile(&by_truth[..kept(0.5)], 90.0);
+    let everything = percentile(&by_truth, 90.0);
+    let confident = percentile(&by_score[..kept(0.5)], 90.0);
+    let oracle = percentile(&by_truth[..kept(0.5)], 90.0);
     let geometry = rows
         .iter()
         .filter(|r| r.answer.confidence.as_ref().is_some_and(|c| c.basis == crate::confidence::Basis::Geometry))
@@ -661,8 +653,9 @@ fn spearman(a: &[f64], b: &[f64]) -> f64 {
     }
 }
 
-/// numpy's default percentile: linear interpolation between the closest ranks.
-fn numpy_percentile(values: &[f64], q: f64) -> f64 {
+/// numpy's default percentile (linear interpolation between the closest ranks), so
+/// these reports and `effloc.refined`'s agree.
+fn percentile(values: &[f64], q: f64) -> f64 {
     let mut v = values.to_vec();
     v.sort_by(f64::total_cmp);
     if v.is_empty() {

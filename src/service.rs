@@ -83,14 +83,8 @@ pub enum ServiceError {
     )]
     OutOfScene { scene: String, score: f64, similarity: f64, threshold: f64 },
     /// The request's camera cannot be used for refinement.
-    #[error("intrinsics: {0}")]
-    Intrinsics(String),
-}
-
-impl From<IntrinsicsError> for ServiceError {
-    fn from(e: IntrinsicsError) -> ServiceError {
-        ServiceError::Intrinsics(e.to_string().trim_start_matches("intrinsics: ").to_string())
-    }
+    #[error(transparent)]
+    Intrinsics(#[from] IntrinsicsError),
 }
 
 /// What kind of failure a `ServiceError` is: decided once (`ServiceError::kind`) and
