@@ -48,6 +48,7 @@ from .data.frame import DatasetError, Frame, positions, quaternions
 from .data.geometry import mean_quaternion
 from .data.layouts import FORMATS, add_dataset_options, dataset_options, read_dataset
 from .data.targets import PoseStats, poses_from_output, targets
+from .model import network_label
 from .pose import rotation_error_deg
 
 # Retrieval descriptor: a centre-crop thumbnail, normalised (zero mean, unit norm per
@@ -71,7 +72,7 @@ class CheckpointModel:
 
     def __init__(self, path: Path, variant: str | None = None, pose_stats: str | None = None, device=None):
         from .export import PAPER_MEAN, PAPER_STD, load_checkpoint, read_checkpoint
-        from .model import EffLoc
+        from .model import build_model
 
         checkpoint = read_checkpoint(path)
         info = checkpoint.info
@@ -79,7 +80,8 @@ class CheckpointModel:
         if not variant:
             raise SystemExit(f"{path}: the checkpoint does not say its variant: pass --variant")
         img_size = int(info.get("img_size", 256))
-        self.model = EffLoc(variant, img_size=img_size)
+        self.variant = variant
+        self.model = build_model(variant, img_size=img_size)
         load_checkpoint(self.model, checkpoint)
         self.device = device or torch.device("cuda" if torch.cuda.is_available() else "cpu")
         self.model.to(self.device).eval()
@@ -91,7 +93,7 @@ class CheckpointModel:
             raise SystemExit(f"{path}: the checkpoint carries no pose statistics: pass --pose-stats")
         self.preprocessing = Preprocessing(int(info.get("resize", img_size)), img_size, tuple(PAPER_MEAN),
                                            tuple(PAPER_STD))
-        self.description = f"{path.name} (EffLoc {variant}, PyTorch on {self.device.type})"
+        self.description = f"{path.name} ({variant}, PyTorch on {self.device.type})"
 
     @torch.no_grad()
     def __call__(self, batch: torch.Tensor) -> np.ndarray:
@@ -113,6 +115,7 @@ class OnnxModel:
         if "effloc.translation_mean" not in meta:
             raise SystemExit(f"{path}: not an EffLoc export (no effloc.* metadata)")
         self.meta = meta
+        self.variant = meta.get("effloc.variant", "effloc")
         self.session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
         outputs = [o.name for o in self.session.get_outputs()]
         # A scene index (effloc.index) and the descriptor output travel together.
@@ -122,7 +125,7 @@ class OnnxModel:
         self.preprocessing = Preprocessing(int(meta["effloc.resize"]), int(meta["effloc.crop"]),
                                            tuple(json.loads(meta["effloc.mean"])),
                                            tuple(json.loads(meta["effloc.std"])))
-        self.description = (f"{path.name} (EffLoc {meta.get('effloc.variant')}, scene {meta.get('effloc.scene')}, "
+        self.description = (f"{path.name} ({meta.get('effloc.variant')}, scene {meta.get('effloc.scene')}, "
                             f"ONNX Runtime {ort.__version__})")
 
     def __call__(self, batch: torch.Tensor) -> np.ndarray:
@@ -216,7 +219,9 @@ def fused_poses(pred_pos, pred_q, index, neighbours):
 def table_markdown(results: dict) -> str:
     """Table I's layout: a row per test sequence, then the average of the sequences'
     numbers (the paper's 'Average') and the numbers over all frames."""
-    methods = [(k, label) for k, label in METHODS + INDEX_METHODS if k in results["overall"]]
+    network = results.get("network", "EffLoc")
+    methods = [(k, network if k == "effloc" else label.replace("EffLoc", network))
+               for k, label in METHODS + INDEX_METHODS if k in results["overall"]]
     header = "| Sequence | " + " | ".join(f"{label} median | {label} mean" for _, label in methods) + " |"
     lines = [header, "|" + " --- |" * (1 + 2 * len(methods))]
     labels = results.get("labels", {})
@@ -268,6 +273,7 @@ def evaluate(model_path: str | Path, fmt: str, data: str | Path, *, out: str | P
     average = {key: {k: float(np.mean([per_sequence[s][key][k] for s in per_sequence]))
                      for k in ("median_m", "mean_m", "median_deg", "mean_deg")} for key in errors}
     results = {"model": str(model_path), "model_kind": model.kind, "description": model.description,
+               "variant": model.variant, "network": network_label(model.variant),
                "dataset": str(data), "format": fmt, "split": split, "frames": len(frames),
                "labels": {s: scene.label(s) for s in scene.sequences(split) if scene.label(s) != s},
                "benchmark": scene.benchmark,

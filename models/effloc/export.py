@@ -27,7 +27,8 @@ import torch
 from safetensors.torch import save_file
 
 from .data.layouts import FORMATS, add_dataset_options, dataset_options
-from .model import VARIANTS, EffLoc, random_model
+from .baselines import BASELINES
+from .model import all_variants, build_model, network_label, random_model
 from .quantize import DEFAULT_KEEP_FP32
 
 FORMAT_VERSION = "1"
@@ -113,7 +114,7 @@ def checkpoint_info(path: str | Path) -> dict:
     return read_checkpoint(path).info
 
 
-def load_checkpoint(model: EffLoc, checkpoint: Checkpoint | str) -> None:
+def load_checkpoint(model: torch.nn.Module, checkpoint: Checkpoint | str) -> None:
     """Puts the checkpoint's weights into `model` (a path is read first)."""
     if not isinstance(checkpoint, Checkpoint):
         checkpoint = read_checkpoint(checkpoint)
@@ -122,21 +123,21 @@ def load_checkpoint(model: EffLoc, checkpoint: Checkpoint | str) -> None:
         missing, unexpected = model.load_state_dict(checkpoint.state, strict=False)
     except RuntimeError as e:  # same names, other shapes: another variant's weights
         first = next((line.strip() for line in str(e).splitlines()[1:] if line.strip()), str(e))
-        raise SystemExit(f"{path}: checkpoint does not match EffLoc '{model.variant}': {first}") from None
+        raise SystemExit(f"{path}: checkpoint does not match {network_label(model.variant)} '{model.variant}': {first}") from None
     if missing or unexpected:
-        raise SystemExit(f"{path}: checkpoint does not match EffLoc '{model.variant}': "
+        raise SystemExit(f"{path}: checkpoint does not match {network_label(model.variant)} '{model.variant}': "
                          f"missing {missing[:5]}{'...' if len(missing) > 5 else ''}, "
                          f"unexpected {unexpected[:5]}{'...' if len(unexpected) > 5 else ''}")
 
 
-def timm_state_dict(model: EffLoc) -> dict[str, torch.Tensor]:
+def timm_state_dict(model: torch.nn.Module) -> dict[str, torch.Tensor]:
     """Backbone tensors under timm's own names, the regressor under `pose.*`."""
     tensors = {k: v for k, v in model.backbone.state_dict().items() if not k.endswith("num_batches_tracked")}
     tensors.update({f"pose.{k}": v for k, v in model.pose.state_dict().items()})
     return {k: v.detach().contiguous().float() for k, v in tensors.items()}
 
 
-def export_onnx(model: EffLoc, out: Path, exporter: str = "legacy") -> None:
+def export_onnx(model: torch.nn.Module, out: Path, exporter: str = "legacy") -> None:
     model.eval()
     # A batch of 2: the dynamo exporter silently fixes the batch axis at 1 otherwise.
     example = torch.zeros(2, 3, model.img_size, model.img_size)
@@ -165,7 +166,7 @@ def export(*, variant: str | None, out: Path, checkpoint: str | None = None, pos
     info = read.info if read else {}
     # A checkpoint of effloc.train knows its variant, input size, statistics and scene.
     if info.get("variant") and variant and variant != info["variant"]:
-        raise SystemExit(f"{checkpoint}: the checkpoint is EffLoc '{info['variant']}', not '{variant}'")
+        raise SystemExit(f"{checkpoint}: the checkpoint is {network_label(info['variant'])} '{info['variant']}', not '{variant}'")
     variant = variant or info.get("variant") or "effloc"
     img_size = int(info.get("img_size", img_size))
     resize = resize or info.get("resize")
@@ -173,7 +174,7 @@ def export(*, variant: str | None, out: Path, checkpoint: str | None = None, pos
         translation_stats = (info["pose_stats"]["mean"], info["pose_stats"]["std"])
     scene = scene or info.get("scene")
     if trained:
-        model = EffLoc(variant, img_size=img_size)
+        model = build_model(variant, img_size=img_size)
         load_checkpoint(model, read)
         model.eval()
     else:
@@ -193,7 +194,8 @@ def export(*, variant: str | None, out: Path, checkpoint: str | None = None, pos
     del onnx_model.metadata_props[:]
     for key, value in meta.items():
         onnx_model.metadata_props.add(key=key, value=value)
-    onnx_model.doc_string = f"EffLoc ({variant}) camera pose regressor; see metadata_props effloc.*"
+    network = "EffLoc" if variant not in BASELINES else BASELINES[variant].paper
+    onnx_model.doc_string = f"{network} ({variant}) camera pose regressor; see metadata_props effloc.*"
     onnx.checker.check_model(onnx_model)
     onnx.save(onnx_model, str(out))
     save_file(timm_state_dict(model), str(out.with_suffix(".safetensors")), metadata=meta)
@@ -203,7 +205,7 @@ def export(*, variant: str | None, out: Path, checkpoint: str | None = None, pos
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m effloc.export", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--variant", choices=sorted(VARIANTS),
+    parser.add_argument("--variant", choices=all_variants(),
                         help="default: the checkpoint's (effloc.train records it), else effloc")
     parser.add_argument("--checkpoint", help="trained weights: a checkpoint of effloc.train or a state_dict; "
                         "without it a seeded random model")

@@ -41,18 +41,27 @@ DESCRIPTOR_STAGE = 1
 DESCRIPTOR = f"stage-{DESCRIPTOR_STAGE} feature map, global average pooled, L2-normalised"
 
 
+def _next_stage_prefixes(stage: int) -> tuple[str, ...]:
+    """Where the stage after `stage` begins, by the legacy exporter's node names: EffLoc's
+    /backbone/stages/stages.N/; the ResNet-34 of the baselines (effloc/baselines.py),
+    whose four layers stand to EffLoc's three stages as layer3 to stage 1 (the last but
+    one, at 1/16 of the input), /backbone/layerN/."""
+    return f"/backbone/stages/stages.{stage + 1}/", f"/backbone/layer{stage + 3}/"
+
+
 def _stage_output(graph: onnx.GraphProto, stage: int) -> str:
     """The tensor a backbone stage hands to the next: the first input of the next
-    stage's first node (the legacy exporter names nodes /backbone/stages/stages.N/...)."""
+    stage's first node."""
     produced = {o for node in graph.node for o in node.output}
-    prefix = f"/backbone/stages/stages.{stage + 1}/"
-    for node in graph.node:
-        if node.name.startswith(prefix):
-            for name in node.input:
-                if name in produced and not name.startswith(prefix):
-                    return name
-    raise ValueError(f"cannot find the output of backbone stage {stage} (no node named {prefix}...): export with "
-                     f"`python -m effloc.export` (the legacy exporter names the nodes)")
+    prefixes = _next_stage_prefixes(stage)
+    for prefix in prefixes:
+        for node in graph.node:
+            if node.name.startswith(prefix):
+                for name in node.input:
+                    if name in produced and not name.startswith(prefix):
+                        return name
+    raise ValueError(f"cannot find the output of backbone stage {stage} (no node named {' or '.join(prefixes)}...): "
+                     f"export with `python -m effloc.export` (the legacy exporter names the nodes)")
 
 
 def with_descriptor_output(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:

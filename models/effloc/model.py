@@ -86,6 +86,40 @@ class EffLoc(nn.Module):
         return self.pose(self.backbone(image))
 
 
+def all_variants() -> list[str]:
+    """Every network `build_model` makes: EffLoc's variants and the paper's baselines."""
+    from .baselines import BASELINES
+
+    return sorted([*VARIANTS, *BASELINES])
+
+
+def network_label(variant: str) -> str:
+    """What a table calls the network of `variant`: EffLoc, or the baseline's name."""
+    from .baselines import LABELS
+
+    return LABELS.get(variant, "EffLoc")
+
+
+def is_baseline(variant: str) -> bool:
+    from .baselines import BASELINES
+
+    return variant in BASELINES
+
+
+def build_model(variant: str, img_size: int = 256, dropout: float = 0.5) -> nn.Module:
+    """The network of `variant`: EffLoc (effloc, small, xs, tiny) or a baseline of the
+    paper's comparison (posenet, mapnet, atloc: effloc/baselines.py). Both map an image
+    [N,3,S,S] to [N,6] = [t_norm, log q] and expose `variant`, `img_size`, `backbone`,
+    `pose` and `feature_dim`."""
+    if is_baseline(variant):
+        from .baselines import Baseline
+
+        return Baseline(variant, img_size=img_size, dropout=dropout)
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; choose one of {all_variants()}")
+    return EffLoc(variant, img_size=img_size, dropout=dropout)
+
+
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
@@ -112,10 +146,10 @@ def calibration_images(n: int, img_size: int, gen: torch.Generator) -> torch.Ten
 
 
 @torch.no_grad()
-def randomize_for_export(model: EffLoc, seed: int, calibration: int = 32) -> EffLoc:
+def randomize_for_export(model: nn.Module, seed: int, calibration: int = 32) -> nn.Module:
     """Make an untrained model whose every layer matters, for parity tests.
 
-    A fresh timm EfficientViT has BatchNorm gamma = 0 at the end of each residual
+    A fresh timm EfficientViT (or ResNet) has BatchNorm gamma = 0 at the end of each residual
     branch: the branches output zero and the exporter folds them away, so a parity
     check would pass while testing nothing. So every BN gets random affine parameters,
     and statistics measured on random images (then perturbed), which keeps the
@@ -174,6 +208,10 @@ def randomize_for_export(model: EffLoc, seed: int, calibration: int = 32) -> Eff
     feat = model.feature_dim
     hidden = model.pose.fc.out_features
     weight = torch.randn(hidden, feat, generator=gen) / feat**0.5
+    if is_baseline(model.variant):
+        # A ResNet's pooled features leave 34 randomised BatchNorms with a spread of
+        # tens: one scalar brings them to EffLoc's scale, and the outputs with them.
+        weight /= float(features.std())
     model.pose.fc.weight.copy_(weight)
     model.pose.fc.bias.copy_(-(weight @ features.mean(0)) + torch.randn(hidden, generator=gen) * 0.1)
     for head in (model.pose.fc_xyz, model.pose.fc_wpqr):
@@ -184,8 +222,8 @@ def randomize_for_export(model: EffLoc, seed: int, calibration: int = 32) -> Eff
     return model
 
 
-def random_model(variant: str, seed: int = 0, img_size: int = 256) -> EffLoc:
+def random_model(variant: str, seed: int = 0, img_size: int = 256) -> nn.Module:
     """The seeded untrained model that `export` writes without a checkpoint: the same
     seed gives the same weights, so tests can rebuild the exported network exactly."""
     torch.manual_seed(seed)
-    return randomize_for_export(EffLoc(variant, img_size=img_size), seed)
+    return randomize_for_export(build_model(variant, img_size=img_size), seed)

@@ -20,12 +20,33 @@ and position both ways, so the CI's small net keeps 0.5.
 lr 1e-3 with a per-epoch cosine schedule, weight decay 3.5e-2, batch 64, dropout 0.5,
 alpha = -5, beta = -1, ColorJitter(0.7, 0.7, 0.7, 0.5).
 
+The baselines' recipes are their public code's for 7-Scenes (effloc/baselines.py):
+- `posenet`: geomapnet's posenet.ini: Adam (L2 weight decay 5e-4), lr 1e-4 constant,
+  300 epochs, batch 64, dropout 0.5, alpha = 0, beta = -3, no ColorJitter.
+- `mapnet`: geomapnet's mapnet.ini: the same with batch 20 tuples of 3 frames 10 apart,
+  gamma = -3 on the relative terms, gradients clipped to norm 5.
+- `atloc`: BingCS/AtLoc's tools/options.py: Adam (5e-4), lr 5e-5 constant, 100 epochs,
+  batch 64, dropout 0.5, alpha = 0, beta = -3, ColorJitter(0.7, 0.7, 0.7, 0.5).
+Two things stay this pipeline's for every recipe, so that only the network and its
+recipe differ between the columns of a comparison: the images (random 256 crops of the
+Resize(256) image, centre crops to evaluate, as the service preprocesses) and the loss
+weights' optimisation (without weight decay; geomapnet and AtLoc decay them too).
+A variant's default recipe is its own: `effloc` for EffLoc's variants, the baseline's for
+a baseline.
+
 A flag given on the command line always wins over the recipe.
 """
 
 from __future__ import annotations
 
 PAPER = {
+    "optimizer": "adamw",
+    "max_grad_norm": None,
+    # MapNet's tuples (used by the mapnet variant only): frames per tuple, frames apart,
+    # initial weight of the relative rotation term.
+    "tuple_steps": 3,
+    "tuple_skip": 10,
+    "gamma": -3.0,
     "epochs": 340,
     "batch_size": 64,
     "lr": 1e-3,
@@ -55,22 +76,55 @@ EFFLOC = {
     "color_jitter": None,
 }
 
-RECIPES = {"effloc": EFFLOC, "paper": PAPER}
+POSENET = {
+    **PAPER,
+    "optimizer": "adam",
+    "epochs": 300,
+    "batch_size": 64,
+    "lr": 1e-4,
+    "weight_decay": 5e-4,
+    "schedule": "constant",
+    "dropout": 0.5,
+    "alpha": 0.0,
+    "beta": -3.0,
+    "color_jitter": None,
+}
+
+MAPNET = {**POSENET, "batch_size": 20, "gamma": -3.0, "tuple_steps": 3, "tuple_skip": 10, "max_grad_norm": 5.0}
+
+ATLOC = {
+    **POSENET,
+    "epochs": 100,
+    "lr": 5e-5,
+    "color_jitter": [0.7, 0.7, 0.7, 0.5],
+}
+
+RECIPES = {"effloc": EFFLOC, "paper": PAPER, "posenet": POSENET, "mapnet": MAPNET, "atloc": ATLOC}
 
 # What a recipe changes for one variant (measured; see the module's text).
-VARIANT_CHANGES = {"effloc": {"tiny": {"alpha": -3.0, "dropout": 0.5}}, "paper": {}}
+VARIANT_CHANGES = {"effloc": {"tiny": {"alpha": -3.0, "dropout": 0.5}}}
+
+
+def default_recipe(variant: str) -> str:
+    """A variant's own recipe: a baseline's public code's, else the measured `effloc`."""
+    return variant if variant in RECIPES and variant not in ("effloc", "paper") else "effloc"
 
 
 def recipe_for(name: str, variant: str) -> dict:
     """The recipe `name` as it applies to `variant`."""
-    return {**RECIPES[name], **VARIANT_CHANGES[name].get(variant, {})}
+    return {**RECIPES[name], **VARIANT_CHANGES.get(name, {}).get(variant, {})}
 
 
 def describe(name: str, variant: str = "effloc") -> str:
     r = recipe_for(name, variant)
     jitter = "ColorJitter" + str(tuple(r["color_jitter"])) if r["color_jitter"] else "no ColorJitter"
     warmup = f", warm-up {r['warmup_epochs']} epochs" if r["warmup_epochs"] else ""
-    name = name if variant not in VARIANT_CHANGES[name] else f"{name} for {variant}"
+    name = name if variant not in VARIANT_CHANGES.get(name, {}) else f"{name} for {variant}"
     crops = "crops anywhere" if r["crop_shift"] == "any" else f"crops within {r['crop_shift']} px of the centre"
-    return (f"{name}: alpha {r['alpha']:g} / beta {r['beta']:g}, batch {r['batch_size']}, lr {r['lr']:g} "
-            f"({r['schedule']} cosine{warmup}), dropout {r['dropout']:g}, {jitter}, {crops}")
+    schedule = "constant" if r["schedule"] == "constant" else f"{r['schedule']} cosine{warmup}"
+    tuples = (f", tuples of {r['tuple_steps']} frames {r['tuple_skip']} apart (gamma {r['gamma']:g})"
+              if variant == "mapnet" else "")
+    clip = f", gradients clipped at {r['max_grad_norm']:g}" if r["max_grad_norm"] else ""
+    return (f"{name}: {r['optimizer']}, alpha {r['alpha']:g} / beta {r['beta']:g}, batch {r['batch_size']}, "
+            f"lr {r['lr']:g} ({schedule}), weight decay {r['weight_decay']:g}, dropout {r['dropout']:g}, {jitter}, "
+            f"{crops}{tuples}{clip}")

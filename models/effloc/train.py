@@ -1,7 +1,11 @@
-"""Train EffLoc on one scene.
+"""Train EffLoc, or a baseline of the paper's comparison, on one scene.
 
-    python -m effloc.train --format 7scenes --data DIR --out runs/room [--variant effloc]
-                           [--recipe effloc|paper] [--epochs N] [--from-scratch] [--resume]
+    python -m effloc.train --format 7scenes --data DIR --out runs/room [--variant effloc|posenet|mapnet|atloc]
+                           [--recipe effloc|paper|posenet|mapnet|atloc] [--epochs N] [--from-scratch] [--resume]
+
+The baselines (effloc/baselines.py) train through the same readers, crops, validation
+and checkpoints; each defaults to its public code's recipe (effloc/recipes.py), and
+`mapnet` trains on tuples of frames of a walk with MapNet's relative-pose terms.
 
 Recipes (effloc/recipes.py; any flag given wins over the recipe):
 - `effloc` (default; `python -m effloc.ablation` measures it, models/RESULTS.md "Training defaults"):
@@ -60,14 +64,15 @@ import torch.distributed as dist
 from PIL import Image
 from torch import nn
 
-from .data.cache import ImageCache, PoseDataset
+from .data.cache import ImageCache, PoseDataset, TupleDataset
 from .data.frame import DatasetError
 from .data.layouts import FORMATS, add_dataset_options, dataset_options, read_dataset
 from .data.targets import PoseStats, poses_from_output, targets
 from .evaluate import pose_errors, predict, summarize
-from .loss import EffLocLoss
-from .model import VARIANTS, EffLoc
-from .recipes import RECIPES, describe, recipe_for
+from .baselines import BASELINES
+from .loss import EffLocLoss, MapNetLoss
+from .model import VARIANTS, all_variants, build_model, network_label
+from .recipes import RECIPES, default_recipe, describe, recipe_for
 
 LOG_COLUMNS = ["epoch", "lr", "loss", "alpha", "beta", "val_median_m", "val_median_deg", "val_mean_m",
                "val_mean_deg", "images_per_s", "epoch_seconds"]
@@ -109,11 +114,14 @@ class Objective(nn.Module):
     """The network and its loss as one module, so that DistributedDataParallel also
     averages the gradients of the learnable alpha and beta across ranks."""
 
-    def __init__(self, model: EffLoc, criterion: EffLocLoss):
+    def __init__(self, model: nn.Module, criterion: nn.Module):
         super().__init__()
         self.model, self.criterion = model, criterion
 
     def forward(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        if x.dim() == 5:  # MapNet's tuples [N, T, 3, S, S]: one pass over all N x T frames
+            n, t = x.shape[:2]
+            return self.criterion(self.model(x.flatten(0, 1)).float().view(n, t, -1), target)
         return self.criterion(self.model(x).float(), target)
 
 
@@ -142,14 +150,24 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--data", required=True, help="dataset folder")
     p.add_argument("--out", required=True, type=Path, help="run folder: log, checkpoints, pose_stats.txt")
     p.add_argument("--scene", help="scene name for the export (default: the dataset folder's name)")
-    p.add_argument("--variant", choices=sorted(VARIANTS), default="effloc")
-    p.add_argument("--recipe", choices=sorted(RECIPES), default="effloc",
-                   help="the hyper-parameters to start from (default: effloc, measured; paper: the paper's exactly)")
+    p.add_argument("--variant", choices=all_variants(), default="effloc",
+                   help="EffLoc (effloc, small, xs; tiny for tests) or a baseline of the paper's comparison: "
+                        "posenet (PoseNet+), mapnet, atloc (effloc/baselines.py)")
+    p.add_argument("--recipe", choices=sorted(RECIPES),
+                   help="the hyper-parameters to start from (default: the variant's own: effloc, measured, for "
+                        "EffLoc; a baseline's public code's for a baseline; paper: EffLoc's paper's exactly)")
+    p.add_argument("--optimizer", choices=["adamw", "adam"],
+                   help="AdamW (decoupled weight decay) or Adam (L2, the baselines' code) (recipe: effloc adamw)")
+    p.add_argument("--max-grad-norm", type=float, help="clip the gradients' norm (recipe: mapnet 5, else off)")
+    p.add_argument("--tuple-steps", type=int, help="mapnet: frames per tuple (recipe: 3)")
+    p.add_argument("--tuple-skip", type=int, help="mapnet: frames between a tuple's members (recipe: 10)")
+    p.add_argument("--gamma", type=float, help="mapnet: initial weight of the relative rotation term (recipe: -3)")
     p.add_argument("--epochs", type=int, help="default: the recipe's (340)")
     p.add_argument("--batch-size", type=int, help="per step, over all ranks (recipe: effloc 32, paper 64)")
     p.add_argument("--lr", type=float, help="peak learning rate (recipe: 1e-3)")
-    p.add_argument("--schedule", choices=["epoch", "step"],
-                   help="cosine decay once per epoch (the paper's) or at every step (recipe: epoch)")
+    p.add_argument("--schedule", choices=["epoch", "step", "constant"],
+                   help="cosine decay once per epoch (the paper's), at every step, or none (the baselines') "
+                        "(recipe: effloc epoch)")
     p.add_argument("--warmup-epochs", type=float, help="linear warm-up from 0, per step (recipe: 0)")
     p.add_argument("--weight-decay", type=float, help="(recipe: 3.5e-2)")
     p.add_argument("--dropout", type=float, help="of the regressor (recipe effloc: 0.1, 0.5 for tiny; paper: 0.5)")
@@ -230,6 +248,7 @@ def crop_focal_lengths(frames, resize: int, focal_length: float | None) -> list[
 
 def apply_recipe(args: argparse.Namespace) -> argparse.Namespace:
     """Every hyper-parameter the command line left out, from the recipe."""
+    args.recipe = args.recipe or default_recipe(args.variant)
     recipe = recipe_for(args.recipe, args.variant)
     for key, value in recipe.items():
         if key != "color_jitter" and getattr(args, key) is None:
@@ -261,10 +280,11 @@ def hub_reachable(host: str = "huggingface.co", timeout: float = 3.0) -> bool:
         pool.shutdown(wait=False)
 
 
-def initialise_backbone(model: EffLoc, args: argparse.Namespace) -> str:
+def initialise_backbone(model: nn.Module, args: argparse.Namespace) -> str:
     """The backbone's start: ImageNet-1K through timm (from the hub, or from a local
     file through the same call), a plain local checkpoint, or random."""
-    timm_name = VARIANTS[model.variant].timm_name
+    baseline = model.variant in BASELINES
+    timm_name = (BASELINES if baseline else VARIANTS)[model.variant].timm_name
     has_weights = timm_name != "custom"
     if args.from_scratch or (not has_weights and not args.init_backbone):
         if args.pretrained:
@@ -284,8 +304,9 @@ def initialise_backbone(model: EffLoc, args: argparse.Namespace) -> str:
     elif not Path(args.init_backbone).is_file():
         raise InitError(f"--init-backbone {args.init_backbone}: no such file")
     try:
-        imagenet = timm.create_model(timm_name, pretrained=True, num_classes=0, img_size=model.img_size,
-                                     pretrained_cfg_overlay=overlay)
+        # A ResNet takes any input size; EfficientViT's attention biases are sized for one.
+        size = {} if baseline else {"img_size": model.img_size}
+        imagenet = timm.create_model(timm_name, pretrained=True, num_classes=0, pretrained_cfg_overlay=overlay, **size)
     except Exception as e:  # the hub's, torch.load's and timm's errors: all mean "not here"
         if overlay:
             first_line = str(e).strip().splitlines()[0][:160] if str(e).strip() else ""
@@ -299,7 +320,7 @@ def initialise_backbone(model: EffLoc, args: argparse.Namespace) -> str:
     return f"ImageNet-1K backbone ({source})"
 
 
-def load_backbone(model: EffLoc, path: str) -> str:
+def load_backbone(model: nn.Module, path: str) -> str:
     """Weights of a variant timm does not know (`tiny`) into the backbone; the classifier
     head is ignored."""
     if not Path(path).is_file():
@@ -330,6 +351,8 @@ def lr_factor(step: int, epochs: int, steps_per_epoch: int, schedule: str, warmu
     warmup = warmup_epochs * steps_per_epoch
     if step < warmup:
         return (step + 1) / warmup
+    if schedule == "constant":
+        return 1.0
     position = step // steps_per_epoch if schedule == "epoch" else step / steps_per_epoch
     return 0.5 * (1.0 + math.cos(math.pi * min(position, epochs) / epochs))
 
@@ -369,8 +392,8 @@ class Run:
     loader: torch.utils.data.DataLoader
     sampler: torch.utils.data.DistributedSampler | None
     generator: torch.Generator
-    model: EffLoc
-    criterion: EffLocLoss
+    model: nn.Module
+    criterion: nn.Module
     wrapped: nn.Module
     optimizer: torch.optim.Optimizer
     scheduler: torch.optim.lr_scheduler.LRScheduler
@@ -418,7 +441,7 @@ def setup(args: argparse.Namespace, d: Distributed) -> Run:
     resize = args.resize or args.img_size
     progress = not args.no_progress and d.main
 
-    model = EffLoc(args.variant, img_size=args.img_size, dropout=args.dropout)
+    model = build_model(args.variant, img_size=args.img_size, dropout=args.dropout)
     init = initialise_backbone(model, args) if not args.resume else "resumed"  # before any slow work
     scene = read_dataset(args.format, args.data, **dataset_options(args))
     for note in scene.notes:
@@ -443,6 +466,9 @@ def setup(args: argparse.Namespace, d: Distributed) -> Run:
                             max_shift=None if args.crop_shift == "any" else args.crop_shift,
                             focal_px=crop_focal_lengths(scene.train, resize, args.focal_length))
     val_set = PoseDataset(ImageCache(held_out, resize, cache_dir, False), targets(held_out, stats), crop=args.img_size)
+    tuples = args.variant in BASELINES and BASELINES[args.variant].samples == "tuples"
+    if tuples:
+        train_set = TupleDataset(train_set, [f.sequence for f in scene.train], args.tuple_steps, args.tuple_skip)
 
     workers = args.workers if args.workers is not None else max(0, min(4, (os.cpu_count() or 1) - 1))
     per_rank_batch = args.batch_size // d.world
@@ -457,9 +483,10 @@ def setup(args: argparse.Namespace, d: Distributed) -> Run:
         # A last batch of one image would break BatchNorm's batch statistics.
         drop_last=len(train_set) // d.world % per_rank_batch == 1)
 
-    criterion = EffLocLoss(args.alpha, args.beta, learn_weights=not args.no_learn_weights)
+    criterion = (MapNetLoss(args.alpha, args.beta, args.gamma, learn_weights=not args.no_learn_weights) if tuples
+                 else EffLocLoss(args.alpha, args.beta, learn_weights=not args.no_learn_weights))
     objective = Objective(model, criterion).to(device)
-    optimizer = torch.optim.AdamW([
+    optimizer = {"adamw": torch.optim.AdamW, "adam": torch.optim.Adam}[args.optimizer]([
         {"params": model.parameters()},
         {"params": criterion.parameters(), "weight_decay": 0.0},
     ], lr=args.lr, weight_decay=args.weight_decay)
@@ -488,8 +515,8 @@ def setup(args: argparse.Namespace, d: Distributed) -> Run:
         with open(log_path, "w", newline="") as f:
             csv.writer(f, lineterminator="\n").writerow(LOG_COLUMNS)
     log(d, f"recipe {describe(args.recipe, args.variant)}; as run: alpha {args.alpha:g} / beta {args.beta:g}, lr {args.lr:g} "
-           f"({args.schedule} cosine), dropout {args.dropout:g}")
-    log(d, f"EffLoc {args.variant} {init} on {device}{' x' + str(d.world) if d.enabled else ''}"
+           f"({'constant' if args.schedule == 'constant' else args.schedule + ' cosine'}), dropout {args.dropout:g}")
+    log(d, f"{network_label(args.variant)} ({args.variant}) {init} on {device}{' x' + str(d.world) if d.enabled else ''}"
            f"{', ' + str(amp_dtype).removeprefix('torch.') + ' autocast' if amp_dtype else ''}: "
            f"{len(train_set)} training / {len(val_set)} validation images ({args.validate_on} split), "
            f"batch {args.batch_size}, epochs {run.start_epoch}..{args.epochs}, color jitter {jitter or 'off'}, "
@@ -540,11 +567,15 @@ def train_one_epoch(run: Run, epoch: int) -> dict:
             loss = run.wrapped(x, target)
         run.optimizer.zero_grad(set_to_none=True)
         run.scaler.scale(loss).backward()
+        if args.max_grad_norm:
+            run.scaler.unscale_(run.optimizer)
+            nn.utils.clip_grad_norm_(run.model.parameters(), args.max_grad_norm)
         run.scaler.step(run.optimizer)
         run.scaler.update()
         run.scheduler.step()
-        total += loss.item() * len(x)
-        seen += len(x)
+        images = len(x) * (x.shape[1] if x.dim() == 5 else 1)  # a tuple is several images
+        total += loss.item() * images
+        seen += images
         bar.set_postfix(loss=f"{total / seen:.3f}")
     bar.close()
     seconds = time.perf_counter() - started

@@ -184,3 +184,36 @@ class PoseDataset(Dataset):
         if self.max_shift is not None:
             low, high = max(low, centre - self.max_shift), min(high, centre + self.max_shift)
         return int(torch.randint(low, high + 1, ()))
+
+
+class TupleDataset(Dataset):
+    """MapNet's training samples: for frame i, the tuple of `steps` frames `skip` apart
+    centred on it (i - skip, i, i + skip for 3), clipped to i's own walk, as geomapnet's
+    MF dataset builds them: (images [steps, 3, crop, crop], targets [steps, 6]). Each
+    image is cropped and jittered independently by `frames`."""
+
+    def __init__(self, frames: PoseDataset, sequences: list[str], steps: int = 3, skip: int = 10):
+        if steps < 2 or skip < 1:
+            raise ValueError(f"a tuple needs steps >= 2 and skip >= 1, not {steps} and {skip}")
+        if len(sequences) != len(frames):
+            raise ValueError(f"{len(frames)} frames but {len(sequences)} sequence names")
+        self.frames, self.steps, self.skip = frames, steps, skip
+        # Each frame's walk, as the [first, last] positions of its contiguous run.
+        self.bounds = []
+        start = 0
+        for i in range(1, len(sequences) + 1):
+            if i == len(sequences) or sequences[i] != sequences[start]:
+                self.bounds += [(start, i - 1)] * (i - start)
+                start = i
+        self.offsets = [skip * (k - steps // 2) for k in range(steps)]
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def members(self, i: int) -> list[int]:
+        first, last = self.bounds[i]
+        return [min(max(i + o, first), last) for o in self.offsets]
+
+    def __getitem__(self, i: int):
+        samples = [self.frames[j] for j in self.members(i)]
+        return torch.stack([s[0] for s in samples]), torch.stack([s[1] for s in samples])

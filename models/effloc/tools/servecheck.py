@@ -141,8 +141,14 @@ def compare(binary: str | Path, model: str | Path, predictions: str | Path, data
                 if "confidence" not in answer:
                     raise SystemExit("the evaluation computed a confidence but the service answered none")
                 c = answer["confidence"]
-                served = [c["score"], c["expected_error"]["position_m"], c["expected_error"]["rotation_deg"]]
-                expected = [float(row[k]) for k in ("score", "expected_error_m", "expected_error_deg")]
+                # An out-of-scene frame's answer carries no expected error (its error is unknown).
+                in_scene = row["in_scene"] == "true"
+                if c["in_scene"] != in_scene:
+                    raise SystemExit(f"{row['image']}: served in_scene {c['in_scene']}, evaluation {in_scene}")
+                keys = ("score", "expected_error_m", "expected_error_deg") if in_scene else ("score",)
+                served = [c["score"], *((c["expected_error"]["position_m"], c["expected_error"]["rotation_deg"])
+                                        if in_scene else ())]
+                expected = [float(row[k]) for k in keys]
                 worst_c = max(worst_c, max(abs(a - b) / max(abs(b), 1e-3) for a, b in zip(served, expected)))
                 mismatches += c["nearest"]["name"] != row["nearest_image"]
     return Comparison(len(rows), worst_p, worst_q, served_model, worst_c, mismatches)

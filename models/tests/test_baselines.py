@@ -1,0 +1,176 @@
+"""The paper's baselines (PoseNet+, MapNet, AtLoc) as variants of the same pipeline: each
+is the network its authors published, exports to ONNX that matches PyTorch, trains
+(MapNet on tuples of a walk with its relative terms), is served by the real service,
+and `effloc.tools.compare`'s quick mode runs the whole comparison."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import timm
+import torch
+
+from effloc.baselines import BASELINES, AttentionBlock
+from effloc.data.cache import TupleDataset
+from effloc.export import export
+from effloc.index import with_descriptor_output
+from effloc.loss import EffLocLoss, MapNetLoss
+from effloc.model import build_model, calibration_images, count_parameters, random_model
+from effloc.synth import Camera, render_dataset
+from effloc.train import initialise_backbone, parse_args
+
+ROOT = Path(__file__).resolve().parents[2]
+BINARY = ROOT / "target/release/effloc"
+SIZE = 128  # the networks take any crop; a small one keeps ResNet-34 quick
+TOLERANCE = 1e-5
+BASE = ["--format", "7scenes", "--data", "d", "--out", "o"]
+
+
+def test_the_networks_are_their_papers():
+    posenet, atloc = build_model("posenet"), build_model("atloc")
+    resnet34 = timm.create_model("resnet34", num_classes=0)
+    # PoseNet+ (geomapnet's PoseNet): the trunk, fc 512 -> 2048 and the two heads.
+    assert count_parameters(posenet) == count_parameters(resnet34) + (512 * 2048 + 2048) + 2 * (2048 * 3 + 3)
+    # AtLoc: the same plus g, theta, phi (2048 -> 256) and W (256 -> 2048).
+    assert count_parameters(atloc) - count_parameters(posenet) == 3 * (2048 * 256 + 256) + 256 * 2048 + 2048
+    assert count_parameters(build_model("mapnet")) == count_parameters(posenet), "MapNet is PoseNet+'s network"
+    # The attention block adds its input back: with W zero it passes the features through.
+    block = AttentionBlock(64)
+    torch.nn.init.zeros_(block.W.weight)
+    torch.nn.init.zeros_(block.W.bias)
+    x = torch.randn(3, 64)
+    assert torch.equal(block(x), x)
+
+
+@pytest.mark.parametrize("variant", ["posenet", "atloc"])
+def test_onnx_matches_pytorch_and_the_index_finds_the_trunks_stage(variant, tmp_path):
+    out = tmp_path / f"{variant}.onnx"
+    meta = export(variant=variant, out=out, seed=7, scene="unit-test", img_size=SIZE)
+    assert meta["effloc.variant"] == variant
+    model = random_model(variant, seed=7, img_size=SIZE)
+    session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    x = calibration_images(4, SIZE, torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        expected = model(x).numpy()
+    got = session.run(["pose"], {"image": x.numpy()})[0]
+    diff = float(np.abs(got - expected).max())
+    print(f"{variant}: max |onnxruntime - torch| = {diff:.2e}")
+    assert diff <= TOLERANCE
+    # Not vacuous: unrelated images give different poses.
+    assert min(float(np.abs(got[i] - got[j]).max()) for i in range(4) for j in range(i + 1, 4)) >= 0.05
+    # The scene index's descriptor: layer3's 256 channels, the ResNet's last-but-one stage.
+    _, width = with_descriptor_output(onnx.load(str(out)))
+    assert width == 256
+
+
+def test_tuples_are_frames_skip_apart_within_their_walk():
+    frames = [(torch.full((1,), float(i)), torch.full((6,), float(i))) for i in range(30)]
+    walks = ["a"] * 12 + ["b"] * 18
+    tuples = TupleDataset(frames, walks, steps=3, skip=5)
+    assert tuples.members(6) == [1, 6, 11]
+    assert tuples.members(1) == [0, 1, 6], "clipped at the walk's first frame"
+    assert tuples.members(10) == [5, 10, 11], "clipped at the walk's last frame, not into the next walk"
+    assert tuples.members(12) == [12, 12, 17]
+    images, targets = tuples[6]
+    assert images.shape == (3, 1) and targets[:, 0].tolist() == [1.0, 6.0, 11.0]
+
+
+def test_mapnet_loss_adds_the_relative_terms():
+    target = torch.randn(4, 3, 6)
+    loss = MapNetLoss(alpha=0.0, beta=-3.0, gamma=-3.0)
+    absolute = EffLocLoss(0.0, -3.0)
+    weights = float((loss.gamma_t + loss.gamma_q).detach())
+    # A shift shared by a tuple's frames moves no relative pose: only the absolute terms see it.
+    shifted = target + 0.3
+    assert float(loss(shifted, target)) == pytest.approx(float(absolute(shifted.view(-1, 6), target.view(-1, 6)))
+                                                         + weights, abs=1e-5)
+    # Moving one frame changes the relative poses to both its neighbours.
+    moved = target.clone()
+    moved[:, 1, :3] += 0.3
+    relative = float(loss(moved, target)) - float(absolute(moved.view(-1, 6), target.view(-1, 6))) - weights
+    # Both pairs of every tuple differ by 0.3 on all three axes: the mean |Δt| is 0.3,
+    # weighed by exp(-gamma_t) = 1.
+    assert relative == pytest.approx(0.3, rel=1e-4)
+    with pytest.raises(ValueError, match="T >= 2"):
+        loss(target[:, :1], target[:, :1])
+
+
+def test_each_baseline_defaults_to_its_public_codes_recipe():
+    posenet, mapnet, atloc = (parse_args([*BASE, "--variant", v]) for v in ("posenet", "mapnet", "atloc"))
+    assert (posenet.recipe, posenet.optimizer, posenet.lr, posenet.schedule, posenet.batch_size) == \
+        ("posenet", "adam", 1e-4, "constant", 64)
+    assert (mapnet.recipe, mapnet.batch_size, mapnet.tuple_steps, mapnet.tuple_skip, mapnet.gamma,
+            mapnet.max_grad_norm) == ("mapnet", 20, 3, 10, -3.0, 5.0)
+    assert (atloc.recipe, atloc.lr, atloc.epochs, atloc.color_jitter) == ("atloc", 5e-5, 100, [0.7, 0.7, 0.7, 0.5])
+    # This project's measured defaults apply to a baseline when asked for.
+    measured = parse_args([*BASE, "--variant", "atloc", "--recipe", "effloc"])
+    assert (measured.optimizer, measured.lr, measured.schedule) == ("adamw", 1e-3, "epoch")
+    assert parse_args(BASE).recipe == "effloc"
+
+
+def test_init_backbone_loads_resnet34_weights_through_timm(tmp_path):
+    torch.manual_seed(4)
+    imagenet = timm.create_model("resnet34")  # with its classifier, as timm's file has it
+    state = {k: v + 0.25 if v.is_floating_point() else v for k, v in imagenet.state_dict().items()}
+    torch.save(state, tmp_path / "resnet34.pth")
+    model = build_model("atloc")
+    args = parse_args([*BASE, "--variant", "atloc", "--init-backbone", str(tmp_path / "resnet34.pth")])
+    assert "ImageNet-1K backbone" in initialise_backbone(model, args)
+    for k, v in model.backbone.state_dict().items():
+        assert torch.equal(v, state[k]), k
+
+
+@pytest.fixture(scope="module")
+def compared(tmp_path_factory):
+    """`python -m effloc.tools.compare --quick` on a small room: every baseline and the test
+    variant of EffLoc trained one epoch, exported, measured."""
+    from effloc.tools.compare import main
+
+    base = tmp_path_factory.mktemp("compare")
+    data, out = base / "room", base / "compare"
+    render_dataset(data, "7scenes", train_frames=36, test_frames=6, train_walks=3, test_walks=1, val_frames=6,
+                   camera=Camera(171, 128, 140.0, 140.0), seed=2, progress=False)
+    assert main(["--format", "7scenes", "--data", str(data), "--out", str(out), "--networks",
+                 "tiny,posenet,mapnet,atloc", "--quick", "--epochs", "1", "--train-arg=--workers=0"]) == 0
+    return data, out
+
+
+def test_the_quick_comparison_writes_its_tables_and_figures(compared):
+    _, out = compared
+    report = json.loads((out / "compare.json").read_text())
+    rows = report["rows"]
+    assert list(rows) == ["tiny", "posenet", "mapnet", "atloc"]
+    for name, r in rows.items():
+        assert np.isfinite([r["median_m"], r["median_deg"], r["cpu_ms_batch1"]]).all(), name
+        assert r["train_peak_mb"] > 0 and r["ort_peak_mb"] > 0, name
+        assert len(r["val_median_m"]) == 1, "validated every epoch (Fig. 5)"
+    assert rows["atloc"]["parameters"] > rows["posenet"]["parameters"] > 50 * rows["tiny"]["parameters"]
+    assert rows["posenet"]["macs"] > 100 * rows["tiny"]["macs"]
+    text = (out / "compare.md").read_text()
+    for needle in ("## Table I", "| AtLoc |", "| MapNet |", "| PoseNet+ |", "29.82 M, 5380 M"):
+        assert needle in text, needle
+    for figure in ("fig1_cost.png", "fig4_saliency.png", "fig5_convergence.png", "fig6_memory.png"):
+        assert (out / figure).stat().st_size > 10_000, figure
+    # MapNet trained on tuples of 3 frames: its log counts three images per sample.
+    config = json.loads((out / "mapnet/config.json").read_text())
+    assert (config["variant"], config["recipe"], config["tuple_steps"]) == ("mapnet", "mapnet", 3)
+
+
+def test_a_trained_baseline_is_served_as_evaluated(compared):
+    from effloc.evaluate import evaluate
+    from effloc.tools.servecheck import compare
+
+    data, out = compared
+    if not BINARY.is_file():
+        pytest.fail(f"{BINARY} is missing: scripts/setup.sh builds it")
+    model = out / "atloc/model.onnx"
+    evaluate(model, "7scenes", data, out=out / "atloc/eval-onnx", progress=False, photos=False)
+    result = compare(BINARY, model, out / "atloc/eval-onnx/predictions.csv", data, frames=4)
+    print(result)
+    assert result.max_position_diff_m < 1e-4 and result.max_quaternion_diff < 1e-4
+    assert result.model["variant"] == "atloc" and result.model["trained"] is True
