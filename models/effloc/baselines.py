@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import timm
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -100,8 +101,6 @@ class Baseline(nn.Module):
 
     def __init__(self, variant: str, img_size: int = 256, dropout: float = 0.5):
         super().__init__()
-        import timm
-
         if variant not in BASELINES:
             raise ValueError(f"unknown baseline {variant!r}; choose one of {sorted(BASELINES)}")
         cfg = BASELINES[variant]

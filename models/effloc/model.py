@@ -2,7 +2,8 @@
 
 The backbone is timm's, unchanged: only its configuration is chosen here, so a
 checkpoint trained with timm's module names loads as-is and the candle reference in
-the Rust tests can address every tensor by timm's parameter name.
+the Rust tests can address every tensor by timm's parameter name. `build_model` makes
+any network of the pipeline: EffLoc's variants, or the paper's baselines (baselines.py).
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 from timm.models.efficientvit_msra import EfficientVitMsra
+
+from .baselines import BASELINES, LABELS, Baseline
 
 
 @dataclass(frozen=True)
@@ -88,21 +91,15 @@ class EffLoc(nn.Module):
 
 def all_variants() -> list[str]:
     """Every network `build_model` makes: EffLoc's variants and the paper's baselines."""
-    from .baselines import BASELINES
-
     return sorted([*VARIANTS, *BASELINES])
 
 
 def network_label(variant: str) -> str:
     """What a table calls the network of `variant`: EffLoc, or the baseline's name."""
-    from .baselines import LABELS
-
     return LABELS.get(variant, "EffLoc")
 
 
 def is_baseline(variant: str) -> bool:
-    from .baselines import BASELINES
-
     return variant in BASELINES
 
 
@@ -112,8 +109,6 @@ def build_model(variant: str, img_size: int = 256, dropout: float = 0.5) -> nn.M
     [N,3,S,S] to [N,6] = [t_norm, log q] and expose `variant`, `img_size`, `backbone`,
     `pose` and `feature_dim`."""
     if is_baseline(variant):
-        from .baselines import Baseline
-
         return Baseline(variant, img_size=img_size, dropout=dropout)
     if variant not in VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; choose one of {all_variants()}")

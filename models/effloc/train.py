@@ -14,6 +14,8 @@ Recipes (effloc/recipes.py; any flag given wins over the recipe):
   0, beta = -3, no ColorJitter.
 - `paper`: shared/paper/effloc.tex's Implementation details exactly: batch 64, dropout
   0.5, alpha = -5, beta = -1, ColorJitter(0.7, 0.7, 0.7, 0.5), the rest as above.
+- `posenet`, `mapnet`, `atloc`: the baselines' public code's (Adam, constant lr; each
+  baseline's default).
 Both: random 256 crops of the Resize(256) image for training (`--crop-shift` bounds how far
 off the centre, `--focal-length` turns each crop's rotation label with it), centre crops for
 validation; alpha and beta are optimised with the network, without weight decay (it would
@@ -64,12 +66,12 @@ import torch.distributed as dist
 from PIL import Image
 from torch import nn
 
+from .baselines import BASELINES
 from .data.cache import ImageCache, PoseDataset, TupleDataset
 from .data.frame import DatasetError
 from .data.layouts import FORMATS, add_dataset_options, dataset_options, read_dataset
 from .data.targets import PoseStats, poses_from_output, targets
 from .evaluate import pose_errors, predict, summarize
-from .baselines import BASELINES
 from .loss import EffLocLoss, MapNetLoss
 from .model import VARIANTS, all_variants, build_model, network_label
 from .recipes import RECIPES, default_recipe, describe, recipe_for

@@ -174,3 +174,50 @@ def test_a_trained_baseline_is_served_as_evaluated(compared):
     print(result)
     assert result.max_position_diff_m < 1e-4 and result.max_quaternion_diff < 1e-4
     assert result.model["variant"] == "atloc" and result.model["trained"] is True
+
+
+def test_one_service_serves_an_effloc_scene_and_a_baseline_scene(tmp_path):
+    """A model repository holding EffLoc and AtLoc exports: each scene answers with its
+    own network, which its model description names."""
+    import socket
+    import subprocess
+    import time
+    import urllib.request
+
+    if not BINARY.is_file():
+        pytest.fail(f"{BINARY} is missing: scripts/setup.sh builds it")
+    folder = tmp_path / "scenes"
+    export(variant="tiny", out=folder / "lab.onnx", seed=1, scene="lab")
+    export(variant="atloc", out=folder / "hall.onnx", seed=2, scene="hall", img_size=SIZE)
+    for extra in folder.glob("*.safetensors"):
+        extra.unlink()
+
+    def free_port() -> int:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            return s.getsockname()[1]
+
+    port = free_port()
+    command = [str(BINARY), "serve", "--models", str(folder), "--addr", f"127.0.0.1:{port}", "--grpc-addr",
+               f"127.0.0.1:{free_port()}", "--onnxruntime-lib", str(ROOT / ".cache/onnxruntime/libonnxruntime.so")]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        url = f"http://127.0.0.1:{port}"
+        for _ in range(600):
+            try:
+                with urllib.request.urlopen(f"{url}/readyz", timeout=2) as r:
+                    if r.status == 200:
+                        break
+            except OSError:
+                time.sleep(0.2)
+        image = (ROOT / "tests/fixtures/plaza_1280x960_q90.jpg").read_bytes()
+        for scene, variant in (("lab", "tiny"), ("hall", "atloc")):
+            request = urllib.request.Request(f"{url}/v1/scenes/{scene}/relocalize", data=image, method="POST",
+                                             headers={"Content-Type": "image/jpeg"})
+            with urllib.request.urlopen(request, timeout=60) as r:
+                answer = json.loads(r.read())
+            assert answer["model"]["scene"] == scene and answer["model"]["variant"] == variant, answer["model"]
+            assert np.isfinite(answer["position"]).all()
+    finally:
+        process.terminate()
+        process.wait(timeout=30)

@@ -58,12 +58,16 @@ TRAINING_MEMORY_BATCH = 32
 # Fig. 1 of shared/paper/effloc.tex (torchstat): (parameters M, FLOPs M).
 PAPER_COST = {"effloc": (14.99, 710.95), "small": (11.32, 397.68), "xs": (8.66, 227.68), "atloc": (29.82, 5380.0)}
 # Its claims against AtLoc (Sec. IV-C): what each says, and how this run measures it.
+# (claim, as the paper words it, the measured key, "less" or "more" is better, the claimed
+# change as a fraction: the smallest of the paper's numbers for it).
 PAPER_CLAIMS = [
-    ("fewer FLOPs than AtLoc", "49.7 % (text) / 86.8 % (contributions; Fig. 1: 710.95 M vs 5380 M)", "macs", "less"),
-    ("lower position error than AtLoc", "9.6 %", "median_m", "less"),
-    ("lower rotation error than AtLoc", "9.6 %", "median_deg", "less"),
-    ("faster than AtLoc", "32.9 %", "train_images_per_s", "more"),
-    ("less memory than AtLoc", "2.7 x (Fig. 6: EffLoc 18.15 MB); 49.7 % (contributions)", "ort_peak_mb", "less"),
+    ("fewer FLOPs than AtLoc", "49.7 % (text) / 86.8 % (contributions; Fig. 1: 710.95 M vs 5380 M)", "macs", "less",
+     0.497),
+    ("lower position error than AtLoc", "9.6 %", "median_m", "less", 0.096),
+    ("lower rotation error than AtLoc", "9.6 %", "median_deg", "less", 0.096),
+    ("faster than AtLoc", "32.9 %", "train_images_per_s", "more", 0.329),
+    ("less memory than AtLoc", "2.7 x (Fig. 6: EffLoc 18.15 MB); 49.7 % (contributions)", "ort_peak_mb", "less",
+     0.497),
 ]
 
 
@@ -243,6 +247,17 @@ def _plt():
     return plt
 
 
+def _save(fig, axes, out: Path) -> None:
+    """A light grid and a legend on each of `axes`, then the figure to `out`."""
+    plt = _plt()
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
 def cost_figure(rows: dict, out: Path) -> None:
     """Fig. 1: multiply-accumulates against parameters, measured (filled) and the paper's (hollow)."""
     plt = _plt()
@@ -255,11 +270,7 @@ def cost_figure(rows: dict, out: Path) -> None:
                        label=f"{label(n)} (paper)")
     ax.set_xlabel("parameters (M)")
     ax.set_ylabel("multiply-accumulates per image (G)")
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+    _save(fig, [ax], out)
 
 
 def convergence_figure(rows: dict, out: Path) -> None:
@@ -275,11 +286,7 @@ def convergence_figure(rows: dict, out: Path) -> None:
     for ax in (pos, rot):
         ax.set_xlabel("epoch")
         ax.set_ylim(bottom=0)
-        ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+    _save(fig, [pos, rot], out)
 
 
 def memory_figure(rows: dict, out: Path) -> None:
@@ -294,11 +301,7 @@ def memory_figure(rows: dict, out: Path) -> None:
         ax.bar(np.arange(len(names)) + k * width, [rows[n][key] for n in names], width, label=text)
     ax.set_xticks(np.arange(len(names)) + width, [label(n) for n in names])
     ax.set_ylabel("MB (peak resident memory above the interpreter's own)")
-    ax.legend(fontsize=8)
-    ax.grid(True, axis="y", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+    _save(fig, [ax], out)
 
 
 def saliency_figure(args, rows: dict, out: Path, frames: int = 3) -> None:
@@ -346,16 +349,18 @@ def claims(rows: dict) -> list[str]:
         return []
     e, a = rows["effloc"], rows["atloc"]
     lines = ["| the paper says EffLoc has | by | measured here | holds here? |", "| --- | --- | --- | --- |"]
-    for text, paper, key, better in PAPER_CLAIMS:
+    for text, paper, key, better, claimed in PAPER_CLAIMS:
         if key not in e or key not in a:
             continue
         if better == "less":
             change = 1.0 - e[key] / a[key]
-            measured = f"{100 * change:.1f} % {'less' if change >= 0 else 'more'} ({e[key]:.4g} vs {a[key]:.4g})"
+            measured = f"{100 * abs(change):.1f} % {'less' if change >= 0 else 'more'} ({e[key]:.4g} vs {a[key]:.4g})"
         else:
             change = e[key] / a[key] - 1.0
             measured = f"{100 * change:+.1f} % ({e[key]:.4g} vs {a[key]:.4g})"
-        lines.append(f"| {text} | {paper} | {measured} | {'yes' if change > 0 else '**no**'} |")
+        verdict = ("yes" if change >= claimed else f"in direction, by less than {100 * claimed:.1f} %" if change > 0
+                   else "**no**")
+        lines.append(f"| {text} | {paper} | {measured} | {verdict} |")
     return lines
 
 
@@ -364,7 +369,10 @@ def report(args, rows: dict, noise: list[dict], has_served: bool) -> str:
     if args.untrained:
         lines = [f"# The paper's comparisons: costs ({args.img_size}-pixel crops, seeded random weights)\n",
                  "What does not depend on the weights (`python -m effloc.tools.compare --untrained`); no Table I.\n"]
-        return "\n".join(lines + cost_lines(args, rows, has_served)) + "\n"
+        claim_lines = claims(rows)
+        if claim_lines:
+            claim_lines = ["\n## The paper's cost claims against AtLoc\n", *claim_lines]
+        return "\n".join(lines + cost_lines(args, rows, has_served) + claim_lines) + "\n"
     lines = [f"# The paper's comparisons on {args.data}\n",
              f"{args.epochs} epochs from scratch, {recipe}, {args.img_size}-pixel crops (`python -m effloc.tools.compare`); "
              f"errors on the test split, last checkpoint. Extra training flags: {' '.join(args.train_arg) or 'none'}.\n",

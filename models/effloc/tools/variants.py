@@ -19,53 +19,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-FRAME = Path(__file__).resolve().parents[3] / "tests/fixtures/plaza_1280x960_q90.jpg"
-POST_LUA = Path(__file__).resolve().parents[3] / "bench/post.lua"
-
-
-def parameters_and_macs(variant: str, img_size: int = 256) -> tuple[int, int]:
-    from ..model import EffLoc, count_macs, count_parameters
-
-    model = EffLoc(variant, img_size=img_size)
-    return count_parameters(model), count_macs(model, img_size)
-
-
-def cpu_ms_per_image(onnx_path: Path, batch: int, repeats: int = 15) -> float:
-    import onnxruntime as ort
-
-    options = ort.SessionOptions()
-    options.intra_op_num_threads, options.inter_op_num_threads = 1, 1
-    session = ort.InferenceSession(str(onnx_path), options, providers=["CPUExecutionProvider"])
-    x = np.zeros((batch, 3, 256, 256), np.float32)
-    for _ in range(3):
-        session.run(None, {"image": x})
-    times = []
-    for _ in range(repeats):
-        started = time.perf_counter()
-        session.run(None, {"image": x})
-        times.append(time.perf_counter() - started)
-    return float(np.median(times)) * 1e3 / batch
-
-
-def served_rps(binary: str, onnx_path: Path, seconds: int = 10, concurrency: int = 16) -> float:
-    from .servecheck import Service
-
-    with Service(binary, onnx_path) as service:
-        subprocess.run(["wrk", "-t2", "-c4", "-d2s", "-s", str(POST_LUA), f"{service.url}/v1/relocalize"],
-                       env={"WRK_BODY": str(FRAME)}, capture_output=True)  # warm the caches
-        out = subprocess.run(["wrk", "-t2", f"-c{concurrency}", f"-d{seconds}s", "--timeout", "10s", "-s",
-                              str(POST_LUA), f"{service.url}/v1/relocalize"], env={"WRK_BODY": str(FRAME)},
-                             capture_output=True, text=True, check=True).stdout
-    line = next(l for l in out.splitlines() if l.startswith("WRKJSON "))
-    v = json.loads(line.removeprefix("WRKJSON "))
-    return (v["requests"] - v["non2xx"] - v["socket_errors"]) / (v["duration_us"] / 1e6)
+from .compare import cpu_ms_per_image, parameters_and_macs, served
 
 
 def train_and_evaluate(args, variant: str, seed: int) -> dict:
@@ -112,10 +72,10 @@ def main(argv: list[str] | None = None) -> int:
     print("[variants] trained; measuring (nothing else should run now)", file=sys.stderr, flush=True)
     for v, row in rows.items():
         onnx_path = Path(row["run"]) / "effloc.onnx"
-        row["parameters"], row["macs"] = parameters_and_macs(v)
-        row["cpu_ms_batch1"] = cpu_ms_per_image(onnx_path, 1)
-        row["cpu_ms_batch4"] = cpu_ms_per_image(onnx_path, 4)
-        row["served_rps_c16"] = served_rps(args.binary, onnx_path)
+        row["parameters"], row["macs"] = parameters_and_macs(v, 256)
+        row["cpu_ms_batch1"] = cpu_ms_per_image(onnx_path, 1, 256)
+        row["cpu_ms_batch4"] = cpu_ms_per_image(onnx_path, 4, 256)
+        row["served_rps_c16"] = served(args.binary, onnx_path)["served_rps_c16"]
         print(f"[variants] {v}: {row}", file=sys.stderr, flush=True)
     lines = [f"Same budget: {args.epochs} epochs of the paper's recipe on {args.data} "
              f"(extra training flags: {' '.join(args.train_arg) or 'none'}); errors on the test split, final checkpoint.\n",
