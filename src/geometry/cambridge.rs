@@ -42,9 +42,9 @@ fn read_views(root: &Path, list: &Path) -> Result<Vec<View>, DatasetError> {
         }
         let values: Option<Vec<f64>> =
             fields.get(1..).map(|v| v.iter().filter_map(|f| f.parse::<f64>().ok().filter(|x| x.is_finite())).collect());
-        let values = values.filter(|v| fields.len() == 8 && v.len() == 7).ok_or_else(|| {
-            at(format!("expected `IMAGE X Y Z W P Q R` (7 finite numbers), got {:?}", line.trim()))
-        })?;
+        let values = values
+            .filter(|v| fields.len() == 8 && v.len() == 7)
+            .ok_or_else(|| at(format!("expected `IMAGE X Y Z W P Q R` (7 finite numbers), got {:?}", line.trim())))?;
         let q = [values[3], values[4], values[5], values[6]];
         let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
         if (norm - 1.0).abs() > 1e-3 {
@@ -116,8 +116,7 @@ mod tests {
         let dir = scratch("ok");
         // frame00001: world-to-camera a turn about y.
         let h = std::f64::consts::FRAC_1_SQRT_2;
-        let train =
-            format!("{HEADER}seq1/frame00000.png 1 2 3 1 0 0 0\nseq1/frame00001.png 0 0 1 {h} 0 {h} 0\n");
+        let train = format!("{HEADER}seq1/frame00000.png 1 2 3 1 0 0 0\nseq1/frame00001.png 0 0 1 {h} 0 {h} 0\n");
         std::fs::write(dir.join(TRAIN_FILE), train).unwrap();
         let split = read_split(&dir, "train").unwrap();
         assert_eq!(split.views.len(), 2);

@@ -62,7 +62,8 @@ fn read_points(path: &Path) -> Result<std::collections::HashMap<u64, [f64; 3]>, 
     for (number, line) in text.lines().enumerate().filter(|(_, l)| !l.starts_with('#') && !l.trim().is_empty()) {
         let fields: Vec<&str> = line.split_whitespace().collect();
         let parsed = (fields.len() >= 8).then(|| {
-            let xyz: Option<Vec<f64>> = fields[1..4].iter().map(|v| v.parse::<f64>().ok().filter(|x| x.is_finite())).collect();
+            let xyz: Option<Vec<f64>> =
+                fields[1..4].iter().map(|v| v.parse::<f64>().ok().filter(|x| x.is_finite())).collect();
             Some((fields[0].parse::<u64>().ok()?, xyz?))
         });
         let Some(Some((id, xyz))) = parsed else {
@@ -89,9 +90,8 @@ fn read_images(path: &Path) -> Result<BTreeMap<String, Posed>, DatasetError> {
         let at = |problem: String| error(path, format!("line {}: {problem}", number + 1));
         let observations = match pair.get(1) {
             None => Vec::new(),
-            Some((points_number, points)) => read_observations(points).ok_or_else(|| {
-                error(path, format!("line {}: expected `X Y POINT3D_ID` triples", points_number + 1))
-            })?,
+            Some((points_number, points)) => read_observations(points)
+                .ok_or_else(|| error(path, format!("line {}: expected `X Y POINT3D_ID` triples", points_number + 1)))?,
         };
         let fields: Vec<&str> = line.split_whitespace().collect();
         if fields.len() < 10 {

@@ -98,16 +98,17 @@ pub fn read(path: &Path) -> Result<Nvm, DatasetError> {
     // A model of cameras only (poses without points) ends here.
     let points_count = match lines.next() {
         None => 0,
-        Some((number, line)) => line
-            .parse::<usize>()
-            .map_err(|_| error(number, format!("expected the count of points, got {line:?}")))?,
+        Some((number, line)) => {
+            line.parse::<usize>().map_err(|_| error(number, format!("expected the count of points, got {line:?}")))?
+        }
     };
     let mut points = Vec::with_capacity(points_count.min(1 << 20));
     for _ in 0..points_count {
         let (number, line) = lines.next().ok_or_else(|| error(0, "ends inside the point list".into()))?;
         let fields: Vec<&str> = line.split_whitespace().collect();
-        let malformed =
-            || error(number, format!("expected `X Y Z R G B N` and N measurements `IMAGE FEATURE MX MY`, got {line:?}"));
+        let malformed = || {
+            error(number, format!("expected `X Y Z R G B N` and N measurements `IMAGE FEATURE MX MY`, got {line:?}"))
+        };
         let values = (fields.len() >= 7).then(|| numbers(&fields[..7])).flatten().ok_or_else(malformed)?;
         let n = fields[6].parse::<usize>().map_err(|_| malformed())?;
         if fields.len() != 7 + 4 * n {

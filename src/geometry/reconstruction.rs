@@ -71,8 +71,7 @@ pub fn check(
     k: &Intrinsics,
     max_median_px: f64,
 ) -> Result<ReconstructionCheck, DatasetError> {
-    let file_error =
-        |problem: String| DatasetError::File { path: reconstruction.source.clone(), problem };
+    let file_error = |problem: String| DatasetError::File { path: reconstruction.source.clone(), problem };
     let mut all = Vec::new();
     let mut views_checked = 0;
     for view in views {
@@ -82,11 +81,15 @@ pub fn check(
         let mut errors = Vec::with_capacity(seen.len());
         for observation in seen {
             let point = reconstruction.points.get(&observation.point).ok_or_else(|| {
-                file_error(format!("{} observes point {}, which the reconstruction lacks", view.name, observation.point))
+                file_error(format!(
+                    "{} observes point {}, which the reconstruction lacks",
+                    view.name, observation.point
+                ))
             })?;
-            errors.push(reproject(view, k, *point).map_or(f64::INFINITY, |uv| {
-                (uv[0] - observation.pixel[0]).hypot(uv[1] - observation.pixel[1])
-            }));
+            errors.push(
+                reproject(view, k, *point)
+                    .map_or(f64::INFINITY, |uv| (uv[0] - observation.pixel[0]).hypot(uv[1] - observation.pixel[1])),
+            );
         }
         let median = median_of(&mut errors);
         if !(median <= max_median_px) {
