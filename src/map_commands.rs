@@ -43,11 +43,17 @@ fn intrinsics(arg: Option<&str>, data: &Path, width: u32, height: u32) -> anyhow
 
 /// The split as the folder's layout records it: a COLMAP text model where the folder
 /// has one, Cambridge Landmarks' where it has dataset_train.txt, else 7-Scenes'.
-fn read_recorded(data: &Path, split: &str) -> anyhow::Result<RecordedSplit> {
+/// `camera_given` (--intrinsics): a Cambridge model is not read, since the camera given
+/// replaces the one it would refuse (distortion, focal lengths apart), and its points
+/// were measured through that camera.
+fn read_recorded(data: &Path, split: &str, camera_given: bool) -> anyhow::Result<RecordedSplit> {
     if crate::geometry::colmap::model_folder(data).is_some() {
         return Ok(crate::geometry::colmap::read_split(data, split)?);
     }
     if cambridge::is_layout(data) {
+        if camera_given {
+            return Ok(RecordedSplit { views: cambridge::read_split_views(data, split)?, ..RecordedSplit::default() });
+        }
         return Ok(cambridge::read_split(data, split)?);
     }
     Ok(RecordedSplit { views: sevenscenes::read_split(data, split)?, ..RecordedSplit::default() })
@@ -56,10 +62,7 @@ fn read_recorded(data: &Path, split: &str) -> anyhow::Result<RecordedSplit> {
 /// The split's frames (without reading a Cambridge model, which need not hold the
 /// held-out frames' cameras).
 fn read_views(data: &Path, split: &str) -> anyhow::Result<Vec<View>> {
-    if cambridge::is_layout(data) && crate::geometry::colmap::model_folder(data).is_none() {
-        return Ok(cambridge::read_split_views(data, split)?);
-    }
-    Ok(read_recorded(data, split)?.views)
+    Ok(read_recorded(data, split, true)?.views)
 }
 
 pub fn build(args: MapBuildArgs) -> anyhow::Result<()> {
@@ -67,7 +70,8 @@ pub fn build(args: MapBuildArgs) -> anyhow::Result<()> {
         bail!("--every must be at least 1");
     }
     let started = Instant::now();
-    let RecordedSplit { views, camera, reconstruction } = read_recorded(&args.data, &args.split)?;
+    let RecordedSplit { views, camera, reconstruction } =
+        read_recorded(&args.data, &args.split, args.intrinsics.is_some())?;
     let Some(first) = views.first() else {
         bail!("{}: the {} split lists no frames", args.data.display(), args.split);
     };

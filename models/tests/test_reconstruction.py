@@ -84,3 +84,26 @@ def test_a_camera_read_wrong_is_refused_naming_the_file(rooms, tmp_path):
     finally:
         cameras.write_text(original)
     assert run.returncode != 0 and "points3D.txt" in run.stderr, run.stderr
+
+
+def test_a_distorted_cambridge_camera_is_refused_until_a_camera_is_given(rooms, tmp_path):
+    nvm = rooms["cambridge"] / "reconstruction.nvm"
+    original = nvm.read_text()
+    lines = original.split("\n")
+    for i in range(3, 3 + int(lines[2])):
+        fields = lines[i].split(" ")
+        fields[9] = "-0.05"  # VisualSFM's radial distortion: ~5 px at this image's corners
+        lines[i] = " ".join(fields)
+    nvm.write_text("\n".join(lines))
+    try:
+        refused = build(rooms["cambridge"], tmp_path / "distorted.effmap")
+        given = subprocess.run([str(BINARY), "map", "build", "--data", str(rooms["cambridge"]), "--geometry",
+                                "triangulate", "--intrinsics", "262.5,262.5,159.5,119.5", "--out",
+                                str(tmp_path / "given.effmap")], capture_output=True, text=True, timeout=300)
+    finally:
+        nvm.write_text(original)
+    assert refused.returncode != 0
+    assert "radial distortion" in refused.stderr and "--intrinsics" in refused.stderr, refused.stderr
+    assert given.returncode == 0, given.stderr
+    report = json.loads(given.stdout)
+    assert report["reconstruction_check"] is None and report["points"] > 0
