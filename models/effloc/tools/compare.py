@@ -87,12 +87,15 @@ def train_and_evaluate(args, network: str, seed: int) -> dict:
     done = run / "eval-test/results.json"
     if not done.is_file():
         recipe = [] if args.recipe == "own" else ["--recipe", args.recipe]
+        # From scratch unless the user gave the trunk's weights (--train-arg=--init-backbone=FILE).
+        given = any(a.startswith(("--init-backbone", "--pretrained")) for a in args.train_arg)
+        start = [] if given else ["--from-scratch"]
         print(f"[compare] training {label(network)} ({network}), seed {seed}, {args.epochs} epochs", file=sys.stderr,
               flush=True)
         started = time.perf_counter()
         code = train_main(["--format", args.format, "--data", str(args.data), "--out", str(run), "--variant", network,
                            "--epochs", str(args.epochs), "--seed", str(seed), "--val-every", "1", "--save-every", "0",
-                           "--from-scratch", "--img-size", str(args.img_size), "--no-progress", *recipe,
+                           *start, "--img-size", str(args.img_size), "--no-progress", *recipe,
                            *args.train_arg])
         if code != 0:
             raise SystemExit(f"training {network} failed ({code})")
