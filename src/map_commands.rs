@@ -45,10 +45,11 @@ fn intrinsics(arg: Option<&str>, data: &Path, width: u32, height: u32) -> anyhow
 /// has one, Cambridge Landmarks' where it has dataset_train.txt, else 7-Scenes'.
 /// `camera_given` (--intrinsics): a Cambridge model is not read, since the camera given
 /// replaces the one it would refuse (distortion, focal lengths apart), and its points
-/// were measured through that camera.
-fn read_recorded(data: &Path, split: &str, camera_given: bool) -> anyhow::Result<RecordedSplit> {
+/// were measured through that camera. `with_points`: the reconstruction's points, which
+/// only the build checks.
+fn read_recorded(data: &Path, split: &str, camera_given: bool, with_points: bool) -> anyhow::Result<RecordedSplit> {
     if crate::geometry::colmap::model_folder(data).is_some() {
-        return Ok(crate::geometry::colmap::read_split(data, split)?);
+        return Ok(crate::geometry::colmap::read_split(data, split, with_points)?);
     }
     if cambridge::is_layout(data) {
         if camera_given {
@@ -62,7 +63,7 @@ fn read_recorded(data: &Path, split: &str, camera_given: bool) -> anyhow::Result
 /// The split's frames (without reading a Cambridge model, which need not hold the
 /// held-out frames' cameras).
 fn read_views(data: &Path, split: &str) -> anyhow::Result<Vec<View>> {
-    Ok(read_recorded(data, split, true)?.views)
+    Ok(read_recorded(data, split, true, false)?.views)
 }
 
 pub fn build(args: MapBuildArgs) -> anyhow::Result<()> {
@@ -71,7 +72,7 @@ pub fn build(args: MapBuildArgs) -> anyhow::Result<()> {
     }
     let started = Instant::now();
     let RecordedSplit { views, camera, reconstruction } =
-        read_recorded(&args.data, &args.split, args.intrinsics.is_some())?;
+        read_recorded(&args.data, &args.split, args.intrinsics.is_some(), true)?;
     let Some(first) = views.first() else {
         bail!("{}: the {} split lists no frames", args.data.display(), args.split);
     };

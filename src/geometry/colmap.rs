@@ -173,8 +173,9 @@ fn read_camera(path: &Path, id: u32) -> Result<Intrinsics, DatasetError> {
 }
 
 /// The frames of `split` (train, test or val) under `root`, their camera (the model's
-/// one camera: a map holds one) and, where `points3D.txt` lists any, the model's points.
-pub fn read_split(root: &Path, split: &str) -> Result<RecordedSplit, DatasetError> {
+/// one camera: a map holds one) and, `with_points` and where `points3D.txt` lists any,
+/// the model's points (a file that can be hundreds of MB: evaluation leaves it).
+pub fn read_split(root: &Path, split: &str, with_points: bool) -> Result<RecordedSplit, DatasetError> {
     let model = model_folder(root).ok_or_else(|| {
         error(
             root,
@@ -221,7 +222,7 @@ pub fn read_split(root: &Path, split: &str) -> Result<RecordedSplit, DatasetErro
     }
     let k = read_camera(&model.join("cameras.txt"), camera)?;
     let points_file = model.join("points3D.txt");
-    let points = if points_file.is_file() { read_points(&points_file)? } else { Default::default() };
+    let points = if with_points && points_file.is_file() { read_points(&points_file)? } else { Default::default() };
     let mut found = Reconstruction { source: points_file, points, observations: Default::default() };
     let mut views = Vec::with_capacity(names.len());
     for name in names {
@@ -275,7 +276,7 @@ mod tests {
     fn a_colmap_model_gives_named_views_their_centres_and_its_pinhole_camera() {
         let dir = scratch("ok");
         model(&dir, "1 PINHOLE 8 6 5.0 5.5 4.0 3.0\n");
-        let split = read_split(&dir, "train").unwrap();
+        let split = read_split(&dir, "train", true).unwrap();
         let (views, k) = (split.views, split.camera.unwrap());
         assert_eq!(
             views.iter().map(|v| v.name.as_str()).collect::<Vec<_>>(),
@@ -286,7 +287,7 @@ mod tests {
         let c = views[1].position;
         assert!((c[0] - 1.0).abs() < 1e-9 && c[1].abs() < 1e-9 && c[2].abs() < 1e-9, "{c:?}");
         assert_eq!((k.fx, k.fy, k.cx, k.cy, k.width), (5.0, 5.5, 3.5, 2.5, 8), "half a pixel moved");
-        let error = read_split(&dir, "test").unwrap_err().to_string();
+        let error = read_split(&dir, "test", true).unwrap_err().to_string();
         assert!(error.contains("test.txt") && error.contains("\"walk9\""), "{error}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
@@ -298,20 +299,20 @@ mod tests {
         model(&dir, "1 PINHOLE 8 6 5.0 5.5 4.0 3.0\n");
         // Point 3, seen by a (at the origin, looking down z) at COLMAP's (10, 20).
         std::fs::write(dir.join("sparse/0/points3D.txt"), "# header\n3 1.32 3.4 1.1 0 0 0 0.5 1 0\n").unwrap();
-        let split = read_split(&dir, "train").unwrap();
+        let split = read_split(&dir, "train", true).unwrap();
         let reconstruction = split.reconstruction.expect("points3D.txt lists a point");
         assert_eq!(reconstruction.observations["images/walk1/a.png"], [Observation { pixel: [9.5, 19.5], point: 3 }]);
         let k = split.camera.unwrap();
         let report = check(&reconstruction, &split.views, &k, MAX_MEDIAN_REPROJECTION_PX).unwrap();
         assert!(report.observations == 1 && report.median_px < 1e-6, "{report:?}");
         std::fs::write(dir.join("sparse/0/points3D.txt"), "3 3.0 3.4 1.1 0 0 0 0.5 1 0\n").unwrap();
-        let split = read_split(&dir, "train").unwrap();
+        let split = read_split(&dir, "train", true).unwrap();
         let error = check(split.reconstruction.as_ref().unwrap(), &split.views, &k, MAX_MEDIAN_REPROJECTION_PX)
             .unwrap_err()
             .to_string();
         assert!(error.contains("points3D.txt") && error.contains("walk1/a.png"), "{error}");
         std::fs::write(dir.join("sparse/0/points3D.txt"), "3 x 3.4 1.1\n").unwrap();
-        let error = read_split(&dir, "train").unwrap_err().to_string();
+        let error = read_split(&dir, "train", true).unwrap_err().to_string();
         assert!(error.contains("points3D.txt") && error.contains("line 1"), "{error}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
@@ -320,11 +321,11 @@ mod tests {
     fn a_camera_with_distortion_is_refused_with_the_way_out() {
         let dir = scratch("distorted");
         model(&dir, "1 SIMPLE_RADIAL 8 6 5.0 4.0 3.0 0.08\n");
-        let error = read_split(&dir, "train").unwrap_err().to_string();
+        let error = read_split(&dir, "train", true).unwrap_err().to_string();
         assert!(error.contains("cameras.txt") && error.contains("image_undistorter"), "{error}");
         std::fs::remove_dir_all(&dir).unwrap();
         let dir = scratch("none");
-        let error = read_split(&dir, "train").unwrap_err().to_string();
+        let error = read_split(&dir, "train", true).unwrap_err().to_string();
         assert!(error.contains("no COLMAP text model"), "{error}");
     }
 }

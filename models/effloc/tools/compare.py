@@ -38,6 +38,7 @@ the weights), in minutes.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import shutil
 import subprocess
@@ -197,6 +198,7 @@ if sys.argv[1] != "-":
 """ + _PEAK
 
 
+@functools.cache
 def _child_peak_mb(script: str, *argv: str) -> float:
     out = subprocess.run([sys.executable, "-c", script, *argv], capture_output=True, text=True, check=True,
                          cwd=Path(__file__).resolve().parents[2])
@@ -206,8 +208,10 @@ def _child_peak_mb(script: str, *argv: str) -> float:
 def peak_memory_mb(network: str, onnx_path: Path, img_size: int) -> dict[str, float]:
     ort_base = _child_peak_mb(_ORT_CHILD, "-", "0")
     train_base = _child_peak_mb(_TRAIN_CHILD, "-", "0", "0")
-    # ONNX Runtime's arena makes one process's peak vary by tens of MB: the median of 3.
-    ort = float(np.median([_child_peak_mb(_ORT_CHILD, str(onnx_path), str(img_size)) for _ in range(3)]))
+    # ONNX Runtime's arena makes one process's peak vary by tens of MB: the median of 3
+    # (uncached: a fourth argument tells the runs apart; the baselines above are
+    # measured once per comparison).
+    ort = float(np.median([_child_peak_mb(_ORT_CHILD, str(onnx_path), str(img_size), str(k)) for k in range(3)]))
     return {"ort_peak_mb": ort - ort_base,
             "train_peak_mb": _child_peak_mb(_TRAIN_CHILD, network, str(img_size), str(TRAINING_MEMORY_BATCH))
             - train_base}
