@@ -406,8 +406,8 @@ components:
       properties:
         reason:
           type: string
-          enum: [no_nearby_frames, few_matches, no_pose, few_inliers, low_inlier_ratio, focal_mismatch, unconfirmed, far_from_regressed, out_of_scene, unknown_camera]
-          description: "Why the regressed pose answered (absent when the refined one did): too few matches or inliers, the frames around the pose found did not confirm it, it lay more than --refine-max-shift-m from the regressed pose, the network judged the frame out of the scene, or the image has another shape than the map's camera and the request gave no intrinsics"
+          enum: [no_nearby_frames, few_matches, no_pose, few_inliers, low_inlier_ratio, focal_mismatch, planar, unconfirmed, far_from_regressed, out_of_scene, unknown_camera]
+          description: "Why the regressed pose answered (absent when the refined one did): too few matches or inliers, inliers on one plane in a small part of the image, the frames around the pose found did not confirm it, it lay more than --refine-max-shift-m from the regressed pose, the network judged the frame out of the scene, or the image has another shape than the map's camera and the request gave no intrinsics"
         detail:
           type: object
           description: "The rejection's numbers, e.g. {inliers, min_inliers}, {shift_m, turn_deg}, {disagreement_m, disagreement_deg}"
@@ -423,6 +423,8 @@ components:
             position_m: {type: number, minimum: 0}
             rotation_deg: {type: number, minimum: 0}
         focal_ratio: {type: number, minimum: 0, description: "The focal length the inliers ask for, over the camera's (1: they agree; off by more than --refine-max-focal-error: reason focal_mismatch)"}
+        plane_share: {type: number, minimum: 0, maximum: 1, description: "The largest share of the inliers within 2 cm of one plane"}
+        coverage: {type: number, minimum: 0, maximum: 1, description: "The share of the image (an 8 x 6 grid's cells) that holds an inlier. Inliers 95 % on one plane covering less than --refine-min-planar-coverage: reason planar (a flat picture seen from another place supports a pose on its own)"}
         frames:
           type: array
           items: {type: string}

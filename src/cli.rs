@@ -212,6 +212,15 @@ pub struct RefineArgs {
     /// ask for and the camera's (1 or more: no check).
     #[arg(long, env = "EFFLOC_REFINE_MAX_FOCAL_ERROR", default_value_t = 0.05)]
     pub refine_max_focal_error: f64,
+    /// Smallest share of the image (an 8 x 6 grid's cells) that a refined pose's
+    /// inliers must cover where they lie on one plane (0: no check): a flat picture
+    /// that hangs in another scene too is otherwise matched from there.
+    #[arg(long, env = "EFFLOC_REFINE_MIN_PLANAR_COVERAGE", default_value_t = 0.26)]
+    pub refine_min_planar_coverage: f64,
+    /// Whether the network's `in_scene` must hold for a pose to be refined (false:
+    /// the geometry alone decides).
+    #[arg(long, env = "EFFLOC_REFINE_REQUIRE_IN_SCENE", default_value_t = true, action = clap::ArgAction::Set)]
+    pub refine_require_in_scene: bool,
     /// RANSAC's inlier threshold, pixels.
     #[arg(long, env = "EFFLOC_REFINE_THRESHOLD_PX", default_value_t = 4.0)]
     pub refine_threshold_px: f32,
@@ -232,6 +241,8 @@ impl RefineArgs {
             min_inliers: self.refine_min_inliers,
             min_inlier_ratio: self.refine_min_inlier_ratio,
             max_focal_error: self.refine_max_focal_error,
+            min_planar_coverage: self.refine_min_planar_coverage,
+            require_in_scene: self.refine_require_in_scene,
             pnp: crate::geometry::pnp::PnpParams { threshold_px: self.refine_threshold_px, ..d.pnp },
             max_shift_m: self.refine_max_shift_m,
             max_turn_deg: self.refine_max_turn_deg,

@@ -763,7 +763,7 @@ fn write_csv(path: &Path, rows: &[Row]) -> anyhow::Result<()> {
         "name,tx,ty,tz,qw,qx,qy,qz,reg_tx,reg_ty,reg_tz,reg_qw,reg_qx,reg_qy,reg_qz,pose_source,reason,\
          ans_tx,ans_ty,ans_tz,ans_qw,ans_qx,ans_qy,ans_qz,matches,inliers,reprojection_px,refine_ms,err_m,err_deg,\
          reg_err_m,reg_err_deg,cand_err_m,cand_err_deg,similarity,in_scene,sigma_m,sigma_deg,pass_gap_m,pass_gap_deg,\
-         score,basis,expected_m,expected_deg,nearest_train_m,focal_ratio\n",
+         score,basis,expected_m,expected_deg,nearest_train_m,focal_ratio,plane_share,coverage\n",
     );
     for r in rows {
         let a = r.answered();
@@ -781,7 +781,7 @@ fn write_csv(path: &Path, rows: &[Row]) -> anyhow::Result<()> {
         let (cm, cd) = f.candidate.map_or((f64::NAN, f64::NAN), |c| errors(r.truth, c));
         writeln!(
             out,
-            "{},{},{},{source},{reason},{},{},{},{:.3},{:.2},{em},{ed},{rm},{rd},{cm:.4},{cd:.3},{:.4},{},{:.6},{:.5},{:.6},{:.5},{},{},{:.6},{:.5},{:.4},{:.5}",
+            "{},{},{},{source},{reason},{},{},{},{:.3},{:.2},{em},{ed},{rm},{rd},{cm:.4},{cd:.3},{:.4},{},{:.6},{:.5},{:.6},{:.5},{},{},{:.6},{:.5},{:.4},{:.5},{:.4},{:.4}",
             r.name,
             nums(r.truth),
             nums(r.answer.regressed),
@@ -802,6 +802,8 @@ fn write_csv(path: &Path, rows: &[Row]) -> anyhow::Result<()> {
             expected.map_or(f64::NAN, |e| e.rotation_deg),
             r.nearest_train_m,
             f.focal_ratio.unwrap_or(f64::NAN),
+            f.plane_share.unwrap_or(f64::NAN),
+            f.coverage.unwrap_or(f64::NAN),
         )?;
     }
     std::fs::write(path, out).with_context(|| format!("cannot write {}", path.display()))

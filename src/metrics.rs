@@ -94,7 +94,7 @@ fn latency_buckets() -> Vec<f64> {
 }
 
 /// Every `outcome` of `effloc_refinements_total` (each exists at 0 from a scene's start).
-pub(crate) const REFINE_OUTCOMES: [&str; 12] = [
+pub(crate) const REFINE_OUTCOMES: [&str; 13] = [
     "refined",
     "no_nearby_frames",
     "few_matches",
@@ -102,6 +102,7 @@ pub(crate) const REFINE_OUTCOMES: [&str; 12] = [
     "few_inliers",
     "low_inlier_ratio",
     "focal_mismatch",
+    "planar",
     "unconfirmed",
     "far_from_regressed",
     "out_of_scene",

@@ -98,7 +98,7 @@ impl RefineStage {
         extra: Vec<usize>,
         in_scene: Option<bool>,
     ) -> Result<Refinement, RefineError> {
-        if in_scene == Some(false) {
+        if in_scene == Some(false) && self.params.require_in_scene {
             // Refused whatever the geometry says: no place taken, no work done.
             return Ok(Refinement::kept(Rejection::OutOfScene));
         }

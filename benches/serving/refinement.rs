@@ -9,8 +9,8 @@ use crate::Options;
 /// --test`): refinement matches it against the map, as a robot's frame would be.
 const ROOM_FRAME: &str = ".cache/test-room/seq-05/frame-000004.color.png";
 
-/// The default model with its map, served with refinement on and off (`--refine`),
-/// interleaved, c=1 and c=16, POSTing a frame of the room; and, for the regressed path,
+/// The default model with its map, served with refinement on (one and two
+/// refinement threads) and off (`--refine`), interleaved, c=1 and c=16, POSTing a frame of the room; and, for the regressed path,
 /// the same model with its map stripped. Returns markdown.
 pub fn refinement(effloc: &Path, o: &Options) -> String {
     const MAPPED: &str = "models/effloc.onnx";
@@ -21,8 +21,9 @@ pub fn refinement(effloc: &Path, o: &Options) -> String {
     assert!(!map.is_empty(), "{MAPPED} carries no map (scripts/setup.sh attaches the shipped one)");
     std::fs::create_dir_all("target/bench").expect("target/bench");
     std::fs::write(STRIPPED, stripped).expect("write the stripped model");
-    let configs: [(&str, &str, &[&str]); 3] = [
+    let configs: [(&str, &str, &[&str]); 4] = [
         ("with its map, refined (--refine on)", MAPPED, &["--refine", "on"]),
+        ("refined on two threads (--refine-workers 2)", MAPPED, &["--refine", "on", "--refine-workers", "2"]),
         ("with its map, --refine off", MAPPED, &["--refine", "off"]),
         ("map stripped (the regressed path alone)", STRIPPED, &[]),
     ];
@@ -64,7 +65,7 @@ pub fn refinement(effloc: &Path, o: &Options) -> String {
             c1[i].p90_ms,
             c1[i].rps,
             c16[i].rps,
-            c16[i].rps / c16[1].rps,
+            c16[i].rps / c16[2].rps,
             c16[i].p50_ms,
             c16[i].p99_ms,
             c1[i].errors + c16[i].errors
@@ -73,8 +74,8 @@ pub fn refinement(effloc: &Path, o: &Options) -> String {
     md.push_str(&format!(
         "\nRefinement adds {:.1} ms at c=1 (p50, against --refine off); the regressed path with the map loaded \
          runs at {:.3} x the map-stripped model's c=16 throughput.\n",
-        c1[0].p50_ms - c1[1].p50_ms,
-        c16[1].rps / c16[2].rps
+        c1[0].p50_ms - c1[2].p50_ms,
+        c16[2].rps / c16[3].rps
     ));
     md
 }

@@ -285,6 +285,8 @@ fn refinement(r: &Refinement) -> pb::Refinement {
         elapsed_ms: r.elapsed_ms,
         uncertainty: r.uncertainty.map(|u| pb::Uncertainty { position_m: u.position_m, rotation_deg: u.rotation_deg }),
         focal_ratio: r.focal_ratio.unwrap_or(0.0),
+        plane_share: r.plane_share.unwrap_or(0.0),
+        coverage: r.coverage.unwrap_or(0.0),
     }
 }
 

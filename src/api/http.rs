@@ -197,6 +197,10 @@ struct RefinementBody<'a> {
     uncertainty: Option<Uncertainty>,
     #[serde(skip_serializing_if = "Option::is_none")]
     focal_ratio: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    plane_share: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    coverage: Option<f64>,
     frames: &'a [String],
     elapsed_ms: f64,
 }
@@ -223,6 +227,8 @@ impl<'a> From<&'a Refinement> for RefinementBody<'a> {
             reprojection_error_px: r.reprojection_error_px,
             uncertainty: r.uncertainty,
             focal_ratio: r.focal_ratio,
+            plane_share: r.plane_share,
+            coverage: r.coverage,
             frames: &r.frames,
             elapsed_ms: r.elapsed_ms,
         }

@@ -30,6 +30,7 @@ pub mod reconstruction;
 pub mod refine;
 pub mod rotation;
 pub mod sevenscenes;
+pub mod support;
 pub mod triangulate;
 
 pub use camera::{Intrinsics, IntrinsicsError};

@@ -119,6 +119,12 @@ async fn refined_poses_are_within_centimetres_and_http_grpc_and_evaluation_agree
             assert!(c["score"].as_f64().unwrap() > 0.9, "{answer}");
             let deviation = &refinement["uncertainty"];
             assert!(deviation["position_m"].as_f64().unwrap() > 0.0, "{answer}");
+            // A view of the room, not of one flat patch: its inliers are off one plane
+            // or spread over the image.
+            let (plane, coverage) =
+                (refinement["plane_share"].as_f64().unwrap(), refinement["coverage"].as_f64().unwrap());
+            assert!((0.0..=1.0).contains(&plane) && coverage > 0.0 && coverage <= 1.0, "{answer}");
+            assert!(plane < 0.95 || coverage >= 0.26, "{answer}");
         } else {
             assert_eq!(answer["pose_source"], "regressed");
             assert!(refinement["reason"].is_string() && answer.get("regressed").is_none(), "{answer}");
@@ -133,6 +139,8 @@ async fn refined_poses_are_within_centimetres_and_http_grpc_and_evaluation_agree
         let gr = g.refinement.expect("gRPC says what refinement did");
         assert_eq!(u64::from(gr.inliers), refinement["inliers"].as_u64().unwrap());
         assert_eq!(gr.reason, refinement["reason"].as_str().unwrap_or(""));
+        assert_eq!(gr.plane_share, refinement["plane_share"].as_f64().unwrap_or(0.0));
+        assert_eq!(gr.coverage, refinement["coverage"].as_f64().unwrap_or(0.0));
         let gc = g.confidence.expect("gRPC answers the confidence");
         assert_eq!(gc.basis, answer["confidence"]["basis"].as_str().unwrap());
         assert!((gc.score - answer["confidence"]["score"].as_f64().unwrap()).abs() < 1e-12);
