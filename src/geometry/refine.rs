@@ -74,10 +74,10 @@ impl Default for RefineParams {
             // The shipped room's validation walk, the right camera: within 3.4 % (5-95 %:
             // 0.7 %); the camera 10 % off: 8-10 %.
             max_focal_error: 0.05,
-            // The shipped room's refined validation and test frames (273): 13 % of the
-            // test frames' inliers are planar, covering 27 % of the image or more;
-            // the frames of rooms seed 7 and 9 refined on its map with the network's
-            // gate off (19): 16 planar, all covering 25 % or less.
+            // The shipped room's refined test and validation frames (273): 52 with
+            // planar inliers, covering 27 % of the image or more; the frames of rooms
+            // seed 7 and 9 refined on its map with the network's gate off (19): 17
+            // planar, all covering 25 % or less.
             planar_share: 0.95,
             plane_tolerance_m: 0.02,
             min_planar_coverage: 0.26,
