@@ -105,7 +105,7 @@ spec:
             # Memory is per resident scene: 72 MiB for full EffLoc fp32 (the resident
             # cap counts 88), 45 for its INT8 export, 25 for the compact INT8 one
             # (BENCHMARKS.md "What a scene costs"); a first load holds ~1.6 x that
-            # until it settles. README "Sizing" turns this into scenes per pod.
+            # until it settles. docs/scenes.md ("Sizing") turns this into scenes per pod.
             limits: {memory: 1Gi}
           securityContext:
             allowPrivilegeEscalation: false

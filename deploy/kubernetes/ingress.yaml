@@ -14,7 +14,7 @@
 # gRPC carries the scene in the message, not the path, so gRPC clients send the scene
 # in the `x-effloc-scene` metadata too, and the second Ingress below hashes on it
 # (effloc refuses a call whose metadata and message name different scenes).
-# Sizing pods and replicas: README, "Many scenes".
+# Sizing pods and replicas: docs/scenes.md.
 apiVersion: networking.k8s.io/v1
 kind: Ingress
 metadata:
