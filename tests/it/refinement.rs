@@ -139,8 +139,9 @@ async fn refined_poses_are_within_centimetres_and_http_grpc_and_evaluation_agree
         let gr = g.refinement.expect("gRPC says what refinement did");
         assert_eq!(u64::from(gr.inliers), refinement["inliers"].as_u64().unwrap());
         assert_eq!(gr.reason, refinement["reason"].as_str().unwrap_or(""));
-        assert_eq!(gr.plane_share, refinement["plane_share"].as_f64().unwrap_or(0.0));
-        assert_eq!(gr.coverage, refinement["coverage"].as_f64().unwrap_or(0.0));
+        // JSON's decimal text parses back to within an ulp.
+        assert!((gr.plane_share - refinement["plane_share"].as_f64().unwrap_or(0.0)).abs() < 1e-12);
+        assert!((gr.coverage - refinement["coverage"].as_f64().unwrap_or(0.0)).abs() < 1e-12);
         let gc = g.confidence.expect("gRPC answers the confidence");
         assert_eq!(gc.basis, answer["confidence"]["basis"].as_str().unwrap());
         assert!((gc.score - answer["confidence"]["score"].as_f64().unwrap()).abs() < 1e-12);
