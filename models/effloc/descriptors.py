@@ -28,7 +28,7 @@ from .data.cache import ImageCache, PoseDataset
 from .data.frame import DatasetError, positions, quaternions
 from .data.layouts import FORMATS, read_dataset
 from .data.targets import poses_from_output
-from .evaluate import OnnxModel, pose_errors
+from .runtime import OnnxModel, pose_errors
 from .index import _stage_output
 from .trust import photo_frames
 

@@ -37,19 +37,22 @@ import argparse
 import csv
 import json
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from . import trust
+from .confidence import assess
 from .data.cache import ImageCache, PoseDataset
 from .data.frame import DatasetError, Frame, positions, quaternions
 from .data.geometry import mean_quaternion
 from .data.layouts import FORMATS, add_dataset_options, dataset_options, read_dataset
-from .data.targets import PoseStats, poses_from_output, targets
+from .data.targets import poses_from_output, targets
+from .index import run_descriptors
 from .model import network_label
-from .pose import rotation_error_deg
+from .paper import comparison_markdown, our_rows
+from .runtime import OnnxModel, load_model, pose_errors, predict, summarize
 
 # Retrieval descriptor: a centre-crop thumbnail, normalised (zero mean, unit norm per
 # image) and compared by correlation. No learned descriptor can be downloaded here;
@@ -57,116 +60,11 @@ from .pose import rotation_error_deg
 THUMBNAIL = 32
 
 
-@dataclass
-class Preprocessing:
-    resize: int
-    crop: int
-    mean: tuple[float, float, float]
-    std: tuple[float, float, float]
-
-
-class CheckpointModel:
-    """A checkpoint of effloc.train (or a bare state_dict with --variant / --pose-stats)."""
-
-    kind = "checkpoint"
-
-    def __init__(self, path: Path, variant: str | None = None, pose_stats: str | None = None, device=None):
-        from .export import PAPER_MEAN, PAPER_STD, load_checkpoint, read_checkpoint
-        from .model import build_model
-
-        checkpoint = read_checkpoint(path)
-        info = checkpoint.info
-        variant = variant or info.get("variant")
-        if not variant:
-            raise SystemExit(f"{path}: the checkpoint does not say its variant: pass --variant")
-        img_size = int(info.get("img_size", 256))
-        self.variant = variant
-        self.model = build_model(variant, img_size=img_size)
-        load_checkpoint(self.model, checkpoint)
-        self.device = device or torch.device("cuda" if torch.cuda.is_available() else "cpu")
-        self.model.to(self.device).eval()
-        if pose_stats:
-            self.stats = PoseStats.load(pose_stats)
-        elif "pose_stats" in info:
-            self.stats = PoseStats(np.array(info["pose_stats"]["mean"]), np.array(info["pose_stats"]["std"]))
-        else:
-            raise SystemExit(f"{path}: the checkpoint carries no pose statistics: pass --pose-stats")
-        self.preprocessing = Preprocessing(int(info.get("resize", img_size)), img_size, tuple(PAPER_MEAN),
-                                           tuple(PAPER_STD))
-        self.description = f"{path.name} ({variant}, PyTorch on {self.device.type})"
-
-    @torch.no_grad()
-    def __call__(self, batch: torch.Tensor) -> np.ndarray:
-        return self.model(batch.to(self.device)).float().cpu().numpy()
-
-
-class OnnxModel:
-    """An export of effloc.export, run by ONNX Runtime on the CPU (as the service)."""
-
-    kind = "onnx"
-
-    def __init__(self, path: Path):
-        import onnxruntime as ort
-
-        from .confidence import SceneIndex
-        from .export import read_metadata
-
-        meta = read_metadata(path)
-        if "effloc.translation_mean" not in meta:
-            raise SystemExit(f"{path}: not an EffLoc export (no effloc.* metadata)")
-        self.meta = meta
-        self.variant = meta.get("effloc.variant", "effloc")
-        self.session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-        outputs = [o.name for o in self.session.get_outputs()]
-        # A scene index (effloc.index) and the descriptor output travel together.
-        self.index = SceneIndex.from_metadata(meta) if "descriptor" in outputs else None
-        self.stats = PoseStats(np.array(json.loads(meta["effloc.translation_mean"])),
-                               np.array(json.loads(meta["effloc.translation_std"])))
-        self.preprocessing = Preprocessing(int(meta["effloc.resize"]), int(meta["effloc.crop"]),
-                                           tuple(json.loads(meta["effloc.mean"])),
-                                           tuple(json.loads(meta["effloc.std"])))
-        self.description = (f"{path.name} ({meta.get('effloc.variant')}, scene {meta.get('effloc.scene')}, "
-                            f"ONNX Runtime {ort.__version__})")
-
-    def __call__(self, batch: torch.Tensor) -> np.ndarray:
-        return self.session.run(["pose"], {"image": batch.numpy()})[0]
-
-
-def load_model(path: str | Path, variant: str | None = None, pose_stats: str | None = None):
-    path = Path(path)
-    if not path.is_file():
-        raise SystemExit(f"{path}: no such model file")
-    return OnnxModel(path) if path.suffix == ".onnx" else CheckpointModel(path, variant, pose_stats)
-
-
-def predict(model, dataset: PoseDataset, batch_size: int = 32) -> np.ndarray:
-    """Raw network outputs [N, 6] for a dataset, in order."""
-    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False)
-    with torch.no_grad():
-        return np.concatenate([model(x) for x, _ in loader]) if len(dataset) else np.zeros((0, 6), np.float32)
-
-
 def frames_confidence(model: OnnxModel, frames: list[Frame], cache_dir: Path, progress: bool, batch_size: int = 32):
     """The poses and confidences the service would answer for these frames' images."""
-    from .confidence import assess
-    from .index import run_descriptors
-
     raw, desc = run_descriptors(model.session, frames, model.preprocessing, cache_dir, progress, batch_size)
     pos, q = poses_from_output(torch.from_numpy(raw), model.stats)
     return raw, desc, pos, q, assess(model.index, desc, pos, q)
-
-
-def pose_errors(pred_positions: np.ndarray, pred_quaternions: np.ndarray, frames: list[Frame]):
-    """(position error m [N], rotation error deg [N])."""
-    err_m = np.linalg.norm(pred_positions - positions(frames), axis=1)
-    err_deg = rotation_error_deg(torch.from_numpy(np.asarray(pred_quaternions, np.float64)),
-                                 torch.from_numpy(quaternions(frames))).numpy()
-    return err_m, err_deg
-
-
-def summarize(err_m: np.ndarray, err_deg: np.ndarray) -> dict[str, float]:
-    return {"median_m": float(np.median(err_m)), "mean_m": float(np.mean(err_m)),
-            "median_deg": float(np.median(err_deg)), "mean_deg": float(np.mean(err_deg)), "frames": int(len(err_m))}
 
 
 def mean_pose_baseline(train: list[Frame], n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -304,7 +202,8 @@ def evaluate(model_path: str | Path, fmt: str, data: str | Path, *, out: str | P
                         f"{errors['effloc'][1][i]:.6f}", scene.train[nearest[i]].name,
                         f"{errors['retrieval'][0][i]:.6f}", f"{errors['retrieval'][1][i]:.6f}", *extra])
 
-    from .paper import comparison_markdown, our_rows
+    # matplotlib only when figures are drawn (train.py imports this module for its
+    # metrics alone).
     from .plots import convergence_figure, trajectory_figure
 
     if scene.benchmark and split == "test":
@@ -328,8 +227,6 @@ def evaluate(model_path: str | Path, fmt: str, data: str | Path, *, out: str | P
                            title=f"Convergence: {model_path.parent.name} (curve: training's validation; "
                                  f"baselines: the {split} split)")
     if indexed:
-        from . import trust
-
         negatives = {}
         if ood:
             ood_data, ood_format = ood

@@ -17,8 +17,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import onnx
@@ -26,17 +26,18 @@ import timm
 import torch
 from safetensors.torch import save_file
 
-from .data.layouts import FORMATS, add_dataset_options, dataset_options
 from .baselines import BASELINES
+from .data.frame import DatasetError
+from .data.layouts import FORMATS, add_dataset_options, dataset_options, read_dataset
+from .index import build_index, print_report
 from .model import all_variants, build_model, network_label, random_model
-from .quantize import DEFAULT_KEEP_FP32
+from .pose import load_pose_stats
+from .quantize import DEFAULT_KEEP_FP32, calibration_batches, quantize_int8
+from .runtime import PAPER_MEAN, PAPER_STD, load_checkpoint, read_checkpoint
 
 FORMAT_VERSION = "1"
 OUTPUT_LAYOUT = "t_norm_x,t_norm_y,t_norm_z,log_q_x,log_q_y,log_q_z"
 # The paper normalises inputs to [-1, 1].
-PAPER_MEAN = [0.5, 0.5, 0.5]
-PAPER_STD = [0.5, 0.5, 0.5]
-
 METADATA_KEYS = (
     "effloc.format_version", "effloc.name", "effloc.variant", "effloc.input_size",
     "effloc.resize", "effloc.crop", "effloc.interpolation", "effloc.mean", "effloc.std",
@@ -74,62 +75,6 @@ def build_metadata(*, name: str, variant: str, img_size: int, resize: int, mean,
     return meta
 
 
-def read_metadata(path: str | Path) -> dict[str, str]:
-    model = onnx.load(str(path), load_external_data=False)
-    return {p.key: p.value for p in model.metadata_props}
-
-
-@dataclass(frozen=True)
-class Checkpoint:
-    """A checkpoint read once: what effloc.train says about it (`info`: variant, img_size,
-    resize, scene, pose_stats {mean, std}, epoch; empty for a bare state_dict) and the
-    model's tensors (`state`)."""
-
-    path: str
-    info: dict
-    state: dict
-
-
-def read_checkpoint(path: str | Path) -> Checkpoint:
-    """Accept effloc.train's checkpoints, a bare state_dict, or AtLoc-style
-    {'model_state_dict': ...} / {'state_dict': ...}; one clear line for anything else."""
-    path = str(path)
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise SystemExit(f"{path}: no such checkpoint") from None
-    except Exception as e:  # pickle, zip and weights-only errors all mean: not a checkpoint we can read
-        raise SystemExit(f"{path}: not a readable PyTorch checkpoint ({type(e).__name__}: {e})") from None
-    info = dict(ckpt.get("effloc", {})) if isinstance(ckpt, dict) else {}
-    state = ckpt
-    for key in ("model_state_dict", "state_dict", "model"):
-        if isinstance(ckpt, dict) and key in ckpt and isinstance(ckpt[key], dict):
-            state = ckpt[key]
-            break
-    return Checkpoint(path, info, {k.removeprefix("module."): v for k, v in state.items()})
-
-
-def checkpoint_info(path: str | Path) -> dict:
-    """`read_checkpoint(path).info`."""
-    return read_checkpoint(path).info
-
-
-def load_checkpoint(model: torch.nn.Module, checkpoint: Checkpoint | str) -> None:
-    """Puts the checkpoint's weights into `model` (a path is read first)."""
-    if not isinstance(checkpoint, Checkpoint):
-        checkpoint = read_checkpoint(checkpoint)
-    path = checkpoint.path
-    try:
-        missing, unexpected = model.load_state_dict(checkpoint.state, strict=False)
-    except RuntimeError as e:  # same names, other shapes: another variant's weights
-        first = next((line.strip() for line in str(e).splitlines()[1:] if line.strip()), str(e))
-        raise SystemExit(f"{path}: checkpoint does not match {network_label(model.variant)} '{model.variant}': {first}") from None
-    if missing or unexpected:
-        raise SystemExit(f"{path}: checkpoint does not match {network_label(model.variant)} '{model.variant}': "
-                         f"missing {missing[:5]}{'...' if len(missing) > 5 else ''}, "
-                         f"unexpected {unexpected[:5]}{'...' if len(unexpected) > 5 else ''}")
-
-
 def timm_state_dict(model: torch.nn.Module) -> dict[str, torch.Tensor]:
     """Backbone tensors under timm's own names, the regressor under `pose.*`."""
     tensors = {k: v for k, v in model.backbone.state_dict().items() if not k.endswith("num_batches_tracked")}
@@ -159,8 +104,6 @@ def export(*, variant: str | None, out: Path, checkpoint: str | None = None, pos
            seed: int = 0, exporter: str = "legacy",
            translation_stats: tuple[list[float], list[float]] | None = None) -> dict[str, str]:
     """Write `out` (ONNX) and `out` with suffix .safetensors; return the metadata written."""
-    from .pose import load_pose_stats
-
     trained = checkpoint is not None
     read = read_checkpoint(checkpoint) if trained else None
     info = read.info if read else {}
@@ -241,9 +184,6 @@ def main(argv: list[str] | None = None) -> int:
     def add_index() -> int:
         if not args.data:
             return 0
-        from .data.frame import DatasetError
-        from .index import build_index, print_report
-
         try:
             print_report(build_index(args.out, args.format, args.data, options=dataset_options(args)))
         except (DatasetError, ValueError) as e:
@@ -259,12 +199,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {args.out} and {args.out.with_suffix('.safetensors')} in {time.perf_counter() - started:.1f} s "
               f"(variant {meta['effloc.variant']}, trained {meta['effloc.trained']})", file=sys.stderr)
         return add_index()
-    import tempfile
-
-    from .data.frame import DatasetError
-    from .data.layouts import read_dataset
-    from .quantize import calibration_batches, quantize_int8
-
     with tempfile.TemporaryDirectory() as tmp:
         fp32 = Path(tmp) / "fp32.onnx"
         meta = export(variant=args.variant, out=fp32, checkpoint=args.checkpoint, pose_stats=args.pose_stats,

@@ -26,11 +26,15 @@ from pathlib import Path
 
 import numpy as np
 import onnx
+import torch
 from onnx import TensorProto, helper
 
 from .confidence import INDEX_KEYS, SceneIndex, assess, calibrate, gather
+from .data.cache import ImageCache, PoseDataset
 from .data.frame import DatasetError, Frame, positions, quaternions
 from .data.layouts import FORMATS, add_dataset_options, dataset_options, read_dataset
+from .data.targets import poses_from_output
+from .runtime import OnnxModel, pose_errors
 
 DESCRIPTOR_OUTPUT = "descriptor"
 # Measured on the shipped room against the alternatives (models/RESULTS.md, "Which
@@ -90,10 +94,6 @@ def with_descriptor_output(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int
 def run_descriptors(session, frames: list[Frame], preprocessing, cache_dir: Path, progress: bool,
                     batch_size: int = 32) -> tuple[np.ndarray, np.ndarray]:
     """(raw pose outputs [N, 6], descriptors [N, D]) of frames' centre crops."""
-    import torch
-
-    from .data.cache import ImageCache, PoseDataset
-
     cache = ImageCache(frames, preprocessing.resize, cache_dir, progress)
     dataset = PoseDataset(cache, torch.zeros(len(frames), 6), crop=preprocessing.crop, mean=preprocessing.mean,
                           std=preprocessing.std)
@@ -111,10 +111,7 @@ def build_index(model_path: str | Path, fmt: str, data: str | Path, *, out: str 
                 options: dict | None = None) -> dict:
     """Write `out` (default: in place) with the descriptor output and the scene index;
     return a report: frames, dimensions, bytes, seconds, calibration."""
-    import onnxruntime as ort
-
-    from .data.targets import poses_from_output
-    from .evaluate import OnnxModel, pose_errors
+    import onnxruntime as ort  # as in runtime.OnnxModel: only where an export is run
 
     started = time.perf_counter()
     model_path = Path(model_path)
@@ -137,8 +134,6 @@ def build_index(model_path: str | Path, fmt: str, data: str | Path, *, out: str 
     index = SceneIndex.build(train_desc, positions(scene.train), quaternions(scene.train),
                              [f.name for f in scene.train], DESCRIPTOR)
     raw, held_desc = run_descriptors(session, held_out, base.preprocessing, cache_dir, progress)
-    import torch
-
     pred_pos, pred_q = poses_from_output(torch.from_numpy(raw), base.stats)
     err_m, err_deg = pose_errors(pred_pos, pred_q, held_out)
     sequences = ", ".join(dict.fromkeys(f.sequence for f in held_out))

@@ -71,7 +71,7 @@ from .data.cache import ImageCache, PoseDataset, TupleDataset
 from .data.frame import DatasetError
 from .data.layouts import FORMATS, add_dataset_options, dataset_options, read_dataset
 from .data.targets import PoseStats, poses_from_output, targets
-from .evaluate import pose_errors, predict, summarize
+from .runtime import pose_errors, predict, summarize
 from .loss import EffLocLoss, MapNetLoss
 from .model import VARIANTS, all_variants, build_model, network_label
 from .recipes import RECIPES, default_recipe, describe, recipe_for

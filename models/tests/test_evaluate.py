@@ -11,7 +11,8 @@ from PIL import Image
 from effloc.data import Frame
 from effloc.data.cache import ImageCache, PoseDataset
 from effloc.data.geometry import matrix_from_quaternion, mean_quaternion
-from effloc.evaluate import (mean_pose_baseline, pose_errors, retrieval_baseline, summarize, table_markdown)
+from effloc.evaluate import mean_pose_baseline, retrieval_baseline, table_markdown
+from effloc.runtime import pose_errors, summarize
 from effloc.tools.fixtures import reference_tensor
 
 FIXTURES = Path(__file__).resolve().parents[2] / "tests/fixtures"

@@ -10,7 +10,8 @@ import pytest
 import torch
 from safetensors import safe_open
 
-from effloc.export import METADATA_KEYS, export, read_metadata
+from effloc.export import METADATA_KEYS, export
+from effloc.runtime import read_metadata
 from effloc.model import EffLoc, calibration_images, random_model
 
 TOLERANCE = 1e-5

@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from effloc.evaluate import evaluate
-from effloc.export import export, read_metadata
+from effloc.export import export
+from effloc.runtime import read_metadata
 from effloc.index import build_index
 from effloc.tools.servecheck import Service, compare
 from effloc.synth import Camera, render_dataset

@@ -12,7 +12,7 @@ import torch
 
 from effloc.data import read_dataset
 from effloc.export import main as export_main
-from effloc.export import read_metadata
+from effloc.runtime import read_metadata
 from effloc.model import random_model
 from effloc.quantize import calibration_batches
 from effloc.tools.servecheck import Service

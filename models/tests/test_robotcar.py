@@ -311,7 +311,7 @@ def test_the_table_i_protocol_end_to_end(sample, tmp_path):
                        "--variant", "tiny", "--epochs", "2", "--batch-size", "16", "--img-size", "64",
                        "--cache", str(tmp_path / "cache"), "--workers", "0", "--no-progress"])
     assert code == 0
-    from effloc.export import checkpoint_info
+    from effloc.runtime import checkpoint_info
 
     assert json.loads((run / "config.json").read_text())["robotcar_split"] == "loop"
     assert checkpoint_info(run / "last.pth")["scene"] == f"{sample.name}-loop"

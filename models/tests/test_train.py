@@ -11,7 +11,8 @@ import timm
 import torch
 
 from effloc import train as training
-from effloc.export import checkpoint_info, export, read_metadata
+from effloc.export import export
+from effloc.runtime import checkpoint_info, read_metadata
 from effloc.model import EffLoc
 from effloc.recipes import PAPER
 from effloc.train import InitError, initialise_backbone, load_backbone, lr_factor, parse_args

@@ -128,7 +128,7 @@ def int8_export(args, row: dict) -> Path:
     """The export quantized as `effloc.export --precision int8` does, calibrated on 32
     training frames of --data."""
     from ..data.layouts import read_dataset
-    from ..export import PAPER_MEAN, PAPER_STD
+    from ..runtime import PAPER_MEAN, PAPER_STD
     from ..quantize import calibration_batches, quantize_int8
 
     fp32, out = Path(row["run"]) / "model.onnx", Path(row["run"]) / "model-int8.onnx"
@@ -319,7 +319,7 @@ def saliency_figure(args, rows: dict, out: Path, frames: int = 3) -> None:
     from ..data.cache import ImageCache, PoseDataset
     from ..data.layouts import read_dataset
     from ..data.targets import targets
-    from ..evaluate import CheckpointModel
+    from ..runtime import CheckpointModel
 
     plt = _plt()
     scene = read_dataset(args.format, args.data)

@@ -18,7 +18,8 @@ import torch
 from PIL import Image, ImageDraw, ImageFilter
 from torchvision import transforms
 
-from ..export import export, read_metadata
+from ..export import export
+from ..runtime import read_metadata
 from ..model import random_model
 from ..pose import decode_output
 

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from PIL import Image, ImageOps
 
-from ..export import read_metadata
+from ..runtime import read_metadata
 from .fixtures import reference_transform, synthetic_scene, write_golden
 from ..model import random_model
 from ..pose import decode_output
