@@ -52,7 +52,8 @@ fn plane_through(a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> Option<([f64; 3], f64
     let v = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
     let n = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
     let norm = dot(n, n).sqrt();
-    // Side lengths of a few centimetres at least span a plane worth testing.
+    // Twice the triangle's area under 1e-6 m^2: points a millimetre apart, or in a
+    // line, fix no plane.
     if norm < 1e-6 {
         return None;
     }
