@@ -202,8 +202,7 @@ def evaluate(model_path: str | Path, fmt: str, data: str | Path, *, out: str | P
                         f"{errors['effloc'][1][i]:.6f}", scene.train[nearest[i]].name,
                         f"{errors['retrieval'][0][i]:.6f}", f"{errors['retrieval'][1][i]:.6f}", *extra])
 
-    # matplotlib only when figures are drawn (train.py imports this module for its
-    # metrics alone).
+    # matplotlib only where figures are drawn.
     from .plots import convergence_figure, trajectory_figure
 
     if scene.benchmark and split == "test":

@@ -37,7 +37,7 @@ from .runtime import PAPER_MEAN, PAPER_STD, load_checkpoint, read_checkpoint
 
 FORMAT_VERSION = "1"
 OUTPUT_LAYOUT = "t_norm_x,t_norm_y,t_norm_z,log_q_x,log_q_y,log_q_z"
-# The paper normalises inputs to [-1, 1].
+
 METADATA_KEYS = (
     "effloc.format_version", "effloc.name", "effloc.variant", "effloc.input_size",
     "effloc.resize", "effloc.crop", "effloc.interpolation", "effloc.mean", "effloc.std",

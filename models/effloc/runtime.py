@@ -26,13 +26,13 @@ from .data.targets import PoseStats
 from .model import build_model, network_label
 from .pose import rotation_error_deg
 
-# The normalisation effloc.train applies (the paper's: ToTensor, then (x - 0.5) / 0.5).
+# The paper normalises inputs to [-1, 1].
 PAPER_MEAN = [0.5, 0.5, 0.5]
 PAPER_STD = [0.5, 0.5, 0.5]
 
 
-
 def read_metadata(path: str | Path) -> dict[str, str]:
+    """An ONNX file's metadata_props (the `effloc.*` keys among them), without its weights."""
     model = onnx.load(str(path), load_external_data=False)
     return {p.key: p.value for p in model.metadata_props}
 
