@@ -4,7 +4,8 @@
 //! `scripts/setup.sh --test`). Refined poses land within centimetres; HTTP, gRPC and
 //! `effloc map evaluate` answer the same poses; a request can opt out or bring its own
 //! camera, and a malformed camera is a 400; a model without a map answers as before;
-//! a corrupt map stops the model from loading with the reason.
+//! a corrupt map stops the model from loading with the reason; the front page's example
+//! answers as it says.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -278,4 +279,41 @@ fn a_corrupt_map_stops_the_model_from_loading_with_the_reason() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     let last = stderr.lines().last().unwrap_or_default();
     assert!(last.contains("corrupt.onnx") && last.contains("scene map: corrupt"), "{stderr}");
+}
+
+/// The front page's example, as it says: the committed frame of the room (a JPEG of
+/// test walk 5's frame 4) is refined to within a centimetre of its true position where
+/// the network was metre-level, with a confidence that expects centimetres; a street
+/// photo is judged out of the scene and not refined.
+#[tokio::test]
+async fn the_readmes_example_answers_as_it_says() {
+    let server = serve(mapped_model(), &[]);
+    server.wait_ready().await;
+    let send = |name: &'static str| {
+        let url = server.url("/v1/relocalize");
+        async move {
+            let response = reqwest::Client::new()
+                .post(url)
+                .header("content-type", "image/jpeg")
+                .body(common::fixture(name))
+                .send()
+                .await
+                .expect("request sent");
+            assert_eq!(response.status(), 200);
+            response.json::<Value>().await.expect("JSON answer")
+        }
+    };
+    let truth = [5.058950, 2.600473, 1.571031]; // seq-05/frame-000004.pose.txt
+    let room = send("room_640x480_q90.jpg").await;
+    assert_eq!(room["pose_source"], "refined", "{room}");
+    assert!(distance(position(&room["position"]), truth) < 0.01, "{room}");
+    assert!(distance(position(&room["regressed"]["position"]), truth) > 0.5, "{room}");
+    let expected = room["confidence"]["expected_error"]["position_m"].as_f64().unwrap();
+    assert!(expected < 0.02 && room["confidence"]["in_scene"] == true, "{room}");
+    let street = send("street_640x480_q90.jpg").await;
+    assert_eq!(
+        (street["pose_source"].as_str(), street["confidence"]["in_scene"].as_bool()),
+        (Some("regressed"), Some(false))
+    );
+    assert_eq!(street["refinement"]["reason"], "out_of_scene", "{street}");
 }
