@@ -23,8 +23,8 @@ pub fn best_plane_share(points: &[[f32; 3]], tolerance_m: f64, iterations: usize
             break;
         }
     }
-    // Three points always span a plane of their own.
-    Some(best.max(3.min(n)) as f64 / n as f64)
+    // Any three of the (at least four) points span a plane of their own.
+    Some(best.max(3) as f64 / n as f64)
 }
 
 /// The share of a `columns` x `rows` grid over a `width` x `height` image whose cells
