@@ -84,8 +84,10 @@ pub fn request_body(data: &[u8]) {
     }
     let request = request.body(Body::from(body.to_vec())).expect("a valid request");
     let runtime = tokio::runtime::Builder::new_current_thread().build().expect("a runtime");
-    if let Err(error) = runtime.block_on(crate::api::http::read_image(&(), request)) {
-        assert!(error.status().is_client_error(), "a body was refused with {}", error.status());
+    let limit = body.len();
+    if let Err(error) = runtime.block_on(crate::api::http::read_image(&(), request, limit)) {
+        let status = crate::api::http::ApiError::from(error).status();
+        assert!(status.is_client_error(), "a body was refused with {status}");
     }
 }
 

@@ -9,7 +9,7 @@ use effloc::engine::runtime::{self, SharedPool};
 use effloc::metrics::{Metrics, Protocol};
 use effloc::probe::probe;
 use effloc::refinement::RefineRequest;
-use effloc::service::{Relocalizer, Upload};
+use effloc::service::{Answer, FrameRequest, Relocalizer, Upload};
 use effloc::{bench, map_commands, server};
 use tracing_subscriber::EnvFilter;
 
@@ -77,6 +77,14 @@ fn tokio_runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_multi_thread().enable_all().build().context("cannot start the async runtime")
 }
 
+/// One line of `effloc predict`: the image's path, then its answer as HTTP gives it.
+#[derive(serde::Serialize)]
+struct PredictLine<'a> {
+    image: &'a std::path::Path,
+    #[serde(flatten)]
+    answer: Answer,
+}
+
 /// All images go through the service at once, so they batch as a server's would.
 async fn predict(args: PredictArgs) -> anyhow::Result<()> {
     let metrics = Arc::new(Metrics::new());
@@ -98,24 +106,17 @@ async fn predict(args: PredictArgs) -> anyhow::Result<()> {
             let (service, path, scene) = (service.clone(), path.clone(), scene.clone());
             tokio::spawn(async move {
                 let bytes = tokio::fs::read(&path).await.with_context(|| format!("cannot read {}", path.display()))?;
-                let result = service
-                    .relocalize(Protocol::Local, scene.as_deref(), Upload::unbudgeted(bytes.into()), RefineRequest::default())
+                let frame = FrameRequest {
+                    protocol: Protocol::Local,
+                    scene: scene.as_deref(),
+                    refine: RefineRequest::default(),
+                };
+                let answer = service
+                    .serve(frame, Upload::unbudgeted(bytes.into()))
                     .await
+                    .result
                     .with_context(|| path.display().to_string())?;
-                anyhow::Ok(serde_json::json!({
-                    "image": path,
-                    "position": result.pose.position,
-                    "orientation": result.pose.orientation,
-                    "log_quaternion": result.pose.log_quaternion,
-                    "pose_source": if result.regressed.is_some() { "refined" } else { "regressed" },
-                    "regressed": result.regressed.map(|p| serde_json::json!({"position": p.position, "orientation": p.orientation})),
-                    "refinement": result.refinement,
-                    "confidence": result.confidence,
-                    "scene": result.model.spec.scene,
-                    "version": result.model.version,
-                    "batch_size": result.batch_size,
-                    "timing": result.timing,
-                }))
+                anyhow::Ok(serde_json::to_string(&PredictLine { image: &path, answer })?)
             })
         })
         .collect();

@@ -20,16 +20,19 @@ use tonic::{Code, Request, Response, Status, Streaming};
 use crate::api::connections::{self, ConnectionDraining, ConnectionLimits, Protocols};
 use crate::api::grpc_budget::{BudgetedMessages, QueueAhead, Reservations};
 use crate::api::peer_uploads::PeerAddr;
-use crate::api::scene_header::{routed_scene, scene_header, SceneHeaderError, SCENE_HEADER};
+use crate::api::scene_header::scene_header;
 use crate::api::state::{AppState, Readiness};
 use crate::confidence::Confidence;
 use crate::engine::model::ModelSpec;
-use crate::geometry::refine::{Outcome, Refinement};
-use crate::memory::Reservation;
+use crate::memory::{ByteBudget, Reservation};
 use crate::metrics::{Protocol, NO_SCENE};
+use crate::pose::Quaternion;
 use crate::refinement::{RefineMode, RefineRequest};
-use crate::scenes::repository::{RouteError, SceneModel, SceneStatus};
-use crate::service::{ErrorKind, Refusal, Relocalization, ServiceError, Upload};
+use crate::scenes::repository::{RouteError, SceneStatus};
+use crate::service::routing::{routed_scene, SCENE_HEADER};
+use crate::service::{
+    Answer, Arrival, ErrorKind, FrameRequest, ModelRef, RefinementReport, Served, ServiceError, Upload, UploadError,
+};
 
 pub mod pb {
     tonic::include_proto!("effloc.v1");
@@ -52,7 +55,13 @@ impl From<ErrorKind> for Code {
             ErrorKind::TooManyRequests => Code::ResourceExhausted,
             ErrorKind::DeadlineExceeded => Code::DeadlineExceeded,
             ErrorKind::NotFound => Code::NotFound,
-            ErrorKind::BadImage | ErrorKind::Unprocessable | ErrorKind::BadRequest => Code::InvalidArgument,
+            ErrorKind::BadImage
+            | ErrorKind::Unprocessable
+            | ErrorKind::BadRequest
+            | ErrorKind::UnsupportedMediaType => Code::InvalidArgument,
+            // Over --max-body-bytes: what tonic's own message limit answers too.
+            ErrorKind::PayloadTooLarge => Code::ResourceExhausted,
+            ErrorKind::UploadTimeout => Code::DeadlineExceeded,
             ErrorKind::Internal => Code::Internal,
         }
     }
@@ -71,17 +80,6 @@ impl From<ServiceError> for FrameFailure {
     fn from(error: ServiceError) -> Self {
         let retry_after = error.retry_after();
         FrameFailure { code: error.kind().into(), reason: error.reason(), message: error.to_string(), retry_after }
-    }
-}
-
-impl From<SceneHeaderError> for FrameFailure {
-    fn from(error: SceneHeaderError) -> Self {
-        FrameFailure {
-            code: Code::InvalidArgument,
-            reason: "scene_header",
-            message: error.to_string(),
-            retry_after: None,
-        }
     }
 }
 
@@ -108,19 +106,17 @@ impl RelocalizerService {
     /// One frame; `header` is the call's `x-effloc-scene` metadata, if it has one.
     async fn relocalize_frame(
         &self,
-        request: pb::RelocalizeRequest,
+        mut request: pb::RelocalizeRequest,
         reserved: Option<Reservation>,
         header: Option<&str>,
         endpoint: &str,
     ) -> Result<pb::RelocalizeResponse, FrameFailure> {
         let started = Instant::now();
-        let (served, result) = match routed_scene(header, &request.scene) {
-            Ok(scene) => match refine_request(&request) {
-                Ok(refine) => self.run_frame(scene, request.image.into(), reserved, refine).await,
-                Err(error) => (None, Err(error.into())),
-            },
-            Err(error) => (None, Err(error.into())),
+        let (served, result) = match self.serve_frame(&mut request, reserved, header).await {
+            Ok(Served { scene, result, .. }) => (scene, result),
+            Err(error) => (None, Err(error)),
         };
+        let result = result.map_err(FrameFailure::from);
         let code = match &result {
             Ok(_) => Code::Ok,
             Err(f) => f.code,
@@ -129,44 +125,48 @@ impl RelocalizerService {
         // The scene label only names a known scene.
         let label = served.as_deref().unwrap_or(NO_SCENE);
         self.state.metrics.observe_request(Protocol::Grpc, endpoint, code_label(code), label, elapsed);
-        let relocalization = result?;
-        Ok(to_response(request.frame_id, &relocalization))
+        Ok(to_response(request.frame_id, result?))
     }
 
-    /// The frame's answer, and the scene it was for when that is a known one.
-    async fn run_frame(
+    /// The frame through the front door, once its scene and parameters are readable.
+    async fn serve_frame(
         &self,
-        scene: Option<&str>,
-        image: Bytes,
+        request: &mut pb::RelocalizeRequest,
         reserved: Option<Reservation>,
-        refine: RefineRequest,
-    ) -> (Option<String>, Result<Relocalization, FrameFailure>) {
-        let service = match self.state.service() {
-            Ok(service) => service.clone(),
-            Err(error) => return (None, Err(error.into())),
-        };
-        let admission = match service.admit(Protocol::Grpc, scene).await {
-            Ok(admission) => admission,
-            Err(Refusal { scene, error }) => return (scene, Err(error.into())),
-        };
-        let served = Some(admission.scene().to_string());
-        if image.len() > self.state.max_body_bytes {
-            let failure = FrameFailure {
-                code: Code::ResourceExhausted,
-                reason: "body_too_large",
-                message: format!("image is {} bytes, over the limit of {}", image.len(), self.state.max_body_bytes),
-                retry_after: None,
-            };
-            return (served, Err(failure));
+        header: Option<&str>,
+    ) -> Result<Served, ServiceError> {
+        let scene = routed_scene(header, &request.scene)?;
+        let refine = refine_request(request)?;
+        let service = self.state.service()?.clone();
+        let frame = FrameRequest { protocol: Protocol::Grpc, scene, refine };
+        // The image moves into the pipeline (no copy); the rest of the message stays.
+        let image = std::mem::take(&mut request.image).into();
+        let message = GrpcMessage { image, reserved, limit: self.state.max_body_bytes };
+        Ok(service.serve(frame, message).await)
+    }
+}
+
+/// A gRPC message as the front door reads it: whole already (tonic buffered it), its
+/// bytes reserved at its prefix before that (`grpc_budget`); a message that came
+/// otherwise (none here) is counted from now on.
+struct GrpcMessage {
+    image: Bytes,
+    reserved: Option<Reservation>,
+    /// `--max-body-bytes`: tonic's own limit has headroom for the rest of the message.
+    limit: usize,
+}
+
+impl Arrival for GrpcMessage {
+    async fn arrive(self, budget: &ByteBudget) -> Result<Upload, ServiceError> {
+        let GrpcMessage { image, reserved, limit } = self;
+        if image.len() > limit {
+            return Err(UploadError::TooLarge { size: Some(image.len()), limit }.into());
         }
-        // Reserved at the message's prefix, before tonic buffered it (`grpc_budget`); a
-        // message that came otherwise (none here) is counted from now on.
-        let message = match reserved.map_or_else(|| service.budget().try_reserve(image.len()), Ok) {
-            Ok(message) => message,
-            Err(error) => return (served, Err(ServiceError::from(error).into())),
+        let reservation = match reserved {
+            Some(reservation) => reservation,
+            None => budget.try_reserve(image.len())?,
         };
-        let answer = service.relocalize_admitted(admission, Upload::new(image, message), refine).await;
-        (served, answer.map_err(FrameFailure::from))
+        Ok(Upload::new(image, reservation))
     }
 }
 
@@ -198,15 +198,9 @@ pub(crate) fn code_label(code: Code) -> &'static str {
     }
 }
 
-fn model_ref(spec: &ModelSpec, version: &str) -> pb::ModelRef {
-    pb::ModelRef {
-        name: spec.name.clone(),
-        variant: spec.variant.clone(),
-        scene: spec.scene.clone(),
-        trained: spec.trained,
-        version: version.to_string(),
-        precision: spec.precision.clone(),
-    }
+fn model_ref(model: ModelRef) -> pb::ModelRef {
+    let ModelRef { name, variant, scene, trained, precision, version } = model;
+    pb::ModelRef { name, variant, scene, trained, version, precision }
 }
 
 /// What the public port tells of a model: its identity, input and preprocessing. The
@@ -214,7 +208,7 @@ fn model_ref(spec: &ModelSpec, version: &str) -> pb::ModelRef {
 /// HTTP's public model list leaves them out: they are on the admin listener's list.
 fn model_info(spec: &ModelSpec, version: &str) -> pb::ModelInfo {
     pb::ModelInfo {
-        model: Some(model_ref(spec, version)),
+        model: Some(model_ref(ModelRef::new(spec, version))),
         input_size: spec.input_size,
         resize: spec.resize,
         crop: spec.crop,
@@ -238,50 +232,61 @@ fn scene_status(status: &SceneStatus) -> pb::SceneStatus {
     }
 }
 
-fn to_response(frame_id: String, r: &Relocalization) -> pb::RelocalizeResponse {
-    let [x, y, z] = r.pose.position;
-    let [lx, ly, lz] = r.pose.log_quaternion;
-    let q = r.pose.orientation;
-    let model: &SceneModel = &r.model;
+/// The answer, field by field under the proto's names.
+fn to_response(frame_id: String, answer: Answer) -> pb::RelocalizeResponse {
+    let Answer {
+        position,
+        orientation,
+        log_quaternion: [lx, ly, lz],
+        pose_source,
+        regressed,
+        refinement,
+        confidence,
+        model,
+        batch_size,
+        timing,
+    } = answer;
     pb::RelocalizeResponse {
         frame_id,
-        position: Some(pb::Position { x, y, z }),
-        orientation: Some(pb::Quaternion { w: q.w, x: q.x, y: q.y, z: q.z }),
+        position: Some(self::position(position)),
+        orientation: Some(quaternion(orientation)),
         log_quaternion: Some(pb::LogQuaternion { x: lx, y: ly, z: lz }),
-        model: Some(model_ref(&model.spec, &model.version)),
-        batch_size: r.batch_size as u32,
+        model: Some(model_ref(model)),
+        batch_size: batch_size as u32,
         timing: Some(pb::Timing {
-            decode_ms: r.timing.decode_ms,
-            preprocess_ms: r.timing.preprocess_ms,
-            queue_ms: r.timing.queue_ms,
-            inference_ms: r.timing.inference_ms,
-            total_ms: r.timing.total_ms,
-            load_ms: r.timing.load_ms,
-            refine_ms: r.timing.refine_ms,
+            decode_ms: timing.decode_ms,
+            preprocess_ms: timing.preprocess_ms,
+            queue_ms: timing.queue_ms,
+            inference_ms: timing.inference_ms,
+            total_ms: timing.total_ms,
+            load_ms: timing.load_ms,
+            refine_ms: timing.refine_ms,
         }),
         error: None,
-        confidence: r.confidence.as_ref().map(confidence),
-        pose_source: if r.regressed.is_some() { "refined" } else { "regressed" }.to_string(),
-        refinement: r.refinement.as_ref().map(refinement),
-        regressed_position: r.regressed.map(|p| pb::Position { x: p.position[0], y: p.position[1], z: p.position[2] }),
-        regressed_orientation: r.regressed.map(|p| {
-            let q = p.orientation;
-            pb::Quaternion { w: q.w, x: q.x, y: q.y, z: q.z }
-        }),
+        confidence: confidence.as_ref().map(self::confidence),
+        pose_source: pose_source.label().to_string(),
+        refinement: refinement.map(self::refinement),
+        regressed_position: regressed.map(|p| self::position(p.position)),
+        regressed_orientation: regressed.map(|p| quaternion(p.orientation)),
     }
 }
 
-fn refinement(r: &Refinement) -> pb::Refinement {
-    let reason = match &r.outcome {
-        Outcome::Refined { .. } => String::new(),
-        Outcome::Regressed(why) => why.label().to_string(),
-    };
+fn position([x, y, z]: [f64; 3]) -> pb::Position {
+    pb::Position { x, y, z }
+}
+
+fn quaternion(q: Quaternion) -> pb::Quaternion {
+    pb::Quaternion { w: q.w, x: q.x, y: q.y, z: q.z }
+}
+
+/// Absent numbers are 0 (proto3 scalars); `reason` is empty for a refined pose.
+fn refinement(r: RefinementReport) -> pb::Refinement {
     pb::Refinement {
-        reason,
+        reason: r.reason.unwrap_or_default().to_string(),
         matches: r.matches as u32,
         inliers: r.inliers as u32,
         reprojection_error_px: r.reprojection_error_px.unwrap_or(0.0),
-        frames: r.frames.clone(),
+        frames: r.frames,
         elapsed_ms: r.elapsed_ms,
         uncertainty: r.uncertainty.map(|u| pb::Uncertainty { position_m: u.position_m, rotation_deg: u.rotation_deg }),
         focal_ratio: r.focal_ratio.unwrap_or(0.0),
@@ -291,8 +296,6 @@ fn refinement(r: &Refinement) -> pb::Refinement {
 }
 
 fn confidence(c: &Confidence) -> pb::Confidence {
-    let [x, y, z] = c.nearest.position;
-    let q = c.nearest.orientation;
     pb::Confidence {
         score: c.score,
         in_scene: c.in_scene,
@@ -303,8 +306,8 @@ fn confidence(c: &Confidence) -> pb::Confidence {
         nearest: Some(pb::NearestFrame {
             name: c.nearest.name.clone(),
             similarity: c.nearest.similarity,
-            position: Some(pb::Position { x, y, z }),
-            orientation: Some(pb::Quaternion { w: q.w, x: q.x, y: q.y, z: q.z }),
+            position: Some(position(c.nearest.position)),
+            orientation: Some(quaternion(c.nearest.orientation)),
         }),
     }
 }
@@ -317,7 +320,7 @@ impl Relocalizer for RelocalizerService {
         &self,
         request: Request<pb::RelocalizeRequest>,
     ) -> Result<Response<pb::RelocalizeResponse>, Status> {
-        let header = scene_header(request.metadata()).map_err(FrameFailure::from)?;
+        let header = scene_header(request.metadata()).map_err(|e| FrameFailure::from(ServiceError::from(e)))?;
         let reserved = request.extensions().get::<Reservations>().and_then(Reservations::take);
         let frame = request.into_inner();
         Ok(Response::new(self.relocalize_frame(frame, reserved, header.as_deref(), "Relocalize").await?))
@@ -331,7 +334,8 @@ impl Relocalizer for RelocalizerService {
     ) -> Result<Response<Self::RelocalizeStreamStream>, Status> {
         let service = Arc::new(RelocalizerService { state: self.state.clone() });
         // The stream's scene header holds for each of its frames.
-        let header: Option<Arc<str>> = scene_header(request.metadata()).map_err(FrameFailure::from)?.map(Into::into);
+        let header: Option<Arc<str>> =
+            scene_header(request.metadata()).map_err(|e| FrameFailure::from(ServiceError::from(e)))?.map(Into::into);
         // When its connection starts to close (shutdown, idle, max age) a stream stops
         // taking frames, answers the ones it took, and ends: a camera that streams
         // forever must hold neither the server nor its connection. A stream whose next
@@ -352,9 +356,7 @@ impl Relocalizer for RelocalizerService {
                 Ok(frame) => Some(frame),
                 Err(_) => {
                     *ended = true;
-                    Some(Err(Status::deadline_exceeded(format!(
-                        "deadline_exceeded: no whole frame arrived within {gap:?}; open a new stream to go on"
-                    ))))
+                    Some(Err(FrameFailure::from(ServiceError::from(UploadError::StreamStalled { gap })).into()))
                 }
             };
             std::future::ready(next)
@@ -552,14 +554,13 @@ impl hyper::service::Service<http::Request<hyper::body::Incoming>> for Calls {
             match tokio::time::timeout(deadline, call).await {
                 Ok(response) => response,
                 Err(_) => {
+                    // The pipeline's own deadline fires first: what is left is a
+                    // message that never arrived whole.
+                    let failure = FrameFailure::from(ServiceError::from(UploadError::Timeout { timeout: deadline }));
                     if let Some(method) = method {
-                        state.metrics.observe_request(Protocol::Grpc, method, "DEADLINE_EXCEEDED", NO_SCENE, None);
+                        state.metrics.observe_request(Protocol::Grpc, method, code_label(failure.code), NO_SCENE, None);
                     }
-                    let status = Status::deadline_exceeded(format!(
-                        "deadline_exceeded: the call did not finish within {deadline:?} (its message never \
-                         arrived whole?)"
-                    ));
-                    Ok(status.into_http())
+                    Ok(Status::from(failure).into_http())
                 }
             }
         })

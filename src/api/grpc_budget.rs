@@ -29,7 +29,7 @@ use crate::api::peer_uploads::UploadPlace;
 use crate::api::upload_rate::{due, UploadRate};
 use crate::memory::{ByteBudget, Reservation};
 use crate::metrics::{Metrics, Protocol, NO_SCENE};
-use crate::service::ServiceError;
+use crate::service::{ServiceError, UploadError};
 
 /// The budget reserved for each message read so far and not yet taken by its handler.
 #[derive(Clone, Default)]
@@ -230,13 +230,13 @@ where
                 if timer.as_mut().poll(cx).is_pending() {
                     return Poll::Pending;
                 }
-                let Position::Message { started, received, left } = this.position else { return Poll::Pending };
-                let slow = Status::deadline_exceeded(format!(
-                    "body_too_slow: the message fell below {} bytes/s ({received} bytes in {:?}, {left} to come)",
-                    this.rate.min_bytes_per_sec,
-                    started.elapsed()
-                ));
-                Poll::Ready(Some(Err(this.refuse(slow))))
+                let Position::Message { started, received, .. } = this.position else { return Poll::Pending };
+                let slow = UploadError::TooSlow {
+                    min_bytes_per_sec: this.rate.min_bytes_per_sec,
+                    received,
+                    elapsed: started.elapsed(),
+                };
+                Poll::Ready(Some(Err(this.refuse(refusal(slow)))))
             }
         }
     }

@@ -11,21 +11,17 @@ use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
-use serde::Serialize;
 use serde_json::json;
 
 use crate::api::auth::AuthError;
 use crate::api::peer_uploads::{PeerAddr, UploadPlace};
 use crate::api::state::{AppState, Readiness};
 use crate::api::upload_rate;
-use crate::confidence::Confidence;
-use crate::geometry::refine::{Outcome, Refinement};
-use crate::geometry::Uncertainty;
+use crate::memory::ByteBudget;
 use crate::metrics::{Protocol, NO_SCENE};
-use crate::pose::{Pose, Quaternion};
 use crate::refinement::{RefineMode, RefineRequest};
-use crate::scenes::repository::{ReloadError, SceneModel, SceneStatus};
-use crate::service::{Admission, ErrorKind, Refusal, Relocalization, Relocalizer, ServiceError, Timing, Upload};
+use crate::scenes::repository::{ReloadError, SceneStatus};
+use crate::service::{Arrival, ErrorKind, FrameRequest, Served, ServiceError, Upload, UploadError};
 
 pub const OPENAPI_YAML: &str = include_str!("../../openapi.yaml");
 /// Seconds a client should wait before retrying an overloaded or warming server.
@@ -67,6 +63,9 @@ impl From<ErrorKind> for StatusCode {
             ErrorKind::TooManyRequests => StatusCode::TOO_MANY_REQUESTS,
             ErrorKind::NotFound => StatusCode::NOT_FOUND,
             ErrorKind::BadImage | ErrorKind::BadRequest => StatusCode::BAD_REQUEST,
+            ErrorKind::PayloadTooLarge => StatusCode::PAYLOAD_TOO_LARGE,
+            ErrorKind::UploadTimeout => StatusCode::REQUEST_TIMEOUT,
+            ErrorKind::UnsupportedMediaType => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ErrorKind::Unprocessable => StatusCode::UNPROCESSABLE_ENTITY,
             ErrorKind::Internal => StatusCode::INTERNAL_SERVER_ERROR,
         }
@@ -125,120 +124,13 @@ impl IntoResponse for ApiError {
     }
 }
 
-#[derive(Serialize)]
-struct ModelRef<'a> {
-    name: &'a str,
-    variant: &'a str,
-    scene: &'a str,
-    trained: bool,
-    precision: &'a str,
-    /// The first hex digits of the model file's SHA-256.
-    version: &'a str,
-}
-
-impl<'a> From<&'a SceneModel> for ModelRef<'a> {
-    fn from(model: &'a SceneModel) -> Self {
-        let spec = &model.spec;
-        ModelRef {
-            name: &spec.name,
-            variant: &spec.variant,
-            scene: &spec.scene,
-            trained: spec.trained,
-            precision: &spec.precision,
-            version: &model.version,
-        }
-    }
-}
-
 /// The scene a response came from, for the request counter's `scene` label.
 #[derive(Clone)]
 struct ServedScene(String);
 
-#[derive(Serialize)]
-struct RelocalizeResponse<'a> {
-    position: [f64; 3],
-    orientation: Quaternion,
-    log_quaternion: [f64; 3],
-    /// `refined` (the pose came from the scene's geometry) or `regressed` (the network's).
-    pose_source: &'static str,
-    /// The network's pose, when the answer is the refined one.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    regressed: Option<RegressedPose>,
-    /// What refinement did (scenes with a map, unless the request opted out).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    refinement: Option<RefinementBody<'a>>,
-    /// Absent when the model has no scene index.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    confidence: Option<&'a Confidence>,
-    model: ModelRef<'a>,
-    batch_size: usize,
-    timing: Timing,
-}
-
-#[derive(Serialize)]
-struct RegressedPose {
-    position: [f64; 3],
-    orientation: Quaternion,
-}
-
-/// The refinement's evidence; `reason` (and its numbers, `detail`) say why the
-/// regressed pose was kept.
-#[derive(Serialize)]
-struct RefinementBody<'a> {
-    #[serde(skip_serializing_if = "Option::is_none")]
-    reason: Option<&'static str>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    detail: Option<serde_json::Value>,
-    matches: usize,
-    inliers: usize,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    reprojection_error_px: Option<f64>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    uncertainty: Option<Uncertainty>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    focal_ratio: Option<f64>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    plane_share: Option<f64>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    coverage: Option<f64>,
-    frames: &'a [String],
-    elapsed_ms: f64,
-}
-
-impl<'a> From<&'a Refinement> for RefinementBody<'a> {
-    fn from(r: &'a Refinement) -> RefinementBody<'a> {
-        let (reason, detail) = match &r.outcome {
-            Outcome::Refined { .. } => (None, None),
-            Outcome::Regressed(why) => {
-                // The rejection's own numbers (inliers, shift, ...), without its tag.
-                let mut detail = serde_json::to_value(why).unwrap_or_default();
-                if let Some(map) = detail.as_object_mut() {
-                    map.remove("reason");
-                }
-                let detail = detail.as_object().is_some_and(|m| !m.is_empty()).then_some(detail);
-                (Some(why.label()), detail)
-            }
-        };
-        RefinementBody {
-            reason,
-            detail,
-            matches: r.matches,
-            inliers: r.inliers,
-            reprojection_error_px: r.reprojection_error_px,
-            uncertainty: r.uncertainty,
-            focal_ratio: r.focal_ratio,
-            plane_share: r.plane_share,
-            coverage: r.coverage,
-            frames: &r.frames,
-            elapsed_ms: r.elapsed_ms,
-        }
-    }
-}
-
 /// `?refine=true|false` and `?intrinsics=fx,fy,cx,cy`: read before anything is admitted,
 /// so a malformed one is refused at once (400) and holds nothing.
-fn refine_request(query: Option<&str>) -> Result<RefineRequest, ApiError> {
-    let bad = |message: String| ApiError::new(StatusCode::BAD_REQUEST, "invalid_parameter", message);
+fn refine_request(query: Option<&str>) -> Result<RefineRequest, ServiceError> {
     let mut request = RefineRequest::default();
     for pair in query.unwrap_or("").split('&').filter(|p| !p.is_empty()) {
         let (key, value) = pair.split_once('=').unwrap_or((pair, ""));
@@ -250,13 +142,14 @@ fn refine_request(query: Option<&str>) -> Result<RefineRequest, ApiError> {
                     "false" | "0" | "off" => RefineMode::Off,
                     other => {
                         let other: String = other.chars().take(40).collect();
-                        return Err(bad(format!("refine={other:?}: expected true or false")));
+                        return Err(ServiceError::InvalidParameter(format!(
+                            "refine={other:?}: expected true or false"
+                        )));
                     }
                 }
             }
             "intrinsics" => {
-                let k = RefineRequest::parse_intrinsics(&value).map_err(|e| ApiError::from(ServiceError::from(e)))?;
-                request.intrinsics = Some(k);
+                request.intrinsics = Some(RefineRequest::parse_intrinsics(&value)?);
             }
             _ => {}
         }
@@ -402,89 +295,65 @@ async fn relocalize(state: Arc<AppState>, scene: Option<String>, request: Reques
     };
     let refine = match refine_request(request.uri().query()) {
         Ok(refine) => refine,
-        Err(error) => return Ok(closing_connection(error.into_response())),
+        Err(error) => return Ok(closing_connection(ApiError::from(error).into_response())),
     };
     // One of the peer's places for uploads arriving, until its image has arrived.
     let place = match state.start_upload(request.extensions().get::<PeerAddr>().copied()) {
         Ok(place) => place,
         Err(error) => return Ok(closing_connection(ApiError::from(error).into_response())),
     };
-    // Admitted before the upload is read: an unknown, loading or full scene refuses it unread.
-    let admission = match service.admit(Protocol::Http, scene.as_deref()).await {
-        Ok(admission) => admission,
-        Err(Refusal { scene, error }) => {
-            let mut response = closing_connection(ApiError::from(error).into_response());
-            if let Some(scene) = scene {
-                response.extensions_mut().insert(ServedScene(scene));
-            }
-            return Ok(response);
-        }
+    let frame = FrameRequest { protocol: Protocol::Http, scene: scene.as_deref(), refine };
+    let Served { scene, image_read, result } = service.serve(frame, HttpBody { state: &state, request, place }).await;
+    let mut response = match result {
+        Ok(answer) => Json(answer).into_response(),
+        Err(error) if image_read => ApiError::from(error).into_response(),
+        Err(error) => closing_connection(ApiError::from(error).into_response()),
     };
-    let served = ServedScene(admission.scene().to_string());
-    let mut response = match relocalize_upload(&state, &service, admission, place, request, refine).await {
-        Ok(response) => response,
-        Err(error) => error.into_response(),
-    };
-    response.extensions_mut().insert(served);
+    if let Some(scene) = scene {
+        response.extensions_mut().insert(ServedScene(scene));
+    }
     Ok(response)
 }
 
-async fn relocalize_upload(
-    state: &Arc<AppState>,
-    service: &Relocalizer,
-    admission: Admission,
-    mut place: Option<UploadPlace>,
+/// An HTTP body as the front door reads it: its bytes reserved before it is read (its
+/// declared size, or the largest allowed when it declares none), within the client
+/// address's share of the bytes arriving and then the budget (over either, refused
+/// unread); read no slower than `--min-upload-rate` and within the request timeout, so
+/// a client trickling its upload holds neither a connection and a task nor the bytes
+/// reserved for it.
+struct HttpBody<'a> {
+    state: &'a AppState,
     request: Request,
-    refine: RefineRequest,
-) -> Result<Response, ApiError> {
-    // The body's bytes, reserved before it is read (its declared size, or the largest
-    // allowed when it declares none): over the budget, 503 without reading it.
-    let declared = request
-        .headers()
-        .get(header::CONTENT_LENGTH)
-        .and_then(|v| v.to_str().ok()?.parse::<usize>().ok())
-        .unwrap_or(state.max_body_bytes)
-        .min(state.max_body_bytes);
-    // Within the client address's share of the bytes arriving, then within the budget.
-    if let Some(Err(refusal)) = place.as_mut().map(|place| place.set_arriving(declared as u64)) {
-        return Ok(closing_connection(ApiError::from(ServiceError::from(refusal)).into_response()));
+    /// The peer's place for an upload arriving, given back once the image is here.
+    place: Option<UploadPlace>,
+}
+
+impl Arrival for HttpBody<'_> {
+    async fn arrive(self, budget: &ByteBudget) -> Result<Upload, ServiceError> {
+        let HttpBody { state, request, mut place } = self;
+        let declared = request
+            .headers()
+            .get(header::CONTENT_LENGTH)
+            .and_then(|v| v.to_str().ok()?.parse::<usize>().ok())
+            .unwrap_or(state.max_body_bytes)
+            .min(state.max_body_bytes);
+        if let Some(place) = place.as_mut() {
+            place.set_arriving(declared as u64)?;
+        }
+        let reservation = budget.try_reserve(declared)?;
+        let (parts, body_stream) = request.into_parts();
+        let (body_stream, slow) = upload_rate::limit(body_stream, state.upload_rate);
+        let request = Request::from_parts(parts, body_stream);
+        let image =
+            match tokio::time::timeout(state.request_timeout, read_image(state, request, state.max_body_bytes)).await {
+                Ok(Ok(image)) => image,
+                Ok(Err(error)) => return Err(slow.too_slow().map_or(error, |slow| UploadError::from(slow).into())),
+                Err(_) => return Err(UploadError::Timeout { timeout: state.request_timeout }.into()),
+            };
+        // The image is here: the peer's place goes to its next upload.
+        drop(place);
+        Ok(Upload::new(image, reservation))
     }
-    let body = match service.budget().try_reserve(declared) {
-        Ok(reservation) => reservation,
-        Err(error) => return Ok(closing_connection(ApiError::from(ServiceError::from(error)).into_response())),
-    };
-    // A client trickling its upload must hold neither a connection and a task nor
-    // the bytes reserved for it: ended below the minimum rate, and at the timeout.
-    let (parts, body_stream) = request.into_parts();
-    let (body_stream, slow) = upload_rate::limit(body_stream, state.upload_rate);
-    let request = Request::from_parts(parts, body_stream);
-    let image = match tokio::time::timeout(state.request_timeout, read_image(state, request)).await {
-        Ok(Ok(image)) => image,
-        Ok(Err(_)) if slow.was_too_slow() => {
-            let error = ApiError::new(
-                StatusCode::REQUEST_TIMEOUT,
-                "body_too_slow",
-                format!(
-                    "the image arrived slower than {} bytes/s (--min-upload-rate); send it faster or retry",
-                    state.upload_rate.min_bytes_per_sec
-                ),
-            );
-            return Ok(closing_connection(error.into_response()));
-        }
-        Ok(Err(error)) => return Ok(closing_connection(error.into_response())),
-        Err(_) => {
-            let error = ApiError::new(
-                StatusCode::REQUEST_TIMEOUT,
-                "body_timeout",
-                format!("the image did not arrive within {:?}", state.request_timeout),
-            );
-            return Ok(closing_connection(error.into_response()));
-        }
-    };
-    // The image is here: the peer's place goes to its next upload.
-    drop(place);
-    let result = service.relocalize_admitted(admission, Upload::new(image, body), refine).await?;
-    Ok(Json(to_response(&result)).into_response())
 }
 
 fn closing_connection(mut response: Response) -> Response {
@@ -492,25 +361,21 @@ fn closing_connection(mut response: Response) -> Response {
     response
 }
 
-fn to_response(result: &Relocalization) -> RelocalizeResponse<'_> {
-    let Pose { position, orientation, log_quaternion } = result.pose;
-    RelocalizeResponse {
-        position,
-        orientation,
-        log_quaternion,
-        pose_source: if result.regressed.is_some() { "refined" } else { "regressed" },
-        regressed: result.regressed.map(|p| RegressedPose { position: p.position, orientation: p.orientation }),
-        refinement: result.refinement.as_ref().map(RefinementBody::from),
-        confidence: result.confidence.as_ref(),
-        model: result.model.as_ref().into(),
-        batch_size: result.batch_size,
-        timing: result.timing,
-    }
-}
-
 /// The image is the body (`image/jpeg`, `image/png`, `application/octet-stream`) or
-/// the `image` field of a `multipart/form-data` body. Public for the fuzzers.
-pub(crate) async fn read_image<S: Send + Sync>(state: &S, request: Request) -> Result<Bytes, ApiError> {
+/// the `image` field of a `multipart/form-data` body, of at most `limit` bytes (the
+/// router's body limit). Public for the fuzzers.
+pub(crate) async fn read_image<S: Send + Sync>(
+    state: &S,
+    request: Request,
+    limit: usize,
+) -> Result<Bytes, ServiceError> {
+    let body_error = |status: StatusCode, text: String| -> ServiceError {
+        if status == StatusCode::PAYLOAD_TOO_LARGE {
+            UploadError::TooLarge { size: None, limit }.into()
+        } else {
+            UploadError::Unreadable(text).into()
+        }
+    };
     let media_type = media_type(request.headers());
     match media_type.as_deref() {
         Some("image/jpeg" | "image/jpg" | "image/png" | "application/octet-stream") => {
@@ -521,45 +386,22 @@ pub(crate) async fn read_image<S: Send + Sync>(state: &S, request: Request) -> R
         Some("multipart/form-data") => {
             let mut form = Multipart::from_request(request, state)
                 .await
-                .map_err(|r| ApiError::new(StatusCode::BAD_REQUEST, "bad_multipart", r.body_text()))?;
+                .map_err(|r| ServiceError::from(UploadError::BadMultipart(r.body_text())))?;
             loop {
                 let field = form.next_field().await.map_err(|e| body_error(e.status(), e.body_text()))?;
-                let Some(field) = field else {
-                    return Err(ApiError::new(
-                        StatusCode::BAD_REQUEST,
-                        "missing_image_field",
-                        "multipart body has no field named `image`",
-                    ));
-                };
+                let Some(field) = field else { return Err(UploadError::MissingImageField.into()) };
                 if field.name() == Some("image") {
                     return field.bytes().await.map_err(|e| body_error(e.status(), e.body_text()));
                 }
             }
         }
-        Some(other) => Err(ApiError::new(
-            StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            "unsupported_media_type",
-            format!("Content-Type {other} is not supported; send image/jpeg, image/png or multipart/form-data"),
-        )),
-        None => Err(ApiError::new(
-            StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            "unsupported_media_type",
-            "missing Content-Type; send image/jpeg, image/png or multipart/form-data",
-        )),
+        other => Err(UploadError::UnsupportedMediaType { given: other.map(String::from) }.into()),
     }
 }
 
 fn media_type(headers: &HeaderMap) -> Option<String> {
     let value = headers.get(header::CONTENT_TYPE)?.to_str().ok()?;
     Some(value.split(';').next().unwrap_or("").trim().to_ascii_lowercase())
-}
-
-fn body_error(status: StatusCode, text: String) -> ApiError {
-    if status == StatusCode::PAYLOAD_TOO_LARGE {
-        ApiError::new(status, "body_too_large", format!("request body is over the limit: {text}"))
-    } else {
-        ApiError::new(StatusCode::BAD_REQUEST, "bad_body", text)
-    }
 }
 
 /// The public model list: every scene's name, state and version, and what a client

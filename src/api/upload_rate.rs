@@ -6,8 +6,7 @@
 
 use std::future::Future;
 use std::pin::Pin;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 use std::task::{Context, Poll};
 use std::time::{Duration, Instant};
 
@@ -15,6 +14,8 @@ use axum::body::Body;
 use bytes::Bytes;
 use http_body::{Frame, SizeHint};
 use tokio::time::Sleep;
+
+use crate::service::UploadError;
 
 #[derive(Debug, Clone, Copy)]
 pub struct UploadRate {
@@ -31,7 +32,7 @@ pub fn due(started: Instant, received: u64, rate: UploadRate) -> Instant {
     started + rate.grace + bought
 }
 
-#[derive(Debug, thiserror::Error)]
+#[derive(Debug, Clone, Copy, thiserror::Error)]
 #[error("the upload fell below {min_bytes_per_sec} bytes/s ({received} bytes in {elapsed:?})")]
 pub(crate) struct TooSlow {
     pub min_bytes_per_sec: u64,
@@ -39,14 +40,23 @@ pub(crate) struct TooSlow {
     pub elapsed: Duration,
 }
 
-/// Set when a body was ended for being too slow: the handler answers 408, not the
-/// generic "failed to read the body".
+impl From<TooSlow> for UploadError {
+    fn from(slow: TooSlow) -> UploadError {
+        let TooSlow { min_bytes_per_sec, received, elapsed } = slow;
+        UploadError::TooSlow { min_bytes_per_sec, received, elapsed }
+    }
+}
+
+/// Set when a body was ended for being too slow: the handler answers 408
+/// `body_too_slow`, not the generic "failed to read the body" (which is all the body's
+/// reader passes on).
 #[derive(Debug, Clone, Default)]
-pub struct SlowFlag(Arc<AtomicBool>);
+pub struct SlowFlag(Arc<OnceLock<TooSlow>>);
 
 impl SlowFlag {
-    pub(crate) fn was_too_slow(&self) -> bool {
-        self.0.load(Ordering::Relaxed)
+    /// How the body fell behind, if it did.
+    pub(crate) fn too_slow(&self) -> Option<TooSlow> {
+        self.0.get().copied()
     }
 }
 
@@ -83,12 +93,12 @@ impl http_body::Body for MinRate {
             }
             Poll::Pending => match this.timer.as_mut().poll(cx) {
                 Poll::Ready(()) => {
-                    this.flag.0.store(true, Ordering::Relaxed);
                     let slow = TooSlow {
                         min_bytes_per_sec: this.rate.min_bytes_per_sec,
                         received: this.received,
                         elapsed: this.started.elapsed(),
                     };
+                    let _ = this.flag.0.set(slow);
                     Poll::Ready(Some(Err(axum::Error::new(slow))))
                 }
                 Poll::Pending => Poll::Pending,
@@ -132,11 +142,11 @@ mod tests {
         let (mut body, flag) = limit(body, rate);
         sender.send(Ok(Frame::data(Bytes::from_static(&[0; 5])))).await.unwrap();
         assert_eq!(body.frame().await.unwrap().unwrap().into_data().unwrap().len(), 5);
-        assert!(!flag.was_too_slow());
+        assert!(flag.too_slow().is_none());
         // 5 bytes bought 50 ms past the 100 ms grace; then nothing comes.
         let error = body.frame().await.unwrap().unwrap_err();
         let waited = started.elapsed();
-        assert!(flag.was_too_slow());
+        assert!(flag.too_slow().is_some_and(|slow| slow.min_bytes_per_sec == 100 && slow.received == 5));
         assert!(waited >= Duration::from_millis(150) && waited < Duration::from_secs(2), "{waited:?}");
         assert!(error.to_string().contains("fell below 100 bytes/s (5 bytes in"), "{error}");
         drop(sender);

@@ -1,6 +1,13 @@
-//! The relocalization pipeline shared by HTTP and gRPC: route to the scene's model
-//! version -> its admission -> decode and preprocess on the blocking pool (scenes
-//! taking turns) -> batcher -> pose. Also the server's readiness.
+//! The relocalization pipeline every front end shares: its front door
+//! ([`front_door`]: admission, then the image's arrival) -> decode and preprocess on
+//! the blocking pool (scenes taking turns) -> batcher -> pose -> refinement -> the
+//! [`Answer`]; the one error kind of all of it ([`error`]) and the scene a request
+//! names ([`routing`]).
+
+pub mod answer;
+pub mod error;
+pub mod front_door;
+pub mod routing;
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -13,14 +20,17 @@ use crate::confidence::{score, Confidence, SceneIndex};
 use crate::engine::batcher::{BatchConfig, Batcher, InferenceError, Job};
 use crate::fair_gate::FairGate;
 use crate::geometry::refine::{Outcome, Refinement};
-use crate::geometry::{IntrinsicsError, RefineParams};
+use crate::geometry::RefineParams;
 use crate::image::decode::ImageLimits;
-use crate::image::preprocess::PreprocessError;
-use crate::memory::{ByteBudget, OverBudget, Reservation};
+use crate::memory::{ByteBudget, Reservation};
 use crate::metrics::{GaugeGuard, Metrics, Protocol};
 use crate::pose::{Pose, Quaternion};
 use crate::refinement::{RefineError, RefineRequest, RefineStage};
 use crate::scenes::repository::{Acquired, Repository, RouteError, SceneModel};
+
+pub use answer::{Answer, ModelRef, PoseSource, RefinementReport, RegressedPose};
+pub use error::{ErrorKind, PeerShare, ServiceError, UploadError};
+pub use front_door::{Arrival, FrameRequest, Served};
 
 #[derive(Debug, Clone, Copy)]
 pub struct ServiceConfig {
@@ -51,151 +61,6 @@ pub struct RefineConfig {
     pub default_on: bool,
     /// The decoder's limits (the refinement decodes the frame at full size again).
     pub limits: ImageLimits,
-}
-
-#[derive(Debug, thiserror::Error)]
-pub enum ServiceError {
-    #[error("the model is still loading or warming up; retry shortly")]
-    NotReady,
-    #[error("the server is shutting down")]
-    ShuttingDown,
-    #[error("scene `{scene}`'s request queue is full ({capacity} requests); retry shortly")]
-    Overloaded { scene: String, capacity: usize },
-    /// The client's address has `--max-uploads-per-peer` uploads, or
-    /// `--max-upload-bytes-per-peer` bytes, arriving already.
-    #[error("this client address has {0} arriving already; send fewer at once")]
-    TooManyUploads(PeerShare),
-    #[error(transparent)]
-    Route(#[from] RouteError),
-    #[error(transparent)]
-    Image(#[from] PreprocessError),
-    #[error(transparent)]
-    OverBudget(#[from] OverBudget),
-    #[error("the request did not finish within {timeout:?}")]
-    DeadlineExceeded { timeout: Duration },
-    /// The cause (ONNX Runtime's own words, which may name files and internals) goes
-    /// to the log, not to the client.
-    #[error("inference failed; the cause is in the server's log")]
-    Inference(String),
-    #[error(
-        "the frame does not look like scene `{scene}` (confidence score {score:.3}, similarity {similarity:.3} \
-         below the scene's threshold {threshold:.3}); this server refuses out-of-scene frames"
-    )]
-    OutOfScene { scene: String, score: f64, similarity: f64, threshold: f64 },
-    /// The request's camera cannot be used for refinement.
-    #[error(transparent)]
-    Intrinsics(#[from] IntrinsicsError),
-}
-
-/// What kind of failure a `ServiceError` is: decided once (`ServiceError::kind`) and
-/// mapped once to an HTTP status (`api::http`) and once to a gRPC code (`api::grpc`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum ErrorKind {
-    /// Retry shortly: warming up, shutting down, a queue or the byte budget full, the
-    /// scene loading, failed or without room.
-    Unavailable,
-    /// This client has too much under way: retry when some of it has finished.
-    TooManyRequests,
-    /// The request did not finish within the request timeout.
-    DeadlineExceeded,
-    /// No such scene, or no default one.
-    NotFound,
-    /// The body is no image the service can read (empty, unknown format, undecodable).
-    BadImage,
-    /// A request parameter is malformed (the camera's intrinsics).
-    BadRequest,
-    /// A readable image the service will not use (too small, too large, too elongated), or
-    /// a frame refused as out of scene.
-    Unprocessable,
-    /// Inference failed on the server's side.
-    Internal,
-}
-
-impl ServiceError {
-    pub fn kind(&self) -> ErrorKind {
-        match self {
-            ServiceError::NotReady
-            | ServiceError::ShuttingDown
-            | ServiceError::Overloaded { .. }
-            | ServiceError::OverBudget(_)
-            | ServiceError::Route(
-                RouteError::Loading { .. }
-                | RouteError::Failed { .. }
-                | RouteError::NoRoom { .. }
-                | RouteError::LoadsPaced { .. },
-            ) => ErrorKind::Unavailable,
-            ServiceError::DeadlineExceeded { .. } => ErrorKind::DeadlineExceeded,
-            ServiceError::TooManyUploads(_) => ErrorKind::TooManyRequests,
-            ServiceError::Route(RouteError::UnknownScene { .. } | RouteError::NoDefaultScene { .. }) => {
-                ErrorKind::NotFound
-            }
-            ServiceError::Image(
-                PreprocessError::Empty | PreprocessError::UnsupportedFormat | PreprocessError::Undecodable(_),
-            ) => ErrorKind::BadImage,
-            ServiceError::Image(
-                PreprocessError::TooSmall { .. }
-                | PreprocessError::TooManyPixels { .. }
-                | PreprocessError::Elongated { .. }
-                | PreprocessError::TooManyScans { .. },
-            )
-            | ServiceError::OutOfScene { .. } => ErrorKind::Unprocessable,
-            ServiceError::Inference(_) => ErrorKind::Internal,
-            ServiceError::Intrinsics(_) => ErrorKind::BadRequest,
-        }
-    }
-
-    /// How long the client should wait before it retries, when the service knows
-    /// better than the usual second (HTTP `Retry-After`, gRPC `grpc-retry-pushback-ms`).
-    pub fn retry_after(&self) -> Option<Duration> {
-        match self {
-            ServiceError::Route(RouteError::LoadsPaced { retry_after, .. }) => Some(*retry_after),
-            _ => None,
-        }
-    }
-
-    /// Machine-readable cause, the same in the HTTP and gRPC APIs.
-    pub fn reason(&self) -> &'static str {
-        match self {
-            ServiceError::NotReady | ServiceError::Route(RouteError::Loading { .. }) => "not_ready",
-            ServiceError::ShuttingDown => "shutting_down",
-            ServiceError::Overloaded { .. } | ServiceError::OverBudget(_) => "overloaded",
-            ServiceError::TooManyUploads(_) => "too_many_uploads",
-            ServiceError::DeadlineExceeded { .. } => "deadline_exceeded",
-            ServiceError::Inference(_) => "inference_failed",
-            ServiceError::OutOfScene { .. } => "out_of_scene",
-            ServiceError::Intrinsics(_) => "invalid_intrinsics",
-            ServiceError::Route(RouteError::UnknownScene { .. }) => "unknown_scene",
-            ServiceError::Route(RouteError::NoDefaultScene { .. }) => "no_default_scene",
-            ServiceError::Route(RouteError::Failed { .. }) => "scene_unavailable",
-            ServiceError::Route(RouteError::NoRoom { .. }) => "overloaded",
-            ServiceError::Route(RouteError::LoadsPaced { .. }) => "scene_loading",
-            ServiceError::Image(e) => match e {
-                PreprocessError::Empty => "empty_body",
-                PreprocessError::UnsupportedFormat => "unsupported_image_format",
-                PreprocessError::Undecodable(_) => "undecodable_image",
-                PreprocessError::TooSmall { .. } => "image_too_small",
-                PreprocessError::TooManyPixels { .. } => "image_too_large",
-                PreprocessError::Elongated { .. } => "image_too_elongated",
-                PreprocessError::TooManyScans { .. } => "image_too_complex",
-            },
-        }
-    }
-}
-
-/// What a client address has arriving at its bound.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum PeerShare {
-    Uploads(usize),
-    Bytes(u64),
-}
-
-impl std::fmt::Display for PeerShare {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            PeerShare::Uploads(n) => write!(f, "{n} uploads (--max-uploads-per-peer)"),
-            PeerShare::Bytes(n) => write!(f, "uploads of {n} bytes in all (--max-upload-bytes-per-peer)"),
-        }
-    }
 }
 
 /// Milliseconds spent in each stage of one request.
