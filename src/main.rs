@@ -4,7 +4,7 @@ use std::sync::Arc;
 use anyhow::Context;
 use clap::Parser;
 use effloc::cli::{BenchArgs, Cli, Command, InspectArgs, LogFormat, MapCommand, PredictArgs};
-use effloc::engine::model::{Engine, Threads};
+use effloc::engine::model::{Audience, Engine, ModelDescription, Threads};
 use effloc::engine::runtime::{self, SharedPool};
 use effloc::metrics::{Metrics, Protocol};
 use effloc::probe::probe;
@@ -77,6 +77,15 @@ fn tokio_runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_multi_thread().enable_all().build().context("cannot start the async runtime")
 }
 
+/// What `effloc inspect` prints: the file, its scene and the operator's description.
+#[derive(serde::Serialize)]
+struct InspectReport<'a> {
+    path: &'a std::path::Path,
+    scene: &'a str,
+    #[serde(flatten)]
+    model: ModelDescription,
+}
+
 /// One line of `effloc predict`: the image's path, then its answer as HTTP gives it.
 #[derive(serde::Serialize)]
 struct PredictLine<'a> {
@@ -140,7 +149,8 @@ async fn predict(args: PredictArgs) -> anyhow::Result<()> {
 fn inspect(args: InspectArgs) -> anyhow::Result<()> {
     let (env, _) = runtime::init(args.runtime.onnxruntime_lib.as_deref(), SharedPool::default())?;
     let engine = Engine::load(&env, &args.model, Threads::Shared)?;
-    let report = engine.spec().describe();
+    let spec = engine.spec();
+    let report = InspectReport { path: &spec.path, scene: &spec.scene, model: spec.description(Audience::Operator) };
     println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(())
 }

@@ -23,12 +23,13 @@ use crate::api::peer_uploads::PeerAddr;
 use crate::api::scene_header::scene_header;
 use crate::api::state::{AppState, Readiness};
 use crate::confidence::Confidence;
-use crate::engine::model::ModelSpec;
+use crate::engine::model::ModelDescription;
 use crate::memory::{ByteBudget, Reservation};
 use crate::metrics::{Protocol, NO_SCENE};
 use crate::pose::Quaternion;
 use crate::refinement::{RefineMode, RefineRequest};
-use crate::scenes::repository::{RouteError, SceneStatus};
+use crate::scenes::repository::RouteError;
+use crate::service::models::{Audience, ModelList, SceneListing};
 use crate::service::routing::{routed_scene, SCENE_HEADER};
 use crate::service::{
     Answer, Arrival, ErrorKind, FrameRequest, ModelRef, RefinementReport, Served, ServiceError, Upload, UploadError,
@@ -203,33 +204,47 @@ fn model_ref(model: ModelRef) -> pb::ModelRef {
     pb::ModelRef { name, variant, scene, trained, version, precision }
 }
 
-/// What the public port tells of a model: its identity, input and preprocessing. The
-/// operator's fields (translation statistics, output layout, metadata) stay empty, as
-/// HTTP's public model list leaves them out: they are on the admin listener's list.
-fn model_info(spec: &ModelSpec, version: &str) -> pb::ModelInfo {
-    pb::ModelInfo {
-        model: Some(model_ref(ModelRef::new(spec, version))),
-        input_size: spec.input_size,
-        resize: spec.resize,
-        crop: spec.crop,
-        mean: spec.mean.to_vec(),
-        std: spec.std.to_vec(),
+/// A model's description under the proto's names (the public port's: the operator's
+/// fields, 7-10, stay empty, as HTTP's public list leaves them out).
+fn model_info(model: ModelDescription, version: &str) -> pb::ModelInfo {
+    let ModelDescription { name, variant, scene, trained, precision, input, preprocessing, internals } = model;
+    let reference = ModelRef { name, variant, scene, trained, precision, version: version.to_string() };
+    let mut info = pb::ModelInfo {
+        model: Some(model_ref(reference)),
+        input_size: input.size,
+        resize: preprocessing.resize,
+        crop: preprocessing.crop,
+        mean: preprocessing.mean.to_vec(),
+        std: preprocessing.std.to_vec(),
         ..Default::default()
+    };
+    if let Some(internals) = internals {
+        info.translation_mean = internals.translation.mean.to_vec();
+        info.translation_std = internals.translation.std.to_vec();
+        info.output_layout = internals.output.layout.unwrap_or_default();
+        info.metadata = internals.metadata.into_iter().collect();
     }
+    info
 }
 
-/// A scene as the public port lists it: name, state, version and model; its file,
-/// memory and load error are the operator's (left empty).
-fn scene_status(status: &SceneStatus) -> pb::SceneStatus {
-    let version = status.version.clone().unwrap_or_default();
-    pb::SceneStatus {
-        scene: status.scene.clone(),
-        state: serde_json::to_value(status.state).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default(),
-        default: status.default,
-        model: status.serving.as_ref().map(|spec| model_info(spec, &version)),
+/// A scene's listing under the proto's names (fields 4, 6 and 7 are the operator's).
+fn scene_status(listing: SceneListing) -> pb::SceneStatus {
+    let SceneListing { model, scene, state, default, version, operator } = listing;
+    let version = version.unwrap_or_default();
+    let mut status = pb::SceneStatus {
+        scene,
+        state: serde_json::to_value(state).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default(),
+        default,
+        model: model.map(|model| model_info(model, &version)),
         version,
         ..Default::default()
+    };
+    if let Some(operator) = operator {
+        status.path = operator.path.display().to_string();
+        status.memory_bytes = operator.memory_bytes.unwrap_or_default();
+        status.error = operator.error.unwrap_or_default();
     }
+    status
 }
 
 /// The answer, field by field under the proto's names.
@@ -392,12 +407,13 @@ impl Relocalizer for RelocalizerService {
     async fn get_model(&self, request: Request<pb::GetModelRequest>) -> Result<Response<pb::ModelInfo>, Status> {
         let scene = request.into_inner().scene;
         let scene = (!scene.is_empty()).then_some(scene.as_str());
-        let statuses = self.state.repository().list();
+        let models = ModelList::of(self.state.repository(), Audience::Public).models;
+        let serving = |s: &SceneListing| s.model.is_some();
         let found = match scene {
-            Some(name) => statuses.iter().find(|s| s.scene == name && s.serving.is_some()),
-            None => statuses.iter().find(|s| s.default && s.serving.is_some()),
+            Some(name) => models.into_iter().find(|s| s.scene == name && serving(s)),
+            None => models.into_iter().find(|s| s.default && serving(s)),
         };
-        let Some(status) = found else {
+        let Some(SceneListing { model: Some(model), scene, version, .. }) = found else {
             let error = match self.state.repository().scene_name(scene) {
                 Err(route) => ServiceError::Route(route),
                 // Known but not resident: it loads on its first relocalization.
@@ -407,17 +423,16 @@ impl Relocalizer for RelocalizerService {
             self.state.metrics.observe_request(Protocol::Grpc, "GetModel", code_label(failure.code), NO_SCENE, None);
             return Err(failure.into());
         };
-        self.state.metrics.observe_request(Protocol::Grpc, "GetModel", "OK", &status.scene, None);
-        let spec = status.serving.as_ref().expect("found with a serving version");
-        Ok(Response::new(model_info(spec, status.version.as_deref().unwrap_or_default())))
+        self.state.metrics.observe_request(Protocol::Grpc, "GetModel", "OK", &scene, None);
+        Ok(Response::new(model_info(model, version.as_deref().unwrap_or_default())))
     }
 
     async fn list_models(&self, _: Request<pb::ListModelsRequest>) -> Result<Response<pb::ListModelsResponse>, Status> {
         self.state.metrics.observe_request(Protocol::Grpc, "ListModels", "OK", NO_SCENE, None);
-        let repository = self.state.repository();
+        let ModelList { default_scene, models } = ModelList::of(self.state.repository(), Audience::Public);
         Ok(Response::new(pb::ListModelsResponse {
-            scenes: repository.list().iter().map(scene_status).collect(),
-            default_scene: repository.default_scene().unwrap_or_default(),
+            scenes: models.into_iter().map(scene_status).collect(),
+            default_scene: default_scene.unwrap_or_default(),
         }))
     }
 }

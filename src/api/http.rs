@@ -20,7 +20,8 @@ use crate::api::upload_rate;
 use crate::memory::ByteBudget;
 use crate::metrics::{Protocol, NO_SCENE};
 use crate::refinement::{RefineMode, RefineRequest};
-use crate::scenes::repository::{ReloadError, SceneStatus};
+use crate::scenes::repository::ReloadError;
+use crate::service::models::{Audience, ModelList};
 use crate::service::{Arrival, ErrorKind, FrameRequest, Served, ServiceError, Upload, UploadError};
 
 pub const OPENAPI_YAML: &str = include_str!("../../openapi.yaml");
@@ -406,53 +407,25 @@ fn media_type(headers: &HeaderMap) -> Option<String> {
 
 /// The public model list: every scene's name, state and version, and what a client
 /// needs to send it frames (the model's identity and preprocessing).
-async fn public_models(State(state): State<Arc<AppState>>) -> Json<serde_json::Value> {
-    list_models(&state, Detail::Public)
+async fn public_models(State(state): State<Arc<AppState>>) -> Json<ModelList> {
+    list_models(&state, Audience::Public)
 }
 
 /// The operator's model list: the public one plus each scene's file, load error,
 /// memory, metadata and scene index.
-async fn admin_models(State(state): State<Arc<AppState>>) -> Json<serde_json::Value> {
-    list_models(&state, Detail::Admin)
+async fn admin_models(State(state): State<Arc<AppState>>) -> Json<ModelList> {
+    list_models(&state, Audience::Operator)
 }
 
 /// `/v1/models` on a public port that also serves the admin routes (no `--admin-addr`):
 /// the operator's list for a request with the admin token, the public one otherwise.
-async fn models_for_caller(State(state): State<Arc<AppState>>, headers: HeaderMap) -> Json<serde_json::Value> {
+async fn models_for_caller(State(state): State<Arc<AppState>>, headers: HeaderMap) -> Json<ModelList> {
     let admin = state.admin_token.as_ref().is_some_and(|token| token.check(authorization(&headers)).is_ok());
-    list_models(&state, if admin { Detail::Admin } else { Detail::Public })
+    list_models(&state, if admin { Audience::Operator } else { Audience::Public })
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Detail {
-    Public,
-    Admin,
-}
-
-fn list_models(state: &AppState, detail: Detail) -> Json<serde_json::Value> {
-    let repository = state.repository();
-    let models: Vec<serde_json::Value> =
-        repository.list().iter().map(|status| describe_scene(status, detail)).collect();
-    Json(json!({"default_scene": repository.default_scene(), "models": models}))
-}
-
-fn describe_scene(status: &SceneStatus, detail: Detail) -> serde_json::Value {
-    let mut entry = match (&status.serving, detail) {
-        (Some(spec), Detail::Admin) => spec.describe(),
-        (Some(spec), Detail::Public) => spec.describe_public(),
-        (None, _) => json!({}),
-    };
-    entry["scene"] = json!(status.scene);
-    entry["state"] = json!(status.state);
-    entry["default"] = json!(status.default);
-    entry["version"] = json!(status.version);
-    if detail == Detail::Admin {
-        entry["path"] = json!(status.path);
-        entry["memory_bytes"] = json!(status.memory_bytes);
-        entry["error"] = json!(status.error);
-        entry["scene_index"] = status.index.as_ref().map_or(json!(null), |index| index.describe());
-    }
-    entry
+fn list_models(state: &AppState, audience: Audience) -> Json<ModelList> {
+    Json(ModelList::of(state.repository(), audience))
 }
 
 /// `POST /v1/models/{scene}/reload`: loads the scene's file now, with the admin token.

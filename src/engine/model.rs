@@ -65,37 +65,46 @@ pub struct ModelSpec {
 }
 
 impl ModelSpec {
-    /// The model as the operator's `GET /v1/models` and `effloc inspect` describe it:
-    /// the public description and the file, signature, statistics and metadata.
-    pub fn describe(&self) -> serde_json::Value {
-        let mut description = self.describe_public();
-        description["path"] = serde_json::json!(self.path);
-        description["input"] = serde_json::json!({"name": self.input_name, "shape": ["batch", 3, self.input_size, self.input_size], "dtype": "float32"});
-        description["output"] = serde_json::json!({"name": self.output_name, "shape": ["batch", 6], "dtype": "float32", "layout": self.output_layout});
-        description["descriptor"] = serde_json::json!(self
-            .descriptor
-            .as_ref()
-            .map(|(name, width)| serde_json::json!({"name": name, "shape": ["batch", width], "dtype": "float32"})));
-        description["translation"] = serde_json::json!({"mean": self.translation.mean, "std": self.translation.std});
-        description["metadata"] = serde_json::json!(self.metadata);
-        description
-    }
-
-    /// What a client of the public port is told: the model's identity, its input and
-    /// preprocessing; not its file or metadata (those are the operator's, `describe`).
-    pub fn describe_public(&self) -> serde_json::Value {
-        serde_json::json!({
-            "name": self.name,
-            "variant": self.variant,
-            "scene": self.scene,
-            "trained": self.trained,
-            "precision": self.precision,
-            "input": {"shape": ["batch", 3, self.input_size, self.input_size]},
-            "preprocessing": {
-                "resize": self.resize, "crop": self.crop, "interpolation": self.interpolation,
-                "mean": self.mean, "std": self.std,
+    /// The model as the model lists describe it to `audience`: its identity, input and
+    /// preprocessing; for the operator also its signature, statistics and metadata.
+    pub fn description(&self, audience: Audience) -> ModelDescription {
+        let operator = audience == Audience::Operator;
+        let internals = operator.then(|| ModelInternals {
+            output: TensorDescription {
+                name: self.output_name.clone(),
+                shape: vec![BATCH.into(), 6.into()],
+                dtype: FLOAT32,
+                layout: Some(self.output_layout.clone()),
             },
-        })
+            descriptor: self.descriptor.as_ref().map(|(name, width)| TensorDescription {
+                name: name.clone(),
+                shape: vec![BATCH.into(), (*width).into()],
+                dtype: FLOAT32,
+                layout: None,
+            }),
+            translation: self.translation,
+            metadata: self.metadata.clone(),
+        });
+        ModelDescription {
+            name: self.name.clone(),
+            variant: self.variant.clone(),
+            scene: self.scene.clone(),
+            trained: self.trained,
+            precision: self.precision.clone(),
+            input: InputDescription {
+                name: operator.then(|| self.input_name.clone()),
+                size: self.input_size,
+                dtype: operator.then_some(FLOAT32),
+            },
+            preprocessing: PreprocessingDescription {
+                resize: self.resize,
+                crop: self.crop,
+                interpolation: self.interpolation.clone(),
+                mean: self.mean,
+                std: self.std,
+            },
+            internals,
+        }
     }
 
     /// Floats in one image's slot of the input tensor.
@@ -445,4 +454,89 @@ impl Engine {
         }
         Ok(())
     }
+}
+
+/// Who a model list is for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Audience {
+    /// A client of the public port: what it needs to send frames.
+    Public,
+    /// The operator (`--admin-addr`, or the admin token): also files, load errors and
+    /// metadata.
+    Operator,
+}
+
+const BATCH: &str = "batch";
+const FLOAT32: &str = "float32";
+
+/// A model as the model lists and `effloc inspect` describe it, decided once:
+/// HTTP's `GET /v1/models` serializes it inside each scene's entry, gRPC's
+/// `ModelInfo` renames it.
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelDescription {
+    pub name: String,
+    pub variant: String,
+    /// The scene its metadata names (the scene it serves); a scene's entry names it
+    /// once, beside the description, so it is not serialized here.
+    #[serde(skip)]
+    pub scene: String,
+    pub trained: bool,
+    /// `fp32` or `int8`.
+    pub precision: String,
+    pub input: InputDescription,
+    pub preprocessing: PreprocessingDescription,
+    /// The operator's part; `None` on the public port.
+    #[serde(flatten)]
+    pub internals: Option<ModelInternals>,
+}
+
+/// The network's input, `[batch, 3, size, size]`; its name and type are the operator's.
+#[derive(Debug, Clone, Serialize)]
+pub struct InputDescription {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub name: Option<String>,
+    #[serde(rename = "shape", serialize_with = "image_batch_shape")]
+    pub size: u32,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub dtype: Option<&'static str>,
+}
+
+fn image_batch_shape<S: serde::Serializer>(size: &u32, serializer: S) -> Result<S::Ok, S::Error> {
+    let shape: [serde_json::Value; 4] = [BATCH.into(), 3.into(), (*size).into(), (*size).into()];
+    shape.serialize(serializer)
+}
+
+/// What a client does to a frame before the network sees it, when it sends tensors'
+/// worth of pixels (the service does the same to the images it is sent).
+#[derive(Debug, Clone, Serialize)]
+pub struct PreprocessingDescription {
+    /// Shorter side resized to this, then centre-cropped to `crop`.
+    pub resize: u32,
+    pub crop: u32,
+    pub interpolation: String,
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+}
+
+/// The model's signature beyond its input, its translation statistics and its
+/// metadata: the operator's.
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelInternals {
+    pub output: TensorDescription,
+    /// `null` for an export without a scene index's descriptor.
+    pub descriptor: Option<TensorDescription>,
+    pub translation: TranslationStats,
+    /// The file's `effloc.*` metadata.
+    pub metadata: BTreeMap<String, String>,
+}
+
+/// One output of the network.
+#[derive(Debug, Clone, Serialize)]
+pub struct TensorDescription {
+    pub name: String,
+    pub shape: Vec<serde_json::Value>,
+    pub dtype: &'static str,
+    /// How the pose output's six numbers are laid out.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub layout: Option<String>,
 }

@@ -7,6 +7,7 @@
 pub mod answer;
 pub mod error;
 pub mod front_door;
+pub mod models;
 pub mod routing;
 
 use std::sync::Arc;
