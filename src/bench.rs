@@ -13,7 +13,6 @@ use crate::engine::model::{Engine, Threads};
 use crate::image::decode::ImageLimits;
 use crate::image::preprocess::Preprocessor;
 use crate::pose::{angle_between_deg, Pose};
-use crate::scenes::repository::preprocessing;
 
 /// The frames measured: the test fixtures at typical camera sizes and qualities.
 pub const FRAMES: [&str; 4] =
@@ -121,7 +120,7 @@ pub fn run(env: &ort::environment::Environment, model: &Path, frames_dir: &Path)
     let engine = Engine::load(env, model, Threads::Own { intra_threads: 1, spinning: false })?;
     let spec = engine.spec().clone();
     let limits = ImageLimits { max_pixels: u64::MAX, min_side: 1 };
-    let exact = Preprocessor::new(preprocessing(&spec), limits);
+    let exact = Preprocessor::new(spec.preprocess_spec(), limits);
     let scaled = exact.clone().with_dct_scaling(true);
 
     let mut preprocess = Vec::new();

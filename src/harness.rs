@@ -14,7 +14,6 @@ use crate::engine::model::ModelSpec;
 use crate::image::decode::ImageLimits;
 use crate::image::preprocess::Preprocessor;
 use crate::pose::TranslationStats;
-use crate::scenes::repository::preprocessing;
 
 /// Small enough that one input decodes in milliseconds and memory stays bounded.
 const FUZZ_LIMITS: ImageLimits = ImageLimits { max_pixels: 1 << 22, min_side: 8 };
@@ -48,9 +47,9 @@ pub fn decode_and_preprocess(data: &[u8]) {
     let preprocessors = PREPROCESSORS.get_or_init(|| {
         let spec = spec();
         [
-            Preprocessor::new(preprocessing(&spec), FUZZ_LIMITS),
-            Preprocessor::new(preprocessing(&spec), FUZZ_LIMITS).with_dct_scaling(true),
-            Preprocessor::new(preprocessing(&spec), FUZZ_LIMITS).with_exif_orientation(true),
+            Preprocessor::new(spec.preprocess_spec(), FUZZ_LIMITS),
+            Preprocessor::new(spec.preprocess_spec(), FUZZ_LIMITS).with_dct_scaling(true),
+            Preprocessor::new(spec.preprocess_spec(), FUZZ_LIMITS).with_exif_orientation(true),
         ]
     });
     for preprocessor in preprocessors {

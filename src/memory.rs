@@ -152,3 +152,15 @@ mod tests {
         assert!(default_budget() >= 64 << 20);
     }
 }
+
+/// This process's resident memory, from /proc (0 where there is none): what a scene's
+/// load and settle are measured by.
+pub fn resident_bytes() -> u64 {
+    let pages = std::fs::read_to_string("/proc/self/statm")
+        .ok()
+        .and_then(|s| s.split_whitespace().nth(1).and_then(|v| v.parse::<u64>().ok()))
+        .unwrap_or(0);
+    // SAFETY: sysconf has no preconditions.
+    let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) };
+    pages * u64::try_from(page).unwrap_or(4096)
+}

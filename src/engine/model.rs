@@ -11,6 +11,7 @@ use ort::value::{TensorElementType, TensorRef, ValueType};
 use serde::Serialize;
 
 use crate::engine::shared_run::{self, RunNames};
+use crate::image::preprocess::PreprocessSpec;
 use crate::onnx_metadata::split_off;
 use crate::pose::TranslationStats;
 
@@ -105,6 +106,11 @@ impl ModelSpec {
             },
             internals,
         }
+    }
+
+    /// What the image pipeline needs of the model's metadata.
+    pub fn preprocess_spec(&self) -> PreprocessSpec {
+        PreprocessSpec { resize: self.resize, crop: self.crop, mean: self.mean, std: self.std }
     }
 
     /// Floats in one image's slot of the input tensor.
@@ -454,6 +460,17 @@ impl Engine {
         }
         Ok(())
     }
+}
+
+/// Hex digits of the SHA-256 kept as a version's name: unique enough to tell files apart.
+const VERSION_DIGITS: usize = 12;
+
+/// The version name of a model file's bytes: the first hex digits of their SHA-256
+/// (what `/v1/models`, the answers and the metrics call a version).
+pub fn version_of(bytes: &[u8]) -> String {
+    use sha2::{Digest, Sha256};
+    let digest = Sha256::digest(bytes);
+    digest.iter().map(|b| format!("{b:02x}")).collect::<String>()[..VERSION_DIGITS].to_string()
 }
 
 /// Who a model list is for.

@@ -24,13 +24,17 @@
 //! version serving, and says so in the log, in `/v1/models` and in
 //! `effloc_model_reload_failed`.
 //!
-//! In parts: this file opens the repository, routes requests (resolve, acquire, load
-//! on request, evict) and lists the scenes; `slot` is a scene's state machine (pure,
-//! unit-tested); `folder` the watch of the files (scan, stamps, sync); `load` reads a
-//! file into a version; `swap` puts a new version of a resident scene in place.
+//! In parts, each job with its owner: this file is the facade (opens the repository,
+//! routes a request's scene name, lists the scenes) over the slot table (`slot`: a
+//! scene's state machine, pure, unit-tested); `load` is the loader (its own state:
+//! bytes to a ready version, and the settles); `resident` the residency of a request
+//! (acquire, load on request, evict, with the pure policy of `scenes::residency`);
+//! `folder` the watch of the files and its `Catalog` (stamps, broken and pending files);
+//! `swap` puts a new version of a resident scene in place (and reloads).
 
 mod folder;
 mod load;
+mod resident;
 mod slot;
 mod swap;
 
@@ -42,7 +46,6 @@ use std::time::{Duration, Instant, SystemTime};
 
 use ort::environment::Environment;
 use serde::Serialize;
-use sha2::{Digest, Sha256};
 use tokio::sync::{watch, Semaphore};
 
 use crate::confidence::geometric::{self, GeometricCalibration};
@@ -53,16 +56,21 @@ use crate::engine::runner::{Runner, SessionPlan, Settle, WarmUp};
 use crate::engine::session_layout::session_layout;
 use crate::geometry::SceneMap;
 use crate::image::decode::ImageLimits;
-use crate::image::preprocess::{PreprocessSpec, Preprocessor};
+use crate::image::preprocess::Preprocessor;
+use crate::memory::resident_bytes;
 use crate::metrics::{GaugeGuard, Metrics, ModelLabels};
 use crate::onnx_metadata::{metadata_value, read_file_metadata};
 use crate::scenes::load_pacing::{Bucket, LoadPacing};
 use crate::scenes::names::echoed;
 use crate::scenes::residency::{self, Resident};
 
-use folder::{open_model, stamp_of, Stamp};
-use load::{elapsed_ms, model_labels, SettleJob, SettleWhen};
-pub use load::{preprocessing, resident_bytes, version_of, LoadTimings};
+use folder::{open_model, stamp_of, Catalog, Stamp};
+use load::{elapsed_ms, model_labels, Loader, SettleWhen};
+use resident::residents;
+pub(crate) use resident::Acquired;
+// The version name where the scene tests look it up; it is the model file's own.
+pub use crate::engine::model::version_of;
+pub use load::LoadTimings;
 pub use slot::SceneState;
 use slot::{Slot, Step};
 
@@ -238,32 +246,22 @@ struct StartUpLoad {
     model: Option<SceneModel>,
 }
 
-/// A request's model, and how long it waited for its scene to load (cold start).
-pub(crate) struct Acquired {
-    pub model: Arc<SceneModel>,
-    pub cold_wait: Option<Duration>,
-}
-
-/// How often a request waiting for room under the cap looks again (a scene in use
-/// frees its room when its last request ends, which nothing announces).
-const ROOM_POLL: Duration = Duration::from_millis(20);
-
+/// The repository's state, under one lock: a swap changes a scene's slot and its
+/// file's entry in the catalog at once.
 #[derive(Default)]
 struct Inner {
+    /// The slot table: every scene's state machine (`slot`).
     scenes: BTreeMap<String, Slot>,
-    /// Files that never loaded, by path, with the reason.
-    broken: BTreeMap<PathBuf, String>,
-    /// New files loading now (their scene is known once loaded).
-    pending: BTreeSet<PathBuf>,
-    stamps: HashMap<PathBuf, Stamp>,
+    /// The files beyond their scenes (`folder::Catalog`).
+    catalog: Catalog,
     /// The cold loads requests may still start now (`load_pacing`).
     cold_loads: Option<Bucket>,
 }
 
 pub struct Repository {
-    env: Environment,
+    /// Bytes to ready versions (`load`).
+    loader: Arc<Loader>,
     source: Source,
-    settings: LoadSettings,
     default_scene: Option<String>,
     metrics: Arc<Metrics>,
     inner: RwLock<Inner>,
@@ -273,13 +271,6 @@ pub struct Repository {
     tick: AtomicU64,
     /// Start-up's loads and warm-ups are done.
     started: AtomicBool,
-    /// Taken by the version settling now (`load::settle_later`): one at a time.
-    settling: Arc<std::sync::Mutex<()>>,
-    /// The settles of start-up's versions, until start-up is done (`None` after).
-    settle_after_start_up: std::sync::Mutex<Option<Vec<SettleJob>>>,
-    /// Places for loads after start-up (on request, reloads): each holds its file and
-    /// ONNX Runtime's graph, ~2-3 x the file, beyond what the resident cap counts.
-    loads: Semaphore,
 }
 
 impl Repository {
@@ -292,22 +283,17 @@ impl Repository {
         default_scene: Option<String>,
         metrics: Arc<Metrics>,
     ) -> Result<Repository, RepositoryError> {
-        let settings_loads = settings.max_concurrent_loads.max(1);
         let repository = Repository {
-            env,
+            loader: Arc::new(Loader::new(env, &source, settings, metrics.clone())),
             source,
-            settings,
             default_scene,
             metrics,
             inner: RwLock::new(Inner::default()),
             syncing: tokio::sync::Mutex::new(()),
             tick: AtomicU64::new(0),
             started: AtomicBool::new(false),
-            settling: Arc::default(),
-            settle_after_start_up: std::sync::Mutex::new(Some(Vec::new())),
-            loads: Semaphore::new(settings_loads),
         };
-        repository.metrics.set_resident_cap(repository.settings.max_resident_bytes);
+        repository.metrics.set_resident_cap(repository.loader.settings.max_resident_bytes);
         let files = repository.scan().map_err(|message| match &repository.source {
             Source::Directory(path) => RepositoryError::Folder { path: path.clone(), message },
             Source::File(_) => RepositoryError::Load(message),
@@ -315,13 +301,13 @@ impl Repository {
         // Every file's scene first, from its metadata: the scenes are known before any loads.
         let mut preloaded = Vec::new();
         for (path, stamp) in files {
-            let (scene, loaded) = repository.scene_of_file(&path).map_err(RepositoryError::Load)?;
+            let (scene, loaded) = repository.loader.scene_of_file(&path).map_err(RepositoryError::Load)?;
             let mut inner = repository.write();
             if let Some(first) = inner.scenes.get(&scene) {
                 return Err(RepositoryError::DuplicateScene { scene, first: first.path.clone(), second: path });
             }
             let cost = residency::expected_bytes(stamp.len);
-            inner.stamps.insert(path.clone(), stamp);
+            inner.catalog.record(path.clone(), stamp);
             inner.scenes.insert(scene.clone(), Slot::on_disk(path, cost));
             if let Some(model) = loaded {
                 preloaded.push(model);
@@ -336,7 +322,7 @@ impl Repository {
         // Then the loads: every scene that fits (by name, the default first), or the default only.
         let default = repository.default_scene();
         let mut order: Vec<String> = default.iter().cloned().collect();
-        if repository.settings.preload == Preload::All {
+        if repository.loader.settings.preload == Preload::All {
             order.extend(repository.scene_names().into_iter().filter(|s| Some(s) != default.as_ref()));
         }
         let mut held = 0u64;
@@ -347,9 +333,9 @@ impl Repository {
                 let slot = &inner.scenes[&scene];
                 (slot.path.clone(), slot.cost)
             };
-            if held + cost > repository.settings.max_resident_bytes {
+            if held + cost > repository.loader.settings.max_resident_bytes {
                 tracing::info!(%scene, cost_mib = cost >> 20, held_mib = held >> 20,
-                               cap_mib = repository.settings.max_resident_bytes >> 20,
+                               cap_mib = repository.loader.settings.max_resident_bytes >> 20,
                                "not loaded at start-up: over --max-resident-bytes; it loads on its first request");
                 continue;
             }
@@ -359,7 +345,7 @@ impl Repository {
             plan.push(StartUpLoad { scene, path, cost, model });
         }
         let costs: Vec<u64> = plan.iter().map(|load| load.cost).collect();
-        let deferred = residency::settles_after_start_up(&costs, repository.settings.max_resident_bytes);
+        let deferred = residency::settles_after_start_up(&costs, repository.loader.settings.max_resident_bytes);
         for (load, model) in repository.load_at_start_up(plan, deferred)? {
             repository.metrics.add_scene(&load.scene, model.queue_capacity);
             repository.metrics.set_model(model_labels(&model));
@@ -380,8 +366,7 @@ impl Repository {
     /// answering on their optimising sessions (the same answers, bit for bit) and do
     /// not settle, so no session builds compete with the work and delay the exit.
     pub fn skip_settles_after_start_up(&self) {
-        let skipped = self.settle_after_start_up.lock().unwrap_or_else(|p| p.into_inner()).take();
-        tracing::debug!(versions = skipped.map_or(0, |jobs| jobs.len()), "settles after start-up skipped");
+        self.loader.skip_settles();
     }
 
     /// Warms up every version loaded by `open`. Blocking; a scene whose warm-up
@@ -396,7 +381,7 @@ impl Repository {
             .collect();
         for (scene, model) in pending {
             let started = Instant::now();
-            let result = model.runner.warm_up(self.warm_up_plan());
+            let result = model.runner.warm_up(self.loader.warm_up_plan());
             let mut inner = self.write();
             let Some(slot) = inner.scenes.get_mut(&scene) else { continue };
             match result {
@@ -414,7 +399,7 @@ impl Repository {
         }
         self.update_resident_metrics();
         self.started.store(true, Ordering::SeqCst);
-        self.release_settles();
+        self.loader.release_settles();
     }
 
     /// Loads `plan`'s scenes (those not loaded already) side by side, as many at once as
@@ -433,7 +418,7 @@ impl Repository {
         let failed = AtomicBool::new(false);
         let done: std::sync::Mutex<Vec<Option<Result<SceneModel, String>>>> =
             std::sync::Mutex::new((0..to_load.len()).map(|_| None).collect());
-        let places = self.settings.max_concurrent_loads.clamp(1, to_load.len().max(1));
+        let places = self.loader.settings.max_concurrent_loads.clamp(1, to_load.len().max(1));
         std::thread::scope(|scope| {
             for _ in 0..places {
                 scope.spawn(|| loop {
@@ -445,10 +430,11 @@ impl Repository {
                     let (i, started) = (to_load[k], Instant::now());
                     let when = if i < deferred { SettleWhen::AfterStartUp } else { SettleWhen::Loaded };
                     let loaded = self
+                        .loader
                         .load_version(&plan[i].path, false, None, when)
                         .map(|model| model.expect("a load with no serving version always loads"));
                     match &loaded {
-                        Ok(model) => self.log_loaded(model, &plan[i].path, started, places == 1),
+                        Ok(model) => self.loader.log_loaded(model, &plan[i].path, started, places == 1),
                         Err(_) => failed.store(true, Ordering::Relaxed),
                     }
                     done.lock().unwrap_or_else(|p| p.into_inner())[k] = Some(loaded);
@@ -461,7 +447,7 @@ impl Repository {
         for mut load in plan {
             let model = match load.model.take() {
                 Some(model) => {
-                    self.log_loaded(&model, &load.path, Instant::now(), true);
+                    self.loader.log_loaded(&model, &load.path, Instant::now(), true);
                     model
                 }
                 None => match loaded.next().flatten() {
@@ -556,130 +542,6 @@ impl Repository {
         Ok(name)
     }
 
-    /// The version a request for `scene` (a name `scene_name` gave) runs on; a scene not
-    /// resident is loaded first, and this waits for it (the caller bounds the wait).
-    pub(crate) async fn acquire(self: &Arc<Self>, scene: &str) -> Result<Acquired, RouteError> {
-        let started = Instant::now();
-        let mut cold = false;
-        loop {
-            match self.resident_or_load(scene)? {
-                Step::Ready(model) => {
-                    if cold {
-                        self.metrics.observe_cold_start(started.elapsed());
-                    }
-                    return Ok(Acquired { model, cold_wait: cold.then(|| started.elapsed()) });
-                }
-                Step::Wait(mut done) => {
-                    cold = true;
-                    // An error means the load's task ended without a word: look again.
-                    let _ = done.wait_for(|done| *done).await;
-                }
-                Step::Full => {
-                    cold = true;
-                    tokio::time::sleep(ROOM_POLL).await;
-                }
-            }
-        }
-    }
-
-    /// The warm version of the scene, or a load of it to wait for (started here if none
-    /// is under way, after evicting what the cap needs), or why neither.
-    fn resident_or_load(self: &Arc<Self>, scene: &str) -> Result<Step, RouteError> {
-        let name = scene.to_string();
-        let check = |slot: &Slot| slot.step(&name, self.tick.fetch_add(1, Ordering::Relaxed));
-        let gone = |_: &Inner| RouteError::UnknownScene { scene: echoed(&name) };
-        {
-            let inner = self.read();
-            let Some(slot) = inner.scenes.get(&name) else { return Err(gone(&inner)) };
-            if let Some(step) = check(slot) {
-                return step;
-            }
-        }
-        let mut inner = self.write();
-        let Some(slot) = inner.scenes.get(&name) else { return Err(gone(&inner)) };
-        if let Some(step) = check(slot) {
-            return step;
-        }
-        let (path, cost) = (slot.path.clone(), slot.cost);
-        let victims = match residency::make_room(&residents(&inner, &[]), cost, self.settings.max_resident_bytes) {
-            Ok(victims) => victims,
-            Err(residency::NoRoom::InUse { .. }) => return Ok(Step::Full),
-            Err(no_room) => return Err(RouteError::NoRoom { scene: name.clone(), reason: no_room.to_string() }),
-        };
-        // A load that evicts is what thrashes: paced. One into free room is not (a pod
-        // taking its share of a fleet's scenes; the cap bounds how many there are).
-        let pacing = self.settings.cold_load_pacing;
-        let bucket = inner.cold_loads.get_or_insert_with(|| Bucket::full(pacing));
-        if !victims.is_empty() {
-            if let Err(retry_after) = bucket.take(pacing, Instant::now()) {
-                self.metrics.cold_load_paced();
-                return Err(RouteError::LoadsPaced { scene: name.clone(), retry_after });
-            }
-        }
-        self.evict(&mut inner, victims, &name);
-        let (tell, done) = watch::channel(false);
-        let slot = inner.scenes.get_mut(&name).expect("looked up under this lock");
-        slot.loading = Some(done.clone());
-        drop(inner);
-        self.update_resident_metrics();
-        let repository = self.clone();
-        tokio::spawn(async move { repository.load_on_request(name, path, tell).await });
-        Ok(Step::Wait(done))
-    }
-
-    /// The load a request started: off the async threads; every waiting request is
-    /// told when it ends, loaded or not.
-    async fn load_on_request(self: Arc<Self>, scene: String, path: PathBuf, tell: watch::Sender<bool>) {
-        let started = Instant::now();
-        let loader = self.clone();
-        let load_path = path.clone();
-        let loaded = self
-            .blocking_load(move || loader.load_version(&load_path, true, None, SettleWhen::Loaded))
-            .await
-            .unwrap_or_else(|e| Err(format!("{}: the loading task failed: {e}", path.display())))
-            .map(|model| model.expect("a load with no serving version always loads"));
-        // A file that now names another scene is not this scene's version.
-        let loaded = loaded.and_then(|model| {
-            if model.spec.scene == scene {
-                return Ok(model);
-            }
-            Err(format!(
-                "{}: the file now names scene `{}`; it is renamed at the next scan of the folder",
-                path.display(),
-                model.spec.scene
-            ))
-        });
-        let mut inner = self.write();
-        // (A scene removed while it loaded keeps no series.)
-        if let Some(slot) = inner.scenes.get_mut(&scene) {
-            match &loaded {
-                Ok(model) => {
-                    self.log_loaded(model, &path, started, true);
-                    self.metrics.add_scene(&scene, model.queue_capacity);
-                    self.metrics.set_model(model_labels(model));
-                    self.metrics.set_scene_ready(&scene, true);
-                }
-                Err(reason) => tracing::error!(%scene, %reason, "load on request failed"),
-            }
-            self.metrics.loaded_on_request(loaded.is_ok());
-            slot.finish_load(loaded.map(Arc::new));
-        }
-        drop(inner);
-        self.update_resident_metrics();
-        let _ = tell.send(true);
-    }
-
-    /// Runs `load` on the blocking pool once a load place is free (`--max-concurrent-loads`):
-    /// loads beyond the cores only share them, and each holds memory the cap does not count.
-    async fn blocking_load<T: Send + 'static>(
-        &self,
-        load: impl FnOnce() -> T + Send + 'static,
-    ) -> Result<T, tokio::task::JoinError> {
-        let _place = self.loads.acquire().await.expect("the load semaphore is never closed");
-        let _running = GaugeGuard::new(self.metrics.loads_running());
-        tokio::task::spawn_blocking(load).await
-    }
-
     /// Every scene, then every file that never loaded and every new one loading
     /// (those two named by their file stem).
     pub fn list(&self) -> Vec<SceneStatus> {
@@ -700,50 +562,8 @@ impl Repository {
                 index: slot.serving.as_ref().and_then(|m| m.index.clone()),
             })
             .collect();
-        statuses.extend(inner.broken.iter().map(|(path, reason)| SceneStatus {
-            scene: path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(),
-            state: SceneState::Failed,
-            default: false,
-            path: path.clone(),
-            serving: None,
-            version: None,
-            memory_bytes: None,
-            error: Some(reason.clone()),
-            index: None,
-        }));
-        statuses.extend(inner.pending.iter().map(|path| SceneStatus {
-            scene: path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(),
-            state: SceneState::Loading,
-            default: false,
-            path: path.clone(),
-            serving: None,
-            version: None,
-            memory_bytes: None,
-            error: None,
-            index: None,
-        }));
+        statuses.extend(inner.catalog.statuses());
         statuses
-    }
-
-    /// Evicts `victims` (chosen by `residency::make_room`) to make room for `for_scene`.
-    fn evict(&self, inner: &mut Inner, victims: Vec<String>, for_scene: &str) {
-        for victim in victims {
-            if let Some(slot) = inner.scenes.get_mut(&victim) {
-                // Requests hold their version's Arc: none does (the policy checked).
-                slot.serving = None;
-                slot.warm = false;
-                self.metrics.set_scene_ready(&victim, false);
-                self.metrics.evicted();
-                tracing::info!(scene = %victim, freed_mib = slot.cost >> 20, %for_scene,
-                               "scene evicted (least recently used)");
-            }
-        }
-    }
-
-    /// Fits under the resident cap beside what is resident and loading now.
-    fn fits(&self, bytes: u64) -> bool {
-        let held: u64 = self.read().scenes.values().filter(|slot| slot.holds_memory()).map(|slot| slot.cost).sum();
-        held + bytes <= self.settings.max_resident_bytes
     }
 
     fn read(&self) -> RwLockReadGuard<'_, Inner> {
@@ -754,20 +574,4 @@ impl Repository {
     fn write(&self) -> RwLockWriteGuard<'_, Inner> {
         self.inner.write().unwrap_or_else(|p| p.into_inner())
     }
-}
-
-/// What the eviction policy sees of the scenes that hold memory (resident or loading),
-/// but for `except`.
-fn residents(inner: &Inner, except: &[&str]) -> Vec<Resident> {
-    inner
-        .scenes
-        .iter()
-        .filter(|(scene, slot)| slot.holds_memory() && !except.contains(&scene.as_str()))
-        .map(|(scene, slot)| Resident {
-            scene: scene.clone(),
-            bytes: slot.cost,
-            last_used: slot.last_used.load(Ordering::Relaxed),
-            in_use: slot.loading.is_some() || slot.serving.as_ref().is_some_and(|m| Arc::strong_count(m) > 1),
-        })
-        .collect()
 }

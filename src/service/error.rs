@@ -156,7 +156,7 @@ impl ServiceError {
             ) => ErrorKind::Unavailable,
             ServiceError::DeadlineExceeded { .. } => ErrorKind::DeadlineExceeded,
             ServiceError::TooManyUploads(_) => ErrorKind::TooManyRequests,
-            ServiceError::Route(RouteError::UnknownScene { .. } | RouteError::NoDefaultScene { .. }) => {
+            ServiceError::Route(RouteError::UnknownScene { .. } | RouteError::NoDefaultScene) => {
                 ErrorKind::NotFound
             }
             ServiceError::Image(
@@ -218,7 +218,7 @@ impl ServiceError {
                 UploadError::Unreadable(_) => "bad_body",
             },
             ServiceError::Route(RouteError::UnknownScene { .. }) => "unknown_scene",
-            ServiceError::Route(RouteError::NoDefaultScene { .. }) => "no_default_scene",
+            ServiceError::Route(RouteError::NoDefaultScene) => "no_default_scene",
             ServiceError::Route(RouteError::Failed { .. }) => "scene_unavailable",
             ServiceError::Route(RouteError::NoRoom { .. }) => "overloaded",
             ServiceError::Route(RouteError::LoadsPaced { .. }) => "scene_loading",

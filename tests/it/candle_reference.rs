@@ -12,7 +12,6 @@ use effloc::engine::model::{Engine, Threads};
 use effloc::image::decode::ImageLimits;
 use effloc::image::preprocess::Preprocessor;
 use effloc::pose::{Pose, TranslationStats};
-use effloc::scenes::repository::preprocessing;
 use reference::{batch, to_rows, BiasIndexing, EffLocReference};
 
 const TOLERANCE: f32 = 1e-4;
@@ -27,7 +26,7 @@ fn engine(model: &Path) -> Engine {
 
 /// The fixture frames through the server's own preprocessing.
 fn inputs(engine: &Engine, files: &[&str]) -> Vec<Vec<f32>> {
-    let pre = Preprocessor::new(preprocessing(engine.spec()), ImageLimits { max_pixels: u64::MAX, min_side: 1 });
+    let pre = Preprocessor::new(engine.spec().preprocess_spec(), ImageLimits { max_pixels: u64::MAX, min_side: 1 });
     files
         .iter()
         .map(|f| {

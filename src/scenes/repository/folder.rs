@@ -85,14 +85,7 @@ impl Repository {
                 return;
             }
         };
-        let (changed, gone) = {
-            let inner = self.read();
-            let changed: Vec<(PathBuf, Stamp)> =
-                files.iter().filter(|(path, stamp)| inner.stamps.get(path) != Some(stamp)).cloned().collect();
-            let gone: Vec<PathBuf> =
-                inner.stamps.keys().filter(|path| !files.iter().any(|(p, _)| p == *path)).cloned().collect();
-            (changed, gone)
-        };
+        let (changed, gone) = self.read().catalog.changes(&files);
         for path in gone {
             self.remove_file(&path);
         }
@@ -105,7 +98,9 @@ impl Repository {
             if loading {
                 continue; // its load on request reads the file; the next pass looks again
             }
-            if resident || (self.settings.preload == Preload::All && self.fits(residency::expected_bytes(stamp.len))) {
+            if resident
+                || (self.loader.settings.preload == Preload::All && self.fits(residency::expected_bytes(stamp.len)))
+            {
                 let _ = self.load_and_swap(path, stamp).await;
             } else {
                 self.note_on_disk(path, stamp).await;
@@ -118,14 +113,14 @@ impl Repository {
     /// metadata and listed on disk (loaded on its first request); a file that says no
     /// scene is listed failed, with the reason.
     pub(super) async fn note_on_disk(self: &Arc<Self>, path: PathBuf, stamp: Stamp) {
-        let reader = self.clone();
+        let reader = self.loader.clone();
         let read_path = path.clone();
         let named = tokio::task::spawn_blocking(move || reader.scene_of_file(&read_path).map(|(scene, _)| scene))
             .await
             .unwrap_or_else(|e| Err(format!("{}: the reading task failed: {e}", path.display())));
         let cost = residency::expected_bytes(stamp.len);
         let mut inner = self.write();
-        inner.stamps.insert(path.clone(), stamp);
+        inner.catalog.record(path.clone(), stamp);
         let previous = inner.scenes.iter().find(|(_, slot)| slot.path == path).map(|(scene, _)| scene.clone());
         let scene = match named {
             Ok(scene) => scene,
@@ -134,7 +129,7 @@ impl Repository {
                 match previous.and_then(|scene| inner.scenes.get_mut(&scene)) {
                     Some(slot) => slot.error = Some(reason),
                     None => {
-                        inner.broken.insert(path, reason);
+                        inner.catalog.broken(path, reason);
                     }
                 }
                 return;
@@ -147,10 +142,10 @@ impl Repository {
                 other.path.display()
             );
             tracing::error!(path = %path.display(), %reason, "model file refused");
-            inner.broken.insert(path, reason);
+            inner.catalog.broken(path, reason);
             return;
         }
-        inner.broken.remove(&path);
+        inner.catalog.mended(&path);
         if let Some(old) = previous.filter(|old| *old != scene) {
             inner.scenes.remove(&old);
             self.metrics.remove_scene(&old);
@@ -165,8 +160,7 @@ impl Repository {
     /// The file is gone: its scene goes (admitted requests finish on their version).
     pub(super) fn remove_file(&self, path: &Path) {
         let mut inner = self.write();
-        inner.stamps.remove(path);
-        inner.broken.remove(path);
+        inner.catalog.forget(path);
         if matches!(self.source, Source::File(_)) {
             return;
         }
@@ -184,7 +178,7 @@ impl Repository {
             Source::File(path) => match stamp_of(path) {
                 Ok(stamp) => Ok(vec![(path.clone(), stamp)]),
                 // Start-up reports a missing file through the load; a poll keeps serving.
-                Err(_) if self.read().stamps.is_empty() => Ok(vec![(path.clone(), Stamp { modified: None, len: 0 })]),
+                Err(_) if self.read().catalog.is_empty() => Ok(vec![(path.clone(), Stamp { modified: None, len: 0 })]),
                 Err(e) => Err(format!("{}: {e}", path.display())),
             },
             Source::Directory(folder) => {
@@ -202,6 +196,85 @@ impl Repository {
                 Ok(files)
             }
         }
+    }
+}
+
+/// What the repository knows of its files beyond the scenes they serve: each file's
+/// stamp as last read (a changed stamp is a file to read again), the files that never
+/// loaded (with why), and the new files loading now (their scene is known once loaded).
+#[derive(Default)]
+pub(super) struct Catalog {
+    stamps: HashMap<PathBuf, Stamp>,
+    broken: BTreeMap<PathBuf, String>,
+    pending: BTreeSet<PathBuf>,
+}
+
+impl Catalog {
+    /// `path` was read as of `stamp`.
+    pub(super) fn record(&mut self, path: PathBuf, stamp: Stamp) {
+        self.stamps.insert(path, stamp);
+    }
+
+    /// Read `path` again at the next pass (its stamp forgotten).
+    pub(super) fn read_again(&mut self, path: &Path) {
+        self.stamps.remove(path);
+    }
+
+    /// No file has been read yet.
+    pub(super) fn is_empty(&self) -> bool {
+        self.stamps.is_empty()
+    }
+
+    /// Of the files there are now: those new or changed since they were read, and the
+    /// files read before that are gone.
+    pub(super) fn changes(&self, files: &[(PathBuf, Stamp)]) -> (Vec<(PathBuf, Stamp)>, Vec<PathBuf>) {
+        let changed = files.iter().filter(|(path, stamp)| self.stamps.get(path) != Some(stamp)).cloned().collect();
+        let gone = self.stamps.keys().filter(|path| !files.iter().any(|(p, _)| p == *path)).cloned().collect();
+        (changed, gone)
+    }
+
+    /// `path` did not load, for `reason`: listed failed until it does.
+    pub(super) fn broken(&mut self, path: PathBuf, reason: String) {
+        self.broken.insert(path, reason);
+    }
+
+    /// `path` loaded (or serves a scene now): no longer listed failed.
+    pub(super) fn mended(&mut self, path: &Path) {
+        self.broken.remove(path);
+    }
+
+    /// The file is gone.
+    pub(super) fn forget(&mut self, path: &Path) {
+        self.stamps.remove(path);
+        self.broken.remove(path);
+    }
+
+    /// A new file's load started (`true`) or ended (`false`).
+    pub(super) fn loading(&mut self, path: &Path, loading: bool) {
+        if loading {
+            self.pending.insert(path.to_path_buf());
+        } else {
+            self.pending.remove(path);
+        }
+    }
+
+    /// The files no scene lists: each that never loaded (failed) and each new one
+    /// loading, named by its file stem.
+    pub(super) fn statuses(&self) -> impl Iterator<Item = SceneStatus> + '_ {
+        let listed = |path: &PathBuf, state: SceneState, error: Option<String>| SceneStatus {
+            scene: path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(),
+            state,
+            default: false,
+            path: path.clone(),
+            serving: None,
+            version: None,
+            memory_bytes: None,
+            error,
+            index: None,
+        };
+        let broken =
+            self.broken.iter().map(move |(path, reason)| listed(path, SceneState::Failed, Some(reason.clone())));
+        broken.chain(self.pending.iter().map(move |path| listed(path, SceneState::Loading, None)))
     }
 }
 

@@ -1,10 +1,10 @@
-//! Loading a version: the file read once and checked, its optimised model (from the
-//! cache or made now), the sessions built from it, warmed up, and what it cost.
+//! The loader: bytes to a ready version. The file read once and checked, its
+//! optimised model (from the cache or made now), the sessions built from it, warmed
+//! up, and what it cost; and the settles of the versions it optimised onto their own
+//! sessions, one at a time. It holds no scene: residency (a load on request), the
+//! folder's watch and the swaps ask it for versions.
 
 use super::*;
-
-/// Hex digits of the SHA-256 kept as the version name: unique enough to tell files apart.
-const VERSION_DIGITS: usize = 12;
 
 /// Where a version's load spent its time (the log's `scene loaded` line).
 #[derive(Debug, Clone, Copy)]
@@ -35,11 +35,6 @@ pub(super) fn elapsed_ms(since: Instant) -> u64 {
     since.elapsed().as_millis() as u64
 }
 
-/// What the image pipeline needs of a model's metadata.
-pub fn preprocessing(spec: &ModelSpec) -> PreprocessSpec {
-    PreprocessSpec { resize: spec.resize, crop: spec.crop, mean: spec.mean, std: spec.std }
-}
-
 /// The labels a version's `effloc_model_info` series carries.
 pub(super) fn model_labels<'a>(model: &'a SceneModel) -> ModelLabels<'a> {
     let spec = &model.spec;
@@ -53,23 +48,6 @@ pub(super) fn model_labels<'a>(model: &'a SceneModel) -> ModelLabels<'a> {
     }
 }
 
-/// The version name of a model file's bytes.
-pub fn version_of(bytes: &[u8]) -> String {
-    let digest = Sha256::digest(bytes);
-    digest.iter().map(|b| format!("{b:02x}")).collect::<String>()[..VERSION_DIGITS].to_string()
-}
-
-/// This process's resident memory, from /proc (0 where there is none).
-pub fn resident_bytes() -> u64 {
-    let pages = std::fs::read_to_string("/proc/self/statm")
-        .ok()
-        .and_then(|s| s.split_whitespace().nth(1).and_then(|v| v.parse::<u64>().ok()))
-        .unwrap_or(0);
-    // SAFETY: sysconf has no preconditions.
-    let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) };
-    pages * u64::try_from(page).unwrap_or(4096)
-}
-
 /// A settle waiting for start-up to end.
 pub(super) type SettleJob = Box<dyn FnOnce() + Send>;
 
@@ -81,7 +59,57 @@ fn run_blocking(job: impl FnOnce() + Send + 'static) {
     }
 }
 
-impl Repository {
+/// What loads versions, with what it needs for that and nothing of the scenes.
+pub(super) struct Loader {
+    env: Environment,
+    /// The models' folder, when the source is one (a file of its own is opened by path).
+    folder: Option<PathBuf>,
+    pub(super) settings: LoadSettings,
+    metrics: Arc<Metrics>,
+    /// Taken by the version settling now (`settle_later`): one at a time.
+    settling: Arc<std::sync::Mutex<()>>,
+    /// The settles of start-up's versions, until start-up is done (`None` after).
+    settle_after_start_up: std::sync::Mutex<Option<Vec<SettleJob>>>,
+    /// Places for loads after start-up (on request, reloads): each holds its file and
+    /// ONNX Runtime's graph, ~2-3 x the file, beyond what the resident cap counts.
+    loads: Semaphore,
+}
+
+impl Loader {
+    pub(super) fn new(env: Environment, source: &Source, settings: LoadSettings, metrics: Arc<Metrics>) -> Loader {
+        let folder = match source {
+            Source::Directory(folder) => Some(folder.clone()),
+            Source::File(_) => None,
+        };
+        let loads = Semaphore::new(settings.max_concurrent_loads.max(1));
+        Loader {
+            env,
+            folder,
+            settings,
+            metrics,
+            settling: Arc::default(),
+            settle_after_start_up: std::sync::Mutex::new(Some(Vec::new())),
+            loads,
+        }
+    }
+
+    /// Runs `load` on the blocking pool once a load place is free (`--max-concurrent-loads`):
+    /// loads beyond the cores only share them, and each holds memory the cap does not count.
+    pub(super) async fn blocking_load<T: Send + 'static>(
+        &self,
+        load: impl FnOnce() -> T + Send + 'static,
+    ) -> Result<T, tokio::task::JoinError> {
+        let _place = self.loads.acquire().await.expect("the load semaphore is never closed");
+        let _running = GaugeGuard::new(self.metrics.loads_running());
+        tokio::task::spawn_blocking(load).await
+    }
+
+    /// Start-up's versions will not settle (`Repository::skip_settles_after_start_up`).
+    pub(super) fn skip_settles(&self) {
+        let skipped = self.settle_after_start_up.lock().unwrap_or_else(|p| p.into_inner()).take();
+        tracing::debug!(versions = skipped.map_or(0, |jobs| jobs.len()), "settles after start-up skipped");
+    }
+
     /// `alone`: the load ran by itself, so what the process grew by is its memory
     /// (loads side by side say theirs together, `Repository::load_at_start_up`).
     pub(super) fn log_loaded(&self, model: &SceneModel, path: &Path, started: Instant, alone: bool) {
@@ -105,11 +133,7 @@ impl Repository {
     /// say is loaded whole instead: then the error is the load's own (which says what is
     /// wrong with the file), or the model comes back with its scene. Blocking.
     pub(super) fn scene_of_file(&self, path: &Path) -> Result<(String, Option<SceneModel>), String> {
-        let folder = match &self.source {
-            Source::Directory(folder) => Some(folder.as_path()),
-            Source::File(_) => None,
-        };
-        let named = open_model(folder, path, self.settings.max_model_bytes)
+        let named = open_model(self.folder.as_deref(), path, self.settings.max_model_bytes)
             .ok()
             .and_then(|opened| {
                 read_file_metadata(opened.file, opened.len, &[crate::confidence::index::KEY_PREFIX, "effloc.map"]).ok()
@@ -143,11 +167,9 @@ impl Repository {
         if !path.is_file() {
             return Err(open("no such file (the README's first command puts the default model in place)".into()));
         }
-        let folder = match &self.source {
-            Source::Directory(folder) => Some(folder.as_path()),
-            Source::File(_) => None,
-        };
-        let file = open_model(folder, path, self.settings.max_model_bytes).and_then(|m| m.read_all()).map_err(open)?;
+        let file = open_model(self.folder.as_deref(), path, self.settings.max_model_bytes)
+            .and_then(|m| m.read_all())
+            .map_err(open)?;
         let version = version_of(&file);
         if unchanged_from == Some(version.as_str()) {
             return Ok(None);
@@ -251,7 +273,7 @@ impl Repository {
             index: index.map(Arc::new),
             map: map.map(Arc::new),
             geometric: geometric.map(Arc::new),
-            preprocessor: Preprocessor::new(preprocessing(&spec), s.limits)
+            preprocessor: Preprocessor::new(spec.preprocess_spec(), s.limits)
                 .with_dct_scaling(s.dct_scaling)
                 .with_exif_orientation(s.apply_exif_orientation),
             spec,

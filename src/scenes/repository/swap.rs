@@ -60,7 +60,7 @@ impl Repository {
             Some(scene) => self.failed_reload(&scene, reason),
             None => {
                 tracing::error!(path = %path.display(), %reason, "new model file refused");
-                self.write().broken.insert(path, reason.clone());
+                self.write().catalog.broken(path, reason.clone());
                 ReloadError::Failed { reason, serving: "none".into() }
             }
         }
@@ -84,28 +84,29 @@ impl Repository {
         // nothing new) keep that version and its warm session.
         let serving_version = serving_here.as_ref().and_then(|(_, m)| m.as_ref().map(|m| m.version.clone()));
         // A file that could never be resident under the cap is not read at all.
-        let (needed, cap) = (residency::expected_bytes(stamp.len), self.settings.max_resident_bytes);
+        let (needed, cap) = (residency::expected_bytes(stamp.len), self.loader.settings.max_resident_bytes);
         if needed > cap {
-            self.write().stamps.insert(path.clone(), stamp);
+            self.write().catalog.record(path.clone(), stamp);
             let reason = format!("{}: {}", path.display(), residency::NoRoom::LargerThanCap { needed, cap });
             return Err(self.refuse(path, serving_here.map(|(scene, _)| scene), reason));
         }
         if serving_here.is_none() {
-            self.write().pending.insert(path.clone());
+            self.write().catalog.loading(&path, true);
         }
         let started = Instant::now();
-        let loader = self.clone();
+        let loader = self.loader.clone();
         let load_path = path.clone();
         let unchanged = serving_version.clone();
         let loaded = self
+            .loader
             .blocking_load(move || loader.load_version(&load_path, true, unchanged.as_deref(), SettleWhen::Loaded))
             .await
             .unwrap_or_else(|e| Err(format!("{}: the loading task failed: {e}", path.display())));
-        self.write().pending.remove(&path);
+        self.write().catalog.loading(&path, false);
         let serving_scene = serving_here.as_ref().map(|(scene, _)| scene.as_str());
         let stamp_len = stamp.len;
         let mut inner = self.write();
-        inner.stamps.insert(path.clone(), stamp);
+        inner.catalog.record(path.clone(), stamp);
         let outcome = {
             let named = loaded.as_ref().map(|model| model.as_ref().map(|m| m.spec.scene.as_str()));
             let served_from = |scene: &str| inner.scenes.get(scene).map(|slot| slot.path.as_path());
@@ -137,19 +138,19 @@ impl Repository {
         // for it as for a load on request, or it does not swap in.
         let cost = residency::expected_bytes(stamp_len);
         let replaced: Vec<&str> = [Some(scene.as_str()), renamed_from.as_deref()].into_iter().flatten().collect();
-        match residency::make_room(&residents(&inner, &replaced), cost, self.settings.max_resident_bytes) {
+        match residency::make_room(&residents(&inner, &replaced), cost, self.loader.settings.max_resident_bytes) {
             Ok(victims) => self.evict(&mut inner, victims, &scene),
             Err(no_room) => {
                 if matches!(no_room, residency::NoRoom::InUse { .. }) {
                     // Room may come: the next pass of the folder watch tries again.
-                    inner.stamps.remove(&path);
+                    inner.catalog.read_again(&path);
                 }
                 drop(inner);
                 let reason = format!("{}: no room for the new version: {no_room}", path.display());
                 return Err(self.refuse(path, serving_scene.map(str::to_string), reason));
             }
         }
-        inner.broken.remove(&path);
+        inner.catalog.mended(&path);
         if let Some(old_scene) = renamed_from {
             inner.scenes.remove(&old_scene);
             self.metrics.remove_scene(&old_scene);
