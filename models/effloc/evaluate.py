@@ -37,6 +37,7 @@ import argparse
 import csv
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -133,25 +134,28 @@ def table_markdown(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def evaluate(model_path: str | Path, fmt: str, data: str | Path, *, out: str | Path | None = None,
-             split: str = "test", log: str | Path | None = None, cache_dir: str | Path | None = None,
-             variant: str | None = None, pose_stats: str | None = None, batch_size: int = 32,
-             progress: bool = True, options: dict | None = None, ood: tuple[str, str] | None = None,
-             ood_photos: str | Path | None = None, photos: bool = True) -> dict:
-    model_path = Path(model_path)
-    model = load_model(model_path, variant, pose_stats)
-    scene = read_dataset(fmt, data, **(options or {}))
-    for note in scene.notes:
-        print(f"note: {note}", file=sys.stderr)
-    frames = scene.split(split)
+@dataclass
+class SplitPredictions:
+    """What a model and the two baselines said of a split's frames."""
+    raw: np.ndarray  # [N, 6], the network's output
+    position: np.ndarray  # [N, 3]
+    quaternion: np.ndarray  # [N, 4]
+    confidence: object | None  # confidence.assess's, with a scene index
+    nearest: np.ndarray  # the retrieval baseline's training frame of each
+    errors: dict  # key -> (metres [N], degrees [N]): effloc, mean_pose, retrieval (and the fused poses)
+
+
+def predict_split(model, scene, frames: list[Frame], cache_dir: Path, progress: bool,
+                  batch_size: int) -> SplitPredictions:
+    """The model's poses (and confidence, with a scene index) for `frames`, the baselines'
+    poses, and every pose's errors."""
     pre = model.preprocessing
-    cache_dir = Path(cache_dir) if cache_dir else Path(data) / ".effloc-cache"
     test_cache = ImageCache(frames, pre.resize, cache_dir, progress)
     train_cache = ImageCache(scene.train, pre.resize, cache_dir, progress)
     dataset = PoseDataset(test_cache, targets(frames, model.stats), crop=pre.crop, mean=pre.mean, std=pre.std)
-    indexed = getattr(model, "index", None) is not None
-    if indexed:
-        raw, desc, pred_pos, pred_q, conf = frames_confidence(model, frames, cache_dir, progress, batch_size)
+    conf = None
+    if getattr(model, "index", None) is not None:
+        raw, _, pred_pos, pred_q, conf = frames_confidence(model, frames, cache_dir, progress, batch_size)
     else:
         raw = predict(model, dataset, batch_size)
         pred_pos, pred_q = poses_from_output(torch.from_numpy(raw), model.stats)
@@ -159,10 +163,15 @@ def evaluate(model_path: str | Path, fmt: str, data: str | Path, *, out: str | P
     nn_pos, nn_q, nearest = retrieval_baseline(train_cache, test_cache, pre.crop)
     errors = {"effloc": pose_errors(pred_pos, pred_q, frames), "mean_pose": pose_errors(mp_pos, mp_q, frames),
               "retrieval": pose_errors(nn_pos, nn_q, frames)}
-    if indexed:
+    if conf is not None:
         for key, (p, q) in fused_poses(pred_pos, pred_q, model.index, conf.evidence.neighbours).items():
             errors[key] = pose_errors(p, q, frames)
+    return SplitPredictions(raw, pred_pos, pred_q, conf, nearest, errors)
 
+
+def summarize_split(model, model_path: Path, scene, fmt: str, data, split: str, frames: list[Frame],
+                    errors: dict) -> dict:
+    """Table I's numbers: per sequence, their average, and over all frames."""
     sequences = np.array([f.sequence for f in frames])
     per_sequence = {}
     for name in scene.sequences(split):
@@ -170,20 +179,30 @@ def evaluate(model_path: str | Path, fmt: str, data: str | Path, *, out: str | P
         per_sequence[name] = {key: summarize(e_m[rows], e_deg[rows]) for key, (e_m, e_deg) in errors.items()}
     average = {key: {k: float(np.mean([per_sequence[s][key][k] for s in per_sequence]))
                      for k in ("median_m", "mean_m", "median_deg", "mean_deg")} for key in errors}
-    results = {"model": str(model_path), "model_kind": model.kind, "description": model.description,
-               "variant": model.variant, "network": network_label(model.variant),
-               "dataset": str(data), "format": fmt, "split": split, "frames": len(frames),
-               "labels": {s: scene.label(s) for s in scene.sequences(split) if scene.label(s) != s},
-               "benchmark": scene.benchmark,
-               "per_sequence": per_sequence, "average": average,
-               "overall": {key: summarize(*e) for key, e in errors.items()}}
+    return {"model": str(model_path), "model_kind": model.kind, "description": model.description,
+            "variant": model.variant, "network": network_label(model.variant),
+            "dataset": str(data), "format": fmt, "split": split, "frames": len(frames),
+            "labels": {s: scene.label(s) for s in scene.sequences(split) if scene.label(s) != s},
+            "benchmark": scene.benchmark,
+            "per_sequence": per_sequence, "average": average,
+            "overall": {key: summarize(*e) for key, e in errors.items()}}
 
-    out = Path(out) if out else model_path.parent / f"eval-{split}"
-    out.mkdir(parents=True, exist_ok=True)
+
+def write_tables(out: Path, model, results: dict, data, split: str) -> None:
+    """results.json, table.md, and for RobotCar's named splits paper_table.md."""
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-    (out / "table.md").write_text(f"{model.description}, {split} split of {data} ({len(frames)} frames)\n\n"
+    (out / "table.md").write_text(f"{model.description}, {split} split of {data} ({results['frames']} frames)\n\n"
                                   + table_markdown(results))
-    with open(out / "predictions.csv", "w", newline="") as f:
+    if results["benchmark"] and split == "test":
+        (out / "paper_table.md").write_text(f"Table I, RobotCar {results['benchmark'].upper()}: the paper's numbers "
+                                            f"beside {model.description}\n\n" + comparison_markdown(our_rows(results)))
+
+
+def write_predictions(path: Path, model, scene, frames: list[Frame], pred: SplitPredictions) -> None:
+    """predictions.csv: one row per frame (truth, prediction, raw output, errors, the
+    retrieved training frame, and the confidence's columns with a scene index)."""
+    conf, errors, indexed = pred.confidence, pred.errors, pred.confidence is not None
+    with open(path, "w", newline="") as f:
         w = csv.writer(f, lineterminator="\n")
         w.writerow(["sequence", "image", "x", "y", "z", "qw", "qx", "qy", "qz",
                     "pred_x", "pred_y", "pred_z", "pred_qw", "pred_qx", "pred_qy", "pred_qz",
@@ -197,25 +216,27 @@ def evaluate(model_path: str | Path, fmt: str, data: str | Path, *, out: str | P
                      f"{conf.evidence.similarity[i]:.6f}", f"{conf.evidence.agreement_m[i]:.6f}",
                      f"{conf.evidence.agreement_deg[i]:.6f}"] if indexed else []
             w.writerow([fr.sequence, fr.name, *(f"{v:.6f}" for v in fr.position), *(f"{v:.8f}" for v in fr.quaternion),
-                        *(f"{v:.6f}" for v in pred_pos[i]), *(f"{v:.8f}" for v in pred_q[i]),
-                        *(f"{v:.8f}" for v in raw[i]), f"{errors['effloc'][0][i]:.6f}",
-                        f"{errors['effloc'][1][i]:.6f}", scene.train[nearest[i]].name,
+                        *(f"{v:.6f}" for v in pred.position[i]), *(f"{v:.8f}" for v in pred.quaternion[i]),
+                        *(f"{v:.8f}" for v in pred.raw[i]), f"{errors['effloc'][0][i]:.6f}",
+                        f"{errors['effloc'][1][i]:.6f}", scene.train[pred.nearest[i]].name,
                         f"{errors['retrieval'][0][i]:.6f}", f"{errors['retrieval'][1][i]:.6f}", *extra])
 
+
+def write_figures(out: Path, model, model_path: Path, scene, split: str, frames: list[Frame],
+                  position: np.ndarray, results: dict, log: Path) -> None:
+    """Figure 3 (trajectory.png, and one per sequence) and, given a training log,
+    Figure 5 (convergence.png)."""
     # matplotlib only where figures are drawn.
     from .plots import convergence_figure, trajectory_figure
 
-    if scene.benchmark and split == "test":
-        (out / "paper_table.md").write_text(f"Table I, RobotCar {scene.benchmark.upper()}: the paper's numbers "
-                                            f"beside {model.description}\n\n" + comparison_markdown(our_rows(results)))
+    sequences = np.array([f.sequence for f in frames])
     truth = positions(frames)
-    trajectory_figure(truth, pred_pos, [scene.label(s) for s in sequences], out / "trajectory.png",
+    trajectory_figure(truth, position, [scene.label(s) for s in sequences], out / "trajectory.png",
                       title=f"{model.description}: {split} split")
     for name in scene.sequences(split):
         rows = sequences == name
-        trajectory_figure(truth[rows], pred_pos[rows], [scene.label(name)] * int(rows.sum()),
+        trajectory_figure(truth[rows], position[rows], [scene.label(name)] * int(rows.sum()),
                           out / f"trajectory-{scene.label(name)}.png", title=model.description)
-    log = Path(log) if log else model_path.parent / "train_log.csv"
     if log.is_file():
         overall = results["overall"]
         convergence_figure(log, out / "convergence.png",
@@ -225,21 +246,54 @@ def evaluate(model_path: str | Path, fmt: str, data: str | Path, *, out: str | P
                            # this evaluation's split: the title says both.
                            title=f"Convergence: {model_path.parent.name} (curve: training's validation; "
                                  f"baselines: the {split} split)")
-    if indexed:
-        negatives = {}
-        if ood:
-            ood_data, ood_format = ood
-            other = read_dataset(ood_format, ood_data).test
-            negatives[f"other scene ({Path(ood_data).name})"] = frames_confidence(
-                model, other, Path(ood_data) / ".effloc-cache", progress, batch_size)[4]
-        if photos:
-            shots = trust.photo_frames(cache_dir / "photos", ood_photos)
-            if shots:
-                negatives["photos"] = frames_confidence(model, shots, cache_dir, progress, batch_size)[4]
-        confidence = trust.evaluate_confidence(conf, *errors["effloc"], negatives, model.index.calibration.source,
-                                               split)
-        trust.write(confidence, out, model.description)
-        results["confidence"] = confidence
+
+
+def confidence_report(model, out: Path, pred: SplitPredictions, split: str, cache_dir: Path,
+                      ood: tuple[str, str] | None, ood_photos, photos: bool, progress: bool,
+                      batch_size: int) -> dict:
+    """The confidence against the frames' errors and against images of elsewhere (--ood's
+    scene, real photos): confidence.md, confidence.json, sparsification.png."""
+    negatives = {}
+    if ood:
+        ood_data, ood_format = ood
+        other = read_dataset(ood_format, ood_data).test
+        negatives[f"other scene ({Path(ood_data).name})"] = frames_confidence(
+            model, other, Path(ood_data) / ".effloc-cache", progress, batch_size)[4]
+    if photos:
+        shots = trust.photo_frames(cache_dir / "photos", ood_photos)
+        if shots:
+            negatives["photos"] = frames_confidence(model, shots, cache_dir, progress, batch_size)[4]
+    confidence = trust.evaluate_confidence(pred.confidence, *pred.errors["effloc"], negatives,
+                                           model.index.calibration.source, split)
+    trust.write(confidence, out, model.description)
+    return confidence
+
+
+def evaluate(model_path: str | Path, fmt: str, data: str | Path, *, out: str | Path | None = None,
+             split: str = "test", log: str | Path | None = None, cache_dir: str | Path | None = None,
+             variant: str | None = None, pose_stats: str | None = None, batch_size: int = 32,
+             progress: bool = True, options: dict | None = None, ood: tuple[str, str] | None = None,
+             ood_photos: str | Path | None = None, photos: bool = True) -> dict:
+    """Table I of `model_path` on `data`'s `split`, with every output the module's
+    docstring lists, written to `out`; returns the results."""
+    model_path = Path(model_path)
+    model = load_model(model_path, variant, pose_stats)
+    scene = read_dataset(fmt, data, **(options or {}))
+    for note in scene.notes:
+        print(f"note: {note}", file=sys.stderr)
+    frames = scene.split(split)
+    cache_dir = Path(cache_dir) if cache_dir else Path(data) / ".effloc-cache"
+    pred = predict_split(model, scene, frames, cache_dir, progress, batch_size)
+    results = summarize_split(model, model_path, scene, fmt, data, split, frames, pred.errors)
+    out = Path(out) if out else model_path.parent / f"eval-{split}"
+    out.mkdir(parents=True, exist_ok=True)
+    write_tables(out, model, results, data, split)
+    write_predictions(out / "predictions.csv", model, scene, frames, pred)
+    log = Path(log) if log else model_path.parent / "train_log.csv"
+    write_figures(out, model, model_path, scene, split, frames, pred.position, results, log)
+    if pred.confidence is not None:
+        results["confidence"] = confidence_report(model, out, pred, split, cache_dir, ood, ood_photos, photos,
+                                                  progress, batch_size)
     results["out"] = str(out)
     return results
 

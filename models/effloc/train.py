@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import hashlib
 import json
 import math
 import os
@@ -66,65 +65,21 @@ import torch.distributed as dist
 from PIL import Image
 from torch import nn
 
+from .backbone import InitError, initialise_backbone
 from .baselines import BASELINES
 from .data.cache import ImageCache, PoseDataset, TupleDataset
 from .data.frame import DatasetError
-from .data.layouts import FORMATS, add_dataset_options, dataset_options, read_dataset
+from .data.layouts import dataset_options, read_dataset
 from .data.targets import PoseStats, poses_from_output, targets
-from .runtime import pose_errors, predict, summarize
+from .distributed import Distributed, Objective, log, setup_distributed, weights_digest
 from .loss import EffLocLoss, MapNetLoss
-from .model import VARIANTS, all_variants, build_model, network_label
-from .recipes import RECIPES, default_recipe, describe, recipe_for
+from .model import build_model, network_label
+from .recipes import describe
+from .runtime import pose_errors, predict, summarize
+from .train_options import apply_recipe, build_parser
 
 LOG_COLUMNS = ["epoch", "lr", "loss", "alpha", "beta", "val_median_m", "val_median_deg", "val_mean_m",
                "val_mean_deg", "images_per_s", "epoch_seconds"]
-
-
-@dataclass
-class Distributed:
-    rank: int = 0
-    world: int = 1
-    local_rank: int = 0
-
-    @property
-    def enabled(self) -> bool:
-        return self.world > 1
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-    def barrier(self) -> None:
-        if self.enabled:
-            dist.barrier()
-
-
-def setup_distributed() -> Distributed:
-    """torchrun sets WORLD_SIZE / RANK / LOCAL_RANK; without them, one process."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return Distributed()
-    backend = "nccl" if torch.cuda.is_available() else "gloo"
-    dist.init_process_group(backend)
-    d = Distributed(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
-    if torch.cuda.is_available():
-        torch.cuda.set_device(d.local_rank)
-    return d
-
-
-class Objective(nn.Module):
-    """The network and its loss as one module, so that DistributedDataParallel also
-    averages the gradients of the learnable alpha and beta across ranks."""
-
-    def __init__(self, model: nn.Module, criterion: nn.Module):
-        super().__init__()
-        self.model, self.criterion = model, criterion
-
-    def forward(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        if x.dim() == 5:  # MapNet's tuples [N, T, 3, S, S]: one pass over all N x T frames
-            n, t = x.shape[:2]
-            return self.criterion(self.model(x.flatten(0, 1)).float().view(n, t, -1), target)
-        return self.criterion(self.model(x).float(), target)
 
 
 def cpu_has_bf16_matmul() -> bool:
@@ -137,103 +92,9 @@ def cpu_has_bf16_matmul() -> bool:
     return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
-def weights_digest(model: nn.Module) -> str:
-    h = hashlib.sha256()
-    for name, tensor in sorted(model.state_dict().items()):
-        h.update(name.encode())
-        h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()[:16]
-
-
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m effloc.train", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--format", choices=sorted(FORMATS), required=True, help="dataset layout")
-    p.add_argument("--data", required=True, help="dataset folder")
-    p.add_argument("--out", required=True, type=Path, help="run folder: log, checkpoints, pose_stats.txt")
-    p.add_argument("--scene", help="scene name for the export (default: the dataset folder's name)")
-    p.add_argument("--variant", choices=all_variants(), default="effloc",
-                   help="EffLoc (effloc, small, xs; tiny for tests) or a baseline of the paper's comparison: "
-                        "posenet (PoseNet+), mapnet, atloc (effloc/baselines.py)")
-    p.add_argument("--recipe", choices=sorted(RECIPES),
-                   help="the hyper-parameters to start from (default: the variant's own: effloc, measured, for "
-                        "EffLoc; a baseline's public code's for a baseline; paper: EffLoc's paper's exactly)")
-    p.add_argument("--optimizer", choices=["adamw", "adam"],
-                   help="AdamW (decoupled weight decay) or Adam (L2, the baselines' code) (recipe: effloc adamw)")
-    p.add_argument("--max-grad-norm", type=float, help="clip the gradients' norm (recipe: mapnet 5, else off)")
-    p.add_argument("--tuple-steps", type=int, help="mapnet: frames per tuple (recipe: 3)")
-    p.add_argument("--tuple-skip", type=int, help="mapnet: frames between a tuple's members (recipe: 10)")
-    p.add_argument("--gamma", type=float, help="mapnet: initial weight of the relative rotation term (recipe: -3)")
-    p.add_argument("--epochs", type=int, help="default: the recipe's (340)")
-    p.add_argument("--batch-size", type=int, help="per step, over all ranks (recipe: effloc 32, paper 64)")
-    p.add_argument("--lr", type=float, help="peak learning rate (recipe: 1e-3)")
-    p.add_argument("--schedule", choices=["epoch", "step", "constant"],
-                   help="cosine decay once per epoch (the paper's), at every step, or none (the baselines') "
-                        "(recipe: effloc epoch)")
-    p.add_argument("--warmup-epochs", type=float, help="linear warm-up from 0, per step (recipe: 0)")
-    p.add_argument("--weight-decay", type=float, help="(recipe: 3.5e-2)")
-    p.add_argument("--dropout", type=float, help="of the regressor (recipe effloc: 0.1, 0.5 for tiny; paper: 0.5)")
-    p.add_argument("--alpha", type=float, help="initial position weight of eq. 7 (recipe: effloc 0, for tiny -3; paper -5)")
-    p.add_argument("--beta", type=float, help="initial rotation weight of eq. 7 (recipe: effloc -3, paper -1)")
-    p.add_argument("--no-learn-weights", action="store_true", help="keep alpha and beta fixed")
-    p.add_argument("--color-jitter", type=float, nargs=4, metavar=("BRIGHTNESS", "CONTRAST", "SATURATION", "HUE"),
-                   help="(recipe: effloc off, paper 0.7 0.7 0.7 0.5)")
-    p.add_argument("--no-color-jitter", action="store_true")
-    init = p.add_mutually_exclusive_group()
-    init.add_argument("--pretrained", action="store_true",
-                      help="backbone from timm's ImageNet-1K weights (the default where the variant has them)")
-    init.add_argument("--from-scratch", action="store_true", help="a randomly initialised backbone")
-    init.add_argument("--init-backbone", metavar="FILE",
-                      help="a local timm checkpoint for the backbone (e.g. the ImageNet weights, fetched elsewhere)")
-    p.add_argument("--img-size", type=int, default=256, help="crop size (the network's input)")
-    p.add_argument("--crop-shift", type=crop_shift, metavar="PIXELS|any",
-                   help="how far a training crop may lie off the centre, each way; 0: the centre crop the service "
-                        "takes; any: anywhere in the image (recipe: any)")
-    p.add_argument("--focal-length", type=positive_float, metavar="PX",
-                   help="the camera's focal length in the stored images' pixels (7-Scenes and the synthetic "
-                        "room: 525); given, a training crop off the centre is labelled with the rotation of the "
-                        "camera turned to look through the crop's centre, not the frame's own")
-    p.add_argument("--resize", type=int, help="shorter side before cropping (default: img-size)")
-    p.add_argument("--val-every", type=int, default=1, help="validate every N epochs (0: never)")
-    p.add_argument("--save-every", type=int, default=20, help="keep epoch_NNN.pth every N epochs (0: never)")
-    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pth (same schedule, same result "
-                   "as an uninterrupted run)")
-    p.add_argument("--stop-after", type=int, metavar="EPOCH",
-                   help="end this run after EPOCH (the schedule still spans --epochs; --resume continues)")
-    p.add_argument("--validate-on", choices=["val", "test"], default="val",
-                   help="the split that validates and picks best.pth (default: val; test reports on test data)")
-    p.add_argument("--workers", type=int, default=None, help="data-loader workers (default: min(4, cores - 1))")
-    p.add_argument("--cache", type=Path, help="image cache folder (default: DATA/.effloc-cache)")
-    p.add_argument("--device", help="cpu, cuda, cuda:1 (default: cuda when available)")
-    p.add_argument("--amp", choices=["auto", "on", "off"], default="auto",
-                   help="mixed precision: auto = on CUDA, and on CPUs with bf16 matrix units (AMX / AVX512-BF16)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--no-progress", action="store_true")
-    add_dataset_options(p)
-    return apply_recipe(p.parse_args(argv))
-
-
-def crop_shift(text: str) -> int | str:
-    """`--crop-shift`: pixels (>= 0) or `any`."""
-    if text == "any":
-        return text
-    try:
-        value = int(text)
-    except ValueError:
-        value = -1
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a number of pixels >= 0 or 'any', not {text!r}")
-    return value
-
-
-def positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not value > 0 or math.isinf(value):
-        raise argparse.ArgumentTypeError(f"expected a positive number, not {text!r}")
-    return value
+    """The command line, with the recipe's values where it left them out."""
+    return apply_recipe(build_parser(__doc__).parse_args(argv))
 
 
 def crop_focal_lengths(frames, resize: int, focal_length: float | None) -> list[float] | None:
@@ -246,104 +107,6 @@ def crop_focal_lengths(frames, resize: int, focal_length: float | None) -> list[
         with Image.open(frame.image) as img:  # the header only
             scales.append(resize / min(img.size))
     return [focal_length * s for s in scales]
-
-
-def apply_recipe(args: argparse.Namespace) -> argparse.Namespace:
-    """Every hyper-parameter the command line left out, from the recipe."""
-    args.recipe = args.recipe or default_recipe(args.variant)
-    recipe = recipe_for(args.recipe, args.variant)
-    for key, value in recipe.items():
-        if key != "color_jitter" and getattr(args, key) is None:
-            setattr(args, key, value)
-    if args.no_color_jitter:
-        args.color_jitter = None
-    elif args.color_jitter is None:
-        args.color_jitter = recipe["color_jitter"]
-    return args
-
-
-class InitError(Exception):
-    """The backbone's initial weights cannot be had; the message says what to do."""
-
-
-def hub_reachable(host: str = "huggingface.co", timeout: float = 3.0) -> bool:
-    """Whether the Hugging Face hub's name resolves: without it, timm would retry for a
-    minute before failing."""
-    import concurrent.futures
-    import socket
-
-    pool = concurrent.futures.ThreadPoolExecutor(1)
-    try:
-        pool.submit(socket.getaddrinfo, host, 443).result(timeout)
-        return True
-    except Exception:
-        return False
-    finally:
-        pool.shutdown(wait=False)
-
-
-def initialise_backbone(model: nn.Module, args: argparse.Namespace) -> str:
-    """The backbone's start: ImageNet-1K through timm (from the hub, or from a local
-    file through the same call), a plain local checkpoint, or random."""
-    baseline = model.variant in BASELINES
-    timm_name = (BASELINES if baseline else VARIANTS)[model.variant].timm_name
-    has_weights = timm_name != "custom"
-    if args.from_scratch or (not has_weights and not args.init_backbone):
-        if args.pretrained:
-            raise InitError(f"--pretrained: timm has no ImageNet weights for the '{model.variant}' variant; "
-                            f"train it --from-scratch")
-        return "from scratch"
-    if not has_weights:
-        return load_backbone(model, args.init_backbone)
-    import timm
-
-    overlay = {"file": str(args.init_backbone)} if args.init_backbone else None
-    if overlay is None:
-        import huggingface_hub.constants
-
-        # Offline, timm still finds weights an earlier run left in the Hugging Face cache.
-        huggingface_hub.constants.HF_HUB_OFFLINE = huggingface_hub.constants.HF_HUB_OFFLINE or not hub_reachable()
-    elif not Path(args.init_backbone).is_file():
-        raise InitError(f"--init-backbone {args.init_backbone}: no such file")
-    try:
-        # A ResNet takes any input size; EfficientViT's attention biases are sized for one.
-        size = {} if baseline else {"img_size": model.img_size}
-        imagenet = timm.create_model(timm_name, pretrained=True, num_classes=0, pretrained_cfg_overlay=overlay, **size)
-    except Exception as e:  # the hub's, torch.load's and timm's errors: all mean "not here"
-        if overlay:
-            first_line = str(e).strip().splitlines()[0][:160] if str(e).strip() else ""
-            raise InitError(f"--init-backbone {args.init_backbone}: not a timm checkpoint of {timm_name} "
-                            f"({type(e).__name__}{': ' + first_line if first_line else ''})") from None
-        raise InitError(f"ImageNet weights for {timm_name} cannot be downloaded here ({type(e).__name__}); "
-                        f"fetch them where there is a network (timm.create_model('{timm_name}', pretrained=True) "
-                        f"caches them) and pass --init-backbone FILE, or train --from-scratch") from None
-    model.backbone.load_state_dict(imagenet.state_dict())
-    source = args.init_backbone or f"timm's {imagenet.pretrained_cfg.get('hf_hub_id') or timm_name}"
-    return f"ImageNet-1K backbone ({source})"
-
-
-def load_backbone(model: nn.Module, path: str) -> str:
-    """Weights of a variant timm does not know (`tiny`) into the backbone; the classifier
-    head is ignored."""
-    if not Path(path).is_file():
-        raise InitError(f"--init-backbone {path}: no such file")
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    for key in ("state_dict", "model", "model_state_dict"):
-        if isinstance(state, dict) and isinstance(state.get(key), dict):
-            state = state[key]
-    state = {k.removeprefix("module.").removeprefix("backbone."): v for k, v in state.items()
-             if not k.removeprefix("module.").startswith("head.")}
-    try:
-        missing, unexpected = model.backbone.load_state_dict(state, strict=False)
-    except RuntimeError as e:  # shapes of another configuration
-        first = next((line.strip() for line in str(e).splitlines()[1:] if line.strip()), str(e))
-        raise InitError(f"{path}: does not match EffLoc '{model.variant}''s backbone: {first}") from None
-    # The attention bias index tables are buffers built from the configuration.
-    missing = [k for k in missing if "attention_bias_idxs" not in k]
-    if missing or len(unexpected) > 0:
-        raise InitError(f"{path}: does not match EffLoc '{model.variant}''s backbone: missing {missing[:4]}, "
-                        f"unexpected {unexpected[:4]}")
-    return f"backbone from {path} ({len(state)} tensors)"
 
 
 def lr_factor(step: int, epochs: int, steps_per_epoch: int, schedule: str, warmup_epochs: float) -> float:
@@ -370,11 +133,6 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if d.enabled:
             dist.destroy_process_group()
-
-
-def log(d: Distributed, message: str) -> None:
-    if d.main:
-        print(f"[train] {message}", file=sys.stderr, flush=True)
 
 
 @dataclass

@@ -22,7 +22,8 @@ from effloc.index import with_descriptor_output
 from effloc.loss import EffLocLoss, MapNetLoss
 from effloc.model import build_model, calibration_images, count_parameters, random_model
 from effloc.synth import Camera, render_dataset
-from effloc.train import initialise_backbone, parse_args
+from effloc.backbone import initialise_backbone
+from effloc.train import parse_args
 
 ROOT = Path(__file__).resolve().parents[2]
 BINARY = ROOT / "target/release/effloc"

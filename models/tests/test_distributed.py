@@ -11,7 +11,7 @@ import torch
 
 from effloc.model import EffLoc
 from effloc.synth import Camera, render_dataset
-from effloc.train import weights_digest
+from effloc.distributed import weights_digest
 
 MODELS = Path(__file__).resolve().parents[1]
 

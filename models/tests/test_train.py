@@ -10,12 +10,13 @@ import pytest
 import timm
 import torch
 
-from effloc import train as training
 from effloc.export import export
 from effloc.runtime import checkpoint_info, read_metadata
 from effloc.model import EffLoc
 from effloc.recipes import PAPER
-from effloc.train import InitError, initialise_backbone, load_backbone, lr_factor, parse_args
+from effloc import backbone
+from effloc.backbone import InitError, initialise_backbone, load_backbone
+from effloc.train import lr_factor, parse_args
 
 MODELS = Path(__file__).resolve().parents[1]
 BASE = ["--format", "7scenes", "--data", "d", "--out", "o"]
@@ -99,7 +100,7 @@ def test_init_backbone_loads_imagenet_weights_through_timm(tmp_path):
 def test_without_a_network_the_default_says_what_to_do(tmp_path, monkeypatch):
     import huggingface_hub.constants
 
-    monkeypatch.setattr(training, "hub_reachable", lambda: False)
+    monkeypatch.setattr(backbone, "hub_reachable", lambda: False)
     monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", False)
     monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_CACHE", str(tmp_path / "empty-cache"))
     with pytest.raises(InitError, match=r"--init-backbone FILE, or train --from-scratch"):
