@@ -9,6 +9,6 @@ scripts/setup.sh --test
 echo "== Python: models/ (pytest)" >&2
 .venv/bin/python -m pytest -q -p no:cacheprovider models/tests
 echo "== Rust: unit and integration tests (cargo test)" >&2
-cargo test --locked --release -- --test-threads 2
+cargo test --locked --release --workspace -- --test-threads 2
 echo "== Deploy and API: Kubernetes, Prometheus, Grafana, compose, runtime image; openapi.yaml and schemathesis (pytest)" >&2
 .venv/bin/python -m pytest -q -p no:cacheprovider deploy/tests tests/api

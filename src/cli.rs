@@ -7,6 +7,27 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 
 pub use crate::scenes::repository::Preload;
 
+/// `--preload`'s values: the scenes layer's [`Preload`], parsed here (the layers below
+/// the command line know nothing of clap).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PreloadArg {
+    /// Every scene that fits under the resident cap, by name (new files too, while they
+    /// fit); the rest on their first request.
+    All,
+    /// Only the default scene; every other on its first request (many scenes shared
+    /// by pods behind a consistent-hashing balancer: each loads only its share).
+    None,
+}
+
+impl From<PreloadArg> for Preload {
+    fn from(arg: PreloadArg) -> Preload {
+        match arg {
+            PreloadArg::All => Preload::All,
+            PreloadArg::None => Preload::None,
+        }
+    }
+}
+
 #[derive(Debug, Parser)]
 #[command(
     name = "effloc",
@@ -393,7 +414,7 @@ pub struct EngineArgs {
     /// only the default scene, the rest on their first request (pods that share a
     /// folder behind a consistent-hashing balancer, each serving its share).
     #[arg(long, env = "EFFLOC_PRELOAD", value_enum, default_value = "all")]
-    pub preload: Preload,
+    pub preload: PreloadArg,
     /// Folder where each version's optimised model is kept, so a scene loaded again
     /// (after an eviction or a restart) is not optimised again: a full-EffLoc load then
     /// takes ~0.8 s instead of ~1.5 (BENCHMARKS.md, "Loading a scene"). This machine's and

@@ -1,31 +1,34 @@
 //! EffLoc camera relocalization service.
 //!
-//! The data path, one folder per stage: a request reaches [`api`] (HTTP or gRPC);
-//! [`service`] routes it to its scene's model version in [`scenes::repository`],
-//! decodes and preprocesses it with [`image`], and queues the tensor on
-//! [`engine::batcher`], whose workers run [`engine::model`] sessions (ONNX Runtime);
-//! the raw `[t_norm, log q]` becomes a [`pose`], with its [`confidence`]. [`server`]
-//! starts and stops it all.
+//! The data path, one crate per stage (`crates/`): a request reaches [`api`] (HTTP or
+//! gRPC, `effloc-api`); [`service`] (`effloc-service`) admits it at its front door,
+//! routes it to its scene's model version in [`scenes::repository`] (`effloc-scenes`),
+//! decodes and preprocesses it with [`image`] (`effloc-image`), and queues the tensor on
+//! [`engine::batcher`] (`effloc-engine`), whose workers run ONNX Runtime sessions; the
+//! raw `[t_norm, log q]` becomes a [`pose`], with its [`confidence`]
+//! (`effloc-confidence`), refined against the scene's map with [`geometry`]
+//! (`effloc-geometry`). `effloc-core` is below them all ([`metrics`], [`memory`],
+//! [`pose`], [`onnx_metadata`]).
 //!
-//! Imports follow the data path and only look down: api -> service -> scenes ->
-//! {engine, image} -> {confidence, metrics, pose, memory, onnx_metadata}.
+//! Each crate depends only on the crates below it, so the compiler refuses an upward
+//! import: api -> service -> scenes -> engine -> {confidence -> geometry, image} -> core.
+//! This crate is the top: the command line, the server's start and stop, the tools
+//! (`bench`, `harness`, `map_commands`); the stages are re-exported under their old
+//! paths (`effloc::scenes::repository`, ...).
 
-pub mod api;
+pub use effloc_api as api;
+pub use effloc_confidence as confidence;
+pub use effloc_core::{memory, metrics, onnx_metadata, pose};
+pub use effloc_engine as engine;
+pub use effloc_geometry as geometry;
+pub use effloc_image as image;
+pub use effloc_scenes as scenes;
+pub use effloc_service as service;
+pub use effloc_service::{fair_gate, refinement};
+
 pub mod bench;
 pub mod cli;
-pub mod confidence;
-pub mod engine;
-pub mod fair_gate;
-pub mod geometry;
 pub mod harness;
-pub mod image;
 pub mod map_commands;
-pub mod memory;
-pub mod metrics;
-pub mod onnx_metadata;
-pub mod pose;
 pub mod probe;
-pub mod refinement;
-pub mod scenes;
 pub mod server;
-pub mod service;

@@ -58,7 +58,7 @@ pub fn open_repository(
         apply_exif_orientation: args.exif_orientation == ExifOrientation::Apply,
         max_model_bytes: args.max_model_bytes,
         max_resident_bytes: args.max_resident_bytes.unwrap_or_else(memory::default_resident_cap),
-        preload: args.preload,
+        preload: args.preload.into(),
         optimized_cache: optimized_cache(args),
         max_concurrent_loads: args
             .max_concurrent_loads

@@ -20,7 +20,7 @@ and its name: the scene index. For a query, with its descriptor and regressed po
                expected error is the calibration frames' median, -> 1 when far smaller,
                -> 0 when far larger.
 
-The service computes exactly this in Rust (src/engine/scene_index.rs) with the same
+The service computes exactly this in Rust (crates/effloc-confidence/src/index.rs) with the same
 integer arithmetic: both quantise the query to int8 with one scale (max |x| / 127,
 rounded half to even), take exact integer dot products and divide by the codes'
 exact norms, so both rank the same neighbours.

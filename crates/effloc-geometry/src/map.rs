@@ -1,0 +1,397 @@
+//! The scene map: for each mapped training frame, its pose, its ORB descriptors and
+//! the 3D point (scene coordinates, metres) behind each one; with the camera the
+//! frames were taken with and the feature settings, so a query is described alike.
+//!
+//! File layout (`.effmap`, little-endian): the magic `EFFMAP01`; a u32 length and a
+//! JSON header (scene, intrinsics, feature settings, frame and point counts); per
+//! frame a u16 name length and the name, the pose as 7 f32 (x, y, z of the camera
+//! centre, then the camera-to-world quaternion w, x, y, z), a u32 point count, the
+//! descriptors (32 bytes each) and the points (3 f32 each); last, the SHA-256 of
+//! everything before it. Every count is checked against the bytes that are there
+//! before anything is allocated from it, and a file whose digest does not match is
+//! refused as corrupt.
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use super::camera::Intrinsics;
+use super::features::FeatureParams;
+use super::rotation;
+use effloc_core::onnx_metadata::Entries;
+
+const MAGIC: &[u8; 8] = b"EFFMAP01";
+const DIGEST_BYTES: usize = 32;
+const POINT_BYTES: usize = 32 + 12;
+/// The header is a few hundred bytes; a larger one is not a map.
+const MAX_HEADER_BYTES: usize = 1 << 20;
+
+#[derive(Debug, thiserror::Error)]
+pub enum MapError {
+    #[error("scene map: not an effloc map (no `EFFMAP01` at its start)")]
+    Magic,
+    #[error("scene map: corrupt (its SHA-256 does not match its contents)")]
+    Digest,
+    #[error("scene map: truncated or corrupt at byte {offset}: {what}")]
+    Corrupt { offset: usize, what: String },
+    #[error("scene map: header: {0}")]
+    Header(String),
+    #[error("scene map: {0}")]
+    Io(#[from] std::io::Error),
+}
+
+/// One mapped frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MapFrame {
+    pub name: String,
+    /// Camera centre in scene coordinates, metres.
+    pub position: [f32; 3],
+    /// Camera-to-world rotation, w-first unit quaternion.
+    pub orientation: [f32; 4],
+    pub descriptors: Vec<[u8; 32]>,
+    /// The scene point behind each descriptor.
+    pub points: Vec<[f32; 3]>,
+}
+
+impl MapFrame {
+    /// Unit vector of the camera's optical axis (its z) in scene coordinates.
+    pub fn viewing_direction(&self) -> [f64; 3] {
+        let m = rotation::matrix_from_quaternion(self.orientation.map(f64::from));
+        [m[0][2], m[1][2], m[2][2]]
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct Header {
+    scene: String,
+    intrinsics: Intrinsics,
+    features: FeatureParams,
+    frames: usize,
+    points: usize,
+}
+
+/// A scene's map, as loaded (or built) once per model version.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SceneMap {
+    pub scene: String,
+    /// The camera of the mapped frames (and of queries that give no intrinsics of their own).
+    pub intrinsics: Intrinsics,
+    pub features: FeatureParams,
+    pub frames: Vec<MapFrame>,
+}
+
+/// The model-file metadata key that carries a scene's map (base64 of the `.effmap`
+/// bytes), beside the scene index's `effloc.index*` keys.
+pub const METADATA_KEY: &str = "effloc.map";
+
+impl SceneMap {
+    pub fn points(&self) -> usize {
+        self.frames.iter().map(|f| f.points.len()).sum()
+    }
+
+    /// What the map holds in memory (its frames' points and descriptors dominate).
+    pub fn memory_bytes(&self) -> usize {
+        self.frames
+            .iter()
+            .map(|f| f.name.len() + std::mem::size_of::<MapFrame>() + f.points.len() * POINT_BYTES)
+            .sum::<usize>()
+            + std::mem::size_of::<SceneMap>()
+    }
+
+    /// The `k` frames nearest a pose, by viewpoint: among those whose optical axis is
+    /// within `max_angle_deg` of the pose's, the smallest distance between camera
+    /// centres plus a metre per `deg_per_m` degrees between the axes (a frame a metre
+    /// away that looks the same way sees more of the same scene than one beside the
+    /// camera looking elsewhere).
+    pub fn nearest_by_pose(
+        &self,
+        position: [f64; 3],
+        orientation: [f64; 4],
+        k: usize,
+        max_angle_deg: f64,
+        deg_per_m: f64,
+    ) -> Vec<usize> {
+        let m = rotation::matrix_from_quaternion(orientation);
+        let axis = [m[0][2], m[1][2], m[2][2]];
+        let mut near: Vec<(f64, usize)> = self
+            .frames
+            .iter()
+            .enumerate()
+            .filter_map(|(i, f)| {
+                let d = f.viewing_direction();
+                let cos = (d[0] * axis[0] + d[1] * axis[1] + d[2] * axis[2]).clamp(-1.0, 1.0);
+                let angle = cos.acos().to_degrees();
+                (angle <= max_angle_deg).then(|| {
+                    let d2: f64 = (0..3).map(|a| (f64::from(f.position[a]) - position[a]).powi(2)).sum();
+                    (d2.sqrt() + angle / deg_per_m, i)
+                })
+            })
+            .collect();
+        near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        near.into_iter().take(k).map(|(_, i)| i).collect()
+    }
+
+    /// The frame of that name, if mapped.
+    pub fn frame_named(&self, name: &str) -> Option<usize> {
+        self.frames.iter().position(|f| f.name == name)
+    }
+
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let header = Header {
+            scene: self.scene.clone(),
+            intrinsics: self.intrinsics,
+            features: self.features,
+            frames: self.frames.len(),
+            points: self.points(),
+        };
+        let header = serde_json::to_vec(&header).expect("a map header serialises");
+        let mut out = Vec::with_capacity(16 + header.len() + self.points() * POINT_BYTES + DIGEST_BYTES);
+        out.extend_from_slice(MAGIC);
+        out.extend_from_slice(&(header.len() as u32).to_le_bytes());
+        out.extend_from_slice(&header);
+        for f in &self.frames {
+            let name = &f.name.as_bytes()[..f.name.len().min(u16::MAX as usize)];
+            out.extend_from_slice(&(name.len() as u16).to_le_bytes());
+            out.extend_from_slice(name);
+            for v in f.position.iter().chain(&f.orientation) {
+                out.extend_from_slice(&v.to_le_bytes());
+            }
+            out.extend_from_slice(&(f.points.len() as u32).to_le_bytes());
+            for d in &f.descriptors {
+                out.extend_from_slice(d);
+            }
+            for p in &f.points {
+                for v in p {
+                    out.extend_from_slice(&v.to_le_bytes());
+                }
+            }
+        }
+        let digest = Sha256::digest(&out);
+        out.extend_from_slice(&digest);
+        out
+    }
+
+    pub fn from_bytes(bytes: &[u8]) -> Result<SceneMap, MapError> {
+        if bytes.len() < MAGIC.len() || &bytes[..MAGIC.len()] != MAGIC {
+            return Err(MapError::Magic);
+        }
+        let body_len = bytes
+            .len()
+            .checked_sub(DIGEST_BYTES)
+            .ok_or(MapError::Corrupt { offset: bytes.len(), what: "no digest".into() })?;
+        let (body, digest) = bytes.split_at(body_len);
+        if Sha256::digest(body).as_slice() != digest {
+            return Err(MapError::Digest);
+        }
+        let mut r = Reader { bytes: body, at: MAGIC.len() };
+        let header_len = r.u32("header length")? as usize;
+        if header_len > MAX_HEADER_BYTES {
+            return Err(r.corrupt(format!("header of {header_len} bytes")));
+        }
+        let header: Header =
+            serde_json::from_slice(r.take(header_len, "header")?).map_err(|e| MapError::Header(e.to_string()))?;
+        header.intrinsics.validate().map_err(|e| MapError::Header(e.to_string()))?;
+        // Each frame takes at least its name length, pose and count: a header that
+        // declares more frames than the bytes could hold is refused before allocating.
+        let min_frame = 2 + 28 + 4;
+        if header.frames.checked_mul(min_frame).is_none_or(|n| n > r.remaining()) {
+            return Err(r.corrupt(format!("{} frames declared, the file cannot hold them", header.frames)));
+        }
+        let mut frames = Vec::with_capacity(header.frames);
+        let mut points = 0usize;
+        for _ in 0..header.frames {
+            let name_len = r.u16("name length")? as usize;
+            let name = std::str::from_utf8(r.take(name_len, "frame name")?)
+                .map_err(|_| r.corrupt("a frame name is not UTF-8".into()))?
+                .to_string();
+            let mut pose = [0f32; 7];
+            for v in &mut pose {
+                *v = r.f32("pose")?;
+            }
+            if pose.iter().any(|v| !v.is_finite()) {
+                return Err(r.corrupt(format!("frame {name}: pose is not finite")));
+            }
+            let n = r.u32("point count")? as usize;
+            let need = n.checked_mul(POINT_BYTES).ok_or_else(|| r.corrupt("point count overflows".into()))?;
+            if need > r.remaining() {
+                return Err(r.corrupt(format!("frame {name}: {n} points declared, the file cannot hold them")));
+            }
+            let descriptors =
+                r.take(n * 32, "descriptors")?.chunks_exact(32).map(|c| c.try_into().expect("32 bytes")).collect();
+            let raw = r.take(n * 12, "points")?;
+            let points_of_frame: Vec<[f32; 3]> = raw
+                .chunks_exact(12)
+                .map(|c| std::array::from_fn(|i| f32::from_le_bytes(c[4 * i..4 * i + 4].try_into().expect("4 bytes"))))
+                .collect();
+            if points_of_frame.iter().flatten().any(|v| !v.is_finite()) {
+                return Err(r.corrupt(format!("frame {name}: a point is not finite")));
+            }
+            points += n;
+            frames.push(MapFrame {
+                name,
+                position: [pose[0], pose[1], pose[2]],
+                orientation: [pose[3], pose[4], pose[5], pose[6]],
+                descriptors,
+                points: points_of_frame,
+            });
+        }
+        if r.remaining() != 0 {
+            return Err(r.corrupt(format!("{} bytes after the last frame", r.remaining())));
+        }
+        if points != header.points {
+            return Err(MapError::Header(format!("{} points declared, {points} present", header.points)));
+        }
+        Ok(SceneMap { scene: header.scene, intrinsics: header.intrinsics, features: header.features, frames })
+    }
+
+    pub fn read(path: &std::path::Path) -> Result<SceneMap, MapError> {
+        SceneMap::from_bytes(&std::fs::read(path)?)
+    }
+
+    /// The map as a metadata value.
+    pub fn to_metadata(&self) -> String {
+        use base64::Engine as _;
+        base64::engine::general_purpose::STANDARD.encode(self.to_bytes())
+    }
+
+    /// A map from its metadata value.
+    pub fn from_metadata(value: &str) -> Result<SceneMap, MapError> {
+        use base64::Engine as _;
+        let bytes = base64::engine::general_purpose::STANDARD
+            .decode(value.trim())
+            .map_err(|e| MapError::Corrupt { offset: 0, what: format!("`{METADATA_KEY}` is not base64: {e}") })?;
+        SceneMap::from_bytes(&bytes)
+    }
+
+    /// A model file's bytes -> the model without its map (ONNX Runtime would copy the
+    /// metadata into every session), and the map when it carries one.
+    ///
+    /// Also returns the other entries under the map's key (`effloc.map.*`: what was
+    /// calibrated with this map travels with it).
+    pub fn split_from_model(model: &[u8]) -> Result<(Vec<u8>, Option<SceneMap>, Entries), MapError> {
+        let (rest, mut entries) = effloc_core::onnx_metadata::split_off(model, METADATA_KEY)
+            .map_err(|e| MapError::Corrupt { offset: 0, what: e.to_string() })?;
+        let map = match entries.iter().position(|(k, _)| k == METADATA_KEY) {
+            Some(at) => Some(SceneMap::from_metadata(&entries.swap_remove(at).1)?),
+            None => None,
+        };
+        Ok((rest, map, entries))
+    }
+}
+
+struct Reader<'a> {
+    bytes: &'a [u8],
+    at: usize,
+}
+
+impl<'a> Reader<'a> {
+    fn remaining(&self) -> usize {
+        self.bytes.len() - self.at
+    }
+
+    fn corrupt(&self, what: String) -> MapError {
+        MapError::Corrupt { offset: self.at, what }
+    }
+
+    fn take(&mut self, n: usize, what: &str) -> Result<&'a [u8], MapError> {
+        if n > self.remaining() {
+            return Err(self.corrupt(format!("{what}: {n} bytes needed, {} left", self.remaining())));
+        }
+        let out = &self.bytes[self.at..self.at + n];
+        self.at += n;
+        Ok(out)
+    }
+
+    fn u16(&mut self, what: &str) -> Result<u16, MapError> {
+        Ok(u16::from_le_bytes(self.take(2, what)?.try_into().expect("2 bytes")))
+    }
+
+    fn u32(&mut self, what: &str) -> Result<u32, MapError> {
+        Ok(u32::from_le_bytes(self.take(4, what)?.try_into().expect("4 bytes")))
+    }
+
+    fn f32(&mut self, what: &str) -> Result<f32, MapError> {
+        Ok(f32::from_le_bytes(self.take(4, what)?.try_into().expect("4 bytes")))
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    pub(crate) fn small_map() -> SceneMap {
+        let frame = |name: &str, x: f32, yaw: f32| MapFrame {
+            name: name.into(),
+            position: [x, 0.0, 1.5],
+            orientation: [(yaw / 2.0).cos(), 0.0, (yaw / 2.0).sin(), 0.0],
+            descriptors: vec![[x as u8; 32], [7; 32]],
+            points: vec![[x, 1.0, 4.0], [x, -1.0, 4.0]],
+        };
+        SceneMap {
+            scene: "room".into(),
+            intrinsics: Intrinsics { width: 640, height: 480, fx: 525.0, fy: 525.0, cx: 319.5, cy: 239.5 },
+            features: FeatureParams::default(),
+            frames: vec![frame("a", 0.0, 0.0), frame("b", 1.0, 0.0), frame("c", 0.2, std::f32::consts::PI)],
+        }
+    }
+
+    #[test]
+    fn a_map_reads_back_as_written() {
+        let map = small_map();
+        let bytes = map.to_bytes();
+        assert_eq!(SceneMap::from_bytes(&bytes).unwrap(), map);
+        assert_eq!(map.points(), 6);
+    }
+
+    #[test]
+    fn a_corrupt_truncated_or_foreign_file_is_refused_with_the_reason() {
+        let bytes = small_map().to_bytes();
+        let mut flipped = bytes.clone();
+        flipped[40] ^= 1;
+        assert!(matches!(SceneMap::from_bytes(&flipped), Err(MapError::Digest)));
+        assert!(matches!(SceneMap::from_bytes(&bytes[..bytes.len() - 5]), Err(MapError::Digest)));
+        assert!(matches!(SceneMap::from_bytes(b"PK\x03\x04 a zip file"), Err(MapError::Magic)));
+        assert!(matches!(SceneMap::from_bytes(b""), Err(MapError::Magic)));
+    }
+
+    #[test]
+    fn declared_counts_are_checked_against_the_bytes_before_allocating() {
+        // A well-formed digest over a body that declares 4e9 points in its first frame.
+        let map = small_map();
+        let bytes = map.to_bytes();
+        let header_len = u32::from_le_bytes(bytes[8..12].try_into().unwrap()) as usize;
+        let count_at = 12 + header_len + 2 + 1 + 28;
+        let mut body = bytes[..bytes.len() - DIGEST_BYTES].to_vec();
+        body[count_at..count_at + 4].copy_from_slice(&u32::MAX.to_le_bytes());
+        let digest = Sha256::digest(&body);
+        body.extend_from_slice(&digest);
+        let error = SceneMap::from_bytes(&body).unwrap_err().to_string();
+        assert!(error.contains("4294967295 points declared"), "{error}");
+    }
+
+    #[test]
+    fn a_map_travels_in_the_model_metadata_and_is_split_off_for_the_runtime() {
+        let plain = vec![0x08, 0x07];
+        let map = small_map();
+        let model = effloc_core::onnx_metadata::with_entry(&plain, METADATA_KEY, &map.to_metadata()).unwrap();
+        let model = effloc_core::onnx_metadata::with_entry(&model, "effloc.map.confidence", "{}").unwrap();
+        let (rest, found, beside) = SceneMap::split_from_model(&model).unwrap();
+        assert_eq!((rest, found), (plain.clone(), Some(map)));
+        assert_eq!(beside, vec![("effloc.map.confidence".to_string(), "{}".to_string())], "what travels with the map");
+        assert_eq!(SceneMap::split_from_model(&plain).unwrap(), (plain.clone(), None, vec![]));
+        let broken = effloc_core::onnx_metadata::with_entry(&plain, METADATA_KEY, "not base64!").unwrap();
+        let error = SceneMap::split_from_model(&broken).unwrap_err().to_string();
+        assert!(error.contains("not base64"), "{error}");
+    }
+
+    #[test]
+    fn nearest_by_pose_keeps_frames_that_look_the_same_way() {
+        let map = small_map();
+        let ahead = [1.0, 0.0, 0.0, 0.0];
+        // Frame c is nearest to x = 0.3 but looks the other way.
+        assert_eq!(map.nearest_by_pose([0.3, 0.0, 1.5], ahead, 3, 60.0, 15.0), vec![0, 1]);
+        // Any direction: c is nearest (0.1 m) but 180 degrees (12 m at 15 degrees a metre) away.
+        assert_eq!(map.nearest_by_pose([0.3, 0.0, 1.5], ahead, 3, 180.0, 15.0), vec![0, 1, 2]);
+        assert_eq!(map.nearest_by_pose([0.3, 0.0, 1.5], ahead, 3, 180.0, 1e9), vec![2, 0, 1]);
+        assert_eq!(map.frame_named("b"), Some(1));
+    }
+}

@@ -1,0 +1,497 @@
+//! One frame's refinement: the mapped frames near the regressed pose (and those the
+//! network's descriptor found), the query's features matched with theirs, PnP over
+//! the 2D-3D pairs, and the policy that accepts the refined pose or keeps the
+//! regressed one, saying why.
+
+use std::time::Instant;
+
+use serde::Serialize;
+
+use super::camera::Intrinsics;
+use super::features::Features;
+use super::map::SceneMap;
+use super::matching::{self, MatchParams};
+use super::pnp::{self, PnpParams, Solved, Uncertainty};
+use super::rotation;
+use super::support;
+
+/// Every setting of the refinement, with the defaults measured on the shipped room.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RefineParams {
+    /// Mapped frames nearest the regressed pose that are matched (and, in the second
+    /// pass, nearest the first pass's pose).
+    pub frames_by_pose: usize,
+    /// Their optical axes must lie within this angle of the pose's ...
+    pub max_view_angle_deg: f64,
+    /// ... and they are ranked by distance plus a metre per this many degrees.
+    pub deg_per_m: f64,
+    pub matching: MatchParams,
+    pub pnp: PnpParams,
+    /// Fewest PnP inliers of an accepted pose (in both passes).
+    pub min_inliers: usize,
+    /// Smallest share of the last pass's matches that are inliers: a frame of
+    /// elsewhere that shares one picture with the scene finds a consistent pose on
+    /// that picture alone, among many matches that fit nothing.
+    pub min_inlier_ratio: f64,
+    /// Largest relative difference between the focal length the inliers ask for and
+    /// the camera's: a camera whose focal length is off is otherwise refined to a pose
+    /// moved along its axis (10 % off: ~0.36 m on the shipped room), as well supported.
+    pub max_focal_error: f64,
+    /// A pose whose inliers lie on one plane (this share of them within
+    /// `plane_tolerance_m` of it) must have them cover at least `min_planar_coverage`
+    /// of the image (an 8 x 6 grid's cells; 0: no check): a frame of elsewhere that
+    /// sees a picture this scene also hangs finds a consistent pose on that flat
+    /// patch alone, where a view of the scene's own wall sees the wall around it.
+    pub planar_share: f64,
+    pub plane_tolerance_m: f64,
+    pub min_planar_coverage: f64,
+    /// Whether the network's `in_scene` gates refinement (false: the geometry alone
+    /// decides, for a model whose scene index is weak, or to study the gates).
+    pub require_in_scene: bool,
+    /// The second pass, from the frames around the first pass's pose, must land within
+    /// this of the first: a wrong place that matched one repeated picture does not
+    /// find the rest of the scene around it.
+    pub max_disagreement_m: f64,
+    pub max_disagreement_deg: f64,
+    /// Farthest an accepted pose may lie from the regressed one.
+    pub max_shift_m: f64,
+    pub max_turn_deg: f64,
+}
+
+impl Default for RefineParams {
+    fn default() -> Self {
+        RefineParams {
+            frames_by_pose: 5,
+            max_view_angle_deg: 45.0,
+            deg_per_m: 15.0,
+            matching: MatchParams::default(),
+            pnp: PnpParams::default(),
+            min_inliers: 30,
+            // The shipped room's refined held-out frames: all at 0.44 or more (1 % under
+            // 0.52); frames of another room (seed 7) that reached PnP: all at 0.22 or
+            // less. Halfway.
+            min_inlier_ratio: 0.33,
+            // The shipped room's validation walk, the right camera: within 3.4 % (5-95 %:
+            // 0.7 %); the camera 10 % off: 8-10 %.
+            max_focal_error: 0.05,
+            // The shipped room's refined test and validation frames (273): 52 with
+            // planar inliers, covering 27 % of the image or more; the frames of rooms
+            // seed 7 and 9 refined on its map with the network's gate off (19): 17
+            // planar, all covering 25 % or less.
+            planar_share: 0.95,
+            plane_tolerance_m: 0.02,
+            min_planar_coverage: 0.26,
+            require_in_scene: true,
+            max_disagreement_m: 0.25,
+            max_disagreement_deg: 5.0,
+            // The shipped room's regressed poses: 98.5 % within 3 m and all within 4,
+            // but 11 of 200 turned more than 60 degrees (opposite walls look alike to
+            // the network) while their refined poses were right: the bound is on
+            // position only.
+            max_shift_m: 4.0,
+            max_turn_deg: 180.0,
+        }
+    }
+}
+
+/// Why the regressed pose was kept.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "reason", rename_all = "snake_case")]
+pub enum Rejection {
+    /// The map has no frame near the regressed pose.
+    NoNearbyFrames,
+    /// Too few 2D-3D matches for a pose.
+    FewMatches { matches: usize },
+    /// PnP found no pose.
+    NoPose { detail: String },
+    /// A pose, with too little support.
+    FewInliers { inliers: usize, min_inliers: usize },
+    /// Enough inliers, but among many more matches that fit no pose.
+    LowInlierRatio { inliers: usize, matches: usize, min_ratio: f64 },
+    /// The inliers ask for another focal length than the camera's (the map's, or the
+    /// request's `intrinsics`): the pose would be moved along the optical axis.
+    FocalMismatch { focal_ratio: f64, max_error: f64 },
+    /// The inliers lie on one plane, in a small part of the image: a flat picture
+    /// seen from elsewhere fits as well.
+    Planar { plane_share: f64, coverage: f64, min_coverage: f64 },
+    /// The frames around the pose found do not confirm it.
+    Unconfirmed { disagreement_m: f64, disagreement_deg: f64 },
+    /// A well-supported pose too far from the regressed one: the repeated pictures
+    /// of a scene can make a wrong place match.
+    FarFromRegressed { shift_m: f64, turn_deg: f64 },
+    /// The network judged the frame not of the scene (its confidence's `in_scene`): a
+    /// picture that hangs in this scene and in another matches as well in both.
+    OutOfScene,
+    /// The image has another shape than the map's camera and the request gave no
+    /// intrinsics of its own: its camera is unknown.
+    UnknownCamera { width: u32, height: u32 },
+}
+
+impl Rejection {
+    /// Its machine-readable name, as the answers and the metrics spell it.
+    pub fn label(&self) -> &'static str {
+        match self {
+            Rejection::NoNearbyFrames => "no_nearby_frames",
+            Rejection::FewMatches { .. } => "few_matches",
+            Rejection::NoPose { .. } => "no_pose",
+            Rejection::FewInliers { .. } => "few_inliers",
+            Rejection::LowInlierRatio { .. } => "low_inlier_ratio",
+            Rejection::FocalMismatch { .. } => "focal_mismatch",
+            Rejection::Planar { .. } => "planar",
+            Rejection::Unconfirmed { .. } => "unconfirmed",
+            Rejection::FarFromRegressed { .. } => "far_from_regressed",
+            Rejection::OutOfScene => "out_of_scene",
+            Rejection::UnknownCamera { .. } => "unknown_camera",
+        }
+    }
+}
+
+/// Refined or not.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "pose_source", rename_all = "snake_case")]
+pub enum Outcome {
+    Refined { position: [f64; 3], orientation: [f64; 4] },
+    Regressed(Rejection),
+}
+
+/// What the refinement did for one frame, for the answer and the logs.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Refinement {
+    #[serde(flatten)]
+    pub outcome: Outcome,
+    /// 2D-3D matches and PnP inliers of the last pass that ran.
+    pub matches: usize,
+    pub inliers: usize,
+    /// RMS reprojection error of the inliers, pixels (absent without a pose).
+    pub reprojection_error_px: Option<f64>,
+    /// One standard deviation of the last pass's pose, from its inliers.
+    pub uncertainty: Option<Uncertainty>,
+    /// The focal length the last pass's inliers ask for, over the camera's.
+    pub focal_ratio: Option<f64>,
+    /// The largest share of the last pass's inliers on one plane.
+    pub plane_share: Option<f64>,
+    /// The share of an 8 x 6 grid over the image whose cells hold an inlier.
+    pub coverage: Option<f64>,
+    /// How far the confirming pass landed from the first (both ran).
+    #[serde(skip)]
+    pub disagreement: Option<(f64, f64)>,
+    /// The mapped frames matched in the last pass.
+    pub frames: Vec<String>,
+    /// The pose PnP found, accepted or not (for evaluation and the logs).
+    #[serde(skip)]
+    pub candidate: Option<([f64; 3], [f64; 4])>,
+    pub matching_ms: f64,
+    pub pnp_ms: f64,
+    /// The whole stage for this frame (decode, features, matching, PnP), milliseconds;
+    /// set by whoever timed it.
+    pub elapsed_ms: f64,
+}
+
+impl Refinement {
+    /// The regressed pose kept before any matching (nothing was spent on it).
+    pub fn kept(why: Rejection) -> Refinement {
+        Refinement {
+            outcome: Outcome::Regressed(why),
+            matches: 0,
+            inliers: 0,
+            reprojection_error_px: None,
+            uncertainty: None,
+            focal_ratio: None,
+            plane_share: None,
+            coverage: None,
+            disagreement: None,
+            frames: Vec::new(),
+            candidate: None,
+            matching_ms: 0.0,
+            pnp_ms: 0.0,
+            elapsed_ms: 0.0,
+        }
+    }
+}
+
+/// What a solved pass offers the policy.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Evidence {
+    pub inliers: usize,
+    pub matches: usize,
+    pub focal_ratio: Option<f64>,
+    pub plane_share: Option<f64>,
+    pub coverage: Option<f64>,
+}
+
+/// The acceptance policy, a pure function of the evidence. `in_scene`: the network's
+/// judgement of the frame, where the model has a scene index.
+pub fn decide(
+    params: &RefineParams,
+    evidence: Evidence,
+    shift_m: f64,
+    turn_deg: f64,
+    in_scene: Option<bool>,
+) -> Result<(), Rejection> {
+    let Evidence { inliers, matches, focal_ratio, plane_share, coverage } = evidence;
+    if in_scene == Some(false) && params.require_in_scene {
+        return Err(Rejection::OutOfScene);
+    }
+    if inliers < params.min_inliers {
+        return Err(Rejection::FewInliers { inliers, min_inliers: params.min_inliers });
+    }
+    if (inliers as f64) < params.min_inlier_ratio * matches as f64 {
+        return Err(Rejection::LowInlierRatio { inliers, matches, min_ratio: params.min_inlier_ratio });
+    }
+    if let Some(ratio) = focal_ratio.filter(|r| (r - 1.0).abs() > params.max_focal_error) {
+        return Err(Rejection::FocalMismatch { focal_ratio: ratio, max_error: params.max_focal_error });
+    }
+    if let (Some(plane_share), Some(coverage)) = (plane_share, coverage) {
+        if plane_share >= params.planar_share && coverage < params.min_planar_coverage {
+            return Err(Rejection::Planar { plane_share, coverage, min_coverage: params.min_planar_coverage });
+        }
+    }
+    if shift_m > params.max_shift_m || turn_deg > params.max_turn_deg {
+        return Err(Rejection::FarFromRegressed { shift_m, turn_deg });
+    }
+    Ok(())
+}
+
+/// The frames to match: `extra` (say, the descriptor's nearest training frames) first,
+/// then the nearest by pose, without repeats.
+pub fn candidate_frames(
+    map: &SceneMap,
+    position: [f64; 3],
+    orientation: [f64; 4],
+    extra: &[usize],
+    params: &RefineParams,
+) -> Vec<usize> {
+    let mut frames: Vec<usize> = extra.iter().copied().filter(|&i| i < map.frames.len()).collect();
+    for i in
+        map.nearest_by_pose(position, orientation, params.frames_by_pose, params.max_view_angle_deg, params.deg_per_m)
+    {
+        if !frames.contains(&i) {
+            frames.push(i);
+        }
+    }
+    frames
+}
+
+/// One pass: match against `frames`, solve.
+struct Pass {
+    frames: Vec<usize>,
+    matches: usize,
+    solved: Result<Solved, Rejection>,
+    /// The largest share of the solved pose's inliers on one plane.
+    plane_share: Option<f64>,
+    /// The share of the image's grid cells that hold an inlier.
+    coverage: Option<f64>,
+}
+
+/// RANSAC samples of the plane test: a plane holding half the inliers is drawn with
+/// probability 1/8 per sample, so 64 samples miss it once in ~5,000.
+const PLANE_ITERATIONS: usize = 64;
+
+/// Each frame's matches with the query, computed once for both passes.
+type MatchCache = Vec<(usize, Vec<(usize, usize)>)>;
+
+fn pass(
+    map: &SceneMap,
+    features: &Features,
+    k: &Intrinsics,
+    frames: Vec<usize>,
+    params: &RefineParams,
+    clock: &mut (f64, f64),
+    cache: &mut MatchCache,
+) -> Pass {
+    let started = Instant::now();
+    let mut points = Vec::new();
+    let mut pixels = Vec::new();
+    for &f in &frames {
+        let frame = &map.frames[f];
+        let at = match cache.iter().position(|(g, _)| *g == f) {
+            Some(at) => at,
+            None => {
+                let found = matching::match_descriptors(&features.descriptors, &frame.descriptors, &params.matching);
+                cache.push((f, found));
+                cache.len() - 1
+            }
+        };
+        for &(q, m) in &cache[at].1 {
+            points.push(frame.points[m]);
+            pixels.push(features.keypoints[q]);
+        }
+    }
+    clock.0 += started.elapsed().as_secs_f64() * 1e3;
+    let matches = points.len();
+    let solved = if frames.is_empty() {
+        Err(Rejection::NoNearbyFrames)
+    } else if matches < params.min_inliers.max(4) {
+        Err(Rejection::FewMatches { matches })
+    } else {
+        let started = Instant::now();
+        let solved = pnp::solve(&points, &pixels, k, &params.pnp);
+        clock.1 += started.elapsed().as_secs_f64() * 1e3;
+        solved.map_err(|e| Rejection::NoPose { detail: e.to_string() })
+    };
+    let plane_share = solved.as_ref().ok().and_then(|s| {
+        let inlying: Vec<[f32; 3]> = s.inliers.iter().map(|&i| points[i]).collect();
+        support::best_plane_share(&inlying, params.plane_tolerance_m, PLANE_ITERATIONS)
+    });
+    let coverage = solved.as_ref().ok().map(|s| {
+        let inlying: Vec<[f32; 2]> = s.inliers.iter().map(|&i| pixels[i]).collect();
+        support::image_coverage(&inlying, k.width, k.height, 8, 6)
+    });
+    Pass { frames, matches, solved, plane_share, coverage }
+}
+
+/// Refines the regressed pose (`position`, camera-to-world `orientation`) of a query
+/// with `features`, seen by camera `k`: a first pass from the frames near the
+/// regressed pose (and `extra`), a second from the frames near the first pass's pose,
+/// which confirms it and, from closer viewpoints, sharpens it. `in_scene` is the
+/// network's judgement of the frame (`None` without a scene index).
+#[allow(clippy::too_many_arguments)]
+pub fn refine(
+    map: &SceneMap,
+    features: &Features,
+    k: &Intrinsics,
+    position: [f64; 3],
+    orientation: [f64; 4],
+    extra: &[usize],
+    in_scene: Option<bool>,
+    params: &RefineParams,
+) -> Refinement {
+    let in_scene = in_scene.filter(|_| params.require_in_scene);
+    if in_scene == Some(false) {
+        // Refused whatever the geometry says (`decide`): spend nothing on it.
+        return Refinement::kept(Rejection::OutOfScene);
+    }
+    let (mut clock, mut cache) = ((0.0, 0.0), MatchCache::new());
+    let frames = candidate_frames(map, position, orientation, extra, params);
+    let first = pass(map, features, k, frames, params, &mut clock, &mut cache);
+    let done = |p: &Pass, outcome: Outcome, clock: (f64, f64)| {
+        let solved = p.solved.as_ref().ok();
+        Refinement {
+            outcome,
+            matches: p.matches,
+            inliers: solved.map_or(0, |s| s.inliers.len()),
+            reprojection_error_px: solved.map(|s| s.rmse_px),
+            uncertainty: solved.and_then(|s| s.uncertainty),
+            focal_ratio: solved.and_then(|s| s.focal_ratio),
+            plane_share: p.plane_share,
+            coverage: p.coverage,
+            disagreement: None,
+            frames: p.frames.iter().map(|&f| map.frames[f].name.clone()).collect(),
+            candidate: solved.map(|s| (s.position, s.orientation)),
+            matching_ms: clock.0,
+            pnp_ms: clock.1,
+            elapsed_ms: clock.0 + clock.1,
+        }
+    };
+    let found = match &first.solved {
+        Err(why) => return done(&first, Outcome::Regressed(why.clone()), clock),
+        Ok(s) if s.inliers.len() < params.min_inliers => {
+            let why = Rejection::FewInliers { inliers: s.inliers.len(), min_inliers: params.min_inliers };
+            return done(&first, Outcome::Regressed(why), clock);
+        }
+        Ok(s) => s.clone(),
+    };
+    let around = map.nearest_by_pose(
+        found.position,
+        found.orientation,
+        params.frames_by_pose,
+        params.max_view_angle_deg,
+        params.deg_per_m,
+    );
+    let second = pass(map, features, k, around, params, &mut clock, &mut cache);
+    let confirmed = match &second.solved {
+        Err(why) => return done(&second, Outcome::Regressed(why.clone()), clock),
+        Ok(s) => s.clone(),
+    };
+    let disagreement_m = distance(confirmed.position, found.position);
+    let disagreement_deg = rotation::angle_deg(confirmed.orientation, found.orientation);
+    if disagreement_m > params.max_disagreement_m || disagreement_deg > params.max_disagreement_deg {
+        let why = Rejection::Unconfirmed { disagreement_m, disagreement_deg };
+        return Refinement {
+            disagreement: Some((disagreement_m, disagreement_deg)),
+            ..done(&second, Outcome::Regressed(why), clock)
+        };
+    }
+    let shift_m = distance(confirmed.position, position);
+    let turn_deg = rotation::angle_deg(confirmed.orientation, orientation);
+    let evidence = Evidence {
+        inliers: confirmed.inliers.len(),
+        matches: second.matches,
+        focal_ratio: confirmed.focal_ratio,
+        plane_share: second.plane_share,
+        coverage: second.coverage,
+    };
+    let outcome = match decide(params, evidence, shift_m, turn_deg, in_scene) {
+        Ok(()) => Outcome::Refined { position: confirmed.position, orientation: confirmed.orientation },
+        Err(why) => Outcome::Regressed(why),
+    };
+    Refinement { disagreement: Some((disagreement_m, disagreement_deg)), ..done(&second, outcome, clock) }
+}
+
+/// Euclidean distance between two points.
+pub fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
+    (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ev(inliers: usize, matches: usize, focal_ratio: Option<f64>) -> Evidence {
+        Evidence { inliers, matches, focal_ratio, plane_share: None, coverage: None }
+    }
+
+    #[test]
+    fn the_policy_needs_support_and_a_pose_near_the_regressed_one() {
+        let p = RefineParams::default();
+        assert_eq!(decide(&p, ev(200, 300, Some(1.01)), 0.5, 10.0, None), Ok(()));
+        assert_eq!(decide(&p, ev(200, 300, None), 0.5, 170.0, Some(true)), Ok(()), "no bound on the turn by default");
+        assert_eq!(
+            decide(&p, ev(29, 40, None), 0.5, 10.0, None),
+            Err(Rejection::FewInliers { inliers: 29, min_inliers: 30 })
+        );
+        assert_eq!(
+            decide(&p, ev(40, 190, None), 0.5, 10.0, None),
+            Err(Rejection::LowInlierRatio { inliers: 40, matches: 190, min_ratio: 0.33 }),
+            "a picture shared with elsewhere: 40 consistent matches among 190"
+        );
+        assert_eq!(
+            decide(&p, ev(900, 1000, Some(1.09)), 0.1, 1.0, None),
+            Err(Rejection::FocalMismatch { focal_ratio: 1.09, max_error: 0.05 }),
+            "a camera whose focal length is 9 % off"
+        );
+        assert_eq!(
+            decide(&p, ev(200, 300, None), 4.5, 10.0, None),
+            Err(Rejection::FarFromRegressed { shift_m: 4.5, turn_deg: 10.0 })
+        );
+        let bounded = RefineParams { max_turn_deg: 60.0, ..p };
+        assert_eq!(
+            decide(&bounded, ev(200, 300, None), 0.5, 61.0, None),
+            Err(Rejection::FarFromRegressed { shift_m: 0.5, turn_deg: 61.0 })
+        );
+        assert_eq!(decide(&p, ev(900, 1000, None), 0.1, 1.0, Some(false)), Err(Rejection::OutOfScene));
+        let geometry_alone = RefineParams { require_in_scene: false, ..p };
+        assert_eq!(decide(&geometry_alone, ev(900, 1000, None), 0.1, 1.0, Some(false)), Ok(()));
+        let picture = Evidence { plane_share: Some(1.0), coverage: Some(0.19), ..ev(200, 300, None) };
+        assert_eq!(
+            decide(&p, picture, 0.5, 10.0, None),
+            Err(Rejection::Planar { plane_share: 1.0, coverage: 0.19, min_coverage: 0.26 }),
+            "every inlier on one picture, in a fifth of the image"
+        );
+        let wall = Evidence { coverage: Some(0.4), ..picture };
+        assert_eq!(decide(&p, wall, 0.5, 10.0, None), Ok(()), "a wall seen across the image");
+        let corner = Evidence { plane_share: Some(0.6), ..picture };
+        assert_eq!(decide(&p, corner, 0.5, 10.0, None), Ok(()), "an object in one corner of the image, not flat");
+        let unchecked = RefineParams { min_planar_coverage: 0.0, ..p };
+        assert_eq!(decide(&unchecked, picture, 0.5, 10.0, None), Ok(()));
+    }
+
+    #[test]
+    fn candidates_put_the_extra_frames_first_without_repeats() {
+        let map = crate::map::tests::small_map();
+        let ahead = [1.0, 0.0, 0.0, 0.0];
+        let params = RefineParams { frames_by_pose: 2, ..RefineParams::default() };
+        assert_eq!(candidate_frames(&map, [0.9, 0.0, 1.5], ahead, &[0, 7], &params), vec![0, 1]);
+        assert_eq!(candidate_frames(&map, [0.9, 0.0, 1.5], ahead, &[2], &params), vec![2, 1, 0]);
+    }
+}

@@ -1,0 +1,433 @@
+//! The relocalization pipeline every front end shares: its front door
+//! ([`front_door`]: admission, then the image's arrival) -> decode and preprocess on
+//! the blocking pool (scenes taking turns) -> batcher -> pose -> refinement -> the
+//! [`Answer`]; the one error kind of all of it ([`error`]) and the scene a request
+//! names ([`routing`]).
+
+pub mod answer;
+pub mod error;
+pub mod fair_gate;
+pub mod front_door;
+pub mod models;
+pub mod refinement;
+pub mod routing;
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use bytes::Bytes;
+use serde::Serialize;
+use tokio::sync::oneshot;
+
+use crate::fair_gate::FairGate;
+use crate::refinement::{RefineError, RefineRequest, RefineStage};
+use effloc_confidence::{score, Confidence, SceneIndex};
+use effloc_core::memory::{ByteBudget, Reservation};
+use effloc_core::metrics::{GaugeGuard, Metrics, Protocol};
+use effloc_core::pose::{Pose, Quaternion};
+use effloc_engine::batcher::{BatchConfig, Batcher, InferenceError, Job};
+use effloc_geometry::refine::{Outcome, Refinement};
+use effloc_geometry::RefineParams;
+use effloc_image::decode::ImageLimits;
+use effloc_scenes::repository::{Acquired, Repository, RouteError, SceneModel};
+
+pub use answer::{Answer, ModelRef, PoseSource, RefinementReport, RegressedPose};
+pub use error::{ErrorKind, PeerShare, ServiceError, UploadError};
+pub use front_door::{Arrival, FrameRequest, Served};
+
+#[derive(Debug, Clone, Copy)]
+pub struct ServiceConfig {
+    pub batch: BatchConfig,
+    pub inference_workers: usize,
+    /// Images decoded and preprocessed in parallel, shared by every scene.
+    pub preprocess_workers: usize,
+    pub request_timeout: Duration,
+    /// Bytes admitted requests may hold at once (bodies, decoded frames, tensors).
+    pub memory_budget: usize,
+    /// Answer frames that are not of the scene (in_scene false) with an error
+    /// instead of a pose (scenes with a scene index only).
+    pub refuse_out_of_scene: bool,
+    /// Answer the nearest training frame's orientation with the regressed position
+    /// (scenes with a scene index only).
+    pub fused_pose: bool,
+    /// Geometric refinement (scenes whose model carries a map).
+    pub refine: RefineConfig,
+}
+
+/// The refinement stage's settings.
+#[derive(Debug, Clone, Copy)]
+pub struct RefineConfig {
+    /// Refinements run at once, one thread each.
+    pub workers: usize,
+    pub params: RefineParams,
+    /// Refine when a request does not say.
+    pub default_on: bool,
+    /// The decoder's limits (the refinement decodes the frame at full size again).
+    pub limits: ImageLimits,
+}
+
+/// Milliseconds spent in each stage of one request.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Timing {
+    /// Waiting for the scene's model to load (a cold scene; 0 when resident).
+    pub load_ms: f64,
+    pub decode_ms: f64,
+    pub preprocess_ms: f64,
+    pub queue_ms: f64,
+    pub inference_ms: f64,
+    /// Geometric refinement (0 when it did not run).
+    pub refine_ms: f64,
+    pub total_ms: f64,
+}
+
+#[derive(Clone)]
+pub struct Relocalization {
+    /// The answer: refined where refinement was accepted, else the network's.
+    pub pose: Pose,
+    /// The network's pose, when the answer is another (refined).
+    pub regressed: Option<Pose>,
+    /// What refinement did, when it ran (scenes with a map, unless the request opted out).
+    pub refinement: Option<Refinement>,
+    /// Images in the batch this one ran in.
+    pub batch_size: usize,
+    pub timing: Timing,
+    /// How far the pose can be trusted; `None` when the model has no scene index.
+    pub confidence: Option<Confidence>,
+    /// The model version that answered.
+    pub model: Arc<SceneModel>,
+}
+
+/// An uploaded image with the budget's bytes held for it. Both go with the image
+/// into its decode and are given back when that ends, not when the caller leaves:
+/// a request that times out mid-decode still holds what its decode holds.
+pub struct Upload {
+    bytes: Bytes,
+    _reservation: Option<Reservation>,
+}
+
+impl Upload {
+    pub fn new(bytes: Bytes, reservation: Reservation) -> Upload {
+        Upload { bytes, _reservation: Some(reservation) }
+    }
+
+    /// An image outside any budget (the one-shot command line).
+    pub fn unbudgeted(bytes: Bytes) -> Upload {
+        Upload { bytes, _reservation: None }
+    }
+}
+
+/// A request admitted to its scene: the model version that will answer it and its
+/// place in that scene's queue (--queue-capacity), given back when dropped, and the
+/// front end's in-flight gauge, raised until then.
+pub(crate) struct Admission {
+    model: Arc<SceneModel>,
+    /// How long it waited for its scene to load (zero when resident).
+    load: Duration,
+    _permit: tokio::sync::OwnedSemaphorePermit,
+    _counted: GaugeGuard,
+    _in_flight: GaugeGuard,
+}
+
+impl Admission {
+    /// The scene it was admitted to (the metrics' `scene` label).
+    pub fn scene(&self) -> &str {
+        &self.model.spec.scene
+    }
+}
+
+/// Why a request was not admitted, and the scene it named when that is a known one
+/// (so a refusal is still counted under its scene).
+#[derive(Debug)]
+pub(crate) struct Refusal {
+    pub scene: Option<String>,
+    pub error: ServiceError,
+}
+
+impl From<Refusal> for ServiceError {
+    fn from(refusal: Refusal) -> ServiceError {
+        refusal.error
+    }
+}
+
+/// The pipeline over every scene: the repository routes, the batcher's workers and
+/// the decoding places are shared.
+pub struct Relocalizer {
+    repository: Arc<Repository>,
+    batcher: Batcher,
+    refine: RefineStage,
+    preprocess_gate: FairGate,
+    budget: ByteBudget,
+    config: ServiceConfig,
+    metrics: Arc<Metrics>,
+}
+
+/// Indexes smaller than this are searched on the request's own task (tens of
+/// microseconds); larger ones on the blocking pool.
+const INLINE_INDEX_FRAMES: usize = 5_000;
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+impl Relocalizer {
+    pub fn start(repository: Arc<Repository>, config: ServiceConfig, metrics: Arc<Metrics>) -> Relocalizer {
+        Relocalizer {
+            repository,
+            batcher: Batcher::start(config.inference_workers, config.batch, metrics.clone()),
+            refine: RefineStage::new(
+                config.refine.workers,
+                config.refine.params,
+                config.refine.default_on,
+                config.refine.limits,
+            ),
+            preprocess_gate: FairGate::new(config.preprocess_workers),
+            budget: ByteBudget::new(config.memory_budget, metrics.inflight_bytes(config.memory_budget)),
+            config,
+            metrics,
+        }
+    }
+
+    pub fn repository(&self) -> &Arc<Repository> {
+        &self.repository
+    }
+
+    /// The byte budget, for the front ends to reserve a body before reading it.
+    pub fn budget(&self) -> &ByteBudget {
+        &self.budget
+    }
+
+    /// One image in, one pose out, from `scene`'s model (`None`: the default scene).
+    pub async fn relocalize(
+        &self,
+        protocol: Protocol,
+        scene: Option<&str>,
+        image: Upload,
+        refine: RefineRequest,
+    ) -> Result<Relocalization, ServiceError> {
+        let admission = self.admit(protocol, scene).await?;
+        self.relocalize_admitted(admission, image, refine).await
+    }
+
+    /// A request's first step, the same for both front ends, before either reads an
+    /// upload: the scene resolved once (`None`: the default scene), the front end's
+    /// in-flight gauge raised, the version that will answer, and a place in its queue;
+    /// or why not (a full scene refuses the upload unread). A scene not resident is
+    /// loaded first; that wait is bounded by the request timeout (past it, 503
+    /// `not_ready`: the load goes on and a retry finds the scene) and reported apart,
+    /// as `load_ms`.
+    pub(crate) async fn admit(&self, protocol: Protocol, scene: Option<&str>) -> Result<Admission, Refusal> {
+        let in_flight = GaugeGuard::new(self.metrics.in_flight(protocol));
+        let name = self.repository.scene_name(scene).map_err(|e| Refusal { scene: None, error: e.into() })?;
+        let refused = |error: ServiceError| Refusal { scene: Some(name.clone()), error };
+        let acquire = self.repository.acquire(&name);
+        let Acquired { model, cold_wait } = match tokio::time::timeout(self.config.request_timeout, acquire).await {
+            Ok(acquired) => acquired.map_err(|e| refused(e.into()))?,
+            Err(_) => return Err(refused(ServiceError::Route(RouteError::Loading { scene: name.clone() }))),
+        };
+        let permit =
+            model.admission.clone().try_acquire_owned().map_err(|_| {
+                refused(ServiceError::Overloaded { scene: name.clone(), capacity: model.queue_capacity })
+            })?;
+        let counted = GaugeGuard::new(self.metrics.admitted(&name));
+        Ok(Admission {
+            model,
+            load: cold_wait.unwrap_or_default(),
+            _permit: permit,
+            _counted: counted,
+            _in_flight: in_flight,
+        })
+    }
+
+    /// The pipeline for an admitted request. Dropping the future (client gone) gives
+    /// back its admission at once and its decoding place and bytes when its decode
+    /// ends; the batcher skips the job if it is still queued.
+    pub(crate) async fn relocalize_admitted(
+        &self,
+        admission: Admission,
+        image: Upload,
+        refine: RefineRequest,
+    ) -> Result<Relocalization, ServiceError> {
+        let arrived = Instant::now();
+        let model = admission.model.clone();
+        let scene = model.spec.scene.clone();
+        let timeout = self.config.request_timeout;
+        let deadline = arrived + timeout;
+        let result = tokio::time::timeout_at(deadline.into(), self.run(model, image, refine, arrived, deadline))
+            .await
+            .map_err(|_| ServiceError::DeadlineExceeded { timeout })
+            .map(|answer| {
+                answer.map(|mut answer| {
+                    answer.timing.load_ms = ms(admission.load);
+                    answer.timing.total_ms += answer.timing.load_ms;
+                    answer
+                })
+            })?;
+        if let Err(ServiceError::Inference(cause)) = &result {
+            tracing::error!(%cause, %scene, "request failed");
+        }
+        drop(admission);
+        result
+    }
+
+    async fn run(
+        &self,
+        model: Arc<SceneModel>,
+        image: Upload,
+        refine: RefineRequest,
+        arrived: Instant,
+        deadline: Instant,
+    ) -> Result<Relocalization, ServiceError> {
+        let scene = model.spec.scene.as_str();
+        // A scene with a map refines (unless the request opts out); the upload (and
+        // its bytes in the budget) then stays until the refinement has decoded it.
+        let map = model.map.clone().filter(|_| self.refine.wanted(&refine));
+        // What the decode holds at its peak (by image kind) and the tensor, until the answer:
+        // from the header, before any pixel is allocated. An image over --max-pixels
+        // reserves nothing: the decoder refuses it (422) from the same header.
+        let frame_bytes = model.preprocessor.decoded_bytes(&image.bytes) + model.preprocessor.output_len() * 4;
+        let frame = self.budget.try_reserve(frame_bytes)?;
+        let place = self.preprocess_gate.enter(scene).await;
+        let preprocessor = model.preprocessor.clone();
+        // The place, the body and the frame's bytes move into the decode: a dropped
+        // JoinHandle does not stop a blocking task, so if the caller goes they are
+        // given back when the decode ends, and no more decodes run than places.
+        let keep_upload = map.is_some();
+        let (input, prep, _frame, upload) = tokio::task::spawn_blocking(move || {
+            let _place = place;
+            let mut input = vec![0f32; preprocessor.output_len()];
+            let prepared = preprocessor.prepare(&image.bytes, &mut input);
+            let upload = keep_upload.then_some(image);
+            prepared.map(|timing| (input, timing, frame, upload))
+        })
+        .await
+        .map_err(|e| ServiceError::Inference(format!("preprocessing task failed: {e}")))??;
+        self.metrics.observe_preprocess(scene, prep.decode, prep.transform);
+
+        let (reply, answer) = oneshot::channel();
+        self.batcher
+            .submit(&model.runner, Job { input, enqueued: Instant::now(), deadline, reply })
+            .map_err(|_| ServiceError::ShuttingDown)?;
+        let out =
+            answer.await.map_err(|_| ServiceError::Inference("the inference worker stopped".into()))?.map_err(|e| {
+                match e {
+                    InferenceError::DeadlineExceeded => {
+                        ServiceError::DeadlineExceeded { timeout: self.config.request_timeout }
+                    }
+                    InferenceError::Failed(message) => ServiceError::Inference(message),
+                }
+            })?;
+        let mut pose = Pose::from_output(&out.raw.pose, &model.spec.translation);
+        let network_pose = pose;
+        let mut confidence = match &model.index {
+            Some(index) => {
+                let confidence = self.assess(index.clone(), out.raw.descriptor, pose).await?;
+                let refused = self.config.refuse_out_of_scene && !confidence.in_scene;
+                if refused {
+                    self.metrics.observe_confidence(scene, confidence.score, confidence.in_scene, refused);
+                    return Err(ServiceError::OutOfScene {
+                        scene: scene.to_string(),
+                        score: confidence.score,
+                        similarity: confidence.nearest.similarity,
+                        threshold: index.calibration.threshold,
+                    });
+                }
+                if self.config.fused_pose {
+                    pose = pose.with_orientation(confidence.nearest.orientation);
+                }
+                Some(confidence)
+            }
+            None => None,
+        };
+        let (mut regressed, mut refinement, mut refine_ms) = (None, None, 0.0);
+        if let (Some(map), Some(upload)) = (map, upload) {
+            // The network's nearest training frame is matched first: where the regressed
+            // pose is far off, it is often the frame that sees the same place.
+            let extra: Vec<usize> =
+                confidence.as_ref().and_then(|c| map.frame_named(&c.nearest.name)).into_iter().collect();
+            let started = Instant::now();
+            let in_scene = confidence.as_ref().map(|c| c.in_scene);
+            let refined = self.refine.refine(map, upload.bytes.clone(), refine, network_pose, extra, in_scene).await;
+            drop(upload);
+            refine_ms = ms(started.elapsed());
+            match refined {
+                Ok(r) => {
+                    self.metrics.observe_refinement(scene, outcome_label(&r), started.elapsed());
+                    if let Outcome::Refined { position, orientation } = r.outcome {
+                        regressed = Some(pose);
+                        let [w, x, y, z] = orientation;
+                        pose = Pose { position, ..pose }.with_orientation(Quaternion { w, x, y, z });
+                        // A calibrated map vouches for its refined poses itself.
+                        if let (Some(calibration), Some(deviation)) = (&model.geometric, r.uncertainty) {
+                            confidence = confidence.map(|c| c.refined(calibration, &deviation));
+                        }
+                    }
+                    refinement = Some(r);
+                }
+                Err(RefineError::Failed(cause)) => {
+                    // The regressed pose still answers; the cause goes to the log.
+                    tracing::warn!(%cause, %scene, "refinement failed; answering the regressed pose");
+                    self.metrics.observe_refinement(scene, "failed", started.elapsed());
+                }
+                Err(RefineError::Intrinsics(e)) => return Err(e.into()),
+            }
+        }
+        if let Some(c) = &confidence {
+            self.metrics.observe_confidence(scene, c.score, c.in_scene, false);
+        }
+        Ok(Relocalization {
+            pose,
+            regressed,
+            refinement,
+            confidence,
+            batch_size: out.batch_size,
+            timing: Timing {
+                load_ms: 0.0,
+                decode_ms: ms(prep.decode),
+                preprocess_ms: ms(prep.transform),
+                queue_ms: ms(out.queued),
+                inference_ms: ms(out.inference),
+                refine_ms,
+                total_ms: ms(arrived.elapsed()),
+            },
+            model,
+        })
+    }
+
+    /// The pose's confidence. A search over a large index (~0.5 ms per 10 k frames
+    /// here) runs on the blocking pool rather than on an async worker.
+    async fn assess(
+        &self,
+        index: Arc<SceneIndex>,
+        descriptor: Vec<f32>,
+        pose: Pose,
+    ) -> Result<Confidence, ServiceError> {
+        let missing = || ServiceError::Inference("the model returned no descriptor for the scene index".into());
+        if descriptor.len() != index.dim() {
+            return Err(missing());
+        }
+        let confidence = if index.len() < INLINE_INDEX_FRAMES {
+            score::assess(&index, &descriptor, &pose)
+        } else {
+            tokio::task::spawn_blocking(move || score::assess(&index, &descriptor, &pose))
+                .await
+                .map_err(|e| ServiceError::Inference(format!("confidence task failed: {e}")))?
+        };
+        confidence.ok_or_else(missing)
+    }
+
+    /// Finishes every queued job, then stops the workers. Blocking.
+    ///
+    /// (Refinements in progress belong to requests still being answered: the front
+    /// ends' drain waits for those.)
+    pub fn shutdown(&self) {
+        self.batcher.shutdown();
+    }
+}
+
+/// The `outcome` label of the refinement metrics: `refined`, or why the regressed pose was kept.
+fn outcome_label(r: &Refinement) -> &'static str {
+    match &r.outcome {
+        Outcome::Refined { .. } => "refined",
+        Outcome::Regressed(why) => why.label(),
+    }
+}

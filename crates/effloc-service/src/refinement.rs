@@ -1,0 +1,195 @@
+//! The service's refinement stage: a regressed pose, the frame's bytes and the
+//! scene's map in; the refined pose (or the regressed one, with the reason) out.
+//!
+//! It runs on its own bounded pool: `places` refinements at once, each on a
+//! dedicated rayon pool of as many threads (ORB's pyramid levels run on it), so a
+//! burst of refinements waits for a place instead of taking the cores the decoders
+//! and the inference workers need, and the regressed path keeps its latency.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use bytes::Bytes;
+use tokio::sync::Semaphore;
+
+use effloc_core::pose::Pose;
+use effloc_geometry::features;
+use effloc_geometry::refine::{self, Refinement};
+use effloc_geometry::{GreyImage, Intrinsics, IntrinsicsError, RefineParams, Rejection, SceneMap};
+use effloc_image::decode::{decode_rgb, ImageLimits, JpegScaling};
+
+/// Whether a request wants its pose refined.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum RefineMode {
+    /// The server's default (`--refine`).
+    #[default]
+    SceneDefault,
+    On,
+    Off,
+}
+
+/// What a request says about refinement: whether, and its camera.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct RefineRequest {
+    pub mode: RefineMode,
+    /// fx, fy, cx, cy for the image as sent; default: the map's camera, scaled to the
+    /// image's size.
+    pub intrinsics: Option<[f64; 4]>,
+}
+
+impl RefineRequest {
+    /// `fx,fy,cx,cy` as a query parameter gives it: four positive finite numbers
+    /// (whether the principal point lies inside the image is checked once the image's
+    /// size is known).
+    pub fn parse_intrinsics(text: &str) -> Result<[f64; 4], IntrinsicsError> {
+        // Any image large enough for the principal point: only the values are checked here.
+        let k = Intrinsics::parse_for(text, u32::MAX / 2, u32::MAX / 2)?;
+        Ok([k.fx, k.fy, k.cx, k.cy])
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum RefineError {
+    #[error("{0}")]
+    Intrinsics(#[from] IntrinsicsError),
+    #[error("refinement failed: {0}")]
+    Failed(String),
+}
+
+/// The stage: its places, its threads and the refinement's settings.
+pub struct RefineStage {
+    places: Arc<Semaphore>,
+    pool: Arc<rayon::ThreadPool>,
+    params: RefineParams,
+    /// Refine when a request does not say (scenes with a map only).
+    default_on: bool,
+    limits: ImageLimits,
+}
+
+impl RefineStage {
+    pub fn new(places: usize, params: RefineParams, default_on: bool, limits: ImageLimits) -> RefineStage {
+        let places = places.max(1);
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(places)
+            .thread_name(|i| format!("effloc-refine-{i}"))
+            .build()
+            .expect("the refinement threads start");
+        RefineStage { places: Arc::new(Semaphore::new(places)), pool: Arc::new(pool), params, default_on, limits }
+    }
+
+    /// Whether this request, for a scene with or without a map, is refined.
+    pub fn wanted(&self, request: &RefineRequest) -> bool {
+        match request.mode {
+            RefineMode::SceneDefault => self.default_on,
+            RefineMode::On => true,
+            RefineMode::Off => false,
+        }
+    }
+
+    /// Refines `prior` against `map`. `extra`: mapped frames to match first (the
+    /// network's nearest training frame); `in_scene`: the network's judgement. Waits for a place; the caller's deadline
+    /// bounds the wait.
+    pub async fn refine(
+        &self,
+        map: Arc<SceneMap>,
+        image: Bytes,
+        request: RefineRequest,
+        prior: Pose,
+        extra: Vec<usize>,
+        in_scene: Option<bool>,
+    ) -> Result<Refinement, RefineError> {
+        if in_scene == Some(false) && self.params.require_in_scene {
+            // Refused whatever the geometry says: no place taken, no work done.
+            return Ok(Refinement::kept(Rejection::OutOfScene));
+        }
+        let place = self.places.clone().acquire_owned().await.map_err(|e| RefineError::Failed(e.to_string()))?;
+        let (pool, params, limits) = (self.pool.clone(), self.params, self.limits);
+        // A dropped JoinHandle does not stop the task: the place goes with it, so no
+        // more refinements run than places even when their callers have gone.
+        tokio::task::spawn_blocking(move || {
+            let _place = place;
+            pool.install(|| refine_frame(&map, &image, &request, prior, &extra, in_scene, &params, &limits))
+        })
+        .await
+        .map_err(|e| RefineError::Failed(format!("refinement task failed: {e}")))?
+    }
+}
+
+/// The camera of an image of `width` x `height`: the request's (an error if it cannot
+/// be this image's), or the map's scaled to it; `None` for another aspect ratio.
+fn camera(map: &SceneMap, request: &RefineRequest, width: u32, height: u32) -> Result<Option<Intrinsics>, RefineError> {
+    if let Some([fx, fy, cx, cy]) = request.intrinsics {
+        let k = Intrinsics { width, height, fx, fy, cx, cy };
+        k.validate()?;
+        return Ok(Some(k));
+    }
+    let m = &map.intrinsics;
+    if (m.width, m.height) == (width, height) {
+        return Ok(Some(*m));
+    }
+    // Same aspect ratio to within a pixel of the longer side: the same camera resized.
+    let same_shape = (u64::from(width) * u64::from(m.height)).abs_diff(u64::from(height) * u64::from(m.width))
+        <= u64::from(m.width.max(m.height));
+    Ok(same_shape.then(|| m.scaled_to(width, height)))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn refine_frame(
+    map: &SceneMap,
+    image: &[u8],
+    request: &RefineRequest,
+    prior: Pose,
+    extra: &[usize],
+    in_scene: Option<bool>,
+    params: &RefineParams,
+    limits: &ImageLimits,
+) -> Result<Refinement, RefineError> {
+    let started = Instant::now();
+    let o = prior.orientation;
+    // The regressed path decoded this image already (and its bytes are still reserved):
+    // it is readable and within the limits.
+    let rgb = decode_rgb(image, limits, JpegScaling::Exact).map_err(|e| RefineError::Failed(e.to_string()))?;
+    let (width, height) = (rgb.width as u32, rgb.height as u32);
+    let Some(k) = camera(map, request, width, height)? else {
+        return Ok(Refinement::kept(Rejection::UnknownCamera { width, height }));
+    };
+    let grey = GreyImage::from_rgb(width, height, &rgb.pixels);
+    drop(rgb);
+    let found = features::extract(&grey, &map.features).map_err(|e| RefineError::Failed(e.to_string()))?;
+    let mut refinement = refine::refine(map, &found, &k, prior.position, [o.w, o.x, o.y, o.z], extra, in_scene, params);
+    refinement.elapsed_ms = started.elapsed().as_secs_f64() * 1e3;
+    Ok(refinement)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use effloc_geometry::features::FeatureParams;
+
+    /// A map of no frames: the camera is all these tests read of it.
+    fn small_map() -> SceneMap {
+        let intrinsics = Intrinsics { width: 640, height: 480, fx: 525.0, fy: 525.0, cx: 319.5, cy: 239.5 };
+        SceneMap { scene: "room".into(), intrinsics, features: FeatureParams::default(), frames: vec![] }
+    }
+
+    #[test]
+    fn the_camera_is_the_request_s_or_the_map_s_resized_never_another_shape() {
+        let map = small_map();
+        let none = RefineRequest::default();
+        assert_eq!(camera(&map, &none, 640, 480).unwrap(), Some(map.intrinsics));
+        let half = camera(&map, &none, 320, 240).unwrap().unwrap();
+        assert_eq!((half.fx, half.cx), (262.5, 159.5));
+        assert_eq!(camera(&map, &none, 640, 640).unwrap(), None, "another shape: camera unknown");
+        let own = RefineRequest { intrinsics: Some([500.0, 500.0, 320.0, 320.0]), ..none };
+        assert_eq!(camera(&map, &own, 640, 640).unwrap().unwrap().fx, 500.0);
+        let outside = RefineRequest { intrinsics: Some([500.0, 500.0, 900.0, 320.0]), ..none };
+        assert!(camera(&map, &outside, 640, 640).unwrap_err().to_string().contains("cx = 900"));
+    }
+
+    #[test]
+    fn intrinsics_from_a_query_are_four_positive_numbers() {
+        assert_eq!(RefineRequest::parse_intrinsics("525,525,319.5,239.5").unwrap(), [525.0, 525.0, 319.5, 239.5]);
+        assert!(RefineRequest::parse_intrinsics("525,525,319.5").is_err());
+        assert!(RefineRequest::parse_intrinsics("-525,525,319.5,239.5").is_err());
+    }
+}
