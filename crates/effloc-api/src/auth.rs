@@ -10,23 +10,46 @@ use sha2::{Digest, Sha256};
 /// guessing over the network; fewer may be a placeholder left in a Secret.
 pub(crate) const MIN_TOKEN_CHARS: usize = 16;
 
+/// Why a token file cannot be used: the server refuses to start, naming the file.
 #[derive(Debug, thiserror::Error)]
 pub enum TokenFileError {
+    /// The file cannot be read.
     #[error("{}: cannot read the token: {message}", .path.display())]
-    Unreadable { path: PathBuf, message: String },
+    Unreadable {
+        /// The token file.
+        path: PathBuf,
+        /// The system's words.
+        message: String,
+    },
+    /// Nothing but whitespace in it.
     #[error("{}: the token file is empty", .path.display())]
-    Empty { path: PathBuf },
+    Empty {
+        /// The token file.
+        path: PathBuf,
+    },
+    /// Shorter than `MIN_TOKEN_CHARS` (16): guessable.
     #[error("{}: the token is {chars} characters; use at least {MIN_TOKEN_CHARS} (e.g. `openssl rand -hex 32`)", .path.display())]
-    TooShort { path: PathBuf, chars: usize },
+    TooShort {
+        /// The token file.
+        path: PathBuf,
+        /// The token's length.
+        chars: usize,
+    },
+    /// Whitespace inside the token (two tokens in one file, most likely).
     #[error("{}: the token contains whitespace (two tokens in one file?); a token is one word", .path.display())]
-    Whitespace { path: PathBuf },
+    Whitespace {
+        /// The token file.
+        path: PathBuf,
+    },
 }
 
 /// Why a request was refused.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum AuthError {
+    /// No `Authorization: Bearer` header.
     #[error("this route needs `Authorization: Bearer <token>`")]
     Missing,
+    /// A bearer token, not the route's.
     #[error("the bearer token is not this route's")]
     Wrong,
 }

@@ -37,6 +37,8 @@ use tokio_util::sync::CancellationToken;
 /// progress, how long the peer gets to go before the socket is dropped.
 const CLOSE_GRACE: Duration = Duration::from_secs(1);
 
+/// What every connection of a listener is held to (the `--max-connections` and
+/// `--*-timeout-ms` flags).
 #[derive(Debug, Clone, Copy)]
 pub struct ConnectionLimits {
     /// Connections open at once; at the cap the server stops accepting (the kernel's
@@ -51,13 +53,16 @@ pub struct ConnectionLimits {
     /// and dropped `max_age_grace` later: lets a load balancer spread long-lived
     /// clients over new pods. `None`: no limit.
     pub max_age: Option<Duration>,
+    /// How long a connection past its maximum age may take to finish its calls.
     pub max_age_grace: Duration,
     /// Longest an answer's next bytes may wait for the client to take them (its HTTP/2
     /// window, its socket): then the connection is dropped.
     pub send_timeout: Duration,
+    /// What an HTTP/2 connection advertises and keeps to.
     pub http2: Http2Limits,
 }
 
+/// HTTP/2's own bounds of one connection (gRPC's, and HTTP clients' that speak h2).
 #[derive(Debug, Clone, Copy)]
 pub struct Http2Limits {
     /// SETTINGS_MAX_CONCURRENT_STREAMS: requests one connection may have open at once.
@@ -67,6 +72,7 @@ pub struct Http2Limits {
     /// A PING this often; a peer that does not answer within `keep_alive_timeout` is
     /// dropped (a vanished client, not an idle one: the idle timeout is for those).
     pub keep_alive_interval: Duration,
+    /// How long a PING may go unanswered.
     pub keep_alive_timeout: Duration,
 }
 
@@ -102,6 +108,7 @@ pub trait ListenerService:
     + Sync
     + 'static
 {
+    /// The body of its answers.
     type ResponseBody: Body<Data: Send, Error: Into<BoxError>> + Unpin + Send + 'static;
 }
 
@@ -373,16 +380,20 @@ pub enum Closed {
     Silent,
     /// No request in progress for the idle timeout.
     Idle,
+    /// At `--*-max-connection-age-ms`: closed gracefully so a balancer can move its client.
     MaxAge,
     /// An answer waited longer than the send timeout for its client to take it.
     SendTimeout,
+    /// The server is shutting down.
     Shutdown,
 }
 
 impl Closed {
+    /// Every reason, for the metrics' label values.
     pub const ALL: [Closed; 6] =
         [Closed::Ended, Closed::Silent, Closed::Idle, Closed::MaxAge, Closed::SendTimeout, Closed::Shutdown];
 
+    /// The `why` label of `effloc_connections_closed_total`.
     pub fn label(self) -> &'static str {
         match self {
             Closed::Ended => "ended",

@@ -35,6 +35,9 @@ use effloc_service::{
     Answer, Arrival, ErrorKind, FrameRequest, ModelRef, RefinementReport, Served, ServiceError, Upload, UploadError,
 };
 
+/// The messages and services of proto/effloc.proto, as tonic generates them (the
+/// proto's comments document them).
+#[allow(missing_docs)]
 pub mod pb {
     tonic::include_proto!("effloc.v1");
     pub(crate) const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("effloc_descriptor");
@@ -96,6 +99,7 @@ impl From<FrameFailure> for Status {
     }
 }
 
+/// The `effloc.v1.Relocalizer` service: every call through the service's front door.
 pub struct RelocalizerService {
     state: Arc<AppState>,
 }

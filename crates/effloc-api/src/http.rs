@@ -24,6 +24,7 @@ use effloc_service::models::{Audience, ModelList};
 use effloc_service::refinement::{RefineMode, RefineRequest};
 use effloc_service::{Arrival, ErrorKind, FrameRequest, Served, ServiceError, Upload, UploadError};
 
+/// The HTTP API's description, served at `/openapi.yaml`.
 pub const OPENAPI_YAML: &str = include_str!("../../../openapi.yaml");
 /// Seconds a client should wait before retrying an overloaded or warming server.
 const RETRY_AFTER_SECONDS: &str = "1";
@@ -46,6 +47,7 @@ impl ApiError {
         ApiError { status, code, message: message.into(), confidence: None, retry_after: None }
     }
 
+    /// The answer's HTTP status.
     pub fn status(&self) -> StatusCode {
         self.status
     }

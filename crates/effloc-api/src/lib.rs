@@ -1,6 +1,8 @@
 //! The front ends: HTTP (axum, openapi.yaml) and gRPC (tonic, proto/effloc.proto),
 //! both over the same [`state::AppState`].
 
+#![warn(missing_docs)]
+
 pub mod auth;
 pub mod connections;
 pub mod grpc;

@@ -24,7 +24,9 @@ pub(crate) struct PeerAddr(pub IpAddr);
 /// The bounds of one peer; 0: unbounded.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct PeerLimits {
+    /// Uploads arriving at once (`--max-uploads-per-peer`).
     pub uploads: usize,
+    /// Bytes of uploads arriving at once (`--max-upload-bytes-per-peer`).
     pub bytes: u64,
 }
 

@@ -18,7 +18,9 @@ use effloc_service::{Relocalizer, ServiceError};
 /// Who may call what: the admin routes' token and the relocalization API's.
 #[derive(Debug, Clone, Default)]
 pub struct AccessTokens {
+    /// `--admin-token-file`'s: the admin routes and the operator's model list.
     pub admin: Option<BearerToken>,
+    /// `--api-token-file`'s: relocalization and the public model list.
     pub api: Option<BearerToken>,
 }
 
@@ -26,7 +28,9 @@ pub struct AccessTokens {
 /// Live from the start; ready once the repository's default scene (or every scene)
 /// is warm.
 pub struct AppState {
+    /// Every series the server exports.
     pub metrics: Arc<Metrics>,
+    /// `--max-body-bytes`: the largest image either protocol takes.
     pub max_body_bytes: usize,
     /// Also bounds how long a client may take to send its image.
     pub request_timeout: Duration,
@@ -42,15 +46,20 @@ pub struct AppState {
     readiness: watch::Sender<Readiness>,
 }
 
+/// What `/readyz` and gRPC health say.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Readiness {
+    /// Start-up's scenes are loading or warming up.
     WarmingUp,
+    /// Taking traffic.
     Ready,
+    /// SIGTERM received: finishing what was accepted.
     ShuttingDown,
 }
 
 impl AppState {
+    /// Warming up until `refresh_readiness` finds the repository ready.
     pub fn new(
         service: Arc<Relocalizer>,
         metrics: Arc<Metrics>,
@@ -108,6 +117,7 @@ impl AppState {
         self.metrics.set_ready(false);
     }
 
+    /// Readiness now.
     pub fn readiness(&self) -> Readiness {
         *self.readiness.borrow()
     }
@@ -130,6 +140,7 @@ impl AppState {
         &self.service
     }
 
+    /// The scenes the service routes to.
     pub fn repository(&self) -> &Arc<Repository> {
         self.service.repository()
     }

@@ -17,6 +17,7 @@ use tokio::time::Sleep;
 
 use effloc_service::UploadError;
 
+/// The rate an upload must keep up with (`--min-upload-rate`), after a grace.
 #[derive(Debug, Clone, Copy)]
 pub struct UploadRate {
     /// Bytes a second a body must keep up with, on average from its start.

@@ -31,7 +31,9 @@ pub const MIN_FRAMES: usize = 20;
 /// ln(error + floor) = intercept + slope ln(deviation), for one axis (position or rotation).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct AxisFit {
+    /// ln of the error at a deviation of 1 (metres or degrees).
     pub intercept: f64,
+    /// How the log error grows with the log deviation.
     pub slope: f64,
 }
 
@@ -58,18 +60,24 @@ impl AxisFit {
 /// The fitted model of one scene's refined poses.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct GeometricCalibration {
+    /// Position error (m) against the position deviation.
     pub position: AxisFit,
+    /// Rotation error (deg) against the rotation deviation.
     pub rotation: AxisFit,
     /// The errors that score 0.5 (the network's typical error when the model has a
     /// scene index): a refined and a regressed pose with the same expected error score
     /// the same.
     pub score_scale_m: f64,
+    /// The same in degrees.
     pub score_scale_deg: f64,
     /// The refined calibration frames: their count, median error, and how many were
     /// more than 0.5 m off (a wrong place accepted).
     pub frames: usize,
+    /// Their median position error, metres.
     pub typical_error_m: f64,
+    /// Their median rotation error, degrees.
     pub typical_error_deg: f64,
+    /// Of them, refined more than 0.5 m off.
     pub wrong_refined: usize,
     /// Where the calibration frames came from.
     pub source: String,
@@ -78,22 +86,30 @@ pub struct GeometricCalibration {
 /// One refined calibration frame: its pose's deviation and its true errors.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Sample {
+    /// The deviation its inliers allow.
     pub deviation: Uncertainty,
+    /// Its true position error, metres.
     pub error_m: f64,
+    /// Its true rotation error, degrees.
     pub error_deg: f64,
 }
 
+/// Why a geometric calibration cannot be fitted or read.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum CalibrationError {
+    /// Fewer than [`MIN_FRAMES`] refined frames to fit on.
     #[error("{0} refined calibration frames; the geometric confidence needs at least {MIN_FRAMES} (use a larger held-out split)")]
     TooFewFrames(usize),
+    /// Every frame's deviation is the same.
     #[error("the calibration frames' deviations do not vary: nothing to fit")]
     Degenerate,
+    /// The model file's calibration is not one (a corrupt or foreign value).
     #[error("the geometric confidence's calibration (`{METADATA_KEY}`) is unreadable: {0}")]
     Unreadable(String),
 }
 
 impl GeometricCalibration {
+    /// The calibration a model file carries, checked (finite fits, positive scales).
     pub fn from_json(text: &str) -> Result<GeometricCalibration, CalibrationError> {
         let c: GeometricCalibration =
             serde_json::from_str(text).map_err(|e| CalibrationError::Unreadable(e.to_string()))?;
@@ -107,6 +123,7 @@ impl GeometricCalibration {
         Ok(c)
     }
 
+    /// What `effloc map calibrate` writes into the model file.
     pub fn to_json(&self) -> String {
         serde_json::to_string(self).expect("a calibration serializes")
     }

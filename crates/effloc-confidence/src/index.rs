@@ -20,14 +20,24 @@ const KEY_POSES: &str = "effloc.index.poses";
 const KEY_NAMES: &str = "effloc.index.names";
 const FORMAT: &str = "1";
 
+/// Why a model file's scene index cannot be read: the version is refused at load.
 #[derive(Debug, thiserror::Error)]
 pub enum IndexError {
+    /// The file's metadata cannot be read at all.
     #[error("scene index: {0}")]
     Model(#[from] MetadataError),
+    /// One of the index's keys is absent (the others are there).
     #[error("scene index: metadata key `{0}` is missing")]
     Missing(&'static str),
+    /// A key's value is not what the format says.
     #[error("scene index: `{key}` is not valid: {problem}")]
-    Invalid { key: &'static str, problem: String },
+    Invalid {
+        /// The metadata key.
+        key: &'static str,
+        /// What is wrong with its value.
+        problem: String,
+    },
+    /// A format this build does not read.
     #[error("scene index: format {0:?} is not supported (this server reads format {FORMAT})")]
     Format(String),
 }
@@ -37,13 +47,17 @@ pub enum IndexError {
 pub struct Calibration {
     /// in_scene: similarity >= threshold.
     pub threshold: f64,
+    /// The calibration frames' median similarity (the score's midpoint).
     pub median_similarity: f64,
     /// ln err_m ~ c0 + c1 ln(agreement_m + floor_m) + c2 similarity.
     pub position_coef: [f64; 3],
+    /// The same fit for the rotation error (degrees).
     pub rotation_coef: [f64; 3],
     /// The calibration frames' median errors.
     pub typical_error_m: f64,
+    /// Their median rotation error, degrees.
     pub typical_error_deg: f64,
+    /// How many calibration frames.
     pub frames: usize,
     /// Which frames it was fitted on, in words.
     pub source: String,
@@ -71,18 +85,26 @@ pub struct SceneIndex {
     norms: Vec<f64>,
     poses: Vec<[f32; 7]>,
     names: Vec<String>,
+    /// Nearest frames whose poses the agreement is measured against.
     pub k: usize,
+    /// Which output the descriptors are (the export's word for it).
     pub descriptor: String,
+    /// Added to the agreement before its log, metres (a pose that agrees exactly).
     pub agreement_floor_m: f64,
+    /// The same in degrees.
     pub agreement_floor_deg: f64,
+    /// How sharply the score falls below the in-scene threshold.
     pub gate_steps: f64,
+    /// The fits made on held-out frames at export.
     pub calibration: Calibration,
 }
 
 /// One training frame near a query.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Neighbour {
+    /// Its row in the index.
     pub frame: usize,
+    /// Cosine of the two descriptors.
     pub similarity: f64,
 }
 
@@ -229,14 +251,17 @@ impl SceneIndex {
         }))
     }
 
+    /// Training frames indexed.
     pub fn len(&self) -> usize {
         self.names.len()
     }
 
+    /// No frame indexed.
     pub fn is_empty(&self) -> bool {
         self.names.is_empty()
     }
 
+    /// The descriptors' width.
     pub fn dim(&self) -> usize {
         self.dim
     }
@@ -266,6 +291,7 @@ impl SceneIndex {
             + self.names.iter().map(|n| n.len() + 24).sum::<usize>()
     }
 
+    /// The training image of row `frame`.
     pub fn name(&self, frame: usize) -> &str {
         &self.names[frame]
     }

@@ -8,6 +8,8 @@
 //! cosines of int8 codes, so Rust and Python rank the same neighbours); `score` is a
 //! pure function from that evidence and the calibration to the answer.
 
+#![warn(missing_docs)]
+
 pub mod geometric;
 pub mod index;
 pub mod score;

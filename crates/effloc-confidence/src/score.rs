@@ -22,6 +22,7 @@ pub struct Confidence {
     pub expected_error: Option<ExpectedError>,
     /// What the confidence was built on.
     pub basis: Basis,
+    /// The training frame most like this one (by the network's descriptor).
     pub nearest: NearestFrame,
 }
 
@@ -37,6 +38,7 @@ pub enum Basis {
 }
 
 impl Basis {
+    /// The word both protocols answer (`basis`).
     pub fn label(self) -> &'static str {
         match self {
             Basis::Descriptor => "descriptor",
@@ -63,16 +65,22 @@ impl Confidence {
 /// The error a frame with this evidence typically had on the calibration frames.
 #[derive(Debug, Clone, Copy, Serialize, PartialEq)]
 pub struct ExpectedError {
+    /// Metres.
     pub position_m: f64,
+    /// Degrees.
     pub rotation_deg: f64,
 }
 
 /// The most similar training frame.
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct NearestFrame {
+    /// Its image, as the dataset names it.
     pub name: String,
+    /// Cosine of its descriptor with the query's.
     pub similarity: f64,
+    /// Its recorded position, metres.
     pub position: [f64; 3],
+    /// Its recorded orientation.
     pub orientation: Quaternion,
 }
 
@@ -113,6 +121,7 @@ pub struct Evidence {
     pub similarity: f64,
     /// Median distance / angle from the pose to the K nearest frames' poses.
     pub agreement_m: f64,
+    /// The same in degrees.
     pub agreement_deg: f64,
 }
 

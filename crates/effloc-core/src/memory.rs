@@ -11,9 +11,13 @@ use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 /// Permits are KiB: a u32 of them covers 4 TiB.
 const UNIT: usize = 1024;
 
+/// A reservation the budget cannot hold now (503 `overloaded`: retry when requests in
+/// flight have given theirs back).
 #[derive(Debug, Clone, Copy)]
 pub struct OverBudget {
+    /// Bytes asked for.
     pub requested: usize,
+    /// The whole budget (`--max-inflight-bytes`).
     pub budget: usize,
 }
 
@@ -39,6 +43,8 @@ impl std::fmt::Display for OverBudget {
 
 impl std::error::Error for OverBudget {}
 
+/// The bytes admitted requests may hold at once (bodies, decoded frames, tensors),
+/// shared by both protocols; each request reserves before it allocates.
 #[derive(Clone)]
 pub struct ByteBudget {
     permits: Arc<Semaphore>,
@@ -60,11 +66,13 @@ impl Drop for Reservation {
 }
 
 impl ByteBudget {
+    /// A budget of `total_bytes` (kept in KiB), its holdings shown on `held`.
     pub fn new(total_bytes: usize, held: IntGauge) -> ByteBudget {
         let units = (total_bytes / UNIT).clamp(1, Semaphore::MAX_PERMITS.min(u32::MAX as usize));
         ByteBudget { permits: Arc::new(Semaphore::new(units)), total: units * UNIT, held }
     }
 
+    /// The whole budget, in bytes.
     pub fn total(&self) -> usize {
         self.total
     }

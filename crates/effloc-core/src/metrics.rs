@@ -16,10 +16,15 @@ use prometheus::{
 /// What the `effloc_model_info` series of a scene's serving version says.
 #[derive(Debug, Clone, Copy)]
 pub struct ModelLabels<'a> {
+    /// The scene it serves.
     pub scene: &'a str,
+    /// The model's name (`effloc.name`).
     pub name: &'a str,
+    /// The network variant (`effloc`, `small`, `posenet`, ...).
     pub variant: &'a str,
+    /// False for seeded random weights.
     pub trained: bool,
+    /// `fp32` or `int8`.
     pub precision: &'a str,
     /// The first hex digits of the file's SHA-256.
     pub version: &'a str,
@@ -28,13 +33,16 @@ pub struct ModelLabels<'a> {
 /// Which front end a request came through: the only values of the `protocol` label.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Protocol {
+    /// The HTTP API.
     Http,
+    /// The gRPC API.
     Grpc,
     /// The one-shot `effloc relocalize` command (no server; its metrics are never scraped).
     Local,
 }
 
 impl Protocol {
+    /// The label's value.
     pub fn as_str(self) -> &'static str {
         match self {
             Protocol::Http => "http",
@@ -53,6 +61,7 @@ pub enum DropReason {
     Expired,
 }
 
+/// Every series the server exports, in one Prometheus registry (`/metrics`).
 pub struct Metrics {
     registry: Registry,
     requests: IntCounterVec,
@@ -116,6 +125,7 @@ pub const NO_SCENE: &str = "";
 const MODEL_INFO_LABELS: [&str; 6] = ["scene", "name", "variant", "trained", "precision", "version"];
 
 impl Metrics {
+    /// Every series registered, empty.
     pub fn new() -> Metrics {
         let registry = Registry::new();
         let register = |collector: Box<dyn prometheus::core::Collector>| {
@@ -359,27 +369,33 @@ impl Metrics {
             .set(1.0);
     }
 
+    /// `effloc_ready`: 1 while /readyz says ready.
     pub fn set_ready(&self, ready: bool) {
         self.ready.set(i64::from(ready));
     }
 
+    /// `effloc_connections_closed_total{listener, reason}`: one more connection closed, and why.
     pub fn connection_closed(&self, listener: &str, reason: &str) {
         self.connections_closed.with_label_values(&[listener, reason]).inc();
     }
 
+    /// One more batch run alone on the lone-request session (both cores).
     pub fn lone_batch(&self) {
         self.lone_batches.inc();
     }
 
+    /// The resident cap (`--max-resident-bytes`) as a gauge, beside what is resident.
     pub fn set_resident_cap(&self, bytes: u64) {
         self.residency.cap.set(i64::try_from(bytes).unwrap_or(i64::MAX));
     }
 
+    /// Scenes resident now and the bytes the cap counts for them.
     pub fn set_resident(&self, scenes: usize, bytes: u64) {
         self.residency.scenes.set(scenes as i64);
         self.residency.bytes.set(i64::try_from(bytes).unwrap_or(i64::MAX));
     }
 
+    /// One more scene evicted to make room.
     pub fn evicted(&self) {
         self.residency.evictions.inc();
     }
@@ -395,6 +411,7 @@ impl Metrics {
         self.residency.versions_settling.clone()
     }
 
+    /// One more load a request started, `loaded` or `failed`.
     pub fn loaded_on_request(&self, ok: bool) {
         self.residency.loads.with_label_values(&[if ok { "loaded" } else { "failed" }]).inc();
     }
@@ -409,14 +426,17 @@ impl Metrics {
         self.residency.optimized_models.with_label_values(&[source]).inc();
     }
 
+    /// How long a request waited for its scene to load.
     pub fn observe_cold_start(&self, waited: std::time::Duration) {
         self.residency.cold_start_seconds.observe(waited.as_secs_f64());
     }
 
+    /// Whether `scene` has a warm version serving (a removed scene gets no series).
     pub fn set_scene_ready(&self, scene: &str, ready: bool) {
         self.if_live(scene, || self.scene_ready.with_label_values(&[scene]).set(i64::from(ready)));
     }
 
+    /// One more reload of `scene`, and whether its newest file failed.
     pub fn reloaded(&self, scene: &str, ok: bool) {
         self.if_live(scene, || {
             self.reloads.with_label_values(&[scene, if ok { "success" } else { "failure" }]).inc();
@@ -424,10 +444,13 @@ impl Metrics {
         });
     }
 
+    /// Whether `scene`'s newest file failed to load (its previous version serves).
     pub fn set_reload_failed(&self, scene: &str, failed: bool) {
         self.if_live(scene, || self.reload_failed.with_label_values(&[scene]).set(i64::from(failed)));
     }
 
+    /// One answer of `endpoint` over `protocol`, by status and scene; a relocalization that
+    /// succeeded also its time from arrival to answer.
     pub fn observe_request(
         &self,
         protocol: Protocol,
@@ -445,10 +468,12 @@ impl Metrics {
         }
     }
 
+    /// The gauge of `protocol`'s relocalizations in progress (raised by a `GaugeGuard`).
     pub fn in_flight(&self, protocol: Protocol) -> IntGauge {
         self.in_flight.with_label_values(&[protocol.as_str()])
     }
 
+    /// One frame's decode and its resize, crop and normalisation.
     pub fn observe_preprocess(&self, scene: &str, decode: Duration, transform: Duration) {
         self.if_live(scene, || {
             self.decode_seconds.with_label_values(&[scene]).observe(decode.as_secs_f64());
@@ -456,6 +481,7 @@ impl Metrics {
         });
     }
 
+    /// One batch of `scene`: its size and its inference time.
     pub fn observe_batch(&self, scene: &str, size: usize, inference: Duration) {
         self.if_live(scene, || {
             self.batch_size.with_label_values(&[scene]).observe(size as f64);
@@ -463,6 +489,7 @@ impl Metrics {
         });
     }
 
+    /// How long one of `scene`'s jobs waited in the batcher's queue.
     pub fn observe_queue(&self, scene: &str, waited: Duration) {
         self.if_live(scene, || self.queue_seconds.with_label_values(&[scene]).observe(waited.as_secs_f64()));
     }
@@ -485,10 +512,12 @@ impl Metrics {
         });
     }
 
+    /// Jobs of `scene` in the batcher's queue now.
     pub fn set_queue_depth(&self, scene: &str, depth: usize) {
         self.if_live(scene, || self.queue_depth.with_label_values(&[scene]).set(depth as i64));
     }
 
+    /// One more failed inference: an error of ONNX Runtime, or a panic caught.
     pub fn inference_failed(&self, panicked: bool) {
         self.inference_failures.with_label_values(&[if panicked { "panic" } else { "error" }]).inc();
     }
@@ -509,6 +538,7 @@ impl Metrics {
         }
     }
 
+    /// One job dropped before inference, and why.
     pub fn dropped(&self, scene: &str, reason: DropReason) {
         let label = match reason {
             DropReason::Cancelled => "cancelled",
@@ -626,6 +656,7 @@ impl Residency {
 pub struct GaugeGuard(IntGauge);
 
 impl GaugeGuard {
+    /// Raises `gauge` until the guard is dropped.
     pub fn new(gauge: IntGauge) -> GaugeGuard {
         gauge.inc();
         GaugeGuard(gauge)

@@ -5,14 +5,19 @@
 //! ModelProto is a protobuf message; its field 14 holds `StringStringEntryProto
 //! { key = 1; value = 2; }` entries. Every other field is copied byte for byte.
 
+/// Why a file's metadata cannot be read or rewritten.
 #[derive(Debug, thiserror::Error)]
 pub enum MetadataError {
+    /// The bytes end inside a field: no ONNX model, or a cut one.
     #[error("not an ONNX model: the protobuf ends inside a field")]
     Truncated,
+    /// A wire type protobuf does not have (or ONNX does not use).
     #[error("not an ONNX model: protobuf wire type {0}")]
     WireType(u64),
+    /// A key asked for is not among the model's metadata.
     #[error("metadata key `{0}` is not in the model")]
     MissingKey(String),
+    /// A key or value is not text.
     #[error("metadata is not UTF-8")]
     NotUtf8,
 }

@@ -7,16 +7,22 @@ use serde::Serialize;
 /// A unit quaternion, w first.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Quaternion {
+    /// The scalar part: cos(angle / 2).
     pub w: f64,
+    /// The vector part along x: sin(angle / 2) times the axis's x.
     pub x: f64,
+    /// The vector part along y.
     pub y: f64,
+    /// The vector part along z.
     pub z: f64,
 }
 
+/// A camera's pose in the scene's frame.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Pose {
     /// Camera position in metres, in the scene's frame.
     pub position: [f64; 3],
+    /// The camera's orientation (camera to scene), w >= 0.
     pub orientation: Quaternion,
     /// The network's log-quaternion, as regressed.
     pub log_quaternion: [f64; 3],
@@ -25,11 +31,14 @@ pub struct Pose {
 /// Per-axis translation statistics of the training set (the model file's metadata).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct TranslationStats {
+    /// Mean position of the training frames, metres.
     pub mean: [f64; 3],
+    /// Standard deviation of their positions, metres, per axis.
     pub std: [f64; 3],
 }
 
 impl Pose {
+    /// The pose a network output `[t_norm, log q]` stands for.
     pub fn from_output(raw: &[f32; 6], stats: &TranslationStats) -> Pose {
         let position = std::array::from_fn(|i| f64::from(raw[i]) * stats.std[i] + stats.mean[i]);
         let log_quaternion = [f64::from(raw[3]), f64::from(raw[4]), f64::from(raw[5])];
@@ -55,6 +64,7 @@ fn sinc(x: f64) -> f64 {
     }
 }
 
+/// The unit quaternion of a log-quaternion `l` (MapNet's qexp), on w >= 0.
 pub fn qexp(l: [f64; 3]) -> Quaternion {
     let n = (l[0] * l[0] + l[1] * l[1] + l[2] * l[2]).sqrt();
     let s = sinc(n / std::f64::consts::PI);
@@ -70,6 +80,7 @@ pub(crate) fn hemisphere(q: Quaternion) -> Quaternion {
     }
 }
 
+/// The log-quaternion of `q` (MapNet's qlog): the inverse of [`qexp`].
 pub fn qlog(q: Quaternion) -> [f64; 3] {
     let q = hemisphere(q);
     let v = (q.x * q.x + q.y * q.y + q.z * q.z).sqrt();

@@ -35,16 +35,22 @@ use crate::model::RawOutput;
 use crate::runner::Runner;
 use effloc_core::metrics::{DropReason, Metrics};
 
+/// The batching policy (`--max-batch`, `--max-delay-ms`).
 #[derive(Debug, Clone, Copy)]
 pub struct BatchConfig {
+    /// The most images one inference runs.
     pub max_batch: usize,
+    /// The longest the first queued image waits for others to join it.
     pub max_delay: Duration,
 }
 
+/// Why a job got no output.
 #[derive(Debug, Clone, thiserror::Error)]
 pub enum InferenceError {
+    /// Its batch's inference failed (the cause, for the log).
     #[error("{0}")]
     Failed(String),
+    /// It waited past its deadline: it was not run.
     #[error("the request's deadline passed while it waited in the queue")]
     DeadlineExceeded,
 }
@@ -52,20 +58,29 @@ pub enum InferenceError {
 /// One image's result, with how long it waited and how long its batch ran.
 #[derive(Debug, Clone)]
 pub struct BatchOutput {
+    /// The network's outputs for it.
     pub raw: RawOutput,
+    /// Images in its batch.
     pub batch_size: usize,
+    /// From its enqueueing to its batch's start.
     pub queued: Duration,
+    /// Its batch's inference.
     pub inference: Duration,
 }
 
+/// One image queued for inference.
 pub struct Job {
     /// One image's preprocessed tensor (3 x S x S floats).
     pub input: Vec<f32>,
+    /// When it was queued.
     pub enqueued: Instant,
+    /// Past this, it is dropped rather than run.
     pub deadline: Instant,
+    /// Where its output goes (a dropped receiver: its client left, it is skipped).
     pub reply: oneshot::Sender<Result<BatchOutput, InferenceError>>,
 }
 
+/// The batcher takes no more jobs (shutting down).
 #[derive(Debug, thiserror::Error)]
 #[error("the batcher is shut down")]
 pub struct Closed;
@@ -144,6 +159,8 @@ impl Queue {
     }
 }
 
+/// The dynamic batcher: a queue per scene version and the inference workers that
+/// take a batch from one queue at a time, in turn.
 pub struct Batcher {
     queue: Arc<Queue>,
     worker_count: usize,
@@ -173,6 +190,7 @@ impl Batcher {
         Batcher { queue, worker_count, workers: Mutex::new(workers), metrics }
     }
 
+    /// The inference workers it runs.
     pub fn worker_count(&self) -> usize {
         self.worker_count
     }

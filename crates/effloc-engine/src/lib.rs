@@ -2,6 +2,8 @@
 //! optimised model and its on-disk cache, how many sessions a version gets and how it
 //! runs on them, and the batcher whose workers run them.
 
+#![warn(missing_docs)]
+
 pub mod batch_policy;
 pub mod batcher;
 pub mod model;

@@ -19,30 +19,58 @@ use effloc_image::preprocess::PreprocessSpec;
 pub(crate) const OUTPUT_WIDTH: usize = 6;
 const OUTPUT_LAYOUT: &str = "t_norm_x,t_norm_y,t_norm_z,log_q_x,log_q_y,log_q_z";
 
+/// Why a model file cannot become a session; the message names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
+    /// ONNX Runtime cannot read or build it.
     #[error("{path}: cannot open model: {message}")]
-    Open { path: PathBuf, message: String },
+    Open {
+        /// The model file.
+        path: PathBuf,
+        /// ONNX Runtime's words.
+        message: String,
+    },
+    /// A model, but not an EffLoc export (its signature or metadata are not ours).
     #[error("{path}: not an EffLoc model: {problem}")]
-    NotEffLoc { path: PathBuf, problem: String },
+    NotEffLoc {
+        /// The model file.
+        path: PathBuf,
+        /// What is missing or wrong.
+        problem: String,
+    },
 }
 
+/// Why one inference failed.
 #[derive(Debug, thiserror::Error)]
 pub enum EngineError {
+    /// ONNX Runtime's error (for the log, not the client).
     #[error("inference failed: {0}")]
     Run(String),
+    /// The output is not `[batch, 6]` (plus the descriptor).
     #[error("model returned {got} values for a batch of {batch}, expected {expected}")]
-    OutputShape { got: usize, batch: usize, expected: usize },
+    OutputShape {
+        /// Values returned.
+        got: usize,
+        /// The batch run.
+        batch: usize,
+        /// Values expected for it.
+        expected: usize,
+    },
 }
 
 /// Everything the service needs to use the model correctly, read from the file's
 /// `effloc.*` metadata_props: nothing here is hard-coded.
 #[derive(Debug, Clone, Serialize)]
 pub struct ModelSpec {
+    /// The file it was read from.
     pub path: PathBuf,
+    /// `effloc.name`.
     pub name: String,
+    /// The network variant (`effloc`, `small`, `posenet`, ...).
     pub variant: String,
+    /// The scene it was trained on and serves (`effloc.scene`).
     pub scene: String,
+    /// False for seeded random weights.
     pub trained: bool,
     /// `fp32` or `int8` (quantized); files exported before the key existed are fp32.
     pub precision: String,
@@ -50,13 +78,21 @@ pub struct ModelSpec {
     pub input_size: u32,
     /// Shorter-side resize before the centre crop.
     pub resize: u32,
+    /// The centre crop's side.
     pub crop: u32,
+    /// The resize's filter (`bilinear`, as the training pipeline's).
     pub interpolation: String,
+    /// Per-channel mean of the normalisation.
     pub mean: [f32; 3],
+    /// Per-channel standard deviation of the normalisation.
     pub std: [f32; 3],
+    /// The training set's position statistics (the output is normalised by them).
     pub translation: TranslationStats,
+    /// What the six pose outputs are, in order.
     pub output_layout: String,
+    /// The input tensor's name.
     pub input_name: String,
+    /// The pose output's name.
     pub output_name: String,
     /// The image descriptor output (`descriptor` [N, D]) and its width D, when the
     /// export has one (`python -m effloc.index` adds it with the scene index).
@@ -261,6 +297,7 @@ fn check_signature(session: &Session, size: u32) -> Result<(String, String, Opti
 /// One image's outputs: the raw pose and, when the model has one, its descriptor.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RawOutput {
+    /// `[t_norm, log q]` as the network gives it.
     pub pose: [f32; OUTPUT_WIDTH],
     /// Empty for a model without a descriptor output.
     pub descriptor: Vec<f32>,
@@ -274,7 +311,12 @@ pub enum Threads {
     Shared,
     /// A pool of its own; with 1 thread, none: the calling thread runs the graph (the
     /// inference workers' sessions, run by every worker at once).
-    Own { intra_threads: usize, spinning: bool },
+    Own {
+        /// Threads of its pool.
+        intra_threads: usize,
+        /// Whether they spin between ops.
+        spinning: bool,
+    },
 }
 
 /// A model optimised once by ONNX Runtime (every graph optimisation, for this CPU)
@@ -359,6 +401,7 @@ pub struct Engine {
 }
 
 impl Engine {
+    /// A session of the model at `path`, its spec read and checked.
     pub fn load(env: &Environment, path: &Path, threads: Threads) -> Result<Engine, ModelError> {
         let open = |message: String| ModelError::Open { path: path.to_path_buf(), message };
         if !path.is_file() {
@@ -411,6 +454,7 @@ impl Engine {
         Ok(Engine { session, spec, names })
     }
 
+    /// What the file says of the model.
     pub fn spec(&self) -> &ModelSpec {
         &self.spec
     }
@@ -491,16 +535,21 @@ const FLOAT32: &str = "float32";
 /// `ModelInfo` renames it.
 #[derive(Debug, Clone, Serialize)]
 pub struct ModelDescription {
+    /// `effloc.name`.
     pub name: String,
+    /// The network variant.
     pub variant: String,
     /// The scene its metadata names (the scene it serves); a scene's entry names it
     /// once, beside the description, so it is not serialized here.
     #[serde(skip)]
     pub scene: String,
+    /// False for seeded random weights.
     pub trained: bool,
     /// `fp32` or `int8`.
     pub precision: String,
+    /// The network's input.
     pub input: InputDescription,
+    /// What a frame goes through before it.
     pub preprocessing: PreprocessingDescription,
     /// The operator's part; `None` on the public port.
     #[serde(flatten)]
@@ -510,10 +559,13 @@ pub struct ModelDescription {
 /// The network's input, `[batch, 3, size, size]`; its name and type are the operator's.
 #[derive(Debug, Clone, Serialize)]
 pub struct InputDescription {
+    /// The tensor's name (the operator's).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub name: Option<String>,
+    /// Its side, serialized as the shape `[batch, 3, size, size]`.
     #[serde(rename = "shape", serialize_with = "image_batch_shape")]
     pub size: u32,
+    /// Its element type (the operator's).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub dtype: Option<&'static str>,
 }
@@ -529,9 +581,13 @@ fn image_batch_shape<S: serde::Serializer>(size: &u32, serializer: S) -> Result<
 pub struct PreprocessingDescription {
     /// Shorter side resized to this, then centre-cropped to `crop`.
     pub resize: u32,
+    /// The centre crop's side.
     pub crop: u32,
+    /// The resize's filter.
     pub interpolation: String,
+    /// Per-channel mean subtracted from the [0, 1] pixels.
     pub mean: [f32; 3],
+    /// Per-channel standard deviation they are divided by.
     pub std: [f32; 3],
 }
 
@@ -539,9 +595,11 @@ pub struct PreprocessingDescription {
 /// metadata: the operator's.
 #[derive(Debug, Clone, Serialize)]
 pub struct ModelInternals {
+    /// The pose output.
     pub output: TensorDescription,
     /// `null` for an export without a scene index's descriptor.
     pub descriptor: Option<TensorDescription>,
+    /// The training set's position statistics.
     pub translation: TranslationStats,
     /// The file's `effloc.*` metadata.
     pub metadata: BTreeMap<String, String>,
@@ -550,8 +608,11 @@ pub struct ModelInternals {
 /// One output of the network.
 #[derive(Debug, Clone, Serialize)]
 pub struct TensorDescription {
+    /// The tensor's name.
     pub name: String,
+    /// `batch` then its widths.
     pub shape: Vec<serde_json::Value>,
+    /// Its element type.
     pub dtype: &'static str,
     /// How the pose output's six numbers are laid out.
     #[serde(skip_serializing_if = "Option::is_none")]

@@ -26,15 +26,24 @@ use crate::model::{Engine, ModelError, OptimizedModel, Threads};
 /// Suffix of an entry; anything else in the folder is left alone.
 const ENTRY_SUFFIX: &str = ".ort";
 
+/// Why `--optimized-cache` cannot be used: the server refuses to start.
 #[derive(Debug, thiserror::Error)]
 pub enum CacheError {
+    /// The folder cannot be made, or is another user's or writable by others.
     #[error("{}: cannot use as the optimised-model cache: {message}", .dir.display())]
-    Unusable { dir: PathBuf, message: String },
+    Unusable {
+        /// The cache folder.
+        dir: PathBuf,
+        /// What is wrong with it.
+        message: String,
+    },
 }
 
 /// A version's optimised model, as a load gets it.
 pub struct Optimized {
+    /// The optimised graph.
     pub model: OptimizedModel,
+    /// Read from the cache, or optimised now.
     pub source: Provenance,
     /// The session that optimised it, when it was optimised now (`OptimizedModel::optimize`).
     pub optimizing_session: Option<Engine>,
@@ -56,6 +65,7 @@ pub enum Provenance {
 }
 
 impl Provenance {
+    /// The `source` label of `effloc_optimized_models_total`.
     pub fn label(self) -> &'static str {
         match self {
             Provenance::Cached => "cached",
@@ -64,6 +74,7 @@ impl Provenance {
     }
 }
 
+/// A folder of optimised models by their source's hash, bounded in bytes, this user's only.
 #[derive(Debug, Clone)]
 pub struct OptimizedCache {
     dir: PathBuf,
@@ -120,6 +131,7 @@ impl OptimizedCache {
         Ok(OptimizedCache { dir: dir.to_path_buf(), max_bytes, salt: OnceLock::new() })
     }
 
+    /// The cache's folder.
     pub fn dir(&self) -> &Path {
         &self.dir
     }

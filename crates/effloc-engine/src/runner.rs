@@ -57,16 +57,23 @@ fn panicked(path: &Path) -> ModelError {
 /// times each, from `workers` threads at once.
 #[derive(Debug, Clone, Copy)]
 pub struct WarmUp {
+    /// The largest batch warmed up.
     pub max_batch: usize,
+    /// Times each batch size runs.
     pub runs: usize,
+    /// Threads running them at once.
     pub workers: usize,
 }
 
 /// What a version's own sessions need: its optimised model and how to lay it out.
 pub struct SessionPlan {
+    /// The optimised graph every session is built from.
     pub model: OptimizedModel,
+    /// Intra-op threads of the workers' session.
     pub worker_threads: usize,
+    /// Whether they spin between ops.
     pub spinning: bool,
+    /// Which sessions to build (lone-request session or not).
     pub layout: SessionLayout,
 }
 
@@ -122,7 +129,9 @@ pub struct Settle {
 /// What settling a version cost.
 #[derive(Debug, Clone, Copy)]
 pub struct Settled {
+    /// Building the own sessions.
     pub sessions_ms: u64,
+    /// Warming them up.
     pub warm_up_ms: u64,
 }
 
@@ -183,10 +192,12 @@ impl Runner {
         self.sessions.read().unwrap_or_else(|p| p.into_inner()).clone()
     }
 
+    /// The model its sessions run.
     pub fn spec(&self) -> &Arc<ModelSpec> {
         &self.spec
     }
 
+    /// Whether an idle service's lone requests run on both cores' session.
     pub fn has_lone_session(&self) -> bool {
         self.sessions().lone.is_some()
     }

@@ -16,16 +16,27 @@ use crate::shared_run::register_shared_arena;
 pub(crate) const ORT_DYLIB_ENV: &str = "ORT_DYLIB_PATH";
 const LIBRARY_NAME: &str = "libonnxruntime.so";
 
+/// Why ONNX Runtime's library cannot be used.
 #[derive(Debug, thiserror::Error)]
 pub enum RuntimeError {
+    /// In none of the places looked in.
     #[error(
         "ONNX Runtime library not found (tried: {}); run scripts/fetch-onnxruntime.sh \
          or pass --onnxruntime-lib / set ORT_DYLIB_PATH",
         .searched.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
     )]
-    NotFound { searched: Vec<PathBuf> },
+    NotFound {
+        /// Where it was looked for.
+        searched: Vec<PathBuf>,
+    },
+    /// Found, but it does not load (another version, another architecture).
     #[error("cannot load ONNX Runtime from {path}: {message}")]
-    Load { path: PathBuf, message: String },
+    Load {
+        /// The library.
+        path: PathBuf,
+        /// The loader's words.
+        message: String,
+    },
 }
 
 /// Candidate locations, in order: the explicit path, `$ORT_DYLIB_PATH`,
@@ -51,6 +62,8 @@ pub(crate) fn candidates(explicit: Option<&Path>) -> Vec<PathBuf> {
     paths
 }
 
+/// The ONNX Runtime library: `explicit` (`--onnxruntime-lib`), `ORT_DYLIB_PATH`, or the
+/// copy setup fetched.
 pub fn locate(explicit: Option<&Path>) -> Result<PathBuf, RuntimeError> {
     let searched = candidates(explicit);
     searched.iter().find(|p| p.is_file()).cloned().ok_or(RuntimeError::NotFound { searched })

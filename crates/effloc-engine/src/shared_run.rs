@@ -25,6 +25,7 @@ pub struct RunNames {
 }
 
 impl RunNames {
+    /// The names as C strings; a name with a NUL byte cannot be one.
     pub fn new(input: &str, outputs: &[&str]) -> Result<RunNames, String> {
         let c = |name: &str| CString::new(name).map_err(|_| format!("tensor name {name:?} contains a NUL byte"));
         Ok(RunNames { input: c(input)?, outputs: outputs.iter().map(|name| c(name)).collect::<Result<_, _>>()? })

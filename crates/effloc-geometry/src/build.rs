@@ -15,19 +15,26 @@ use super::rotation;
 /// A 16-bit depth map in millimetres, registered to the colour image (0: none).
 #[derive(Debug, Clone, PartialEq)]
 pub struct DepthMap {
+    /// Pixels across.
     pub width: u32,
+    /// Pixels down.
     pub height: u32,
+    /// Row after row.
     pub millimetres: Vec<u16>,
 }
 
 /// One frame to map: its name (as the model's scene index names it), pose and files.
 #[derive(Debug, Clone, PartialEq)]
 pub struct View {
+    /// Its name in the scene index (`seq-01/frame-000000.color.png`).
     pub name: String,
+    /// The colour image.
     pub colour: PathBuf,
+    /// Its registered depth map (absent where the layout has a reconstruction instead).
     pub depth: PathBuf,
     /// Camera centre and camera-to-world rotation (w-first).
     pub position: [f64; 3],
+    /// Camera-to-world rotation, w-first unit quaternion.
     pub orientation: [f64; 4],
 }
 
@@ -36,15 +43,26 @@ pub struct View {
 /// where it has them (checked against the poses at build time).
 #[derive(Debug, Clone, Default)]
 pub struct RecordedSplit {
+    /// Its frames, in the layout's order.
     pub views: Vec<View>,
+    /// The camera, where the layout records one.
     pub camera: Option<Intrinsics>,
+    /// The 3D points and their 2D observations, where the layout has them.
     pub reconstruction: Option<super::reconstruction::Reconstruction>,
 }
 
+/// Why a map cannot be built; the message names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum BuildError {
+    /// A file is missing, unreadable or inconsistent with the others.
     #[error("{path}: {problem}")]
-    File { path: PathBuf, problem: String },
+    File {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong with it.
+        problem: String,
+    },
+    /// The features of a frame cannot be extracted.
     #[error("{0}")]
     Features(#[from] FeatureError),
 }

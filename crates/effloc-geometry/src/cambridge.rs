@@ -17,7 +17,9 @@ use super::sevenscenes::DatasetError;
 
 /// The split files, and the model beside them.
 pub const TRAIN_FILE: &str = "dataset_train.txt";
+/// The test split's file.
 pub const TEST_FILE: &str = "dataset_test.txt";
+/// The scene's reconstruction (VisualSFM's format).
 pub const MODEL_FILE: &str = "reconstruction.nvm";
 const HEADER_LINES: usize = 3;
 

@@ -7,18 +7,32 @@ use serde::{Deserialize, Serialize};
 /// sent; the synthetic room's camera has none).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Intrinsics {
+    /// The image's width these are for, pixels.
     pub width: u32,
+    /// Its height, pixels.
     pub height: u32,
+    /// Focal length along x, pixels.
     pub fx: f64,
+    /// Focal length along y, pixels.
     pub fy: f64,
+    /// Principal point, x (pixel centres at integers).
     pub cx: f64,
+    /// Principal point, y.
     pub cy: f64,
 }
 
+/// Why a camera cannot be used (a 400 `invalid_intrinsics` when a request gave it).
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum IntrinsicsError {
+    /// Not four numbers.
     #[error("intrinsics: expected {expected}, got {got:?}")]
-    Syntax { expected: &'static str, got: String },
+    Syntax {
+        /// What was expected.
+        expected: &'static str,
+        /// What was given (shortened).
+        got: String,
+    },
+    /// Numbers no camera has (a focal length not positive, a principal point outside the image).
     #[error("intrinsics: {0}")]
     Invalid(String),
 }

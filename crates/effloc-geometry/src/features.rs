@@ -8,8 +8,11 @@ use kornia_imgproc::features::OrbDetector;
 /// An 8-bit grey image, row-major.
 #[derive(Debug, Clone, PartialEq)]
 pub struct GreyImage {
+    /// Pixels across.
     pub width: u32,
+    /// Pixels down.
     pub height: u32,
+    /// One byte of luma per pixel, row after row.
     pub pixels: Vec<u8>,
 }
 
@@ -28,24 +31,38 @@ impl GreyImage {
 /// One frame's keypoints (pixel centres at integers) and their 256-bit descriptors.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Features {
+    /// Each keypoint's pixel position.
     pub keypoints: Vec<[f32; 2]>,
+    /// Its ORB descriptor, 256 bits.
     pub descriptors: Vec<[u8; 32]>,
 }
 
 impl Features {
+    /// Keypoints found.
     pub fn len(&self) -> usize {
         self.keypoints.len()
     }
 
+    /// None found.
     pub fn is_empty(&self) -> bool {
         self.keypoints.is_empty()
     }
 }
 
+/// Why a frame's features cannot be extracted.
 #[derive(Debug, thiserror::Error)]
 pub enum FeatureError {
+    /// The pixels are not width x height.
     #[error("features: image {width}x{height} does not hold {len} pixels")]
-    Size { width: u32, height: u32, len: usize },
+    Size {
+        /// Pixels across, as given.
+        width: u32,
+        /// Pixels down, as given.
+        height: u32,
+        /// Bytes there are.
+        len: usize,
+    },
+    /// The detector's own error.
     #[error("features: {0}")]
     Detector(String),
 }
@@ -58,6 +75,7 @@ pub struct FeatureParams {
     pub max_keypoints: usize,
     /// Pyramid levels and the scale between them.
     pub levels: usize,
+    /// The size ratio of one pyramid level to the next.
     pub scale: f32,
 }
 

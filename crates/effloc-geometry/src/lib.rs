@@ -17,6 +17,8 @@
 //! The same feature extraction serves the map's frames and the queries, so they match
 //! exactly (one implementation, in Rust).
 
+#![warn(missing_docs)]
+
 pub mod build;
 pub mod cambridge;
 pub mod camera;

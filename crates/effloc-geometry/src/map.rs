@@ -25,16 +25,27 @@ const POINT_BYTES: usize = 32 + 12;
 /// The header is a few hundred bytes; a larger one is not a map.
 const MAX_HEADER_BYTES: usize = 1 << 20;
 
+/// Why a map cannot be read: a model carrying it is refused at load.
 #[derive(Debug, thiserror::Error)]
 pub enum MapError {
+    /// Not an `.effmap` at all.
     #[error("scene map: not an effloc map (no `EFFMAP01` at its start)")]
     Magic,
+    /// Its digest does not match: changed or cut since it was written.
     #[error("scene map: corrupt (its SHA-256 does not match its contents)")]
     Digest,
+    /// Its contents end or contradict themselves.
     #[error("scene map: truncated or corrupt at byte {offset}: {what}")]
-    Corrupt { offset: usize, what: String },
+    Corrupt {
+        /// Where.
+        offset: usize,
+        /// What was being read.
+        what: String,
+    },
+    /// Its JSON header is not one this build reads.
     #[error("scene map: header: {0}")]
     Header(String),
+    /// The file cannot be read.
     #[error("scene map: {0}")]
     Io(#[from] std::io::Error),
 }
@@ -42,11 +53,13 @@ pub enum MapError {
 /// One mapped frame.
 #[derive(Debug, Clone, PartialEq)]
 pub struct MapFrame {
+    /// Its name in the scene index.
     pub name: String,
     /// Camera centre in scene coordinates, metres.
     pub position: [f32; 3],
     /// Camera-to-world rotation, w-first unit quaternion.
     pub orientation: [f32; 4],
+    /// The ORB descriptors of its mapped keypoints.
     pub descriptors: Vec<[u8; 32]>,
     /// The scene point behind each descriptor.
     pub points: Vec<[f32; 3]>,
@@ -72,10 +85,13 @@ struct Header {
 /// A scene's map, as loaded (or built) once per model version.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SceneMap {
+    /// The scene it maps (must be the model's).
     pub scene: String,
     /// The camera of the mapped frames (and of queries that give no intrinsics of their own).
     pub intrinsics: Intrinsics,
+    /// How its features were extracted (a query's are extracted the same way).
     pub features: FeatureParams,
+    /// The mapped frames.
     pub frames: Vec<MapFrame>,
 }
 
@@ -84,6 +100,7 @@ pub struct SceneMap {
 pub const METADATA_KEY: &str = "effloc.map";
 
 impl SceneMap {
+    /// Mapped points over all frames.
     pub fn points(&self) -> usize {
         self.frames.iter().map(|f| f.points.len()).sum()
     }
@@ -135,6 +152,7 @@ impl SceneMap {
         self.frames.iter().position(|f| f.name == name)
     }
 
+    /// The `.effmap` bytes: magic, JSON header, frames, and the SHA-256 of it all.
     pub fn to_bytes(&self) -> Vec<u8> {
         let header = Header {
             scene: self.scene.clone(),
@@ -170,6 +188,8 @@ impl SceneMap {
         out
     }
 
+    /// A map from its `.effmap` bytes, every length checked against what is there
+    /// before it is allocated.
     pub fn from_bytes(bytes: &[u8]) -> Result<SceneMap, MapError> {
         if bytes.len() < MAGIC.len() || &bytes[..MAGIC.len()] != MAGIC {
             return Err(MapError::Magic);
@@ -243,6 +263,7 @@ impl SceneMap {
         Ok(SceneMap { scene: header.scene, intrinsics: header.intrinsics, features: header.features, frames })
     }
 
+    /// A map from an `.effmap` file.
     pub fn read(path: &std::path::Path) -> Result<SceneMap, MapError> {
         SceneMap::from_bytes(&std::fs::read(path)?)
     }

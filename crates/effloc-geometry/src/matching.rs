@@ -15,6 +15,7 @@ pub fn hamming(a: &[u8; 32], b: &[u8; 32]) -> u32 {
     d
 }
 
+/// When a query descriptor's nearest map descriptor is its match.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MatchParams {
     /// Best distance must be below ratio x the second best.

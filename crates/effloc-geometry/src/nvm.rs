@@ -26,23 +26,31 @@ pub const MAX_FOCAL_SPREAD: f64 = 0.05;
 pub struct NvmCamera {
     /// The image's name with any leading `./`.
     pub name: String,
+    /// Focal length, pixels.
     pub focal: f64,
     /// Camera centre and camera-to-world rotation (w-first).
     pub position: [f64; 3],
+    /// Camera-to-world rotation, w-first unit quaternion.
     pub orientation: [f64; 4],
+    /// Radial distortion coefficient (VisualSFM's one-parameter model).
     pub radial: f64,
 }
 
 /// One point: where it is and which cameras measured it where (relative to the centre).
 #[derive(Debug, Clone, PartialEq)]
 pub struct NvmPoint {
+    /// Scene coordinates.
     pub position: [f64; 3],
+    /// (camera index, pixel offset from the image centre) of each measurement.
     pub measurements: Vec<(usize, [f64; 2])>,
 }
 
+/// A VisualSFM reconstruction (Cambridge Landmarks' `reconstruction.nvm`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Nvm {
+    /// Its cameras, in the file's order.
     pub cameras: Vec<NvmCamera>,
+    /// Its points.
     pub points: Vec<NvmPoint>,
 }
 

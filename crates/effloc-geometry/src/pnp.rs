@@ -9,12 +9,16 @@ use kornia_algebra::{Mat3AF32, Vec2F32, Vec3AF32};
 use super::camera::Intrinsics;
 use super::rotation::{self, Matrix};
 
+/// The robust PnP's settings (P3P in RANSAC, then LM on the inliers).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PnpParams {
     /// Reprojection error (pixels) under which a correspondence is an inlier.
     pub threshold_px: f32,
+    /// RANSAC's most hypotheses.
     pub max_iterations: usize,
+    /// RANSAC stops once this sure it has seen an all-inlier sample.
     pub confidence: f32,
+    /// Its sampling's seed (the same frame, the same pose).
     pub seed: u64,
 }
 
@@ -50,10 +54,13 @@ pub struct Uncertainty {
     pub rotation_deg: f64,
 }
 
+/// Why PnP found no pose.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum PnpError {
+    /// Under four correspondences.
     #[error("{0} correspondences, PnP needs at least 4")]
     TooFew(usize),
+    /// The solver's own failure.
     #[error("no pose: {0}")]
     Solver(String),
 }

@@ -25,7 +25,9 @@ pub const MAX_MEDIAN_REPROJECTION_PX: f64 = 4.0;
 /// One 2D observation of a reconstruction's point (pixel centres at integers).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Observation {
+    /// Where in the image.
     pub pixel: [f64; 2],
+    /// Which point, by the reconstruction's id.
     pub point: u64,
 }
 
@@ -34,19 +36,26 @@ pub struct Observation {
 pub struct Reconstruction {
     /// The file the points came from, for errors.
     pub source: PathBuf,
+    /// Each point's scene coordinates, by id.
     pub points: HashMap<u64, [f64; 3]>,
+    /// Each view's observations, by its map name.
     pub observations: HashMap<String, Vec<Observation>>,
 }
 
 /// What the check measured, for the build's report.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct ReconstructionCheck {
+    /// The file checked.
     pub source: PathBuf,
+    /// Its points.
     pub points: usize,
     /// Observations in the mapped views.
     pub observations: usize,
+    /// Views whose observations were reprojected.
     pub views_checked: usize,
+    /// Median reprojection error of the observations through the recorded poses, pixels.
     pub median_px: f64,
+    /// Its 90th percentile.
     pub p90_px: f64,
 }
 

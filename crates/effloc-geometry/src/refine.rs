@@ -25,7 +25,9 @@ pub struct RefineParams {
     pub max_view_angle_deg: f64,
     /// ... and they are ranked by distance plus a metre per this many degrees.
     pub deg_per_m: f64,
+    /// How the query's descriptors are matched to the frames'.
     pub matching: MatchParams,
+    /// The robust PnP's settings.
     pub pnp: PnpParams,
     /// Fewest PnP inliers of an accepted pose (in both passes).
     pub min_inliers: usize,
@@ -43,7 +45,9 @@ pub struct RefineParams {
     /// sees a picture this scene also hangs finds a consistent pose on that flat
     /// patch alone, where a view of the scene's own wall sees the wall around it.
     pub planar_share: f64,
+    /// How near a plane an inlier lies to be on it, metres.
     pub plane_tolerance_m: f64,
+    /// The image share a planar pose's inliers must cover.
     pub min_planar_coverage: f64,
     /// Whether the network's `in_scene` gates refinement (false: the geometry alone
     /// decides, for a model whose scene index is weak, or to study the gates).
@@ -52,9 +56,11 @@ pub struct RefineParams {
     /// this of the first: a wrong place that matched one repeated picture does not
     /// find the rest of the scene around it.
     pub max_disagreement_m: f64,
+    /// The same in degrees.
     pub max_disagreement_deg: f64,
     /// Farthest an accepted pose may lie from the regressed one.
     pub max_shift_m: f64,
+    /// The most it may turn from it, degrees.
     pub max_turn_deg: f64,
 }
 
@@ -95,36 +101,82 @@ impl Default for RefineParams {
 }
 
 /// Why the regressed pose was kept.
+/// Why the regressed pose was kept (the answer's `reason`, with its numbers).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(tag = "reason", rename_all = "snake_case")]
 pub enum Rejection {
     /// The map has no frame near the regressed pose.
     NoNearbyFrames,
     /// Too few 2D-3D matches for a pose.
-    FewMatches { matches: usize },
+    FewMatches {
+        /// Matches found.
+        matches: usize,
+    },
     /// PnP found no pose.
-    NoPose { detail: String },
+    NoPose {
+        /// The solver's words.
+        detail: String,
+    },
     /// A pose, with too little support.
-    FewInliers { inliers: usize, min_inliers: usize },
+    FewInliers {
+        /// Inliers found.
+        inliers: usize,
+        /// Inliers needed.
+        min_inliers: usize,
+    },
     /// Enough inliers, but among many more matches that fit no pose.
-    LowInlierRatio { inliers: usize, matches: usize, min_ratio: f64 },
+    LowInlierRatio {
+        /// Inliers found.
+        inliers: usize,
+        /// Matches they were found among.
+        matches: usize,
+        /// The share needed.
+        min_ratio: f64,
+    },
     /// The inliers ask for another focal length than the camera's (the map's, or the
     /// request's `intrinsics`): the pose would be moved along the optical axis.
-    FocalMismatch { focal_ratio: f64, max_error: f64 },
+    FocalMismatch {
+        /// The focal length the inliers ask for, over the camera's.
+        focal_ratio: f64,
+        /// The largest relative difference allowed.
+        max_error: f64,
+    },
     /// The inliers lie on one plane, in a small part of the image: a flat picture
     /// seen from elsewhere fits as well.
-    Planar { plane_share: f64, coverage: f64, min_coverage: f64 },
+    Planar {
+        /// The inliers' share on one plane.
+        plane_share: f64,
+        /// The image share they cover.
+        coverage: f64,
+        /// The coverage needed.
+        min_coverage: f64,
+    },
     /// The frames around the pose found do not confirm it.
-    Unconfirmed { disagreement_m: f64, disagreement_deg: f64 },
+    Unconfirmed {
+        /// How far the second pass landed from the first, metres.
+        disagreement_m: f64,
+        /// And turned from it, degrees.
+        disagreement_deg: f64,
+    },
     /// A well-supported pose too far from the regressed one: the repeated pictures
     /// of a scene can make a wrong place match.
-    FarFromRegressed { shift_m: f64, turn_deg: f64 },
+    FarFromRegressed {
+        /// Its distance from the regressed pose, metres.
+        shift_m: f64,
+        /// Its turn from it, degrees.
+        turn_deg: f64,
+    },
     /// The network judged the frame not of the scene (its confidence's `in_scene`): a
     /// picture that hangs in this scene and in another matches as well in both.
     OutOfScene,
     /// The image has another shape than the map's camera and the request gave no
     /// intrinsics of its own: its camera is unknown.
-    UnknownCamera { width: u32, height: u32 },
+    UnknownCamera {
+        /// The image's width.
+        width: u32,
+        /// Its height.
+        height: u32,
+    },
 }
 
 impl Rejection {
@@ -150,17 +202,26 @@ impl Rejection {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(tag = "pose_source", rename_all = "snake_case")]
 pub enum Outcome {
-    Refined { position: [f64; 3], orientation: [f64; 4] },
+    /// The geometry's pose answers.
+    Refined {
+        /// Camera centre, metres.
+        position: [f64; 3],
+        /// Camera-to-world rotation, w first.
+        orientation: [f64; 4],
+    },
+    /// The network's pose answers, for this reason.
     Regressed(Rejection),
 }
 
 /// What the refinement did for one frame, for the answer and the logs.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Refinement {
+    /// Refined, or why not.
     #[serde(flatten)]
     pub outcome: Outcome,
     /// 2D-3D matches and PnP inliers of the last pass that ran.
     pub matches: usize,
+    /// Of them, the inliers.
     pub inliers: usize,
     /// RMS reprojection error of the inliers, pixels (absent without a pose).
     pub reprojection_error_px: Option<f64>,
@@ -180,7 +241,9 @@ pub struct Refinement {
     /// The pose PnP found, accepted or not (for evaluation and the logs).
     #[serde(skip)]
     pub candidate: Option<([f64; 3], [f64; 4])>,
+    /// Matching's share of the time.
     pub matching_ms: f64,
+    /// PnP's share of the time.
     pub pnp_ms: f64,
     /// The whole stage for this frame (decode, features, matching, PnP), milliseconds;
     /// set by whoever timed it.
@@ -212,10 +275,15 @@ impl Refinement {
 /// What a solved pass offers the policy.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Evidence {
+    /// PnP inliers.
     pub inliers: usize,
+    /// Matches they were found among.
     pub matches: usize,
+    /// The focal length the inliers ask for, over the camera's.
     pub focal_ratio: Option<f64>,
+    /// The inliers' largest share on one plane.
     pub plane_share: Option<f64>,
+    /// The image share they cover.
     pub coverage: Option<f64>,
 }
 

@@ -1,6 +1,7 @@
 //! Rotations as the poses need them: 3x3 row-major matrices and w-first unit
 //! quaternions (the service's convention, w >= 0).
 
+/// A 3 x 3 matrix, row after row.
 pub type Matrix = [[f64; 3]; 3];
 
 /// Rotation matrix of a unit quaternion (w, x, y, z).
@@ -36,10 +37,12 @@ pub fn quaternion_from_matrix(m: &Matrix) -> [f64; 4] {
     q.map(|v| sign * v / n)
 }
 
+/// `m` transposed (a rotation's inverse).
 pub fn transpose(m: &Matrix) -> Matrix {
     std::array::from_fn(|i| std::array::from_fn(|j| m[j][i]))
 }
 
+/// `m` times `v`.
 pub fn apply(m: &Matrix, v: [f64; 3]) -> [f64; 3] {
     std::array::from_fn(|i| m[i][0] * v[0] + m[i][1] * v[1] + m[i][2] * v[2])
 }

@@ -9,10 +9,17 @@ use std::path::{Path, PathBuf};
 use super::build::View;
 use super::rotation;
 
+/// Why a dataset's layout cannot be read; the message names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {
+    /// A file is missing, unreadable or inconsistent.
     #[error("{path}: {problem}")]
-    File { path: PathBuf, problem: String },
+    File {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong with it.
+        problem: String,
+    },
 }
 
 fn error(path: &Path, problem: impl std::fmt::Display) -> DatasetError {

@@ -21,6 +21,7 @@ pub struct TriangulationParams {
     /// Frames each frame is matched with (the nearest by position whose optical axis
     /// lies within `max_view_angle_deg`).
     pub neighbours: usize,
+    /// The largest angle between two matched frames' optical axes.
     pub max_view_angle_deg: f64,
     /// Closer frames give too short a baseline for depth: skipped.
     pub min_baseline_m: f64,
@@ -28,6 +29,7 @@ pub struct TriangulationParams {
     pub min_ray_angle_deg: f64,
     /// Largest reprojection error of a kept point, in both images.
     pub max_reprojection_px: f64,
+    /// How two frames' descriptors are matched.
     pub matching: MatchParams,
 }
 
@@ -51,10 +53,13 @@ impl Default for TriangulationParams {
 /// One frame with its pose and its features.
 #[derive(Debug, Clone)]
 pub struct PosedFeatures {
+    /// Its name in the scene index.
     pub name: String,
     /// Camera centre and camera-to-world rotation (w-first).
     pub position: [f64; 3],
+    /// Camera-to-world rotation, w-first unit quaternion.
     pub orientation: [f64; 4],
+    /// Its keypoints and descriptors.
     pub features: Features,
 }
 

@@ -10,42 +10,85 @@ use image::{ImageFormat, ImageReader, Limits};
 
 use super::png_chunks;
 
+/// Why an upload is no frame the service decodes: each refused from the header where it
+/// can be, before a pixel is allocated.
 #[derive(Debug, thiserror::Error)]
 pub enum DecodeError {
+    /// No bytes at all.
     #[error("the request body is empty; send the image bytes")]
     Empty,
+    /// Neither JPEG nor PNG by its first bytes.
     #[error("unsupported image format; send a JPEG or PNG")]
     UnsupportedFormat,
+    /// A JPEG or PNG the decoder cannot read (truncated, corrupt): the decoder's words.
     #[error("cannot decode the image: {0}")]
     Undecodable(String),
+    /// Its shorter side is under `--min-image-side`.
     #[error("image is {width}x{height}; its shorter side must be at least {min_side} px")]
-    TooSmall { width: usize, height: usize, min_side: usize },
+    TooSmall {
+        /// Pixels across, as the header says.
+        width: usize,
+        /// Pixels down, as the header says.
+        height: usize,
+        /// The least shorter side allowed.
+        min_side: usize,
+    },
+    /// Over `--max-pixels`: refused from its header, before it is decoded.
     #[error("image is {width}x{height} = {pixels} pixels, over the limit of {max_pixels}")]
-    TooManyPixels { width: usize, height: usize, pixels: u64, max_pixels: u64 },
+    TooManyPixels {
+        /// Pixels across, as the header says.
+        width: usize,
+        /// Pixels down, as the header says.
+        height: usize,
+        /// `width` x `height`.
+        pixels: u64,
+        /// The limit it is over.
+        max_pixels: u64,
+    },
+    /// Longer than [`MAX_ASPECT_RATIO`] times its shorter side.
     #[error("image is {width}x{height}; its longer side may be at most {MAX_ASPECT_RATIO} times its shorter")]
-    Elongated { width: usize, height: usize },
+    Elongated {
+        /// Pixels across, as the header says.
+        width: usize,
+        /// Pixels down, as the header says.
+        height: usize,
+    },
     #[error(
         "progressive JPEG of {width}x{height} in {scans} scans: each scan passes over every pixel, and \
          scans x pixels may be at most {MAX_SCAN_PIXELS} (e.g. 24 scans at 50 megapixels; cameras write ~10)"
     )]
-    TooManyScans { width: usize, height: usize, scans: usize },
+    /// A progressive JPEG whose scans would pass over its pixels too often.
+    TooManyScans {
+        /// Pixels across, as the header says.
+        width: usize,
+        /// Pixels down, as the header says.
+        height: usize,
+        /// Scans counted in the file before decoding.
+        scans: usize,
+    },
 }
 
 /// The longest side over the shorter that a frame may have. Camera frames are 4:3 to
 /// 16:9, equirectangular panoramas 2:1; a 32 x 1,400,000 strip is an attack on the
 /// resampler, whose buffers scale with the resized longer side.
-pub(crate) const MAX_ASPECT_RATIO: usize = 10;
+pub const MAX_ASPECT_RATIO: usize = 10;
 
+/// What an image may be to be decoded (`--max-pixels`, `--min-image-side`).
 #[derive(Debug, Clone, Copy)]
 pub struct ImageLimits {
     /// Width x height above which an image is refused before it is decoded.
     pub max_pixels: u64,
+    /// The least shorter side, in pixels, of a frame the network can use.
     pub min_side: u32,
 }
 
+/// A decoded frame: packed RGB8, row after row.
 pub struct RgbImage {
+    /// Pixels across.
     pub width: usize,
+    /// Pixels down.
     pub height: usize,
+    /// `width` x `height` x 3 bytes.
     pub pixels: Vec<u8>,
 }
 
@@ -192,6 +235,8 @@ fn is_progressive_jpeg(bytes: &[u8]) -> bool {
     false
 }
 
+/// `bytes` (JPEG or PNG) decoded to RGB8 within `limits`, a JPEG scaled down by
+/// libjpeg-turbo's DCT as `scaling` allows; refused from its header when it is over them.
 pub fn decode_rgb(bytes: &[u8], limits: &ImageLimits, scaling: JpegScaling) -> Result<RgbImage, DecodeError> {
     if bytes.is_empty() {
         return Err(DecodeError::Empty);

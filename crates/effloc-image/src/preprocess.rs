@@ -12,12 +12,15 @@ use crate::decode::{decode_cost, decode_rgb, DecodeError, ImageLimits, JpegScali
 use crate::exif;
 use crate::resample::{resize_crop, Rgb};
 
+/// Why a frame could not be preprocessed: only its decoding can fail.
 pub type PreprocessError = DecodeError;
 
 /// Where the time went, for the response's `timing` and the histograms.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct PreprocessTiming {
+    /// The bytes to RGB8 pixels.
     pub decode: Duration,
+    /// Resize, crop and normalisation into the tensor.
     pub transform: Duration,
 }
 
@@ -26,8 +29,11 @@ pub struct PreprocessTiming {
 pub struct PreprocessSpec {
     /// Shorter-side resize before the centre crop.
     pub resize: u32,
+    /// The centre crop's side: the network's input size.
     pub crop: u32,
+    /// Per-channel mean subtracted from the [0, 1] pixels.
     pub mean: [f32; 3],
+    /// Per-channel standard deviation the pixels are divided by.
     pub std: [f32; 3],
 }
 

@@ -69,8 +69,11 @@ fn clip8(v: i32) -> u8 {
 
 /// A packed RGB8 image.
 pub struct Rgb<'a> {
+    /// Pixels across.
     pub width: usize,
+    /// Pixels down.
     pub height: usize,
+    /// `width` x `height` x 3 bytes, row after row.
     pub pixels: &'a [u8],
 }
 

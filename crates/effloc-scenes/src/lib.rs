@@ -3,6 +3,8 @@
 //! runs one version) and the image pipeline (which prepares its frames); below the
 //! service, which routes each request here.
 
+#![warn(missing_docs)]
+
 pub mod load_pacing;
 pub mod names;
 pub mod repository;

@@ -17,6 +17,7 @@ use std::time::{Duration, Instant};
 pub struct LoadPacing {
     /// 0: unbounded.
     pub per_minute: u32,
+    /// Cold loads that may start at once after a quiet spell.
     pub burst: u32,
 }
 

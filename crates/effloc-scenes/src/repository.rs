@@ -93,12 +93,17 @@ pub struct LoadSettings {
     pub intra_threads: usize,
     /// Intra-op threads of the lone-request session; <= `intra_threads`: none.
     pub lone_request_threads: usize,
+    /// ONNX Runtime's intra-op threads spin between ops (`--intra-op-spinning`).
     pub spinning: bool,
+    /// The largest batch a version runs (its warm-up runs every size up to it).
     pub max_batch: usize,
+    /// Warm-up inferences per batch size before a version serves.
     pub warmup_runs: usize,
     /// Requests each version admits at once.
     pub queue_capacity: usize,
+    /// What an image may be to be decoded.
     pub limits: ImageLimits,
+    /// JPEGs decoded at a DCT-scaled size where the network's input allows it.
     pub dct_scaling: bool,
     /// Turn frames upright by their EXIF orientation before preprocessing.
     pub apply_exif_orientation: bool,
@@ -106,6 +111,7 @@ pub struct LoadSettings {
     pub max_model_bytes: u64,
     /// What resident scenes may hold together (`residency::expected_bytes` of each).
     pub max_resident_bytes: u64,
+    /// Which scenes start-up loads.
     pub preload: Preload,
     /// Where optimised models are kept between loads (`None`: optimised at every load).
     pub optimized_cache: Option<OptimizedCache>,
@@ -128,16 +134,39 @@ pub enum Preload {
     None,
 }
 
+/// Why the repository cannot open: the server does not start (a deployment with a broken
+/// model should not), and the error names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum RepositoryError {
+    /// The `--models` folder cannot be listed.
     #[error("{}: cannot read the model folder: {message}", .path.display())]
-    Folder { path: PathBuf, message: String },
+    Folder {
+        /// The folder.
+        path: PathBuf,
+        /// The system's words.
+        message: String,
+    },
+    /// A file did not load (one line naming it).
     #[error("{}", .0)]
     Load(String),
+    /// Two files name the same scene.
     #[error("scene `{scene}` is in two files: {} and {}; each scene needs one file", .first.display(), .second.display())]
-    DuplicateScene { scene: String, first: PathBuf, second: PathBuf },
+    DuplicateScene {
+        /// The scene both name.
+        scene: String,
+        /// The file read first.
+        first: PathBuf,
+        /// The other.
+        second: PathBuf,
+    },
+    /// `--default-scene` names no scene there is.
     #[error("--default-scene `{scene}` is not among the scenes loaded ({})", list(.known))]
-    UnknownDefault { scene: String, known: Vec<String> },
+    UnknownDefault {
+        /// The scene the flag names.
+        scene: String,
+        /// The scenes there are.
+        known: Vec<String>,
+    },
 }
 
 /// Why a request could not be given a model.
@@ -146,25 +175,49 @@ pub enum RouteError {
     /// `scene` is the client's string as it may be echoed (`names::echoed`); the
     /// scenes there are are not listed (GET /v1/models does, behind the API's token).
     #[error("no scene `{scene}` is served here; GET /v1/models lists the scenes")]
-    UnknownScene { scene: String },
+    UnknownScene {
+        /// The name asked for, as it may be echoed.
+        scene: String,
+    },
+    /// No scene named, and several served without `--default-scene`.
     #[error(
         "no default scene (several are served and no --default-scene was given); \
              call /v1/scenes/{{scene}}/relocalize with a scene GET /v1/models lists"
     )]
     NoDefaultScene,
+    /// Its load is under way (and outlasted the request's wait).
     #[error("scene `{scene}` is still loading or warming up; retry shortly")]
-    Loading { scene: String },
+    Loading {
+        /// The scene.
+        scene: String,
+    },
     /// The reason (a load error that names server files) is for the log and the admin
     /// listing, not for clients.
     #[error("scene `{scene}` has no working model (its file failed to load; the server's log says why)")]
-    Failed { scene: String, reason: String },
+    Failed {
+        /// The scene.
+        scene: String,
+        /// Why its file did not load.
+        reason: String,
+    },
+    /// The resident cap has no room for it (its scenes in use cannot be evicted).
     #[error("scene `{scene}` cannot be loaded now: {reason}")]
-    NoRoom { scene: String, reason: String },
+    NoRoom {
+        /// The scene.
+        scene: String,
+        /// What the eviction policy said.
+        reason: String,
+    },
     /// Cold loads come faster than `--max-cold-loads-per-minute`: nothing was loaded
     /// or evicted for this request.
     #[error("scene `{scene}` is not resident and cold loads are at their bound (--max-cold-loads-per-minute); \
              retry in {:.1} s", .retry_after.as_secs_f64())]
-    LoadsPaced { scene: String, retry_after: Duration },
+    LoadsPaced {
+        /// The scene.
+        scene: String,
+        /// Until the next cold load may start.
+        retry_after: Duration,
+    },
 }
 
 fn list(names: &[String]) -> String {
@@ -178,6 +231,7 @@ fn list(names: &[String]) -> String {
 /// One loaded version of one scene's model: what a request needs from admission to
 /// its answer.
 pub struct SceneModel {
+    /// What the file's metadata and signature say.
     pub spec: Arc<ModelSpec>,
     /// The first hex digits of the file's SHA-256.
     pub version: String,
@@ -187,7 +241,9 @@ pub struct SceneModel {
     pub memory_bytes: Arc<AtomicU64>,
     /// Where the load's time went.
     pub timings: LoadTimings,
+    /// Its sessions, run by the batcher's workers.
     pub runner: Arc<Runner>,
+    /// Bytes to its input tensor, with its limits and decoding choices.
     pub preprocessor: Preprocessor,
     /// The training frames' descriptors and poses, when the export has them: then
     /// every answer carries a confidence.
@@ -198,20 +254,28 @@ pub struct SceneModel {
     /// The confidence of the poses refined against that map, when it was calibrated:
     /// refined poses then answer a confidence built on their geometry.
     pub geometric: Option<Arc<GeometricCalibration>>,
+    /// Its queue's places (`--queue-capacity`): a request holds one until answered.
     pub admission: Arc<Semaphore>,
+    /// How many places that is.
     pub queue_capacity: usize,
 }
 
 /// A scene as `GET /v1/models` and gRPC `ListModels` describe it.
 #[derive(Debug, Clone)]
 pub struct SceneStatus {
+    /// Its name (a file that never loaded: the file's stem).
     pub scene: String,
+    /// On disk, loading, ready or failed.
     pub state: SceneState,
+    /// The scene of requests that name none.
     pub default: bool,
+    /// The model file.
     pub path: PathBuf,
     /// The version serving now, if any.
     pub serving: Option<Arc<ModelSpec>>,
+    /// That version's name.
     pub version: Option<String>,
+    /// The resident memory its load added (approximate).
     pub memory_bytes: Option<u64>,
     /// Why the newest file could not be loaded (the previous version, if any, serves).
     pub error: Option<String>,
@@ -222,21 +286,38 @@ pub struct SceneStatus {
 /// What a reload of one scene did.
 #[derive(Debug, Clone, Serialize)]
 pub struct ReloadOutcome {
+    /// The scene reloaded.
     pub scene: String,
+    /// The version serving now.
     pub version: String,
+    /// The version that served before, if any.
     pub previous_version: Option<String>,
     /// False when the file's bytes were those already serving.
     pub changed: bool,
 }
 
+/// Why an admin reload did not put a new version in place.
 #[derive(Debug, Clone, thiserror::Error)]
 pub enum ReloadError {
+    /// No such scene (or it cannot be routed to).
     #[error(transparent)]
     Route(#[from] RouteError),
+    /// The file did not load: the old version keeps serving.
     #[error("{reason} (version {serving} keeps serving)")]
-    Failed { reason: String, serving: String },
+    Failed {
+        /// Why.
+        reason: String,
+        /// The version that keeps serving.
+        serving: String,
+    },
+    /// The file is gone, and with it the scene.
     #[error("scene `{scene}`'s file {} is gone; the scene was removed", .path.display())]
-    Removed { scene: String, path: PathBuf },
+    Removed {
+        /// The scene removed.
+        scene: String,
+        /// Its file, gone.
+        path: PathBuf,
+    },
 }
 
 /// One scene start-up loads: `model` when it was loaded already, to learn its scene.
@@ -259,6 +340,8 @@ struct Inner {
     cold_loads: Option<Bucket>,
 }
 
+/// Every scene served, by name: the facade over the slot table, the loader, the
+/// residency and the folder's catalog (see the module's comment).
 pub struct Repository {
     /// Bytes to ready versions (`load`).
     loader: Arc<Loader>,
@@ -502,6 +585,7 @@ impl Repository {
         })
     }
 
+    /// The scene of requests that name none: `--default-scene`, else the only scene.
     pub fn default_scene(&self) -> Option<String> {
         self.current_default(&self.read())
     }
@@ -515,6 +599,7 @@ impl Repository {
         }
     }
 
+    /// Every scene's name, sorted.
     pub fn scene_names(&self) -> Vec<String> {
         self.read().scenes.keys().cloned().collect()
     }

@@ -18,7 +18,9 @@ use effloc_scenes::repository::SceneModel;
 pub struct Answer {
     /// Metres, in the scene's frame.
     pub position: [f64; 3],
+    /// The camera's orientation, w first, w >= 0.
     pub orientation: Quaternion,
+    /// The orientation's log-quaternion (the network's output, for a regressed pose).
     pub log_quaternion: [f64; 3],
     /// Which pose `position` and `orientation` are.
     pub pose_source: PoseSource,
@@ -35,6 +37,7 @@ pub struct Answer {
     pub model: ModelRef,
     /// Images in the batch this one ran in.
     pub batch_size: usize,
+    /// Where the time went.
     pub timing: Timing,
 }
 
@@ -61,7 +64,9 @@ impl PoseSource {
 /// The network's pose beside a refined answer.
 #[derive(Debug, Clone, Copy, Serialize)]
 pub struct RegressedPose {
+    /// Metres, in the scene's frame.
     pub position: [f64; 3],
+    /// W first, w >= 0.
     pub orientation: Quaternion,
 }
 
@@ -75,20 +80,28 @@ pub struct RefinementReport {
     /// The rejection's own numbers (inliers, shift, ...), without its tag.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub detail: Option<serde_json::Value>,
+    /// 2D-3D correspondences the matching found.
     pub matches: usize,
+    /// Those the accepted (or last) pose explains.
     pub inliers: usize,
+    /// The inliers' median reprojection error, pixels.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reprojection_error_px: Option<f64>,
+    /// How far the pose could move and still explain its inliers (the geometric confidence's input).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub uncertainty: Option<Uncertainty>,
+    /// The focal length the inliers fit best over the one used (a wrong camera shows here).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub focal_ratio: Option<f64>,
+    /// The largest share of the inliers on one plane (a picture seen elsewhere).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub plane_share: Option<f64>,
+    /// The share of an 8 x 6 grid over the image that holds an inlier.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub coverage: Option<f64>,
     /// The mapped frames matched, nearest first.
     pub frames: Vec<String>,
+    /// The refinement's own time.
     pub elapsed_ms: f64,
 }
 
@@ -96,15 +109,22 @@ pub struct RefinementReport {
 /// file's SHA-256.
 #[derive(Debug, Clone, Serialize)]
 pub struct ModelRef {
+    /// The model's name (`effloc.name`).
     pub name: String,
+    /// The network variant.
     pub variant: String,
+    /// The scene it serves.
     pub scene: String,
+    /// False for seeded random weights.
     pub trained: bool,
+    /// `fp32` or `int8`.
     pub precision: String,
+    /// The first hex digits of the file's SHA-256.
     pub version: String,
 }
 
 impl ModelRef {
+    /// The reference of `spec`'s model at `version`.
     pub fn new(spec: &ModelSpec, version: &str) -> ModelRef {
         ModelRef {
             name: spec.name.clone(),

@@ -12,35 +12,62 @@ use effloc_geometry::IntrinsicsError;
 use effloc_image::preprocess::PreprocessError;
 use effloc_scenes::repository::RouteError;
 
+/// Why a request was not answered with a pose: every failure of the data path, from
+/// the front door's to inference's.
 #[derive(Debug, thiserror::Error)]
 pub enum ServiceError {
+    /// Start-up's scenes are still loading or warming up.
     #[error("the model is still loading or warming up; retry shortly")]
     NotReady,
+    /// SIGTERM received: nothing new is accepted.
     #[error("the server is shutting down")]
     ShuttingDown,
+    /// The scene's queue (`--queue-capacity`) is full.
     #[error("scene `{scene}`'s request queue is full ({capacity} requests); retry shortly")]
-    Overloaded { scene: String, capacity: usize },
+    Overloaded {
+        /// The scene named.
+        scene: String,
+        /// Its queue's places.
+        capacity: usize,
+    },
     /// The client's address has `--max-uploads-per-peer` uploads, or
     /// `--max-upload-bytes-per-peer` bytes, arriving already.
     #[error("this client address has {0} arriving already; send fewer at once")]
     TooManyUploads(PeerShare),
+    /// The scene named cannot take it (unknown, loading, failed, no room, paced).
     #[error(transparent)]
     Route(#[from] RouteError),
+    /// The image cannot be decoded, or is not one the service uses.
     #[error(transparent)]
     Image(#[from] PreprocessError),
+    /// The byte budget (`--max-inflight-bytes`) cannot hold it now.
     #[error(transparent)]
     OverBudget(#[from] OverBudget),
+    /// Not answered within the request timeout.
     #[error("the request did not finish within {timeout:?}")]
-    DeadlineExceeded { timeout: Duration },
+    DeadlineExceeded {
+        /// `--request-timeout-ms`.
+        timeout: Duration,
+    },
     /// The cause (ONNX Runtime's own words, which may name files and internals) goes
     /// to the log, not to the client.
     #[error("inference failed; the cause is in the server's log")]
     Inference(String),
+    /// With `--refuse-out-of-scene`, a frame the scene index judges not of the scene.
     #[error(
         "the frame does not look like scene `{scene}` (confidence score {score:.3}, similarity {similarity:.3} \
          below the scene's threshold {threshold:.3}); this server refuses out-of-scene frames"
     )]
-    OutOfScene { scene: String, score: f64, similarity: f64, threshold: f64 },
+    OutOfScene {
+        /// The scene named.
+        scene: String,
+        /// The frame's confidence score.
+        score: f64,
+        /// Its descriptor's similarity to the nearest training frame.
+        similarity: f64,
+        /// The similarity the scene's calibration asks for.
+        threshold: f64,
+    },
     /// The request's camera cannot be used for refinement.
     #[error(transparent)]
     Intrinsics(#[from] IntrinsicsError),
@@ -64,24 +91,45 @@ pub enum UploadError {
     /// Over `--max-body-bytes`: the size when it is known (a whole gRPC message), else
     /// found while reading (an HTTP body that declared none, or lied).
     #[error("{}", too_large(*size, *limit))]
-    TooLarge { size: Option<usize>, limit: usize },
+    TooLarge {
+        /// The image's size, when it arrived whole.
+        size: Option<usize>,
+        /// `--max-body-bytes`.
+        limit: usize,
+    },
     /// Fell behind `--min-upload-rate` after its grace: its reserved bytes go back.
     #[error(
         "the image arrived slower than {min_bytes_per_sec} bytes/s (--min-upload-rate): {received} bytes in \
          {elapsed:.1?}; send it faster or retry"
     )]
-    TooSlow { min_bytes_per_sec: u64, received: u64, elapsed: Duration },
+    TooSlow {
+        /// `--min-upload-rate`.
+        min_bytes_per_sec: u64,
+        /// Bytes that had arrived.
+        received: u64,
+        /// Since the upload began.
+        elapsed: Duration,
+    },
     /// Not whole within the request timeout.
     #[error("the image did not arrive within {timeout:?}")]
-    Timeout { timeout: Duration },
+    Timeout {
+        /// The time it had.
+        timeout: Duration,
+    },
     /// A stream's next frame did not arrive whole within the request timeout: the
     /// stream ends (a stalled message would hold its buffer).
     #[error("no whole frame arrived within {gap:?}; open a new stream to go on")]
-    StreamStalled { gap: Duration },
+    StreamStalled {
+        /// `--request-timeout-ms`, the longest wait for a frame.
+        gap: Duration,
+    },
     /// An HTTP body of neither an image type nor `multipart/form-data` (`None`: no
     /// `Content-Type` at all).
     #[error("{}", unsupported_media_type(given.as_deref()))]
-    UnsupportedMediaType { given: Option<String> },
+    UnsupportedMediaType {
+        /// The media type given.
+        given: Option<String>,
+    },
     /// A multipart body the parser refuses (its words).
     #[error("{0}")]
     BadMultipart(String),
@@ -142,6 +190,7 @@ pub enum ErrorKind {
 }
 
 impl ServiceError {
+    /// What kind of failure it is: the one thing each protocol maps.
     pub fn kind(&self) -> ErrorKind {
         match self {
             ServiceError::NotReady
@@ -236,7 +285,9 @@ impl ServiceError {
 /// What a client address has arriving at its bound.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PeerShare {
+    /// That many uploads (`--max-uploads-per-peer`).
     Uploads(usize),
+    /// That many bytes in all (`--max-upload-bytes-per-peer`).
     Bytes(u64),
 }
 

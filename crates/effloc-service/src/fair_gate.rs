@@ -7,6 +7,8 @@ use std::sync::{Arc, Mutex, MutexGuard};
 
 use tokio::sync::oneshot;
 
+/// Places for a bounded kind of work (decoding), given out in turn between scenes so a
+/// busy scene cannot starve a quiet one.
 pub struct FairGate {
     state: Arc<Mutex<GateState>>,
 }
@@ -28,6 +30,7 @@ fn lock(state: &Mutex<GateState>) -> MutexGuard<'_, GateState> {
 }
 
 impl FairGate {
+    /// A gate of `places` places (at least one).
     pub fn new(places: usize) -> FairGate {
         FairGate { state: Arc::new(Mutex::new(GateState { free: places.max(1), waiting: VecDeque::new() })) }
     }

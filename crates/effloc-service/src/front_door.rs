@@ -44,6 +44,7 @@ pub struct Served {
     /// Whether its image was read: a refusal before that leaves the client's bytes
     /// unread on the connection (HTTP then closes it).
     pub image_read: bool,
+    /// The answer, or why there is none.
     pub result: Result<Answer, ServiceError>,
 }
 

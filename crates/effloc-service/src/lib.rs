@@ -4,6 +4,8 @@
 //! [`Answer`]; the one error kind of all of it ([`error`]) and the scene a request
 //! names ([`routing`]).
 
+#![warn(missing_docs)]
+
 pub mod answer;
 pub mod error;
 pub mod fair_gate;
@@ -35,12 +37,16 @@ pub use answer::{Answer, ModelRef, PoseSource, RefinementReport, RegressedPose};
 pub use error::{ErrorKind, PeerShare, ServiceError, UploadError};
 pub use front_door::{Arrival, FrameRequest, Served};
 
+/// How the pipeline runs (the `serve` flags it reads).
 #[derive(Debug, Clone, Copy)]
 pub struct ServiceConfig {
+    /// The batcher's policy (`--max-batch`, `--max-delay-ms`).
     pub batch: BatchConfig,
+    /// Inference workers, one ONNX Runtime session each per scene.
     pub inference_workers: usize,
     /// Images decoded and preprocessed in parallel, shared by every scene.
     pub preprocess_workers: usize,
+    /// The longest a request may take from its admission (`--request-timeout-ms`).
     pub request_timeout: Duration,
     /// Bytes admitted requests may hold at once (bodies, decoded frames, tensors).
     pub memory_budget: usize,
@@ -59,6 +65,7 @@ pub struct ServiceConfig {
 pub struct RefineConfig {
     /// Refinements run at once, one thread each.
     pub workers: usize,
+    /// What a refinement matches and accepts.
     pub params: RefineParams,
     /// Refine when a request does not say.
     pub default_on: bool,
@@ -71,15 +78,22 @@ pub struct RefineConfig {
 pub struct Timing {
     /// Waiting for the scene's model to load (a cold scene; 0 when resident).
     pub load_ms: f64,
+    /// The image's bytes to pixels.
     pub decode_ms: f64,
+    /// Resize, crop and normalisation.
     pub preprocess_ms: f64,
+    /// Waiting in the batcher's queue.
     pub queue_ms: f64,
+    /// The batch's inference.
     pub inference_ms: f64,
     /// Geometric refinement (0 when it did not run).
     pub refine_ms: f64,
+    /// From the admission to the answer.
     pub total_ms: f64,
 }
 
+/// What the pipeline found for one frame, in full (the evaluation reads the refinement's
+/// own type); the protocols answer its [`Answer`].
 #[derive(Clone)]
 pub struct Relocalization {
     /// The answer: refined where refinement was accepted, else the network's.
@@ -90,6 +104,7 @@ pub struct Relocalization {
     pub refinement: Option<Refinement>,
     /// Images in the batch this one ran in.
     pub batch_size: usize,
+    /// Where the time went.
     pub timing: Timing,
     /// How far the pose can be trusted; `None` when the model has no scene index.
     pub confidence: Option<Confidence>,
@@ -106,6 +121,7 @@ pub struct Upload {
 }
 
 impl Upload {
+    /// `bytes`, held in the budget by `reservation`.
     pub fn new(bytes: Bytes, reservation: Reservation) -> Upload {
         Upload { bytes, _reservation: Some(reservation) }
     }
@@ -170,6 +186,7 @@ fn ms(d: Duration) -> f64 {
 }
 
 impl Relocalizer {
+    /// The pipeline over `repository`'s scenes, its batcher's workers started.
     pub fn start(repository: Arc<Repository>, config: ServiceConfig, metrics: Arc<Metrics>) -> Relocalizer {
         Relocalizer {
             repository,
@@ -187,6 +204,7 @@ impl Relocalizer {
         }
     }
 
+    /// The scenes it routes to.
     pub fn repository(&self) -> &Arc<Repository> {
         &self.repository
     }

@@ -17,6 +17,7 @@ use effloc_scenes::repository::{Repository, SceneState, SceneStatus};
 pub struct ModelList {
     /// The scene of requests that name none.
     pub default_scene: Option<String>,
+    /// Every scene, then every file that never loaded and every new one loading.
     pub models: Vec<SceneListing>,
 }
 
@@ -26,7 +27,9 @@ pub struct SceneListing {
     /// The serving version's model; absent while none serves.
     #[serde(flatten)]
     pub model: Option<ModelDescription>,
+    /// Its name: what a request names (a failed or loading file: its file stem).
     pub scene: String,
+    /// On disk, loading, ready or failed.
     pub state: SceneState,
     /// The scene of requests that name none.
     pub default: bool,
@@ -61,6 +64,7 @@ impl ModelList {
 }
 
 impl SceneListing {
+    /// `status` as `audience` may see it.
     pub fn new(status: &SceneStatus, audience: Audience) -> SceneListing {
         let operator = (audience == Audience::Operator).then(|| SceneInternals {
             path: status.path.clone(),

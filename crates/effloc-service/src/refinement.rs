@@ -24,13 +24,16 @@ pub enum RefineMode {
     /// The server's default (`--refine`).
     #[default]
     SceneDefault,
+    /// Refine (where the scene has a map).
     On,
+    /// Answer the regressed pose.
     Off,
 }
 
 /// What a request says about refinement: whether, and its camera.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct RefineRequest {
+    /// Refine or not.
     pub mode: RefineMode,
     /// fx, fy, cx, cy for the image as sent; default: the map's camera, scaled to the
     /// image's size.
@@ -48,10 +51,14 @@ impl RefineRequest {
     }
 }
 
+/// Why a refinement gave no verdict.
 #[derive(Debug, thiserror::Error)]
 pub enum RefineError {
+    /// The request's camera cannot be this image's (400).
     #[error("{0}")]
     Intrinsics(#[from] IntrinsicsError),
+    /// It could not run (its task failed, the image did not decode again): the regressed
+    /// pose answers, the cause goes to the log.
     #[error("refinement failed: {0}")]
     Failed(String),
 }
@@ -67,6 +74,7 @@ pub struct RefineStage {
 }
 
 impl RefineStage {
+    /// `places` refinements at once, each on its own thread of the stage's pool.
     pub fn new(places: usize, params: RefineParams, default_on: bool, limits: ImageLimits) -> RefineStage {
         let places = places.max(1);
         let pool = rayon::ThreadPoolBuilder::new()

@@ -14,15 +14,23 @@ pub const SCENE_HEADER: &str = "x-effloc-scene";
 /// Why a call's scene header cannot be used.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum SceneHeaderError {
+    /// Not text a scene name can be.
     #[error("the {SCENE_HEADER} metadata is not printable ASCII")]
     NotText,
+    /// Present and empty.
     #[error("the {SCENE_HEADER} metadata is empty; send the scene's name or no such metadata")]
     Empty,
+    /// The metadata and the message name different scenes.
     #[error(
         "the {SCENE_HEADER} metadata names scene `{header}`, the request scene `{message}`; \
          a balancer routes by the metadata, so they must agree"
     )]
-    Mismatch { header: String, message: String },
+    Mismatch {
+        /// The scene the metadata names.
+        header: String,
+        /// The scene the message names.
+        message: String,
+    },
 }
 
 /// The scene a frame is for: the message's, or (the message naming none) the header's;

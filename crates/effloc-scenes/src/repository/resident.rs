@@ -6,7 +6,9 @@ use super::*;
 
 /// A request's model, and how long it waited for its scene to load (cold start).
 pub struct Acquired {
+    /// The version that answers.
     pub model: Arc<SceneModel>,
+    /// How long the request waited for its scene to load; `None` when it was resident.
     pub cold_wait: Option<Duration>,
 }
 

@@ -5,13 +5,17 @@
 
 use super::*;
 
+/// Where a scene stands, as the model lists say it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SceneState {
     /// Known from its file, not resident: loads on its first request.
     OnDisk,
+    /// A load is under way (requests wait for it).
     Loading,
+    /// A warm version serves.
     Ready,
+    /// Its file did not load and no version serves.
     Failed,
 }
 
