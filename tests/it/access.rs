@@ -3,7 +3,7 @@
 
 use crate::common;
 
-use common::{fixture, Server};
+use common::{fixture, metric, Server};
 use effloc::api::grpc::pb::relocalizer_client::RelocalizerClient;
 use effloc::api::grpc::pb::{ListModelsRequest, RelocalizeRequest};
 use reqwest::{Client, StatusCode};
@@ -116,6 +116,16 @@ async fn the_api_token_guards_relocalization_over_http_and_grpc() {
     assert_eq!(answer.model.unwrap().scene, "fixture");
     let health = HealthClient::new(channel).check(HealthCheckRequest { service: String::new() }).await;
     assert!(health.is_ok(), "health stays open: {health:?}");
+    // A refused call is a request answered, counted alike on both protocols.
+    let text = client.get(server.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    for (sample, count) in [
+        (r#"effloc_requests_total{endpoint="/v1/relocalize",protocol="http",scene="",status="401"}"#, 2.0),
+        (r#"effloc_requests_total{endpoint="Relocalize",protocol="grpc",scene="",status="UNAUTHENTICATED"}"#, 1.0),
+        (r#"effloc_requests_total{endpoint="ListModels",protocol="grpc",scene="",status="UNAUTHENTICATED"}"#, 1.0),
+        (r#"effloc_requests_total{endpoint="Relocalize",protocol="grpc",scene="fixture",status="OK"}"#, 1.0),
+    ] {
+        assert_eq!(metric(&text, sample), Some(count), "{sample}\n{text}");
+    }
 }
 
 /// An empty, short or two-word token file stops start-up with a line that names the

@@ -19,12 +19,13 @@ use tonic::{Code, Request, Response, Status, Streaming};
 
 use crate::connections::{self, ConnectionDraining, ConnectionLimits, Protocols};
 use crate::grpc_budget::{BudgetedMessages, QueueAhead, Reservations};
+use crate::grpc_metrics::{code_label, count_call, count_frame, CallCount, ServedScene, METHODS};
 use crate::peer_uploads::PeerAddr;
 use crate::scene_header::scene_header;
 use crate::state::{AppState, Readiness};
 use effloc_confidence::Confidence;
 use effloc_core::memory::{ByteBudget, Reservation};
-use effloc_core::metrics::{Protocol, NO_SCENE};
+use effloc_core::metrics::Protocol;
 use effloc_core::pose::Quaternion;
 use effloc_engine::model::ModelDescription;
 use effloc_scenes::repository::RouteError;
@@ -106,28 +107,18 @@ pub struct RelocalizerService {
 
 impl RelocalizerService {
     /// One frame; `header` is the call's `x-effloc-scene` metadata, if it has one.
+    /// Returns the scene that served it (a known one, for the metrics) and its answer.
     async fn relocalize_frame(
         &self,
         mut request: pb::RelocalizeRequest,
         reserved: Option<Reservation>,
         header: Option<&str>,
-        endpoint: &str,
-    ) -> Result<pb::RelocalizeResponse, FrameFailure> {
-        let started = Instant::now();
+    ) -> (Option<String>, Result<pb::RelocalizeResponse, FrameFailure>) {
         let (served, result) = match self.serve_frame(&mut request, reserved, header).await {
             Ok(Served { scene, result, .. }) => (scene, result),
             Err(error) => (None, Err(error)),
         };
-        let result = result.map_err(FrameFailure::from);
-        let code = match &result {
-            Ok(_) => Code::Ok,
-            Err(f) => f.code,
-        };
-        let elapsed = matches!(code, Code::Ok).then(|| started.elapsed());
-        // The scene label only names a known scene.
-        let label = served.as_deref().unwrap_or(NO_SCENE);
-        self.state.metrics.observe_request(Protocol::Grpc, endpoint, code_label(code), label, elapsed);
-        Ok(to_response(request.frame_id, result?))
+        (served, result.map(|answer| to_response(request.frame_id, answer)).map_err(FrameFailure::from))
     }
 
     /// The frame through the front door, once its scene and parameters are readable.
@@ -185,19 +176,6 @@ fn refine_request(request: &pb::RelocalizeRequest) -> Result<RefineRequest, Serv
         None => None,
     };
     Ok(RefineRequest { mode, intrinsics })
-}
-
-pub(crate) fn code_label(code: Code) -> &'static str {
-    match code {
-        Code::Ok => "OK",
-        Code::InvalidArgument => "INVALID_ARGUMENT",
-        Code::NotFound => "NOT_FOUND",
-        Code::ResourceExhausted => "RESOURCE_EXHAUSTED",
-        Code::Unavailable => "UNAVAILABLE",
-        Code::DeadlineExceeded => "DEADLINE_EXCEEDED",
-        Code::Internal => "INTERNAL",
-        _ => "OTHER",
-    }
 }
 
 fn model_ref(model: ModelRef) -> pb::ModelRef {
@@ -338,8 +316,13 @@ impl Relocalizer for RelocalizerService {
     ) -> Result<Response<pb::RelocalizeResponse>, Status> {
         let header = scene_header(request.metadata()).map_err(|e| FrameFailure::from(ServiceError::from(e)))?;
         let reserved = request.extensions().get::<Reservations>().and_then(Reservations::take);
+        let served = request.extensions().get::<ServedScene>().cloned().unwrap_or_default();
         let frame = request.into_inner();
-        Ok(Response::new(self.relocalize_frame(frame, reserved, header.as_deref(), "Relocalize").await?))
+        let (scene, answer) = self.relocalize_frame(frame, reserved, header.as_deref()).await;
+        if let Some(scene) = &scene {
+            served.record(scene);
+        }
+        Ok(Response::new(answer?))
     }
 
     type RelocalizeStreamStream = ResponseStream;
@@ -349,6 +332,7 @@ impl Relocalizer for RelocalizerService {
         request: Request<Streaming<pb::RelocalizeRequest>>,
     ) -> Result<Response<Self::RelocalizeStreamStream>, Status> {
         let service = Arc::new(RelocalizerService { state: self.state.clone() });
+        let metrics = self.state.metrics.clone();
         // The stream's scene header holds for each of its frames.
         let header: Option<Arc<str>> =
             scene_header(request.metadata()).map_err(|e| FrameFailure::from(ServiceError::from(e)))?.map(Into::into);
@@ -379,14 +363,19 @@ impl Relocalizer for RelocalizerService {
         });
         let responses = frames
             .map(move |frame| {
-                let service = service.clone();
+                let (service, metrics) = (service.clone(), metrics.clone());
                 let header = header.clone();
                 // Here, in the frames' order (the futures below run out of order).
                 let reserved = frame.as_ref().ok().and_then(|_| reservations.take());
                 async move {
-                    let frame = frame?;
+                    // Each frame is counted as a relocalization of its own; one refused
+                    // before it arrived whole ends the stream with its status.
+                    let frame = frame.inspect_err(|status| count_frame(&metrics, status.code(), None, None))?;
                     let frame_id = frame.frame_id.clone();
-                    let answer = service.relocalize_frame(frame, reserved, header.as_deref(), "RelocalizeStream").await;
+                    let started = Instant::now();
+                    let (scene, answer) = service.relocalize_frame(frame, reserved, header.as_deref()).await;
+                    let code = answer.as_ref().map_or_else(|f| f.code, |_| Code::Ok);
+                    count_frame(&metrics, code, scene.as_deref(), Some(started.elapsed()));
                     Ok(match answer {
                         Ok(response) => response,
                         Err(f) => pb::RelocalizeResponse {
@@ -406,6 +395,7 @@ impl Relocalizer for RelocalizerService {
     }
 
     async fn get_model(&self, request: Request<pb::GetModelRequest>) -> Result<Response<pb::ModelInfo>, Status> {
+        let served = request.extensions().get::<ServedScene>().cloned().unwrap_or_default();
         let scene = request.into_inner().scene;
         let scene = (!scene.is_empty()).then_some(scene.as_str());
         let models = ModelList::of(self.state.repository(), Audience::Public).models;
@@ -420,16 +410,13 @@ impl Relocalizer for RelocalizerService {
                 // Known but not resident: it loads on its first relocalization.
                 Ok(scene) => ServiceError::Route(RouteError::Loading { scene }),
             };
-            let failure = FrameFailure::from(error);
-            self.state.metrics.observe_request(Protocol::Grpc, "GetModel", code_label(failure.code), NO_SCENE, None);
-            return Err(failure.into());
+            return Err(FrameFailure::from(error).into());
         };
-        self.state.metrics.observe_request(Protocol::Grpc, "GetModel", "OK", &scene, None);
+        served.record(&scene);
         Ok(Response::new(model_info(model, version.as_deref().unwrap_or_default())))
     }
 
     async fn list_models(&self, _: Request<pb::ListModelsRequest>) -> Result<Response<pb::ListModelsResponse>, Status> {
-        self.state.metrics.observe_request(Protocol::Grpc, "ListModels", "OK", NO_SCENE, None);
         let ModelList { default_scene, models } = ModelList::of(self.state.repository(), Audience::Public);
         Ok(Response::new(pb::ListModelsResponse {
             scenes: models.into_iter().map(scene_status).collect(),
@@ -516,8 +503,9 @@ fn queue_ahead(state: &AppState, headers: &http::HeaderMap) -> Option<QueueAhead
     Some(QueueAhead { scene, admission, capacity })
 }
 
-/// Every gRPC call, each bounded by a deadline from its start: a unary call whose
-/// message stalls half-sent is ended (DEADLINE_EXCEEDED) rather than held.
+/// Every gRPC call, each bounded by a deadline from its start (a unary call whose
+/// message stalls half-sent is ended, DEADLINE_EXCEEDED, rather than held) and each
+/// of ours counted by its answer (`grpc_metrics`).
 #[derive(Clone)]
 struct Calls {
     routes: Routes,
@@ -531,22 +519,22 @@ impl hyper::service::Service<http::Request<hyper::body::Incoming>> for Calls {
     type Future = Pin<Box<dyn Future<Output = Result<Self::Response, Infallible>> + Send>>;
 
     fn call(&self, request: http::Request<hyper::body::Incoming>) -> Self::Future {
-        // The method's name, for the metrics: only ours (a label per path a client
-        // makes up would grow without bound).
-        let method = request.uri().path().strip_prefix("/effloc.v1.Relocalizer/").and_then(|m| {
-            ["Relocalize", "RelocalizeStream", "GetModel", "ListModels"].into_iter().find(|known| *known == m)
-        });
+        let method = (request.uri().path().strip_prefix("/effloc.v1.Relocalizer/"))
+            .and_then(|m| METHODS.into_iter().find(|known| *known == m));
         let (deadline, state) = (self.deadline, self.state.clone());
+        let served = ServedScene::default();
+        let count = method.map(|m| CallCount::new(m, served.clone(), Instant::now(), state.metrics.clone()));
+        let counted = move |response| match count {
+            Some(count) => count_call(count, response),
+            None => response,
+        };
         // A relocalization is an upload: one of its peer's places, or refused unread.
         let place = match method {
-            Some(upload @ ("Relocalize" | "RelocalizeStream")) => {
+            Some("Relocalize" | "RelocalizeStream") => {
                 match state.start_upload(request.extensions().get::<PeerAddr>().copied()) {
                     Ok(place) => place,
                     Err(error) => {
-                        let failure = FrameFailure::from(error);
-                        let code = code_label(failure.code);
-                        state.metrics.observe_request(Protocol::Grpc, upload, code, NO_SCENE, None);
-                        let response = Status::from(failure).into_http();
+                        let response = counted(Status::from(FrameFailure::from(error)).into_http());
                         return Box::pin(async move { Ok(response) });
                     }
                 }
@@ -558,27 +546,26 @@ impl hyper::service::Service<http::Request<hyper::body::Incoming>> for Calls {
         let reservations = Reservations::default();
         let budget = state.running_service().budget().clone();
         let limit = state.max_body_bytes + MESSAGE_OVERHEAD;
-        let counted_as = method.map(|m| (m, state.metrics.clone()));
         let queue = if method == Some("Relocalize") { queue_ahead(&state, &parts.headers) } else { None };
-        let body = BudgetedMessages::new(body, budget, limit, reservations.clone(), state.upload_rate, counted_as)
+        let body = BudgetedMessages::new(body, budget, limit, reservations.clone(), state.upload_rate)
             .with_queue(queue)
             .holding(place);
         let mut request = http::Request::from_parts(parts, body);
         request.extensions_mut().insert(reservations);
+        request.extensions_mut().insert(served);
         let call = tonic::codegen::Service::call(&mut self.routes.clone(), request);
         Box::pin(async move {
-            match tokio::time::timeout(deadline, call).await {
-                Ok(response) => response,
+            let response = match tokio::time::timeout(deadline, call).await {
+                Ok(Ok(response)) => response,
+                Ok(Err(never)) => match never {},
                 Err(_) => {
                     // The pipeline's own deadline fires first: what is left is a
                     // message that never arrived whole.
                     let failure = FrameFailure::from(ServiceError::from(UploadError::Timeout { timeout: deadline }));
-                    if let Some(method) = method {
-                        state.metrics.observe_request(Protocol::Grpc, method, code_label(failure.code), NO_SCENE, None);
-                    }
-                    Ok(Status::from(failure).into_http())
+                    Status::from(failure).into_http()
                 }
-            }
+            };
+            Ok(counted(response))
         })
     }
 }

@@ -9,8 +9,9 @@
 //! (`body_too_slow`), so a trickling client cannot sit on what it reserved. A unary
 //! call whose scene is known from its headers (`x-effloc-scene`, or the only scene
 //! there is) is refused at its prefix too when that scene's queue is full (the HTTP
-//! front end refuses such an upload from its headers). Its refusals are counted in
-//! `effloc_requests_total` here: the handler never sees them.
+//! front end refuses such an upload from its headers). A refusal ends the body with its
+//! status, which tonic answers the call with; the call's count reads it there
+//! (`grpc_metrics`), though the handler never sees it.
 
 use std::collections::VecDeque;
 use std::future::Future;
@@ -28,7 +29,6 @@ use tonic::Status;
 use crate::peer_uploads::UploadPlace;
 use crate::upload_rate::{due, UploadRate};
 use effloc_core::memory::{ByteBudget, Reservation};
-use effloc_core::metrics::{Metrics, Protocol, NO_SCENE};
 use effloc_service::{ServiceError, UploadError};
 
 /// The budget reserved for each message read so far and not yet taken by its handler.
@@ -108,8 +108,6 @@ pub(crate) struct BudgetedMessages<B> {
     /// Fires when the message in progress falls behind the rate.
     timer: Option<Pin<Box<Sleep>>>,
     failed: bool,
-    /// Where a refusal is counted: the call's method (ours only) and the metrics.
-    counted_as: Option<(&'static str, Arc<Metrics>)>,
     /// A unary call's queue: a message that would find it full is refused at its prefix.
     queue: Option<QueueAhead>,
     /// The peer's place for an upload arriving, held until the body ends.
@@ -123,7 +121,6 @@ impl<B> BudgetedMessages<B> {
         max_message: usize,
         reservations: Reservations,
         rate: UploadRate,
-        counted_as: Option<(&'static str, Arc<Metrics>)>,
     ) -> Self {
         let position = Position::Prefix { have: 0, bytes: [0; 5] };
         let max_message = max_message as u64;
@@ -136,7 +133,6 @@ impl<B> BudgetedMessages<B> {
             position,
             timer: None,
             failed: false,
-            counted_as,
             queue: None,
             place: None,
         }
@@ -154,13 +150,10 @@ impl<B> BudgetedMessages<B> {
         self
     }
 
-    /// Ends the body with `status`, counted as the call's answer.
+    /// Ends the body with `status`: the call's answer.
     fn refuse(&mut self, status: Status) -> Box<dyn std::error::Error + Send + Sync> {
         self.failed = true;
         self.place = None;
-        if let Some((method, metrics)) = &self.counted_as {
-            metrics.observe_request(Protocol::Grpc, method, super::grpc::code_label(status.code()), NO_SCENE, None);
-        }
         Box::new(status)
     }
 }

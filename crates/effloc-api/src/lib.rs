@@ -7,6 +7,7 @@ pub mod auth;
 pub mod connections;
 pub mod grpc;
 mod grpc_budget;
+mod grpc_metrics;
 pub mod http;
 pub mod peer_uploads;
 mod scene_header;
