@@ -38,22 +38,33 @@ fn measure(min_runs: usize, budget: Duration, mut f: impl FnMut()) -> (f64, f64)
     ((process_cpu() - cpu0).as_secs_f64() / runs as f64, wall0.elapsed().as_secs_f64() / runs as f64)
 }
 
+/// One benchmark frame's decode and preprocessing, both ways a JPEG can be decoded.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PreprocessRow {
+    /// The frame's file name.
     pub frame: String,
+    /// CPU ms of the exact decode (full size, then resampled) and the preprocessing.
     pub exact_cpu_ms: f64,
+    /// CPU ms with the JPEG decoded at a reduced DCT scale.
     pub dct_scaled_cpu_ms: f64,
     /// Pose difference of the DCT-scaled pipeline against the exact one.
     pub dct_position_diff_m: f64,
+    /// The same difference in orientation, degrees.
     pub dct_rotation_diff_deg: f64,
 }
 
+/// Inference at one session setting and batch size.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct InferenceRow {
+    /// ONNX Runtime's intra-op threads.
     pub intra_threads: usize,
+    /// Whether those threads spin between runs.
     pub spinning: bool,
+    /// Images per run.
     pub batch: usize,
+    /// Process CPU per image, ms (what bounds throughput on a busy machine).
     pub cpu_ms_per_image: f64,
+    /// Wall-clock time per run, ms (what a lone request waits).
     pub wall_ms_per_batch: f64,
 }
 
@@ -61,19 +72,30 @@ pub struct InferenceRow {
 /// `frames` training frames and the score.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ConfidenceRow {
+    /// Which index: the model's own, or a random one of that size.
     pub index: String,
+    /// Training frames in the index.
     pub frames: usize,
+    /// Descriptor width.
     pub dim: usize,
+    /// CPU per query frame, microseconds.
     pub cpu_us_per_frame: f64,
+    /// The index's memory, MiB.
     pub index_mib: f64,
 }
 
+/// `effloc bench`'s report: the in-process ceiling of one model on this machine.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct CeilingReport {
+    /// The model measured.
     pub model: PathBuf,
+    /// Its network variant (from its metadata).
     pub variant: String,
+    /// The cores the ceiling assumes busy.
     pub cores: usize,
+    /// Each benchmark frame's decode and preprocessing.
     pub preprocess: Vec<PreprocessRow>,
+    /// Inference at each setting and batch size.
     pub inference: Vec<InferenceRow>,
     /// Best inference CPU ms per image over all settings and batch sizes.
     pub best_inference_cpu_ms: f64,
@@ -81,6 +103,7 @@ pub struct CeilingReport {
     pub ceiling_exact: f64,
     /// The same with DCT-scaled decoding.
     pub ceiling_dct_scaled: f64,
+    /// The confidence's cost on the model's index and on larger random ones.
     pub confidence: Vec<ConfidenceRow>,
 }
 
@@ -115,6 +138,8 @@ fn confidence_rows(model: &Path) -> anyhow::Result<Vec<ConfidenceRow>> {
         .collect())
 }
 
+/// Measures `model` on the frames of `frames_dir` (decode, preprocessing, inference at
+/// each setting, the confidence) in this process, one thing at a time.
 pub fn run(env: &ort::environment::Environment, model: &Path, frames_dir: &Path) -> anyhow::Result<CeilingReport> {
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let engine = Engine::load(env, model, Threads::Own { intra_threads: 1, spinning: false })?;
@@ -182,6 +207,7 @@ pub fn run(env: &ort::environment::Environment, model: &Path, frames_dir: &Path)
 }
 
 impl CeilingReport {
+    /// The report as BENCHMARKS.md's tables.
     pub fn markdown(&self) -> String {
         let mut out = String::new();
         out.push_str(&format!(

@@ -28,6 +28,7 @@ impl From<PreloadArg> for Preload {
     }
 }
 
+/// The command line (its help is the `about` below, not this comment).
 #[derive(Debug, Parser)]
 #[command(
     name = "effloc",
@@ -39,10 +40,12 @@ impl From<PreloadArg> for Preload {
           needs is read from the model file's metadata."
 )]
 pub struct Cli {
+    /// What to do.
     #[command(subcommand)]
     pub command: Command,
 }
 
+/// The commands.
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Serve poses over HTTP (and gRPC) until SIGTERM / Ctrl-C.
@@ -61,6 +64,7 @@ pub enum Command {
     Map(MapCommand),
 }
 
+/// `effloc map`'s commands.
 #[derive(Debug, Subcommand)]
 pub enum MapCommand {
     /// Build a scene map (ORB features of the training frames, lifted to 3D by their
@@ -77,6 +81,7 @@ pub enum MapCommand {
     Calibrate(MapCalibrateArgs),
 }
 
+/// `effloc map calibrate`'s arguments.
 #[derive(Debug, Clone, Args)]
 pub struct MapCalibrateArgs {
     /// The model (--model, carrying its map) and the service's settings.
@@ -96,6 +101,7 @@ pub struct MapCalibrateArgs {
     pub save: Option<PathBuf>,
 }
 
+/// `effloc map attach`'s arguments.
 #[derive(Debug, Clone, Args)]
 pub struct MapAttachArgs {
     /// The scene's model (python -m effloc.export).
@@ -114,6 +120,7 @@ pub struct MapAttachArgs {
     pub confidence: Option<PathBuf>,
 }
 
+/// `effloc map build`'s arguments.
 #[derive(Debug, Clone, Args)]
 pub struct MapBuildArgs {
     /// The scene's folder: 7-Scenes layout (seq-XX/frame-NNNNNN.{color,depth}.png and
@@ -140,10 +147,7 @@ pub struct MapBuildArgs {
     /// Most ORB keypoints per frame.
     #[arg(long, default_value_t = 1000)]
     pub max_keypoints: usize,
-    /// Where the 3D points come from: `depth`, each frame's registered depth map
-    /// (frame-NNNNNN.depth.png); `triangulate`, matches between neighbouring frames
-    /// triangulated from their known poses (no depth needed: 7-Scenes without rendered
-    /// depth, Cambridge, a COLMAP model's images).
+    /// Where the 3D points come from.
     #[arg(long, value_enum, default_value_t = MapGeometry::Depth)]
     pub geometry: MapGeometry,
     /// `triangulate`: frames each frame is matched with (the nearest by position that
@@ -151,6 +155,7 @@ pub struct MapBuildArgs {
     /// (Defaults chosen on the shipped room's validation walk: models/RESULTS.md.)
     #[arg(long, default_value_t = 10)]
     pub neighbours: usize,
+    /// `triangulate`: shortest distance between a frame and one it is matched with, metres.
     #[arg(long, default_value_t = 0.4)]
     pub min_baseline_m: f64,
     /// `triangulate`: smallest angle between the two rays of a kept point.
@@ -161,6 +166,7 @@ pub struct MapBuildArgs {
     pub out: PathBuf,
 }
 
+/// `effloc map evaluate`'s arguments.
 #[derive(Debug, Clone, Args)]
 pub struct MapEvaluateArgs {
     /// The model (--model, carrying its map: effloc map attach) and the service's settings.
@@ -169,6 +175,7 @@ pub struct MapEvaluateArgs {
     /// The scene's folder (any layout `map build` reads), whose split is evaluated.
     #[arg(long)]
     pub data: PathBuf,
+    /// The frames to evaluate.
     #[arg(long, default_value = "test")]
     pub split: String,
     /// Evaluate only the first N frames of the split.
@@ -197,15 +204,22 @@ pub struct MapEvaluateArgs {
     pub intrinsics: Option<String>,
 }
 
+/// Where a map's 3D points come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum MapGeometry {
+    /// Each frame's registered depth map (frame-NNNNNN.depth.png).
     Depth,
+    /// Matches between neighbouring frames triangulated from their known poses (no
+    /// depth needed: 7-Scenes without rendered depth, Cambridge, a COLMAP model's images).
     Triangulate,
 }
 
+/// A scene's refinement when a request does not say.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum RefineDefault {
+    /// Refine (scenes whose model carries a map).
     On,
+    /// Answer the regressed pose.
     Off,
 }
 
@@ -255,6 +269,7 @@ pub struct RefineArgs {
 }
 
 impl RefineArgs {
+    /// The refinement's parameters: these flags over the measured defaults.
     pub fn params(&self) -> crate::geometry::RefineParams {
         let d = crate::geometry::RefineParams::default();
         crate::geometry::RefineParams {
@@ -275,28 +290,47 @@ impl RefineArgs {
 /// Which pose the service answers (scenes with a scene index).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum PoseSource {
+    /// The network's.
     Regressed,
+    /// The network's position with the nearest training frame's orientation, which on
+    /// the shipped room cut the median rotation error from 23.7 to 15.0 deg at the
+    /// same position error (models/RESULTS.md, "The fused pose").
     Fused,
 }
 
+/// How JPEGs are decoded.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum JpegDecoding {
+    /// At a reduced DCT scale (n/8, shorter side kept >= the model's resize), ~1.8x
+    /// cheaper at 1280x960; on the trained synthetic room it moved served poses by
+    /// 0.001-0.003 m / 0.12-0.18 deg (median), far inside training's run-to-run noise
+    /// (BENCHMARKS.md).
     DctScaled,
+    /// Pixels identical to the PyTorch reference's.
     Exact,
 }
 
+/// What a frame's EXIF orientation does.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum ExifOrientation {
+    /// As the PyTorch reference (torchvision never reads it), so served poses match a
+    /// model trained the usual way.
     Ignore,
+    /// Turn each frame upright first, as Pillow's ImageOps.exif_transpose, for models
+    /// trained on upright frames.
     Apply,
 }
 
+/// The logs' format.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum LogFormat {
+    /// Lines for a terminal.
     Text,
+    /// One JSON object a line, for a log collector.
     Json,
 }
 
+/// Where ONNX Runtime is found.
 #[derive(Debug, Clone, Args)]
 pub struct RuntimeArgs {
     /// ONNX Runtime shared library. Default: $ORT_DYLIB_PATH, then
@@ -305,6 +339,8 @@ pub struct RuntimeArgs {
     pub onnxruntime_lib: Option<PathBuf>,
 }
 
+/// The model or scenes, and how the service runs them: what `serve`, `predict` and
+/// the `map` commands' evaluations share.
 #[derive(Debug, Clone, Args)]
 pub struct EngineArgs {
     /// EffLoc ONNX model file: one scene.
@@ -364,17 +400,10 @@ pub struct EngineArgs {
     /// Smallest accepted shorter side, in pixels.
     #[arg(long, env = "EFFLOC_MIN_IMAGE_SIDE", default_value_t = 32)]
     pub min_image_side: u32,
-    /// How JPEGs are decoded. dct-scaled: at a reduced DCT scale (n/8, shorter side
-    /// kept >= the model's resize), ~1.8x cheaper at 1280x960; on the trained
-    /// synthetic room it moved served poses by 0.001-0.003 m / 0.12-0.18 deg (median),
-    /// far inside training's run-to-run noise (BENCHMARKS.md). exact: pixels
-    /// identical to the PyTorch reference's.
+    /// How JPEGs are decoded.
     #[arg(long, env = "EFFLOC_JPEG_DECODING", value_enum, default_value = "dct-scaled")]
     pub jpeg_decoding: JpegDecoding,
-    /// EXIF orientation (phones store frames sideways and say so). ignore: as the
-    /// PyTorch reference (torchvision never reads it), so served poses match a model
-    /// trained the usual way; apply: turn each frame upright first, as Pillow's
-    /// ImageOps.exif_transpose, for models trained on upright frames.
+    /// EXIF orientation (phones store frames sideways and say so).
     #[arg(long, env = "EFFLOC_EXIF_ORIENTATION", value_enum, default_value = "ignore")]
     pub exif_orientation: ExifOrientation,
     /// Older spelling of `--jpeg-decoding dct-scaled` (now the default).
@@ -386,10 +415,7 @@ pub struct EngineArgs {
     /// has a scene index (python -m effloc.index) judge this; others always answer.
     #[arg(long, env = "EFFLOC_REFUSE_OUT_OF_SCENE")]
     pub refuse_out_of_scene: bool,
-    /// Which pose to answer for scenes with a scene index. regressed: the network's.
-    /// fused: the network's position with the nearest training frame's orientation,
-    /// which on the shipped room cut the median rotation error from 23.7 to 15.0 deg
-    /// at the same position error (models/RESULTS.md, "The fused pose").
+    /// Which pose to answer for scenes with a scene index.
     #[arg(long, env = "EFFLOC_POSE", value_enum, default_value = "regressed")]
     pub pose: PoseSource,
     /// Bytes admitted requests may hold at once: bodies (from their declared size, before
@@ -441,8 +467,10 @@ pub struct EngineArgs {
     /// Time a request may take from arrival to answer.
     #[arg(long, env = "EFFLOC_REQUEST_TIMEOUT_MS", default_value_t = 10_000)]
     pub request_timeout_ms: u64,
+    /// The geometric refinement's settings.
     #[command(flatten)]
     pub refine: RefineArgs,
+    /// Where ONNX Runtime is found.
     #[command(flatten)]
     pub runtime: RuntimeArgs,
 }
@@ -459,8 +487,10 @@ impl EngineArgs {
     }
 }
 
+/// `effloc serve`'s arguments.
 #[derive(Debug, Clone, Args)]
 pub struct ServeArgs {
+    /// The model or scenes, and how they run.
     #[command(flatten)]
     pub engine: EngineArgs,
     /// HTTP listen address.
@@ -530,6 +560,7 @@ pub struct ServeArgs {
     /// within --http2-keepalive-timeout-ms is disconnected (it vanished).
     #[arg(long, env = "EFFLOC_HTTP2_KEEPALIVE_INTERVAL_MS", default_value_t = 30_000)]
     pub http2_keepalive_interval_ms: u64,
+    /// HTTP/2: how long a PING's answer may take before the peer is disconnected.
     #[arg(long, env = "EFFLOC_HTTP2_KEEPALIVE_TIMEOUT_MS", default_value_t = 10_000)]
     pub http2_keepalive_timeout_ms: u64,
     /// Serve gRPC server reflection (grpcurl's `list` / `describe` without the .proto
@@ -556,12 +587,15 @@ pub struct ServeArgs {
     /// /v1/models/{scene}/reload). Without it those routes answer 403.
     #[arg(long, env = "EFFLOC_ADMIN_TOKEN_FILE")]
     pub admin_token_file: Option<PathBuf>,
+    /// The logs' format (on stderr; RUST_LOG sets the level).
     #[arg(long, env = "EFFLOC_LOG_FORMAT", value_enum, default_value = "text")]
     pub log_format: LogFormat,
 }
 
+/// `effloc predict`'s arguments.
 #[derive(Debug, Clone, Args)]
 pub struct PredictArgs {
+    /// The model or scenes, and how they run.
     #[command(flatten)]
     pub engine: EngineArgs,
     /// The scene to relocalize in (with --models). Default: the default scene.
@@ -572,6 +606,7 @@ pub struct PredictArgs {
     pub images: Vec<PathBuf>,
 }
 
+/// `effloc probe`'s arguments.
 #[derive(Debug, Clone, Args)]
 pub struct ProbeArgs {
     /// What to GET: http://host:port/path.
@@ -582,14 +617,17 @@ pub struct ProbeArgs {
     pub timeout_ms: u64,
 }
 
+/// `effloc inspect`'s arguments.
 #[derive(Debug, Clone, Args)]
 pub struct InspectArgs {
     /// EffLoc ONNX model file.
     pub model: PathBuf,
+    /// Where ONNX Runtime is found.
     #[command(flatten)]
     pub runtime: RuntimeArgs,
 }
 
+/// `effloc bench`'s arguments.
 #[derive(Debug, Clone, Args)]
 pub struct BenchArgs {
     /// EffLoc ONNX model file.
@@ -601,6 +639,7 @@ pub struct BenchArgs {
     /// Print the report as JSON instead of markdown.
     #[arg(long)]
     pub json: bool,
+    /// Where ONNX Runtime is found.
     #[command(flatten)]
     pub runtime: RuntimeArgs,
 }

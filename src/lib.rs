@@ -15,6 +15,11 @@
 //! This crate is the top: the command line, the server's start and stop, the tools
 //! (`bench`, `harness`, `map_commands`); the stages are re-exported under their old
 //! paths (`effloc::scenes::repository`, ...).
+//!
+//! The command line's types (`cli`) are documented too: their doc comments are what
+//! `--help` prints, so a change to one is a change to the help.
+
+#![warn(missing_docs)]
 
 pub use effloc_api as api;
 pub use effloc_confidence as confidence;

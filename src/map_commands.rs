@@ -66,6 +66,8 @@ fn read_views(data: &Path, split: &str) -> anyhow::Result<Vec<View>> {
     Ok(read_recorded(data, split, true, false)?.views)
 }
 
+/// `effloc map build`: reads the scene's training frames, extracts their features and
+/// lifts them to 3D (depth or triangulation), and writes the map.
 pub fn build(args: MapBuildArgs) -> anyhow::Result<()> {
     if args.every == 0 {
         bail!("--every must be at least 1");
@@ -206,6 +208,7 @@ fn errors(truth: ([f64; 3], [f64; 4]), pose: ([f64; 3], [f64; 4])) -> (f64, f64)
     (distance(truth.0, pose.0), rotation::angle_deg(truth.1, pose.1))
 }
 
+/// `effloc map attach`: writes the model with the map (and its calibration) inside.
 pub fn attach(args: MapAttachArgs) -> anyhow::Result<()> {
     let model = std::fs::read(&args.model).with_context(|| format!("cannot read {}", args.model.display()))?;
     let map = SceneMap::read(&args.map).with_context(|| args.map.display().to_string())?;
@@ -393,6 +396,8 @@ fn images_under(dir: &Path, limit: usize) -> anyhow::Result<Vec<PathBuf>> {
     Ok(found.into_iter().step_by(step).collect())
 }
 
+/// `effloc map evaluate`: every frame of a split through the service's pipeline, and
+/// Table I for the regressed and the refined poses.
 pub async fn evaluate(args: MapEvaluateArgs) -> anyhow::Result<()> {
     let evaluator = Evaluator::start(&args.engine, evaluation_request(args.intrinsics.as_deref())?).await?;
     let rows = evaluate_split(&evaluator, &args.data, &args.split, args.limit).await?;
@@ -419,6 +424,8 @@ pub async fn evaluate(args: MapEvaluateArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `effloc map calibrate`: fits the refined poses' confidence on held-out frames and
+/// writes it into the model.
 pub async fn calibrate(args: MapCalibrateArgs) -> anyhow::Result<()> {
     let started = Instant::now();
     let evaluator = Evaluator::start(&args.engine, evaluation_request(None)?).await?;

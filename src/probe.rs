@@ -7,14 +7,28 @@ use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
 use std::time::{Duration, Instant};
 
+/// Why a probe did not pass.
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
 pub enum ProbeError {
+    /// The argument is not a plain-HTTP URL.
     #[error("`{0}` is not an http://host:port/path URL")]
     BadUrl(String),
+    /// No answer: unresolvable, refused, or past the deadline.
     #[error("{url}: {problem}")]
-    Failed { url: String, problem: String },
+    Failed {
+        /// The URL probed.
+        url: String,
+        /// What went wrong.
+        problem: String,
+    },
+    /// An answer other than 200.
     #[error("{url}: answered `{status_line}`")]
-    NotOk { url: String, status_line: String },
+    NotOk {
+        /// The URL probed.
+        url: String,
+        /// The answer's first line.
+        status_line: String,
+    },
 }
 
 /// `http://host:port/path` -> (host:port, path).

@@ -84,6 +84,8 @@ fn optimized_cache(args: &EngineArgs) -> Option<OptimizedCache> {
     }
 }
 
+/// The service's settings from the command line's (shared by `serve`, `predict` and
+/// the `map` commands' evaluations, so all of them run the same pipeline).
 pub fn service_config(args: &EngineArgs) -> ServiceConfig {
     ServiceConfig {
         batch: BatchConfig { max_batch: args.max_batch, max_delay: Duration::from_millis(args.max_delay_ms) },
@@ -146,6 +148,8 @@ fn read_tokens(args: &ServeArgs) -> anyhow::Result<AccessTokens> {
     Ok(AccessTokens { admin: read(&args.admin_token_file)?, api: read(&args.api_token_file)? })
 }
 
+/// `effloc serve`: opens the scenes, warms them up, serves HTTP and gRPC until a
+/// signal, then drains (every request accepted is answered).
 pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let metrics = Arc::new(Metrics::new());
     let tokens = read_tokens(&args)?;
