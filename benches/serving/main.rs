@@ -60,7 +60,7 @@ pub struct Options {
     /// refinement on and off, and with its map stripped.
     #[arg(long)]
     pub refinement_only: bool,
-    /// Another build's binary to compare the scenes and loads measurements with.
+    /// Another build's binary to compare the scenes, loads and refinement measurements with.
     #[arg(long)]
     pub baseline: Option<PathBuf>,
     /// Passed by `cargo bench`.
@@ -91,7 +91,7 @@ fn main() {
         } else if o.confidence_only {
             confidence::confidence(&effloc, &o)
         } else if o.refinement_only {
-            refinement::refinement(&effloc, &o)
+            refinement::refinement(&effloc, o.baseline.as_deref(), &o)
         } else if o.scenes_only {
             scenes::scenes(&effloc, o.baseline.as_deref(), &o)
         } else {

@@ -11,8 +11,8 @@ const ROOM_FRAME: &str = ".cache/test-room/seq-05/frame-000004.color.png";
 
 /// The default model with its map, served with refinement on (one and two
 /// refinement threads) and off (`--refine`), interleaved, c=1 and c=16, POSTing a frame of the room; and, for the regressed path,
-/// the same model with its map stripped. Returns markdown.
-pub fn refinement(effloc: &Path, o: &Options) -> String {
+/// the same model with its map stripped; with `baseline`, that build refining too. Returns markdown.
+pub fn refinement(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String {
     const MAPPED: &str = "models/effloc.onnx";
     const STRIPPED: &str = "target/bench/synthetic-room-no-map.onnx";
     assert!(Path::new(ROOM_FRAME).is_file(), "{ROOM_FRAME}: run scripts/setup.sh --test first");
@@ -21,20 +21,23 @@ pub fn refinement(effloc: &Path, o: &Options) -> String {
     assert!(!map.is_empty(), "{MAPPED} carries no map (scripts/setup.sh attaches the shipped one)");
     std::fs::create_dir_all("target/bench").expect("target/bench");
     std::fs::write(STRIPPED, stripped).expect("write the stripped model");
-    let configs: [(&str, &str, &[&str]); 4] = [
-        ("with its map, refined (--refine on)", MAPPED, &["--refine", "on"]),
-        ("refined on two threads (--refine-workers 2)", MAPPED, &["--refine", "on", "--refine-workers", "2"]),
-        ("with its map, --refine off", MAPPED, &["--refine", "off"]),
-        ("map stripped (the regressed path alone)", STRIPPED, &[]),
+    let mut configs: Vec<(&str, &Path, &str, &[&str])> = vec![
+        ("with its map, refined (--refine on)", effloc, MAPPED, &["--refine", "on"]),
+        ("refined on two threads (--refine-workers 2)", effloc, MAPPED, &["--refine", "on", "--refine-workers", "2"]),
+        ("with its map, --refine off", effloc, MAPPED, &["--refine", "off"]),
+        ("map stripped (the regressed path alone)", effloc, STRIPPED, &[]),
     ];
+    if let Some(baseline) = baseline {
+        configs.push(("the baseline build, refined (--refine on)", baseline, MAPPED, &["--refine", "on"]));
+    }
     let n = configs.len();
     let (mut c1, mut c16) = (vec![Vec::new(); n], vec![Vec::new(); n]);
     for round in 0..o.rounds {
         // Rotate who goes first: the machine's noise drifts.
         for k in 0..n {
             let i = (k + round) % n;
-            let (name, model, flags) = configs[i];
-            let server = start_effloc_on(effloc, model, flags);
+            let (name, binary, model, flags) = configs[i];
+            let server = start_effloc_on(binary, model, flags);
             wait_for(&server.addr, "/readyz", name);
             wrk_body(&server.addr, 4, 2, &["/v1/relocalize"], ROOM_FRAME);
             c1[i].push(wrk_body(&server.addr, 1, o.seconds, &["/v1/relocalize"], ROOM_FRAME));
@@ -58,7 +61,7 @@ pub fn refinement(effloc: &Path, o: &Options) -> String {
         o.rounds,
         o.seconds
     );
-    for (i, (name, _, _)) in configs.iter().enumerate() {
+    for (i, (name, ..)) in configs.iter().enumerate() {
         md.push_str(&format!(
             "| {name} | {:.1} / {:.1} | {:.1} | {:.1} | {:.3} x | {:.1} / {:.1} | {} |\n",
             c1[i].p50_ms,
@@ -77,5 +80,16 @@ pub fn refinement(effloc: &Path, o: &Options) -> String {
         c1[0].p50_ms - c1[2].p50_ms,
         c16[2].rps / c16[3].rps
     ));
+    if baseline.is_some() {
+        md.push_str(&format!(
+            "Against the baseline build, refined: c=1 p50 {:.1} ms against {:.1} ms ({:.3} x), c=16 {:.1} against {:.1} req/s ({:.3} x).\n",
+            c1[0].p50_ms,
+            c1[4].p50_ms,
+            c1[0].p50_ms / c1[4].p50_ms,
+            c16[0].rps,
+            c16[4].rps,
+            c16[0].rps / c16[4].rps
+        ));
+    }
     md
 }
