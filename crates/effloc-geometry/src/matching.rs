@@ -50,7 +50,7 @@ unsafe fn match_with_popcnt(query: &[[u8; 32]], map: &[[u8; 32]], params: &Match
 
 /// Query descriptors compared with each map descriptor in one sweep: eight independent
 /// nearest-two searches keep the core busy where one waits on its own comparisons (on
-/// the shipped room's frames 0.78 x the time of one at a time, the pairs identical).
+/// the shipped room's frames 0.68-0.77 x the time of one at a time, the pairs identical).
 const QUERIES_PER_SWEEP: usize = 8;
 
 /// A descriptor as four 64-bit words.
