@@ -2,7 +2,7 @@
 
     python -m effloc.synth --out data/room [--format 7scenes|cambridge|colmap]
                            [--train-frames 600 --test-frames 200 --train-walks 4 --test-walks 2]
-                           [--val-frames 100 --val-walks 1] [--seed 0]
+                           [--val-frames 100 --val-walks 1] [--seed 0] [--structure-seed N]
 
 An 8 x 6 x 3 m room (floor, ceiling, four walls, furniture along the walls), every
 surface textured with pictures that scikit-image ships, seen by a 640x480 pinhole
@@ -15,7 +15,14 @@ reconstruction.nvm) that the map builder checks the poses against.
 Train and test walks are distinct (their own seeds) but wander over the same floor
 space and look in every direction, as 7-Scenes' sequences do. Validation walks (7scenes layout, ValSplit.txt) come after
 the test walks, so adding them leaves every train and test frame as it was; another
---seed is another room (other pictures, colours, furniture textures) and other walks.
+--seed is another room (other pictures, colours, furniture textures) and other walks,
+built to the same structure: the same furniture in the same places and the same three
+materials (brick walls, gravel floor, grass ceiling) tiled from the same corners, so
+that a view of bare wall, floor or furniture is, for local features, the same view in
+every seed's room (only its tint differs). --structure-seed builds another structure
+(furniture moved, the materials swapped between surfaces, each tiling started
+elsewhere): a room that is elsewhere for the geometry too, e.g. to test that a map
+refuses images of another place.
 Rendering is ray casting in numpy (no GPU, no OpenGL),
 deterministic for a seed, one process per core.
 """
@@ -101,10 +108,12 @@ def _resize(img: np.ndarray, height: int, width: int) -> np.ndarray:
     return np.stack(channels, axis=2)
 
 
-def _tinted(grey: np.ndarray, colour, height: int, width: int, rng) -> np.ndarray:
-    """A greyscale material tiled over (height, width) texels in one colour."""
-    reps = (math.ceil(height / grey.shape[0]), math.ceil(width / grey.shape[1]))
-    tile = np.tile(grey, reps)[:height, :width]
+def _tinted(grey: np.ndarray, colour, height: int, width: int, rng, offset=(0, 0)) -> np.ndarray:
+    """A greyscale material tiled over (height, width) texels in one colour, the tiling
+    started `offset` (row, column) texels into the material."""
+    oy, ox = offset[0] % grey.shape[0], offset[1] % grey.shape[1]
+    reps = (math.ceil((height + oy) / grey.shape[0]), math.ceil((width + ox) / grey.shape[1]))
+    tile = np.tile(grey, reps)[oy:oy + height, ox:ox + width]
     return (0.35 + 0.65 * tile)[..., None] * np.asarray(colour, np.float32)[None, None, :]
 
 
@@ -134,10 +143,10 @@ class Surface:
         return out[0, :, 0].T.numpy()
 
 
-def _wall_texture(length: float, rng, pictures, materials, colour) -> np.ndarray:
+def _wall_texture(length: float, rng, pictures, material, colour, offset=(0, 0)) -> np.ndarray:
     """A wall: a tinted material with framed pictures hung on it."""
     h, w = int(ROOM[2] * TEXELS_PER_M), int(length * TEXELS_PER_M)
-    tex = _tinted(materials[0], colour, h, w, rng)
+    tex = _tinted(material, colour, h, w, rng, offset)
     x = rng.uniform(0.2, 0.6)
     while x < length - 1.0:
         pic = pictures[rng.integers(len(pictures))]
@@ -156,6 +165,51 @@ def _wall_texture(length: float, rng, pictures, materials, colour) -> np.ndarray
     return tex
 
 
+# The furniture: (low corner, size) in metres. Cabinets, a table, a shelf, a column, a
+# sofa, a bench and a stand along the walls, outside the walkable box.
+FURNITURE = (
+    ((0.2, 0.4, 0.0), (0.6, 1.4, 1.9)),
+    ((2.2, 0.25, 0.0), (1.8, 0.7, 0.8)),
+    ((5.3, 0.2, 0.0), (1.0, 0.5, 2.2)),
+    ((7.2, 2.2, 0.0), (0.55, 0.55, 3.0)),
+    ((7.1, 4.2, 0.0), (0.7, 1.2, 1.1)),
+    ((3.0, 5.2, 0.0), (2.2, 0.6, 0.9)),
+    ((0.3, 4.3, 0.0), (0.7, 0.7, 1.5)),
+)
+# How far --structure-seed moves a piece of furniture along x and y: every piece stays
+# clear of the walkable box and inside the room.
+FURNITURE_SHIFT_M = 0.35
+
+
+@dataclass(frozen=True)
+class Structure:
+    """What a room is built of, apart from its pictures and colours: which material
+    (index into `_materials()`: brick, grass, gravel) covers the walls, the floor and the
+    ceiling, where each surface's tiling starts (texels), and where the furniture stands."""
+    wall_material: int = 0
+    floor_material: int = 2
+    ceiling_material: int = 1
+    offsets: tuple = ((0, 0),) * 6   # -x, +x, -y, +y walls, floor, ceiling
+    box_offsets: tuple = ((0, 0),) * (6 * len(FURNITURE))
+    furniture: tuple = FURNITURE
+
+    @classmethod
+    def random(cls, seed: int) -> Structure:
+        """Another structure, drawn from its own stream (the room's `seed` still picks
+        pictures and colours)."""
+        rng = np.random.default_rng([seed, 0x5151])
+        wall, floor, ceiling = (int(i) for i in rng.permutation(3))
+        offsets = tuple((int(r), int(c)) for r, c in rng.integers(0, 512, (6, 2)))
+        box_offsets = tuple((int(r), int(c)) for r, c in rng.integers(0, 512, (6 * len(FURNITURE), 2)))
+        furniture = []
+        for low, size in FURNITURE:
+            shift = rng.uniform(-FURNITURE_SHIFT_M, FURNITURE_SHIFT_M, 2)
+            x = float(np.clip(low[0] + shift[0], 0.05, ROOM[0] - size[0] - 0.05))
+            y = float(np.clip(low[1] + shift[1], 0.05, ROOM[1] - size[1] - 0.05))
+            furniture.append(((x, y, low[2]), size))
+        return cls(wall, floor, ceiling, offsets, box_offsets, tuple(furniture))
+
+
 @dataclass
 class Box:
     low: np.ndarray
@@ -166,38 +220,34 @@ class Box:
 class Room:
     """The scene: a closed room (camera inside) and boxes standing in it."""
 
-    def __init__(self, seed: int = 0):
+    def __init__(self, seed: int = 0, structure: Structure = Structure()):
         rng = np.random.default_rng(seed)
         pictures, materials = _pictures(), _materials()
         hue = lambda: rng.uniform(0.35, 1.0, 3)  # noqa: E731
         lx, ly, lz = ROOM
+        st = structure
+        wall = materials[st.wall_material]
         # Room faces in the order -x, +x, -y, +y, -z (floor), +z (ceiling). Walls are
         # textured left to right as seen from inside, rows top to bottom.
         self.room_surfaces = [
-            Surface(_wall_texture(ly, rng, pictures, materials, hue()), 1, 2, (0, 0, 0), flip_v=True, flip_u=True),
-            Surface(_wall_texture(ly, rng, pictures, materials, hue()), 1, 2, (0, 0, 0), flip_v=True),
-            Surface(_wall_texture(lx, rng, pictures, materials, hue()), 0, 2, (0, 0, 0), flip_v=True),
-            Surface(_wall_texture(lx, rng, pictures, materials, hue()), 0, 2, (0, 0, 0), flip_v=True, flip_u=True),
-            Surface(self._floor(rng, materials, pictures), 0, 1, (0, 0, 0)),
-            Surface(_tinted(materials[1], hue(), int(ly * TEXELS_PER_M), int(lx * TEXELS_PER_M), rng), 0, 1,
-                    (0, 0, 0)),
+            Surface(_wall_texture(ly, rng, pictures, wall, hue(), st.offsets[0]), 1, 2, (0, 0, 0),
+                    flip_v=True, flip_u=True),
+            Surface(_wall_texture(ly, rng, pictures, wall, hue(), st.offsets[1]), 1, 2, (0, 0, 0), flip_v=True),
+            Surface(_wall_texture(lx, rng, pictures, wall, hue(), st.offsets[2]), 0, 2, (0, 0, 0), flip_v=True),
+            Surface(_wall_texture(lx, rng, pictures, wall, hue(), st.offsets[3]), 0, 2, (0, 0, 0),
+                    flip_v=True, flip_u=True),
+            Surface(self._floor(rng, materials[st.floor_material], pictures, st.offsets[4]), 0, 1, (0, 0, 0)),
+            Surface(_tinted(materials[st.ceiling_material], hue(), int(ly * TEXELS_PER_M), int(lx * TEXELS_PER_M),
+                            rng, st.offsets[5]), 0, 1, (0, 0, 0)),
         ]
-        self.boxes = [self._box(rng, pictures, materials, *spec) for spec in (
-            # low corner, size: cabinets, a table, a shelf, a column, a sofa along the walls
-            ((0.2, 0.4, 0.0), (0.6, 1.4, 1.9)),
-            ((2.2, 0.25, 0.0), (1.8, 0.7, 0.8)),
-            ((5.3, 0.2, 0.0), (1.0, 0.5, 2.2)),
-            ((7.2, 2.2, 0.0), (0.55, 0.55, 3.0)),
-            ((7.1, 4.2, 0.0), (0.7, 1.2, 1.1)),
-            ((3.0, 5.2, 0.0), (2.2, 0.6, 0.9)),
-            ((0.3, 4.3, 0.0), (0.7, 0.7, 1.5)),
-        )]
+        self.boxes = [self._box(rng, pictures, materials, low, size, st.box_offsets[6 * i:6 * i + 6])
+                      for i, (low, size) in enumerate(st.furniture)]
         self.light = np.array([lx / 2, ly / 2, lz - 0.2], np.float32)
 
     @staticmethod
-    def _floor(rng, materials, pictures) -> np.ndarray:
+    def _floor(rng, material, pictures, offset=(0, 0)) -> np.ndarray:
         h, w = int(ROOM[1] * TEXELS_PER_M), int(ROOM[0] * TEXELS_PER_M)
-        tex = _tinted(materials[2], rng.uniform(0.5, 0.9, 3), h, w, rng)
+        tex = _tinted(material, rng.uniform(0.5, 0.9, 3), h, w, rng, offset)
         for _ in range(3):  # rugs
             pic = pictures[rng.integers(len(pictures))]
             rh, rw = int(rng.uniform(1.0, 1.8) * TEXELS_PER_M), int(rng.uniform(1.2, 2.2) * TEXELS_PER_M)
@@ -206,7 +256,7 @@ class Room:
         return tex
 
     @staticmethod
-    def _box(rng, pictures, materials, low, size) -> Box:
+    def _box(rng, pictures, materials, low, size, offsets=((0, 0),) * 6) -> Box:
         low = np.asarray(low, np.float32)
         high = low + np.asarray(size, np.float32)
         surfaces = []
@@ -218,7 +268,8 @@ class Room:
                 if rng.uniform() < 0.5:
                     tex = _resize(pictures[rng.integers(len(pictures))], th, tw)
                 else:
-                    tex = _tinted(materials[rng.integers(len(materials))], rng.uniform(0.3, 1.0, 3), th, tw, rng)
+                    tex = _tinted(materials[rng.integers(len(materials))], rng.uniform(0.3, 1.0, 3), th, tw, rng,
+                                  offsets[len(surfaces)])
                 surfaces.append(Surface(tex, u_axis, v_axis, low, flip_v=(v_axis == 2)))
         return Box(low, high, surfaces)
 
@@ -364,10 +415,10 @@ def walk(seed: int, frames: int) -> list[tuple[np.ndarray, np.ndarray]]:
 _worker_room: Room | None = None
 
 
-def _init_worker(scene_seed: int) -> None:
+def _init_worker(scene_seed: int, structure: Structure) -> None:
     global _worker_room
     torch.set_num_threads(1)  # one process per core already
-    _worker_room = Room(scene_seed)
+    _worker_room = Room(scene_seed, structure)
 
 
 def depth_path(image: Path) -> Path:
@@ -461,8 +512,9 @@ def write_intrinsics(root: Path, camera: Camera) -> None:
 def render_dataset(out: Path, fmt: str = "7scenes", *, train_frames: int = 600, test_frames: int = 200,
                    train_walks: int = 4, test_walks: int = 2, val_frames: int = 0, val_walks: int = 1,
                    seed: int = 0, camera: Camera = Camera(), workers: int | None = None,
-                   progress: bool = True) -> dict:
-    """Render the room's walks into `out` in layout `fmt`; return a summary."""
+                   progress: bool = True, structure_seed: int | None = None) -> dict:
+    """Render the room's walks into `out` in layout `fmt`; return a summary. The room is
+    built to the structure every seed shares unless `structure_seed` draws another."""
     if min(train_frames, test_frames, train_walks, test_walks) < 1:
         raise ValueError("every split needs at least one walk and one frame")
     if train_walks > train_frames or test_walks > test_frames or (val_frames and val_walks > val_frames):
@@ -470,6 +522,7 @@ def render_dataset(out: Path, fmt: str = "7scenes", *, train_frames: int = 600, 
     if val_frames and fmt != "7scenes":
         raise ValueError("validation walks are written in the 7scenes layout only (its ValSplit.txt)")
     out = Path(out)
+    structure = Structure() if structure_seed is None else Structure.random(structure_seed)
     train = _split_frames(fmt, train_frames, train_walks, 1, seed)
     test = _split_frames(fmt, test_frames, test_walks, train_walks + 1, seed)
     # Last: the frames before keep their noise seeds, so train and test are unchanged.
@@ -482,7 +535,8 @@ def render_dataset(out: Path, fmt: str = "7scenes", *, train_frames: int = 600, 
     started = time.perf_counter()
     from tqdm import tqdm
 
-    with get_context("fork").Pool(workers, initializer=_init_worker, initargs=(seed,)) as pool:
+    with get_context("fork").Pool(workers, initializer=_init_worker,
+                                   initargs=(seed, structure)) as pool:
         bar = tqdm(total=len(jobs), desc="rendering", unit="frame", disable=not progress, file=sys.stderr)
         for _ in pool.imap(_render_job, jobs, chunksize=4):
             bar.update()
@@ -496,6 +550,8 @@ def render_dataset(out: Path, fmt: str = "7scenes", *, train_frames: int = 600, 
             "val_walks": val_walks if val else 0, "width": camera.width, "height": camera.height,
             "fx": camera.fx, "fy": camera.fy, "room_m": ROOM.tolist(), "render_seconds": round(seconds, 2),
             "frames_per_second": round(len(frames) / seconds, 1)}
+    if structure_seed is not None:
+        info["structure_seed"] = structure_seed
     (out / "synth.json").write_text(json.dumps(info, indent=2) + "\n")
     return info
 
@@ -516,7 +572,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--focal", type=float, default=525.0, help="focal length in pixels at 640x480 "
                         "(scaled with the width)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="the room's pictures, colours and walks")
+    parser.add_argument("--structure-seed", type=int,
+                        help="build the room to another structure (furniture moved, materials swapped and "
+                             "tiled from elsewhere); default: the structure every seed shares")
     parser.add_argument("--workers", type=int, help="render processes (default: one per core)")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
@@ -526,7 +585,7 @@ def main(argv: list[str] | None = None) -> int:
                               train_walks=args.train_walks, test_walks=args.test_walks,
                               val_frames=args.val_frames, val_walks=args.val_walks, seed=args.seed,
                               camera=Camera(args.width, args.height, focal, focal), workers=args.workers,
-                              progress=not args.no_progress)
+                              progress=not args.no_progress, structure_seed=args.structure_seed)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -7,7 +7,7 @@ import pytest
 
 from effloc.data import read_dataset
 from effloc.data.layouts import WRITABLE
-from effloc.synth import WALK_HIGH, WALK_LOW, Camera, Room, _split_frames, render_dataset
+from effloc.synth import ROOM, WALK_HIGH, WALK_LOW, Camera, Room, Structure, _split_frames, render_dataset
 
 SMALL = dict(train_frames=6, test_frames=3, train_walks=2, test_walks=1, camera=Camera(160, 120, 131.25, 131.25),
              workers=2, progress=False)
@@ -102,6 +102,28 @@ def test_every_view_is_textured_and_different_poses_look_different():
         assert img.std() > 20  # not a flat wall: texture everywhere
     diffs = [np.abs(a.astype(int) - b.astype(int)).mean() for a, b in zip(images, images[1:])]
     assert min(diffs) > 10
+
+
+def test_another_structure_moves_the_furniture_and_changes_the_bare_surfaces_but_not_the_pictures():
+    """Two seeds share a structure (a bare wall looks the same in both, but for its tint);
+    --structure-seed builds another, with the furniture clear of every walk."""
+    assert Structure.random(41) == Structure.random(41) and Structure.random(41) != Structure.random(43)
+    for seed in range(20):
+        for low, size in Structure.random(seed).furniture:
+            low, high = np.asarray(low), np.asarray(low) + np.asarray(size)
+            assert (low >= 0).all() and (high <= ROOM).all()
+            # outside the walkable box in x or in y (every camera stands inside it)
+            assert (high[:2] < WALK_LOW[:2]).any() or (low[:2] > WALK_HIGH[:2]).any()
+    camera = Camera(160, 120, 131.25, 131.25)
+    frames = _split_frames("7scenes", 40, 1, 1, 0)[::8]
+    shared = [Room(0).render(f.rotation, f.position, camera) for f in frames]
+    other = Room(0, Structure.random(41))
+    moved = [other.render(f.rotation, f.position, camera) for f in frames]
+    grey = lambda img: img.astype(float).mean(axis=2)  # noqa: E731
+    # The same pictures hang in the same places, so some pixels agree; most do not.
+    changed = [np.mean(np.abs(grey(a) - grey(b)) > 8) for a, b in zip(shared, moved)]
+    assert all(0.3 < c < 0.995 for c in changed), changed
+    assert Room(0, Structure()).room_surfaces[0].texture.tobytes() == Room(0).room_surfaces[0].texture.tobytes()
 
 
 def test_train_and_test_walks_are_distinct_but_cover_the_same_space():
