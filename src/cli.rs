@@ -198,6 +198,10 @@ pub struct MapEvaluateArgs {
     /// Use at most this many of the negatives (spread over the sorted list).
     #[arg(long, default_value_t = 400)]
     pub negatives_limit: usize,
+    /// Write one row per negative image here (the columns of `--csv`; no ground truth, so
+    /// its pose and error columns are NaN): which images of elsewhere got how far, and why.
+    #[arg(long, requires = "negatives")]
+    pub negatives_csv: Option<PathBuf>,
     /// Send every frame with this camera (fx,fy,cx,cy, as a request's `intrinsics`)
     /// instead of the map's: what a miscalibrated client gets.
     #[arg(long)]

@@ -195,6 +195,12 @@ impl Answered {
 }
 
 impl Row {
+    /// An image with no ground truth (an image of elsewhere): its truth and distances are NaN.
+    fn unknown(name: String, answer: Answered) -> Self {
+        let truth = ([f64::NAN; 3], [f64::NAN; 4]);
+        Self { name, truth, answer, nearest_train_m: f64::NAN }
+    }
+
     fn answered(&self) -> ([f64; 3], [f64; 4]) {
         self.answer.pose()
     }
@@ -404,13 +410,22 @@ pub async fn evaluate(args: MapEvaluateArgs) -> anyhow::Result<()> {
     let negatives = match &args.negatives {
         Some(dir) => {
             let images = images_under(dir, args.negatives_limit)?;
-            Some(evaluator.relocalize_all(&images, "map evaluate negatives").await?)
+            let answers = evaluator.relocalize_all(&images, "map evaluate negatives").await?;
+            let rows = images.into_iter().zip(answers).map(|(path, answer)| {
+                // Named as under the folder, as the split's frames are under the dataset.
+                let name = path.strip_prefix(dir).unwrap_or(&path).display().to_string();
+                Row::unknown(name, answer)
+            });
+            Some(rows.collect::<Vec<_>>())
         }
         None => None,
     };
     evaluator.finish().await?;
     if let Some(path) = &args.csv {
         write_csv(path, &rows)?;
+    }
+    if let (Some(path), Some(negatives)) = (&args.negatives_csv, &negatives) {
+        write_csv(path, negatives)?;
     }
     let mut summary = summarise(&rows, args.out_of_scene);
     if let Some(negatives) = &negatives {
@@ -600,15 +615,15 @@ fn summarise_confidence(rows: &[Row]) -> serde_json::Value {
 
 /// Images of elsewhere: how many were refined, and the AUROC of the score between the
 /// split's frames (positives) and them.
-fn summarise_negatives(rows: &[Row], negatives: &[Answered]) -> serde_json::Value {
+fn summarise_negatives(rows: &[Row], negatives: &[Row]) -> serde_json::Value {
     let positives: Vec<f64> = rows.iter().map(|r| r.answer.score()).filter(|s| s.is_finite()).collect();
-    let others: Vec<f64> = negatives.iter().map(Answered::score).filter(|s| s.is_finite()).collect();
-    let refined = negatives.iter().filter(|a| a.refined()).count();
+    let others: Vec<f64> = negatives.iter().map(|r| r.answer.score()).filter(|s| s.is_finite()).collect();
+    let refined = negatives.iter().filter(|r| r.refined()).count();
     serde_json::json!({
         "images": negatives.len(),
         "refined": refined,
         "refined_share": refined as f64 / negatives.len().max(1) as f64,
-        "in_scene": negatives.iter().filter(|a| a.confidence.as_ref().is_some_and(|c| c.in_scene)).count(),
+        "in_scene": negatives.iter().filter(|r| r.answer.confidence.as_ref().is_some_and(|c| c.in_scene)).count(),
         "auroc": auroc(&positives, &others),
     })
 }
