@@ -256,10 +256,9 @@ pub struct RefineArgs {
     /// that hangs in another scene too is otherwise matched from there.
     #[arg(long, env = "EFFLOC_REFINE_MIN_PLANAR_COVERAGE", default_value_t = 0.26)]
     pub refine_min_planar_coverage: f64,
-    /// Whether the network's `in_scene` must hold for a pose to be refined (false:
-    /// the geometry alone decides).
-    #[arg(long, env = "EFFLOC_REFINE_REQUIRE_IN_SCENE", default_value_t = true, action = clap::ArgAction::Set)]
-    pub refine_require_in_scene: bool,
+    /// Where the network's `in_scene` must hold for a pose to be refined.
+    #[arg(long, env = "EFFLOC_REFINE_REQUIRE_IN_SCENE", value_enum, default_value_t = InSceneGateArg::Planar)]
+    pub refine_require_in_scene: InSceneGateArg,
     /// RANSAC's inlier threshold, pixels.
     #[arg(long, env = "EFFLOC_REFINE_THRESHOLD_PX", default_value_t = 4.0)]
     pub refine_threshold_px: f32,
@@ -282,11 +281,36 @@ impl RefineArgs {
             min_inlier_ratio: self.refine_min_inlier_ratio,
             max_focal_error: self.refine_max_focal_error,
             min_planar_coverage: self.refine_min_planar_coverage,
-            require_in_scene: self.refine_require_in_scene,
+            require_in_scene: self.refine_require_in_scene.into(),
             pnp: crate::geometry::pnp::PnpParams { threshold_px: self.refine_threshold_px, ..d.pnp },
             max_shift_m: self.refine_max_shift_m,
             max_turn_deg: self.refine_max_turn_deg,
             ..d
+        }
+    }
+}
+
+/// Where the network's judgement of a frame (`in_scene`) gates its refinement.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum InSceneGateArg {
+    /// Every refined pose needs it; a frame judged out of scene costs no refinement
+    /// work (`true` is read as this).
+    #[value(alias = "true")]
+    Always,
+    /// Only a pose whose inliers lie on one plane needs it: a flat picture does not
+    /// tell a place from another that hangs the same picture, inliers in depth do.
+    Planar,
+    /// Never: the geometry's checks alone decide (`false` is read as this).
+    #[value(alias = "false")]
+    Never,
+}
+
+impl From<InSceneGateArg> for crate::geometry::InSceneGate {
+    fn from(gate: InSceneGateArg) -> Self {
+        match gate {
+            InSceneGateArg::Always => Self::Always,
+            InSceneGateArg::Planar => Self::Planar,
+            InSceneGateArg::Never => Self::Never,
         }
     }
 }

@@ -315,5 +315,8 @@ async fn the_readmes_example_answers_as_it_says() {
         (street["pose_source"].as_str(), street["confidence"]["in_scene"].as_bool()),
         (Some("regressed"), Some(false))
     );
-    assert_eq!(street["refinement"]["reason"], "out_of_scene", "{street}");
+    // Judged out of scene, it still reaches PnP (only a pose on one plane needs the
+    // network's word), and the geometry finds no pose it could trust.
+    assert_eq!(street["refinement"]["reason"], "few_inliers", "{street}");
+    assert!(street["refinement"]["inliers"].as_u64().unwrap() < 30, "{street}");
 }

@@ -39,4 +39,4 @@ pub use camera::{Intrinsics, IntrinsicsError};
 pub use features::{Features, GreyImage};
 pub use map::{MapError, MapFrame, SceneMap};
 pub use pnp::Uncertainty;
-pub use refine::{Outcome, RefineParams, Refinement, Rejection};
+pub use refine::{InSceneGate, Outcome, RefineParams, Refinement, Rejection};

@@ -49,9 +49,8 @@ pub struct RefineParams {
     pub plane_tolerance_m: f64,
     /// The image share a planar pose's inliers must cover.
     pub min_planar_coverage: f64,
-    /// Whether the network's `in_scene` gates refinement (false: the geometry alone
-    /// decides, for a model whose scene index is weak, or to study the gates).
-    pub require_in_scene: bool,
+    /// Where the network's `in_scene` must hold for a pose to be refined.
+    pub require_in_scene: InSceneGate,
     /// The second pass, from the frames around the first pass's pose, must land within
     /// this of the first: a wrong place that matched one repeated picture does not
     /// find the rest of the scene around it.
@@ -62,6 +61,20 @@ pub struct RefineParams {
     pub max_shift_m: f64,
     /// The most it may turn from it, degrees.
     pub max_turn_deg: f64,
+}
+
+/// Where the network's judgement of a frame (`in_scene`) gates its refinement.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InSceneGate {
+    /// Every refined pose needs it: a frame the network judges out of scene is not
+    /// refined (and costs no refinement work).
+    Always,
+    /// Only a pose whose inliers lie on one plane (`planar_share`) needs it: one plane
+    /// does not tell a place from another that hangs the same picture, where inliers in
+    /// depth do. A weak scene index then costs the geometry only its flat views.
+    Planar,
+    /// Never: the geometry's checks alone decide.
+    Never,
 }
 
 impl Default for RefineParams {
@@ -87,7 +100,12 @@ impl Default for RefineParams {
             planar_share: 0.95,
             plane_tolerance_m: 0.02,
             min_planar_coverage: 0.26,
-            require_in_scene: true,
+            // Rooms of other structures (seeds 41 and 43) and five photos as negatives, on
+            // the shipped room and four rooms with tiny priors (seeds 21-31): `Always`
+            // refines 60-98 % of the held-out frames (the tiny priors' index judges up to
+            // 71 of 200 out of scene), `Never` 91-100 % but 4 of 405 negatives on the
+            // shipped map (every one on one picture), `Planar` 91-100 % and those 4 not.
+            require_in_scene: InSceneGate::Planar,
             max_disagreement_m: 0.25,
             max_disagreement_deg: 5.0,
             // The shipped room's regressed poses: 98.5 % within 3 m and all within 4,
@@ -297,7 +315,7 @@ pub fn decide(
     in_scene: Option<bool>,
 ) -> Result<(), Rejection> {
     let Evidence { inliers, matches, focal_ratio, plane_share, coverage } = evidence;
-    if in_scene == Some(false) && params.require_in_scene {
+    if in_scene == Some(false) && params.require_in_scene == InSceneGate::Always {
         return Err(Rejection::OutOfScene);
     }
     if inliers < params.min_inliers {
@@ -313,6 +331,10 @@ pub fn decide(
         if plane_share >= params.planar_share && coverage < params.min_planar_coverage {
             return Err(Rejection::Planar { plane_share, coverage, min_coverage: params.min_planar_coverage });
         }
+    }
+    let planar = plane_share.is_some_and(|share| share >= params.planar_share);
+    if in_scene == Some(false) && params.require_in_scene == InSceneGate::Planar && planar {
+        return Err(Rejection::OutOfScene);
     }
     if shift_m > params.max_shift_m || turn_deg > params.max_turn_deg {
         return Err(Rejection::FarFromRegressed { shift_m, turn_deg });
@@ -424,8 +446,8 @@ pub fn refine(
     in_scene: Option<bool>,
     params: &RefineParams,
 ) -> Refinement {
-    let in_scene = in_scene.filter(|_| params.require_in_scene);
-    if in_scene == Some(false) {
+    let in_scene = in_scene.filter(|_| params.require_in_scene != InSceneGate::Never);
+    if in_scene == Some(false) && params.require_in_scene == InSceneGate::Always {
         // Refused whatever the geometry says (`decide`): spend nothing on it.
         return Refinement::kept(Rejection::OutOfScene);
     }
@@ -537,9 +559,19 @@ mod tests {
             decide(&bounded, ev(200, 300, None), 0.5, 61.0, None),
             Err(Rejection::FarFromRegressed { shift_m: 0.5, turn_deg: 61.0 })
         );
-        assert_eq!(decide(&p, ev(900, 1000, None), 0.1, 1.0, Some(false)), Err(Rejection::OutOfScene));
-        let geometry_alone = RefineParams { require_in_scene: false, ..p };
+        let always = RefineParams { require_in_scene: InSceneGate::Always, ..p };
+        assert_eq!(decide(&always, ev(900, 1000, None), 0.1, 1.0, Some(false)), Err(Rejection::OutOfScene));
+        let geometry_alone = RefineParams { require_in_scene: InSceneGate::Never, ..p };
         assert_eq!(decide(&geometry_alone, ev(900, 1000, None), 0.1, 1.0, Some(false)), Ok(()));
+        // The default asks the network only about a pose whose inliers lie on one plane.
+        let in_depth = Evidence { plane_share: Some(0.6), coverage: Some(0.5), ..ev(900, 1000, None) };
+        let flat = Evidence { plane_share: Some(0.97), ..in_depth };
+        assert_eq!(p.require_in_scene, InSceneGate::Planar);
+        assert_eq!(decide(&p, in_depth, 0.1, 1.0, Some(false)), Ok(()), "inliers in depth: the geometry decides");
+        assert_eq!(decide(&p, flat, 0.1, 1.0, Some(false)), Err(Rejection::OutOfScene), "one plane: the network too");
+        assert_eq!(decide(&p, flat, 0.1, 1.0, Some(true)), Ok(()));
+        assert_eq!(decide(&p, flat, 0.1, 1.0, None), Ok(()), "a model without a scene index");
+        assert_eq!(decide(&geometry_alone, flat, 0.1, 1.0, Some(false)), Ok(()));
         let picture = Evidence { plane_share: Some(1.0), coverage: Some(0.19), ..ev(200, 300, None) };
         assert_eq!(
             decide(&p, picture, 0.5, 10.0, None),
