@@ -30,6 +30,11 @@ pub fn refinement(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String
     if let Some(baseline) = baseline {
         configs.push(("the baseline build, refined (--refine on)", baseline, MAPPED, &["--refine", "on"]));
     }
+    // The rows the summary compares, by where they stand in `configs`.
+    const REFINED: usize = 0;
+    const REFINE_OFF: usize = 2;
+    const STRIPPED_MAP: usize = 3;
+    const BASELINE_REFINED: usize = 4;
     let n = configs.len();
     let (mut c1, mut c16) = (vec![Vec::new(); n], vec![Vec::new(); n]);
     for round in 0..o.rounds {
@@ -68,7 +73,7 @@ pub fn refinement(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String
             c1[i].p90_ms,
             c1[i].rps,
             c16[i].rps,
-            c16[i].rps / c16[2].rps,
+            c16[i].rps / c16[REFINE_OFF].rps,
             c16[i].p50_ms,
             c16[i].p99_ms,
             c1[i].errors + c16[i].errors
@@ -77,18 +82,18 @@ pub fn refinement(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String
     md.push_str(&format!(
         "\nRefinement adds {:.1} ms at c=1 (p50, against --refine off); the regressed path with the map loaded \
          runs at {:.3} x the map-stripped model's c=16 throughput.\n",
-        c1[0].p50_ms - c1[2].p50_ms,
-        c16[2].rps / c16[3].rps
+        c1[REFINED].p50_ms - c1[REFINE_OFF].p50_ms,
+        c16[REFINE_OFF].rps / c16[STRIPPED_MAP].rps
     ));
     if baseline.is_some() {
         md.push_str(&format!(
             "Against the baseline build, refined: c=1 p50 {:.1} ms against {:.1} ms ({:.3} x), c=16 {:.1} against {:.1} req/s ({:.3} x).\n",
-            c1[0].p50_ms,
-            c1[4].p50_ms,
-            c1[0].p50_ms / c1[4].p50_ms,
-            c16[0].rps,
-            c16[4].rps,
-            c16[0].rps / c16[4].rps
+            c1[REFINED].p50_ms,
+            c1[BASELINE_REFINED].p50_ms,
+            c1[REFINED].p50_ms / c1[BASELINE_REFINED].p50_ms,
+            c16[REFINED].rps,
+            c16[BASELINE_REFINED].rps,
+            c16[REFINED].rps / c16[BASELINE_REFINED].rps
         ));
     }
     md

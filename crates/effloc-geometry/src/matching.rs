@@ -6,13 +6,8 @@
 /// Hamming distance of two 256-bit descriptors.
 #[inline(always)]
 pub fn hamming(a: &[u8; 32], b: &[u8; 32]) -> u32 {
-    let mut d = 0;
-    for i in 0..4 {
-        let x = u64::from_le_bytes(a[8 * i..8 * i + 8].try_into().expect("8 bytes"));
-        let y = u64::from_le_bytes(b[8 * i..8 * i + 8].try_into().expect("8 bytes"));
-        d += (x ^ y).count_ones();
-    }
-    d
+    let (x, y) = (words(a), words(b));
+    (0..4).map(|i| (x[i] ^ y[i]).count_ones()).sum()
 }
 
 /// When a query descriptor's nearest map descriptor is its match.
