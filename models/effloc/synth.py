@@ -166,7 +166,7 @@ def _wall_texture(length: float, rng, pictures, material, colour, offset=(0, 0))
 
 
 # The furniture: (low corner, size) in metres. Cabinets, a table, a shelf, a column, a
-# sofa, a bench and a stand along the walls, outside the walkable box.
+# sofa along the walls, outside the walkable box.
 FURNITURE = (
     ((0.2, 0.4, 0.0), (0.6, 1.4, 1.9)),
     ((2.2, 0.25, 0.0), (1.8, 0.7, 0.8)),

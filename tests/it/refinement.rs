@@ -5,7 +5,7 @@
 //! `effloc map evaluate` answer the same poses; a request can opt out or bring its own
 //! camera, and a malformed camera is a 400; a model without a map answers as before;
 //! a corrupt map stops the model from loading with the reason; the front page's example
-//! answers as it says.
+//! answers as it says; the old in-scene gate, asked for, still refuses before matching.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -319,4 +319,28 @@ async fn the_readmes_example_answers_as_it_says() {
     // network's word), and the geometry finds no pose it could trust.
     assert_eq!(street["refinement"]["reason"], "few_inliers", "{street}");
     assert!(street["refinement"]["inliers"].as_u64().unwrap() < 30, "{street}");
+}
+
+/// `--refine-require-in-scene always` (the default before `planar`; `true` still reads as
+/// it) refuses a frame the network judges out of scene before any matching, where the
+/// default sends it to PnP: the same street photo, nothing spent on it.
+#[tokio::test]
+async fn the_old_gate_refuses_a_frame_judged_out_of_scene_before_matching() {
+    let server = serve(mapped_model(), &["--refine-require-in-scene", "true"]);
+    server.wait_ready().await;
+    let response = reqwest::Client::new()
+        .post(server.url("/v1/relocalize"))
+        .header("content-type", "image/jpeg")
+        .body(common::fixture("street_640x480_q90.jpg"))
+        .send()
+        .await
+        .expect("request sent");
+    assert_eq!(response.status(), 200);
+    let street: Value = response.json().await.expect("JSON answer");
+    assert_eq!(street["pose_source"], "regressed", "{street}");
+    assert_eq!(street["refinement"]["reason"], "out_of_scene", "{street}");
+    assert_eq!(
+        (street["refinement"]["matches"].as_u64(), street["refinement"]["frames"].as_array().map(Vec::len)),
+        (Some(0), Some(0))
+    );
 }

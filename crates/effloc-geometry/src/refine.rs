@@ -104,7 +104,7 @@ impl Default for RefineParams {
             // the shipped room and four rooms with tiny priors (seeds 21-31): `Always`
             // refines 60-98 % of the held-out frames (the tiny priors' index judges up to
             // 71 of 200 out of scene), `Never` 91-100 % but 4 of 405 negatives on the
-            // shipped map (every one on one picture), `Planar` 91-100 % and those 4 not.
+            // shipped map (every one on one picture), `Planar` 90.5-100 % and those 4 not.
             require_in_scene: InSceneGate::Planar,
             max_disagreement_m: 0.25,
             max_disagreement_deg: 5.0,
