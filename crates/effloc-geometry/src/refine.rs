@@ -77,6 +77,25 @@ pub enum InSceneGate {
     Never,
 }
 
+impl InSceneGate {
+    /// Whether a frame the network judged so (`None`: a model without a scene index)
+    /// is refused before any matching: nothing the geometry finds would change it.
+    pub fn refuses_unmatched(self, in_scene: Option<bool>) -> bool {
+        self == InSceneGate::Always && in_scene == Some(false)
+    }
+
+    /// Whether a pose, its inliers on one plane or not, is refused for the network's
+    /// judgement of its frame.
+    pub fn refuses(self, in_scene: Option<bool>, planar: bool) -> bool {
+        in_scene == Some(false)
+            && match self {
+                InSceneGate::Always => true,
+                InSceneGate::Planar => planar,
+                InSceneGate::Never => false,
+            }
+    }
+}
+
 impl Default for RefineParams {
     fn default() -> Self {
         RefineParams {
@@ -315,7 +334,7 @@ pub fn decide(
     in_scene: Option<bool>,
 ) -> Result<(), Rejection> {
     let Evidence { inliers, matches, focal_ratio, plane_share, coverage } = evidence;
-    if in_scene == Some(false) && params.require_in_scene == InSceneGate::Always {
+    if params.require_in_scene.refuses_unmatched(in_scene) {
         return Err(Rejection::OutOfScene);
     }
     if inliers < params.min_inliers {
@@ -333,7 +352,7 @@ pub fn decide(
         }
     }
     let planar = plane_share.is_some_and(|share| share >= params.planar_share);
-    if in_scene == Some(false) && params.require_in_scene == InSceneGate::Planar && planar {
+    if params.require_in_scene.refuses(in_scene, planar) {
         return Err(Rejection::OutOfScene);
     }
     if shift_m > params.max_shift_m || turn_deg > params.max_turn_deg {
@@ -446,8 +465,7 @@ pub fn refine(
     in_scene: Option<bool>,
     params: &RefineParams,
 ) -> Refinement {
-    let in_scene = in_scene.filter(|_| params.require_in_scene != InSceneGate::Never);
-    if in_scene == Some(false) && params.require_in_scene == InSceneGate::Always {
+    if params.require_in_scene.refuses_unmatched(in_scene) {
         // Refused whatever the geometry says (`decide`): spend nothing on it.
         return Refinement::kept(Rejection::OutOfScene);
     }

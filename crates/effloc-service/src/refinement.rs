@@ -15,7 +15,7 @@ use tokio::sync::Semaphore;
 use effloc_core::pose::Pose;
 use effloc_geometry::features;
 use effloc_geometry::refine::{self, Refinement};
-use effloc_geometry::{GreyImage, InSceneGate, Intrinsics, IntrinsicsError, RefineParams, Rejection, SceneMap};
+use effloc_geometry::{GreyImage, Intrinsics, IntrinsicsError, RefineParams, Rejection, SceneMap};
 use effloc_image::decode::{decode_rgb, ImageLimits, JpegScaling};
 
 /// Whether a request wants its pose refined.
@@ -106,7 +106,7 @@ impl RefineStage {
         extra: Vec<usize>,
         in_scene: Option<bool>,
     ) -> Result<Refinement, RefineError> {
-        if in_scene == Some(false) && self.params.require_in_scene == InSceneGate::Always {
+        if self.params.require_in_scene.refuses_unmatched(in_scene) {
             // Refused whatever the geometry says: no place taken, no work done.
             return Ok(Refinement::kept(Rejection::OutOfScene));
         }
