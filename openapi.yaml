@@ -367,7 +367,7 @@ components:
         preprocess_ms: {type: number, minimum: 0, description: "resize, crop and normalisation"}
         queue_ms: {type: number, minimum: 0, description: waiting for its batch to start}
         inference_ms: {type: number, minimum: 0, description: the batch's ONNX Runtime run}
-        refine_ms: {type: number, minimum: 0, description: "geometric refinement, waiting for its place included; 0 when it did not run"}
+        refine_ms: {type: number, minimum: 0, description: "what geometric refinement added after the network's answer, waiting for its place included (its features are extracted while the network runs, except with --refine-require-in-scene always; refinement.elapsed_ms is all of its work); 0 when it did not run"}
         total_ms: {type: number, minimum: 0, description: arrival to answer}
     Relocalization:
       type: object
@@ -429,7 +429,7 @@ components:
           type: array
           items: {type: string}
           description: The mapped training frames matched in the last pass
-        elapsed_ms: {type: number, minimum: 0, description: "decoding, features, matching and PnP"}
+        elapsed_ms: {type: number, minimum: 0, description: "decoding, features, matching and PnP: the refinement's work, part of it done while the network ran"}
     Confidence:
       type: object
       description: |

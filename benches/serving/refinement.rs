@@ -11,7 +11,7 @@ const ROOM_FRAME: &str = ".cache/test-room/seq-05/frame-000004.color.png";
 
 /// The default model with its map, served with refinement on (one and two
 /// refinement threads) and off (`--refine`), interleaved, c=1 and c=16, POSTing a frame of the room; and, for the regressed path,
-/// the same model with its map stripped; with `baseline`, that build refining too. Returns markdown.
+/// the same model with its map stripped; with `baseline`, that build refining and not. Returns markdown.
 pub fn refinement(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String {
     const MAPPED: &str = "models/effloc.onnx";
     const STRIPPED: &str = "target/bench/synthetic-room-no-map.onnx";
@@ -29,12 +29,14 @@ pub fn refinement(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String
     ];
     if let Some(baseline) = baseline {
         configs.push(("the baseline build, refined (--refine on)", baseline, MAPPED, &["--refine", "on"]));
+        configs.push(("the baseline build, --refine off", baseline, MAPPED, &["--refine", "off"]));
     }
     // The rows the summary compares, by where they stand in `configs`.
     const REFINED: usize = 0;
     const REFINE_OFF: usize = 2;
     const STRIPPED_MAP: usize = 3;
     const BASELINE_REFINED: usize = 4;
+    const BASELINE_REFINE_OFF: usize = 5;
     let n = configs.len();
     let (mut c1, mut c16) = (vec![Vec::new(); n], vec![Vec::new(); n]);
     for round in 0..o.rounds {
@@ -94,6 +96,14 @@ pub fn refinement(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String
             c16[REFINED].rps,
             c16[BASELINE_REFINED].rps,
             c16[REFINED].rps / c16[BASELINE_REFINED].rps
+        ));
+        md.push_str(&format!(
+            "The regressed path (--refine off) against the baseline build's: c=1 p50 {:.1} ms against {:.1} ms, c=16 {:.1} against {:.1} req/s ({:.3} x).\n",
+            c1[REFINE_OFF].p50_ms,
+            c1[BASELINE_REFINE_OFF].p50_ms,
+            c16[REFINE_OFF].rps,
+            c16[BASELINE_REFINE_OFF].rps,
+            c16[REFINE_OFF].rps / c16[BASELINE_REFINE_OFF].rps
         ));
     }
     md

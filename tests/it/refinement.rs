@@ -5,7 +5,8 @@
 //! `effloc map evaluate` answer the same poses; a request can opt out or bring its own
 //! camera, and a malformed camera is a 400; a model without a map answers as before;
 //! a corrupt map stops the model from loading with the reason; the front page's example
-//! answers as it says; the old in-scene gate, asked for, still refuses before matching.
+//! answers as it says; the old in-scene gate, asked for, still refuses before matching;
+//! features extracted while the network runs give the poses of features extracted after it.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -343,4 +344,40 @@ async fn the_old_gate_refuses_a_frame_judged_out_of_scene_before_matching() {
         (street["refinement"]["matches"].as_u64(), street["refinement"]["frames"].as_array().map(Vec::len)),
         (Some(0), Some(0))
     );
+}
+
+/// The frame's features are extracted while the network runs (every gate but the old
+/// one, which must hear the network first): the same poses as features extracted after
+/// it, and less time added after the network's answer than the refinement's work took.
+#[tokio::test]
+async fn features_extracted_beside_the_network_give_the_same_poses_as_after_it() {
+    let beside = serve(mapped_model(), &[]);
+    let after = serve(mapped_model(), &["--refine-require-in-scene", "always"]);
+    beside.wait_ready().await;
+    after.wait_ready().await;
+    let (mut compared, mut added, mut work) = (0, Vec::new(), Vec::new());
+    for (image, _, _) in frames() {
+        let (sa, a) = post(&beside, &image, "").await;
+        let (sb, b) = post(&after, &image, "").await;
+        assert_eq!((sa, sb), (200, 200), "{a} {b}");
+        let (ta, tb) = (&a["timing"]["refine_ms"], &b["timing"]["refine_ms"]);
+        // After the network: the time it adds holds all of its work.
+        let work_after = b["refinement"]["elapsed_ms"].as_f64().unwrap();
+        assert!(tb.as_f64().unwrap() >= work_after, "{b}");
+        if a["confidence"]["in_scene"] != true || a["pose_source"] != "refined" {
+            continue; // the old gate refuses these before matching
+        }
+        compared += 1;
+        assert_eq!(a["pose_source"], b["pose_source"], "{}: {a} {b}", image.display());
+        assert!(distance(position(&a["position"]), position(&b["position"])) < 1e-12, "{a} {b}");
+        assert_eq!(a["refinement"]["inliers"], b["refinement"]["inliers"]);
+        assert_eq!(a["refinement"]["frames"], b["refinement"]["frames"]);
+        added.push(ta.as_f64().unwrap());
+        work.push(a["refinement"]["elapsed_ms"].as_f64().unwrap());
+    }
+    assert!(compared >= 9, "{compared} frames refined by both");
+    added.sort_by(f64::total_cmp);
+    work.sort_by(f64::total_cmp);
+    let (added, work) = (added[added.len() / 2], work[work.len() / 2]);
+    assert!(added < work, "median {added} ms added after the network, {work} ms of work: features not overlapped");
 }

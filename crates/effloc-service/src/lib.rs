@@ -31,6 +31,7 @@ use effloc_engine::batcher::{BatchConfig, Batcher, InferenceError, Job};
 use effloc_geometry::refine::{Outcome, Refinement};
 use effloc_geometry::RefineParams;
 use effloc_image::decode::ImageLimits;
+use effloc_image::preprocess::PreprocessTiming;
 use effloc_scenes::repository::{Acquired, Repository, RouteError, SceneModel};
 
 pub use answer::{Answer, ModelRef, PoseSource, RefinementReport, RegressedPose};
@@ -86,7 +87,9 @@ pub struct Timing {
     pub queue_ms: f64,
     /// The batch's inference.
     pub inference_ms: f64,
-    /// Geometric refinement (0 when it did not run).
+    /// What geometric refinement added after the network's answer (0 when it did not
+    /// run): its matching and PnP, and its features where they were not extracted while
+    /// the network ran (`refinement.elapsed_ms` is all of its work).
     pub refine_ms: f64,
     /// From the admission to the answer.
     pub total_ms: f64,
@@ -304,58 +307,38 @@ impl Relocalizer {
         // reserves nothing: the decoder refuses it (422) from the same header.
         let frame_bytes = model.preprocessor.decoded_bytes(&image.bytes) + model.preprocessor.output_len() * 4;
         let frame = self.budget.try_reserve(frame_bytes)?;
-        let place = self.preprocess_gate.enter(scene).await;
-        let preprocessor = model.preprocessor.clone();
-        // The place, the body and the frame's bytes move into the decode: a dropped
-        // JoinHandle does not stop a blocking task, so if the caller goes they are
-        // given back when the decode ends, and no more decodes run than places.
-        let keep_upload = map.is_some();
-        let (input, prep, _frame, upload) = tokio::task::spawn_blocking(move || {
-            let _place = place;
-            let mut input = vec![0f32; preprocessor.output_len()];
-            let prepared = preprocessor.prepare(&image.bytes, &mut input);
-            let upload = keep_upload.then_some(image);
-            prepared.map(|timing| (input, timing, frame, upload))
-        })
-        .await
-        .map_err(|e| ServiceError::Inference(format!("preprocessing task failed: {e}")))??;
-        self.metrics.observe_preprocess(scene, prep.decode, prep.transform);
-
-        let (reply, answer) = oneshot::channel();
-        self.batcher
-            .submit(&model.runner, Job { input, enqueued: Instant::now(), deadline, reply })
-            .map_err(|_| ServiceError::ShuttingDown)?;
-        let out =
-            answer.await.map_err(|_| ServiceError::Inference("the inference worker stopped".into()))?.map_err(|e| {
-                match e {
-                    InferenceError::DeadlineExceeded => {
-                        ServiceError::DeadlineExceeded { timeout: self.config.request_timeout }
-                    }
-                    InferenceError::Failed(message) => ServiceError::Inference(message),
-                }
-            })?;
-        let mut pose = Pose::from_output(&out.raw.pose, &model.spec.translation);
-        let network_pose = pose;
-        let mut confidence = match &model.index {
-            Some(index) => {
-                let confidence = self.assess(index.clone(), out.raw.descriptor, pose).await?;
-                let refused = self.config.refuse_out_of_scene && !confidence.in_scene;
-                if refused {
-                    self.metrics.observe_confidence(scene, confidence.score, confidence.in_scene, refused);
-                    return Err(ServiceError::OutOfScene {
-                        scene: scene.to_string(),
-                        score: confidence.score,
-                        similarity: confidence.nearest.similarity,
-                        threshold: index.calibration.threshold,
-                    });
-                }
-                if self.config.fused_pose {
-                    pose = pose.with_orientation(confidence.nearest.orientation);
-                }
-                Some(confidence)
+        // The frame's features need nothing from the network: where the gate refuses
+        // no frame before matching, and the budget holds a second decode of it (after
+        // the first, so a full budget refuses no more than before), they are extracted
+        // on the refinement's places while the network runs; otherwise after it, as
+        // the refinement's first step.
+        let second_decode = map
+            .as_ref()
+            .filter(|_| self.refine.extracts_early())
+            .and_then(|_| self.budget.try_reserve(model.preprocessor.decoded_bytes(&image.bytes)).ok());
+        let bytes = image.bytes.clone();
+        let regress = self.regress(&model, image, frame, map.is_some(), deadline);
+        let (network, early) = match (&map, second_decode) {
+            (Some(map), Some(reservation)) => {
+                let features = self.refine.features(map.clone(), bytes.clone(), refine, Some(reservation));
+                let (network, features) = tokio::try_join!(regress, async { Ok::<_, ServiceError>(features.await) })?;
+                (network, Some(features))
             }
-            None => None,
+            _ => (regress.await?, None),
         };
+        // `_frame`: held to the answer; it covers the refinement's decode where that
+        // runs after the network's.
+        let Regressed {
+            mut pose,
+            network_pose,
+            mut confidence,
+            batch_size,
+            queued,
+            inference,
+            prep,
+            upload,
+            frame: _frame,
+        } = network;
         let (mut regressed, mut refinement, mut refine_ms) = (None, None, 0.0);
         if let (Some(map), Some(upload)) = (map, upload) {
             // The network's nearest training frame is matched first: where the regressed
@@ -364,7 +347,7 @@ impl Relocalizer {
                 confidence.as_ref().and_then(|c| map.frame_named(&c.nearest.name)).into_iter().collect();
             let started = Instant::now();
             let in_scene = confidence.as_ref().map(|c| c.in_scene);
-            let refined = self.refine.refine(map, upload.bytes.clone(), refine, network_pose, extra, in_scene).await;
+            let refined = self.refine.refine(map, early, bytes, refine, network_pose, extra, in_scene).await;
             drop(upload);
             refine_ms = ms(started.elapsed());
             match refined {
@@ -397,18 +380,86 @@ impl Relocalizer {
             regressed,
             refinement,
             confidence,
-            batch_size: out.batch_size,
+            batch_size,
             timing: Timing {
                 load_ms: 0.0,
                 decode_ms: ms(prep.decode),
                 preprocess_ms: ms(prep.transform),
-                queue_ms: ms(out.queued),
-                inference_ms: ms(out.inference),
+                queue_ms: ms(queued),
+                inference_ms: ms(inference),
                 refine_ms,
                 total_ms: ms(arrived.elapsed()),
             },
             model,
         })
+    }
+
+    /// The network's answer for one frame: decode and preprocess, inference, and its
+    /// confidence (or the refusal of a frame out of the scene). `frame`: the budget's
+    /// bytes for the decode and the tensor; `keep_upload`: give the upload back for the
+    /// refinement rather than dropping it after the decode.
+    async fn regress(
+        &self,
+        model: &Arc<SceneModel>,
+        image: Upload,
+        frame: Reservation,
+        keep_upload: bool,
+        deadline: Instant,
+    ) -> Result<Regressed, ServiceError> {
+        let scene = model.spec.scene.as_str();
+        let place = self.preprocess_gate.enter(scene).await;
+        let preprocessor = model.preprocessor.clone();
+        // The place, the body and the frame's bytes move into the decode: a dropped
+        // JoinHandle does not stop a blocking task, so if the caller goes they are
+        // given back when the decode ends, and no more decodes run than places.
+        let (input, prep, frame, upload) = tokio::task::spawn_blocking(move || {
+            let _place = place;
+            let mut input = vec![0f32; preprocessor.output_len()];
+            let prepared = preprocessor.prepare(&image.bytes, &mut input);
+            let upload = keep_upload.then_some(image);
+            prepared.map(|timing| (input, timing, frame, upload))
+        })
+        .await
+        .map_err(|e| ServiceError::Inference(format!("preprocessing task failed: {e}")))??;
+        self.metrics.observe_preprocess(scene, prep.decode, prep.transform);
+
+        let (reply, answer) = oneshot::channel();
+        self.batcher
+            .submit(&model.runner, Job { input, enqueued: Instant::now(), deadline, reply })
+            .map_err(|_| ServiceError::ShuttingDown)?;
+        let out =
+            answer.await.map_err(|_| ServiceError::Inference("the inference worker stopped".into()))?.map_err(|e| {
+                match e {
+                    InferenceError::DeadlineExceeded => {
+                        ServiceError::DeadlineExceeded { timeout: self.config.request_timeout }
+                    }
+                    InferenceError::Failed(message) => ServiceError::Inference(message),
+                }
+            })?;
+        let mut pose = Pose::from_output(&out.raw.pose, &model.spec.translation);
+        let network_pose = pose;
+        let confidence = match &model.index {
+            Some(index) => {
+                let confidence = self.assess(index.clone(), out.raw.descriptor, pose).await?;
+                let refused = self.config.refuse_out_of_scene && !confidence.in_scene;
+                if refused {
+                    self.metrics.observe_confidence(scene, confidence.score, confidence.in_scene, refused);
+                    return Err(ServiceError::OutOfScene {
+                        scene: scene.to_string(),
+                        score: confidence.score,
+                        similarity: confidence.nearest.similarity,
+                        threshold: index.calibration.threshold,
+                    });
+                }
+                if self.config.fused_pose {
+                    pose = pose.with_orientation(confidence.nearest.orientation);
+                }
+                Some(confidence)
+            }
+            None => None,
+        };
+        let (batch_size, queued, inference) = (out.batch_size, out.queued, out.inference);
+        Ok(Regressed { pose, network_pose, confidence, batch_size, queued, inference, prep, upload, frame })
     }
 
     /// The pose's confidence. A search over a large index (~0.5 ms per 10 k frames
@@ -440,6 +491,23 @@ impl Relocalizer {
     pub fn shutdown(&self) {
         self.batcher.shutdown();
     }
+}
+
+/// The network's answer for one frame, before any refinement.
+struct Regressed {
+    /// The pose to answer (with the nearest training frame's orientation under --fused-pose).
+    pose: Pose,
+    /// The network's own pose, the refinement's prior.
+    network_pose: Pose,
+    confidence: Option<Confidence>,
+    batch_size: usize,
+    queued: Duration,
+    inference: Duration,
+    prep: PreprocessTiming,
+    /// The upload, kept for the refinement.
+    upload: Option<Upload>,
+    /// The budget's bytes of the frame's decode and tensor.
+    frame: Reservation,
 }
 
 /// The `outcome` label of the refinement metrics: `refined`, or why the regressed pose was kept.

@@ -1,10 +1,13 @@
 //! The service's refinement stage: a regressed pose, the frame's bytes and the
 //! scene's map in; the refined pose (or the regressed one, with the reason) out.
 //!
-//! It runs on its own bounded pool: `places` refinements at once, each on a
-//! dedicated rayon pool of as many threads (ORB's pyramid levels run on it), so a
-//! burst of refinements waits for a place instead of taking the cores the decoders
-//! and the inference workers need, and the regressed path keeps its latency.
+//! It runs on its own bounded pool: `places` steps at once, each on a dedicated rayon
+//! pool of as many threads (ORB's pyramid levels run on it), so a burst of
+//! refinements waits for a place instead of taking the cores the decoders and the
+//! inference workers need, and the regressed path keeps its latency. A refinement is
+//! two steps, each taking a place for its own work only: the frame's features (a
+//! full-size decode and ORB), which need nothing from the network and so run beside
+//! it where the gate allows, then matching and PnP from the regressed pose.
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -12,8 +15,9 @@ use std::time::Instant;
 use bytes::Bytes;
 use tokio::sync::Semaphore;
 
+use effloc_core::memory::Reservation;
 use effloc_core::pose::Pose;
-use effloc_geometry::features;
+use effloc_geometry::features::{self, Features};
 use effloc_geometry::refine::{self, Refinement};
 use effloc_geometry::{GreyImage, Intrinsics, IntrinsicsError, RefineParams, Rejection, SceneMap};
 use effloc_image::decode::{decode_rgb, ImageLimits, JpegScaling};
@@ -94,12 +98,41 @@ impl RefineStage {
         }
     }
 
-    /// Refines `prior` against `map`. `extra`: mapped frames to match first (the
-    /// network's nearest training frame); `in_scene`: the network's judgement. Waits for a place; the caller's deadline
-    /// bounds the wait.
+    /// Whether a frame's features may be extracted before the network has judged it:
+    /// with every gate but `always`, no frame is refused before matching, so the
+    /// decode and ORB can run while the network does (the service's overlap).
+    pub fn extracts_early(&self) -> bool {
+        !self.params.require_in_scene.refuses_unmatched(Some(false))
+    }
+
+    /// Decodes `image` at full size and extracts its features for `map`, on a place of
+    /// the stage; needs nothing from the network, so it can run beside it. `second_decode`:
+    /// the budget's bytes for this decode where the frame's own reservation is still
+    /// held by the network's (given back when the decode ends).
+    pub async fn features(
+        &self,
+        map: Arc<SceneMap>,
+        image: Bytes,
+        request: RefineRequest,
+        second_decode: Option<Reservation>,
+    ) -> Result<FrameFeatures, RefineError> {
+        let limits = self.limits;
+        self.on_a_place(move || {
+            let _reservation = second_decode;
+            frame_features(&map, &image, &request, &limits)
+        })
+        .await?
+    }
+
+    /// Refines `prior` against `map`. `early`: the frame's features if they were
+    /// extracted beside the network (else they are extracted here); `extra`: mapped
+    /// frames to match first (the network's nearest training frame); `in_scene`: the
+    /// network's judgement. Waits for a place; the caller's deadline bounds the wait.
+    #[allow(clippy::too_many_arguments)]
     pub async fn refine(
         &self,
         map: Arc<SceneMap>,
+        early: Option<Result<FrameFeatures, RefineError>>,
         image: Bytes,
         request: RefineRequest,
         prior: Pose,
@@ -110,17 +143,51 @@ impl RefineStage {
             // Refused whatever the geometry says: no place taken, no work done.
             return Ok(Refinement::kept(Rejection::OutOfScene));
         }
+        let frame = match early {
+            Some(frame) => frame?,
+            None => self.features(map.clone(), image, request, None).await?,
+        };
+        let FrameFeatures { camera, width, height, features, elapsed_ms } = frame;
+        let (Some(k), Some(features)) = (camera, features) else {
+            return Ok(Refinement::kept(Rejection::UnknownCamera { width, height }));
+        };
+        let params = self.params;
+        self.on_a_place(move || {
+            let started = Instant::now();
+            let o = prior.orientation;
+            let mut refinement =
+                refine::refine(&map, &features, &k, prior.position, [o.w, o.x, o.y, o.z], &extra, in_scene, &params);
+            refinement.elapsed_ms = elapsed_ms + started.elapsed().as_secs_f64() * 1e3;
+            refinement
+        })
+        .await
+    }
+
+    /// Runs `work` on the stage's threads once a place is free.
+    async fn on_a_place<T: Send + 'static>(&self, work: impl FnOnce() -> T + Send + 'static) -> Result<T, RefineError> {
         let place = self.places.clone().acquire_owned().await.map_err(|e| RefineError::Failed(e.to_string()))?;
-        let (pool, params, limits) = (self.pool.clone(), self.params, self.limits);
+        let pool = self.pool.clone();
         // A dropped JoinHandle does not stop the task: the place goes with it, so no
         // more refinements run than places even when their callers have gone.
         tokio::task::spawn_blocking(move || {
             let _place = place;
-            pool.install(|| refine_frame(&map, &image, &request, prior, &extra, in_scene, &params, &limits))
+            pool.install(work)
         })
         .await
-        .map_err(|e| RefineError::Failed(format!("refinement task failed: {e}")))?
+        .map_err(|e| RefineError::Failed(format!("refinement task failed: {e}")))
     }
+}
+
+/// What refinement needs of the frame itself: its camera and its features.
+pub struct FrameFeatures {
+    /// The frame's camera; `None` for an image of another shape than the map's
+    /// without a camera of its own (no features are then extracted).
+    camera: Option<Intrinsics>,
+    width: u32,
+    height: u32,
+    features: Option<Features>,
+    /// The decode and the extraction, milliseconds.
+    elapsed_ms: f64,
 }
 
 /// The camera of an image of `width` x `height`: the request's (an error if it cannot
@@ -141,32 +208,27 @@ fn camera(map: &SceneMap, request: &RefineRequest, width: u32, height: u32) -> R
     Ok(same_shape.then(|| m.scaled_to(width, height)))
 }
 
-#[allow(clippy::too_many_arguments)]
-fn refine_frame(
+fn frame_features(
     map: &SceneMap,
     image: &[u8],
     request: &RefineRequest,
-    prior: Pose,
-    extra: &[usize],
-    in_scene: Option<bool>,
-    params: &RefineParams,
     limits: &ImageLimits,
-) -> Result<Refinement, RefineError> {
+) -> Result<FrameFeatures, RefineError> {
     let started = Instant::now();
-    let o = prior.orientation;
-    // The regressed path decoded this image already (and its bytes are still reserved):
-    // it is readable and within the limits.
+    // The regressed path decodes this image too (and its bytes are still reserved): it
+    // is readable and within the limits, or that decode answers the error.
     let rgb = decode_rgb(image, limits, JpegScaling::Exact).map_err(|e| RefineError::Failed(e.to_string()))?;
     let (width, height) = (rgb.width as u32, rgb.height as u32);
-    let Some(k) = camera(map, request, width, height)? else {
-        return Ok(Refinement::kept(Rejection::UnknownCamera { width, height }));
+    let camera = camera(map, request, width, height)?;
+    let features = match camera {
+        Some(_) => {
+            let grey = GreyImage::from_rgb(width, height, &rgb.pixels);
+            drop(rgb);
+            Some(features::extract(&grey, &map.features).map_err(|e| RefineError::Failed(e.to_string()))?)
+        }
+        None => None,
     };
-    let grey = GreyImage::from_rgb(width, height, &rgb.pixels);
-    drop(rgb);
-    let found = features::extract(&grey, &map.features).map_err(|e| RefineError::Failed(e.to_string()))?;
-    let mut refinement = refine::refine(map, &found, &k, prior.position, [o.w, o.x, o.y, o.z], extra, in_scene, params);
-    refinement.elapsed_ms = started.elapsed().as_secs_f64() * 1e3;
-    Ok(refinement)
+    Ok(FrameFeatures { camera, width, height, features, elapsed_ms: started.elapsed().as_secs_f64() * 1e3 })
 }
 
 #[cfg(test)]
