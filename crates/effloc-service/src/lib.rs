@@ -316,15 +316,19 @@ impl Relocalizer {
             .as_ref()
             .filter(|_| self.refine.extracts_early())
             .and_then(|_| self.budget.try_reserve(model.preprocessor.decoded_bytes(&image.bytes)).ok());
-        let bytes = image.bytes.clone();
-        let regress = self.regress(&model, image, frame, map.is_some(), deadline);
-        let (network, early) = match (&map, second_decode) {
+        let early_features = match (&map, second_decode) {
             (Some(map), Some(reservation)) => {
-                let features = self.refine.features(map.clone(), bytes.clone(), refine, Some(reservation));
+                Some(self.refine.features(map.clone(), image.bytes.clone(), refine, Some(reservation)))
+            }
+            _ => None,
+        };
+        let regress = self.regress(&model, image, frame, map.is_some(), deadline);
+        let (network, early) = match early_features {
+            Some(features) => {
                 let (network, features) = tokio::try_join!(regress, async { Ok::<_, ServiceError>(features.await) })?;
                 (network, Some(features))
             }
-            _ => (regress.await?, None),
+            None => (regress.await?, None),
         };
         // `_frame`: held to the answer; it covers the refinement's decode where that
         // runs after the network's.
@@ -347,7 +351,8 @@ impl Relocalizer {
                 confidence.as_ref().and_then(|c| map.frame_named(&c.nearest.name)).into_iter().collect();
             let started = Instant::now();
             let in_scene = confidence.as_ref().map(|c| c.in_scene);
-            let refined = self.refine.refine(map, early, bytes, refine, network_pose, extra, in_scene).await;
+            let refined =
+                self.refine.refine(map, early, upload.bytes.clone(), refine, network_pose, extra, in_scene).await;
             drop(upload);
             refine_ms = ms(started.elapsed());
             match refined {
