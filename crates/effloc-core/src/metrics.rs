@@ -267,7 +267,8 @@ impl Metrics {
             inference_seconds: stage("effloc_inference_duration_seconds", "ONNX Runtime time per batch"),
             refine_seconds: stage(
                 "effloc_refine_duration_seconds",
-                "Geometric refinement time (waiting for a place, decoding, features, matching, PnP)",
+                "Geometric refinement time after the network's answer (waiting for a place, matching, PnP; \
+                 decoding and features where they did not run beside the network)",
             ),
             refinements,
             connections_closed,
