@@ -305,23 +305,17 @@ impl Relocalizer {
         // What the decode holds at its peak (by image kind) and the tensor, until the answer:
         // from the header, before any pixel is allocated. An image over --max-pixels
         // reserves nothing: the decoder refuses it (422) from the same header.
-        let frame_bytes = model.preprocessor.decoded_bytes(&image.bytes) + model.preprocessor.output_len() * 4;
-        let frame = self.budget.try_reserve(frame_bytes)?;
+        let decode_bytes = model.preprocessor.decoded_bytes(&image.bytes);
+        let frame = self.budget.try_reserve(decode_bytes + model.preprocessor.output_len() * 4)?;
         // The frame's features need nothing from the network: where the gate refuses
         // no frame before matching, and the budget holds a second decode of it (after
         // the first, so a full budget refuses no more than before), they are extracted
         // on the refinement's places while the network runs; otherwise after it, as
         // the refinement's first step.
-        let second_decode = map
-            .as_ref()
-            .filter(|_| self.refine.extracts_early())
-            .and_then(|_| self.budget.try_reserve(model.preprocessor.decoded_bytes(&image.bytes)).ok());
-        let early_features = match (&map, second_decode) {
-            (Some(map), Some(reservation)) => {
-                Some(self.refine.features(map.clone(), image.bytes.clone(), refine, Some(reservation)))
-            }
-            _ => None,
-        };
+        let early_features = map.as_ref().filter(|_| self.refine.extracts_early()).and_then(|map| {
+            let second_decode = self.budget.try_reserve(decode_bytes).ok()?;
+            Some(self.refine.features(map.clone(), image.bytes.clone(), refine, Some(second_decode)))
+        });
         let regress = self.regress(&model, image, frame, map.is_some(), deadline);
         let (network, early) = match early_features {
             Some(features) => {
