@@ -274,6 +274,8 @@ def setup(args: argparse.Namespace, d: Distributed) -> Run:
     if d.main and (not args.resume or not log_path.is_file()):
         with open(log_path, "w", newline="") as f:
             csv.writer(f, lineterminator="\n").writerow(LOG_COLUMNS)
+    elif d.main:
+        keep_logged_epochs_before(log_path, run.start_epoch)
     log(d, f"recipe {describe(args.recipe, args.variant)}; as run: alpha {args.alpha:g} / beta {args.beta:g}, lr {args.lr:g} "
            f"({'constant' if args.schedule == 'constant' else args.schedule + ' cosine'}), dropout {args.dropout:g}")
     log(d, f"{network_label(args.variant)} ({args.variant}) {init} on {device}{' x' + str(d.world) if d.enabled else ''}"
@@ -283,6 +285,17 @@ def setup(args: argparse.Namespace, d: Distributed) -> Run:
            f"crops {'anywhere' if args.crop_shift == 'any' else f'within {args.crop_shift} px of the centre'}"
            f"{f', rotation labels turned with the crop (f = {args.focal_length:g} px)' if args.focal_length else ''}")
     return run
+
+
+def keep_logged_epochs_before(log_path: Path, start_epoch: int) -> None:
+    """A run stopped between writing an epoch's log row and its checkpoint repeats that
+    epoch when resumed: its first row goes, so each epoch is logged once."""
+    with open(log_path, newline="") as f:
+        rows = list(csv.reader(f))
+    kept = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) < start_epoch]
+    if len(kept) != len(rows):
+        with open(log_path, "w", newline="") as f:
+            csv.writer(f, lineterminator="\n").writerows(kept)
 
 
 def resume(run: Run) -> str:

@@ -162,6 +162,40 @@ def test_the_quick_comparison_writes_its_tables_and_figures(compared):
     assert (config["variant"], config["recipe"], config["tuple_steps"]) == ("mapnet", "mapnet", 3)
 
 
+def test_a_comparison_stopped_part_way_goes_on_from_its_last_epoch(compared, tmp_path):
+    """50 epochs of a ResNet-34 outlast a sitting on a CPU: a network's run stopped after an
+    epoch (here between its log row and its checkpoint, the worst moment) is resumed, not
+    restarted, and each epoch is logged once."""
+    from effloc.tools.compare import main
+    from effloc.train import main as train_main
+
+    data, _ = compared
+    out = tmp_path / "compare"
+    run = out / "tiny"
+    assert train_main(["--format", "7scenes", "--data", str(data), "--out", str(run), "--variant", "tiny",
+                       "--epochs", "2", "--seed", "0", "--val-every", "1", "--save-every", "0", "--from-scratch",
+                       "--img-size", "128", "--no-progress", "--workers", "0", "--stop-after", "1"]) == 0
+    first = (run / "train_log.csv").read_text().splitlines()
+    assert len(first) == 2
+    # A mark on the first part's row (its epoch time) that a restart would overwrite.
+    first[1] = ",".join(first[1].split(",")[:-1] + ["1234.5"])
+    (run / "train_log.csv").write_text("\n".join(first) + "\n")
+    # The log row of epoch 2 written, its checkpoint not: resuming repeats epoch 2.
+    with open(run / "train_log.csv", "a") as f:
+        f.write(first[1].replace("1,", "2,", 1) + "\n")
+    assert main(["--format", "7scenes", "--data", str(data), "--out", str(out), "--networks", "tiny", "--quick",
+                 "--epochs", "2", "--train-arg=--workers=0"]) == 0
+    config = json.loads((run / "config.json").read_text())
+    assert config["init"] != "resumed", "the first part's config stays"
+    assert json.loads((run / "summary.json").read_text())["last_epoch"] == 2
+    log = (run / "train_log.csv").read_text().splitlines()
+    assert [line.split(",")[0] for line in log[1:]] == ["1", "2"]
+    assert log[1] == first[1], "the first part's epoch is kept as it was"
+    seconds = sum(float(line.split(",")[-1]) for line in log[1:])
+    assert seconds > 1234 and float((run / "train_seconds.txt").read_text()) == pytest.approx(seconds, abs=1)
+    assert len(json.loads((out / "compare.json").read_text())["rows"]["tiny"]["val_median_m"]) == 2
+
+
 def test_a_trained_baseline_is_served_as_evaluated(compared):
     from effloc.evaluate import evaluate
     from effloc.tools.servecheck import compare

@@ -30,7 +30,8 @@ nothing else training:
 
 Writes compare.md, compare.json and the figures (fig1_cost.png, fig4_saliency.png,
 fig5_convergence.png, fig6_memory.png) into --out. A network already trained there is
-not trained again. `--quick` is the CI's: 2 epochs at 128-pixel crops, no serving.
+not trained again, and one stopped part-way goes on from its last finished epoch (its
+training time is its epochs' own, summed from the log). `--quick` is the CI's: 2 epochs at 128-pixel crops, no serving.
 `--untrained` measures the costs alone, on seeded random exports (they do not depend on
 the weights), in minutes.
 """
@@ -91,16 +92,19 @@ def train_and_evaluate(args, network: str, seed: int) -> dict:
         # From scratch unless the user gave the trunk's weights (--train-arg=--init-backbone=FILE).
         given = any(a.startswith(("--init-backbone", "--pretrained")) for a in args.train_arg)
         start = [] if given else ["--from-scratch"]
-        print(f"[compare] training {label(network)} ({network}), seed {seed}, {args.epochs} epochs", file=sys.stderr,
-              flush=True)
-        started = time.perf_counter()
+        # A run stopped part-way (a session's end, a killed job) goes on from its last epoch:
+        # 50 epochs of a ResNet-34 take hours on a CPU, more than one sitting may have.
+        resumed = (run / "last.pth").is_file()
+        print(f"[compare] {'resuming' if resumed else 'training'} {label(network)} ({network}), seed {seed}, "
+              f"{args.epochs} epochs", file=sys.stderr, flush=True)
         code = train_main(["--format", args.format, "--data", str(args.data), "--out", str(run), "--variant", network,
                            "--epochs", str(args.epochs), "--seed", str(seed), "--val-every", "1", "--save-every", "0",
                            *start, "--img-size", str(args.img_size), "--no-progress", *recipe,
-                           *args.train_arg])
+                           *(["--resume"] if resumed else []), *args.train_arg])
         if code != 0:
             raise SystemExit(f"training {network} failed ({code})")
-        (run / "train_seconds.txt").write_text(f"{time.perf_counter() - started:.0f}\n")
+        # The epochs' own time, summed from the log: the same for a run made in one part or several.
+        (run / "train_seconds.txt").write_text(f"{read_log(run / 'train_log.csv')['epoch_seconds'].sum():.0f}\n")
         evaluate(run / "last.pth", args.format, args.data, out=run / "eval-test", progress=False, photos=False)
     if not (run / "model.onnx").is_file():
         export(variant=None, out=run / "model.onnx", checkpoint=str(run / "last.pth"))
