@@ -238,6 +238,11 @@ pub struct RefineArgs {
     /// keeps its cores' share).
     #[arg(long, env = "EFFLOC_REFINE_WORKERS", default_value_t = 1)]
     pub refine_workers: usize,
+    /// Threads a refinement's matching may use when its request is the only one in
+    /// the service (the cores are idle then, once the network has answered); under
+    /// load it uses its own. Default: the machine's cores; 1: never more than its own.
+    #[arg(long, env = "EFFLOC_REFINE_ALONE_THREADS")]
+    pub refine_alone_threads: Option<usize>,
     /// Mapped frames nearest the pose matched in each pass.
     #[arg(long, env = "EFFLOC_REFINE_FRAMES", default_value_t = 5)]
     pub refine_frames: usize,

@@ -100,6 +100,10 @@ pub fn service_config(args: &EngineArgs) -> ServiceConfig {
             params: args.refine.params(),
             default_on: args.refine.refine == RefineDefault::On,
             limits: ImageLimits { max_pixels: args.max_pixels, min_side: args.min_image_side },
+            alone_threads: args
+                .refine
+                .refine_alone_threads
+                .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)),
         },
     }
 }

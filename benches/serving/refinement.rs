@@ -10,8 +10,10 @@ use crate::Options;
 const ROOM_FRAME: &str = ".cache/test-room/seq-05/frame-000004.color.png";
 
 /// The default model with its map, served with refinement on (one and two
-/// refinement threads) and off (`--refine`), interleaved, c=1 and c=16, POSTing a frame of the room; and, for the regressed path,
-/// the same model with its map stripped; with `baseline`, that build refining and not. Returns markdown.
+/// refinement threads, and a lone request's matching kept on its own thread) and off
+/// (`--refine`), interleaved, c=1 and c=16, POSTing a frame of the room; and, for the
+/// regressed path, the same model with its map stripped; with `baseline`, that build
+/// refining and not. Returns markdown.
 pub fn refinement(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String {
     const MAPPED: &str = "models/effloc.onnx";
     const STRIPPED: &str = "target/bench/synthetic-room-no-map.onnx";
@@ -26,6 +28,12 @@ pub fn refinement(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String
         ("refined on two threads (--refine-workers 2)", effloc, MAPPED, &["--refine", "on", "--refine-workers", "2"]),
         ("with its map, --refine off", effloc, MAPPED, &["--refine", "off"]),
         ("map stripped (the regressed path alone)", effloc, STRIPPED, &[]),
+        (
+            "refined, matching on its own thread (--refine-alone-threads 1)",
+            effloc,
+            MAPPED,
+            &["--refine", "on", "--refine-alone-threads", "1"],
+        ),
     ];
     if let Some(baseline) = baseline {
         configs.push(("the baseline build, refined (--refine on)", baseline, MAPPED, &["--refine", "on"]));
@@ -35,8 +43,9 @@ pub fn refinement(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String
     const REFINED: usize = 0;
     const REFINE_OFF: usize = 2;
     const STRIPPED_MAP: usize = 3;
-    const BASELINE_REFINED: usize = 4;
-    const BASELINE_REFINE_OFF: usize = 5;
+    const ONE_MATCHING_THREAD: usize = 4;
+    const BASELINE_REFINED: usize = 5;
+    const BASELINE_REFINE_OFF: usize = 6;
     let n = configs.len();
     let (mut c1, mut c16) = (vec![Vec::new(); n], vec![Vec::new(); n]);
     for round in 0..o.rounds {
@@ -86,6 +95,17 @@ pub fn refinement(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String
          runs at {:.3} x the map-stripped model's c=16 throughput.\n",
         c1[REFINED].p50_ms - c1[REFINE_OFF].p50_ms,
         c16[REFINE_OFF].rps / c16[STRIPPED_MAP].rps
+    ));
+    md.push_str(&format!(
+        "A lone request's matching spread over the idle cores: c=1 p50 {:.1} ms against {:.1} ms on its own \
+         thread ({:.3} x; refinement adds {:.1} against {:.1} ms), c=16 {:.1} against {:.1} req/s.\n",
+        c1[REFINED].p50_ms,
+        c1[ONE_MATCHING_THREAD].p50_ms,
+        c1[REFINED].p50_ms / c1[ONE_MATCHING_THREAD].p50_ms,
+        c1[REFINED].p50_ms - c1[REFINE_OFF].p50_ms,
+        c1[ONE_MATCHING_THREAD].p50_ms - c1[REFINE_OFF].p50_ms,
+        c16[REFINED].rps,
+        c16[ONE_MATCHING_THREAD].rps
     ));
     if baseline.is_some() {
         md.push_str(&format!(

@@ -6,7 +6,8 @@
 //! camera, and a malformed camera is a 400; a model without a map answers as before;
 //! a corrupt map stops the model from loading with the reason; the front page's example
 //! answers as it says; the old in-scene gate, asked for, still refuses before matching;
-//! features extracted while the network runs give the poses of features extracted after it.
+//! features extracted while the network runs give the poses of features extracted after it;
+//! matching spread over the idle cores for a lone request gives the poses of one thread.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -380,4 +381,40 @@ async fn features_extracted_beside_the_network_give_the_same_poses_as_after_it()
     work.sort_by(f64::total_cmp);
     let (added, work) = (added[added.len() / 2], work[work.len() / 2]);
     assert!(added < work, "median {added} ms added after the network, {work} ms of work: features not overlapped");
+}
+
+/// A request alone in the service spreads its matching over the idle cores (the default
+/// takes the machine's; `--refine-alone-threads 1` never does): the same poses, inliers
+/// and frames either way, and the counter of spread matchings says it happened.
+#[tokio::test]
+async fn matching_spread_over_idle_cores_gives_the_poses_of_one_thread() {
+    let spread = serve(mapped_model(), &["--refine-alone-threads", "2"]);
+    let alone = serve(mapped_model(), &["--refine-alone-threads", "1"]);
+    spread.wait_ready().await;
+    alone.wait_ready().await;
+    let (mut posted, mut refined) = (0.0, 0);
+    for (image, _, _) in frames() {
+        let (sa, a) = post(&spread, &image, "").await;
+        let (sb, b) = post(&alone, &image, "").await;
+        assert_eq!((sa, sb), (200, 200), "{a} {b}");
+        assert_eq!(a["pose_source"], b["pose_source"], "{}: {a} {b}", image.display());
+        assert_eq!(position(&a["position"]), position(&b["position"]), "{a} {b}");
+        assert_eq!(quaternion(&a["orientation"]), quaternion(&b["orientation"]), "{a} {b}");
+        for field in ["matches", "inliers", "frames", "reason"] {
+            assert_eq!(a["refinement"][field], b["refinement"][field], "{field}: {a} {b}");
+        }
+        posted += 1.0;
+        refined += usize::from(a["pose_source"] == "refined");
+    }
+    assert!(refined >= 9, "{refined} frames refined");
+    let lone = |server: &Server| {
+        let server_url = server.admin_url("/metrics");
+        async move {
+            let text = reqwest::get(server_url).await.expect("metrics").text().await.expect("text");
+            common::metric(&text, "effloc_lone_request_matchings_total").expect("the lone-matching counter")
+        }
+    };
+    let spread_matchings = lone(&spread).await;
+    assert!(spread_matchings >= refined as f64 && spread_matchings <= posted, "{spread_matchings} of {posted}");
+    assert_eq!(lone(&alone).await, 0.0, "switched off");
 }

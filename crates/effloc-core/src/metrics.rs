@@ -90,6 +90,7 @@ pub struct Metrics {
     refinements: IntCounterVec,
     connections_closed: IntCounterVec,
     lone_batches: IntCounter,
+    lone_matchings: IntCounter,
     residency: Residency,
     /// The scenes whose series exist. Checked under this lock by every per-scene
     /// write, and changed under it with the series, so a request of a removed scene
@@ -237,6 +238,12 @@ impl Metrics {
         )
         .expect("valid counter");
         register(Box::new(lone_batches.clone()));
+        let lone_matchings = IntCounter::new(
+            "effloc_lone_request_matchings_total",
+            "Refinements whose matching spread over the idle cores (its request was the only one in the service)",
+        )
+        .expect("valid counter");
+        register(Box::new(lone_matchings.clone()));
         let inflight_bytes = IntGauge::new(
             "effloc_inflight_bytes",
             "Bytes held by admitted requests (bodies, decoded frames, tensors): at the budget, 503",
@@ -286,6 +293,7 @@ impl Metrics {
             inflight_bytes_budget,
             ready,
             lone_batches,
+            lone_matchings,
             residency,
             scene_ready,
             reloads,
@@ -383,6 +391,11 @@ impl Metrics {
     /// One more batch run alone on the lone-request session (both cores).
     pub fn lone_batch(&self) {
         self.lone_batches.inc();
+    }
+
+    /// One more refinement whose matching spread over more than its own thread.
+    pub fn lone_matching(&self) {
+        self.lone_matchings.inc();
     }
 
     /// The resident cap (`--max-resident-bytes`) as a gauge, beside what is resident.

@@ -61,6 +61,10 @@ pub struct RefineParams {
     pub max_shift_m: f64,
     /// The most it may turn from it, degrees.
     pub max_turn_deg: f64,
+    /// Threads a pass's matching may use, its frames split between them (1: the
+    /// calling thread alone). The poses do not depend on it; the service raises it for
+    /// a request that has the machine to itself.
+    pub matching_threads: usize,
 }
 
 /// Where the network's judgement of a frame (`in_scene`) gates its refinement.
@@ -133,6 +137,7 @@ impl Default for RefineParams {
             // position only.
             max_shift_m: 4.0,
             max_turn_deg: 180.0,
+            matching_threads: 1,
         }
     }
 }
@@ -282,6 +287,9 @@ pub struct Refinement {
     pub matching_ms: f64,
     /// PnP's share of the time.
     pub pnp_ms: f64,
+    /// The most threads one pass's matching used (up to `RefineParams::matching_threads`;
+    /// 0: nothing was matched).
+    pub matching_threads: usize,
     /// The whole stage for this frame (decode, features, matching, PnP), milliseconds;
     /// set by whoever timed it.
     pub elapsed_ms: f64,
@@ -304,6 +312,7 @@ impl Refinement {
             candidate: None,
             matching_ms: 0.0,
             pnp_ms: 0.0,
+            matching_threads: 0,
             elapsed_ms: 0.0,
         }
     }
@@ -396,8 +405,58 @@ struct Pass {
 /// probability 1/8 per sample, so 64 samples miss it once in ~5,000.
 const PLANE_ITERATIONS: usize = 64;
 
+/// What the passes spent: time in matching and in PnP, and the most threads one
+/// pass's matching used.
+#[derive(Debug, Clone, Copy, Default)]
+struct Spent {
+    matching_ms: f64,
+    pnp_ms: f64,
+    matching_threads: usize,
+}
+
 /// Each frame's matches with the query, computed once for both passes.
 type MatchCache = Vec<(usize, Vec<(usize, usize)>)>;
+
+/// Matches the query with each of `frames` not in `cache` yet, on up to
+/// `params.matching_threads` threads, each a contiguous run of the frames; the cache
+/// gets them in the frames' order, so nothing after depends on the split. Returns the
+/// threads it used (0: every frame was matched already).
+fn match_new_frames(
+    map: &SceneMap,
+    features: &Features,
+    frames: &[usize],
+    params: &RefineParams,
+    cache: &mut MatchCache,
+) -> usize {
+    let new: Vec<usize> = frames.iter().copied().filter(|f| !cache.iter().any(|(g, _)| g == f)).collect();
+    let match_run = |run: &[usize]| -> MatchCache {
+        run.iter()
+            .map(|&f| {
+                (f, matching::match_descriptors(&features.descriptors, &map.frames[f].descriptors, &params.matching))
+            })
+            .collect()
+    };
+    if new.is_empty() {
+        return 0;
+    }
+    let threads = params.matching_threads.clamp(1, new.len());
+    if threads == 1 {
+        cache.extend(match_run(&new));
+        return 1;
+    }
+    let run_length = new.len().div_ceil(threads);
+    std::thread::scope(|scope| {
+        let mut runs = new.chunks(run_length);
+        let here = runs.next().unwrap_or_default();
+        let helpers: Vec<_> = runs.map(|run| scope.spawn(move || match_run(run))).collect();
+        cache.extend(match_run(here));
+        for helper in helpers {
+            // A helper's panic is this thread's, as if it had matched those frames itself.
+            cache.extend(helper.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)));
+        }
+    });
+    threads
+}
 
 fn pass(
     map: &SceneMap,
@@ -405,28 +464,22 @@ fn pass(
     k: &Intrinsics,
     frames: Vec<usize>,
     params: &RefineParams,
-    clock: &mut (f64, f64),
+    spent: &mut Spent,
     cache: &mut MatchCache,
 ) -> Pass {
     let started = Instant::now();
+    spent.matching_threads = spent.matching_threads.max(match_new_frames(map, features, &frames, params, cache));
     let mut points = Vec::new();
     let mut pixels = Vec::new();
     for &f in &frames {
         let frame = &map.frames[f];
-        let at = match cache.iter().position(|(g, _)| *g == f) {
-            Some(at) => at,
-            None => {
-                let found = matching::match_descriptors(&features.descriptors, &frame.descriptors, &params.matching);
-                cache.push((f, found));
-                cache.len() - 1
-            }
-        };
-        for &(q, m) in &cache[at].1 {
+        let (_, found) = cache.iter().find(|(g, _)| *g == f).expect("every frame of the pass is matched");
+        for &(q, m) in found {
             points.push(frame.points[m]);
             pixels.push(features.keypoints[q]);
         }
     }
-    clock.0 += started.elapsed().as_secs_f64() * 1e3;
+    spent.matching_ms += started.elapsed().as_secs_f64() * 1e3;
     let matches = points.len();
     let solved = if frames.is_empty() {
         Err(Rejection::NoNearbyFrames)
@@ -435,7 +488,7 @@ fn pass(
     } else {
         let started = Instant::now();
         let solved = pnp::solve(&points, &pixels, k, &params.pnp);
-        clock.1 += started.elapsed().as_secs_f64() * 1e3;
+        spent.pnp_ms += started.elapsed().as_secs_f64() * 1e3;
         solved.map_err(|e| Rejection::NoPose { detail: e.to_string() })
     };
     let plane_share = solved.as_ref().ok().and_then(|s| {
@@ -469,10 +522,10 @@ pub fn refine(
         // Refused whatever the geometry says (`decide`): spend nothing on it.
         return Refinement::kept(Rejection::OutOfScene);
     }
-    let (mut clock, mut cache) = ((0.0, 0.0), MatchCache::new());
+    let (mut spent, mut cache) = (Spent::default(), MatchCache::new());
     let frames = candidate_frames(map, position, orientation, extra, params);
-    let first = pass(map, features, k, frames, params, &mut clock, &mut cache);
-    let done = |p: &Pass, outcome: Outcome, clock: (f64, f64)| {
+    let first = pass(map, features, k, frames, params, &mut spent, &mut cache);
+    let done = |p: &Pass, outcome: Outcome, spent: Spent| {
         let solved = p.solved.as_ref().ok();
         Refinement {
             outcome,
@@ -486,16 +539,17 @@ pub fn refine(
             disagreement: None,
             frames: p.frames.iter().map(|&f| map.frames[f].name.clone()).collect(),
             candidate: solved.map(|s| (s.position, s.orientation)),
-            matching_ms: clock.0,
-            pnp_ms: clock.1,
-            elapsed_ms: clock.0 + clock.1,
+            matching_ms: spent.matching_ms,
+            pnp_ms: spent.pnp_ms,
+            matching_threads: spent.matching_threads,
+            elapsed_ms: spent.matching_ms + spent.pnp_ms,
         }
     };
     let found = match &first.solved {
-        Err(why) => return done(&first, Outcome::Regressed(why.clone()), clock),
+        Err(why) => return done(&first, Outcome::Regressed(why.clone()), spent),
         Ok(s) if s.inliers.len() < params.min_inliers => {
             let why = Rejection::FewInliers { inliers: s.inliers.len(), min_inliers: params.min_inliers };
-            return done(&first, Outcome::Regressed(why), clock);
+            return done(&first, Outcome::Regressed(why), spent);
         }
         Ok(s) => s.clone(),
     };
@@ -506,9 +560,9 @@ pub fn refine(
         params.max_view_angle_deg,
         params.deg_per_m,
     );
-    let second = pass(map, features, k, around, params, &mut clock, &mut cache);
+    let second = pass(map, features, k, around, params, &mut spent, &mut cache);
     let confirmed = match &second.solved {
-        Err(why) => return done(&second, Outcome::Regressed(why.clone()), clock),
+        Err(why) => return done(&second, Outcome::Regressed(why.clone()), spent),
         Ok(s) => s.clone(),
     };
     let disagreement_m = distance(confirmed.position, found.position);
@@ -517,7 +571,7 @@ pub fn refine(
         let why = Rejection::Unconfirmed { disagreement_m, disagreement_deg };
         return Refinement {
             disagreement: Some((disagreement_m, disagreement_deg)),
-            ..done(&second, Outcome::Regressed(why), clock)
+            ..done(&second, Outcome::Regressed(why), spent)
         };
     }
     let shift_m = distance(confirmed.position, position);
@@ -533,7 +587,7 @@ pub fn refine(
         Ok(()) => Outcome::Refined { position: confirmed.position, orientation: confirmed.orientation },
         Err(why) => Outcome::Regressed(why),
     };
-    Refinement { disagreement: Some((disagreement_m, disagreement_deg)), ..done(&second, outcome, clock) }
+    Refinement { disagreement: Some((disagreement_m, disagreement_deg)), ..done(&second, outcome, spent) }
 }
 
 /// Euclidean distance between two points.
@@ -602,6 +656,59 @@ mod tests {
         assert_eq!(decide(&p, corner, 0.5, 10.0, None), Ok(()), "an object in one corner of the image, not flat");
         let unchecked = RefineParams { min_planar_coverage: 0.0, ..p };
         assert_eq!(decide(&unchecked, picture, 0.5, 10.0, None), Ok(()));
+    }
+
+    #[test]
+    fn matching_split_between_threads_finds_what_one_thread_finds() {
+        // Seven frames of random descriptors; the query holds noisy copies of some of each.
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut random = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        let descriptor = |random: &mut dyn FnMut() -> u64| {
+            let mut d = [0u8; 32];
+            for chunk in d.chunks_mut(8) {
+                chunk.copy_from_slice(&random().to_le_bytes());
+            }
+            d
+        };
+        let mut map = crate::map::tests::small_map();
+        use crate::map::MapFrame;
+        map.frames = (0..7)
+            .map(|i| {
+                let descriptors: Vec<[u8; 32]> = (0..60).map(|_| descriptor(&mut random)).collect();
+                let points = (0..60).map(|j| [i as f32, j as f32, 4.0]).collect();
+                MapFrame { name: format!("f{i}"), descriptors, points, ..map.frames[0].clone() }
+            })
+            .collect();
+        let mut query = Features { keypoints: Vec::new(), descriptors: Vec::new() };
+        for frame in &map.frames {
+            for d in frame.descriptors.iter().step_by(3) {
+                let mut noisy = *d;
+                noisy[(random() % 32) as usize] ^= 1 << (random() % 8);
+                query.descriptors.push(noisy);
+                query.keypoints.push([query.keypoints.len() as f32, 0.0]);
+            }
+        }
+        let one_thread = |frames: &[usize], cache: &mut MatchCache| {
+            assert_eq!(match_new_frames(&map, &query, frames, &RefineParams::default(), cache), 1);
+        };
+        let mut expected = MatchCache::new();
+        one_thread(&[4, 0, 3, 6, 2, 1, 5], &mut expected);
+        assert!(expected.iter().all(|(_, pairs)| pairs.len() >= 15), "the noisy copies match");
+        for threads in [2, 3, 8] {
+            let params = RefineParams { matching_threads: threads, ..RefineParams::default() };
+            // The first pass matched frames 4 and 0: the second matches the others only.
+            let mut cache = MatchCache::new();
+            one_thread(&[4, 0], &mut cache);
+            let used = match_new_frames(&map, &query, &[3, 4, 0, 6, 2, 1, 5], &params, &mut cache);
+            assert_eq!(cache, expected, "{threads} threads");
+            assert_eq!(used, threads.min(5), "five frames were new");
+            assert_eq!(match_new_frames(&map, &query, &[5, 3], &params, &mut cache), 0, "nothing new");
+        }
     }
 
     #[test]

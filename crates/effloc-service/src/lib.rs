@@ -11,6 +11,7 @@ pub mod error;
 pub mod fair_gate;
 pub mod front_door;
 pub mod models;
+pub mod occupancy;
 pub mod refinement;
 pub mod routing;
 
@@ -22,6 +23,7 @@ use serde::Serialize;
 use tokio::sync::oneshot;
 
 use crate::fair_gate::FairGate;
+use crate::occupancy::Occupancy;
 use crate::refinement::{RefineError, RefineRequest, RefineStage};
 use effloc_confidence::{score, Confidence, SceneIndex};
 use effloc_core::memory::{ByteBudget, Reservation};
@@ -72,6 +74,10 @@ pub struct RefineConfig {
     pub default_on: bool,
     /// The decoder's limits (the refinement decodes the frame at full size again).
     pub limits: ImageLimits,
+    /// Threads a refinement's matching may use when its request is the only one in
+    /// the pipeline (the cores are then idle once the network has answered); 1: never
+    /// more than its own.
+    pub alone_threads: usize,
 }
 
 /// Milliseconds spent in each stage of one request.
@@ -176,6 +182,8 @@ pub struct Relocalizer {
     refine: RefineStage,
     preprocess_gate: FairGate,
     budget: ByteBudget,
+    /// The requests in the pipeline (the refinement stage reads it too).
+    occupancy: Occupancy,
     config: ServiceConfig,
     metrics: Arc<Metrics>,
 }
@@ -191,17 +199,14 @@ fn ms(d: Duration) -> f64 {
 impl Relocalizer {
     /// The pipeline over `repository`'s scenes, its batcher's workers started.
     pub fn start(repository: Arc<Repository>, config: ServiceConfig, metrics: Arc<Metrics>) -> Relocalizer {
+        let occupancy = Occupancy::default();
         Relocalizer {
             repository,
             batcher: Batcher::start(config.inference_workers, config.batch, metrics.clone()),
-            refine: RefineStage::new(
-                config.refine.workers,
-                config.refine.params,
-                config.refine.default_on,
-                config.refine.limits,
-            ),
+            refine: RefineStage::new(config.refine, occupancy.clone()),
             preprocess_gate: FairGate::new(config.preprocess_workers),
             budget: ByteBudget::new(config.memory_budget, metrics.inflight_bytes(config.memory_budget)),
+            occupancy,
             config,
             metrics,
         }
@@ -269,6 +274,7 @@ impl Relocalizer {
         refine: RefineRequest,
     ) -> Result<Relocalization, ServiceError> {
         let arrived = Instant::now();
+        let _occupant = self.occupancy.enter();
         let model = admission.model.clone();
         let scene = model.spec.scene.clone();
         let timeout = self.config.request_timeout;
@@ -352,6 +358,9 @@ impl Relocalizer {
             match refined {
                 Ok(r) => {
                     self.metrics.observe_refinement(scene, outcome_label(&r), started.elapsed());
+                    if r.matching_threads > 1 {
+                        self.metrics.lone_matching();
+                    }
                     if let Outcome::Refined { position, orientation } = r.outcome {
                         regressed = Some(pose);
                         let [w, x, y, z] = orientation;

@@ -15,6 +15,8 @@ use std::time::Instant;
 use bytes::Bytes;
 use tokio::sync::Semaphore;
 
+use crate::occupancy::Occupancy;
+use crate::RefineConfig;
 use effloc_core::memory::Reservation;
 use effloc_core::pose::Pose;
 use effloc_geometry::features::{self, Features};
@@ -75,18 +77,43 @@ pub struct RefineStage {
     /// Refine when a request does not say (scenes with a map only).
     default_on: bool,
     limits: ImageLimits,
+    /// Matching's threads for a request alone in the pipeline, read from `occupancy`.
+    alone_threads: usize,
+    occupancy: Occupancy,
+}
+
+/// Threads a refinement's matching may use: `alone_threads` for the only request in
+/// the pipeline (at one client the cores are idle once the network has answered, and
+/// matching is what is left), its own thread otherwise (under load every core has a
+/// decode, an inference or another refinement to run, and taking one would cost them).
+pub fn matching_threads(alone_threads: usize, requests_in_pipeline: usize) -> usize {
+    if requests_in_pipeline <= 1 {
+        alone_threads.max(1)
+    } else {
+        1
+    }
 }
 
 impl RefineStage {
-    /// `places` refinements at once, each on its own thread of the stage's pool.
-    pub fn new(places: usize, params: RefineParams, default_on: bool, limits: ImageLimits) -> RefineStage {
-        let places = places.max(1);
+    /// `config.workers` refinements at once, each on its own thread of the stage's
+    /// pool; `occupancy`: the requests in the pipeline, which say when a refinement's
+    /// matching may take more threads.
+    pub fn new(config: RefineConfig, occupancy: Occupancy) -> RefineStage {
+        let places = config.workers.max(1);
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(places)
             .thread_name(|i| format!("effloc-refine-{i}"))
             .build()
             .expect("the refinement threads start");
-        RefineStage { places: Arc::new(Semaphore::new(places)), pool: Arc::new(pool), params, default_on, limits }
+        RefineStage {
+            places: Arc::new(Semaphore::new(places)),
+            pool: Arc::new(pool),
+            params: config.params,
+            default_on: config.default_on,
+            limits: config.limits,
+            alone_threads: config.alone_threads,
+            occupancy,
+        }
     }
 
     /// Whether this request, for a scene with or without a map, is refined.
@@ -151,9 +178,11 @@ impl RefineStage {
         let (Some(k), Some(features)) = (camera, features) else {
             return Ok(Refinement::kept(Rejection::UnknownCamera { width, height }));
         };
-        let params = self.params;
+        let (params, alone_threads, occupancy) = (self.params, self.alone_threads, self.occupancy.clone());
         self.on_a_place(move || {
             let started = Instant::now();
+            // Read when the work starts, not when the request began to wait for a place.
+            let params = RefineParams { matching_threads: matching_threads(alone_threads, occupancy.now()), ..params };
             let o = prior.orientation;
             let mut refinement =
                 refine::refine(&map, &features, &k, prior.position, [o.w, o.x, o.y, o.z], &extra, in_scene, &params);
@@ -254,6 +283,16 @@ mod tests {
         assert_eq!(camera(&map, &own, 640, 640).unwrap().unwrap().fx, 500.0);
         let outside = RefineRequest { intrinsics: Some([500.0, 500.0, 900.0, 320.0]), ..none };
         assert!(camera(&map, &outside, 640, 640).unwrap_err().to_string().contains("cx = 900"));
+    }
+
+    #[test]
+    fn matching_spreads_only_for_a_request_alone_in_the_pipeline() {
+        assert_eq!(matching_threads(2, 1), 2, "one client: the idle core helps");
+        assert_eq!(matching_threads(2, 0), 2, "the one-shot path counts nobody");
+        assert_eq!(matching_threads(2, 2), 1, "another request has work for the cores");
+        assert_eq!(matching_threads(16, 40), 1);
+        assert_eq!(matching_threads(1, 1), 1, "switched off");
+        assert_eq!(matching_threads(0, 1), 1);
     }
 
     #[test]
