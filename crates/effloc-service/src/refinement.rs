@@ -288,7 +288,7 @@ mod tests {
     #[test]
     fn matching_spreads_only_for_a_request_alone_in_the_pipeline() {
         assert_eq!(matching_threads(2, 1), 2, "one client: the idle core helps");
-        assert_eq!(matching_threads(2, 0), 2, "the one-shot path counts nobody");
+        assert_eq!(matching_threads(2, 0), 2, "nobody counted: as alone");
         assert_eq!(matching_threads(2, 2), 1, "another request has work for the cores");
         assert_eq!(matching_threads(16, 40), 1);
         assert_eq!(matching_threads(1, 1), 1, "switched off");

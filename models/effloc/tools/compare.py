@@ -31,7 +31,8 @@ nothing else training:
 Writes compare.md, compare.json and the figures (fig1_cost.png, fig4_saliency.png,
 fig5_convergence.png, fig6_memory.png) into --out. A network already trained there is
 not trained again, and one stopped part-way goes on from its last finished epoch (its
-training time is its epochs' own, summed from the log). `--quick` is the CI's: 2 epochs at 128-pixel crops, no serving.
+training time is its epochs' own, summed from the log: validation and pauses between
+the parts not counted). `--quick` is the CI's: 2 epochs at 128-pixel crops, no serving.
 `--untrained` measures the costs alone, on seeded random exports (they do not depend on
 the weights), in minutes.
 """
@@ -103,7 +104,8 @@ def train_and_evaluate(args, network: str, seed: int) -> dict:
                            *(["--resume"] if resumed else []), *args.train_arg])
         if code != 0:
             raise SystemExit(f"training {network} failed ({code})")
-        # The epochs' own time, summed from the log: the same for a run made in one part or several.
+        # The epochs' own training time, summed from the log (validation not counted): the
+        # same for a run made in one part or several.
         (run / "train_seconds.txt").write_text(f"{read_log(run / 'train_log.csv')['epoch_seconds'].sum():.0f}\n")
         evaluate(run / "last.pth", args.format, args.data, out=run / "eval-test", progress=False, photos=False)
     if not (run / "model.onnx").is_file():
