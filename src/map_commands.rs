@@ -158,6 +158,9 @@ pub fn build(args: MapBuildArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Which of a row's poses a summary reads (the regressed, the answered, ...).
+type PoseOf = dyn Fn(&Row) -> ([f64; 3], [f64; 4]);
+
 /// One evaluated frame.
 struct Row {
     name: String,
@@ -512,7 +515,7 @@ fn summarise(rows: &[Row], out_of_scene: bool) -> serde_json::Value {
     if out_of_scene {
         return summary;
     }
-    let stats = |pick: &dyn Fn(&Row) -> ([f64; 3], [f64; 4])| {
+    let stats = |pick: &PoseOf| {
         let (t, r): (Vec<f64>, Vec<f64>) = rows.iter().map(|row| errors(row.truth, pick(row))).unzip();
         let within = |m: f64, d: f64| t.iter().zip(&r).filter(|(a, b)| **a <= m && **b <= d).count() as f64 / n;
         serde_json::json!({

@@ -112,6 +112,16 @@ impl Drop for UploadPlace {
     }
 }
 
+impl From<PeerRefusal> for effloc_service::ServiceError {
+    fn from(refusal: PeerRefusal) -> Self {
+        use effloc_service::PeerShare;
+        effloc_service::ServiceError::TooManyUploads(match refusal {
+            PeerRefusal::Uploads(n) => PeerShare::Uploads(n),
+            PeerRefusal::Bytes(n) => PeerShare::Bytes(n),
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -162,15 +172,5 @@ mod tests {
         let unbounded = PeerUploads::new(PeerLimits { uploads: 0, bytes: 0 });
         let mut places: Vec<_> = (0..1000).map(|_| unbounded.try_start(ip(A)).unwrap()).collect();
         assert!(places.iter_mut().all(|p| p.set_arriving(u64::MAX / 2000).is_ok()));
-    }
-}
-
-impl From<PeerRefusal> for effloc_service::ServiceError {
-    fn from(refusal: PeerRefusal) -> Self {
-        use effloc_service::PeerShare;
-        effloc_service::ServiceError::TooManyUploads(match refusal {
-            PeerRefusal::Uploads(n) => PeerShare::Uploads(n),
-            PeerRefusal::Bytes(n) => PeerShare::Bytes(n),
-        })
     }
 }

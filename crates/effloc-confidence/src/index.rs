@@ -450,7 +450,7 @@ pub(crate) mod tests {
             entries[0].1 = entries[0].1.replace(from, to);
             parse(&entries)
         };
-        let refused = |result: Result<Option<SceneIndex>, IndexError>| result.err().expect("refused").to_string();
+        let refused = |result: Result<Option<SceneIndex>, IndexError>| result.expect_err("refused").to_string();
         // A k past the frames would size every search's buffer.
         assert!(refused(with_header("\"k\":2", &format!("\"k\":{}", 1u64 << 62))).contains("more than the 2 frames"));
         // frames x dim past usize, and frames x 28 past it, with dim 1.

@@ -41,7 +41,7 @@ struct Posed {
 /// not triangulated), moved to pixel centres at integers.
 fn read_observations(line: &str) -> Option<Vec<Observation>> {
     let fields: Vec<&str> = line.split_whitespace().collect();
-    if fields.len() % 3 != 0 {
+    if !fields.len().is_multiple_of(3) {
         return None;
     }
     let mut observations = Vec::new();

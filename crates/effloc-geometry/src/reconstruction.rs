@@ -101,7 +101,7 @@ pub fn check(
             );
         }
         let median = median_of(&mut errors);
-        if !(median <= max_median_px) {
+        if median.is_nan() || median > max_median_px {
             let behind = errors.iter().filter(|e| e.is_infinite()).count();
             return Err(file_error(format!(
                 "{}: its {} observed points reproject {} from where the reconstruction saw them ({behind} behind \

@@ -12,7 +12,7 @@ pub fn best_plane_share(points: &[[f32; 3]], tolerance_m: f64, iterations: usize
         return None;
     }
     let p: Vec<[f64; 3]> = points.iter().map(|q| q.map(f64::from)).collect();
-    let mut rng = SplitMix64(0x5eed_0f_91a4e);
+    let mut rng = SplitMix64(0x05ee_d0f9_1a4e);
     let mut best = 0usize;
     for _ in 0..iterations {
         let (a, b, c) = (rng.below(n), rng.below(n), rng.below(n));
