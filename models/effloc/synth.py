@@ -108,7 +108,7 @@ def _resize(img: np.ndarray, height: int, width: int) -> np.ndarray:
     return np.stack(channels, axis=2)
 
 
-def _tinted(grey: np.ndarray, colour, height: int, width: int, rng, offset=(0, 0)) -> np.ndarray:
+def _tinted(grey: np.ndarray, colour, height: int, width: int, offset=(0, 0)) -> np.ndarray:
     """A greyscale material tiled over (height, width) texels in one colour, the tiling
     started `offset` (row, column) texels into the material."""
     oy, ox = offset[0] % grey.shape[0], offset[1] % grey.shape[1]
@@ -146,7 +146,7 @@ class Surface:
 def _wall_texture(length: float, rng, pictures, material, colour, offset=(0, 0)) -> np.ndarray:
     """A wall: a tinted material with framed pictures hung on it."""
     h, w = int(ROOM[2] * TEXELS_PER_M), int(length * TEXELS_PER_M)
-    tex = _tinted(material, colour, h, w, rng, offset)
+    tex = _tinted(material, colour, h, w, offset)
     x = rng.uniform(0.2, 0.6)
     while x < length - 1.0:
         pic = pictures[rng.integers(len(pictures))]
@@ -238,7 +238,7 @@ class Room:
                     flip_v=True, flip_u=True),
             Surface(self._floor(rng, materials[st.floor_material], pictures, st.offsets[4]), 0, 1, (0, 0, 0)),
             Surface(_tinted(materials[st.ceiling_material], hue(), int(ly * TEXELS_PER_M), int(lx * TEXELS_PER_M),
-                            rng, st.offsets[5]), 0, 1, (0, 0, 0)),
+                            st.offsets[5]), 0, 1, (0, 0, 0)),
         ]
         self.boxes = [self._box(rng, pictures, materials, low, size, st.box_offsets[6 * i:6 * i + 6])
                       for i, (low, size) in enumerate(st.furniture)]
@@ -247,7 +247,7 @@ class Room:
     @staticmethod
     def _floor(rng, material, pictures, offset=(0, 0)) -> np.ndarray:
         h, w = int(ROOM[1] * TEXELS_PER_M), int(ROOM[0] * TEXELS_PER_M)
-        tex = _tinted(material, rng.uniform(0.5, 0.9, 3), h, w, rng, offset)
+        tex = _tinted(material, rng.uniform(0.5, 0.9, 3), h, w, offset)
         for _ in range(3):  # rugs
             pic = pictures[rng.integers(len(pictures))]
             rh, rw = int(rng.uniform(1.0, 1.8) * TEXELS_PER_M), int(rng.uniform(1.2, 2.2) * TEXELS_PER_M)
@@ -268,7 +268,7 @@ class Room:
                 if rng.uniform() < 0.5:
                     tex = _resize(pictures[rng.integers(len(pictures))], th, tw)
                 else:
-                    tex = _tinted(materials[rng.integers(len(materials))], rng.uniform(0.3, 1.0, 3), th, tw, rng,
+                    tex = _tinted(materials[rng.integers(len(materials))], rng.uniform(0.3, 1.0, 3), th, tw,
                                   offsets[len(surfaces)])
                 surfaces.append(Surface(tex, u_axis, v_axis, low, flip_v=(v_axis == 2)))
         return Box(low, high, surfaces)
