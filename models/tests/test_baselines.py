@@ -162,6 +162,33 @@ def test_the_quick_comparison_writes_its_tables_and_figures(compared):
     assert (config["variant"], config["recipe"], config["tuple_steps"]) == ("mapnet", "mapnet", 3)
 
 
+def test_a_claim_inside_effloc_seed_spread_is_not_called_either_way():
+    """The paper's accuracy claims against AtLoc: a difference smaller than EffLoc's own
+    spread over seeds is reported as not measurable, not as holding or failing."""
+    from effloc.tools.compare import claims, seed_spread
+
+    effloc = {"network": "effloc", "median_m": 1.10, "mean_m": 1.2, "median_deg": 19.4, "mean_deg": 35.0}
+    second_seed = {**effloc, "seed": 1, "median_m": 1.16, "median_deg": 20.7}
+    atloc = {"network": "atloc", "median_m": 1.17, "mean_m": 1.2, "median_deg": 12.0, "mean_deg": 30.0}
+    spread = seed_spread({"effloc": effloc}, [second_seed])
+    assert spread["median_m"] == pytest.approx(0.06) and spread["median_deg"] == pytest.approx(1.3)
+
+    def verdicts(against, spread=None):
+        return {line.split(" | ")[0].lstrip("| "): line.split(" | ")[-1]
+                for line in claims({"effloc": effloc, "atloc": against}, spread)[2:]}
+
+    far = verdicts(atloc, spread)
+    assert far["lower position error than AtLoc"].startswith("in direction")  # 0.07 apart, 0.06 of noise
+    assert far["lower rotation error than AtLoc"] == "**no** |"  # 7.4 degrees worse, 1.3 of noise
+    near = {**atloc, "median_m": 1.13, "median_deg": 18.9}
+    close = verdicts(near, spread)
+    assert close["lower position error than AtLoc"] == "not measurable: 0.03 apart, inside EffLoc's seed spread (0.06) |"
+    assert close["lower rotation error than AtLoc"].startswith("not measurable: 0.5 apart")
+    assert seed_spread({"effloc": effloc}, []) == {}
+    # Without seeds, the verdicts as before.
+    assert verdicts(near)["lower position error than AtLoc"].startswith("in direction")
+
+
 def test_a_comparison_stopped_part_way_goes_on_from_its_last_epoch(compared, tmp_path):
     """50 epochs of a ResNet-34 outlast a sitting on a CPU: a network's run stopped after an
     epoch (here between its log row and its checkpoint, the worst moment) is resumed, not

@@ -56,6 +56,7 @@ ROOT = Path(__file__).resolve().parents[3]
 FRAME = ROOT / "tests/fixtures/plaza_1280x960_q90.jpg"
 POST_LUA = ROOT / "bench/post.lua"
 NETWORKS = ("effloc", "posenet", "mapnet", "atloc")
+ERROR_KEYS = ("median_m", "mean_m", "median_deg", "mean_deg")
 TRAINING_MEMORY_BATCH = 32
 
 # Fig. 1 of shared/paper/effloc.tex (torchstat): (parameters M, FLOPs M).
@@ -110,13 +111,16 @@ def train_and_evaluate(args, network: str, seed: int) -> dict:
         evaluate(run / "last.pth", args.format, args.data, out=run / "eval-test", progress=False, photos=False)
     if not (run / "model.onnx").is_file():
         export(variant=None, out=run / "model.onnx", checkpoint=str(run / "last.pth"))
-    overall = json.loads(done.read_text())["overall"]["effloc"]
+    results = json.loads(done.read_text())["overall"]
+    overall = results["effloc"]
     log = read_log(run / "train_log.csv")
     return {"network": network, "run": str(run), "seed": seed,
             "train_seconds": float((run / "train_seconds.txt").read_text()),
             "train_images_per_s": float(np.median(log["images_per_s"])),
             "val_median_m": log["val_median_m"].tolist(), "val_median_deg": log["val_median_deg"].tolist(),
-            **{k: overall[k] for k in ("median_m", "mean_m", "median_deg", "mean_deg")}}
+            **{k: overall[k] for k in ERROR_KEYS},
+            # The test split's floor: a network no better than this has learnt nothing there.
+            "mean_pose": {k: results["mean_pose"][k] for k in ERROR_KEYS}}
 
 
 def untrained(args, network: str) -> dict:
@@ -356,8 +360,18 @@ def saliency_figure(args, rows: dict, out: Path, frames: int = 3) -> None:
 
 # --- the report ---------------------------------------------------------------------------------
 
-def claims(rows: dict) -> list[str]:
-    """Each of the paper's claims against AtLoc beside this run's ratio."""
+def seed_spread(rows: dict, noise: list[dict]) -> dict[str, float]:
+    """The first network's errors over its seeds, max - min, per error (empty for one seed)."""
+    if not noise:
+        return {}
+    runs = [rows[noise[0]["network"]], *noise]
+    return {k: float(np.ptp([r[k] for r in runs])) for k in ERROR_KEYS}
+
+
+def claims(rows: dict, spread: dict[str, float] | None = None) -> list[str]:
+    """Each of the paper's claims against AtLoc beside this run's ratio. `spread`: EffLoc's
+    errors' run-to-run spread over seeds; an error difference inside it is not a finding,
+    whichever way it points."""
     if "effloc" not in rows or "atloc" not in rows:
         return []
     e, a = rows["effloc"], rows["atloc"]
@@ -373,6 +387,10 @@ def claims(rows: dict) -> list[str]:
             measured = f"{100 * change:+.1f} % ({e[key]:.4g} vs {a[key]:.4g})"
         verdict = ("yes" if change >= claimed else f"in direction, by less than {100 * claimed:.1f} %" if change > 0
                    else "**no**")
+        noise = (spread or {}).get(key)
+        if noise is not None and abs(e[key] - a[key]) <= noise:
+            verdict = (f"not measurable: {abs(e[key] - a[key]):.3g} apart, inside EffLoc's seed spread "
+                       f"({noise:.3g})")
         lines.append(f"| {text} | {paper} | {measured} | {verdict} |")
     return lines
 
@@ -390,12 +408,16 @@ def report(args, rows: dict, noise: list[dict], has_served: bool) -> str:
              f"{args.epochs} epochs from scratch, {recipe}, {args.img_size}-pixel crops (`python -m effloc.tools.compare`); "
              f"errors on the test split, last checkpoint. Extra training flags: {' '.join(args.train_arg) or 'none'}.\n",
              "## Table I\n", "| network | median | mean | training img/s | training |", "| --- | --- | --- | --- | --- |"]
+    floor = next((r["mean_pose"] for r in rows.values() if "mean_pose" in r), None)
+    if floor:
+        lines.append(f"| mean training pose | {floor['median_m']:.2f} m, {floor['median_deg']:.2f}° | "
+                     f"{floor['mean_m']:.2f} m, {floor['mean_deg']:.2f}° | — | — |")
     for n, r in rows.items():
         lines.append(f"| {label(n)} | {r['median_m']:.2f} m, {r['median_deg']:.2f}° | {r['mean_m']:.2f} m, "
                      f"{r['mean_deg']:.2f}° | {r['train_images_per_s']:.1f} | {r['train_seconds'] / 60:.1f} min |")
+    spread = seed_spread(rows, noise)
     if noise:
         runs = [rows[noise[0]["network"]], *noise]
-        spread = {k: float(np.ptp([r[k] for r in runs])) for k in ("median_m", "median_deg", "mean_m", "mean_deg")}
         lines.append(f"\nRun-to-run noise ({label(noise[0]['network'])}, seeds "
                      f"{', '.join(str(r['seed']) for r in runs)}, max - min): median {spread['median_m']:.2f} m, "
                      f"{spread['median_deg']:.2f}°; mean {spread['mean_m']:.2f} m, {spread['mean_deg']:.2f}°. "
@@ -403,7 +425,7 @@ def report(args, rows: dict, noise: list[dict], has_served: bool) -> str:
     else:
         lines.append("\nOne seed per network: no run-to-run noise measured (`--seeds 2` or more).")
     lines += cost_lines(args, rows, has_served)
-    claim_lines = claims(rows)
+    claim_lines = claims(rows, spread if noise and noise[0]["network"] == "effloc" else None)
     if claim_lines:
         lines += ["\n## The paper's claims against AtLoc\n", *claim_lines,
                   "\nSpeed is training images/s here (the paper does not say which speed it measured)."]
