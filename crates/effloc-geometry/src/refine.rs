@@ -420,7 +420,7 @@ type MatchCache = Vec<(usize, Vec<(usize, usize)>)>;
 /// Matches the query with each of `frames` not in `cache` yet, on up to
 /// `params.matching_threads` threads, each a contiguous run of the frames; the cache
 /// gets them in the frames' order, so nothing after depends on the split. Returns the
-/// threads it used (0: every frame was matched already).
+/// threads it used, one per run (0: every frame was matched already).
 fn match_new_frames(
     map: &SceneMap,
     features: &Features,
@@ -439,12 +439,10 @@ fn match_new_frames(
     if new.is_empty() {
         return 0;
     }
-    let threads = params.matching_threads.clamp(1, new.len());
-    if threads == 1 {
-        cache.extend(match_run(&new));
-        return 1;
-    }
-    let run_length = new.len().div_ceil(threads);
+    // One thread: one run, matched here, no helper spawned. Runs of equal length can
+    // need fewer threads than asked (5 frames on 4: runs of 2, 2 and 1).
+    let run_length = new.len().div_ceil(params.matching_threads.clamp(1, new.len()));
+    let threads_used = new.len().div_ceil(run_length);
     std::thread::scope(|scope| {
         let mut runs = new.chunks(run_length);
         let here = runs.next().unwrap_or_default();
@@ -455,7 +453,7 @@ fn match_new_frames(
             cache.extend(helper.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)));
         }
     });
-    threads
+    threads_used
 }
 
 fn pass(
@@ -699,14 +697,15 @@ mod tests {
         let mut expected = MatchCache::new();
         one_thread(&[4, 0, 3, 6, 2, 1, 5], &mut expected);
         assert!(expected.iter().all(|(_, pairs)| pairs.len() >= 15), "the noisy copies match");
-        for threads in [2, 3, 8] {
+        // Five new frames: on 4 threads, runs of 2, 2 and 1 (three threads).
+        for (threads, runs) in [(2, 2), (3, 3), (4, 3), (8, 5)] {
             let params = RefineParams { matching_threads: threads, ..RefineParams::default() };
             // The first pass matched frames 4 and 0: the second matches the others only.
             let mut cache = MatchCache::new();
             one_thread(&[4, 0], &mut cache);
             let used = match_new_frames(&map, &query, &[3, 4, 0, 6, 2, 1, 5], &params, &mut cache);
             assert_eq!(cache, expected, "{threads} threads");
-            assert_eq!(used, threads.min(5), "five frames were new");
+            assert_eq!(used, runs, "five frames were new, {threads} threads");
             assert_eq!(match_new_frames(&map, &query, &[5, 3], &params, &mut cache), 0, "nothing new");
         }
     }
