@@ -360,12 +360,15 @@ def saliency_figure(args, rows: dict, out: Path, frames: int = 3) -> None:
 
 # --- the report ---------------------------------------------------------------------------------
 
+def seed_runs(rows: dict, noise: list[dict]) -> list[dict]:
+    """The first network's runs, one per seed (none where it trained with one seed)."""
+    return [rows[noise[0]["network"]], *noise] if noise else []
+
+
 def seed_spread(rows: dict, noise: list[dict]) -> dict[str, float]:
     """The first network's errors over its seeds, max - min, per error (empty for one seed)."""
-    if not noise:
-        return {}
-    runs = [rows[noise[0]["network"]], *noise]
-    return {k: float(np.ptp([r[k] for r in runs])) for k in ERROR_KEYS}
+    runs = seed_runs(rows, noise)
+    return {k: float(np.ptp([r[k] for r in runs])) for k in ERROR_KEYS} if runs else {}
 
 
 def claims(rows: dict, spread: dict[str, float] | None = None) -> list[str]:
@@ -417,15 +420,15 @@ def report(args, rows: dict, noise: list[dict], has_served: bool) -> str:
                      f"{r['mean_deg']:.2f}° | {r['train_images_per_s']:.1f} | {r['train_seconds'] / 60:.1f} min |")
     spread = seed_spread(rows, noise)
     if noise:
-        runs = [rows[noise[0]["network"]], *noise]
         lines.append(f"\nRun-to-run noise ({label(noise[0]['network'])}, seeds "
-                     f"{', '.join(str(r['seed']) for r in runs)}, max - min): median {spread['median_m']:.2f} m, "
+                     f"{', '.join(str(r['seed']) for r in seed_runs(rows, noise))}, max - min): median {spread['median_m']:.2f} m, "
                      f"{spread['median_deg']:.2f}°; mean {spread['mean_m']:.2f} m, {spread['mean_deg']:.2f}°. "
                      f"A difference smaller than this is not a finding.")
     else:
         lines.append("\nOne seed per network: no run-to-run noise measured (`--seeds 2` or more).")
     lines += cost_lines(args, rows, has_served)
-    claim_lines = claims(rows, spread if noise and noise[0]["network"] == "effloc" else None)
+    # The seed spread reads a claim only where it is EffLoc's (the claims are EffLoc's against AtLoc).
+    claim_lines = claims(rows, spread if next(iter(rows), None) == "effloc" else None)
     if claim_lines:
         lines += ["\n## The paper's claims against AtLoc\n", *claim_lines,
                   "\nSpeed is training images/s here (the paper does not say which speed it measured)."]
