@@ -189,6 +189,58 @@ def test_a_claim_inside_effloc_seed_spread_is_not_called_either_way():
     assert verdicts(near)["lower position error than AtLoc"].startswith("in direction")
 
 
+def test_with_atloc_seeded_too_a_claim_inside_either_spread_is_not_called():
+    """`--seeds-of all`: AtLoc's own spread reads the claims beside EffLoc's, and each
+    network's seeds are found in the one list of extra runs."""
+    from effloc.tools.compare import claims, seed_runs, seed_spread, seeded_networks
+
+    effloc = {"network": "effloc", "seed": 0, "median_m": 1.10, "mean_m": 1.2, "median_deg": 19.4, "mean_deg": 35.0}
+    atloc = {"network": "atloc", "seed": 0, "median_m": 1.17, "mean_m": 1.2, "median_deg": 18.5, "mean_deg": 32.0}
+    posenet = {"network": "posenet", "seed": 0, "median_m": 1.17, "mean_m": 1.2, "median_deg": 19.9, "mean_deg": 35.6}
+    rows = {"effloc": effloc, "posenet": posenet, "atloc": atloc}
+    noise = [{**effloc, "seed": 1, "median_m": 1.06, "median_deg": 18.1},
+             {**atloc, "seed": 1, "median_m": 1.10, "median_deg": 16.2}]
+    assert seeded_networks(rows, noise) == ["effloc", "atloc"]
+    assert [r["seed"] for r in seed_runs(rows, noise, "atloc")] == [0, 1]
+    assert seed_runs(rows, noise, "posenet") == []
+    effloc_spread, atloc_spread = seed_spread(rows, noise, "effloc"), seed_spread(rows, noise, "atloc")
+    assert effloc_spread["median_m"] == pytest.approx(0.04) and atloc_spread["median_m"] == pytest.approx(0.07)
+
+    def verdicts(*spreads):
+        return {line.split(" | ")[0].lstrip("| "): line.split(" | ")[-1] for line in claims(rows, *spreads)[2:]}
+
+    # 0.07 m apart: outside EffLoc's 0.04, inside AtLoc's 0.07.
+    assert verdicts(effloc_spread)["lower position error than AtLoc"].startswith("in direction")
+    both = verdicts(effloc_spread, atloc_spread)
+    assert both["lower position error than AtLoc"] == (
+        "not measurable: 0.07 apart, inside the seed spreads (EffLoc's 0.04, AtLoc's 0.07) |")
+    # 0.9 degrees apart, inside EffLoc's 1.3 already.
+    assert both["lower rotation error than AtLoc"].startswith("not measurable: 0.9 apart")
+    assert verdicts(None, atloc_spread)["lower position error than AtLoc"].endswith("inside AtLoc's seed spread (0.07) |")
+
+
+def test_every_network_seeded_gives_each_seed_a_row(compared, tmp_path):
+    """`--seeds 2 --seeds-of all` trains a second seed of every network (the first seeds'
+    runs, linked in, are not trained again) and reports each seed and each spread."""
+    from effloc.tools.compare import main
+
+    data, first = compared
+    out = tmp_path / "compare"
+    out.mkdir()
+    for network in ("tiny", "posenet"):
+        (out / network).symlink_to(first / network)
+    logged = (first / "posenet/train_log.csv").read_text()
+    assert main(["--format", "7scenes", "--data", str(data), "--out", str(out), "--networks", "tiny,posenet",
+                 "--quick", "--epochs", "1", "--seeds", "2", "--seeds-of", "all", "--train-arg=--workers=0"]) == 0
+    assert (first / "posenet/train_log.csv").read_text() == logged, "the linked first seed was not retrained"
+    report = json.loads((out / "compare.json").read_text())
+    assert [(r["network"], r["seed"]) for r in report["noise_runs"]] == [("tiny", 1), ("posenet", 1)]
+    text = (out / "compare.md").read_text()
+    for needle in ("| PoseNet+, seed 0 |", "| PoseNet+, seed 1 |", "Run-to-run noise (PoseNet+, seeds 0, 1",
+                   "Run-to-run noise (EffLoc-tiny, seeds 0, 1"):
+        assert needle in text, needle
+
+
 def test_a_comparison_stopped_part_way_goes_on_from_its_last_epoch(compared, tmp_path):
     """50 epochs of a ResNet-34 outlast a sitting on a CPU: a network's run stopped after an
     epoch (here between its log row and its checkpoint, the worst moment) is resumed, not

@@ -3,7 +3,7 @@ trained the same way, measured the same way, in one report.
 
     python -m effloc.tools.compare --format 7scenes --data data/room --out runs/compare \\
         [--networks effloc,posenet,mapnet,atloc] [--epochs 50] [--recipe own|effloc] \\
-        [--seeds 1] [--quick] [--no-serve] [--binary ../target/release/effloc]
+        [--seeds 1] [--seeds-of first|all] [--quick] [--no-serve] [--binary ../target/release/effloc]
 
 For each network (effloc/baselines.py for the baselines): train from scratch (no
 ImageNet weights can be had offline; `--train-arg=--init-backbone=FILE` where they
@@ -13,7 +13,8 @@ every epoch; evaluate the last checkpoint on the test split; export it. Then, wi
 nothing else training:
 
 - Table I: median and mean errors on the test split, and the run-to-run spread of
-  EffLoc's errors over `--seeds` training seeds (the noise a difference is read against);
+  EffLoc's errors over `--seeds` training seeds (the noise a difference is read against;
+  `--seeds-of all`: every network's, each seed a row);
 - Fig. 1: parameters and multiply-accumulates per image (PyTorch's FLOP counter / 2:
   torchstat's "FLOPs", which the paper quotes, are multiply-accumulates too), beside the
   paper's numbers;
@@ -360,21 +361,30 @@ def saliency_figure(args, rows: dict, out: Path, frames: int = 3) -> None:
 
 # --- the report ---------------------------------------------------------------------------------
 
-def seed_runs(rows: dict, noise: list[dict]) -> list[dict]:
-    """The first network's runs, one per seed (none where it trained with one seed)."""
-    return [rows[noise[0]["network"]], *noise] if noise else []
+def seed_runs(rows: dict, noise: list[dict], network: str | None = None) -> list[dict]:
+    """`network`'s runs, one per seed (none where it trained with one seed). `noise` holds the
+    runs of every seed but the first, of any network; `network` defaults to the first in `rows`."""
+    network = network or next(iter(rows), None)
+    extra = [r for r in noise if r["network"] == network]
+    return [rows[network], *extra] if extra else []
 
 
-def seed_spread(rows: dict, noise: list[dict]) -> dict[str, float]:
-    """The first network's errors over its seeds, max - min, per error (empty for one seed)."""
-    runs = seed_runs(rows, noise)
+def seed_spread(rows: dict, noise: list[dict], network: str | None = None) -> dict[str, float]:
+    """`network`'s errors over its seeds, max - min, per error (empty for one seed)."""
+    runs = seed_runs(rows, noise, network)
     return {k: float(np.ptp([r[k] for r in runs])) for k in ERROR_KEYS} if runs else {}
 
 
-def claims(rows: dict, spread: dict[str, float] | None = None) -> list[str]:
+def seeded_networks(rows: dict, noise: list[dict]) -> list[str]:
+    """The networks trained with more than one seed, in the report's order."""
+    return [n for n in rows if any(r["network"] == n for r in noise)]
+
+
+def claims(rows: dict, spread: dict[str, float] | None = None,
+           atloc_spread: dict[str, float] | None = None) -> list[str]:
     """Each of the paper's claims against AtLoc beside this run's ratio. `spread`: EffLoc's
-    errors' run-to-run spread over seeds; an error difference inside it is not a finding,
-    whichever way it points."""
+    errors' run-to-run spread over seeds, `atloc_spread` AtLoc's where it has seeds too; an
+    error difference inside either is not a finding, whichever way it points."""
     if "effloc" not in rows or "atloc" not in rows:
         return []
     e, a = rows["effloc"], rows["atloc"]
@@ -390,10 +400,13 @@ def claims(rows: dict, spread: dict[str, float] | None = None) -> list[str]:
             measured = f"{100 * change:+.1f} % ({e[key]:.4g} vs {a[key]:.4g})"
         verdict = ("yes" if change >= claimed else f"in direction, by less than {100 * claimed:.1f} %" if change > 0
                    else "**no**")
-        noise = (spread or {}).get(key)
-        if noise is not None and abs(e[key] - a[key]) <= noise:
-            verdict = (f"not measurable: {abs(e[key] - a[key]):.3g} apart, inside EffLoc's seed spread "
-                       f"({noise:.3g})")
+        noise, atloc_noise = (spread or {}).get(key), (atloc_spread or {}).get(key)
+        widest = max((n for n in (noise, atloc_noise) if n is not None), default=None)
+        if widest is not None and abs(e[key] - a[key]) <= widest:
+            inside = (f"EffLoc's seed spread ({noise:.3g})" if atloc_noise is None
+                      else f"AtLoc's seed spread ({atloc_noise:.3g})" if noise is None
+                      else f"the seed spreads (EffLoc's {noise:.3g}, AtLoc's {atloc_noise:.3g})")
+            verdict = f"not measurable: {abs(e[key] - a[key]):.3g} apart, inside {inside}"
         lines.append(f"| {text} | {paper} | {measured} | {verdict} |")
     return lines
 
@@ -415,20 +428,24 @@ def report(args, rows: dict, noise: list[dict], has_served: bool) -> str:
     if floor:
         lines.append(f"| mean training pose | {floor['median_m']:.2f} m, {floor['median_deg']:.2f}° | "
                      f"{floor['mean_m']:.2f} m, {floor['mean_deg']:.2f}° | — | — |")
+    seeded = seeded_networks(rows, noise)
     for n, r in rows.items():
-        lines.append(f"| {label(n)} | {r['median_m']:.2f} m, {r['median_deg']:.2f}° | {r['mean_m']:.2f} m, "
-                     f"{r['mean_deg']:.2f}° | {r['train_images_per_s']:.1f} | {r['train_seconds'] / 60:.1f} min |")
-    spread = seed_spread(rows, noise)
-    if noise:
-        lines.append(f"\nRun-to-run noise ({label(noise[0]['network'])}, seeds "
-                     f"{', '.join(str(r['seed']) for r in seed_runs(rows, noise))}, max - min): median {spread['median_m']:.2f} m, "
-                     f"{spread['median_deg']:.2f}°; mean {spread['mean_m']:.2f} m, {spread['mean_deg']:.2f}°. "
-                     f"A difference smaller than this is not a finding.")
-    else:
+        # Each seed a row, the first seed's named as such where the network has others.
+        for run in seed_runs(rows, noise, n) or [r]:
+            name = f"{label(n)}, seed {run['seed']}" if n in seeded else label(n)
+            lines.append(f"| {name} | {run['median_m']:.2f} m, {run['median_deg']:.2f}° | {run['mean_m']:.2f} m, "
+                         f"{run['mean_deg']:.2f}° | {run['train_images_per_s']:.1f} | "
+                         f"{run['train_seconds'] / 60:.1f} min |")
+    spreads = {n: seed_spread(rows, noise, n) for n in seeded}
+    for n, spread in spreads.items():
+        lines.append(f"\nRun-to-run noise ({label(n)}, seeds "
+                     f"{', '.join(str(r['seed']) for r in seed_runs(rows, noise, n))}, max - min): median "
+                     f"{spread['median_m']:.2f} m, {spread['median_deg']:.2f}°; mean {spread['mean_m']:.2f} m, "
+                     f"{spread['mean_deg']:.2f}°. A difference smaller than this is not a finding.")
+    if not spreads:
         lines.append("\nOne seed per network: no run-to-run noise measured (`--seeds 2` or more).")
     lines += cost_lines(args, rows, has_served)
-    # The seed spread reads a claim only where it is EffLoc's (the claims are EffLoc's against AtLoc).
-    claim_lines = claims(rows, spread if next(iter(rows), None) == "effloc" else None)
+    claim_lines = claims(rows, spreads.get("effloc"), spreads.get("atloc"))
     if claim_lines:
         lines += ["\n## The paper's claims against AtLoc\n", *claim_lines,
                   "\nSpeed is training images/s here (the paper does not say which speed it measured)."]
@@ -483,7 +500,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--recipe", default="own", choices=["own", "effloc", "paper"],
                         help="own: each network's (a baseline's public code's, EffLoc's measured default); "
                              "effloc / paper: that recipe for every network")
-    parser.add_argument("--seeds", type=int, default=1, help="training seeds of the first network (its noise)")
+    parser.add_argument("--seeds", type=int, default=1, help="training seeds of the first network (its noise; every network's with --seeds-of all)")
+    parser.add_argument("--seeds-of", choices=["first", "all"], default="first",
+                        help="which networks train --seeds seeds: the first (default; its spread is the noise) "
+                             "or all (each network's spread measured, at --seeds times the training)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--img-size", type=int, help="crop size (default 256; --quick 128)")
     parser.add_argument("--quick", action="store_true", help="the CI's: 2 epochs, 128-pixel crops, no serving")
@@ -509,7 +529,8 @@ def main(argv: list[str] | None = None) -> int:
         rows, noise = {n: untrained(args, n) for n in networks}, []
     else:
         rows = {n: train_and_evaluate(args, n, args.seed) for n in networks}
-        noise = [train_and_evaluate(args, networks[0], args.seed + k) for k in range(1, args.seeds)]
+        seeded = networks if args.seeds_of == "all" else networks[:1]
+        noise = [train_and_evaluate(args, n, args.seed + k) for n in seeded for k in range(1, args.seeds)]
     serve = not (args.quick or args.no_serve)
     if serve and not (shutil.which("wrk") and Path(args.binary).is_file()):
         print("[compare] no wrk or no service binary here: served latency and throughput left out", file=sys.stderr)
