@@ -219,6 +219,48 @@ def test_with_atloc_seeded_too_a_claim_inside_either_spread_is_not_called():
     assert verdicts(None, atloc_spread)["lower position error than AtLoc"].endswith("inside AtLoc's seed spread (0.07) |")
 
 
+def test_seeded_networks_are_read_by_their_seeds_means():
+    """Two draws of each network can sit inside a spread where the means do not: the
+    shipped room's runs (EffLoc 1.00 / 1.07 m, AtLoc 0.95 / 0.91 m) are 0.05 m apart seed 0
+    against seed 0, inside EffLoc's spread of 0.07, and 0.11 m apart on the means."""
+    from effloc.tools.compare import claims, seed_means, seeded_claims, seed_spread
+
+    effloc = {"network": "effloc", "seed": 0, "median_m": 1.00, "mean_m": 1.12, "median_deg": 14.10, "mean_deg": 26.0}
+    atloc = {"network": "atloc", "seed": 0, "median_m": 0.95, "mean_m": 0.98, "median_deg": 12.83, "mean_deg": 22.6}
+    rows = {"effloc": effloc, "atloc": atloc}
+    noise = [{**effloc, "seed": 1, "median_m": 1.07, "median_deg": 14.27},
+             {**atloc, "seed": 1, "median_m": 0.91, "median_deg": 12.86}]
+    assert seed_means(rows, noise, "atloc")["median_m"] == pytest.approx(0.93)
+    assert seed_means(rows, [], "atloc") == {}
+
+    def verdicts(lines):
+        return {line.split(" | ")[0].lstrip("| "): line.split(" | ")[-1] for line in lines[2:]}
+
+    first_seeds = verdicts(claims(rows, seed_spread(rows, noise, "effloc"), seed_spread(rows, noise, "atloc")))
+    assert first_seeds["lower position error than AtLoc"].startswith("not measurable: 0.05 apart")
+    means = seeded_claims(rows, noise)
+    assert verdicts(means)["lower position error than AtLoc"] == "**no** |"
+    assert "(1.035 vs 0.93)" in next(line for line in means if line.startswith("| lower position"))
+    # One seed each: the first seeds, as before.
+    assert seeded_claims(rows, []) == claims(rows)
+
+
+def test_report_only_writes_the_report_again_from_its_measurements(compared, tmp_path):
+    """`--report-only` reads compare.json and measures nothing: the same measurements give
+    the same report, and the figures but Fig. 4 (which needs the networks) are drawn again."""
+    from effloc.tools.compare import main
+
+    data, first = compared
+    out = tmp_path / "again"
+    out.mkdir()
+    (out / "compare.json").write_text((first / "compare.json").read_text())
+    assert main(["--format", "7scenes", "--data", str(data), "--out", str(out), "--report-only"]) == 0
+    assert (out / "compare.md").read_text() == (first / "compare.md").read_text()
+    assert sorted(p.name for p in out.glob("*.png")) == ["fig1_cost.png", "fig5_convergence.png", "fig6_memory.png"]
+    with pytest.raises(SystemExit, match="compare.json is not there"):
+        main(["--format", "7scenes", "--data", str(data), "--out", str(tmp_path / "empty"), "--report-only"])
+
+
 def test_every_network_seeded_gives_each_seed_a_row(compared, tmp_path):
     """`--seeds 2 --seeds-of all` trains a second seed of every network (the first seeds'
     runs, linked in, are not trained again) and reports each seed and each spread."""

@@ -4,6 +4,7 @@ trained the same way, measured the same way, in one report.
     python -m effloc.tools.compare --format 7scenes --data data/room --out runs/compare \\
         [--networks effloc,posenet,mapnet,atloc] [--epochs 50] [--recipe own|effloc] \\
         [--seeds 1] [--seeds-of first|all] [--quick] [--no-serve] [--binary ../target/release/effloc]
+    python -m effloc.tools.compare --format 7scenes --data data/room --out runs/compare --report-only
 
 For each network (effloc/baselines.py for the baselines): train from scratch (no
 ImageNet weights can be had offline; `--train-arg=--init-backbone=FILE` where they
@@ -27,7 +28,8 @@ nothing else training:
   and, where wrk and the service binary are here, `effloc serve` p50 latency at one
   client, requests/s at 16 (a 1280x960 JPEG) and the service's peak resident memory
   serving that one scene; `--int8` the same for each export quantized;
-- the paper's claims against AtLoc, each beside what this run measured.
+- the paper's claims against AtLoc, each beside what this run measured (a network trained
+  with several seeds read by its seeds' mean errors, against the seed spreads).
 
 Writes compare.md, compare.json and the figures (fig1_cost.png, fig4_saliency.png,
 fig5_convergence.png, fig6_memory.png) into --out. A network already trained there is
@@ -35,7 +37,9 @@ not trained again, and one stopped part-way goes on from its last finished epoch
 training time is its epochs' own, summed from the log: validation and pauses between
 the parts not counted). `--quick` is the CI's: 2 epochs at 128-pixel crops, no serving.
 `--untrained` measures the costs alone, on seeded random exports (they do not depend on
-the weights), in minutes.
+the weights), in minutes. `--report-only` writes compare.md and the figures (but Fig. 4,
+which needs the networks) again from --out's compare.json, measuring nothing: an earlier
+comparison read by this version's rules.
 """
 
 from __future__ import annotations
@@ -375,6 +379,12 @@ def seed_spread(rows: dict, noise: list[dict], network: str | None = None) -> di
     return {k: float(np.ptp([r[k] for r in runs])) for k in ERROR_KEYS} if runs else {}
 
 
+def seed_means(rows: dict, noise: list[dict], network: str | None = None) -> dict[str, float]:
+    """`network`'s errors averaged over its seeds, per error (empty for one seed)."""
+    runs = seed_runs(rows, noise, network)
+    return {k: float(np.mean([r[k] for r in runs])) for k in ERROR_KEYS} if runs else {}
+
+
 def seeded_networks(rows: dict, noise: list[dict]) -> list[str]:
     """The networks trained with more than one seed, in the report's order."""
     return [n for n in rows if any(r["network"] == n for r in noise)]
@@ -411,6 +421,15 @@ def claims(rows: dict, spread: dict[str, float] | None = None,
     return lines
 
 
+def seeded_claims(rows: dict, noise: list[dict]) -> list[str]:
+    """The claims with every seeded network read by its seeds' mean errors, against EffLoc's
+    and AtLoc's spreads: a first seed against a first seed is one draw of each, and two
+    draws can sit inside a spread where the means do not (or the other way round)."""
+    spreads = {n: seed_spread(rows, noise, n) for n in seeded_networks(rows, noise)}
+    means = {n: {**r, **seed_means(rows, noise, n)} for n, r in rows.items()}
+    return claims(means, spreads.get("effloc"), spreads.get("atloc"))
+
+
 def report(args, rows: dict, noise: list[dict], has_served: bool) -> str:
     recipe = "each network's own recipe" if args.recipe == "own" else f"the `{args.recipe}` recipe for every network"
     if args.untrained:
@@ -445,10 +464,13 @@ def report(args, rows: dict, noise: list[dict], has_served: bool) -> str:
     if not spreads:
         lines.append("\nOne seed per network: no run-to-run noise measured (`--seeds 2` or more).")
     lines += cost_lines(args, rows, has_served)
-    claim_lines = claims(rows, spreads.get("effloc"), spreads.get("atloc"))
+    claim_lines = seeded_claims(rows, noise)
     if claim_lines:
+        means = [label(n) for n in ("effloc", "atloc") if n in seeded]
         lines += ["\n## The paper's claims against AtLoc\n", *claim_lines,
-                  "\nSpeed is training images/s here (the paper does not say which speed it measured)."]
+                  "\nSpeed is training images/s here (the paper does not say which speed it measured)."
+                  + (f" Errors: {' and '.join(means)} read by the mean over {'their' if len(means) > 1 else 'its'}"
+                     " seeds." if means else "")]
     lines += ["\n## Figures\n", "fig1_cost.png (Fig. 1), fig4_saliency.png (Fig. 4), fig5_convergence.png (Fig. 5), "
               "fig6_memory.png (Fig. 6)."]
     return "\n".join(lines) + "\n"
@@ -514,7 +536,12 @@ def main(argv: list[str] | None = None) -> int:
                         help="also quantize each export (calibrated on --data) and measure its speed")
     parser.add_argument("--train-arg", action="append", default=[], help="passed to effloc.train (repeatable)")
     parser.add_argument("--binary", default=str(ROOT / "target/release/effloc"))
+    parser.add_argument("--report-only", action="store_true",
+                        help="write compare.md and the figures (not Fig. 4) again from --out's compare.json, "
+                             "measuring nothing")
     args = parser.parse_args(argv)
+    if args.report_only:
+        return rewrite_report(args)
     args.epochs = args.epochs or (2 if args.quick else 50)
     args.img_size = args.img_size or (128 if args.quick else 256)
     networks = [n.strip() for n in args.networks.split(",") if n.strip()]
@@ -563,8 +590,31 @@ def main(argv: list[str] | None = None) -> int:
     text = report(args, rows, noise, serve)
     (args.out / "compare.md").write_text(text)
     (args.out / "compare.json").write_text(json.dumps({"epochs": args.epochs, "recipe": args.recipe,
-                                                       "img_size": args.img_size, "rows": rows, "noise_runs": noise},
+                                                       "img_size": args.img_size, "train_arg": args.train_arg, "rows": rows,
+                                                       "noise_runs": noise},
                                                       indent=2) + "\n")
+    print(text)
+    return 0
+
+
+def rewrite_report(args) -> int:
+    """`--report-only`: the report of the measurements in `--out`, by this version's rules."""
+    saved = args.out / "compare.json"
+    if not saved.is_file():
+        raise SystemExit(f"--report-only: {saved} is not there (run the comparison first)")
+    measured = json.loads(saved.read_text())
+    rows, noise = measured["rows"], measured["noise_runs"]
+    args.epochs, args.recipe, args.img_size = measured["epochs"], measured["recipe"], measured["img_size"]
+    # Older reports did not record the training flags: then the command line's.
+    args.train_arg = measured.get("train_arg", args.train_arg)
+    args.untrained = not any("median_m" in r for r in rows.values())
+    served_here = all("served_rps_c16" in r for r in rows.values())
+    cost_figure(rows, args.out / "fig1_cost.png")
+    if not args.untrained:
+        convergence_figure(rows, args.out / "fig5_convergence.png")
+    memory_figure(rows, args.out / "fig6_memory.png")
+    text = report(args, rows, noise, served_here)
+    (args.out / "compare.md").write_text(text)
     print(text)
     return 0
 
