@@ -421,11 +421,17 @@ def claims(rows: dict, spread: dict[str, float] | None = None,
     return lines
 
 
-def seeded_claims(rows: dict, noise: list[dict]) -> list[str]:
+def seed_spreads(rows: dict, noise: list[dict]) -> dict[str, dict[str, float]]:
+    """Each seeded network's spread (`seed_spread`), by network, in the report's order."""
+    return {n: seed_spread(rows, noise, n) for n in seeded_networks(rows, noise)}
+
+
+def seeded_claims(rows: dict, noise: list[dict], spreads: dict[str, dict[str, float]] | None = None) -> list[str]:
     """The claims with every seeded network read by its seeds' mean errors, against EffLoc's
-    and AtLoc's spreads: a first seed against a first seed is one draw of each, and two
-    draws can sit inside a spread where the means do not (or the other way round)."""
-    spreads = {n: seed_spread(rows, noise, n) for n in seeded_networks(rows, noise)}
+    and AtLoc's spreads (`seed_spreads`, computed where not given): a first seed against a
+    first seed is one draw of each, and two draws can sit inside a spread where the means do
+    not (or the other way round)."""
+    spreads = seed_spreads(rows, noise) if spreads is None else spreads
     means = {n: {**r, **seed_means(rows, noise, n)} for n, r in rows.items()}
     return claims(means, spreads.get("effloc"), spreads.get("atloc"))
 
@@ -455,7 +461,7 @@ def report(args, rows: dict, noise: list[dict], has_served: bool) -> str:
             lines.append(f"| {name} | {run['median_m']:.2f} m, {run['median_deg']:.2f}° | {run['mean_m']:.2f} m, "
                          f"{run['mean_deg']:.2f}° | {run['train_images_per_s']:.1f} | "
                          f"{run['train_seconds'] / 60:.1f} min |")
-    spreads = {n: seed_spread(rows, noise, n) for n in seeded}
+    spreads = seed_spreads(rows, noise)
     for n, spread in spreads.items():
         lines.append(f"\nRun-to-run noise ({label(n)}, seeds "
                      f"{', '.join(str(r['seed']) for r in seed_runs(rows, noise, n))}, max - min): median "
@@ -464,7 +470,7 @@ def report(args, rows: dict, noise: list[dict], has_served: bool) -> str:
     if not spreads:
         lines.append("\nOne seed per network: no run-to-run noise measured (`--seeds 2` or more).")
     lines += cost_lines(args, rows, has_served)
-    claim_lines = seeded_claims(rows, noise)
+    claim_lines = seeded_claims(rows, noise, spreads)
     if claim_lines:
         means = [label(n) for n in ("effloc", "atloc") if n in seeded]
         lines += ["\n## The paper's claims against AtLoc\n", *claim_lines,
@@ -582,19 +588,26 @@ def main(argv: list[str] | None = None) -> int:
         print(f"[compare] {label(n)}: {r['parameters'] / 1e6:.2f} M parameters, {r['macs'] / 1e6:.0f} M MACs, "
               f"{r['cpu_ms_batch1']:.1f} ms/image, ONNX Runtime peak {r['ort_peak_mb']:.0f} MB", file=sys.stderr,
               flush=True)
-    cost_figure(rows, args.out / "fig1_cost.png")
-    if not args.untrained:
-        saliency_figure(args, rows, args.out / "fig4_saliency.png")
-        convergence_figure(rows, args.out / "fig5_convergence.png")
-    memory_figure(rows, args.out / "fig6_memory.png")
-    text = report(args, rows, noise, serve)
-    (args.out / "compare.md").write_text(text)
     (args.out / "compare.json").write_text(json.dumps({"epochs": args.epochs, "recipe": args.recipe,
                                                        "img_size": args.img_size, "train_arg": args.train_arg, "rows": rows,
                                                        "noise_runs": noise},
                                                       indent=2) + "\n")
-    print(text)
+    write_report(args, rows, noise, serve, saliency=True)
     return 0
+
+
+def write_report(args, rows: dict, noise: list[dict], has_served: bool, saliency: bool) -> None:
+    """The figures and compare.md into --out, and the report on stdout. `saliency`: draw
+    Fig. 4 too (it runs the networks; a report written again from compare.json cannot)."""
+    cost_figure(rows, args.out / "fig1_cost.png")
+    if not args.untrained:
+        if saliency:
+            saliency_figure(args, rows, args.out / "fig4_saliency.png")
+        convergence_figure(rows, args.out / "fig5_convergence.png")
+    memory_figure(rows, args.out / "fig6_memory.png")
+    text = report(args, rows, noise, has_served)
+    (args.out / "compare.md").write_text(text)
+    print(text)
 
 
 def rewrite_report(args) -> int:
@@ -609,13 +622,7 @@ def rewrite_report(args) -> int:
     args.train_arg = measured.get("train_arg", args.train_arg)
     args.untrained = not any("median_m" in r for r in rows.values())
     served_here = all("served_rps_c16" in r for r in rows.values())
-    cost_figure(rows, args.out / "fig1_cost.png")
-    if not args.untrained:
-        convergence_figure(rows, args.out / "fig5_convergence.png")
-    memory_figure(rows, args.out / "fig6_memory.png")
-    text = report(args, rows, noise, served_here)
-    (args.out / "compare.md").write_text(text)
-    print(text)
+    write_report(args, rows, noise, served_here, saliency=False)
     return 0
 
 
