@@ -283,6 +283,26 @@ def test_every_network_seeded_gives_each_seed_a_row(compared, tmp_path):
         assert needle in text, needle
 
 
+def test_seeds_of_names_the_networks_that_train_several_seeds(tmp_path):
+    """`--seeds-of` takes first, all, or some of --networks (in the comparison's order); a
+    name that is not one of them is refused before anything trains."""
+    from effloc.tools.compare import main, seeded_of
+
+    networks = ["effloc", "posenet", "mapnet", "atloc"]
+    assert seeded_of(networks, "first") == ["effloc"]
+    assert seeded_of(networks, "all") == networks
+    assert seeded_of(networks, "atloc, effloc,posenet") == ["effloc", "posenet", "atloc"]
+    with pytest.raises(SystemExit, match="--seeds-of: atlok is not one of --networks"):
+        seeded_of(networks, "effloc,atlok")
+    with pytest.raises(SystemExit, match="--seeds-of: ',' is not one of"):
+        seeded_of(networks, ",")
+    out = tmp_path / "compare"
+    with pytest.raises(SystemExit, match="--seeds-of: mapnet is not one of --networks"):
+        main(["--format", "7scenes", "--data", str(tmp_path / "nowhere"), "--out", str(out), "--networks", "tiny",
+              "--seeds", "2", "--seeds-of", "mapnet"])
+    assert not out.exists(), "refused before anything was made"
+
+
 def test_a_comparison_stopped_part_way_goes_on_from_its_last_epoch(compared, tmp_path):
     """50 epochs of a ResNet-34 outlast a sitting on a CPU: a network's run stopped after an
     epoch (here between its log row and its checkpoint, the worst moment) is resumed, not

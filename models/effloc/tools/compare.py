@@ -3,7 +3,7 @@ trained the same way, measured the same way, in one report.
 
     python -m effloc.tools.compare --format 7scenes --data data/room --out runs/compare \\
         [--networks effloc,posenet,mapnet,atloc] [--epochs 50] [--recipe own|effloc] \\
-        [--seeds 1] [--seeds-of first|all] [--quick] [--no-serve] [--binary ../target/release/effloc]
+        [--seeds 1] [--seeds-of first|all|NETWORKS] [--quick] [--no-serve] [--binary ../target/release/effloc]
     python -m effloc.tools.compare --format 7scenes --data data/room --out runs/compare --report-only
 
 For each network (effloc/baselines.py for the baselines): train from scratch (no
@@ -15,7 +15,7 @@ nothing else training:
 
 - Table I: median and mean errors on the test split, and the run-to-run spread of
   EffLoc's errors over `--seeds` training seeds (the noise a difference is read against;
-  `--seeds-of all`: every network's, each seed a row);
+  `--seeds-of all`: every network's, each seed a row; `--seeds-of effloc,atloc`: those);
 - Fig. 1: parameters and multiply-accumulates per image (PyTorch's FLOP counter / 2:
   torchstat's "FLOPs", which the paper quotes, are multiply-accumulates too), beside the
   paper's numbers;
@@ -126,6 +126,23 @@ def train_and_evaluate(args, network: str, seed: int) -> dict:
             **{k: overall[k] for k in ERROR_KEYS},
             # The test split's floor: a network no better than this has learnt nothing there.
             "mean_pose": {k: results["mean_pose"][k] for k in ERROR_KEYS}}
+
+
+def seeded_of(networks: list[str], seeds_of: str) -> list[str]:
+    """The networks `--seeds-of` trains several seeds of: `first`, `all`, or a comma-separated
+    list of --networks (a comparison where one network's second seed costs more than a sitting
+    has, and the others' seeds are measured)."""
+    if seeds_of == "first":
+        return networks[:1]
+    if seeds_of == "all":
+        return list(networks)
+    listed = [n.strip() for n in seeds_of.split(",") if n.strip()]
+    strangers = [n for n in listed if n not in networks]
+    if not listed or strangers:
+        raise SystemExit(f"--seeds-of: {', '.join(strangers) or repr(seeds_of)} is not one of --networks "
+                         f"({', '.join(networks)}); give first, all or some of those")
+    # In the comparison's order, whatever the list's.
+    return [n for n in networks if n in listed]
 
 
 def untrained(args, network: str) -> dict:
@@ -529,9 +546,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="own: each network's (a baseline's public code's, EffLoc's measured default); "
                              "effloc / paper: that recipe for every network")
     parser.add_argument("--seeds", type=int, default=1, help="training seeds of the first network (its noise; every network's with --seeds-of all)")
-    parser.add_argument("--seeds-of", choices=["first", "all"], default="first",
+    parser.add_argument("--seeds-of", default="first",
                         help="which networks train --seeds seeds: the first (default; its spread is the noise) "
-                             "or all (each network's spread measured, at --seeds times the training)")
+                             "or all (each network's spread measured, at --seeds times the training) or a "
+                             "comma-separated list of --networks (a network left out keeps one seed, its row unseeded)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--img-size", type=int, help="crop size (default 256; --quick 128)")
     parser.add_argument("--quick", action="store_true", help="the CI's: 2 epochs, 128-pixel crops, no serving")
@@ -556,13 +574,14 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [n for n in networks if n not in all_variants()]
     if unknown:
         raise SystemExit(f"--networks: unknown {', '.join(unknown)}; choose from {', '.join(all_variants())}")
+    # Before any training: a misspelt list must not cost hours first.
+    seeded = seeded_of(networks, args.seeds_of)
     args.out.mkdir(parents=True, exist_ok=True)
 
     if args.untrained:
         rows, noise = {n: untrained(args, n) for n in networks}, []
     else:
         rows = {n: train_and_evaluate(args, n, args.seed) for n in networks}
-        seeded = networks if args.seeds_of == "all" else networks[:1]
         noise = [train_and_evaluate(args, n, args.seed + k) for n in seeded for k in range(1, args.seeds)]
     serve = not (args.quick or args.no_serve)
     if serve and not (shutil.which("wrk") and Path(args.binary).is_file()):
