@@ -406,7 +406,7 @@ components:
       properties:
         reason:
           type: string
-          enum: [no_nearby_frames, few_matches, no_pose, few_inliers, low_inlier_ratio, focal_mismatch, planar, unconfirmed, far_from_regressed, out_of_scene, unknown_camera]
+          enum: [no_nearby_frames, few_matches, no_pose, few_inliers, low_inlier_ratio, focal_mismatch, planar, view_mismatch, unconfirmed, far_from_regressed, out_of_scene, unknown_camera]
           description: "Why the regressed pose answered (absent when the refined one did): too few matches or inliers, inliers on one plane in a small part of the image, the frames around the pose found did not confirm it, it lay more than --refine-max-shift-m from the regressed pose, the network judged the frame out of the scene (by default asked only where the inliers lie on one plane: --refine-require-in-scene), or the image has another shape than the map's camera and the request gave no intrinsics"
         detail:
           type: object
@@ -425,6 +425,7 @@ components:
         focal_ratio: {type: number, minimum: 0, description: "The focal length the inliers ask for, over the camera's (1: they agree; off by more than --refine-max-focal-error: reason focal_mismatch)"}
         plane_share: {type: number, minimum: 0, maximum: 1, description: "The largest share of the inliers within 2 cm of one plane"}
         coverage: {type: number, minimum: 0, maximum: 1, description: "The share of the image (an 8 x 6 grid's cells) that holds an inlier. Inliers 95 % on one plane covering less than --refine-min-planar-coverage: reason planar (a flat picture seen from another place supports a pose on its own)"}
+        view_agreement: {type: number, minimum: -1, maximum: 1, description: "How well the image, seen from the pose, shows what the mapped frames nearest it show (the smallest over R, G, B of the correlation of a 40 x 30 grid's colours; 1: the same view; absent where the map carries no views or none overlaps the image). Inliers on one plane agreeing less than --refine-min-view-agreement: reason view_mismatch (the same picture hanging in another place)"}
         frames:
           type: array
           items: {type: string}

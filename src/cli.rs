@@ -147,6 +147,11 @@ pub struct MapBuildArgs {
     /// Most ORB keypoints per frame.
     #[arg(long, default_value_t = 1000)]
     pub max_keypoints: usize,
+    /// `depth`: every Nth mapped frame also carries its coarse view (a 40 x 30 grid's
+    /// colours and depths, 6 kB), which checks a pose found on one flat picture against
+    /// the scene around it (0: none; 2: 1.8 MB for 600 frames).
+    #[arg(long, default_value_t = 2)]
+    pub view_every: usize,
     /// Where the 3D points come from.
     #[arg(long, value_enum, default_value_t = MapGeometry::Depth)]
     pub geometry: MapGeometry,
@@ -261,8 +266,14 @@ pub struct RefineArgs {
     /// that hangs in another scene too is otherwise matched from there.
     #[arg(long, env = "EFFLOC_REFINE_MIN_PLANAR_COVERAGE", default_value_t = 0.26)]
     pub refine_min_planar_coverage: f64,
+    /// Least agreement between the image and the mapped views around a refined pose
+    /// (`refinement.view_agreement`) where its inliers lie on one plane (0: no check;
+    /// maps without views are not checked): the same picture hanging elsewhere brings
+    /// other surroundings.
+    #[arg(long, env = "EFFLOC_REFINE_MIN_VIEW_AGREEMENT", default_value_t = 0.80)]
+    pub refine_min_view_agreement: f64,
     /// Where the network's `in_scene` must hold for a pose to be refined.
-    #[arg(long, env = "EFFLOC_REFINE_REQUIRE_IN_SCENE", value_enum, default_value_t = InSceneGateArg::Planar)]
+    #[arg(long, env = "EFFLOC_REFINE_REQUIRE_IN_SCENE", value_enum, default_value_t = InSceneGateArg::Never)]
     pub refine_require_in_scene: InSceneGateArg,
     /// RANSAC's inlier threshold, pixels.
     #[arg(long, env = "EFFLOC_REFINE_THRESHOLD_PX", default_value_t = 4.0)]
@@ -286,6 +297,7 @@ impl RefineArgs {
             min_inlier_ratio: self.refine_min_inlier_ratio,
             max_focal_error: self.refine_max_focal_error,
             min_planar_coverage: self.refine_min_planar_coverage,
+            min_view_agreement: self.refine_min_view_agreement,
             require_in_scene: self.refine_require_in_scene.into(),
             pnp: crate::geometry::pnp::PnpParams { threshold_px: self.refine_threshold_px, ..d.pnp },
             max_shift_m: self.refine_max_shift_m,

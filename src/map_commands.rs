@@ -17,6 +17,7 @@ use crate::geometry::features::FeatureParams;
 use crate::geometry::map::METADATA_KEY;
 use crate::geometry::refine::{distance, Outcome, Refinement};
 use crate::geometry::triangulate::{self, PosedFeatures, TriangulationParams};
+use crate::geometry::view::ViewGrid;
 use crate::geometry::{cambridge, reconstruction, rotation, sevenscenes, Intrinsics, SceneMap};
 use crate::metrics::{Metrics, Protocol};
 use crate::refinement::{RefineMode, RefineRequest};
@@ -111,7 +112,10 @@ pub fn build(args: MapBuildArgs) -> anyhow::Result<()> {
     let mut posed = Vec::new();
     for (i, view) in chosen.iter().enumerate() {
         match args.geometry {
-            MapGeometry::Depth => frames.push(build::map_view(view, &k, &params)?),
+            MapGeometry::Depth => {
+                let grid = (args.view_every > 0 && i % args.view_every == 0).then_some(ViewGrid::DEFAULT);
+                frames.push(build::map_view(view, &k, &params, grid)?)
+            }
             MapGeometry::Triangulate => {
                 let grey = build::read_grey(&view.colour)?;
                 build::check_camera(&view.colour, &grey, &k)?;
@@ -146,6 +150,7 @@ pub fn build(args: MapBuildArgs) -> anyhow::Result<()> {
         "scene": map.scene,
         "frames": map.frames.len(),
         "points": map.points(),
+        "views": map.frames.iter().filter(|f| f.view.is_some()).count(),
         "bytes": bytes.len(),
         "memory_bytes": map.memory_bytes(),
         "seconds": (started.elapsed().as_secs_f64() * 10.0).round() / 10.0,
@@ -788,7 +793,7 @@ fn write_csv(path: &Path, rows: &[Row]) -> anyhow::Result<()> {
         "name,tx,ty,tz,qw,qx,qy,qz,reg_tx,reg_ty,reg_tz,reg_qw,reg_qx,reg_qy,reg_qz,pose_source,reason,\
          ans_tx,ans_ty,ans_tz,ans_qw,ans_qx,ans_qy,ans_qz,matches,inliers,reprojection_px,refine_ms,err_m,err_deg,\
          reg_err_m,reg_err_deg,cand_err_m,cand_err_deg,similarity,in_scene,sigma_m,sigma_deg,pass_gap_m,pass_gap_deg,\
-         score,basis,expected_m,expected_deg,nearest_train_m,focal_ratio,plane_share,coverage\n",
+         score,basis,expected_m,expected_deg,nearest_train_m,focal_ratio,plane_share,coverage,view_agreement\n",
     );
     for r in rows {
         let a = r.answered();
@@ -806,7 +811,7 @@ fn write_csv(path: &Path, rows: &[Row]) -> anyhow::Result<()> {
         let (cm, cd) = f.candidate.map_or((f64::NAN, f64::NAN), |c| errors(r.truth, c));
         writeln!(
             out,
-            "{},{},{},{source},{reason},{},{},{},{:.3},{:.2},{em},{ed},{rm},{rd},{cm:.4},{cd:.3},{:.4},{},{:.6},{:.5},{:.6},{:.5},{},{},{:.6},{:.5},{:.4},{:.5},{:.4},{:.4}",
+            "{},{},{},{source},{reason},{},{},{},{:.3},{:.2},{em},{ed},{rm},{rd},{cm:.4},{cd:.3},{:.4},{},{:.6},{:.5},{:.6},{:.5},{},{},{:.6},{:.5},{:.4},{:.5},{:.4},{:.4},{:.4}",
             r.name,
             nums(r.truth),
             nums(r.answer.regressed),
@@ -829,6 +834,7 @@ fn write_csv(path: &Path, rows: &[Row]) -> anyhow::Result<()> {
             f.focal_ratio.unwrap_or(f64::NAN),
             f.plane_share.unwrap_or(f64::NAN),
             f.coverage.unwrap_or(f64::NAN),
+            f.view_agreement.unwrap_or(f64::NAN),
         )?;
     }
     std::fs::write(path, out).with_context(|| format!("cannot write {}", path.display()))

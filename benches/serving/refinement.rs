@@ -12,17 +12,31 @@ const ROOM_FRAME: &str = ".cache/test-room/seq-05/frame-000004.color.png";
 /// The default model with its map, served with refinement on (one and two
 /// refinement threads, and a lone request's matching kept on its own thread) and off
 /// (`--refine`), interleaved, c=1 and c=16, POSTing a frame of the room; and, for the
-/// regressed path, the same model with its map stripped; with `baseline`, that build
-/// refining and not. Returns markdown.
+/// regressed path, the same model with its map stripped; for the views' cost, the map
+/// without its frames' views; with `baseline`, that build refining and not. Returns
+/// markdown.
 pub fn refinement(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String {
     const MAPPED: &str = "models/effloc.onnx";
     const STRIPPED: &str = "target/bench/synthetic-room-no-map.onnx";
+    const VIEWLESS: &str = "target/bench/synthetic-room-map-without-views.onnx";
     assert!(Path::new(ROOM_FRAME).is_file(), "{ROOM_FRAME}: run scripts/setup.sh --test first");
     let bytes = std::fs::read(MAPPED).expect("the default model");
     let (stripped, map) = effloc::onnx_metadata::split_off(&bytes, "effloc.map").expect("ONNX");
     assert!(!map.is_empty(), "{MAPPED} carries no map (scripts/setup.sh attaches the shipped one)");
     std::fs::create_dir_all("target/bench").expect("target/bench");
-    std::fs::write(STRIPPED, stripped).expect("write the stripped model");
+    std::fs::write(STRIPPED, &stripped).expect("write the stripped model");
+    // The same map, its frames' views dropped: what the view check costs.
+    let viewless = map.iter().fold(stripped, |model, (key, value)| {
+        let value = if key == "effloc.map" {
+            let mut m = effloc::geometry::SceneMap::from_metadata(value).expect("the shipped map reads");
+            m.frames.iter_mut().for_each(|f| f.view = None);
+            m.to_metadata()
+        } else {
+            value.clone()
+        };
+        effloc::onnx_metadata::with_entry(&model, key, &value).expect("ONNX")
+    });
+    std::fs::write(VIEWLESS, viewless).expect("write the model whose map has no views");
     let mut configs: Vec<(&str, &Path, &str, &[&str])> = vec![
         ("with its map, refined (--refine on)", effloc, MAPPED, &["--refine", "on"]),
         ("refined on two threads (--refine-workers 2)", effloc, MAPPED, &["--refine", "on", "--refine-workers", "2"]),
@@ -34,6 +48,7 @@ pub fn refinement(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String
             MAPPED,
             &["--refine", "on", "--refine-alone-threads", "1"],
         ),
+        ("refined, the map without its views (no view check)", effloc, VIEWLESS, &["--refine", "on"]),
     ];
     if let Some(baseline) = baseline {
         configs.push(("the baseline build, refined (--refine on)", baseline, MAPPED, &["--refine", "on"]));
@@ -44,8 +59,9 @@ pub fn refinement(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String
     const REFINE_OFF: usize = 2;
     const STRIPPED_MAP: usize = 3;
     const ONE_MATCHING_THREAD: usize = 4;
-    const BASELINE_REFINED: usize = 5;
-    const BASELINE_REFINE_OFF: usize = 6;
+    const WITHOUT_VIEWS: usize = 5;
+    const BASELINE_REFINED: usize = 6;
+    const BASELINE_REFINE_OFF: usize = 7;
     let n = configs.len();
     let (mut c1, mut c16) = (vec![Vec::new(); n], vec![Vec::new(); n]);
     for round in 0..o.rounds {
@@ -106,6 +122,16 @@ pub fn refinement(effloc: &Path, baseline: Option<&Path>, o: &Options) -> String
         c1[ONE_MATCHING_THREAD].p50_ms - c1[REFINE_OFF].p50_ms,
         c16[REFINED].rps,
         c16[ONE_MATCHING_THREAD].rps
+    ));
+    md.push_str(&format!(
+        "The map's views (the check of a pose on one flat picture): c=1 p50 {:.1} ms against {:.1} ms without \
+         them ({:.3} x), c=16 {:.1} against {:.1} req/s ({:.3} x).\n",
+        c1[REFINED].p50_ms,
+        c1[WITHOUT_VIEWS].p50_ms,
+        c1[REFINED].p50_ms / c1[WITHOUT_VIEWS].p50_ms,
+        c16[REFINED].rps,
+        c16[WITHOUT_VIEWS].rps,
+        c16[REFINED].rps / c16[WITHOUT_VIEWS].rps
     ));
     if baseline.is_some() {
         md.push_str(&format!(

@@ -7,7 +7,9 @@
 //! a corrupt map stops the model from loading with the reason; the front page's example
 //! answers as it says; the old in-scene gate, asked for, still refuses before matching;
 //! features extracted while the network runs give the poses of features extracted after it;
-//! matching spread over the idle cores for a lone request gives the poses of one thread.
+//! matching spread over the idle cores for a lone request gives the poses of one thread;
+//! a map built from depth carries every second frame's view (`EFFMAP02`), one built
+//! without them is the format before views (`EFFMAP01`).
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -128,6 +130,11 @@ async fn refined_poses_are_within_centimetres_and_http_grpc_and_evaluation_agree
                 (refinement["plane_share"].as_f64().unwrap(), refinement["coverage"].as_f64().unwrap());
             assert!((0.0..=1.0).contains(&plane) && coverage > 0.0 && coverage <= 1.0, "{answer}");
             assert!(plane < 0.95 || coverage >= 0.26, "{answer}");
+            // The shipped map carries its frames' coarse views: the image, seen from the
+            // pose, shows what the mapped frames near it show.
+            let agreement = refinement["view_agreement"].as_f64().unwrap();
+            assert!(agreement > 0.5 && agreement <= 1.0, "{answer}");
+            assert!(plane < 0.95 || agreement >= 0.80, "{answer}");
         } else {
             assert_eq!(answer["pose_source"], "regressed");
             assert!(refinement["reason"].is_string() && answer.get("regressed").is_none(), "{answer}");
@@ -145,6 +152,10 @@ async fn refined_poses_are_within_centimetres_and_http_grpc_and_evaluation_agree
         // JSON's decimal text parses back to within an ulp.
         assert!((gr.plane_share - refinement["plane_share"].as_f64().unwrap_or(0.0)).abs() < 1e-12);
         assert!((gr.coverage - refinement["coverage"].as_f64().unwrap_or(0.0)).abs() < 1e-12);
+        assert_eq!(gr.view_agreement.is_some(), refinement.get("view_agreement").is_some(), "{answer}");
+        assert!(
+            (gr.view_agreement.unwrap_or(0.0) - refinement["view_agreement"].as_f64().unwrap_or(0.0)).abs() < 1e-12
+        );
         let gc = g.confidence.expect("gRPC answers the confidence");
         assert_eq!(gc.basis, answer["confidence"]["basis"].as_str().unwrap());
         assert!((gc.score - answer["confidence"]["score"].as_f64().unwrap()).abs() < 1e-12);
@@ -317,13 +328,13 @@ async fn the_readmes_example_answers_as_it_says() {
         (street["pose_source"].as_str(), street["confidence"]["in_scene"].as_bool()),
         (Some("regressed"), Some(false))
     );
-    // Judged out of scene, it still reaches PnP (only a pose on one plane needs the
-    // network's word), and the geometry finds no pose it could trust.
+    // Judged out of scene, it still reaches PnP (the geometry's checks decide, the
+    // network is not asked), and the geometry finds no pose it could trust.
     assert_eq!(street["refinement"]["reason"], "few_inliers", "{street}");
     assert!(street["refinement"]["inliers"].as_u64().unwrap() < 30, "{street}");
 }
 
-/// `--refine-require-in-scene always` (the default before `planar`; `true` still reads as
+/// `--refine-require-in-scene always` (the default before `planar` and `never`; `true` still reads as
 /// it) refuses a frame the network judges out of scene before any matching, where the
 /// default sends it to PnP: the same street photo, nothing spent on it.
 #[tokio::test]
@@ -417,4 +428,40 @@ async fn matching_spread_over_idle_cores_gives_the_poses_of_one_thread() {
     let spread_matchings = lone(&spread).await;
     assert!(spread_matchings >= refined as f64 && spread_matchings <= posted, "{spread_matchings} of {posted}");
     assert_eq!(lone(&alone).await, 0.0, "switched off");
+}
+
+/// `effloc map build` from registered depth: every second frame carries its coarse view
+/// (the default), the report counts them and the file is an `EFFMAP02`; with
+/// `--view-every 0` none does and the file is the format before views, point for point
+/// the same map.
+#[test]
+fn a_map_built_from_depth_carries_every_second_frame_s_view() {
+    let dir = scratch_dir("refinement-views");
+    let build = |out: &Path, extra: &[&str]| -> Value {
+        let run = std::process::Command::new(common::binary())
+            .args(["map", "build", "--data"])
+            .arg(root().join(".cache/test-room"))
+            .args(["--split", "train", "--scene", "room", "--out"])
+            .arg(out)
+            .args(extra)
+            .output()
+            .expect("run effloc map build");
+        assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+        serde_json::from_slice(&run.stdout).expect("the build's JSON report")
+    };
+    let (viewed, plain) = (dir.join("viewed.effmap"), dir.join("plain.effmap"));
+    let with_views = build(&viewed, &[]);
+    let without = build(&plain, &["--view-every", "0"]);
+    let frames = with_views["frames"].as_u64().unwrap();
+    assert!(frames >= 4, "{with_views}");
+    assert_eq!(with_views["views"].as_u64(), Some(frames.div_ceil(2)), "{with_views}");
+    assert_eq!(without["views"].as_u64(), Some(0), "{without}");
+    assert_eq!(with_views["points"], without["points"], "the views change no point");
+    let (viewed, plain) = (std::fs::read(&viewed).unwrap(), std::fs::read(&plain).unwrap());
+    assert_eq!((&viewed[..8], &plain[..8]), (&b"EFFMAP02"[..], &b"EFFMAP01"[..]));
+    // 40 x 30 cells, 5 bytes each, and a byte a frame saying whether a view follows.
+    let grid = br#","views":{"columns":40,"rows":30}"#.len() as u64;
+    assert_eq!(viewed.len() as u64, plain.len() as u64 + grid + frames + frames.div_ceil(2) * 6000);
+    let read = effloc::geometry::SceneMap::from_bytes(&viewed).unwrap();
+    assert_eq!(read.view_grid(), Some(effloc::geometry::view::ViewGrid::DEFAULT));
 }

@@ -286,6 +286,7 @@ fn refinement(r: RefinementReport) -> pb::Refinement {
         focal_ratio: r.focal_ratio.unwrap_or(0.0),
         plane_share: r.plane_share.unwrap_or(0.0),
         coverage: r.coverage.unwrap_or(0.0),
+        view_agreement: r.view_agreement,
     }
 }
 

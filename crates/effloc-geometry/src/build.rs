@@ -11,6 +11,7 @@ use super::camera::Intrinsics;
 use super::features::{self, FeatureError, FeatureParams, GreyImage};
 use super::map::MapFrame;
 use super::rotation;
+use super::view::{FrameView, ViewGrid};
 
 /// A 16-bit depth map in millimetres, registered to the colour image (0: none).
 #[derive(Debug, Clone, PartialEq)]
@@ -137,6 +138,7 @@ pub fn map_frame(
         orientation: orientation.map(|v| v as f32),
         descriptors,
         points,
+        view: None,
     })
 }
 
@@ -151,9 +153,16 @@ pub fn check_camera(path: &Path, grey: &GreyImage, k: &Intrinsics) -> Result<(),
     Ok(())
 }
 
-/// Maps one view from its files; the depth must be the colour image's size.
-pub fn map_view(view: &View, k: &Intrinsics, params: &FeatureParams) -> Result<MapFrame, BuildError> {
-    let grey = read_grey(&view.colour)?;
+/// Maps one view from its files; the depth must be the colour image's size. With a
+/// `grid`, the frame carries its coarse view on it too (colour and depth per cell).
+pub fn map_view(
+    view: &View,
+    k: &Intrinsics,
+    params: &FeatureParams,
+    grid: Option<ViewGrid>,
+) -> Result<MapFrame, BuildError> {
+    let rgb = image::open(&view.colour).map_err(|e| file_error(&view.colour, e))?.to_rgb8();
+    let grey = GreyImage::from_rgb(rgb.width(), rgb.height(), rgb.as_raw());
     if !view.depth.exists() {
         return Err(file_error(
             &view.depth,
@@ -173,7 +182,14 @@ pub fn map_view(view: &View, k: &Intrinsics, params: &FeatureParams) -> Result<M
         ));
     }
     check_camera(&view.colour, &grey, k)?;
-    map_frame(&view.name, &grey, &depth, view.position, view.orientation, k, params)
+    let mut frame = map_frame(&view.name, &grey, &depth, view.position, view.orientation, k, params)?;
+    if let Some(grid) = grid {
+        frame.view =
+            Some(FrameView::new(grey.width, grey.height, rgb.as_raw(), &depth.millimetres, grid).ok_or_else(|| {
+                file_error(&view.colour, format!("too small for {} x {} view cells", grid.columns, grid.rows))
+            })?);
+    }
+    Ok(frame)
 }
 
 #[cfg(test)]
@@ -207,7 +223,7 @@ mod tests {
             orientation: [1.0, 0.0, 0.0, 0.0],
         };
         let k = Intrinsics { width: 64, height: 48, fx: 50.0, fy: 50.0, cx: 31.5, cy: 23.5 };
-        let error = map_view(&view, &k, &FeatureParams::default()).unwrap_err().to_string();
+        let error = map_view(&view, &k, &FeatureParams::default(), None).unwrap_err().to_string();
         assert!(error.contains("frame-000000.depth.png") && error.contains("--geometry triangulate"), "{error}");
         std::fs::remove_dir_all(&dir).unwrap();
     }

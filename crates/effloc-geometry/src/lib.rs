@@ -7,7 +7,8 @@
 //! colour, depth and poses by [`build`]) gives the frames near the regressed pose;
 //! [`matching`] pairs the query's descriptors with theirs; [`pnp`] solves the pose
 //! from those 2D-3D pairs in RANSAC and refines it; [`refine`] runs the whole path for
-//! one frame and decides, by a pure policy, whether the refined pose is accepted.
+//! one frame and decides, by a pure policy, whether the refined pose is accepted; a
+//! pose on one flat picture is checked against the mapped frames' coarse [`view`]s.
 //! [`camera`] holds the pinhole intrinsics and [`rotation`] the few rotation
 //! conversions the poses need. The layouts a map is built from have a reader each
 //! ([`sevenscenes`], [`cambridge`] with its VisualSFM model [`nvm`], [`colmap`]); the
@@ -34,6 +35,7 @@ pub mod rotation;
 pub mod sevenscenes;
 pub mod support;
 pub mod triangulate;
+pub mod view;
 
 pub use camera::{Intrinsics, IntrinsicsError};
 pub use features::{Features, GreyImage};

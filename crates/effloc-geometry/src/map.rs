@@ -7,7 +7,10 @@
 //! frame a u16 name length and the name, the pose as 7 f32 (x, y, z of the camera
 //! centre, then the camera-to-world quaternion w, x, y, z), a u32 point count, the
 //! descriptors (32 bytes each) and the points (3 f32 each); last, the SHA-256 of
-//! everything before it. Every count is checked against the bytes that are there
+//! everything before it. A map that carries the frames' coarse views (`EFFMAP02`, its
+//! header naming their grid) follows each frame's points with a byte (1: a view
+//! follows, 0: none) and the view: each grid cell's colour (3 bytes) and depth (u16
+//! millimetres). A map without views is written as `EFFMAP01`, as before them. Every count is checked against the bytes that are there
 //! before anything is allocated from it, and a file whose digest does not match is
 //! refused as corrupt.
 
@@ -17,9 +20,12 @@ use sha2::{Digest, Sha256};
 use super::camera::Intrinsics;
 use super::features::FeatureParams;
 use super::rotation;
+use super::view::{FrameView, Sketch, ViewGrid};
 use effloc_core::onnx_metadata::Entries;
 
 const MAGIC: &[u8; 8] = b"EFFMAP01";
+/// The magic of a map whose frames may carry views.
+const MAGIC_VIEWS: &[u8; 8] = b"EFFMAP02";
 const DIGEST_BYTES: usize = 32;
 const POINT_BYTES: usize = 32 + 12;
 /// The header is a few hundred bytes; a larger one is not a map.
@@ -29,7 +35,7 @@ const MAX_HEADER_BYTES: usize = 1 << 20;
 #[derive(Debug, thiserror::Error)]
 pub enum MapError {
     /// Not an `.effmap` at all.
-    #[error("scene map: not an effloc map (no `EFFMAP01` at its start)")]
+    #[error("scene map: not an effloc map (no `EFFMAP01` or `EFFMAP02` at its start)")]
     Magic,
     /// Its digest does not match: changed or cut since it was written.
     #[error("scene map: corrupt (its SHA-256 does not match its contents)")]
@@ -63,6 +69,8 @@ pub struct MapFrame {
     pub descriptors: Vec<[u8; 32]>,
     /// The scene point behind each descriptor.
     pub points: Vec<[f32; 3]>,
+    /// What it looks like, coarsely, with depth (maps built from depth, every few frames).
+    pub view: Option<FrameView>,
 }
 
 impl MapFrame {
@@ -80,6 +88,9 @@ struct Header {
     features: FeatureParams,
     frames: usize,
     points: usize,
+    /// The grid of the frames' views (absent: none carries one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    views: Option<ViewGrid>,
 }
 
 /// A scene's map, as loaded (or built) once per model version.
@@ -109,9 +120,17 @@ impl SceneMap {
     pub fn memory_bytes(&self) -> usize {
         self.frames
             .iter()
-            .map(|f| f.name.len() + std::mem::size_of::<MapFrame>() + f.points.len() * POINT_BYTES)
+            .map(|f| {
+                let view = f.view.as_ref().map_or(0, |v| v.sketch.rgb.len() + 2 * v.depth_mm.len());
+                f.name.len() + std::mem::size_of::<MapFrame>() + f.points.len() * POINT_BYTES + view
+            })
             .sum::<usize>()
             + std::mem::size_of::<SceneMap>()
+    }
+
+    /// The grid of the frames' views, where any frame carries one (all share it).
+    pub fn view_grid(&self) -> Option<ViewGrid> {
+        self.frames.iter().find_map(|f| f.view.as_ref().map(|v| v.sketch.grid))
     }
 
     /// The `k` frames nearest a pose, by viewpoint: among those whose optical axis is
@@ -127,12 +146,37 @@ impl SceneMap {
         max_angle_deg: f64,
         deg_per_m: f64,
     ) -> Vec<usize> {
+        self.nearest_where(position, orientation, k, max_angle_deg, deg_per_m, |_| true)
+    }
+
+    /// The `k` frames with a view nearest a pose, as [`SceneMap::nearest_by_pose`] ranks them.
+    pub fn nearest_views(
+        &self,
+        position: [f64; 3],
+        orientation: [f64; 4],
+        k: usize,
+        max_angle_deg: f64,
+        deg_per_m: f64,
+    ) -> Vec<usize> {
+        self.nearest_where(position, orientation, k, max_angle_deg, deg_per_m, |f| f.view.is_some())
+    }
+
+    fn nearest_where(
+        &self,
+        position: [f64; 3],
+        orientation: [f64; 4],
+        k: usize,
+        max_angle_deg: f64,
+        deg_per_m: f64,
+        eligible: impl Fn(&MapFrame) -> bool,
+    ) -> Vec<usize> {
         let m = rotation::matrix_from_quaternion(orientation);
         let axis = [m[0][2], m[1][2], m[2][2]];
         let mut near: Vec<(f64, usize)> = self
             .frames
             .iter()
             .enumerate()
+            .filter(|(_, f)| eligible(f))
             .filter_map(|(i, f)| {
                 let d = f.viewing_direction();
                 let cos = (d[0] * axis[0] + d[1] * axis[1] + d[2] * axis[2]).clamp(-1.0, 1.0);
@@ -160,10 +204,12 @@ impl SceneMap {
             features: self.features,
             frames: self.frames.len(),
             points: self.points(),
+            views: self.view_grid(),
         };
+        let views = header.views;
         let header = serde_json::to_vec(&header).expect("a map header serialises");
         let mut out = Vec::with_capacity(16 + header.len() + self.points() * POINT_BYTES + DIGEST_BYTES);
-        out.extend_from_slice(MAGIC);
+        out.extend_from_slice(if views.is_some() { MAGIC_VIEWS } else { MAGIC });
         out.extend_from_slice(&(header.len() as u32).to_le_bytes());
         out.extend_from_slice(&header);
         for f in &self.frames {
@@ -182,6 +228,18 @@ impl SceneMap {
                     out.extend_from_slice(&v.to_le_bytes());
                 }
             }
+            if let Some(grid) = views {
+                match f.view.as_ref().filter(|v| v.sketch.grid == grid) {
+                    Some(view) => {
+                        out.push(1);
+                        out.extend_from_slice(&view.sketch.rgb);
+                        for d in &view.depth_mm {
+                            out.extend_from_slice(&d.to_le_bytes());
+                        }
+                    }
+                    None => out.push(0),
+                }
+            }
         }
         let digest = Sha256::digest(&out);
         out.extend_from_slice(&digest);
@@ -191,9 +249,11 @@ impl SceneMap {
     /// A map from its `.effmap` bytes, every length checked against what is there
     /// before it is allocated.
     pub fn from_bytes(bytes: &[u8]) -> Result<SceneMap, MapError> {
-        if bytes.len() < MAGIC.len() || &bytes[..MAGIC.len()] != MAGIC {
-            return Err(MapError::Magic);
-        }
+        let with_views = match bytes.get(..MAGIC.len()) {
+            Some(m) if m == MAGIC => false,
+            Some(m) if m == MAGIC_VIEWS => true,
+            _ => return Err(MapError::Magic),
+        };
         let body_len = bytes
             .len()
             .checked_sub(DIGEST_BYTES)
@@ -210,6 +270,18 @@ impl SceneMap {
         let header: Header =
             serde_json::from_slice(r.take(header_len, "header")?).map_err(|e| MapError::Header(e.to_string()))?;
         header.intrinsics.validate().map_err(|e| MapError::Header(e.to_string()))?;
+        let grid = match (with_views, header.views) {
+            (false, None) => None,
+            (true, Some(grid)) if grid.fits(header.intrinsics.width, header.intrinsics.height) => Some(grid),
+            (true, Some(grid)) => {
+                return Err(MapError::Header(format!(
+                    "a view grid of {} x {} cells on {} x {} images",
+                    grid.columns, grid.rows, header.intrinsics.width, header.intrinsics.height
+                )))
+            }
+            (true, None) => return Err(MapError::Header("EFFMAP02 without its view grid".into())),
+            (false, Some(_)) => return Err(MapError::Header("EFFMAP01 cannot carry views".into())),
+        };
         // Each frame takes at least its name length, pose and count: a header that
         // declares more frames than the bytes could hold is refused before allocating.
         let min_frame = 2 + 28 + 4;
@@ -246,12 +318,29 @@ impl SceneMap {
                 return Err(r.corrupt(format!("frame {name}: a point is not finite")));
             }
             points += n;
+            let view = match grid {
+                Some(grid) => match r.take(1, "view flag")?[0] {
+                    0 => None,
+                    1 => {
+                        let rgb = r.take(grid.cells() * 3, "view colours")?.to_vec();
+                        let depth_mm = r
+                            .take(grid.cells() * 2, "view depth")?
+                            .chunks_exact(2)
+                            .map(|c| u16::from_le_bytes([c[0], c[1]]))
+                            .collect();
+                        Some(FrameView { sketch: Sketch { grid, rgb }, depth_mm })
+                    }
+                    other => return Err(r.corrupt(format!("frame {name}: view flag {other}"))),
+                },
+                None => None,
+            };
             frames.push(MapFrame {
                 name,
                 position: [pose[0], pose[1], pose[2]],
                 orientation: [pose[3], pose[4], pose[5], pose[6]],
                 descriptors,
                 points: points_of_frame,
+                view,
             });
         }
         if r.remaining() != 0 {
@@ -346,6 +435,7 @@ pub(crate) mod tests {
             orientation: [(yaw / 2.0).cos(), 0.0, (yaw / 2.0).sin(), 0.0],
             descriptors: vec![[x as u8; 32], [7; 32]],
             points: vec![[x, 1.0, 4.0], [x, -1.0, 4.0]],
+            view: None,
         };
         SceneMap {
             scene: "room".into(),
@@ -361,6 +451,25 @@ pub(crate) mod tests {
         let bytes = map.to_bytes();
         assert_eq!(SceneMap::from_bytes(&bytes).unwrap(), map);
         assert_eq!(map.points(), 6);
+    }
+
+    #[test]
+    fn views_travel_in_an_effmap02_and_a_map_without_them_stays_effmap01() {
+        let map = small_map();
+        assert_eq!(&map.to_bytes()[..8], MAGIC);
+        let grid = ViewGrid { columns: 4, rows: 3 };
+        let view =
+            FrameView { sketch: Sketch { grid, rgb: (0..36).collect() }, depth_mm: (0..12).map(|d| d * 300).collect() };
+        let mut viewed = map.clone();
+        viewed.frames[1].view = Some(view);
+        let bytes = viewed.to_bytes();
+        assert_eq!(&bytes[..8], MAGIC_VIEWS);
+        assert_eq!(bytes.len(), map.to_bytes().len() + 3 + 60 + br#","views":{"columns":4,"rows":3}"#.len());
+        let read = SceneMap::from_bytes(&bytes).unwrap();
+        assert_eq!(read, viewed);
+        assert_eq!(read.view_grid(), Some(grid));
+        assert_eq!(read.nearest_views([0.9, 0.0, 1.5], [1.0, 0.0, 0.0, 0.0], 3, 180.0, 15.0), vec![1]);
+        assert_eq!(read.memory_bytes(), map.memory_bytes() + 36 + 24);
     }
 
     #[test]

@@ -14,6 +14,7 @@ use super::matching::{self, MatchParams};
 use super::pnp::{self, PnpParams, Solved, Uncertainty};
 use super::rotation;
 use super::support;
+use super::view::{self, Sketch};
 
 /// Every setting of the refinement, with the defaults measured on the shipped room.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -49,6 +50,14 @@ pub struct RefineParams {
     pub plane_tolerance_m: f64,
     /// The image share a planar pose's inliers must cover.
     pub min_planar_coverage: f64,
+    /// Where the map carries its frames' coarse views: the least agreement
+    /// ([`view::agreement`], the best of the `views_compared` mapped views nearest the
+    /// pose) a pose whose inliers lie on one plane must show between the query's image
+    /// and the scene around the picture (0: no check). A picture that also hangs
+    /// elsewhere brings its own wall, floor and furniture with it.
+    pub min_view_agreement: f64,
+    /// How many of the nearest mapped views the query is compared with.
+    pub views_compared: usize,
     /// Where the network's `in_scene` must hold for a pose to be refined.
     pub require_in_scene: InSceneGate,
     /// The second pass, from the frames around the first pass's pose, must land within
@@ -123,12 +132,24 @@ impl Default for RefineParams {
             planar_share: 0.95,
             plane_tolerance_m: 0.02,
             min_planar_coverage: 0.26,
+            // The network's gate off (`Never`), on the shipped room's test walks and on
+            // room-seed47's (tiny prior): right poses with planar inliers agree at 0.92 or
+            // more on the shipped room, 0.68 and 0.84 for the lowest two of room-seed47's
+            // 61 (the rest 0.856 or more); the images of rooms 41 and 43 refined on one of
+            // their pictures before the check at 0.75 or less (the shipped map's 4: 0.75,
+            // 0.48, 0.48, -0.01; room-seed47's 30 flat poses: 0.13 or less). Between the
+            // highest of them and the second-lowest right pose.
+            min_view_agreement: 0.80,
+            views_compared: 2,
             // Rooms of other structures (seeds 41 and 43) and five photos as negatives, on
             // the shipped room and four rooms with tiny priors (seeds 21-31): `Always`
             // refines 60-98 % of the held-out frames (the tiny priors' index judges up to
             // 71 of 200 out of scene), `Never` 91-100 % but 4 of 405 negatives on the
             // shipped map (every one on one picture), `Planar` 90.5-100 % and those 4 not.
-            require_in_scene: InSceneGate::Planar,
+            // With the view check those flat poses are refused by the geometry itself:
+            // `Never` then refined 93.5 % (shipped room) and 95.5 % (room-seed47) with 0
+            // of 405 negatives each, `Planar` 93.0 and 91.5 % with 0 as well.
+            require_in_scene: InSceneGate::Never,
             max_disagreement_m: 0.25,
             max_disagreement_deg: 5.0,
             // The shipped room's regressed poses: 98.5 % within 3 m and all within 4,
@@ -193,6 +214,14 @@ pub enum Rejection {
         /// The coverage needed.
         min_coverage: f64,
     },
+    /// The inliers lie on one plane, and the rest of the image does not show the scene
+    /// around it: the same picture hanging elsewhere.
+    ViewMismatch {
+        /// The agreement of the query's image with the mapped views, seen from the pose.
+        agreement: f64,
+        /// The agreement needed.
+        min_agreement: f64,
+    },
     /// The frames around the pose found do not confirm it.
     Unconfirmed {
         /// How far the second pass landed from the first, metres.
@@ -232,6 +261,7 @@ impl Rejection {
             Rejection::LowInlierRatio { .. } => "low_inlier_ratio",
             Rejection::FocalMismatch { .. } => "focal_mismatch",
             Rejection::Planar { .. } => "planar",
+            Rejection::ViewMismatch { .. } => "view_mismatch",
             Rejection::Unconfirmed { .. } => "unconfirmed",
             Rejection::FarFromRegressed { .. } => "far_from_regressed",
             Rejection::OutOfScene => "out_of_scene",
@@ -275,6 +305,9 @@ pub struct Refinement {
     pub plane_share: Option<f64>,
     /// The share of an 8 x 6 grid over the image whose cells hold an inlier.
     pub coverage: Option<f64>,
+    /// How well the query's image shows the mapped views nearest the last pass's pose
+    /// (absent where the map has no views, or none overlaps).
+    pub view_agreement: Option<f64>,
     /// How far the confirming pass landed from the first (both ran).
     #[serde(skip)]
     pub disagreement: Option<(f64, f64)>,
@@ -307,6 +340,7 @@ impl Refinement {
             focal_ratio: None,
             plane_share: None,
             coverage: None,
+            view_agreement: None,
             disagreement: None,
             frames: Vec::new(),
             candidate: None,
@@ -331,6 +365,8 @@ pub struct Evidence {
     pub plane_share: Option<f64>,
     /// The image share they cover.
     pub coverage: Option<f64>,
+    /// The query's agreement with the mapped views around the pose.
+    pub view_agreement: Option<f64>,
 }
 
 /// The acceptance policy, a pure function of the evidence. `in_scene`: the network's
@@ -342,7 +378,7 @@ pub fn decide(
     turn_deg: f64,
     in_scene: Option<bool>,
 ) -> Result<(), Rejection> {
-    let Evidence { inliers, matches, focal_ratio, plane_share, coverage } = evidence;
+    let Evidence { inliers, matches, focal_ratio, plane_share, coverage, view_agreement } = evidence;
     if params.require_in_scene.refuses_unmatched(in_scene) {
         return Err(Rejection::OutOfScene);
     }
@@ -361,6 +397,9 @@ pub fn decide(
         }
     }
     let planar = plane_share.is_some_and(|share| share >= params.planar_share);
+    if let Some(agreement) = view_agreement.filter(|a| planar && *a < params.min_view_agreement) {
+        return Err(Rejection::ViewMismatch { agreement, min_agreement: params.min_view_agreement });
+    }
     if params.require_in_scene.refuses(in_scene, planar) {
         return Err(Rejection::OutOfScene);
     }
@@ -504,11 +543,13 @@ fn pass(
 /// with `features`, seen by camera `k`: a first pass from the frames near the
 /// regressed pose (and `extra`), a second from the frames near the first pass's pose,
 /// which confirms it and, from closer viewpoints, sharpens it. `in_scene` is the
-/// network's judgement of the frame (`None` without a scene index).
+/// network's judgement of the frame (`None` without a scene index); `sketch`, the
+/// query's coarse view on the map's grid, where the map carries views.
 #[allow(clippy::too_many_arguments)]
 pub fn refine(
     map: &SceneMap,
     features: &Features,
+    sketch: Option<&Sketch>,
     k: &Intrinsics,
     position: [f64; 3],
     orientation: [f64; 4],
@@ -534,6 +575,7 @@ pub fn refine(
             focal_ratio: solved.and_then(|s| s.focal_ratio),
             plane_share: p.plane_share,
             coverage: p.coverage,
+            view_agreement: None,
             disagreement: None,
             frames: p.frames.iter().map(|&f| map.frames[f].name.clone()).collect(),
             candidate: solved.map(|s| (s.position, s.orientation)),
@@ -574,18 +616,55 @@ pub fn refine(
     }
     let shift_m = distance(confirmed.position, position);
     let turn_deg = rotation::angle_deg(confirmed.orientation, orientation);
+    let view_agreement =
+        sketch.and_then(|s| view_agreement(map, s, k, confirmed.position, confirmed.orientation, params));
     let evidence = Evidence {
         inliers: confirmed.inliers.len(),
         matches: second.matches,
         focal_ratio: confirmed.focal_ratio,
         plane_share: second.plane_share,
         coverage: second.coverage,
+        view_agreement,
     };
     let outcome = match decide(params, evidence, shift_m, turn_deg, in_scene) {
         Ok(()) => Outcome::Refined { position: confirmed.position, orientation: confirmed.orientation },
         Err(why) => Outcome::Regressed(why),
     };
-    Refinement { disagreement: Some((disagreement_m, disagreement_deg)), ..done(&second, outcome, spent) }
+    Refinement {
+        disagreement: Some((disagreement_m, disagreement_deg)),
+        view_agreement,
+        ..done(&second, outcome, spent)
+    }
+}
+
+/// The best agreement of the query's sketch, seen from the pose, with the mapped views
+/// nearest it (`None`: no view near, or none overlaps the query).
+fn view_agreement(
+    map: &SceneMap,
+    sketch: &Sketch,
+    k: &Intrinsics,
+    position: [f64; 3],
+    orientation: [f64; 4],
+    params: &RefineParams,
+) -> Option<f64> {
+    let near =
+        map.nearest_views(position, orientation, params.views_compared, params.max_view_angle_deg, params.deg_per_m);
+    near.into_iter()
+        .filter_map(|f| {
+            let frame = &map.frames[f];
+            let v = frame.view.as_ref()?;
+            view::agreement(
+                v,
+                &map.intrinsics,
+                frame.position.map(f64::from),
+                frame.orientation.map(f64::from),
+                sketch,
+                k,
+                position,
+                orientation,
+            )
+        })
+        .reduce(f64::max)
 }
 
 /// Euclidean distance between two points.
@@ -598,7 +677,7 @@ mod tests {
     use super::*;
 
     fn ev(inliers: usize, matches: usize, focal_ratio: Option<f64>) -> Evidence {
-        Evidence { inliers, matches, focal_ratio, plane_share: None, coverage: None }
+        Evidence { inliers, matches, focal_ratio, plane_share: None, coverage: None, view_agreement: None }
     }
 
     #[test]
@@ -633,14 +712,21 @@ mod tests {
         assert_eq!(decide(&always, ev(900, 1000, None), 0.1, 1.0, Some(false)), Err(Rejection::OutOfScene));
         let geometry_alone = RefineParams { require_in_scene: InSceneGate::Never, ..p };
         assert_eq!(decide(&geometry_alone, ev(900, 1000, None), 0.1, 1.0, Some(false)), Ok(()));
-        // The default asks the network only about a pose whose inliers lie on one plane.
+        // `Planar` asks the network only about a pose whose inliers lie on one plane.
+        let planar = RefineParams { require_in_scene: InSceneGate::Planar, ..p };
         let in_depth = Evidence { plane_share: Some(0.6), coverage: Some(0.5), ..ev(900, 1000, None) };
         let flat = Evidence { plane_share: Some(0.97), ..in_depth };
-        assert_eq!(p.require_in_scene, InSceneGate::Planar);
-        assert_eq!(decide(&p, in_depth, 0.1, 1.0, Some(false)), Ok(()), "inliers in depth: the geometry decides");
-        assert_eq!(decide(&p, flat, 0.1, 1.0, Some(false)), Err(Rejection::OutOfScene), "one plane: the network too");
-        assert_eq!(decide(&p, flat, 0.1, 1.0, Some(true)), Ok(()));
-        assert_eq!(decide(&p, flat, 0.1, 1.0, None), Ok(()), "a model without a scene index");
+        assert_eq!(decide(&planar, in_depth, 0.1, 1.0, Some(false)), Ok(()), "inliers in depth: the geometry decides");
+        assert_eq!(
+            decide(&planar, flat, 0.1, 1.0, Some(false)),
+            Err(Rejection::OutOfScene),
+            "one plane: the network too"
+        );
+        assert_eq!(decide(&planar, flat, 0.1, 1.0, Some(true)), Ok(()));
+        assert_eq!(decide(&planar, flat, 0.1, 1.0, None), Ok(()), "a model without a scene index");
+        // The default asks the geometry alone: a flat pose with its surroundings.
+        assert_eq!(p.require_in_scene, InSceneGate::Never);
+        assert_eq!(decide(&p, flat, 0.1, 1.0, Some(false)), Ok(()), "no view to compare: as before the check");
         assert_eq!(decide(&geometry_alone, flat, 0.1, 1.0, Some(false)), Ok(()));
         let picture = Evidence { plane_share: Some(1.0), coverage: Some(0.19), ..ev(200, 300, None) };
         assert_eq!(
@@ -654,6 +740,22 @@ mod tests {
         assert_eq!(decide(&p, corner, 0.5, 10.0, None), Ok(()), "an object in one corner of the image, not flat");
         let unchecked = RefineParams { min_planar_coverage: 0.0, ..p };
         assert_eq!(decide(&unchecked, picture, 0.5, 10.0, None), Ok(()));
+        // A flat pose whose surroundings are not the scene's, whatever the network says.
+        let poster = Evidence { view_agreement: Some(0.48), ..flat };
+        assert_eq!(
+            decide(&p, poster, 0.1, 1.0, Some(true)),
+            Err(Rejection::ViewMismatch { agreement: 0.48, min_agreement: 0.80 }),
+            "the same picture hanging in another room"
+        );
+        assert_eq!(decide(&p, Evidence { view_agreement: Some(0.93), ..poster }, 0.1, 1.0, Some(false)), Ok(()));
+        assert_eq!(
+            decide(&planar, Evidence { view_agreement: Some(0.93), ..poster }, 0.1, 1.0, Some(false)),
+            Err(Rejection::OutOfScene),
+            "`Planar`: the network's judgement as well"
+        );
+        assert_eq!(decide(&p, Evidence { view_agreement: Some(0.48), ..in_depth }, 0.1, 1.0, None), Ok(()), "in depth");
+        let no_views = RefineParams { min_view_agreement: 0.0, ..p };
+        assert_eq!(decide(&no_views, poster, 0.1, 1.0, Some(true)), Ok(()), "the check off");
     }
 
     #[test]

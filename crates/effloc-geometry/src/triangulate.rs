@@ -178,6 +178,7 @@ pub fn triangulate(views: &[PosedFeatures], k: &Intrinsics, params: &Triangulati
                 orientation: view.orientation.map(|v| v as f32),
                 descriptors,
                 points,
+                view: None,
             }
         })
         .collect()

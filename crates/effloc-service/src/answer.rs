@@ -99,6 +99,9 @@ pub struct RefinementReport {
     /// The share of an 8 x 6 grid over the image that holds an inlier.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub coverage: Option<f64>,
+    /// How well the image shows the mapped views around the pose (a picture hanging elsewhere too).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub view_agreement: Option<f64>,
     /// The mapped frames matched, nearest first.
     pub frames: Vec<String>,
     /// The refinement's own time.
@@ -166,6 +169,7 @@ impl From<&Refinement> for RefinementReport {
             focal_ratio: r.focal_ratio,
             plane_share: r.plane_share,
             coverage: r.coverage,
+            view_agreement: r.view_agreement,
             frames: r.frames.clone(),
             elapsed_ms: r.elapsed_ms,
         }

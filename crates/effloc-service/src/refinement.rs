@@ -21,6 +21,7 @@ use effloc_core::memory::Reservation;
 use effloc_core::pose::Pose;
 use effloc_geometry::features::{self, Features};
 use effloc_geometry::refine::{self, Refinement};
+use effloc_geometry::view::Sketch;
 use effloc_geometry::{GreyImage, Intrinsics, IntrinsicsError, RefineParams, Rejection, SceneMap};
 use effloc_image::decode::{decode_rgb, ImageLimits, JpegScaling};
 
@@ -174,7 +175,7 @@ impl RefineStage {
             Some(frame) => frame?,
             None => self.features(map.clone(), image, request, None).await?,
         };
-        let FrameFeatures { camera, width, height, features, elapsed_ms } = frame;
+        let FrameFeatures { camera, width, height, features, sketch, elapsed_ms } = frame;
         let (Some(k), Some(features)) = (camera, features) else {
             return Ok(Refinement::kept(Rejection::UnknownCamera { width, height }));
         };
@@ -184,8 +185,9 @@ impl RefineStage {
             // Read when the work starts, not when the request began to wait for a place.
             let params = RefineParams { matching_threads: matching_threads(alone_threads, occupancy.now()), ..params };
             let o = prior.orientation;
+            let (position, orientation) = (prior.position, [o.w, o.x, o.y, o.z]);
             let mut refinement =
-                refine::refine(&map, &features, &k, prior.position, [o.w, o.x, o.y, o.z], &extra, in_scene, &params);
+                refine::refine(&map, &features, sketch.as_ref(), &k, position, orientation, &extra, in_scene, &params);
             refinement.elapsed_ms = elapsed_ms + started.elapsed().as_secs_f64() * 1e3;
             refinement
         })
@@ -215,6 +217,8 @@ pub struct FrameFeatures {
     width: u32,
     height: u32,
     features: Option<Features>,
+    /// Its coarse view on the map's grid, where the map carries views.
+    sketch: Option<Sketch>,
     /// The decode and the extraction, milliseconds.
     elapsed_ms: f64,
 }
@@ -249,15 +253,18 @@ fn frame_features(
     let rgb = decode_rgb(image, limits, JpegScaling::Exact).map_err(|e| RefineError::Failed(e.to_string()))?;
     let (width, height) = (rgb.width as u32, rgb.height as u32);
     let camera = camera(map, request, width, height)?;
-    let features = match camera {
+    let (features, sketch) = match camera {
         Some(_) => {
             let grey = GreyImage::from_rgb(width, height, &rgb.pixels);
+            let sketch = map.view_grid().and_then(|grid| Sketch::from_rgb(width, height, &rgb.pixels, grid));
             drop(rgb);
-            Some(features::extract(&grey, &map.features).map_err(|e| RefineError::Failed(e.to_string()))?)
+            let features = features::extract(&grey, &map.features).map_err(|e| RefineError::Failed(e.to_string()))?;
+            (Some(features), sketch)
         }
-        None => None,
+        None => (None, None),
     };
-    Ok(FrameFeatures { camera, width, height, features, elapsed_ms: started.elapsed().as_secs_f64() * 1e3 })
+    let elapsed_ms = started.elapsed().as_secs_f64() * 1e3;
+    Ok(FrameFeatures { camera, width, height, features, sketch, elapsed_ms })
 }
 
 #[cfg(test)]
