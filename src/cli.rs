@@ -272,6 +272,11 @@ pub struct RefineArgs {
     /// other surroundings.
     #[arg(long, env = "EFFLOC_REFINE_MIN_VIEW_AGREEMENT", default_value_t = 0.80)]
     pub refine_min_view_agreement: f64,
+    /// Where the mapped frames near the regressed pose give no pose, match this many
+    /// frames whose views look most like the image instead (0: never; maps without
+    /// views: never).
+    #[arg(long, env = "EFFLOC_REFINE_FRAMES_BY_LOOK", default_value_t = 5)]
+    pub refine_frames_by_look: usize,
     /// Where the network's `in_scene` must hold for a pose to be refined.
     #[arg(long, env = "EFFLOC_REFINE_REQUIRE_IN_SCENE", value_enum, default_value_t = InSceneGateArg::Never)]
     pub refine_require_in_scene: InSceneGateArg,
@@ -298,6 +303,7 @@ impl RefineArgs {
             max_focal_error: self.refine_max_focal_error,
             min_planar_coverage: self.refine_min_planar_coverage,
             min_view_agreement: self.refine_min_view_agreement,
+            frames_by_look: self.refine_frames_by_look,
             require_in_scene: self.refine_require_in_scene.into(),
             pnp: crate::geometry::pnp::PnpParams { threshold_px: self.refine_threshold_px, ..d.pnp },
             max_shift_m: self.refine_max_shift_m,

@@ -161,6 +161,20 @@ impl SceneMap {
         self.nearest_where(position, orientation, k, max_angle_deg, deg_per_m, |f| f.view.is_some())
     }
 
+    /// The `k` frames whose views look most like `sketch` ([`crate::view::likeness`]),
+    /// most alike first: the scene's own retrieval, needing neither the network nor a
+    /// pose.
+    pub fn most_alike(&self, sketch: &Sketch, k: usize) -> Vec<usize> {
+        let mut alike: Vec<(f64, usize)> = self
+            .frames
+            .iter()
+            .enumerate()
+            .filter_map(|(i, f)| Some((crate::view::likeness(&f.view.as_ref()?.sketch, sketch)?, i)))
+            .collect();
+        alike.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+        alike.into_iter().take(k).map(|(_, i)| i).collect()
+    }
+
     fn nearest_where(
         &self,
         position: [f64; 3],
@@ -470,6 +484,23 @@ pub(crate) mod tests {
         assert_eq!(read.view_grid(), Some(grid));
         assert_eq!(read.nearest_views([0.9, 0.0, 1.5], [1.0, 0.0, 0.0, 0.0], 3, 180.0, 15.0), vec![1]);
         assert_eq!(read.memory_bytes(), map.memory_bytes() + 36 + 24);
+    }
+
+    #[test]
+    fn the_frames_most_alike_a_sketch_come_first_and_frames_without_views_never() {
+        let grid = ViewGrid { columns: 4, rows: 3 };
+        let look = |f: fn(u8) -> u8| FrameView {
+            sketch: Sketch { grid, rgb: (0..36u8).map(|i| f(i * 7)).collect() },
+            depth_mm: vec![2000; 12],
+        };
+        let mut map = small_map();
+        map.frames[0].view = Some(look(|v| v));
+        map.frames[2].view = Some(look(|v| 255 - v));
+        let query = Sketch { grid, rgb: (0..36u8).map(|i| i * 7 / 2 + 40).collect() };
+        assert_eq!(map.most_alike(&query, 3), vec![0, 2], "b has no view");
+        assert_eq!(map.most_alike(&query, 1), vec![0]);
+        let other_grid = Sketch { grid: ViewGrid { columns: 2, rows: 1 }, rgb: vec![0, 9, 0, 9, 0, 9] };
+        assert_eq!(map.most_alike(&other_grid, 3), Vec::<usize>::new());
     }
 
     #[test]

@@ -58,6 +58,10 @@ pub struct RefineParams {
     pub min_view_agreement: f64,
     /// How many of the nearest mapped views the query is compared with.
     pub views_compared: usize,
+    /// Where the frames near the regressed pose give no pose (a network misled by the
+    /// image's exposure, say), the first pass runs again on this many mapped frames whose
+    /// views look most like the query (0: never; maps without views: never).
+    pub frames_by_look: usize,
     /// Where the network's `in_scene` must hold for a pose to be refined.
     pub require_in_scene: InSceneGate,
     /// The second pass, from the frames around the first pass's pose, must land within
@@ -141,6 +145,14 @@ impl Default for RefineParams {
             // highest of them and the second-lowest right pose.
             min_view_agreement: 0.80,
             views_compared: 2,
+            // The shipped room's test walks with their images' gamma changed (0.6, 1.6):
+            // the network puts them 1.6 m / 80 deg off (median), and the frames near its
+            // poses refined 30 and 37 %; with the 5 frames that look most like each image
+            // as well, 84 and 69.5 %, none more than 11 cm off. As they are, the shipped
+            // room and the untuned rooms 55 and 57 refined the same or 1 % more, and none
+            // of 405 images of elsewhere (models/RESULTS.md, "An image the network
+            // misplaces").
+            frames_by_look: 5,
             // Rooms of other structures (seeds 41 and 43) and five photos as negatives, on
             // the shipped room and four rooms with tiny priors (seeds 21-31): `Always`
             // refines 60-98 % of the held-out frames (the tiny priors' index judges up to
@@ -563,7 +575,17 @@ pub fn refine(
     }
     let (mut spent, mut cache) = (Spent::default(), MatchCache::new());
     let frames = candidate_frames(map, position, orientation, extra, params);
-    let first = pass(map, features, k, frames, params, &mut spent, &mut cache);
+    let mut first = pass(map, features, k, frames, params, &mut spent, &mut cache);
+    let found_nothing = |p: &Pass| p.solved.as_ref().map_or(true, |s| s.inliers.len() < params.min_inliers);
+    if let Some(sketch) = sketch.filter(|_| params.frames_by_look > 0 && found_nothing(&first)) {
+        // The scene's own retrieval: the frames that look like the query, wherever the
+        // network put it (the second pass and every check still apply).
+        let alike: Vec<usize> =
+            map.most_alike(sketch, params.frames_by_look).into_iter().filter(|f| !first.frames.contains(f)).collect();
+        if !alike.is_empty() {
+            first = pass(map, features, k, alike, params, &mut spent, &mut cache);
+        }
+    }
     let done = |p: &Pass, outcome: Outcome, spent: Spent| {
         let solved = p.solved.as_ref().ok();
         Refinement {
@@ -676,6 +698,25 @@ pub fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
 mod tests {
     use super::*;
 
+    /// A seeded pseudo-random sequence (xorshift): the same test data on every run.
+    fn xorshift(mut state: u64) -> impl FnMut() -> u64 {
+        move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        }
+    }
+
+    /// A random 256-bit ORB descriptor from `random`.
+    fn random_descriptor(random: &mut impl FnMut() -> u64) -> [u8; 32] {
+        let mut d = [0u8; 32];
+        for chunk in d.chunks_mut(8) {
+            chunk.copy_from_slice(&random().to_le_bytes());
+        }
+        d
+    }
+
     fn ev(inliers: usize, matches: usize, focal_ratio: Option<f64>) -> Evidence {
         Evidence { inliers, matches, focal_ratio, plane_share: None, coverage: None, view_agreement: None }
     }
@@ -761,25 +802,12 @@ mod tests {
     #[test]
     fn matching_split_between_threads_finds_what_one_thread_finds() {
         // Seven frames of random descriptors; the query holds noisy copies of some of each.
-        let mut state = 0x2545_f491_4f6c_dd1du64;
-        let mut random = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            state
-        };
-        let descriptor = |random: &mut dyn FnMut() -> u64| {
-            let mut d = [0u8; 32];
-            for chunk in d.chunks_mut(8) {
-                chunk.copy_from_slice(&random().to_le_bytes());
-            }
-            d
-        };
+        let mut random = xorshift(0x2545_f491_4f6c_dd1d);
         let mut map = crate::map::tests::small_map();
         use crate::map::MapFrame;
         map.frames = (0..7)
             .map(|i| {
-                let descriptors: Vec<[u8; 32]> = (0..60).map(|_| descriptor(&mut random)).collect();
+                let descriptors: Vec<[u8; 32]> = (0..60).map(|_| random_descriptor(&mut random)).collect();
                 let points = (0..60).map(|j| [i as f32, j as f32, 4.0]).collect();
                 MapFrame { name: format!("f{i}"), descriptors, points, ..map.frames[0].clone() }
             })
@@ -810,6 +838,69 @@ mod tests {
             assert_eq!(used, runs, "five frames were new, {threads} threads");
             assert_eq!(match_new_frames(&map, &query, &[5, 3], &params, &mut cache), 0, "nothing new");
         }
+    }
+
+    #[test]
+    fn frames_that_look_like_the_image_find_the_pose_a_misled_prior_cannot() {
+        use crate::map::MapFrame;
+        use crate::view::{FrameView, ViewGrid};
+        let mut random = xorshift(0x9e37_79b9_7f4a_7c15);
+        let mut map = crate::map::tests::small_map();
+        let k = map.intrinsics;
+        let grid = ViewGrid { columns: 4, rows: 3 };
+        let view = |f: fn(u8) -> u8| FrameView {
+            sketch: Sketch { grid, rgb: (0..36u8).map(|i| f(i * 7)).collect() },
+            depth_mm: vec![3000; 12],
+        };
+        // Where the camera is: at the origin, looking along +z at points on four depths.
+        let (mut points, mut pixels) = (Vec::new(), Vec::new());
+        for i in 0..120 {
+            let (u, v) = (20.0 + (i * 37 % 600) as f64, 20.0 + (i * 53 % 440) as f64);
+            points.push(k.back_project(u, v, 2.0 + (i % 4) as f64 * 0.8).map(|c| c as f32));
+            pixels.push([u as f32, v as f32]);
+        }
+        let descriptors: Vec<[u8; 32]> = (0..120).map(|_| random_descriptor(&mut random)).collect();
+        let ahead = [1.0f32, 0.0, 0.0, 0.0];
+        let there = MapFrame {
+            name: "there".into(),
+            position: [0.0; 3],
+            orientation: ahead,
+            descriptors: descriptors.clone(),
+            points: points.clone(),
+            view: Some(view(|v| v)),
+        };
+        // Where a misled network puts it, 2 m away: six frames that saw none of it.
+        map.frames = (0..6)
+            .map(|i| MapFrame {
+                name: format!("misled{i}"),
+                position: [2.0 + 0.1 * i as f32, 0.0, 0.0],
+                orientation: ahead,
+                descriptors: (0..120).map(|_| random_descriptor(&mut random)).collect(),
+                points: points.clone(),
+                view: Some(view(|v| 255 - v)),
+            })
+            .chain([there])
+            .collect();
+        let query = Features { keypoints: pixels, descriptors };
+        // The query's sketch: the view of `there`, darker (what misled the network).
+        let sketch = Sketch { grid, rgb: (0..36u8).map(|i| i * 7 / 2 + 20).collect() };
+        let regressed = ([2.2, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]);
+        let run = |sketch: Option<&Sketch>, frames_by_look: usize| {
+            let params = RefineParams { frames_by_look, ..RefineParams::default() };
+            refine(&map, &query, sketch, &k, regressed.0, regressed.1, &[], None, &params)
+        };
+        let near_the_prior = run(Some(&sketch), 0);
+        assert!(matches!(near_the_prior.outcome, Outcome::Regressed(_)), "{:?}", near_the_prior.outcome);
+        assert!(!near_the_prior.frames.contains(&"there".to_string()));
+        let by_look = run(Some(&sketch), 5);
+        match by_look.outcome {
+            Outcome::Refined { position, .. } => assert!(distance(position, [0.0; 3]) < 1e-3, "{position:?}"),
+            other => panic!("{other:?}"),
+        }
+        assert!(by_look.frames.contains(&"there".to_string()), "{:?}", by_look.frames);
+        assert_eq!(by_look.inliers, 120);
+        // A map without views (no sketch) falls back on nothing.
+        assert!(matches!(run(None, 5).outcome, Outcome::Regressed(_)));
     }
 
     #[test]

@@ -148,6 +148,17 @@ impl FrameView {
     }
 }
 
+/// How alike two sketches on one grid look, as they are (no pose): the normalised
+/// cross-correlation of all their cells' colours. A retrieval that needs no network:
+/// the mapped frames whose sketches look most like the query's see what it sees.
+/// `None` for different grids or a blank sketch.
+pub fn likeness(a: &Sketch, b: &Sketch) -> Option<f64> {
+    if a.grid != b.grid || a.rgb.len() != b.rgb.len() {
+        return None;
+    }
+    correlation(a.rgb.iter().zip(&b.rgb).map(|(x, y)| (f64::from(*x), f64::from(*y))))
+}
+
 /// Fewest of a mapped frame's cells that must land on the query's image for the
 /// comparison to say anything (an eighth of the default grid).
 pub const MIN_OVERLAP_CELLS: usize = 150;
@@ -292,6 +303,22 @@ mod tests {
         let other = Sketch::from_rgb(K.width, K.height, &other_rgb, GRID).unwrap();
         let elsewhere = agreement(&view, &K, [0.0; 3], ahead, &other, &K, [0.5, 0.0, 0.0], ahead).unwrap();
         assert!(elsewhere < 0.5, "{elsewhere}");
+    }
+
+    #[test]
+    fn a_sketch_is_most_like_its_own_view_whatever_the_exposure() {
+        let (rgb, _) = wall_seen_from([0.0; 3], stripes);
+        let (moved, _) = wall_seen_from([0.5, 0.0, 0.0], stripes);
+        let (other, _) = wall_seen_from([0.0; 3], |x, y| stripes(y * 1.7 + 0.4, x * 0.6));
+        let sketch = |rgb: &[u8]| Sketch::from_rgb(K.width, K.height, rgb, GRID).unwrap();
+        // The same view, darker and with less contrast (a gain and an offset).
+        let dim: Vec<u8> = rgb.iter().map(|&v| (f64::from(v) * 0.6 + 20.0) as u8).collect();
+        let same = likeness(&sketch(&rgb), &sketch(&dim)).unwrap();
+        let near = likeness(&sketch(&rgb), &sketch(&moved)).unwrap();
+        let elsewhere = likeness(&sketch(&rgb), &sketch(&other)).unwrap();
+        assert!(same > 0.99 && same > near && near > elsewhere, "{same} {near} {elsewhere}");
+        let coarse = Sketch::from_rgb(K.width, K.height, &rgb, ViewGrid { columns: 20, rows: 15 }).unwrap();
+        assert_eq!(likeness(&sketch(&rgb), &coarse), None, "another grid");
     }
 
     #[test]
