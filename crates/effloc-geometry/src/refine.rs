@@ -148,7 +148,7 @@ impl Default for RefineParams {
             // The shipped room's test walks with their images' gamma changed (0.6, 1.6):
             // the network puts them 1.6 m / 80 deg off (median), and the frames near its
             // poses refined 30 and 37 %; with the 5 frames that look most like each image
-            // as well, 84 and 69.5 %, none more than 11 cm off. As they are, the shipped
+            // as well, 87.5 and 75.5 %, none more than 11 cm off. As they are, the shipped
             // room and the untuned rooms 55 and 57 refined the same or 1 % more, and none
             // of 405 images of elsewhere (models/RESULTS.md, "An image the network
             // misplaces").
@@ -577,6 +577,7 @@ pub fn refine(
     let frames = candidate_frames(map, position, orientation, extra, params);
     let mut first = pass(map, features, k, frames, params, &mut spent, &mut cache);
     let found_nothing = |p: &Pass| p.solved.as_ref().map_or(true, |s| s.inliers.len() < params.min_inliers);
+    let mut by_look = false;
     if let Some(sketch) = sketch.filter(|_| params.frames_by_look > 0 && found_nothing(&first)) {
         // The scene's own retrieval: the frames that look like the query, wherever the
         // network put it (the second pass and every check still apply).
@@ -584,6 +585,7 @@ pub fn refine(
             map.most_alike(sketch, params.frames_by_look).into_iter().filter(|f| !first.frames.contains(f)).collect();
         if !alike.is_empty() {
             first = pass(map, features, k, alike, params, &mut spent, &mut cache);
+            by_look = true;
         }
     }
     let done = |p: &Pass, outcome: Outcome, spent: Spent| {
@@ -648,7 +650,13 @@ pub fn refine(
         coverage: second.coverage,
         view_agreement,
     };
-    let outcome = match decide(params, evidence, shift_m, turn_deg, in_scene) {
+    // A pose found from the frames that look like the image is not held to the
+    // network's: the network's pose already gave nothing, and on images it misplaced
+    // (the shipped room's walks with their gamma changed) every such pose the bound
+    // refused was right, while no image of elsewhere reached it.
+    let unbounded = RefineParams { max_shift_m: f64::INFINITY, max_turn_deg: 180.0, ..*params };
+    let policy = if by_look { &unbounded } else { params };
+    let outcome = match decide(policy, evidence, shift_m, turn_deg, in_scene) {
         Ok(()) => Outcome::Refined { position: confirmed.position, orientation: confirmed.orientation },
         Err(why) => Outcome::Regressed(why),
     };
@@ -901,6 +909,11 @@ mod tests {
         assert_eq!(by_look.inliers, 120);
         // A map without views (no sketch) falls back on nothing.
         assert!(matches!(run(None, 5).outcome, Outcome::Regressed(_)));
+        // The network's pose beyond --refine-max-shift-m: the pose the look found is not
+        // held to it.
+        let near_only = RefineParams { max_shift_m: 1.0, ..RefineParams::default() };
+        let found = refine(&map, &query, Some(&sketch), &k, regressed.0, regressed.1, &[], None, &near_only);
+        assert!(matches!(found.outcome, Outcome::Refined { .. }), "{:?}", found.outcome);
     }
 
     #[test]
