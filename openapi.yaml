@@ -407,7 +407,7 @@ components:
         reason:
           type: string
           enum: [no_nearby_frames, few_matches, no_pose, few_inliers, low_inlier_ratio, focal_mismatch, planar, view_mismatch, unconfirmed, far_from_regressed, out_of_scene, unknown_camera]
-          description: "Why the regressed pose answered (absent when the refined one did): too few matches or inliers, inliers on one plane in a small part of the image, the frames around the pose found did not confirm it, it lay more than --refine-max-shift-m from the regressed pose, the network judged the frame out of the scene (by default asked only where the inliers lie on one plane: --refine-require-in-scene), or the image has another shape than the map's camera and the request gave no intrinsics"
+          description: "Why the regressed pose answered (absent when the refined one did): too few matches or inliers, inliers on one plane in a small part of the image or in surroundings the mapped views around the pose do not show (view_mismatch), the frames around the pose found did not confirm it, it lay more than --refine-max-shift-m from the regressed pose, the network judged the frame out of the scene (by default asked only where the inliers lie on one plane: --refine-require-in-scene), or the image has another shape than the map's camera and the request gave no intrinsics"
         detail:
           type: object
           description: "The rejection's numbers, e.g. {inliers, min_inliers}, {shift_m, turn_deg}, {disagreement_m, disagreement_deg}"

@@ -580,7 +580,7 @@ pub fn refine(
     let mut by_look = false;
     if let Some(sketch) = sketch.filter(|_| params.frames_by_look > 0 && found_nothing(&first)) {
         // The scene's own retrieval: the frames that look like the query, wherever the
-        // network put it (the second pass and every check still apply).
+        // network put it (the second pass and every check but the shift bound still apply).
         let alike: Vec<usize> =
             map.most_alike(sketch, params.frames_by_look).into_iter().filter(|f| !first.frames.contains(f)).collect();
         if !alike.is_empty() {
