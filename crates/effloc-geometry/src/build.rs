@@ -74,8 +74,13 @@ fn file_error(path: &Path, problem: impl std::fmt::Display) -> BuildError {
 
 /// The colour image's grey pixels.
 pub fn read_grey(path: &Path) -> Result<GreyImage, BuildError> {
-    let img = image::open(path).map_err(|e| file_error(path, e))?.to_rgb8();
+    let img = read_rgb(path)?;
     Ok(GreyImage::from_rgb(img.width(), img.height(), img.as_raw()))
+}
+
+/// An image file's pixels as 8-bit RGB.
+fn read_rgb(path: &Path) -> Result<image::RgbImage, BuildError> {
+    Ok(image::open(path).map_err(|e| file_error(path, e))?.to_rgb8())
 }
 
 /// A 16-bit greyscale PNG of millimetres (7-Scenes' and the synthetic room's format).
@@ -161,7 +166,8 @@ pub fn map_view(
     params: &FeatureParams,
     grid: Option<ViewGrid>,
 ) -> Result<MapFrame, BuildError> {
-    let rgb = image::open(&view.colour).map_err(|e| file_error(&view.colour, e))?.to_rgb8();
+    // The colours are kept for the view; the grey image is `read_grey`'s.
+    let rgb = read_rgb(&view.colour)?;
     let grey = GreyImage::from_rgb(rgb.width(), rgb.height(), rgb.as_raw());
     if !view.depth.exists() {
         return Err(file_error(

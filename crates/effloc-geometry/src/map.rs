@@ -10,9 +10,9 @@
 //! everything before it. A map that carries the frames' coarse views (`EFFMAP02`, its
 //! header naming their grid) follows each frame's points with a byte (1: a view
 //! follows, 0: none) and the view: each grid cell's colour (3 bytes) and depth (u16
-//! millimetres). A map without views is written as `EFFMAP01`, as before them. Every count is checked against the bytes that are there
-//! before anything is allocated from it, and a file whose digest does not match is
-//! refused as corrupt.
+//! millimetres). A map without views is written as `EFFMAP01`, as before them. Every
+//! count is checked against the bytes that are there before anything is allocated from
+//! it, and a file whose digest does not match is refused as corrupt.
 
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};

@@ -654,9 +654,9 @@ pub fn refine(
     // network's: the network's pose already gave nothing, and on images it misplaced
     // (the shipped room's walks with their gamma changed) every such pose the bound
     // refused was right, while no image of elsewhere reached it.
-    let unbounded = RefineParams { max_shift_m: f64::INFINITY, max_turn_deg: 180.0, ..*params };
-    let policy = if by_look { &unbounded } else { params };
-    let outcome = match decide(policy, evidence, shift_m, turn_deg, in_scene) {
+    let policy =
+        if by_look { RefineParams { max_shift_m: f64::INFINITY, max_turn_deg: 180.0, ..*params } } else { *params };
+    let outcome = match decide(&policy, evidence, shift_m, turn_deg, in_scene) {
         Ok(()) => Outcome::Refined { position: confirmed.position, orientation: confirmed.orientation },
         Err(why) => Outcome::Regressed(why),
     };
